@@ -1,0 +1,122 @@
+"""What every scan reader shares: frame records, the error policy and the per-scan report.
+
+A reader lists its frames up front (`records`, sorted, with poses already checked: invalid ones are
+skipped and counted in `invalid_poses`) and decodes one frame at a time with `load`. `iter_frames` applies
+the `--on-error` policy: "fail" raises the first FrameError, "skip" records it and goes on.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from labeler.scans.images import FrameError
+from schemas.frame import Frame, pose_problem
+
+OnError = Literal["fail", "skip"]
+
+
+class ScanError(Exception):
+    """A scan folder that cannot be read at all (unknown layout, missing intrinsics, no frames)."""
+
+
+@dataclass(frozen=True)
+class FrameRecord:
+    """A frame found in a scan, before decoding. pose: [4,4] float64 camera-to-world (already valid)."""
+
+    index: int
+    frame_id: str
+    pose: np.ndarray
+    files: dict[str, Path]
+
+
+@dataclass
+class ScanReport:
+    """What happened while reading a scan: frames read, and every skipped frame with its reason."""
+
+    frames_read: int = 0
+    invalid_poses: list[tuple[str, str]] = field(default_factory=list)  # (frame_id, reason)
+    failed: list[tuple[str, str]] = field(default_factory=list)  # (frame_id, error message)
+
+    def summary(self) -> str:
+        return (f"{self.frames_read} frames read, {len(self.invalid_poses)} skipped for invalid poses, "
+                f"{len(self.failed)} skipped for read errors")
+
+
+def natural_key(name: str) -> tuple[object, ...]:
+    """Sort key treating digit runs as numbers, so '10' sorts after '9'."""
+    return tuple(int(p) if p.isdigit() else p for p in re.split(r"(\d+)", name))
+
+
+class ScanReader:
+    """Base of the layout readers. Subclasses set `layout`, fill `records` and implement `_decode`."""
+
+    layout: str = ""
+
+    def __init__(self, root: Path):
+        self.root = Path(root)
+        self.name = self.root.name
+        self.records: list[FrameRecord] = []
+        self.invalid_poses: list[tuple[str, str]] = []
+        self._color_size: tuple[int, int] | None = None
+        self._depth_size: tuple[int, int] | None = None
+
+    def _add(self, frame_id: str, pose: np.ndarray | None, files: dict[str, Path], pose_file: Path | str) -> None:
+        """Register a frame found in the listing, or count it as skipped when its pose is unusable."""
+        problem = "no pose" if pose is None else pose_problem(pose)
+        if problem:
+            self.invalid_poses.append((frame_id, f"{pose_file}: {problem}"))
+            return
+        self.records.append(FrameRecord(len(self.records) + len(self.invalid_poses), frame_id, pose, files))
+
+    def _decode(self, record: FrameRecord) -> Frame:
+        raise NotImplementedError
+
+    def load(self, record: FrameRecord) -> Frame:
+        """Decode one frame; raises FrameError naming the file when it is corrupt or inconsistent."""
+        frame = self._decode(record)
+        if frame.instance is not None and frame.instance.shape != frame.depth.shape:
+            raise FrameError(record.files.get("instance", self.root),
+                             f"instance map is {frame.instance.shape}, expected the depth size {frame.depth.shape}")
+        if self._color_size is None:
+            self._color_size, self._depth_size = frame.color_size, frame.depth_size
+        if frame.color_size != self._color_size:
+            raise FrameError(record.files["color"],
+                             f"colour image is {frame.color_size[0]}x{frame.color_size[1]}, the scan's other frames "
+                             f"are {self._color_size[0]}x{self._color_size[1]}")
+        if frame.depth_size != self._depth_size:
+            raise FrameError(record.files["depth"],
+                             f"depth image is {frame.depth_size[0]}x{frame.depth_size[1]}, the scan's other frames "
+                             f"are {self._depth_size[0]}x{self._depth_size[1]}")
+        return frame
+
+    def __len__(self) -> int:
+        return len(self.records)
+
+
+def iter_frames(
+    reader: ScanReader, on_error: OnError = "fail", report: ScanReport | None = None,
+    records: list[FrameRecord] | None = None,
+) -> Iterator[Frame]:
+    """Decoded frames of `reader` (or of `records`, a subset) under the error policy."""
+    if on_error not in ("fail", "skip"):
+        raise ValueError(f"on_error must be 'fail' or 'skip', got {on_error!r}")
+    if report is not None:
+        report.invalid_poses = list(reader.invalid_poses)
+    for record in reader.records if records is None else records:
+        try:
+            frame = reader.load(record)
+        except FrameError as exc:
+            if on_error == "fail":
+                raise
+            if report is not None:
+                report.failed.append((record.frame_id, str(exc)))
+            continue
+        if report is not None:
+            report.frames_read += 1
+        yield frame

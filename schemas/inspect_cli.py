@@ -1,0 +1,62 @@
+"""`liftgs-inspect STORE [SCENE ...]`: what a store holds, and whether it is valid (exit 1 when not)."""
+
+from __future__ import annotations
+
+import json
+import sys
+
+import click
+
+from schemas.store import Store, StoreError
+from schemas.validate import validate_store
+
+
+@click.command(context_settings={"help_option_names": ["-h", "--help"]})
+@click.argument("store_path", metavar="STORE", type=click.Path(file_okay=False))
+@click.argument("scenes", nargs=-1)
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON document instead of a table.")
+def main(store_path: str, scenes: tuple[str, ...], as_json: bool) -> None:
+    """Print scenes, frame/segment/point counts, schema version and provenance; validate shapes, dtypes
+    and offsets. Exits 1 with the reasons when the store is invalid, 2 when it cannot be opened."""
+    try:
+        store = Store.open(store_path)
+        names = list(scenes) or store.scenes()
+        readers = [store.scene(name) for name in names]
+        rows = [r.summary() for r in readers]
+        provenance = {r.name: {p: r.part_attrs(p) for p in ("labels", "points") if r.has(p)} for r in readers}
+        problems = validate_store(store, names)
+        frame_table = store.frame_table()
+    except StoreError as exc:
+        click.echo(f"liftgs-inspect: {exc}", err=True)
+        sys.exit(2)
+
+    status_counts: dict[str, int] = {}
+    for status in frame_table.column("status").to_pylist():
+        status_counts[status] = status_counts.get(status, 0) + 1
+    if as_json:
+        click.echo(json.dumps({"store": str(store.root), "attrs": store.attrs, "scenes": rows,
+                               "provenance": provenance, "frame_status": status_counts,
+                               "problems": problems}, indent=2, default=str))
+    else:
+        attrs = store.attrs
+        click.echo(f"store {store.root}  schema v{attrs['schema_version']}  written by liftgs "
+                   f"{attrs.get('tool_version', '?')}  created {attrs.get('created_at', '?')}")
+        header = f"{'scene':<28} {'layout':<10} {'frames':>7} {'segments':>9} {'points':>9} {'chunks':>7}  parts"
+        click.echo(header)
+        for row in rows:
+            parts = ",".join(p for p, flag in (("labels", row["has_labels"]), ("points", row["has_points"])) if flag)
+            click.echo(f"{row['scene']:<28} {row['source_layout']:<10} {row['frames']:>7} {row['segments']:>9} "
+                       f"{row['points']:>9} {row['chunks']:>7}  {parts}")
+        click.echo(f"{len(rows)} scene(s); frame table: "
+                   + (", ".join(f"{k} {v}" for k, v in sorted(status_counts.items())) or "empty"))
+        for name, parts in provenance.items():
+            for part, info in parts.items():
+                prov = json.dumps(info.get("provenance", {}), sort_keys=True, default=str)
+                click.echo(f"  {name}/{part}: committed {info.get('committed_at', '?')} provenance {prov}")
+        if problems:
+            click.echo(f"INVALID: {len(problems)} problem(s)", err=True)
+            for p in problems:
+                click.echo(f"  - {p}", err=True)
+        else:
+            click.echo("valid")
+    sys.exit(1 if problems else 0)
