@@ -1,0 +1,144 @@
+"""Procedural indoor rooms: floor, walls, ceiling and object instances laid out without overlap.
+
+World frame: z up, floor at z = 0, room spans [0, width] x [0, depth] metres. Deterministic for a seed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import open3d as o3d
+
+from labeler.synth.palette import OBJECT_COLORS, SURFACE_COLORS
+
+CATEGORIES: dict[int, str] = {1: "wall", 2: "floor", 3: "ceiling", 4: "box", 5: "table", 6: "cylinder", 7: "sphere"}
+OBJECT_CATEGORIES = ["box", "table", "cylinder", "sphere"]
+LABEL_IDS = {name: i for i, name in CATEGORIES.items()}
+ROOM_HEIGHT = 2.6
+WALL_MARGIN = 0.7  # objects keep this far from walls, so the camera path stays free
+
+
+@dataclass(frozen=True)
+class SceneObject:
+    """One mesh of the room. instance_id 0 = room surface (no instance ground truth)."""
+
+    mesh: o3d.geometry.TriangleMesh
+    instance_id: int
+    category: str
+    color_name: str
+    rgb: tuple[int, int, int]
+
+    @property
+    def label_id(self) -> int:
+        return LABEL_IDS[self.category]
+
+    def box(self) -> tuple[np.ndarray, np.ndarray]:
+        """Axis-aligned 3D box (min [3], max [3]) in metres."""
+        v = np.asarray(self.mesh.vertices)
+        return v.min(axis=0), v.max(axis=0)
+
+
+@dataclass(frozen=True)
+class Room:
+    width: float
+    depth: float
+    height: float
+    objects: list[SceneObject]
+
+
+def _box(size: tuple[float, float, float], corner: tuple[float, float, float]) -> o3d.geometry.TriangleMesh:
+    mesh = o3d.geometry.TriangleMesh.create_box(*size)
+    mesh.translate(corner)
+    return mesh
+
+
+def _object_mesh(category: str, rng: np.random.Generator) -> tuple[o3d.geometry.TriangleMesh, float]:
+    """A mesh centred on x = y = 0 standing on z = 0, and its footprint radius."""
+    if category == "box":
+        w, d, h = rng.uniform(0.3, 0.6, size=3)
+        mesh = _box((w, d, h), (-w / 2, -d / 2, 0.0))
+        return mesh, float(np.hypot(w, d) / 2)
+    if category == "table":
+        w, d = rng.uniform(0.8, 1.2), rng.uniform(0.5, 0.8)
+        h, top, leg = rng.uniform(0.68, 0.8), 0.05, 0.06
+        mesh = _box((w, d, top), (-w / 2, -d / 2, h - top))
+        for sx in (-1, 1):
+            for sy in (-1, 1):
+                corner = (-w / 2 if sx < 0 else w / 2 - leg, -d / 2 if sy < 0 else d / 2 - leg, 0.0)
+                mesh += _box((leg, leg, h - top), corner)
+        return mesh, float(np.hypot(w, d) / 2)
+    if category == "cylinder":
+        r, h = rng.uniform(0.15, 0.25), rng.uniform(0.4, 0.9)
+        mesh = o3d.geometry.TriangleMesh.create_cylinder(radius=r, height=h, resolution=32)
+        mesh.translate((0.0, 0.0, h / 2))
+        return mesh, float(r)
+    if category == "sphere":
+        r = rng.uniform(0.15, 0.3)
+        mesh = o3d.geometry.TriangleMesh.create_sphere(radius=r, resolution=24)
+        mesh.translate((0.0, 0.0, r))
+        return mesh, float(r)
+    raise ValueError(f"unknown object category {category!r}")
+
+
+def make_room(seed: int, objects_per_room: int = 6) -> Room:
+    """A room with `objects_per_room` objects (2..8), categories cycled so each repeats, colours distinct."""
+    if not 1 <= objects_per_room <= len(OBJECT_COLORS):
+        raise ValueError(f"objects_per_room must be in 1..{len(OBJECT_COLORS)}, got {objects_per_room}")
+    rng = np.random.default_rng(seed)
+    width, depth = float(rng.uniform(4.5, 6.0)), float(rng.uniform(4.0, 5.0))
+    t = 0.05
+    surfaces = [
+        ("floor", "gray", _box((width, depth, t), (0.0, 0.0, -t))),
+        ("ceiling", "white", _box((width, depth, t), (0.0, 0.0, ROOM_HEIGHT))),
+        ("wall", "white", _box((t, depth, ROOM_HEIGHT), (-t, 0.0, 0.0))),
+        ("wall", "white", _box((t, depth, ROOM_HEIGHT), (width, 0.0, 0.0))),
+        ("wall", "white", _box((width, t, ROOM_HEIGHT), (0.0, -t, 0.0))),
+        ("wall", "white", _box((width, t, ROOM_HEIGHT), (0.0, depth, 0.0))),
+    ]
+    objects = [SceneObject(mesh, 0, cat, color, SURFACE_COLORS[color]) for cat, color, mesh in surfaces]
+    colors = list(rng.permutation(list(OBJECT_COLORS)))
+    categories = [OBJECT_CATEGORIES[i % len(OBJECT_CATEGORIES)] for i in range(objects_per_room)]
+    placed: list[tuple[float, float, float]] = []
+    for i, category in enumerate(categories):
+        for _ in range(500):
+            mesh, radius = _object_mesh(category, rng)
+            x = rng.uniform(WALL_MARGIN + radius, width - WALL_MARGIN - radius)
+            y = rng.uniform(WALL_MARGIN + radius, depth - WALL_MARGIN - radius)
+            if all(np.hypot(x - px, y - py) > radius + pr + 0.15 for px, py, pr in placed):
+                break
+        else:
+            raise RuntimeError(f"seed {seed}: could not place {objects_per_room} objects without overlap")
+        mesh.rotate(o3d.geometry.get_rotation_matrix_from_xyz((0.0, 0.0, rng.uniform(0, np.pi))), center=(0, 0, 0))
+        mesh.translate((x, y, 0.0))
+        placed.append((x, y, radius))
+        color = str(colors[i])
+        objects.append(SceneObject(mesh, i + 1, category, color, OBJECT_COLORS[color]))
+    return Room(width, depth, ROOM_HEIGHT, objects)
+
+
+def look_at(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """[4,4] OpenCV camera-to-world at `eye` looking at `target`, world z up."""
+    f = target - eye
+    f = f / np.linalg.norm(f)
+    r = np.cross(f, [0.0, 0.0, 1.0])
+    r = r / np.linalg.norm(r)
+    d = np.cross(f, r)
+    pose = np.eye(4)
+    pose[:3, :3] = np.stack([r, d, f], axis=1)
+    pose[:3, 3] = eye
+    return pose
+
+
+def trajectory(room: Room, frames: int, seed: int) -> list[np.ndarray]:
+    """Camera poses on an ellipse near the walls, looking at the room's middle with some jitter."""
+    rng = np.random.default_rng(seed + 7919)
+    cx, cy = room.width / 2, room.depth / 2
+    ax, ay = room.width / 2 - 0.35, room.depth / 2 - 0.35
+    poses = []
+    for k in range(frames):
+        a = 2 * np.pi * k / max(frames, 1) + rng.uniform(-0.05, 0.05)
+        eye = np.array([cx + ax * np.cos(a), cy + ay * np.sin(a), rng.uniform(1.35, 1.65)])
+        target = np.array([cx + rng.uniform(-0.6, 0.6), cy + rng.uniform(-0.6, 0.6), rng.uniform(0.2, 0.5)])
+        poses.append(look_at(eye, target))
+    return poses

@@ -1,0 +1,117 @@
+"""Write a synthetic room as a ScanNet SensReader export, with its ground-truth table and mesh."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import open3d as o3d
+
+from labeler.synth.render import RoomRenderer
+from labeler.synth.room import CATEGORIES, make_room, trajectory
+
+GT_FILE = "liftgs_gt.json"
+MESH_FILE = "mesh.ply"
+
+
+@dataclass(frozen=True)
+class SynthOptions:
+    frames: int = 24
+    width: int = 640  # colour resolution
+    height: int = 480
+    depth_width: int = 320  # depth (and 2D ground truth) resolution, as ScanNet's smaller depth
+    depth_height: int = 240
+    objects: int = 6
+    hfov_deg: float = 70.0
+    depth_noise: float = 0.0  # sigma in metres at 1 m; grows with z^2 (structured-light sensors)
+    holes: float = 0.0  # fraction of depth pixels dropped, in blobs
+    jpeg_quality: int = 95
+
+
+def intrinsics(width: int, height: int, hfov_deg: float) -> np.ndarray:
+    """[3,3] pinhole intrinsics with square pixels and the principal point at the image centre."""
+    f = (width / 2) / np.tan(np.radians(hfov_deg) / 2)
+    return np.array([[f, 0.0, (width - 1) / 2], [0.0, f, (height - 1) / 2], [0.0, 0.0, 1.0]])
+
+
+def _degrade_depth(depth: np.ndarray, opts: SynthOptions, rng: np.random.Generator) -> np.ndarray:
+    out = depth.copy()
+    if opts.depth_noise > 0:
+        out += (rng.standard_normal(out.shape) * opts.depth_noise * out**2).astype(np.float32)
+    if opts.holes > 0:
+        h, w = out.shape
+        mask = np.zeros((h, w), np.uint8)
+        target = opts.holes * h * w
+        while mask.sum() < target:
+            c = (int(rng.integers(0, w)), int(rng.integers(0, h)))
+            axes = (int(rng.integers(2, max(3, w // 20))), int(rng.integers(2, max(3, h // 20))))
+            cv2.ellipse(mask, c, axes, float(rng.uniform(0, 180)), 0, 360, 1, -1)
+        out[mask > 0] = 0.0
+    out[out < 0] = 0.0
+    return out
+
+
+def _write_matrix(path: Path, m: np.ndarray) -> None:
+    path.write_text("\n".join(" ".join(f"{v:.9g}" for v in row) for row in m) + "\n")
+
+
+def write_synthetic_scan(out_dir: Path, seed: int, opts: SynthOptions) -> Path:
+    """Render room `seed` into `out_dir` (ScanNet export layout). Returns out_dir."""
+    out_dir = Path(out_dir)
+    room = make_room(seed, opts.objects)
+    renderer = RoomRenderer(room)
+    rng = np.random.default_rng(seed + 104729)
+    for sub in ("color", "depth", "pose", "intrinsic", "instance-filt", "label-filt"):
+        (out_dir / sub).mkdir(parents=True, exist_ok=True)
+    K_color = intrinsics(opts.width, opts.height, opts.hfov_deg)
+    K_depth = intrinsics(opts.depth_width, opts.depth_height, opts.hfov_deg)
+    for name, K in (("intrinsic_color.txt", K_color), ("intrinsic_depth.txt", K_depth)):
+        K4 = np.eye(4)
+        K4[:3, :3] = K
+        _write_matrix(out_dir / "intrinsic" / name, K4)
+    for i, pose in enumerate(trajectory(room, opts.frames, seed)):
+        color_hits = renderer.cast(K_color, pose, opts.width, opts.height)
+        depth_hits = renderer.cast(K_depth, pose, opts.depth_width, opts.depth_height)
+        rgb = renderer.color(color_hits)
+        ok = cv2.imwrite(str(out_dir / "color" / f"{i}.jpg"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR),
+                         [cv2.IMWRITE_JPEG_QUALITY, opts.jpeg_quality])
+        depth = _degrade_depth(depth_hits.depth, opts, rng)
+        depth_mm = np.clip(np.round(depth * 1000.0), 0, 65535).astype(np.uint16)
+        ok &= cv2.imwrite(str(out_dir / "depth" / f"{i}.png"), depth_mm)
+        instance, label = renderer.instance(depth_hits)
+        ok &= cv2.imwrite(str(out_dir / "instance-filt" / f"{i}.png"), instance.astype(np.uint8))
+        ok &= cv2.imwrite(str(out_dir / "label-filt" / f"{i}.png"), label.astype(np.uint16))
+        if not ok:
+            raise OSError(f"{out_dir}: could not write frame {i}")
+        _write_matrix(out_dir / "pose" / f"{i}.txt", pose)
+    combined = o3d.geometry.TriangleMesh()
+    for obj in room.objects:
+        part = o3d.geometry.TriangleMesh(obj.mesh)
+        part.paint_uniform_color(np.array(obj.rgb) / 255.0)
+        combined += part
+    o3d.io.write_triangle_mesh(str(out_dir / MESH_FILE), combined)
+    gt = {
+        "scene": out_dir.name,
+        "seed": seed,
+        "options": opts.__dict__,
+        "room": {"width": room.width, "depth": room.depth, "height": room.height},
+        "categories": {str(k): v for k, v in CATEGORIES.items()},
+        "instances": [
+            {"instance_id": o.instance_id, "category": o.category, "label_id": o.label_id, "color": o.color_name,
+             "rgb": list(o.rgb), "box_min": o.box()[0].round(6).tolist(), "box_max": o.box()[1].round(6).tolist()}
+            for o in room.objects if o.instance_id > 0
+        ],
+    }
+    (out_dir / GT_FILE).write_text(json.dumps(gt, indent=2))
+    return out_dir
+
+
+def read_ground_truth(scan_dir: Path) -> dict:
+    """The ground-truth table a synthetic scan was written with."""
+    path = Path(scan_dir) / GT_FILE
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no ground-truth table (not a liftgs-synth scan)")
+    return json.loads(path.read_text())

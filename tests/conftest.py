@@ -1,0 +1,43 @@
+"""Shared fixtures: stub bundles and synthetic scans are built once per test session."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+SHARED_DATA = Path(os.environ.get("LIFTGS_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
+SEVEN_SCENES = SHARED_DATA / "7scenes-sample"
+
+
+@pytest.fixture(scope="session")
+def seven_scenes() -> Path:
+    if not (SEVEN_SCENES / "camera-intrinsics.txt").exists():
+        pytest.skip(f"real 7-Scenes sample not found at {SEVEN_SCENES}")
+    return SEVEN_SCENES
+
+
+@pytest.fixture(scope="session")
+def stub_bundles(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    from labeler.stubs.cli import build_stubs
+
+    return build_stubs(tmp_path_factory.mktemp("stubs"))
+
+
+@pytest.fixture(scope="session")
+def synth_scan(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """One synthetic room, 6 frames, colour 320x240 and depth/ground truth 160x120."""
+    from labeler.synth.scan import SynthOptions, write_synthetic_scan
+
+    opts = SynthOptions(frames=6, width=320, height=240, depth_width=160, depth_height=120, objects=6)
+    return write_synthetic_scan(tmp_path_factory.mktemp("synth") / "synth0000_00", 0, opts)
+
+
+@pytest.fixture(scope="session")
+def synth_scan_full_res(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Colour and 2D ground truth at the same 640x480 resolution (for mask IoU checks)."""
+    from labeler.synth.scan import SynthOptions, write_synthetic_scan
+
+    opts = SynthOptions(frames=4, width=640, height=480, depth_width=640, depth_height=480, objects=6)
+    return write_synthetic_scan(tmp_path_factory.mktemp("synth_full") / "synth0001_00", 1, opts)
