@@ -24,8 +24,14 @@ SAM_PIXEL_MEAN = (123.675, 116.28, 103.53)
 SAM_PIXEL_STD = (58.395, 57.12, 57.375)
 CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)
 CLIP_STD = (0.26862954, 0.26130258, 0.27577711)
-ONNX_DTYPES = {"tensor(float)": "float32", "tensor(int64)": "int64", "tensor(int32)": "int32",
-               "tensor(float16)": "float16", "tensor(double)": "float64", "tensor(bool)": "bool"}
+ONNX_DTYPES = {
+    "tensor(float)": "float32",
+    "tensor(int64)": "int64",
+    "tensor(int32)": "int32",
+    "tensor(float16)": "float16",
+    "tensor(double)": "float64",
+    "tensor(bool)": "bool",
+}
 
 
 class BundleError(Exception):
@@ -51,15 +57,20 @@ def _found(nodes: list[Any]) -> list[str]:
 def check_signature(session: ort.InferenceSession, path: Path, inputs: list[Sig], outputs: list[Sig]) -> None:
     """Raise BundleError unless `session` has every expected input and output (name, rank, dtype)."""
     problems = []
-    for kind, expected, nodes in (("input", inputs, session.get_inputs()), ("output", outputs, session.get_outputs())):
+    for kind, expected, nodes in (
+        ("input", inputs, session.get_inputs()),
+        ("output", outputs, session.get_outputs()),
+    ):
         by_name = {n.name: n for n in nodes}
         for sig in expected:
             node = by_name.get(sig.name)
             if node is None:
                 problems.append(f"missing {kind} {sig.name!r}")
             elif len(node.shape) != sig.rank or ONNX_DTYPES.get(node.type, node.type) != sig.dtype:
-                problems.append(f"{kind} {sig.name!r} is rank {len(node.shape)} {ONNX_DTYPES.get(node.type, node.type)}, "
-                                f"expected rank {sig.rank} {sig.dtype}")
+                problems.append(
+                    f"{kind} {sig.name!r} is rank {len(node.shape)} {ONNX_DTYPES.get(node.type, node.type)}, "
+                    f"expected rank {sig.rank} {sig.dtype}"
+                )
     if problems:
         raise BundleError(
             f"{path}: ONNX signature does not match: {'; '.join(problems)}.\n"
@@ -84,8 +95,10 @@ def providers_for(name: str) -> list[str]:
         return ["CPUExecutionProvider"]
     if name == "cuda":
         if "CUDAExecutionProvider" not in ort.get_available_providers():
-            raise BundleError("--providers cuda: this onnxruntime has no CUDAExecutionProvider "
-                              "(install onnxruntime-gpu: pip install 'liftgs[gpu]')")
+            raise BundleError(
+                "--providers cuda: this onnxruntime has no CUDAExecutionProvider "
+                "(install onnxruntime-gpu: pip install 'liftgs[gpu]')"
+            )
         return ["CUDAExecutionProvider", "CPUExecutionProvider"]
     raise BundleError(f"unknown providers {name!r}, expected 'cpu' or 'cuda'")
 
@@ -100,7 +113,7 @@ def open_session(path: Path, providers: str = "cpu", threads: int = 0) -> ort.In
         return ort.InferenceSession(str(path), sess_options=options, providers=providers_for(providers))
     except BundleError:
         raise
-    except Exception as exc:  # noqa: BLE001 - onnxruntime raises several types for a bad file
+    except Exception as exc:
         raise BundleError(f"{path}: not a loadable ONNX model: {exc}") from None
 
 
@@ -121,11 +134,18 @@ def _read_json(folder: Path) -> dict[str, Any] | None:
 # SAM
 # ---------------------------------------------------------------------------------------------------------
 SAM_DECODER_INPUTS = [
-    Sig("image_embeddings", 4, "float32"), Sig("point_coords", 3, "float32"), Sig("point_labels", 2, "float32"),
-    Sig("mask_input", 4, "float32"), Sig("has_mask_input", 1, "float32"), Sig("orig_im_size", 1, "float32"),
+    Sig("image_embeddings", 4, "float32"),
+    Sig("point_coords", 3, "float32"),
+    Sig("point_labels", 2, "float32"),
+    Sig("mask_input", 4, "float32"),
+    Sig("has_mask_input", 1, "float32"),
+    Sig("orig_im_size", 1, "float32"),
 ]
-SAM_DECODER_OUTPUTS = [Sig("masks", 4, "float32"), Sig("iou_predictions", 2, "float32"),
-                       Sig("low_res_masks", 4, "float32")]
+SAM_DECODER_OUTPUTS = [
+    Sig("masks", 4, "float32"),
+    Sig("iou_predictions", 2, "float32"),
+    Sig("low_res_masks", 4, "float32"),
+]
 SAM_ENCODER_CONVENTIONS = {
     # segment-anything style: normalised, padded NCHW batch
     "image": ([Sig("image", 4, "float32")], [Sig("image_embeddings", 4, "float32")]),
@@ -178,11 +198,15 @@ class SamBundle:
             first = self.encoder.get_inputs()[0]
             self.spec.encoder_input = "input_image" if len(first.shape) == 3 else "image"
             if first.name != self.spec.encoder_input:
-                raise BundleError(f"{self.encoder_path}: cannot infer the encoder convention from input "
-                                  f"{first.name!r} rank {len(first.shape)}; write a bundle.json")
+                raise BundleError(
+                    f"{self.encoder_path}: cannot infer the encoder convention from input "
+                    f"{first.name!r} rank {len(first.shape)}; write a bundle.json"
+                )
         if self.spec.encoder_input not in SAM_ENCODER_CONVENTIONS:
-            raise BundleError(f"{self.folder / 'bundle.json'}: encoder_input {self.spec.encoder_input!r}, expected "
-                              f"one of {sorted(SAM_ENCODER_CONVENTIONS)}")
+            raise BundleError(
+                f"{self.folder / 'bundle.json'}: encoder_input {self.spec.encoder_input!r}, expected "
+                f"one of {sorted(SAM_ENCODER_CONVENTIONS)}"
+            )
         check_signature(self.encoder, self.encoder_path, *SAM_ENCODER_CONVENTIONS[self.spec.encoder_input])
         check_signature(self.decoder, self.decoder_path, SAM_DECODER_INPUTS, SAM_DECODER_OUTPUTS)
         first_axis = {n.name: n.shape[0] for n in self.decoder.get_inputs()}["point_coords"]
@@ -205,7 +229,9 @@ class SamBundle:
             feed = {"input_image": resized}
         else:
             s = self.spec.image_size
-            x = (resized - np.asarray(self.spec.pixel_mean, np.float32)) / np.asarray(self.spec.pixel_std, np.float32)
+            x = (resized - np.asarray(self.spec.pixel_mean, np.float32)) / np.asarray(
+                self.spec.pixel_std, np.float32
+            )
             padded = np.zeros((s, s, 3), np.float32)
             padded[:nh, :nw] = x
             feed = {"image": padded.transpose(2, 0, 1)[None]}
@@ -225,17 +251,26 @@ class SamBundle:
         # a padding point (label -1), as segment-anything's predictor adds when no box is given
         pc = np.concatenate([coords[:, None, :], np.zeros((n, 1, 2), np.float32)], axis=1)
         pl = np.tile(np.array([[1.0, -1.0]], np.float32), (n, 1))
-        common = {"image_embeddings": image.embeddings,
-                  "orig_im_size": np.array([h, w], np.float32)}
+        common = {"image_embeddings": image.embeddings, "orig_im_size": np.array([h, w], np.float32)}
         if self.batched and n > 0:
-            feed = {**common, "point_coords": pc, "point_labels": pl,
-                    "mask_input": np.zeros((n, 1, 256, 256), np.float32), "has_mask_input": np.zeros(n, np.float32)}
+            feed = {
+                **common,
+                "point_coords": pc,
+                "point_labels": pl,
+                "mask_input": np.zeros((n, 1, 256, 256), np.float32),
+                "has_mask_input": np.zeros(n, np.float32),
+            }
             low, iou = self.decoder.run(["low_res_masks", "iou_predictions"], feed)
             return low, iou
         lows, ious = [], []
         for i in range(n):
-            feed = {**common, "point_coords": pc[i : i + 1], "point_labels": pl[i : i + 1],
-                    "mask_input": np.zeros((1, 1, 256, 256), np.float32), "has_mask_input": np.zeros(1, np.float32)}
+            feed = {
+                **common,
+                "point_coords": pc[i : i + 1],
+                "point_labels": pl[i : i + 1],
+                "mask_input": np.zeros((1, 1, 256, 256), np.float32),
+                "has_mask_input": np.zeros(1, np.float32),
+            }
             low, iou = self.decoder.run(["low_res_masks", "iou_predictions"], feed)
             lows.append(low)
             ious.append(iou)
@@ -307,22 +342,30 @@ class ClipBundle:
             outs = self.text_session.get_outputs()
             self.spec.text_output = next((o.name for o in outs if len(o.shape) == 2), outs[0].name)
             self.spec.token_output = next((o.name for o in outs if len(o.shape) == 3), "")
-        check_signature(self.image_session, self.image_path, [Sig(self.spec.image_input, 4, "float32")],
-                        [Sig(self.spec.image_output, 2, "float32")])
+        check_signature(
+            self.image_session,
+            self.image_path,
+            [Sig(self.spec.image_input, 4, "float32")],
+            [Sig(self.spec.image_output, 2, "float32")],
+        )
         text_outputs = [Sig(self.spec.text_output, 2, "float32")]
         if self.spec.token_output:
             text_outputs.append(Sig(self.spec.token_output, 3, "float32"))
-        check_signature(self.text_session, self.text_path, [Sig(self.spec.text_input, 2, "int64")], text_outputs)
+        check_signature(
+            self.text_session, self.text_path, [Sig(self.spec.text_input, 2, "int64")], text_outputs
+        )
         dim = self.image_session.get_outputs()[0].shape[1]
         if not self.spec.embed_dim:
             if not isinstance(dim, int):
-                raise BundleError(f"{self.image_path}: embedding size is dynamic; set embed_dim in bundle.json")
+                raise BundleError(
+                    f"{self.image_path}: embedding size is dynamic; set embed_dim in bundle.json"
+                )
             self.spec.embed_dim = dim
         if not self.tokenizer_path.is_file():
             raise BundleError(f"{self.tokenizer_path}: tokenizer.json is missing")
         try:
             self.tokenizer = Tokenizer.from_file(str(self.tokenizer_path))
-        except Exception as exc:  # noqa: BLE001
+        except Exception as exc:
             raise BundleError(f"{self.tokenizer_path}: not a Hugging Face tokenizer.json: {exc}") from None
         self.tokenizer.no_padding()
         self.tokenizer.no_truncation()

@@ -83,13 +83,15 @@ def pose_problem(pose: np.ndarray, tol: float = 1e-3) -> str | None:
     return None
 
 
-def unproject_depth(depth: np.ndarray, K: np.ndarray, cam_to_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def unproject_depth(
+    depth: np.ndarray, K: np.ndarray, cam_to_world: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Back-project valid depth pixels to world points.
 
     depth: [h, w] float32 metres (0 = invalid); K: [3, 3]; cam_to_world: [4, 4].
     Returns (points [P, 3] float64 world frame, pixel indices [P] int64 into depth.ravel()).
     """
-    h, w = depth.shape
+    w = depth.shape[1]
     flat = depth.reshape(-1)
     idx = np.flatnonzero(flat > 0)
     z = flat[idx].astype(np.float64)

@@ -34,21 +34,42 @@ def main(store_path: str, scenes: tuple[str, ...], as_json: bool) -> None:
     for status in frame_table.column("status").to_pylist():
         status_counts[status] = status_counts.get(status, 0) + 1
     if as_json:
-        click.echo(json.dumps({"store": str(store.root), "attrs": store.attrs, "scenes": rows,
-                               "provenance": provenance, "frame_status": status_counts,
-                               "problems": problems}, indent=2, default=str))
+        click.echo(
+            json.dumps(
+                {
+                    "store": str(store.root),
+                    "attrs": store.attrs,
+                    "scenes": rows,
+                    "provenance": provenance,
+                    "frame_status": status_counts,
+                    "problems": problems,
+                },
+                indent=2,
+                default=str,
+            )
+        )
     else:
         attrs = store.attrs
-        click.echo(f"store {store.root}  schema v{attrs['schema_version']}  written by liftgs "
-                   f"{attrs.get('tool_version', '?')}  created {attrs.get('created_at', '?')}")
-        header = f"{'scene':<28} {'layout':<10} {'frames':>7} {'segments':>9} {'points':>9} {'chunks':>7}  parts"
+        click.echo(
+            f"store {store.root}  schema v{attrs['schema_version']}  written by liftgs "
+            f"{attrs.get('tool_version', '?')}  created {attrs.get('created_at', '?')}"
+        )
+        header = (
+            f"{'scene':<28} {'layout':<10} {'frames':>7} {'segments':>9} {'points':>9} {'chunks':>7}  parts"
+        )
         click.echo(header)
         for row in rows:
-            parts = ",".join(p for p, flag in (("labels", row["has_labels"]), ("points", row["has_points"])) if flag)
-            click.echo(f"{row['scene']:<28} {row['source_layout']:<10} {row['frames']:>7} {row['segments']:>9} "
-                       f"{row['points']:>9} {row['chunks']:>7}  {parts}")
-        click.echo(f"{len(rows)} scene(s); frame table: "
-                   + (", ".join(f"{k} {v}" for k, v in sorted(status_counts.items())) or "empty"))
+            parts = ",".join(
+                p for p, flag in (("labels", row["has_labels"]), ("points", row["has_points"])) if flag
+            )
+            click.echo(
+                f"{row['scene']:<28} {row['source_layout']:<10} {row['frames']:>7} {row['segments']:>9} "
+                f"{row['points']:>9} {row['chunks']:>7}  {parts}"
+            )
+        click.echo(
+            f"{len(rows)} scene(s); frame table: "
+            + (", ".join(f"{k} {v}" for k, v in sorted(status_counts.items())) or "empty")
+        )
         for name, parts in provenance.items():
             for part, info in parts.items():
                 prov = json.dumps(info.get("provenance", {}), sort_keys=True, default=str)

@@ -26,7 +26,7 @@ import uuid
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pyarrow as pa
@@ -35,6 +35,9 @@ import zarr
 
 from schemas import SCHEMA_VERSION, TOOL_VERSION
 from schemas.layout import PARTS
+
+if TYPE_CHECKING:
+    from schemas.reader import SceneReader
 
 ATTR_KEY = "liftgs"
 FRAME_TABLE_SCHEMA = pa.schema(
@@ -137,7 +140,9 @@ class RowAppender:
         """rows: [k, *row_shape] of the array's dtype."""
         rows = np.asarray(rows, dtype=self.array.dtype)
         if rows.shape[1:] != self.array.shape[1:]:
-            raise StoreError(f"{self.array.path}: rows of shape {rows.shape[1:]}, expected {self.array.shape[1:]}")
+            raise StoreError(
+                f"{self.array.path}: rows of shape {rows.shape[1:]}, expected {self.array.shape[1:]}"
+            )
         self._buffer.append(rows)
         self._buffered += rows.shape[0]
         if self._buffered >= self.shard_rows:
@@ -170,13 +175,20 @@ class PartWriter:
         self.frame_rows: list[dict[str, Any]] = []
 
     def appender(
-        self, name: str, dtype: str, row_shape: tuple[int, ...], *, chunk_rows: int | None = None,
+        self,
+        name: str,
+        dtype: str,
+        row_shape: tuple[int, ...],
+        *,
+        chunk_rows: int | None = None,
         shard_rows: int | None = None,
     ) -> RowAppender:
         """An array grown by rows (frames, segments, points). Shape [0, *row_shape] until rows arrive."""
         if name in self._appenders:
             return self._appenders[name]
-        array = create_array(self.group, name, (0, *row_shape), dtype, chunk_rows=chunk_rows, shard_rows=shard_rows)
+        array = create_array(
+            self.group, name, (0, *row_shape), dtype, chunk_rows=chunk_rows, shard_rows=shard_rows
+        )
         self._appenders[name] = RowAppender(array)
         return self._appenders[name]
 
@@ -193,11 +205,20 @@ class PartWriter:
         if data.size:
             array[...] = data
 
-    def record_frame(self, frame_index: int, frame_id: str, status: str, reason: str = "", seconds: float = 0.0) -> None:
+    def record_frame(
+        self, frame_index: int, frame_id: str, status: str, reason: str = "", seconds: float = 0.0
+    ) -> None:
         """One row of this part's frame table (status "ok", "skipped" or "failed")."""
         self.frame_rows.append(
-            {"scene": self.scene, "part": self.part, "frame_index": int(frame_index), "frame_id": str(frame_id),
-             "status": status, "reason": reason, "seconds": float(seconds)}
+            {
+                "scene": self.scene,
+                "part": self.part,
+                "frame_index": int(frame_index),
+                "frame_id": str(frame_id),
+                "status": status,
+                "reason": reason,
+                "seconds": float(seconds),
+            }
         )
 
     def commit(self, provenance: dict[str, Any]) -> None:
@@ -234,7 +255,9 @@ class Store:
             root.mkdir(parents=True, exist_ok=True)
             group = zarr.open_group(str(root), mode="w")
             group.attrs[ATTR_KEY] = {
-                "schema_version": SCHEMA_VERSION, "tool_version": TOOL_VERSION, "created_at": _now()
+                "schema_version": SCHEMA_VERSION,
+                "tool_version": TOOL_VERSION,
+                "created_at": _now(),
             }
             zarr.open_group(str(root / "scenes"), mode="w")
             for sub in (".staging", ".locks", "manifests/frames"):
@@ -260,7 +283,8 @@ class Store:
         if info["schema_version"] != SCHEMA_VERSION:
             raise StoreVersionError(
                 f"{root}: store schema version {info['schema_version']} (written by liftgs "
-                f"{info.get('tool_version', '?')}), this liftgs {TOOL_VERSION} reads version {SCHEMA_VERSION}; "
+                f"{info.get('tool_version', '?')}), this liftgs {TOOL_VERSION} reads version "
+                f"{SCHEMA_VERSION}; "
                 "use the liftgs release that wrote it, or rewrite the store"
             )
         for sub in (".staging", ".locks", "manifests/frames"):
@@ -281,7 +305,8 @@ class Store:
         if not base.is_dir():
             return []
         return sorted(
-            p.name for p in base.iterdir()
+            p.name
+            for p in base.iterdir()
             if (p / "zarr.json").exists() and any(self.has_part(p.name, part) for part in PARTS)
         )
 
@@ -292,7 +317,9 @@ class Store:
         from schemas.reader import SceneReader
 
         if not (self.scene_dir(scene) / "zarr.json").exists():
-            raise StoreError(f"{self.root}: no scene {scene!r} (scenes: {', '.join(self.scenes()) or 'none'})")
+            raise StoreError(
+                f"{self.root}: no scene {scene!r} (scenes: {', '.join(self.scenes()) or 'none'})"
+            )
         return SceneReader(self, scene)
 
     def frame_table(self) -> pa.Table:
@@ -322,7 +349,9 @@ class Store:
             try:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except BlockingIOError as exc:
-                raise SceneLockedError(f"{self.root}: scene {scene!r} is being written by another process") from exc
+                raise SceneLockedError(
+                    f"{self.root}: scene {scene!r} is being written by another process"
+                ) from exc
             for leftover in (self.root / ".staging").glob(f"{scene}~*"):
                 shutil.rmtree(leftover, ignore_errors=True)
             yield
@@ -331,7 +360,13 @@ class Store:
 
     @contextlib.contextmanager
     def write_part(
-        self, scene: str, part: str, *, source_layout: str = "", source_path: str = "", overwrite: bool = False
+        self,
+        scene: str,
+        part: str,
+        *,
+        source_layout: str = "",
+        source_path: str = "",
+        overwrite: bool = False,
     ) -> Iterator[PartWriter]:
         """Write one part of a scene. Nothing is visible until `writer.commit(provenance)`.
 
@@ -378,7 +413,9 @@ class Store:
         table = pa.Table.from_pylist(rows, schema=FRAME_TABLE_SCHEMA)
         sink = pa.BufferOutputStream()
         pq.write_table(table, sink)
-        _atomic_write_bytes(self.root / "manifests" / "frames" / f"{scene}.{part}.parquet", sink.getvalue().to_pybytes())
+        _atomic_write_bytes(
+            self.root / "manifests" / "frames" / f"{scene}.{part}.parquet", sink.getvalue().to_pybytes()
+        )
 
     def _scene_rows_table(self) -> pa.Table:
         from schemas.reader import SceneReader
@@ -387,11 +424,19 @@ class Store:
         for name in self.scenes():
             reader = SceneReader(self, name)
             rows.append(reader.summary())
-        schema = pa.schema([
-            ("scene", pa.string()), ("source_layout", pa.string()), ("source_path", pa.string()),
-            ("has_labels", pa.bool_()), ("has_points", pa.bool_()), ("frames", pa.int64()),
-            ("segments", pa.int64()), ("points", pa.int64()), ("chunks", pa.int64()),
-        ])
+        schema = pa.schema(
+            [
+                ("scene", pa.string()),
+                ("source_layout", pa.string()),
+                ("source_path", pa.string()),
+                ("has_labels", pa.bool_()),
+                ("has_points", pa.bool_()),
+                ("frames", pa.int64()),
+                ("segments", pa.int64()),
+                ("points", pa.int64()),
+                ("chunks", pa.int64()),
+            ]
+        )
         return pa.Table.from_pylist(rows, schema=schema)
 
     def rebuild_scene_table(self) -> None:

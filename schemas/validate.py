@@ -32,7 +32,9 @@ def _bind(sym: str | int, value: int, env: dict[str, int], where: str, problems:
     env.setdefault(name, base)
 
 
-def validate_part(group: zarr.Group, layout: dict[str, ArraySpec], offsets: dict[str, str], where: str) -> list[str]:
+def validate_part(
+    group: zarr.Group, layout: dict[str, ArraySpec], offsets: dict[str, str], where: str
+) -> list[str]:
     problems: list[str] = []
     env: dict[str, int] = {}
     arrays: dict[str, zarr.Array] = {}
@@ -54,7 +56,9 @@ def validate_part(group: zarr.Group, layout: dict[str, ArraySpec], offsets: dict
             problems.append(f"{where}/{name}: rank {len(node.shape)} {node.shape}, expected {spec.shape}")
             continue
     # Bind plain symbols first so that a truncated offset array is blamed, not the arrays it indexes.
-    ordered = sorted(arrays, key=lambda n: any(isinstance(s, str) and s.endswith("+1") for s in layout[n].shape))
+    ordered = sorted(
+        arrays, key=lambda n: any(isinstance(s, str) and s.endswith("+1") for s in layout[n].shape)
+    )
     for name in ordered:
         node, spec = arrays[name], layout[name]
         if len(node.shape) != len(spec.shape):
@@ -73,7 +77,9 @@ def validate_part(group: zarr.Group, layout: dict[str, ArraySpec], offsets: dict
         if np.any(np.diff(values) < 0):
             problems.append(f"{where}/{name}: offsets decrease")
         if values[-1] != env[ragged]:
-            problems.append(f"{where}/{name}: ends at {values[-1]}, expected {env[ragged]} (rows of {ragged})")
+            problems.append(
+                f"{where}/{name}: ends at {values[-1]}, expected {env[ragged]} (rows of {ragged})"
+            )
     return problems
 
 
@@ -82,7 +88,7 @@ def validate_scene(store: Store, scene: str) -> list[str]:
     path = store.scene_dir(scene)
     try:
         group = zarr.open_group(str(path), mode="r")
-    except Exception as exc:  # noqa: BLE001 - any failure to open is a validation finding
+    except Exception as exc:
         return [f"{scene}: cannot open scene group: {exc}"]
     if ATTR_KEY not in group.attrs:
         problems.append(f"{scene}: scene group has no '{ATTR_KEY}' attributes")
@@ -91,7 +97,7 @@ def validate_scene(store: Store, scene: str) -> list[str]:
             continue
         try:
             part_group = zarr.open_group(str(path / part), mode="r")
-        except Exception as exc:  # noqa: BLE001
+        except Exception as exc:
             problems.append(f"{scene}/{part}: cannot open: {exc}")
             continue
         if ATTR_KEY not in part_group.attrs:

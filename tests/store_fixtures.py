@@ -34,18 +34,33 @@ def write_labels(store: Store, scene: str, seed: int = 0, sleep: float = 0.0) ->
     }
     ids = [f"frame-{2 * t:06d}" for t in range(T)]
     with store.write_part(scene, "labels", source_layout="scannet", source_path=f"/scans/{scene}") as writer:
-        per_frame = ["frames/cam_to_world", "frames/K_color", "frames/K_depth", "frames/color", "frames/depth",
-                     "semantics"]
-        apps = {k: writer.appender(k, str(data[k].dtype), data[k].shape[1:], chunk_rows=1, shard_rows=2)
-                for k in per_frame}
+        per_frame = [
+            "frames/cam_to_world",
+            "frames/K_color",
+            "frames/K_depth",
+            "frames/color",
+            "frames/depth",
+            "semantics",
+        ]
+        apps = {
+            k: writer.appender(k, str(data[k].dtype), data[k].shape[1:], chunk_rows=1, shard_rows=2)
+            for k in per_frame
+        }
         for t in range(T):
             for k in per_frame:
                 apps[k].append(data[k][t : t + 1])
             writer.record_frame(2 * t, ids[t], "ok", seconds=0.1)
             time.sleep(sleep)
         writer.record_frame(99, "frame-000099", "skipped", "bad pose")
-        for k in ("frames/frame_index", "segments/features", "segments/frame_offset", "segments/area",
-                  "segments/box", "segments/pred_iou", "segments/stability"):
+        for k in (
+            "frames/frame_index",
+            "segments/features",
+            "segments/frame_offset",
+            "segments/area",
+            "segments/box",
+            "segments/pred_iou",
+            "segments/stability",
+        ):
             writer.write(k, data[k])
         writer.write("frames/frame_id", np.array(ids), dtype="str")
         writer.commit({"stage": "test", "seed": seed})

@@ -63,7 +63,7 @@ def test_7scenes_real_sample(seven_scenes: Path):
         R = frame.cam_to_world[:3, :3]
         np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-3)
         valid = frame.depth[frame.depth > 0]
-        assert 0.3 <= np.percentile(valid, 1) and np.percentile(valid, 99) <= 5.0
+        assert np.percentile(valid, 1) >= 0.3 and np.percentile(valid, 99) <= 5.0
         assert 0.5 < valid.size / frame.depth.size <= 1.0
 
 
@@ -126,14 +126,14 @@ def test_scannet_bad_frames_fail_or_skip(tmp_path: Path):
     assert len(report.invalid_poses) == 2 and report.frames_read == 5
     assert "5 frames read, 2 skipped for invalid poses, 5 skipped" in report.summary()
 
-    with pytest.raises(FrameError, match="depth/4.png: file is missing"):
+    with pytest.raises(FrameError, match=r"depth/4\.png: file is missing"):
         list(iter_frames(open_scan(root), on_error="fail"))
 
 
 def test_scannet_missing_intrinsics_is_a_scan_error(tmp_path: Path):
     root = make_scannet(tmp_path / "scene0002_00", n=2)
     (root / "intrinsic" / "intrinsic_depth.txt").unlink()
-    with pytest.raises(ScanError, match="intrinsic_depth.txt: file is missing"):
+    with pytest.raises(ScanError, match=r"intrinsic_depth\.txt: file is missing"):
         open_scan(root)
 
 
@@ -173,7 +173,9 @@ def test_tum_association_interpolation_and_depth_factor(tmp_path: Path):
     frame = reader.load(reader.records[1])  # t = 100.033, between gt samples 100.03 and 100.04
     t = rgb_t[1] - 100.0
     np.testing.assert_allclose(frame.cam_to_world[:3, 3], [t, 0, 1], atol=1e-6)
-    np.testing.assert_allclose(frame.cam_to_world[:3, :3], Rotation.from_euler("z", 0.5 * t).as_matrix(), atol=1e-6)
+    np.testing.assert_allclose(
+        frame.cam_to_world[:3, :3], Rotation.from_euler("z", 0.5 * t).as_matrix(), atol=1e-6
+    )
     assert frame.depth[0, 0] == pytest.approx(1.0)
     assert frame.K_color[0, 0] == pytest.approx(517.3)  # freiburg1 calibration from the folder name
 

@@ -32,9 +32,14 @@ def test_round_trip_every_array(tmp_path: Path):
     for t in range(T):
         frame = scene.frame(t)
         assert frame.frame_index == 2 * t and frame.frame_id == f"frame-{2 * t:06d}"
-        for key, got in (("frames/color", frame.color), ("frames/depth", frame.depth), ("semantics", frame.semantics),
-                         ("frames/K_color", frame.K_color), ("frames/K_depth", frame.K_depth),
-                         ("frames/cam_to_world", frame.cam_to_world)):
+        for key, got in (
+            ("frames/color", frame.color),
+            ("frames/depth", frame.depth),
+            ("semantics", frame.semantics),
+            ("frames/K_color", frame.K_color),
+            ("frames/K_depth", frame.K_depth),
+            ("frames/cam_to_world", frame.cam_to_world),
+        ):
             np.testing.assert_array_equal(got, labels[key][t])
             assert got.dtype == labels[key].dtype
         seg = scene.segments(t)
@@ -67,7 +72,9 @@ def test_round_trip_every_array(tmp_path: Path):
 def test_sharding_keeps_file_count_small(tmp_path: Path):
     store = Store.create(tmp_path / "s.zarr")
     write_labels(store, "a")
-    color_files = [p for p in (store.scene_dir("a") / "labels" / "frames" / "color").rglob("*") if p.is_file()]
+    color_files = [
+        p for p in (store.scene_dir("a") / "labels" / "frames" / "color").rglob("*") if p.is_file()
+    ]
     # 5 frames, one chunk per frame, 2 chunks per shard: 3 shard files + zarr.json
     assert len(color_files) == 4
 
@@ -103,17 +110,22 @@ def test_exception_before_commit_changes_nothing(tmp_path: Path):
         writer.write("frames/frame_index", np.arange(3))
         raise RuntimeError("disk on fire")
     np.testing.assert_array_equal(store.scene("a").frame(0).color, before)
-    with pytest.raises(StoreError, match="already has a committed 'labels' part"), store.write_part("a", "labels"):
+    with (
+        pytest.raises(StoreError, match="already has a committed 'labels' part"),
+        store.write_part("a", "labels"),
+    ):
         pass
 
 
 def test_second_writer_of_a_scene_is_refused(tmp_path: Path):
     store = Store.create(tmp_path / "s.zarr")
     with store.lock_scene("a"):
-        code = ("import sys; sys.path.insert(0, '.');"
-                "from schemas.store import Store, SceneLockedError\n"
-                f"try:\n    Store.open({str(store.root)!r}).lock_scene('a').__enter__()\n"
-                "except SceneLockedError as e:\n    print('LOCKED', e)")
+        code = (
+            "import sys; sys.path.insert(0, '.');"
+            "from schemas.store import Store, SceneLockedError\n"
+            f"try:\n    Store.open({str(store.root)!r}).lock_scene('a').__enter__()\n"
+            "except SceneLockedError as e:\n    print('LOCKED', e)"
+        )
         out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=Path.cwd())
         assert "LOCKED" in out.stdout and "another process" in out.stdout
         with pytest.raises(SceneLockedError), store.lock_scene("a"):
@@ -152,7 +164,7 @@ def test_other_schema_version_is_a_clear_error(tmp_path: Path):
     meta = json.loads((store.root / "zarr.json").read_text())
     meta["attributes"]["liftgs"]["schema_version"] = 99
     (store.root / "zarr.json").write_text(json.dumps(meta))
-    with pytest.raises(StoreVersionError, match="schema version 99.*reads version 1"):
+    with pytest.raises(StoreVersionError, match=r"schema version 99.*reads version 1"):
         Store.open(store.root)
     result = CliRunner().invoke(inspect_main, [str(store.root)])
     assert result.exit_code == 2 and "schema version 99" in result.output

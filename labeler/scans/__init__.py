@@ -1,7 +1,7 @@
 """Scan readers: one `Frame` iterator for every supported layout (DESIGN section 2).
 
-    reader = open_scan("scans/scene0000_00")          # layout auto-detected, or layout="scannet"
-    for frame in iter_frames(reader, on_error="skip", report=report): ...
+reader = open_scan("scans/scene0000_00")          # layout auto-detected, or layout="scannet"
+for frame in iter_frames(reader, on_error="skip", report=report): ...
 """
 
 from __future__ import annotations
@@ -9,7 +9,15 @@ from __future__ import annotations
 from pathlib import Path
 
 from labeler.scans import scannet, sevenscenes, tum
-from labeler.scans.base import FrameRecord, OnError, ScanError, ScanReader, ScanReport, iter_frames, natural_key
+from labeler.scans.base import (
+    FrameRecord,
+    OnError,
+    ScanError,
+    ScanReader,
+    ScanReport,
+    iter_frames,
+    natural_key,
+)
 from labeler.scans.images import FrameError
 from labeler.scans.scannet import ScanNetReader
 from labeler.scans.sevenscenes import SevenScenesReader
@@ -37,8 +45,10 @@ def open_scan(root: str | Path, layout: str | None = None) -> ScanReader:
         raise ScanError(f"{root}: not a folder")
     layout = layout or detect_layout(root)
     if layout is None:
-        raise ScanError(f"{root}: no supported scan layout found (expected ScanNet color/ depth/ pose/, "
-                        "7-Scenes frame-*.depth.png, or TUM rgb.txt + depth.txt)")
+        raise ScanError(
+            f"{root}: no supported scan layout found (expected ScanNet color/ depth/ pose/, "
+            "7-Scenes frame-*.depth.png, or TUM rgb.txt + depth.txt)"
+        )
     if layout not in LAYOUTS:
         raise ScanError(f"unknown layout {layout!r}; expected one of {sorted(LAYOUTS)}")
     return LAYOUTS[layout][0](root)
@@ -56,7 +66,9 @@ def find_scans(paths: list[str | Path], layout: str | None = None) -> list[Path]
         if layout or detect_layout(p):
             found.append(p)
             continue
-        children = sorted((c for c in p.iterdir() if c.is_dir() and detect_layout(c)), key=lambda c: natural_key(c.name))
+        children = sorted(
+            (c for c in p.iterdir() if c.is_dir() and detect_layout(c)), key=lambda c: natural_key(c.name)
+        )
         if not children:
             raise ScanError(f"{p}: neither a scan folder nor a folder of scans")
         found += children
@@ -64,6 +76,18 @@ def find_scans(paths: list[str | Path], layout: str | None = None) -> list[Path]
 
 
 __all__ = [
-    "LAYOUTS", "FrameError", "FrameRecord", "OnError", "ScanError", "ScanNetReader", "ScanReader", "ScanReport",
-    "SevenScenesReader", "TumReader", "detect_layout", "find_scans", "iter_frames", "open_scan",
+    "LAYOUTS",
+    "FrameError",
+    "FrameRecord",
+    "OnError",
+    "ScanError",
+    "ScanNetReader",
+    "ScanReader",
+    "ScanReport",
+    "SevenScenesReader",
+    "TumReader",
+    "detect_layout",
+    "find_scans",
+    "iter_frames",
+    "open_scan",
 ]

@@ -44,8 +44,10 @@ class ScanReport:
     failed: list[tuple[str, str]] = field(default_factory=list)  # (frame_id, error message)
 
     def summary(self) -> str:
-        return (f"{self.frames_read} frames read, {len(self.invalid_poses)} skipped for invalid poses, "
-                f"{len(self.failed)} skipped for read errors")
+        return (
+            f"{self.frames_read} frames read, {len(self.invalid_poses)} skipped for invalid poses, "
+            f"{len(self.failed)} skipped for read errors"
+        )
 
 
 def natural_key(name: str) -> tuple[object, ...]:
@@ -66,7 +68,9 @@ class ScanReader:
         self._color_size: tuple[int, int] | None = None
         self._depth_size: tuple[int, int] | None = None
 
-    def _add(self, frame_id: str, pose: np.ndarray | None, files: dict[str, Path], pose_file: Path | str) -> None:
+    def _add(
+        self, frame_id: str, pose: np.ndarray | None, files: dict[str, Path], pose_file: Path | str
+    ) -> None:
         """Register a frame found in the listing, or count it as skipped when its pose is unusable."""
         problem = "no pose" if pose is None else pose_problem(pose)
         if problem:
@@ -81,18 +85,24 @@ class ScanReader:
         """Decode one frame; raises FrameError naming the file when it is corrupt or inconsistent."""
         frame = self._decode(record)
         if frame.instance is not None and frame.instance.shape != frame.depth.shape:
-            raise FrameError(record.files.get("instance", self.root),
-                             f"instance map is {frame.instance.shape}, expected the depth size {frame.depth.shape}")
+            raise FrameError(
+                record.files.get("instance", self.root),
+                f"instance map is {frame.instance.shape}, expected the depth size {frame.depth.shape}",
+            )
         if self._color_size is None:
             self._color_size, self._depth_size = frame.color_size, frame.depth_size
         if frame.color_size != self._color_size:
-            raise FrameError(record.files["color"],
-                             f"colour image is {frame.color_size[0]}x{frame.color_size[1]}, the scan's other frames "
-                             f"are {self._color_size[0]}x{self._color_size[1]}")
+            raise FrameError(
+                record.files["color"],
+                f"colour image is {frame.color_size[0]}x{frame.color_size[1]}, the scan's other frames "
+                f"are {self._color_size[0]}x{self._color_size[1]}",
+            )
         if frame.depth_size != self._depth_size:
-            raise FrameError(record.files["depth"],
-                             f"depth image is {frame.depth_size[0]}x{frame.depth_size[1]}, the scan's other frames "
-                             f"are {self._depth_size[0]}x{self._depth_size[1]}")
+            raise FrameError(
+                record.files["depth"],
+                f"depth image is {frame.depth_size[0]}x{frame.depth_size[1]}, the scan's other frames "
+                f"are {self._depth_size[0]}x{self._depth_size[1]}",
+            )
         return frame
 
     def __len__(self) -> int:
@@ -100,7 +110,9 @@ class ScanReader:
 
 
 def iter_frames(
-    reader: ScanReader, on_error: OnError = "fail", report: ScanReport | None = None,
+    reader: ScanReader,
+    on_error: OnError = "fail",
+    report: ScanReport | None = None,
     records: list[FrameRecord] | None = None,
 ) -> Iterator[Frame]:
     """Decoded frames of `reader` (or of `records`, a subset) under the error policy."""

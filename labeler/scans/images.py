@@ -65,7 +65,9 @@ def read_uint16_png(path: Path, what: str = "depth") -> np.ndarray:
     if image is None:
         raise FrameError(path, f"corrupt {what} image (decoder failed)")
     if image.ndim != 2 or image.dtype != np.uint16:
-        raise FrameError(path, f"{what} image is {image.dtype} with shape {image.shape}, expected single-channel uint16")
+        raise FrameError(
+            path, f"{what} image is {image.dtype} with shape {image.shape}, expected single-channel uint16"
+        )
     return image
 
 
@@ -94,5 +96,7 @@ def read_matrix(path: Path, shape: tuple[int, int]) -> np.ndarray:
     except ValueError:
         raise FrameError(path, f"expected {shape[0]}x{shape[1]} numbers, found non-numeric text") from None
     if values.size != shape[0] * shape[1]:
-        raise FrameError(path, f"expected {shape[0]}x{shape[1]} = {shape[0] * shape[1]} numbers, found {values.size}")
+        raise FrameError(
+            path, f"expected {shape[0]}x{shape[1]} = {shape[0] * shape[1]} numbers, found {values.size}"
+        )
     return values.reshape(shape)

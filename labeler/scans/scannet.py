@@ -31,8 +31,10 @@ class ScanNetReader(ScanReader):
             self.K_depth = read_matrix(self.root / "intrinsic" / "intrinsic_depth.txt", (4, 4))[:3, :3]
         except FrameError as exc:
             raise ScanError(f"ScanNet scan {self.root}: {exc}") from None
-        stems = sorted((p.stem for p in (self.root / "color").iterdir() if p.suffix.lower() in (".jpg", ".png")),
-                       key=natural_key)
+        stems = sorted(
+            (p.stem for p in (self.root / "color").iterdir() if p.suffix.lower() in (".jpg", ".png")),
+            key=natural_key,
+        )
         if not stems:
             raise ScanError(f"ScanNet scan {self.root}: no colour images in {self.root / 'color'}")
         color_ext = {p.stem: p for p in (self.root / "color").iterdir()}
@@ -52,8 +54,18 @@ class ScanNetReader(ScanReader):
     def _decode(self, record: FrameRecord) -> Frame:
         color = read_color(record.files["color"])
         depth = read_uint16_png(record.files["depth"]).astype(np.float32) / DEPTH_SCALE
-        instance = read_label_png(record.files["instance"], "instance") if "instance" in record.files else None
+        instance = (
+            read_label_png(record.files["instance"], "instance") if "instance" in record.files else None
+        )
         label = read_label_png(record.files["label"], "label") if "label" in record.files else None
-        return Frame(color=color, depth=depth, K_color=self.K_color.copy(), K_depth=self.K_depth.copy(),
-                     cam_to_world=record.pose, frame_id=record.frame_id, index=record.index,
-                     instance=instance, label=label)
+        return Frame(
+            color=color,
+            depth=depth,
+            K_color=self.K_color.copy(),
+            K_depth=self.K_depth.copy(),
+            cam_to_world=record.pose,
+            frame_id=record.frame_id,
+            index=record.index,
+            instance=instance,
+            label=label,
+        )

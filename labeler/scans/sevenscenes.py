@@ -32,8 +32,11 @@ class SevenScenesReader(ScanReader):
             self.K = read_matrix(k_file, (3, 3)) if k_file.exists() else KINECT_DEFAULT_K.copy()
         except FrameError as exc:
             raise ScanError(f"7-Scenes scan {self.root}: {exc}") from None
-        stems = sorted({p.name.split(".")[0] for p in self.root.glob("frame-*.color.*")}
-                       | {p.name.split(".")[0] for p in self.root.glob("frame-*.depth.png")}, key=natural_key)
+        stems = sorted(
+            {p.name.split(".")[0] for p in self.root.glob("frame-*.color.*")}
+            | {p.name.split(".")[0] for p in self.root.glob("frame-*.depth.png")},
+            key=natural_key,
+        )
         if not stems:
             raise ScanError(f"7-Scenes scan {self.root}: no frame-*.color.* or frame-*.depth.png files")
         for stem in stems:
@@ -42,8 +45,14 @@ class SevenScenesReader(ScanReader):
                 pose = read_matrix(pose_file, (4, 4))
             except FrameError:
                 pose = None
-            color = next((self.root / f"{stem}.color.{ext}" for ext in ("jpg", "png")
-                          if (self.root / f"{stem}.color.{ext}").exists()), self.root / f"{stem}.color.jpg")
+            color = next(
+                (
+                    self.root / f"{stem}.color.{ext}"
+                    for ext in ("jpg", "png")
+                    if (self.root / f"{stem}.color.{ext}").exists()
+                ),
+                self.root / f"{stem}.color.jpg",
+            )
             self._add(stem, pose, {"color": color, "depth": self.root / f"{stem}.depth.png"}, pose_file)
 
     def _decode(self, record: FrameRecord) -> Frame:
@@ -51,5 +60,12 @@ class SevenScenesReader(ScanReader):
         raw = read_uint16_png(record.files["depth"])
         depth = raw.astype(np.float32) / DEPTH_SCALE
         depth[raw == INVALID_DEPTH] = 0.0
-        return Frame(color=color, depth=depth, K_color=self.K.copy(), K_depth=self.K.copy(),
-                     cam_to_world=record.pose, frame_id=record.frame_id, index=record.index)
+        return Frame(
+            color=color,
+            depth=depth,
+            K_color=self.K.copy(),
+            K_depth=self.K.copy(),
+            cam_to_world=record.pose,
+            frame_id=record.frame_id,
+            index=record.index,
+        )

@@ -83,19 +83,23 @@ class TumReader(ScanReader):
                 if abs(depth_t[j] - t) <= max_dt:
                     files["depth"] = self.root / depth[j][1][0]
             if "depth" not in files:
-                self.invalid_poses.append((frame_id, f"{self.root / 'depth.txt'}: no depth frame within {max_dt} s"))
+                self.invalid_poses.append(
+                    (frame_id, f"{self.root / 'depth.txt'}: no depth frame within {max_dt} s")
+                )
                 continue
             pose, why = self._pose_at(t, gt_t, gt_values, max_dt)
             self._add(frame_id, pose, files, f"{gt_path} ({why})" if why else gt_path)
 
     @staticmethod
-    def _pose_at(t: float, gt_t: np.ndarray, gt_values: list[list[str]], max_dt: float) -> tuple[np.ndarray | None, str]:
+    def _pose_at(
+        t: float, gt_t: np.ndarray, gt_values: list[list[str]], max_dt: float
+    ) -> tuple[np.ndarray | None, str]:
         if len(gt_t) == 0:
             return None, "no ground truth"
         hi = int(np.searchsorted(gt_t, t))
         lo = hi - 1
         try:
-            if 0 <= lo and hi < len(gt_t) and t - gt_t[lo] <= max_dt and gt_t[hi] - t <= max_dt:
+            if lo >= 0 and hi < len(gt_t) and t - gt_t[lo] <= max_dt and gt_t[hi] - t <= max_dt:
                 a = np.array(gt_values[lo][:7], dtype=np.float64)
                 b = np.array(gt_values[hi][:7], dtype=np.float64)
                 w = 0.0 if gt_t[hi] == gt_t[lo] else (t - gt_t[lo]) / (gt_t[hi] - gt_t[lo])
@@ -121,5 +125,12 @@ class TumReader(ScanReader):
     def _decode(self, record: FrameRecord) -> Frame:
         color = read_color(record.files["color"])
         depth = read_uint16_png(record.files["depth"]).astype(np.float32) / DEPTH_SCALE
-        return Frame(color=color, depth=depth, K_color=self.K.copy(), K_depth=self.K.copy(),
-                     cam_to_world=record.pose, frame_id=record.frame_id, index=record.index)
+        return Frame(
+            color=color,
+            depth=depth,
+            K_color=self.K.copy(),
+            K_depth=self.K.copy(),
+            cam_to_world=record.pose,
+            frame_id=record.frame_id,
+            index=record.index,
+        )

@@ -32,7 +32,9 @@ def build_stubs(out: Path) -> dict[str, Path]:
         export_sam_stub(folders[name], batched_decoder=name == "sam-batched")
         _write_spec(folders[name], SamSpec())
     export_clip_stub(folders["clip"])
-    _write_spec(folders["clip"], ClipSpec(embed_dim=EMBED_DIM, context_length=CONTEXT, token_output="token_embeds"))
+    _write_spec(
+        folders["clip"], ClipSpec(embed_dim=EMBED_DIM, context_length=CONTEXT, token_output="token_embeds")
+    )
     SamBundle(folders["sam"])
     SamBundle(folders["sam-batched"])
     ClipBundle(folders["clip"])
@@ -40,7 +42,9 @@ def build_stubs(out: Path) -> dict[str, Path]:
 
 
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})
-@click.option("--out", required=True, type=click.Path(file_okay=False), help="Folder to write the bundles into.")
+@click.option(
+    "--out", required=True, type=click.Path(file_okay=False), help="Folder to write the bundles into."
+)
 def main(out: str) -> None:
     """Write stub SAM (batch-1 and batched decoder) and CLIP bundles with the signatures of real exports."""
     for name, folder in build_stubs(Path(out)).items():

@@ -17,6 +17,7 @@ import torch
 from torch import nn
 
 from labeler.bundles import CLIP_MEAN, CLIP_STD
+from labeler.stubs import export_onnx
 from labeler.synth.palette import COLOR_NAMES, color_table
 from labeler.synth.room import CATEGORIES
 
@@ -24,9 +25,45 @@ EMBED_DIM = 64
 CONTEXT = 77
 SPECIAL = ["<pad>", "<|startoftext|>", "<|endoftext|>", "<unk>"]
 WORDS = [
-    *COLOR_NAMES, *CATEGORIES.values(), "ball", "chair", "cabinet", "object", "thing", "the", "a", "an", "of",
-    "left", "right", "near", "next", "to", "behind", "in", "front", "on", "under", "between", "big", "small",
-    "large", "closest", "farthest", "and", "with", "that", "is", "it", "one", "at", "by", "wall", "middle", ".", ",",
+    *COLOR_NAMES,
+    *CATEGORIES.values(),
+    "ball",
+    "chair",
+    "cabinet",
+    "object",
+    "thing",
+    "the",
+    "a",
+    "an",
+    "of",
+    "left",
+    "right",
+    "near",
+    "next",
+    "to",
+    "behind",
+    "in",
+    "front",
+    "on",
+    "under",
+    "between",
+    "big",
+    "small",
+    "large",
+    "closest",
+    "farthest",
+    "and",
+    "with",
+    "that",
+    "is",
+    "it",
+    "one",
+    "at",
+    "by",
+    "wall",
+    "middle",
+    ".",
+    ",",
 ]
 
 
@@ -39,7 +76,7 @@ def palette_directions(seed: int = 0) -> np.ndarray:
 
 def _chroma_bright(rgb: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     total = rgb.sum(-1, keepdim=True)
-    return 3.0 * rgb / (total + 0.03), total / 3.0
+    return 3.0 * rgb / (total + 0.01), total / 3.0
 
 
 class StubClipImage(nn.Module):
@@ -93,14 +130,27 @@ def tokenizer_json(vocab: dict[str, int]) -> dict:
         "version": "1.0",
         "truncation": None,
         "padding": None,
-        "added_tokens": [{"id": vocab[t], "content": t, "single_word": False, "lstrip": False, "rstrip": False,
-                          "normalized": False, "special": True} for t in SPECIAL],
+        "added_tokens": [
+            {
+                "id": vocab[t],
+                "content": t,
+                "single_word": False,
+                "lstrip": False,
+                "rstrip": False,
+                "normalized": False,
+                "special": True,
+            }
+            for t in SPECIAL
+        ],
         "normalizer": {"type": "Lowercase"},
         "pre_tokenizer": {"type": "Whitespace"},
         "post_processor": {
             "type": "TemplateProcessing",
-            "single": [{"SpecialToken": {"id": "<|startoftext|>", "type_id": 0}}, {"Sequence": {"id": "A", "type_id": 0}},
-                       {"SpecialToken": {"id": "<|endoftext|>", "type_id": 0}}],
+            "single": [
+                {"SpecialToken": {"id": "<|startoftext|>", "type_id": 0}},
+                {"Sequence": {"id": "A", "type_id": 0}},
+                {"SpecialToken": {"id": "<|endoftext|>", "type_id": 0}},
+            ],
             "pair": [{"Sequence": {"id": "A", "type_id": 0}}, {"Sequence": {"id": "B", "type_id": 1}}],
             "special_tokens": {t: {"id": t, "ids": [vocab[t]], "tokens": [t]} for t in SPECIAL[1:3]},
         },
@@ -114,14 +164,19 @@ def export_clip_stub(out_dir: Path) -> None:
     out_dir.mkdir(parents=True, exist_ok=True)
     vocab = {t: i for i, t in enumerate(SPECIAL + [w for w in dict.fromkeys(WORDS)])}
     (out_dir / "tokenizer.json").write_text(json.dumps(tokenizer_json(vocab), indent=1))
-    torch.onnx.export(
-        StubClipImage(), (torch.zeros(2, 3, 224, 224),), str(out_dir / "image.onnx"), dynamo=False,
-        input_names=["image"], output_names=["image_embeds"],
-        dynamic_axes={"image": {0: "batch"}, "image_embeds": {0: "batch"}}, opset_version=17,
+    export_onnx(
+        StubClipImage(),
+        (torch.zeros(2, 3, 224, 224),),
+        out_dir / "image.onnx",
+        input_names=["image"],
+        output_names=["image_embeds"],
+        dynamic_axes={"image": {0: "batch"}, "image_embeds": {0: "batch"}},
     )
-    torch.onnx.export(
-        StubClipText(vocab), (torch.zeros(2, CONTEXT, dtype=torch.int64),), str(out_dir / "text.onnx"), dynamo=False,
-        input_names=["text"], output_names=["text_embeds", "token_embeds"],
+    export_onnx(
+        StubClipText(vocab),
+        (torch.zeros(2, CONTEXT, dtype=torch.int64),),
+        out_dir / "text.onnx",
+        input_names=["text"],
+        output_names=["text_embeds", "token_embeds"],
         dynamic_axes={"text": {0: "batch"}, "text_embeds": {0: "batch"}, "token_embeds": {0: "batch"}},
-        opset_version=17,
     )

@@ -1,7 +1,8 @@
 """Stub SAM: an ONNX encoder/decoder pair with segment-anything's exact signatures and colour-region masks.
 
-Encoder: un-normalises the [B,3,1024,1024] input, averages 4x4 pixels and packs the 256x256 RGB image into
-48 of the 256 embedding channels (space-to-depth), so the decoder sees the image at its mask resolution.
+Encoder: un-normalises the [B,3,1024,1024] input, samples one pixel in every 4x4 block and packs the
+256x256 RGB image into 48 of the 256 embedding channels (space-to-depth), so the decoder sees the image
+at its mask resolution.
 Decoder: reads the colour under the first prompt point and scores every low-res pixel by chromaticity and
 brightness distance to it. Its three multimask outputs are the colour region within a small radius, a
 medium radius and the whole image (mask_input is added when has_mask_input is 1; a first point
@@ -18,12 +19,14 @@ import torch.nn.functional as F
 from torch import nn
 
 from labeler.bundles import SAM_PIXEL_MEAN, SAM_PIXEL_STD
+from labeler.stubs import export_onnx
 
 LOW = 256  # low-res mask size
 RADII = (0.0, 24.0, 64.0, 1.0e4)  # per output token; index 0 reuses the medium radius below
 TOLERANCE = (0.0, 0.2, 0.22, 0.25)  # chromaticity distance at which a pixel leaves the mask
 SHARPNESS = 60.0
 SPATIAL_SHARPNESS = 20.0
+LOGIT_CLAMP = 10.0  # symmetric, so bilinear upsampling puts the edge midway between in and out samples
 
 
 class StubSamEncoder(nn.Module):
@@ -36,7 +39,7 @@ class StubSamEncoder(nn.Module):
 
     def forward(self, image: torch.Tensor) -> torch.Tensor:
         rgb = image * self.std + self.mean  # 0-255
-        low = F.avg_pool2d(rgb, 4)  # [B,3,256,256]
+        low = rgb[:, :, 2::4, 2::4]  # [B,3,256,256] point samples: no colour mixing across edges
         packed = F.pixel_unshuffle(low / 255.0, 4)  # [B,48,64,64]
         pad = torch.zeros(image.shape[0], 256 - 48, 64, 64, dtype=image.dtype)
         return torch.cat([packed, pad], dim=1)
@@ -48,8 +51,9 @@ class StubSamDecoder(nn.Module):
 
     def __init__(self) -> None:
         super().__init__()
-        ys, xs = torch.meshgrid(torch.arange(LOW, dtype=torch.float32), torch.arange(LOW, dtype=torch.float32),
-                                indexing="ij")
+        ys, xs = torch.meshgrid(
+            torch.arange(LOW, dtype=torch.float32), torch.arange(LOW, dtype=torch.float32), indexing="ij"
+        )
         self.register_buffer("grid", torch.stack([xs, ys], dim=-1).view(1, LOW * LOW, 2))
         radii = torch.tensor(RADII)
         radii[0] = RADII[2]
@@ -58,12 +62,19 @@ class StubSamDecoder(nn.Module):
         self.register_buffer("radii", radii.view(1, 4, 1))
         self.register_buffer("tolerance", tol.view(1, 4, 1))
 
-    def forward(self, image_embeddings: torch.Tensor, point_coords: torch.Tensor, point_labels: torch.Tensor,
-                mask_input: torch.Tensor, has_mask_input: torch.Tensor, orig_im_size: torch.Tensor):
+    def forward(
+        self,
+        image_embeddings: torch.Tensor,
+        point_coords: torch.Tensor,
+        point_labels: torch.Tensor,
+        mask_input: torch.Tensor,
+        has_mask_input: torch.Tensor,
+        orig_im_size: torch.Tensor,
+    ):
         rgb = F.pixel_shuffle(image_embeddings[:, :48], 4)  # [1,3,256,256] in 0-1
         pix = rgb.flatten(2).transpose(1, 2)  # [1,P,3]
         total = pix.sum(-1, keepdim=True)
-        chroma = 3.0 * pix / (total + 0.03)  # [1,P,3], sums to ~3
+        chroma = 3.0 * pix / (total + 0.01)  # [1,P,3], sums to ~3
         bright = total / 3.0
         p = point_coords[:, :1, :] / 4.0  # [B,1,2] first point, low-res pixels
         d2 = ((self.grid - p) ** 2).sum(-1)  # [B,P]
@@ -72,7 +83,8 @@ class StubSamDecoder(nn.Module):
         b0 = torch.einsum("bp,pc->bc", w, bright[0])[:, None, :]
         dist = torch.sqrt(((chroma - c0) ** 2).sum(-1) + 0.02 * ((bright - b0) ** 2).sum(-1) + 1e-8)  # [B,P]
         spatial = torch.sqrt(d2 + 1e-8)[:, None, :] / self.radii  # [B,4,P]
-        logits = SHARPNESS * (self.tolerance - dist[:, None, :]) - SPATIAL_SHARPNESS * F.relu(spatial - 1.0)
+        colour = torch.clamp(SHARPNESS * (self.tolerance - dist[:, None, :]), -LOGIT_CLAMP, LOGIT_CLAMP)
+        logits = colour - SPATIAL_SHARPNESS * F.relu(spatial - 1.0)
         # a prompt whose first point is padding (label -1) selects nothing; a previous mask adds its logits
         valid = (point_labels[:, :1] >= 0).float()[:, :, None]  # [B,1,1]
         logits = logits * valid - 100.0 * (1.0 - valid)
@@ -95,22 +107,50 @@ class StubSamDecoder(nn.Module):
 def export_sam_stub(out_dir: Path, *, batched_decoder: bool) -> None:
     """Write encoder.onnx and decoder.onnx (batch-1 official signature, or a dynamic prompt axis)."""
     out_dir.mkdir(parents=True, exist_ok=True)
-    torch.onnx.export(
-        StubSamEncoder(), (torch.zeros(1, 3, 1024, 1024),), str(out_dir / "encoder.onnx"), dynamo=False,
-        input_names=["image"], output_names=["image_embeddings"], dynamic_axes={"image": {0: "batch"},
-        "image_embeddings": {0: "batch"}}, opset_version=17,
+    export_onnx(
+        StubSamEncoder(),
+        (torch.zeros(1, 3, 1024, 1024),),
+        out_dir / "encoder.onnx",
+        input_names=["image"],
+        output_names=["image_embeddings"],
+        dynamic_axes={"image": {0: "batch"}, "image_embeddings": {0: "batch"}},
     )
-    dummy = (torch.zeros(1, 256, 64, 64), torch.full((1, 2, 2), 100.0), torch.tensor([[1.0, -1.0]]),
-             torch.zeros(1, 1, 256, 256), torch.zeros(1), torch.tensor([480.0, 640.0]))
-    dynamic = {"point_coords": {1: "num_points"}, "point_labels": {1: "num_points"},
-               "masks": {2: "height", 3: "width"}}
+    dummy = (
+        torch.zeros(1, 256, 64, 64),
+        torch.full((1, 2, 2), 100.0),
+        torch.tensor([[1.0, -1.0]]),
+        torch.zeros(1, 1, 256, 256),
+        torch.zeros(1),
+        torch.tensor([480.0, 640.0]),
+    )
+    dynamic = {
+        "point_coords": {1: "num_points"},
+        "point_labels": {1: "num_points"},
+        "masks": {2: "height", 3: "width"},
+    }
     if batched_decoder:
-        for name in ("point_coords", "point_labels", "mask_input", "has_mask_input", "masks", "iou_predictions",
-                     "low_res_masks"):
+        for name in (
+            "point_coords",
+            "point_labels",
+            "mask_input",
+            "has_mask_input",
+            "masks",
+            "iou_predictions",
+            "low_res_masks",
+        ):
             dynamic.setdefault(name, {})[0] = "prompts"
-    torch.onnx.export(
-        StubSamDecoder(), dummy, str(out_dir / "decoder.onnx"), dynamo=False,
-        input_names=["image_embeddings", "point_coords", "point_labels", "mask_input", "has_mask_input",
-                     "orig_im_size"],
-        output_names=["masks", "iou_predictions", "low_res_masks"], dynamic_axes=dynamic, opset_version=17,
+    export_onnx(
+        StubSamDecoder(),
+        dummy,
+        out_dir / "decoder.onnx",
+        input_names=[
+            "image_embeddings",
+            "point_coords",
+            "point_labels",
+            "mask_input",
+            "has_mask_input",
+            "orig_im_size",
+        ],
+        output_names=["masks", "iou_predictions", "low_res_masks"],
+        dynamic_axes=dynamic,
     )

@@ -17,7 +17,9 @@ def scene_name(index: int) -> str:
 
 
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})
-@click.option("--out", "out", required=True, type=click.Path(file_okay=False), help="Folder to write scans into.")
+@click.option(
+    "--out", "out", required=True, type=click.Path(file_okay=False), help="Folder to write scans into."
+)
 @click.option("--scenes", default=2, show_default=True, help="Number of rooms.")
 @click.option("--seed", default=0, show_default=True, help="Room i uses seed + i.")
 @click.option("--frames", default=SynthOptions.frames, show_default=True)
@@ -26,7 +28,9 @@ def scene_name(index: int) -> str:
 @click.option("--depth-width", default=SynthOptions.depth_width, show_default=True)
 @click.option("--depth-height", default=SynthOptions.depth_height, show_default=True)
 @click.option("--objects", default=SynthOptions.objects, show_default=True, help="Objects per room (1-8).")
-@click.option("--depth-noise", default=0.0, show_default=True, help="Depth noise sigma (m) at 1 m, grows with z^2.")
+@click.option(
+    "--depth-noise", default=0.0, show_default=True, help="Depth noise sigma (m) at 1 m, grows with z^2."
+)
 @click.option("--holes", default=0.0, show_default=True, help="Fraction of depth pixels dropped in blobs.")
 def main(out: str, scenes: int, seed: int, **kwargs: object) -> None:
     """Write SCENES synthetic rooms as ScanNet exports (color/ depth/ pose/ intrinsic/ instance-filt/
@@ -36,4 +40,6 @@ def main(out: str, scenes: int, seed: int, **kwargs: object) -> None:
     start = time.perf_counter()
     for i in tqdm(range(scenes), desc="rooms", unit="room"):
         write_synthetic_scan(Path(out) / scene_name(seed + i), seed + i, opts)
-    click.echo(f"wrote {scenes} scan(s) of {opts.frames} frames to {out} in {time.perf_counter() - start:.1f} s")
+    click.echo(
+        f"wrote {scenes} scan(s) of {opts.frames} frames to {out} in {time.perf_counter() - start:.1f} s"
+    )

@@ -52,8 +52,11 @@ class RoomRenderer:
         normals = normals * np.where(facing == 0, 1.0, facing)
         shade = AMBIENT + (1 - AMBIENT) * np.clip(normals @ LIGHT, 0.0, 1.0)
         depth = np.where(hit, t, 0.0).astype(np.float32)
-        return Hits(depth.reshape(height, width), mesh.reshape(height, width),
-                    shade.reshape(height, width).astype(np.float32))
+        return Hits(
+            depth.reshape(height, width),
+            mesh.reshape(height, width),
+            shade.reshape(height, width).astype(np.float32),
+        )
 
     def color(self, hits: Hits) -> np.ndarray:
         """[h,w,3] uint8 RGB: albedo x shading, black where no surface was hit."""

@@ -12,7 +12,15 @@ import open3d as o3d
 
 from labeler.synth.palette import OBJECT_COLORS, SURFACE_COLORS
 
-CATEGORIES: dict[int, str] = {1: "wall", 2: "floor", 3: "ceiling", 4: "box", 5: "table", 6: "cylinder", 7: "sphere"}
+CATEGORIES: dict[int, str] = {
+    1: "wall",
+    2: "floor",
+    3: "ceiling",
+    4: "box",
+    5: "table",
+    6: "cylinder",
+    7: "sphere",
+}
 OBJECT_CATEGORIES = ["box", "table", "cylinder", "sphere"]
 LABEL_IDS = {name: i for i, name in CATEGORIES.items()}
 ROOM_HEIGHT = 2.6
@@ -109,7 +117,9 @@ def make_room(seed: int, objects_per_room: int = 6) -> Room:
                 break
         else:
             raise RuntimeError(f"seed {seed}: could not place {objects_per_room} objects without overlap")
-        mesh.rotate(o3d.geometry.get_rotation_matrix_from_xyz((0.0, 0.0, rng.uniform(0, np.pi))), center=(0, 0, 0))
+        mesh.rotate(
+            o3d.geometry.get_rotation_matrix_from_xyz((0.0, 0.0, rng.uniform(0, np.pi))), center=(0, 0, 0)
+        )
         mesh.translate((x, y, 0.0))
         placed.append((x, y, radius))
         color = str(colors[i])

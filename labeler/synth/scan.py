@@ -76,8 +76,16 @@ def write_synthetic_scan(out_dir: Path, seed: int, opts: SynthOptions) -> Path:
         color_hits = renderer.cast(K_color, pose, opts.width, opts.height)
         depth_hits = renderer.cast(K_depth, pose, opts.depth_width, opts.depth_height)
         rgb = renderer.color(color_hits)
-        ok = cv2.imwrite(str(out_dir / "color" / f"{i}.jpg"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR),
-                         [cv2.IMWRITE_JPEG_QUALITY, opts.jpeg_quality])
+        ok = cv2.imwrite(
+            str(out_dir / "color" / f"{i}.jpg"),
+            cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR),
+            [
+                cv2.IMWRITE_JPEG_QUALITY,
+                opts.jpeg_quality,
+                cv2.IMWRITE_JPEG_SAMPLING_FACTOR,
+                cv2.IMWRITE_JPEG_SAMPLING_FACTOR_444,
+            ],
+        )
         depth = _degrade_depth(depth_hits.depth, opts, rng)
         depth_mm = np.clip(np.round(depth * 1000.0), 0, 65535).astype(np.uint16)
         ok &= cv2.imwrite(str(out_dir / "depth" / f"{i}.png"), depth_mm)
@@ -100,9 +108,17 @@ def write_synthetic_scan(out_dir: Path, seed: int, opts: SynthOptions) -> Path:
         "room": {"width": room.width, "depth": room.depth, "height": room.height},
         "categories": {str(k): v for k, v in CATEGORIES.items()},
         "instances": [
-            {"instance_id": o.instance_id, "category": o.category, "label_id": o.label_id, "color": o.color_name,
-             "rgb": list(o.rgb), "box_min": o.box()[0].round(6).tolist(), "box_max": o.box()[1].round(6).tolist()}
-            for o in room.objects if o.instance_id > 0
+            {
+                "instance_id": o.instance_id,
+                "category": o.category,
+                "label_id": o.label_id,
+                "color": o.color_name,
+                "rgb": list(o.rgb),
+                "box_min": o.box()[0].round(6).tolist(),
+                "box_max": o.box()[1].round(6).tolist(),
+            }
+            for o in room.objects
+            if o.instance_id > 0
         ],
     }
     (out_dir / GT_FILE).write_text(json.dumps(gt, indent=2))

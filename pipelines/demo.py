@@ -1,0 +1,124 @@
+"""`liftgs-demo --out demo-out` (what `make demo` runs): the stages that exist so far, end to end.
+
+1. synthesize rooms with ground truth (liftgs-synth), 2. build the stub SAM/CLIP bundles (liftgs-stubs),
+3. read every scan back through the scan readers, 4. prompt the stub SAM inside each ground-truth object
+and match stub-CLIP crop embeddings against colour words, 5. write demo-out/REPORT.md.
+Labeling, fusion, training and queries join here as their issues land.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import click
+import cv2
+import numpy as np
+
+from labeler.bundles import ClipBundle, SamBundle
+from labeler.scans import ScanReport, iter_frames, open_scan
+from labeler.stubs.cli import build_stubs
+from labeler.synth.cli import scene_name
+from labeler.synth.scan import SynthOptions, read_ground_truth, write_synthetic_scan
+
+
+def interior_point(mask: np.ndarray) -> tuple[float, float]:
+    """(x, y) of the pixel farthest from the mask's boundary and from the image border. mask: [H,W] bool."""
+    dist = cv2.distanceTransform(np.pad(mask, 1).astype(np.uint8), cv2.DIST_L2, 5)[1:-1, 1:-1]
+    y, x = np.unravel_index(np.argmax(dist), dist.shape)
+    return float(x), float(y)
+
+
+def check_stubs_on_frame(
+    sam: SamBundle,
+    clip: ClipBundle,
+    color: np.ndarray,
+    instance: np.ndarray,
+    colors: dict[int, str],
+    min_pixels: int = 3000,
+) -> tuple[list[float], int, int]:
+    """(mask IoU per object, objects whose crop is nearest its colour word, objects checked).
+
+    color [H,W,3] uint8; instance [H,W] int32 at the same resolution."""
+    ids = [int(i) for i in np.unique(instance) if i > 0 and (instance == i).sum() >= min_pixels]
+    if not ids:
+        return [], 0, 0
+    image = sam.encode(color)
+    low, iou = sam.decode_points(image, np.array([interior_point(instance == i) for i in ids]))
+    best = np.argmax(iou[:, 1:], axis=1) + 1
+    masks = sam.upsample(image, low[np.arange(len(ids)), best]) > 0
+    ious = [
+        float((m & (instance == i)).sum() / (m | (instance == i)).sum())
+        for m, i in zip(masks, ids, strict=True)
+    ]
+    words = sorted(set(colors.values()))
+    text, _ = clip.encode_texts(words)
+    crops = []
+    for i in ids:
+        ys, xs = np.nonzero(instance == i)
+        crop = np.where((instance == i)[..., None], color, 0)[
+            ys.min() : ys.max() + 1, xs.min() : xs.max() + 1
+        ]
+        side = max(crop.shape[:2])
+        square = np.zeros((side, side, 3), np.uint8)
+        square[: crop.shape[0], : crop.shape[1]] = crop
+        crops.append(square)
+    nearest = (clip.encode_images(clip.preprocess(crops)) @ text.T).argmax(axis=1)
+    hits = sum(words[k] == colors[i] for k, i in zip(nearest, ids, strict=True))
+    return ious, hits, len(ids)
+
+
+@click.command(context_settings={"help_option_names": ["-h", "--help"]})
+@click.option("--out", default="demo-out", show_default=True, type=click.Path(file_okay=False))
+@click.option("--scenes", default=2, show_default=True)
+@click.option("--frames", default=12, show_default=True)
+def main(out: str, scenes: int, frames: int) -> None:
+    """Run the demo into OUT and print a summary."""
+    start = time.perf_counter()
+    root = Path(out)
+    opts = SynthOptions(frames=frames, width=640, height=480, depth_width=640, depth_height=480)
+    click.echo(f"[1/4] synthesizing {scenes} room(s) of {frames} frames into {root / 'scans'}")
+    scans = [write_synthetic_scan(root / "scans" / scene_name(i), i, opts) for i in range(scenes)]
+    click.echo(f"[2/4] building stub bundles into {root / 'bundles'}")
+    bundles = build_stubs(root / "bundles")
+    sam, clip = SamBundle(bundles["sam-batched"]), ClipBundle(bundles["clip"])
+    click.echo("[3/4] reading the scans back")
+    lines = [
+        "# liftgs demo report",
+        "",
+        "Stub bundles stand in for real SAM/CLIP exports (see README).",
+        "",
+        "| scan | layout | frames | invalid poses | depth range (m) | objects "
+        "| stub SAM mask IoU (min / mean) | crops nearest their colour word |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for scan in scans:
+        reader = open_scan(scan)
+        report = ScanReport()
+        gt = read_ground_truth(scan)
+        colors = {i["instance_id"]: i["color"] for i in gt["instances"]}
+        depths, ious, hits, checked = [], [], 0, 0
+        for k, frame in enumerate(iter_frames(reader, on_error="skip", report=report)):
+            depths.append(frame.depth[frame.depth > 0])
+            if k % 4 == 0:
+                f_ious, f_hits, f_checked = check_stubs_on_frame(
+                    sam, clip, frame.color, frame.instance, colors
+                )
+                ious += f_ious
+                hits += f_hits
+                checked += f_checked
+        d = np.concatenate(depths)
+        row = (
+            f"| {scan.name} | {reader.layout} | {report.frames_read} | {len(report.invalid_poses)} | "
+            f"{d.min():.2f}-{d.max():.2f} | {len(colors)} | {min(ious):.3f} / {np.mean(ious):.3f} | "
+            f"{hits}/{checked} |"
+        )
+        lines.append(row)
+        click.echo(
+            f"  {scan.name}: {report.summary()}; stub SAM IoU min {min(ious):.3f} mean {np.mean(ious):.3f}; "
+            f"CLIP colour match {hits}/{checked}"
+        )
+    click.echo("[4/4] writing the report")
+    lines += ["", f"Total time: {time.perf_counter() - start:.1f} s", ""]
+    (root / "REPORT.md").write_text("\n".join(lines))
+    click.echo(f"done in {time.perf_counter() - start:.1f} s: {root / 'REPORT.md'}")

@@ -1,0 +1,158 @@
+"""Stub bundles: signatures of real exports, masks of objects, colour words meet colour crops."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from click.testing import CliRunner
+
+from labeler.bundles import BundleError, ClipBundle, SamBundle, write_inferred_bundle_json
+from labeler.scans import open_scan
+from labeler.stubs import export_onnx
+from labeler.stubs.cli import main as stubs_main
+from labeler.synth.scan import read_ground_truth
+from pipelines.demo import interior_point
+
+
+def _shapes(session) -> dict[str, list]:
+    return {n.name: n.shape for n in [*session.get_inputs(), *session.get_outputs()]}
+
+
+def test_sam_signatures_and_output_shapes(stub_bundles):
+    one, many = SamBundle(stub_bundles["sam"]), SamBundle(stub_bundles["sam-batched"])
+    assert not one.batched and many.batched
+    official = _shapes(one.decoder)
+    assert official["point_coords"][0] == 1 and official["mask_input"] == [1, 1, 256, 256]
+    assert official["orig_im_size"] == [2] and official["has_mask_input"] == [1]
+    assert _shapes(one.encoder)["image"] == ["batch", 3, 1024, 1024]
+    rgb = np.random.default_rng(0).integers(0, 255, (120, 200, 3), dtype=np.uint8)
+    image = one.encode(rgb)
+    assert image.embeddings.shape == (1, 256, 64, 64) and image.input_size == (614, 1024)
+    feed = {
+        "image_embeddings": image.embeddings,
+        "point_coords": np.array([[[10.0, 20.0], [0, 0]]], np.float32),
+        "point_labels": np.array([[1.0, -1.0]], np.float32),
+        "mask_input": np.zeros((1, 1, 256, 256), np.float32),
+        "has_mask_input": np.zeros(1, np.float32),
+        "orig_im_size": np.array([120, 200], np.float32),
+    }
+    masks, iou, low = one.decoder.run(None, feed)
+    assert masks.shape == (1, 4, 120, 200) and iou.shape == (1, 4) and low.shape == (1, 4, 256, 256)
+    pts = np.array([[5.0, 5.0], [100.0, 60.0], [190.0, 110.0]])
+    low1, iou1 = one.decode_points(image, pts)
+    lowb, ioub = many.decode_points(image, pts)
+    assert low1.shape == (3, 4, 256, 256)
+    np.testing.assert_allclose(lowb, low1, atol=1e-4)
+    np.testing.assert_allclose(ioub, iou1, atol=1e-5)
+
+
+def test_prompt_inside_an_object_returns_its_mask(stub_bundles, synth_scan_full_res: Path):
+    sam = SamBundle(stub_bundles["sam-batched"])
+    reader = open_scan(synth_scan_full_res)
+    checked = 0
+    for record in reader.records:
+        frame = reader.load(record)
+        image = sam.encode(frame.color)
+        ids = [i for i in np.unique(frame.instance) if i > 0 and (frame.instance == i).sum() > 3000]
+        pts = np.array([interior_point(frame.instance == i) for i in ids])
+        low, iou = sam.decode_points(image, pts)
+        best = np.argmax(iou[:, 1:], axis=1) + 1
+        masks = sam.upsample(image, low[np.arange(len(ids)), best]) > 0
+        for j, iid in enumerate(ids):
+            gt = frame.instance == iid
+            score = (masks[j] & gt).sum() / (masks[j] | gt).sum()
+            assert score > 0.9, f"frame {record.frame_id} instance {iid}: IoU {score:.3f}"
+            assert iou[j, best[j]] > 0.88
+            checked += 1
+    assert checked >= 8
+
+
+def test_colour_word_is_nearest_to_its_object_crop(stub_bundles, synth_scan_full_res: Path):
+    clip = ClipBundle(stub_bundles["clip"])
+    assert clip.spec.embed_dim == 64 and clip.has_tokens
+    gt = {i["instance_id"]: i["color"] for i in read_ground_truth(synth_scan_full_res)["instances"]}
+    words = sorted(set(gt.values()))
+    text, tokens = clip.encode_texts([f"the {w} object" for w in words])
+    assert text.shape == (len(words), 64) and tokens.shape == (len(words), 77, 64)
+    np.testing.assert_allclose(np.linalg.norm(text, axis=1), 1.0, atol=1e-5)
+    reader = open_scan(synth_scan_full_res)
+    frame = reader.load(reader.records[0])
+    crops, names = [], []
+    for iid in np.unique(frame.instance[frame.instance > 0]):
+        mask = frame.instance == iid
+        if mask.sum() < 400:
+            continue
+        ys, xs = np.nonzero(mask)
+        crop = np.where(mask[..., None], frame.color, 0)[ys.min() : ys.max() + 1, xs.min() : xs.max() + 1]
+        side = max(crop.shape[:2])
+        square = np.zeros((side, side, 3), np.uint8)
+        square[: crop.shape[0], : crop.shape[1]] = crop
+        crops.append(square)
+        names.append(gt[int(iid)])
+    image = clip.encode_images(clip.preprocess(crops))
+    sims = image @ text.T
+    assert [words[k] for k in sims.argmax(axis=1)] == names
+    others = sims.copy()
+    others[np.arange(len(names)), sims.argmax(axis=1)] = -1
+    assert np.all(sims.max(axis=1) > 0.9) and np.all(others.max(axis=1) < 0.5), (
+        "unrelated colours are far apart"
+    )
+
+
+def test_tokenizer_pads_and_truncates(stub_bundles):
+    clip = ClipBundle(stub_bundles["clip"])
+    ids = clip.tokenize(["Red box", " ".join(["red"] * 100)])
+    assert ids.shape == (2, 77) and ids.dtype == np.int64
+    assert ids[0, 0] == 1 and ids[0, 3] == 2 and np.all(ids[0, 4:] == 0)  # start, red, box, end, padding
+    assert ids[1, 76] == 2  # truncated, the end token kept
+
+
+def test_wrong_signature_lists_expected_and_found(stub_bundles, tmp_path: Path):
+    bad = tmp_path / "bad-sam"
+    shutil.copytree(stub_bundles["sam"], bad)
+
+    class Wrong(torch.nn.Module):
+        def forward(self, image_embeddings, point_coords):
+            return image_embeddings.sum() + point_coords.sum()
+
+    export_onnx(
+        Wrong(),
+        (torch.zeros(1, 256, 64, 64), torch.zeros(1, 2, 2)),
+        bad / "decoder.onnx",
+        input_names=["image_embeddings", "point_coords"],
+        output_names=["masks"],
+    )
+    with pytest.raises(BundleError) as err:
+        SamBundle(bad)
+    text = str(err.value)
+    assert "decoder.onnx" in text and "missing input 'point_labels'" in text
+    assert "expected inputs:" in text and "found inputs:" in text and "point_coords rank 3 float32" in text
+    with pytest.raises(BundleError, match="ONNX file is missing"):
+        (bad / "encoder.onnx").unlink()
+        SamBundle(bad)
+
+
+def test_plain_exports_without_bundle_json(stub_bundles, tmp_path: Path):
+    folder = tmp_path / "clip-plain"
+    shutil.copytree(stub_bundles["clip"], folder)
+    (folder / "bundle.json").unlink()
+    clip = ClipBundle(folder)
+    assert clip.inferred and clip.spec.token_output == "token_embeds" and clip.spec.embed_dim == 64
+    written = json.loads(write_inferred_bundle_json(clip).read_text())
+    assert written["kind"] == "clip" and written["image_input"] == "image" and written["pad_id"] == 0
+    sam_folder = tmp_path / "sam-plain"
+    shutil.copytree(stub_bundles["sam"], sam_folder)
+    (sam_folder / "bundle.json").unlink()
+    assert SamBundle(sam_folder).spec.encoder_input == "image"
+
+
+def test_stubs_cli(tmp_path: Path):
+    result = CliRunner().invoke(stubs_main, ["--out", str(tmp_path / "b")])
+    assert result.exit_code == 0, result.output
+    assert {"sam", "sam-batched", "clip"} <= {line.split()[0] for line in result.output.splitlines()}
+    assert (tmp_path / "b" / "clip" / "tokenizer.json").exists()

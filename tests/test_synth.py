@@ -1,0 +1,91 @@
+"""liftgs-synth: determinism, ground truth consistent with geometry, readable as a ScanNet export."""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from labeler.scans import iter_frames, open_scan
+from labeler.synth.cli import main as synth_main
+from labeler.synth.scan import read_ground_truth
+from schemas.frame import unproject_depth
+
+VOXEL = 0.05
+
+
+def _digest(folder: Path) -> dict[str, str]:
+    return {
+        str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(folder.rglob("*"))
+        if p.is_file()
+    }
+
+
+def test_cli_is_deterministic_for_a_seed(tmp_path: Path):
+    args = [
+        "--scenes",
+        "1",
+        "--frames",
+        "3",
+        "--width",
+        "80",
+        "--height",
+        "60",
+        "--depth-width",
+        "40",
+        "--depth-height",
+        "30",
+        "--seed",
+        "5",
+        "--depth-noise",
+        "0.01",
+        "--holes",
+        "0.05",
+    ]
+    r1 = CliRunner().invoke(synth_main, ["--out", str(tmp_path / "a"), *args])
+    r2 = CliRunner().invoke(synth_main, ["--out", str(tmp_path / "b"), *args])
+    assert r1.exit_code == 0 and r2.exit_code == 0, r1.output
+    a, b = _digest(tmp_path / "a" / "synth0005_00"), _digest(tmp_path / "b" / "synth0005_00")
+    assert a == b and "liftgs_gt.json" in a and "color/2.jpg" in a and "instance-filt/0.png" in a
+    r3 = CliRunner().invoke(synth_main, ["--out", str(tmp_path / "c"), *args[:-6], "--seed", "6"])
+    assert r3.exit_code == 0
+    assert _digest(tmp_path / "c" / "synth0006_00")["depth/0.png"] != a["depth/0.png"]
+
+
+def test_instance_pixels_back_project_inside_their_boxes(synth_scan: Path):
+    gt = read_ground_truth(synth_scan)
+    boxes = {i["instance_id"]: (np.array(i["box_min"]), np.array(i["box_max"])) for i in gt["instances"]}
+    assert len({i["color"] for i in gt["instances"]}) == len(gt["instances"]), "colours are distinct"
+    assert {i["category"] for i in gt["instances"]} >= {"box", "table", "cylinder", "sphere"}
+    reader = open_scan(synth_scan)
+    seen: set[int] = set()
+    for frame in iter_frames(reader):
+        pts, idx = unproject_depth(frame.depth, frame.K_depth, frame.cam_to_world)
+        inst = frame.instance.ravel()[idx]
+        for iid, (lo, hi) in boxes.items():
+            mine = pts[inst == iid]
+            if len(mine) == 0:
+                continue
+            seen.add(iid)
+            assert np.all(mine >= lo - VOXEL) and np.all(mine <= hi + VOXEL), f"instance {iid}"
+    assert seen == set(boxes), "every object is seen by the trajectory"
+
+
+def test_reads_like_a_scannet_export(synth_scan: Path):
+    reader = open_scan(synth_scan)
+    assert reader.layout == "scannet" and len(reader) == 6 and not reader.invalid_poses
+    frame = reader.load(reader.records[0])
+    assert frame.color.shape == (240, 320, 3) and frame.depth.shape == (120, 160)
+    assert frame.instance.shape == (120, 160) and frame.label.shape == (120, 160)
+    assert frame.K_color[0, 0] == pytest.approx(2 * frame.K_depth[0, 0], rel=1e-6)
+    valid = frame.depth > 0
+    assert valid.mean() > 0.99 and frame.depth[valid].max() < 8.0
+    # labels agree with instances: every instance pixel has that instance's category
+    gt = read_ground_truth(synth_scan)
+    label_of = {i["instance_id"]: i["label_id"] for i in gt["instances"]}
+    for iid in np.unique(frame.instance[frame.instance > 0]):
+        assert np.all(frame.label[frame.instance == iid] == label_of[int(iid)])
