@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -313,7 +313,6 @@ class ClipSpec:
     text_input: str = "text"
     text_output: str = "text_embeds"
     token_output: str = ""  # per-token [B,77,F] output name, "" when the export has none
-    extra: dict[str, Any] = field(default_factory=dict)
 
 
 class ClipBundle:
@@ -421,6 +420,5 @@ def write_inferred_bundle_json(bundle: SamBundle | ClipBundle) -> Path:
     if path.exists():
         return path
     spec = asdict(bundle.spec)
-    spec.pop("extra", None)
     path.write_text(json.dumps(spec, indent=2) + "\n")
     return path

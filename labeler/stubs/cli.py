@@ -19,7 +19,6 @@ from labeler.stubs.sam import export_sam_stub
 
 def _write_spec(folder: Path, spec: object) -> None:
     data = asdict(spec)  # type: ignore[call-overload]
-    data.pop("extra", None)
     data["note"] = "liftgs stub bundle: stands in for a real export, meaningful only on liftgs-synth scenes"
     (folder / "bundle.json").write_text(json.dumps(data, indent=2) + "\n")
 
