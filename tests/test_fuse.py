@@ -1,0 +1,48 @@
+"""Fusion on synthetic scans (against the ground-truth mesh and instances) and on the real 7-Scenes sample."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+
+from labeler.fusion.fuse import FuseOptions, fuse_scan, window_starts
+from labeler.scans import open_scan
+from labeler.synth.scan import MESH_FILE, read_ground_truth
+
+
+def test_synthetic_scene_points_lie_on_the_surfaces_and_keep_instances(synth_scan: Path):
+    fused = fuse_scan(open_scan(synth_scan), FuseOptions(window=3, window_stride=2))
+    scene = fused.chunks[0]
+    assert scene.kind == 0 and list(scene.frames) == list(range(6)) and len(scene.xyz) > 1000
+    mesh = o3d.t.geometry.TriangleMesh.from_legacy(o3d.io.read_triangle_mesh(str(synth_scan / MESH_FILE)))
+    ray = o3d.t.geometry.RaycastingScene()
+    ray.add_triangles(mesh)
+    dist = ray.compute_distance(o3d.core.Tensor(scene.xyz)).numpy()
+    # voxel means of points on a plane stay on it; at edges and curved parts they move inside a 5 cm cell
+    assert np.median(dist) < 0.002 and dist.mean() < 0.01
+    gt = read_ground_truth(synth_scan)
+    ids = {i["instance_id"]: i for i in gt["instances"]}
+    assert set(np.unique(scene.gt_instance)) - {0} == set(ids), "every object gets points"
+    for iid, info in ids.items():
+        mine = scene.xyz[scene.gt_instance == iid]
+        lo, hi = np.array(info["box_min"]), np.array(info["box_max"])
+        inside = np.all((mine >= lo - 0.025) & (mine <= hi + 0.025), axis=1)
+        assert inside.mean() >= 0.95, f"instance {iid}: purity {inside.mean():.3f}"
+        assert np.all(scene.gt_label[scene.gt_instance == iid] == info["label_id"])
+    # windows: 6 frames, 3 per window, stride 2 -> starts 0, 2, 3
+    assert window_starts(6, 3, 2) == [0, 2, 3]
+    windows = fused.chunks[1:]
+    assert len(windows) == 3 and all(c.kind == 1 for c in windows)
+    for start, chunk in zip([0, 2, 3], windows, strict=True):
+        assert set(range(start, start + 3)) <= set(chunk.frames), "a window's own frames see it"
+
+
+def test_real_7scenes_sample_fuses_to_a_plausible_cloud(seven_scenes: Path):
+    fused = fuse_scan(open_scan(seven_scenes), FuseOptions(frame_stride=5))
+    cloud = fused.chunks[0]
+    extent = cloud.xyz.max(axis=0) - cloud.xyz.min(axis=0)
+    assert np.all(extent > 0.5) and np.all(extent < 8.0)
+    assert 10_000 < len(cloud.xyz) < 500_000 and cloud.gt_instance is None
+    assert fused.points_in > 10 * len(cloud.xyz)
