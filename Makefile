@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.liftgs-setup
 TORCH  ?= torch==2.13.0
 PYTEST_ARGS ?=
 
-.PHONY: setup demo test test-slow lint bench labels clean
+.PHONY: setup demo test test-slow lint bench fuse clean
 
 setup: $(STAMP)
 
@@ -34,7 +34,11 @@ lint: setup
 	$(VENV)/bin/ruff format --check .
 
 bench: setup
-	@echo "no benchmarks yet"
+	$(PY) benchmarks/bench_fuse.py
+
+# depth fusion of scan folders into a store: make fuse SCENES="scans/a scans/b" STORE=store.zarr
+fuse: setup
+	$(VENV)/bin/liftgs-fuse $(SCENES) --out $(STORE) $(FUSE_ARGS)
 
 clean:
 	rm -rf $(VENV) demo-out .pytest_cache .ruff_cache

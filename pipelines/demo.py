@@ -1,14 +1,16 @@
 """`liftgs-demo --out demo-out` (what `make demo` runs): the stages that exist so far, end to end.
 
 1. synthesize rooms with ground truth (liftgs-synth), 2. build the stub SAM/CLIP bundles (liftgs-stubs),
-3. read every scan back through the scan readers, 4. prompt the stub SAM inside each ground-truth object
-and match stub-CLIP crop embeddings against colour words, 5. write demo-out/REPORT.md.
-Labeling, fusion, training and queries join here as their issues land.
+3. read every scan back through the scan readers, prompt the stub SAM inside each ground-truth object and
+match stub-CLIP crop embeddings against colour words, 4. fuse the depth into 5 cm point chunks in
+demo-out/store.zarr (liftgs-fuse) with a PLY per scene, 5. write demo-out/REPORT.md.
+Labeling, training and queries join here as their issues land.
 """
 
 from __future__ import annotations
 
 import time
+from dataclasses import asdict
 from pathlib import Path
 
 import click
@@ -16,10 +18,14 @@ import cv2
 import numpy as np
 
 from labeler.bundles import ClipBundle, SamBundle
+from labeler.fusion.fuse import FuseOptions, fuse_scan
+from labeler.fusion.write import write_ply, write_points_part
 from labeler.scans import ScanReport, iter_frames, open_scan
 from labeler.stubs.cli import build_stubs
 from labeler.synth.cli import scene_name
 from labeler.synth.scan import SynthOptions, read_ground_truth, write_synthetic_scan
+from schemas.store import Store
+from schemas.validate import validate_store
 
 
 def interior_point(mask: np.ndarray) -> tuple[float, float]:
@@ -68,6 +74,17 @@ def check_stubs_on_frame(
     return ious, hits, len(ids)
 
 
+def instance_purity(xyz: np.ndarray, instance: np.ndarray, gt: dict) -> float:
+    """Share of points labelled with an instance that lie inside that instance's 3D box (+2.5 cm)."""
+    boxes = {i["instance_id"]: (np.array(i["box_min"]), np.array(i["box_max"])) for i in gt["instances"]}
+    inside = [
+        np.all((xyz[instance == k] >= lo - 0.025) & (xyz[instance == k] <= hi + 0.025), axis=1)
+        for k, (lo, hi) in boxes.items()
+    ]
+    flat = np.concatenate(inside) if inside else np.zeros(0, bool)
+    return float(flat.mean()) if flat.size else 0.0
+
+
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})
 @click.option("--out", default="demo-out", show_default=True, type=click.Path(file_okay=False))
 @click.option("--scenes", default=2, show_default=True)
@@ -77,12 +94,12 @@ def main(out: str, scenes: int, frames: int) -> None:
     start = time.perf_counter()
     root = Path(out)
     opts = SynthOptions(frames=frames, width=640, height=480, depth_width=640, depth_height=480)
-    click.echo(f"[1/4] synthesizing {scenes} room(s) of {frames} frames into {root / 'scans'}")
+    click.echo(f"[1/5] synthesizing {scenes} room(s) of {frames} frames into {root / 'scans'}")
     scans = [write_synthetic_scan(root / "scans" / scene_name(i), i, opts) for i in range(scenes)]
-    click.echo(f"[2/4] building stub bundles into {root / 'bundles'}")
+    click.echo(f"[2/5] building stub bundles into {root / 'bundles'}")
     bundles = build_stubs(root / "bundles")
     sam, clip = SamBundle(bundles["sam-batched"]), ClipBundle(bundles["clip"])
-    click.echo("[3/4] reading the scans back")
+    click.echo("[3/5] reading the scans back and checking the stub bundles on them")
     lines = [
         "# liftgs demo report",
         "",
@@ -118,7 +135,35 @@ def main(out: str, scenes: int, frames: int) -> None:
             f"  {scan.name}: {report.summary()}; stub SAM IoU min {min(ious):.3f} mean {np.mean(ious):.3f}; "
             f"CLIP colour match {hits}/{checked}"
         )
-    click.echo("[4/4] writing the report")
+    click.echo(f"[4/5] fusing depth into {root / 'store.zarr'}")
+    store = Store.create(root / "store.zarr")
+    lines += [
+        "",
+        "| scan | points in | 5 cm voxels | chunks | objects with points | instance purity |",
+        "|---|---|---|---|---|---|",
+    ]
+    for scan in scans:
+        reader = open_scan(scan)
+        opts = FuseOptions(window=max(2, frames // 2))
+        fused = fuse_scan(reader, opts)
+        write_points_part(store, reader, fused, {"stage": "demo", **asdict(opts)}, overwrite=True)
+        write_ply(root / "ply" / f"{scan.name}.ply", fused.chunks[0].xyz, fused.chunks[0].rgb)
+        chunk = store.scene(scan.name).chunk(0)
+        purity = instance_purity(chunk.xyz, chunk.gt_instance, read_ground_truth(scan))
+        objects = len(set(np.unique(chunk.gt_instance)) - {0})
+        lines.append(
+            f"| {scan.name} | {fused.points_in:,} | {len(chunk.xyz):,} | {store.scene(scan.name).num_chunks} "
+            f"| {objects} | {purity:.3f} |"
+        )
+        click.echo(
+            f"  {scan.name}: {len(chunk.xyz):,} points in the scene cloud, {objects} objects, "
+            f"instance purity {purity:.3f}"
+        )
+    problems = validate_store(store)
+    click.echo(
+        f"  store {'valid' if not problems else 'INVALID: ' + '; '.join(problems)}; PLYs in {root / 'ply'}"
+    )
+    click.echo("[5/5] writing the report")
     lines += ["", f"Total time: {time.perf_counter() - start:.1f} s", ""]
     (root / "REPORT.md").write_text("\n".join(lines))
     click.echo(f"done in {time.perf_counter() - start:.1f} s: {root / 'REPORT.md'}")

@@ -46,3 +46,28 @@ def test_real_7scenes_sample_fuses_to_a_plausible_cloud(seven_scenes: Path):
     assert np.all(extent > 0.5) and np.all(extent < 8.0)
     assert 10_000 < len(cloud.xyz) < 500_000 and cloud.gt_instance is None
     assert fused.points_in > 10 * len(cloud.xyz)
+
+
+def test_window_frames_match_a_per_point_check(synth_scan: Path):
+    opts = FuseOptions(window=2, window_stride=2, visibility_step=1, min_visible=0.3)
+    reader = open_scan(synth_scan)
+    fused = fuse_scan(reader, opts)
+    frames = [reader.load(r) for r in reader.records]
+    for chunk in fused.chunks[1:]:
+        expected = []
+        for frame in frames:
+            world_to_cam = np.linalg.inv(frame.cam_to_world)
+            K, depth = frame.K_depth, frame.depth
+            agree = 0
+            for p in chunk.xyz.astype(np.float64):
+                x, y, z = world_to_cam[:3, :3] @ p + world_to_cam[:3, 3]
+                if z <= 1e-6:
+                    continue
+                u, v = round(K[0, 0] * x / z + K[0, 2]), round(K[1, 1] * y / z + K[1, 2])
+                if 0 <= u < depth.shape[1] and 0 <= v < depth.shape[0]:
+                    d = depth[v, u]
+                    agree += bool(d > 0 and abs(d - z) <= opts.depth_tolerance)
+            if agree >= opts.min_visible * len(chunk.xyz):
+                expected.append(frame.index)
+        assert list(chunk.frames) == expected
+    assert any(len(c.frames) > 2 for c in fused.chunks[1:]), "some window is seen beyond its own frames"

@@ -8,14 +8,17 @@ project inside the frame's depth image in front of the camera and agree with its
 
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import dataclass, field
 
 import numpy as np
+import torch
+from tqdm import tqdm
 
 from labeler.fusion.voxel import VoxelAccumulator, VoxelCloud
 from labeler.scans import OnError, ScanReader, ScanReport, iter_frames
-from schemas.frame import Frame, unproject_depth
+from schemas.frame import Frame
 
 LABEL_BASE = 1 << 16  # instance and label ids vote jointly as instance * LABEL_BASE + label
 
@@ -30,6 +33,7 @@ class FuseOptions:
     window_stride: int = 0  # 0 = window // 2
     min_visible: float = 0.1
     depth_tolerance: float = 0.1
+    visibility_step: int = 4  # the visibility test samples every k-th depth pixel (memory per frame / k^2)
 
 
 @dataclass
@@ -64,28 +68,51 @@ class _ViewGeometry:
     world_to_cam: np.ndarray
 
 
-def frame_points(frame: Frame, opts: FuseOptions) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-    """World points of a frame's valid depth, colours sampled from the colour image where each point
-    projects, and the joint instance/label vote of its depth pixel (None without 2D ground truth).
+@functools.lru_cache(maxsize=8)
+def _pixel_grid(
+    K_depth: tuple[float, ...],
+    depth_hw: tuple[int, int],
+    K_color: tuple[float, ...],
+    color_hw: tuple[int, int],
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per depth pixel: its camera ray (x/z, y/z, 1) [3,h*w] float64, and the flat index of the colour
+    pixel it lands on, or -1 outside the colour image [h*w] int64. Colour and depth share the pose
+    (registered sensors), so the mapping does not depend on depth: u_c = fx_c (u - cx_d) / fx_d + cx_c."""
+    Kd, Kc = np.array(K_depth).reshape(3, 3), np.array(K_color).reshape(3, 3)
+    h, w = depth_hw
+    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    x, y = (u - Kd[0, 2]) / Kd[0, 0], (v - Kd[1, 2]) / Kd[1, 1]
+    rays = np.stack([x.ravel(), y.ravel(), np.ones(h * w)], axis=0)  # channels first: [3, h*w]
+    uc = np.rint(Kc[0, 0] * x + Kc[0, 1] * y + Kc[0, 2]).astype(np.int64).ravel()
+    vc = np.rint(Kc[1, 1] * y + Kc[1, 2]).astype(np.int64).ravel()
+    ch, cw = color_hw
+    flat = np.where((uc >= 0) & (uc < cw) & (vc >= 0) & (vc < ch), vc * cw + uc, -1)
+    return torch.from_numpy(rays), torch.from_numpy(flat)
 
-    Returns (xyz [N,3] float64, rgb [N,3] float64 0-255, votes [N] int64 or None)."""
-    depth = np.where((frame.depth >= opts.depth_min) & (frame.depth <= opts.depth_max), frame.depth, 0.0)
-    xyz, idx = unproject_depth(depth.astype(np.float32), frame.K_depth, frame.cam_to_world)
-    if len(xyz) == 0:
-        return xyz, np.zeros((0, 3)), None
-    world_to_cam = np.linalg.inv(frame.cam_to_world)
-    cam = xyz @ world_to_cam[:3, :3].T + world_to_cam[:3, 3]
-    uv = cam @ frame.K_color.T
-    u = np.rint(uv[:, 0] / uv[:, 2]).astype(np.int64)
-    v = np.rint(uv[:, 1] / uv[:, 2]).astype(np.int64)
-    h, w = frame.color.shape[:2]
-    inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
-    xyz, idx, u, v = xyz[inside], idx[inside], u[inside], v[inside]
-    rgb = frame.color[v, u].astype(np.float64)
+
+def frame_points(frame: Frame, opts: FuseOptions) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    """World points of a frame's valid depth (in range, landing inside the colour image), colours sampled
+    where each point lands in the colour image, and the joint instance/label vote of its depth pixel.
+
+    Returns (xyz [N,3] float64, rgb [N,3] uint8, votes [N] int64 or None without 2D ground truth), in
+    depth-pixel order."""
+    rays, color_index = _pixel_grid(
+        tuple(frame.K_depth.ravel()), frame.depth.shape, tuple(frame.K_color.ravel()), frame.color.shape[:2]
+    )
+    depth = torch.from_numpy(frame.depth).reshape(-1)
+    valid = (depth >= opts.depth_min) & (depth <= opts.depth_max) & (color_index >= 0)
+    idx = torch.nonzero(valid).squeeze(1)
+    # channels-first [3, N] tensors, returned as [N, 3] views: the voxel reduction reads them by channel
+    cam = rays[:, idx] * depth[idx].to(torch.float64)
+    pose = torch.from_numpy(np.asarray(frame.cam_to_world, np.float64))
+    xyz = torch.addmm(pose[:3, 3:], pose[:3, :3], cam).T
+    rgb = torch.from_numpy(frame.color).reshape(-1, 3).T[:, color_index[idx]].T
     votes = None
     if frame.instance is not None:
-        inst = frame.instance.reshape(-1)[idx].astype(np.int64)
-        label = frame.label.reshape(-1)[idx].astype(np.int64) if frame.label is not None else 0
+        inst = torch.from_numpy(frame.instance).reshape(-1)[idx].to(torch.int64)
+        label = (
+            torch.from_numpy(frame.label).reshape(-1)[idx].to(torch.int64) if frame.label is not None else 0
+        )
         votes = inst * LABEL_BASE + label
     return xyz, rgb, votes
 
@@ -126,6 +153,14 @@ def _chunk(cloud: VoxelCloud, frames: np.ndarray, kind: int) -> FusedChunk:
     )
 
 
+def view_geometry(frame: Frame, step: int) -> _ViewGeometry:
+    """The frame's depth sampled every `step` pixels, with intrinsics that map onto the samples."""
+    K = frame.K_depth.copy()
+    K[:2] /= step
+    depth = np.ascontiguousarray(frame.depth[::step, ::step])
+    return _ViewGeometry(frame.index, depth, K, np.linalg.inv(frame.cam_to_world))
+
+
 def _fuse(
     reader: ScanReader,
     records: list,
@@ -133,15 +168,16 @@ def _fuse(
     on_error: OnError,
     report: ScanReport,
     views: list[_ViewGeometry] | None = None,
+    progress: tqdm | None = None,
 ) -> tuple[VoxelCloud, int]:
     acc = VoxelAccumulator(opts.voxel)
     for frame in iter_frames(reader, on_error=on_error, report=report, records=records):
         xyz, rgb, votes = frame_points(frame, opts)
         acc.add(xyz, rgb, votes)
         if views is not None:
-            views.append(
-                _ViewGeometry(frame.index, frame.depth, frame.K_depth, np.linalg.inv(frame.cam_to_world))
-            )
+            views.append(view_geometry(frame, opts.visibility_step))
+        if progress is not None:
+            progress.update(1)
     return acc.result(), acc.points_added
 
 
@@ -156,7 +192,9 @@ def window_starts(n: int, window: int, stride: int) -> list[int]:
     return starts
 
 
-def fuse_scan(reader: ScanReader, opts: FuseOptions, on_error: OnError = "skip") -> FusedScene:
+def fuse_scan(
+    reader: ScanReader, opts: FuseOptions, on_error: OnError = "skip", progress: bool = False
+) -> FusedScene:
     """Fuse every `frame_stride`-th frame of a scan into a scene chunk plus optional window chunks.
 
     Frames are streamed: memory holds the voxel totals and one depth map per used frame (for the
@@ -166,7 +204,10 @@ def fuse_scan(reader: ScanReader, opts: FuseOptions, on_error: OnError = "skip")
     report = ScanReport()
     records = reader.records[:: max(1, opts.frame_stride)]
     views: list[_ViewGeometry] = []
-    scene_cloud, points_in = _fuse(reader, records, opts, on_error, report, views)
+    with tqdm(
+        total=len(records), desc=f"fuse {reader.name}", unit="frame", leave=False, disable=not progress
+    ) as bar:
+        scene_cloud, points_in = _fuse(reader, records, opts, on_error, report, views, bar)
     chunks = [_chunk(scene_cloud, np.asarray([v.index for v in views], np.int64), 0)]
     if opts.window > 0 and views:
         used = {v.index for v in views}

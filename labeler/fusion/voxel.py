@@ -4,7 +4,8 @@ A voxel is the integer cell floor((p - origin) / size). Each occupied voxel keep
 positions and colours, its point count and, when 2D instance ids are given, a vote count per instance, so
 the result is the mean position, mean colour and majority instance of the points that fell into it - the
 same centroids as open3d's `voxel_down_sample` for the same origin. No Python loop over points or voxels:
-frames are reduced with `np.unique` + `np.bincount` and merged into the running totals the same way.
+each batch (a frame) is reduced with run sums + `torch.unique` + `index_add_` (multi-threaded), and the
+per-batch voxel rows are merged into the running totals with `np.unique` + `np.bincount`.
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import torch
 
 _BITS = 21  # per axis: +-1M voxels, 52 km at 5 cm
 _OFFSET = 1 << (_BITS - 1)
@@ -46,11 +48,11 @@ class VoxelCloud:
 class VoxelAccumulator:
     """Running per-voxel sums. `add` a frame's points, `result()` the averaged cloud at any time.
 
-    Memory: O(occupied voxels + the points buffered since the last merge); merges happen every
-    `merge_points` buffered points.
+    Memory: O(occupied voxels + the voxel rows of batches since the last merge); merges happen every
+    `merge_points` such rows.
     """
 
-    def __init__(self, size: float, origin: np.ndarray | None = None, merge_points: int = 4_000_000):
+    def __init__(self, size: float, origin: np.ndarray | None = None, merge_points: int = 500_000):
         if size <= 0:
             raise ValueError(f"voxel size must be positive, got {size}")
         self.size = float(size)
@@ -59,21 +61,33 @@ class VoxelAccumulator:
         self.points_added = 0
         self._keys = np.zeros(0, np.int64)
         self._sums = np.zeros((0, 7))  # x, y, z, r, g, b, count
-        self._votes_key = np.zeros(0, np.int64)  # voxel key
-        self._votes_inst = np.zeros(0, np.int64)
-        self._votes_n = np.zeros(0, np.int64)
-        self._pending: list[tuple[np.ndarray, np.ndarray, np.ndarray | None]] = []
+        self._vote_row = np.zeros(0, np.int64)  # row of the voxel in _keys
+        self._vote_id = np.zeros(0, np.int64)
+        self._vote_n = np.zeros(0, np.int64)
+        # per batch: voxel keys [k], sums [k,7], votes (rows into keys, ids, counts) or None
+        self._pending: list[
+            tuple[np.ndarray, np.ndarray, tuple[np.ndarray, np.ndarray, np.ndarray] | None]
+        ] = []
         self._pending_points = 0
         self.has_votes = False
 
-    def add(self, points: np.ndarray, colors: np.ndarray, instance: np.ndarray | None = None) -> None:
-        """points [N,3] world metres, colors [N,3] 0-255, instance [N] int (0 = none) or None."""
+    def add(
+        self,
+        points: np.ndarray | torch.Tensor,
+        colors: np.ndarray | torch.Tensor,
+        instance: np.ndarray | torch.Tensor | None = None,
+    ) -> None:
+        """points [N,3] world metres, colors [N,3] 0-255, instance [N] int (0 = none) or None.
+
+        The batch is reduced to its own voxels at once, so what waits for the next merge is one row per
+        voxel touched, not one per point."""
         if len(points) == 0:
             return
         if instance is not None:
             self.has_votes = True
-        self._pending.append((np.asarray(points, np.float64), np.asarray(colors, np.float64), instance))
-        self._pending_points += len(points)
+        uniq, sums, votes = reduce_batch(points, colors, instance, self.size, self.origin)
+        self._pending.append((uniq, sums, votes))
+        self._pending_points += len(uniq)
         self.points_added += len(points)
         if self._pending_points >= self.merge_points:
             self._merge()
@@ -81,36 +95,29 @@ class VoxelAccumulator:
     def _merge(self) -> None:
         if not self._pending:
             return
-        pts = np.concatenate([p for p, _, _ in self._pending])
-        cols = np.concatenate([c for _, c, _ in self._pending])
-        keys = voxel_keys(pts, self.size, self.origin)
-        rows = np.concatenate([pts, cols, np.ones((len(pts), 1))], axis=1)
-        if self.has_votes:
-            inst = np.concatenate(
-                [
-                    np.zeros(len(p), np.int64) if i is None else np.asarray(i, np.int64)
-                    for p, _, i in self._pending
-                ]
-            )
-            keep = inst > 0
-            self._add_votes(keys[keep], inst[keep], np.ones(int(keep.sum()), np.int64))
-        self._pending, self._pending_points = [], 0
-        all_keys = np.concatenate([self._keys, keys])
-        all_rows = np.concatenate([self._sums, rows])
-        uniq, inverse = np.unique(all_keys, return_inverse=True)
-        sums = np.zeros((len(uniq), 7))
+        old = len(self._keys)
+        uniq, inverse = np.unique(
+            np.concatenate([self._keys] + [k for k, _, _ in self._pending]), return_inverse=True
+        )
+        rows = np.concatenate([self._sums] + [s for _, s, _ in self._pending]).T.copy()
+        sums = np.empty((len(uniq), 7))
         for col in range(7):
-            sums[:, col] = np.bincount(inverse, weights=all_rows[:, col], minlength=len(uniq))
+            sums[:, col] = np.bincount(inverse, weights=rows[col], minlength=len(uniq))
+        if self.has_votes:
+            # votes live on dense voxel rows: remap the old ones and each batch's, then reduce (row, id) pairs
+            parts_row, parts_id, parts_n = [inverse[:old][self._vote_row]], [self._vote_id], [self._vote_n]
+            offset = old
+            for k, _, votes in self._pending:
+                if votes is not None:
+                    parts_row.append(inverse[offset + votes[0]])
+                    parts_id.append(votes[1])
+                    parts_n.append(votes[2])
+                offset += len(k)
+            self._vote_row, self._vote_id, self._vote_n = _reduce_votes(
+                np.concatenate(parts_row), np.concatenate(parts_id), np.concatenate(parts_n)
+            )
         self._keys, self._sums = uniq, sums
-
-    def _add_votes(self, keys: np.ndarray, inst: np.ndarray, n: np.ndarray) -> None:
-        k = np.concatenate([self._votes_key, keys])
-        i = np.concatenate([self._votes_inst, inst])
-        c = np.concatenate([self._votes_n, n])
-        pair = np.stack([k, i], axis=1)
-        uniq, inverse = np.unique(pair, axis=0, return_inverse=True)
-        self._votes_key, self._votes_inst = uniq[:, 0], uniq[:, 1]
-        self._votes_n = np.bincount(inverse.ravel(), weights=c, minlength=len(uniq)).astype(np.int64)
+        self._pending, self._pending_points = [], 0
 
     def result(self) -> VoxelCloud:
         """The averaged cloud of every point added so far (voxels sorted by key)."""
@@ -121,13 +128,71 @@ class VoxelAccumulator:
         instance = None
         if self.has_votes:
             instance = np.zeros(len(self._keys), np.int32)
-            if len(self._votes_key):
+            if len(self._vote_row):
                 # per voxel, the instance with most votes (ties: the smaller id)
-                order = np.lexsort((self._votes_inst, -self._votes_n, self._votes_key))
-                k, i = self._votes_key[order], self._votes_inst[order]
-                first = np.concatenate([[True], k[1:] != k[:-1]])
-                instance[np.searchsorted(self._keys, k[first])] = i[first]
+                order = np.lexsort((self._vote_id, -self._vote_n, self._vote_row))
+                row, ids = self._vote_row[order], self._vote_id[order]
+                first = np.concatenate([[True], row[1:] != row[:-1]])
+                instance[row[first]] = ids[first]
         return VoxelCloud(self._keys.copy(), xyz, rgb, count.astype(np.int64), instance)
+
+
+def reduce_batch(
+    points: np.ndarray | torch.Tensor,
+    colors: np.ndarray | torch.Tensor,
+    votes: np.ndarray | torch.Tensor | None,
+    size: float,
+    origin: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, tuple[np.ndarray, np.ndarray, np.ndarray] | None]:
+    """Reduce one batch of points to its voxels.
+
+    points [N,3], colors [N,3], votes [N] int (0 = no vote) or None. Returns (keys [V] int64 sorted,
+    sums [V,7] float64 = x, y, z, r, g, b, count, votes as (row into keys, id, count) or None).
+    Points in scan order (pixels of a depth image) come in runs of the same voxel: runs are summed with
+    one cumulative sum first, so the sort and the scatter work on runs, not on points.
+    """
+    # channels first ([3, N] rows are contiguous for inputs that are transposed views, as frame_points gives)
+    pts_cf = torch.as_tensor(points, dtype=torch.float64).T
+    n = pts_cf.shape[1]
+    cell = torch.floor((pts_cf - torch.as_tensor(origin, dtype=torch.float64)[:, None]) * (1.0 / size))
+    lo, hi = torch.aminmax(cell)
+    if float(lo) < -_OFFSET or float(hi) >= _OFFSET:
+        raise ValueError(f"points span more than {_OFFSET * size:.0f} m from the grid origin")
+    cell = cell.to(torch.int64) + _OFFSET
+    keys = (cell[0] << (2 * _BITS)) | (cell[1] << _BITS) | cell[2]
+    change = torch.ones(n, dtype=torch.bool)
+    change[1:] = keys[1:] != keys[:-1]
+    vote_t = None
+    if votes is not None:
+        vote_t = torch.as_tensor(votes).to(torch.int64)
+        change[1:] |= vote_t[1:] != vote_t[:-1]
+    starts = torch.nonzero(change).squeeze(1)
+    ends = torch.cat([starts[1:], torch.tensor([n])])
+    csum = torch.empty(6, n + 1, dtype=torch.float64)
+    csum[:, 0] = 0.0
+    torch.cumsum(pts_cf, dim=1, out=csum[:3, 1:])
+    torch.cumsum(torch.as_tensor(colors).T, dim=1, dtype=torch.float64, out=csum[3:, 1:])
+    counts = ends - starts
+    run_sums = torch.cat([(csum[:, ends] - csum[:, starts]), counts.to(torch.float64)[None]]).T
+    uniq, inverse = torch.unique(keys[starts], return_inverse=True)
+    sums = torch.zeros(len(uniq), 7, dtype=torch.float64).index_add_(0, inverse, run_sums)
+    reduced_votes = None
+    if vote_t is not None:
+        run_vote = vote_t[starts]
+        keep = run_vote > 0
+        reduced_votes = _reduce_votes(inverse[keep].numpy(), run_vote[keep].numpy(), counts[keep].numpy())
+    return uniq.numpy(), sums.numpy(), reduced_votes
+
+
+def _reduce_votes(
+    rows: np.ndarray, ids: np.ndarray, n: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Sum vote counts n per (row, id) pair. Returns (rows, ids, counts), each [K] int64."""
+    if len(ids) == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64)
+    base = int(ids.max()) + 1
+    pair, inverse = np.unique(rows * base + ids, return_inverse=True)
+    return pair // base, pair % base, np.bincount(inverse, weights=n, minlength=len(pair)).astype(np.int64)
 
 
 def voxelize(

@@ -1,0 +1,56 @@
+"""Fused chunks into the store's `points` part, and scene clouds into PLY files."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import open3d as o3d
+
+from labeler.fusion.fuse import FusedScene
+from labeler.scans import ScanReader
+from schemas.store import Store
+
+
+def write_points_part(
+    store: Store, reader: ScanReader, fused: FusedScene, provenance: dict[str, Any], overwrite: bool = False
+) -> None:
+    """Commit `fused` as the scene's `points` part (atomic), with one frame-table row per frame."""
+    chunks = fused.chunks
+    sizes = [len(c.xyz) for c in chunks]
+    frame_counts = [len(c.frames) for c in chunks]
+    with store.write_part(
+        reader.name, "points", source_layout=reader.layout, source_path=str(reader.root), overwrite=overwrite
+    ) as writer:
+        writer.write("xyz", np.concatenate([c.xyz for c in chunks]).astype(np.float32).reshape(-1, 3))
+        writer.write("rgb", np.concatenate([c.rgb for c in chunks]).astype(np.uint8).reshape(-1, 3))
+        writer.write("chunk_offset", np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64))
+        writer.write("chunk_kind", np.array([c.kind for c in chunks], np.int8))
+        writer.write("chunk_frames_offset", np.concatenate([[0], np.cumsum(frame_counts)]).astype(np.int64))
+        writer.write("chunk_frames", np.concatenate([c.frames for c in chunks]).astype(np.int64))
+        if chunks[0].gt_instance is not None:
+            writer.write("gt_instance", np.concatenate([c.gt_instance for c in chunks]).astype(np.int32))
+            writer.write("gt_label", np.concatenate([c.gt_label for c in chunks]).astype(np.int32))
+        used = set(fused.frames_used)
+        failed = dict(fused.report.failed)
+        invalid = dict(fused.report.invalid_poses)
+        for record in reader.records:
+            if record.index in used:
+                writer.record_frame(record.index, record.frame_id, "ok")
+            elif record.frame_id in failed:
+                writer.record_frame(record.index, record.frame_id, "failed", failed[record.frame_id])
+            else:
+                writer.record_frame(record.index, record.frame_id, "skipped", "frame stride")
+        for k, (frame_id, reason) in enumerate(invalid.items()):
+            writer.record_frame(-1 - k, frame_id, "skipped", reason)
+        writer.commit(provenance)
+
+
+def write_ply(path: Path, xyz: np.ndarray, rgb: np.ndarray) -> None:
+    """A coloured binary PLY that MeshLab, CloudCompare and open3d open. xyz [P,3], rgb [P,3] uint8."""
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz.astype(np.float64)))
+    pcd.colors = o3d.utility.Vector3dVector(rgb.astype(np.float64) / 255.0)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if not o3d.io.write_point_cloud(str(path), pcd):
+        raise OSError(f"{path}: could not write PLY")

@@ -1,0 +1,134 @@
+"""liftgs-fuse as users run it: store contents, PLY output, resume after SIGKILL, shards, bad input."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+from click.testing import CliRunner
+
+from labeler.fusion.cli import main as fuse_main
+from labeler.synth.scan import SynthOptions, write_synthetic_scan
+from pipelines.sharding import in_shard, parse_shard
+from schemas.inspect_cli import main as inspect_main
+from schemas.store import Store
+from schemas.validate import validate_store
+
+OPTS = SynthOptions(frames=4, width=160, height=120, depth_width=80, depth_height=60, objects=4)
+POINT_ARRAYS = (
+    "xyz",
+    "rgb",
+    "chunk_offset",
+    "chunk_kind",
+    "chunk_frames_offset",
+    "chunk_frames",
+    "gt_instance",
+    "gt_label",
+)
+
+
+def _scans(root: Path, n: int) -> Path:
+    for i in range(n):
+        write_synthetic_scan(root / f"synth{i:04d}_00", 100 + i, OPTS)
+    return root
+
+
+def _arrays(store: Store) -> dict[str, np.ndarray]:
+    out = {}
+    for scene in store.scenes():
+        reader = store.scene(scene)
+        for name in POINT_ARRAYS:
+            out[f"{scene}/{name}"] = np.asarray(reader.array("points", name)[:])
+    return out
+
+
+def test_fuse_writes_points_ply_and_summary(tmp_path: Path):
+    scans = _scans(tmp_path / "scans", 2)
+    args = [str(scans), "--out", str(tmp_path / "s.zarr"), "--window", "2", "--ply", str(tmp_path / "ply")]
+    result = CliRunner().invoke(fuse_main, args)
+    assert result.exit_code == 0, result.output
+    assert (
+        "fused 2 scene(s)" in result.output
+        and "8 frames used" in result.output
+        and "points/s" in result.output
+    )
+    store = Store.open(tmp_path / "s.zarr")
+    assert store.scenes() == ["synth0000_00", "synth0001_00"] and validate_store(store) == []
+    scene = store.scene("synth0000_00")
+    assert scene.num_chunks == 1 + 3 and list(scene.chunk_kinds) == [0, 1, 1, 1]
+    chunk = scene.chunk(0)
+    assert (
+        list(chunk.frames) == [0, 1, 2, 3] and chunk.gt_instance is not None and chunk.xyz.dtype == np.float32
+    )
+    assert scene.part_attrs("points")["provenance"]["voxel"] == 0.05
+    ply = o3d.io.read_point_cloud(str(tmp_path / "ply" / "synth0000_00.ply"))
+    np.testing.assert_allclose(np.asarray(ply.points), chunk.xyz, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(ply.colors) * 255, chunk.rgb, atol=0.51)
+    assert store.frame_table().column("status").to_pylist() == ["ok"] * 8
+    assert CliRunner().invoke(inspect_main, [str(tmp_path / "s.zarr")]).exit_code == 0
+    again = CliRunner().invoke(fuse_main, [str(scans), "--out", str(tmp_path / "s.zarr")])
+    assert "fused 0 scene(s) (2 already done" in again.output
+
+
+def test_killed_run_resumes_to_the_same_store(tmp_path: Path):
+    scans = _scans(tmp_path / "scans", 5)
+    CliRunner().invoke(fuse_main, [str(scans), "--out", str(tmp_path / "ref.zarr"), "--window", "2"])
+    reference = _arrays(Store.open(tmp_path / "ref.zarr"))
+    target = tmp_path / "killed.zarr"
+    cmd = [sys.executable, "-m", "labeler.fusion.cli", str(scans), "--out", str(target), "--window", "2"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env={**os.environ})
+    deadline = time.time() + 120
+    while time.time() < deadline and not (target / "scenes" / "synth0000_00" / "points").exists():
+        time.sleep(0.005)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    partial = Store.open(target)
+    assert len(partial.scenes()) < 5 and validate_store(partial) == []
+    result = CliRunner().invoke(fuse_main, [str(scans), "--out", str(target), "--window", "2"])
+    assert result.exit_code == 0, result.output
+    resumed = _arrays(Store.open(target))
+    assert resumed.keys() == reference.keys()
+    for key, value in reference.items():
+        np.testing.assert_array_equal(resumed[key], value, err_msg=key)
+
+
+def test_shards_cover_every_scene_exactly_once(tmp_path: Path):
+    names = [f"scene{i:04d}_00" for i in range(40)]
+    picks = [[n for n in names if in_shard(n, (i, 3))] for i in range(3)]
+    assert sorted(n for pick in picks for n in pick) == names and all(picks)
+    assert parse_shard("2/3") == (2, 3)
+    scans = _scans(tmp_path / "scans", 3)
+    for i in range(2):
+        result = CliRunner().invoke(
+            fuse_main, [str(scans), "--out", str(tmp_path / "s.zarr"), "--shard", f"{i}/2"]
+        )
+        assert result.exit_code == 0, result.output
+    assert Store.open(tmp_path / "s.zarr").scenes() == ["synth0000_00", "synth0001_00", "synth0002_00"]
+
+
+def test_bad_arguments_and_unreadable_frames(tmp_path: Path):
+    scans = _scans(tmp_path / "scans", 1)
+    result = CliRunner().invoke(fuse_main, [str(scans), "--out", str(tmp_path / "s.zarr"), "--shard", "3/2"])
+    assert result.exit_code == 2 and "0 <= I < N" in result.output
+    (scans / "synth0000_00" / "depth" / "1.png").write_bytes(b"\x89PNG\r\n\x1a\nbroken")
+    failed = CliRunner().invoke(
+        fuse_main, [str(scans), "--out", str(tmp_path / "f.zarr"), "--on-error", "fail"]
+    )
+    assert failed.exit_code == 1 and "depth/1.png" in failed.output and "truncated PNG" in failed.output
+    assert Store.open(tmp_path / "f.zarr").scenes() == []
+    skipped = CliRunner().invoke(fuse_main, [str(scans), "--out", str(tmp_path / "k.zarr")])
+    assert skipped.exit_code == 0 and "1 failed to read" in skipped.output
+    rows = Store.open(tmp_path / "k.zarr").frame_table().to_pylist()
+    assert [(r["frame_id"], r["status"]) for r in rows] == [
+        ("0", "ok"),
+        ("1", "failed"),
+        ("2", "ok"),
+        ("3", "ok"),
+    ]
+    assert "truncated PNG" in rows[1]["reason"]
