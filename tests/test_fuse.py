@@ -8,6 +8,7 @@ import numpy as np
 import open3d as o3d
 
 from labeler.fusion.fuse import FuseOptions, fuse_scan, window_starts
+from labeler.fusion.write import write_ply
 from labeler.scans import open_scan
 from labeler.synth.scan import MESH_FILE, read_ground_truth
 
@@ -39,9 +40,13 @@ def test_synthetic_scene_points_lie_on_the_surfaces_and_keep_instances(synth_sca
         assert set(range(start, start + 3)) <= set(chunk.frames), "a window's own frames see it"
 
 
-def test_real_7scenes_sample_fuses_to_a_plausible_cloud(seven_scenes: Path):
+def test_real_7scenes_sample_fuses_to_a_plausible_cloud(seven_scenes: Path, tmp_path: Path):
     fused = fuse_scan(open_scan(seven_scenes), FuseOptions(frame_stride=5))
     cloud = fused.chunks[0]
+    write_ply(tmp_path / "sample.ply", cloud.xyz, cloud.rgb)
+    ply = o3d.io.read_point_cloud(str(tmp_path / "sample.ply"))
+    np.testing.assert_allclose(np.asarray(ply.points), cloud.xyz, atol=1e-6)
+    assert len(ply.points) == len(cloud.xyz) and ply.has_colors()
     extent = cloud.xyz.max(axis=0) - cloud.xyz.min(axis=0)
     assert np.all(extent > 0.5) and np.all(extent < 8.0)
     assert 10_000 < len(cloud.xyz) < 500_000 and cloud.gt_instance is None
