@@ -117,6 +117,25 @@ def open_session(path: Path, providers: str = "cpu", threads: int = 0) -> ort.In
         raise BundleError(f"{path}: not a loadable ONNX model: {exc}") from None
 
 
+def pruned_session(
+    path: Path, outputs: list[str], providers: str = "cpu", threads: int = 0
+) -> ort.InferenceSession:
+    """A session of the subgraph of the model at `path` that computes `outputs` (inputs it no longer needs
+    are dropped: feed it through `feed_for`)."""
+    import onnx
+    import onnx.utils
+
+    model = onnx.load(str(path))
+    inputs = [i.name for i in model.graph.input]
+    model = onnx.utils.Extractor(model).extract_model(inputs, outputs)
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = threads
+    options.log_severity_level = 3
+    return ort.InferenceSession(
+        model.SerializeToString(), sess_options=options, providers=providers_for(providers)
+    )
+
+
 def _read_json(folder: Path) -> dict[str, Any] | None:
     path = folder / "bundle.json"
     if not path.exists():
@@ -211,6 +230,11 @@ class SamBundle:
         check_signature(self.decoder, self.decoder_path, SAM_DECODER_INPUTS, SAM_DECODER_OUTPUTS)
         first_axis = {n.name: n.shape[0] for n in self.decoder.get_inputs()}["point_coords"]
         self.batched = not isinstance(first_axis, int)
+        # The official export also upsamples every mask to the original image size ("masks"); the labeler
+        # upsamples only the masks it keeps, so it runs a copy of the graph without that output.
+        self.decoder_low_res = pruned_session(
+            self.decoder_path, ["low_res_masks", "iou_predictions"], providers, threads
+        )
 
     def hashes(self) -> dict[str, str]:
         return {self.spec.encoder: sha256(self.encoder_path), self.spec.decoder: sha256(self.decoder_path)}
@@ -260,7 +284,7 @@ class SamBundle:
                 "mask_input": np.zeros((n, 1, 256, 256), np.float32),
                 "has_mask_input": np.zeros(n, np.float32),
             }
-            low, iou = self.decoder.run(["low_res_masks", "iou_predictions"], feed)
+            low, iou = self.decoder_low_res.run(["low_res_masks", "iou_predictions"], feed)
             return low, iou
         lows, ious = [], []
         for i in range(n):
@@ -271,7 +295,7 @@ class SamBundle:
                 "mask_input": np.zeros((1, 1, 256, 256), np.float32),
                 "has_mask_input": np.zeros(1, np.float32),
             }
-            low, iou = self.decoder.run(["low_res_masks", "iou_predictions"], feed)
+            low, iou = self.decoder_low_res.run(["low_res_masks", "iou_predictions"], feed)
             lows.append(low)
             ious.append(iou)
         if not lows:

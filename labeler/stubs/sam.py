@@ -77,12 +77,17 @@ class StubSamDecoder(nn.Module):
         chroma = 3.0 * pix / (total + 0.01)  # [1,P,3], sums to ~3
         bright = total / 3.0
         p = point_coords[:, :1, :] / 4.0  # [B,1,2] first point, low-res pixels
-        d2 = ((self.grid - p) ** 2).sum(-1)  # [B,P]
-        w = torch.softmax(-d2 / 4.0, dim=-1)  # ~2 px window around the prompt
-        c0 = torch.einsum("bp,pc->bc", w, chroma[0])[:, None, :]  # [B,1,3]
-        b0 = torch.einsum("bp,pc->bc", w, bright[0])[:, None, :]
-        dist = torch.sqrt(((chroma - c0) ** 2).sum(-1) + 0.02 * ((bright - b0) ** 2).sum(-1) + 1e-8)  # [B,P]
-        spatial = torch.sqrt(d2 + 1e-8)[:, None, :] / self.radii  # [B,4,P]
+        cell = torch.clamp(torch.floor(p[:, 0, :]), 0, LOW - 1).to(torch.int64)  # [B,2] low-res pixel
+        index = cell[:, 1] * LOW + cell[:, 0]
+        c0 = chroma[0][index]  # [B,3] colour under the prompt
+        b0 = bright[0][index]  # [B,1]
+        # squared distances as |a|^2 - 2ab + |b|^2: matrix products instead of [B,P,3] temporaries
+        grid = self.grid[0]  # [P,2]
+        d2 = (grid**2).sum(-1)[None] - 2.0 * p[:, 0, :] @ grid.T + (p[:, 0, :] ** 2).sum(-1, keepdim=True)
+        c2 = (chroma[0] ** 2).sum(-1)[None] - 2.0 * c0 @ chroma[0].T + (c0**2).sum(-1, keepdim=True)
+        bright_d2 = (bright[0].T - b0) ** 2  # [B,P]
+        dist = torch.sqrt(torch.relu(c2 + 0.02 * bright_d2) + 1e-8)  # [B,P]
+        spatial = torch.sqrt(torch.relu(d2) + 1e-8)[:, None, :] / self.radii  # [B,4,P]
         colour = torch.clamp(SHARPNESS * (self.tolerance - dist[:, None, :]), -LOGIT_CLAMP, LOGIT_CLAMP)
         logits = colour - SPATIAL_SHARPNESS * F.relu(spatial - 1.0)
         # a prompt whose first point is padding (label -1) selects nothing; a previous mask adds its logits
