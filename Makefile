@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.liftgs-setup
 TORCH  ?= torch==2.13.0
 PYTEST_ARGS ?=
 
-.PHONY: setup demo test test-slow lint bench fuse clean
+.PHONY: setup demo test test-slow lint bench labels fuse clean
 
 setup: $(STAMP)
 
@@ -35,6 +35,11 @@ lint: setup
 
 bench: setup
 	$(PY) benchmarks/bench_fuse.py
+
+# pseudo-labels then fusion: make labels SCENES="scans/a scans/b" SAM=bundles/sam CLIP=bundles/clip STORE=store.zarr
+labels: setup
+	$(VENV)/bin/liftgs-label $(SCENES) --sam $(SAM) --clip $(CLIP) --out $(STORE) $(LABEL_ARGS)
+	$(VENV)/bin/liftgs-fuse $(SCENES) --out $(STORE) $(FUSE_ARGS)
 
 # depth fusion of scan folders into a store: make fuse SCENES="scans/a scans/b" STORE=store.zarr
 fuse: setup

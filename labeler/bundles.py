@@ -17,8 +17,6 @@ from typing import Any
 import cv2
 import numpy as np
 import onnxruntime as ort
-import torch
-import torch.nn.functional as F
 
 SAM_PIXEL_MEAN = (123.675, 116.28, 103.53)
 SAM_PIXEL_STD = (58.395, 57.12, 57.375)
@@ -302,17 +300,26 @@ class SamBundle:
             return np.zeros((0, 4, 256, 256), np.float32), np.zeros((0, 4), np.float32)
         return np.concatenate(lows), np.concatenate(ious)
 
-    def upsample(self, image: SamImage, low_res: np.ndarray) -> np.ndarray:
-        """[B,256,256] low-res logits of the padded frame -> [B,H,W] float32 logits at original size
-        (bilinear to image_size, crop the padding, bilinear to the original size)."""
+    def upsample(self, image: SamImage, low_res: np.ndarray, threshold: float | None = None) -> np.ndarray:
+        """[B,256,256] low-res logits of the padded frame -> [B,H,W] float32 logits at original size, or
+        bool masks (logits > threshold) when a threshold is given (no float stack is kept then).
+
+        segment-anything upsamples to image_size, crops the padding and resizes to the original size; the
+        composition of those two coordinate maps is one affine map, sampled here once (bilinear, pixel
+        centres), so no image_size x image_size intermediate is made for every mask."""
+        h, w = image.original_size
         if len(low_res) == 0:
-            return np.zeros((0, *image.original_size), np.float32)
-        s = self.spec.image_size
+            return np.zeros((0, h, w), np.float32)
         nh, nw = image.input_size
-        x = torch.from_numpy(np.ascontiguousarray(low_res, dtype=np.float32))[:, None]
-        x = F.interpolate(x, (s, s), mode="bilinear", align_corners=False)[..., :nh, :nw]
-        x = F.interpolate(x, image.original_size, mode="bilinear", align_corners=False)
-        return x[:, 0].numpy()
+        stride = self.spec.image_size / low_res.shape[-1]  # 4: one low-res pixel per 4 input pixels
+        ax, ay = nw / (w * stride), nh / (h * stride)
+        inverse = np.array([[ax, 0.0, 0.5 * ax - 0.5], [0.0, ay, 0.5 * ay - 0.5]])
+        flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+        out = np.empty((len(low_res), h, w), np.float32 if threshold is None else bool)
+        for k, logits in enumerate(np.asarray(low_res, np.float32)):
+            up = cv2.warpAffine(logits, inverse, (w, h), flags=flags, borderMode=cv2.BORDER_REPLICATE)
+            out[k] = up if threshold is None else up > threshold
+        return out
 
 
 # ---------------------------------------------------------------------------------------------------------

@@ -7,7 +7,8 @@ Decoder: reads the colour under the first prompt point and scores every low-res 
 brightness distance to it. Its three multimask outputs are the colour region within a small radius, a
 medium radius and the whole image (mask_input is added when has_mask_input is 1; a first point
 labelled -1 selects nothing); output 0 (the single-mask token) is the medium one. The IoU prediction
-falls with the share of undecided pixels (|logit| < 4) in the mask, so masks cut by a radius score low.
+falls with the share of undecided pixels (|logit| < 4) in the mask and with the share of the prompt's colour
+region that a radius cut away, so incomplete masks score low and the whole object wins NMS.
 """
 
 from __future__ import annotations
@@ -98,7 +99,9 @@ class StubSamDecoder(nn.Module):
         low_res = logits.reshape(logits.shape[0], 4, LOW, LOW)
         area = (logits > 0).float().sum(-1)
         undecided = (logits.abs() < 4.0).float().sum(-1)
-        iou = torch.clamp(1.0 - undecided / (area + 1.0), 0.0, 1.0)
+        # pixels of the prompt's colour that a radius cut away: an incomplete mask predicts a lower IoU
+        cut = ((colour > 0) & (spatial > 1.0)).float().sum(-1)
+        iou = torch.clamp(1.0 - (undecided + cut) / (area + cut + 1.0), 0.0, 1.0)
         # full-resolution masks as segment-anything's export computes them
         up = F.interpolate(low_res, size=(1024, 1024), mode="bilinear", align_corners=False)
         scale = 1024.0 / torch.max(orig_im_size)

@@ -1,0 +1,193 @@
+"""Label one scan into the store's `labels` part: frames, Semantics and Index2Semantics.
+
+Frames are decoded by a background thread pool while the models run in the calling thread; the part is
+committed atomically at the end, so a killed job leaves nothing visible and a rerun labels the scene again.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from labeler.amg import MaskGenerator
+from labeler.bundles import ClipBundle, SamBundle
+from labeler.config import LabelConfig
+from labeler.scans import FrameError, FrameRecord, OnError, ScanReader
+from labeler.segments import frame_segments
+from schemas import TOOL_VERSION
+from schemas.frame import Frame, scale_intrinsics
+from schemas.store import Store
+
+PER_FRAME = (
+    "frames/cam_to_world",
+    "frames/K_color",
+    "frames/K_depth",
+    "frames/color",
+    "frames/depth",
+    "semantics",
+)
+
+
+@dataclass
+class SceneLabelStats:
+    scene: str
+    labeled: int = 0
+    failed: list[tuple[str, str]] = field(default_factory=list)
+    invalid_poses: int = 0
+    segments: int = 0
+    model_s: float = 0.0
+    total_s: float = 0.0
+
+
+def _prefetch(
+    reader: ScanReader, records: list[FrameRecord], workers: int, ahead: int
+) -> Iterator[tuple[FrameRecord, Frame | FrameError]]:
+    """Decoded frames in order, `ahead` of the consumer, decoded by `workers` threads."""
+    with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
+        pending: list[tuple[FrameRecord, Future[Frame]]] = []
+        it = iter(records)
+        for record in it:
+            pending.append((record, pool.submit(reader.load, record)))
+            if len(pending) >= ahead:
+                break
+        while pending:
+            record, future = pending.pop(0)
+            nxt = next(it, None)
+            if nxt is not None:
+                pending.append((nxt, pool.submit(reader.load, nxt)))
+            try:
+                yield record, future.result()
+            except FrameError as exc:
+                yield record, exc
+
+
+def label_resolution(frame: Frame, max_side: int) -> tuple[np.ndarray, np.ndarray]:
+    """Colour at the labeling resolution and its intrinsics: (rgb [h,w,3] uint8, K [3,3])."""
+    w, h = frame.color_size
+    if max_side <= 0 or max(w, h) <= max_side:
+        return frame.color, frame.K_color
+    scale = max_side / max(w, h)
+    size = (round(w * scale), round(h * scale))
+    return cv2.resize(frame.color, size, interpolation=cv2.INTER_AREA), scale_intrinsics(
+        frame.K_color, (w, h), size
+    )
+
+
+def label_scan(
+    reader: ScanReader,
+    store: Store,
+    sam: SamBundle,
+    clip: ClipBundle,
+    config: LabelConfig,
+    *,
+    frame_stride: int = 1,
+    on_error: OnError = "skip",
+    provenance: dict[str, Any] | None = None,
+    progress: bool = False,
+    overwrite: bool = False,
+) -> SceneLabelStats:
+    """Label every `frame_stride`-th frame of `reader` and commit the scene's labels part."""
+    start = time.perf_counter()
+    stats = SceneLabelStats(reader.name, invalid_poses=len(reader.invalid_poses))
+    generator = MaskGenerator(sam, config.amg)
+    records = reader.records[:: max(1, frame_stride)]
+    with store.write_part(
+        reader.name, "labels", source_layout=reader.layout, source_path=str(reader.root), overwrite=overwrite
+    ) as writer:
+        appenders: dict[str, Any] = {}
+        offsets = [0]
+        seg_rows: dict[str, list[np.ndarray]] = {
+            k: [] for k in ("features", "area", "box", "pred_iou", "stability")
+        }
+        frame_index, frame_ids = [], []
+        bar = tqdm(
+            total=len(records), desc=f"label {reader.name}", unit="frame", leave=False, disable=not progress
+        )
+        for record, item in _prefetch(reader, records, workers=2, ahead=config.prefetch):
+            bar.update(1)
+            if isinstance(item, FrameError):
+                if on_error == "fail":
+                    raise item
+                stats.failed.append((record.frame_id, str(item)))
+                writer.record_frame(record.index, record.frame_id, "failed", str(item))
+                continue
+            t0 = time.perf_counter()
+            before = generator.timings.encoder_s + generator.timings.decoder_s
+            rgb, K = label_resolution(item, config.max_side)
+            masks = generator.generate(rgb)
+            segs, clip_s = frame_segments(
+                rgb,
+                masks,
+                clip,
+                min_pixels=config.min_segment_pixels,
+                margin=config.crop_margin,
+                batch=config.clip_batch,
+            )
+            stats.model_s += generator.timings.encoder_s + generator.timings.decoder_s - before + clip_s
+            rows = {
+                "frames/cam_to_world": item.cam_to_world,
+                "frames/K_color": K,
+                "frames/K_depth": item.K_depth,
+                "frames/color": rgb,
+                "frames/depth": item.depth,
+                "semantics": segs.semantics,
+            }
+            for name in PER_FRAME:
+                if name not in appenders:
+                    value = rows[name]
+                    appenders[name] = writer.appender(
+                        name, str(value.dtype), value.shape, chunk_rows=1, shard_rows=16
+                    )
+                appenders[name].append(rows[name][None])
+            for key in seg_rows:
+                seg_rows[key].append(getattr(segs, key))
+            offsets.append(offsets[-1] + len(segs.features))
+            frame_index.append(record.index)
+            frame_ids.append(record.frame_id)
+            stats.labeled += 1
+            stats.segments += len(segs.features)
+            writer.record_frame(record.index, record.frame_id, "ok", seconds=time.perf_counter() - t0)
+        bar.close()
+        for frame_id, reason in reader.invalid_poses:
+            writer.record_frame(-1, frame_id, "skipped", reason)
+        if not appenders:  # no frame could be read: keep the layout's ranks with empty arrays
+            for name, shape, dtype in (
+                ("frames/cam_to_world", (4, 4), "float64"),
+                ("frames/K_color", (3, 3), "float64"),
+                ("frames/K_depth", (3, 3), "float64"),
+                ("frames/color", (1, 1, 3), "uint8"),
+                ("frames/depth", (1, 1), "float32"),
+                ("semantics", (1, 1), "int32"),
+            ):
+                writer.appender(name, dtype, shape)
+        dim = clip.spec.embed_dim
+        writer.write("frames/frame_index", np.asarray(frame_index, np.int64))
+        writer.write("frames/frame_id", np.asarray(frame_ids), dtype="str")
+        writer.write("segments/frame_offset", np.asarray(offsets, np.int64))
+        writer.write("segments/features", _cat(seg_rows["features"], (0, dim), np.float16))
+        writer.write("segments/area", _cat(seg_rows["area"], (0,), np.int64))
+        writer.write("segments/box", _cat(seg_rows["box"], (0, 4), np.float32))
+        writer.write("segments/pred_iou", _cat(seg_rows["pred_iou"], (0,), np.float32))
+        writer.write("segments/stability", _cat(seg_rows["stability"], (0,), np.float32))
+        writer.commit(
+            {
+                "stage": "label",
+                "tool_version": TOOL_VERSION,
+                "frame_stride": frame_stride,
+                "config": config.to_dict(),
+                **(provenance or {}),
+            }
+        )
+    stats.total_s = time.perf_counter() - start
+    return stats
+
+
+def _cat(parts: list[np.ndarray], empty_shape: tuple[int, ...], dtype: type) -> np.ndarray:
+    return np.concatenate(parts).astype(dtype) if parts else np.zeros(empty_shape, dtype)
