@@ -2,9 +2,10 @@
 
 1. synthesize rooms with ground truth (liftgs-synth), 2. build the stub SAM/CLIP bundles (liftgs-stubs),
 3. read every scan back through the scan readers, prompt the stub SAM inside each ground-truth object and
-match stub-CLIP crop embeddings against colour words, 4. fuse the depth into 5 cm point chunks in
-demo-out/store.zarr (liftgs-fuse) with a PLY per scene, 5. write demo-out/REPORT.md.
-Labeling, training and queries join here as their issues land.
+match stub-CLIP crop embeddings against colour words, 4. label every 3rd frame with the stub bundles
+into demo-out/store.zarr (liftgs-label), 5. fuse the depth into 5 cm point chunks in the same store
+(liftgs-fuse) with a PLY per scene, 6. write demo-out/REPORT.md.
+Training and queries join here as their issues land.
 """
 
 from __future__ import annotations
@@ -18,8 +19,10 @@ import cv2
 import numpy as np
 
 from labeler.bundles import ClipBundle, SamBundle
+from labeler.config import load_label_config
 from labeler.fusion.fuse import FuseOptions, fuse_scan
 from labeler.fusion.write import write_ply, write_points_part
+from labeler.label import label_scan
 from labeler.scans import ScanReport, iter_frames, open_scan
 from labeler.stubs.cli import build_stubs
 from labeler.synth.cli import scene_name
@@ -74,6 +77,27 @@ def check_stubs_on_frame(
     return ious, hits, len(ids)
 
 
+def coverage(store: Store, scan: Path, min_pixels: int = 400) -> tuple[int, int]:
+    """(objects covered by one segment with IoU >= 0.8, objects checked) over the labeled frames."""
+    scene = store.scene(scan.name)
+    reader = open_scan(scan)
+    covered = total = 0
+    for t in range(scene.num_frames):
+        frame = scene.frame(t)
+        instance = reader.load(reader.records[frame.frame_index]).instance
+        semantics = cv2.resize(frame.semantics, instance.shape[::-1], interpolation=cv2.INTER_NEAREST)
+        for iid in np.unique(instance[instance > 0]):
+            target = instance == iid
+            if target.sum() < min_pixels:
+                continue
+            total += 1
+            ids, inter = np.unique(semantics[target & (semantics >= 0)], return_counts=True)
+            if len(ids):
+                s = ids[np.argmax(inter)]
+                covered += bool(inter.max() / ((semantics == s) | target).sum() >= 0.8)
+    return covered, total
+
+
 def instance_purity(xyz: np.ndarray, instance: np.ndarray, gt: dict) -> float:
     """Share of points labelled with an instance that lie inside that instance's 3D box (+2.5 cm)."""
     boxes = {i["instance_id"]: (np.array(i["box_min"]), np.array(i["box_max"])) for i in gt["instances"]}
@@ -94,12 +118,12 @@ def main(out: str, scenes: int, frames: int) -> None:
     start = time.perf_counter()
     root = Path(out)
     opts = SynthOptions(frames=frames, width=640, height=480, depth_width=640, depth_height=480)
-    click.echo(f"[1/5] synthesizing {scenes} room(s) of {frames} frames into {root / 'scans'}")
+    click.echo(f"[1/6] synthesizing {scenes} room(s) of {frames} frames into {root / 'scans'}")
     scans = [write_synthetic_scan(root / "scans" / scene_name(i), i, opts) for i in range(scenes)]
-    click.echo(f"[2/5] building stub bundles into {root / 'bundles'}")
+    click.echo(f"[2/6] building stub bundles into {root / 'bundles'}")
     bundles = build_stubs(root / "bundles")
     sam, clip = SamBundle(bundles["sam-batched"]), ClipBundle(bundles["clip"])
-    click.echo("[3/5] reading the scans back and checking the stub bundles on them")
+    click.echo("[3/6] reading the scans back and checking the stub bundles on them")
     lines = [
         "# liftgs demo report",
         "",
@@ -135,8 +159,26 @@ def main(out: str, scenes: int, frames: int) -> None:
             f"  {scan.name}: {report.summary()}; stub SAM IoU min {min(ious):.3f} mean {np.mean(ious):.3f}; "
             f"CLIP colour match {hits}/{checked}"
         )
-    click.echo(f"[4/5] fusing depth into {root / 'store.zarr'}")
+    click.echo(f"[4/6] labeling every 3rd frame with the stub SAM + CLIP into {root / 'store.zarr'}")
     store = Store.create(root / "store.zarr")
+    config = load_label_config(overrides=["amg.points_per_side=16"])
+    lines += [
+        "",
+        "| scan | frames labeled | segments/frame | frames/s | objects covered (IoU >= 0.8) |",
+        "|---|---|---|---|---|",
+    ]
+    for scan in scans:
+        stats = label_scan(open_scan(scan), store, sam, clip, config, frame_stride=3, overwrite=True)
+        covered, total = coverage(store, scan)
+        lines.append(
+            f"| {scan.name} | {stats.labeled} | {stats.segments / max(stats.labeled, 1):.1f} | "
+            f"{stats.labeled / stats.total_s:.2f} | {covered}/{total} |"
+        )
+        click.echo(
+            f"  {scan.name}: {stats.labeled} frames, {stats.segments / max(stats.labeled, 1):.1f} "
+            f"segments/frame, {covered}/{total} ground-truth objects covered by a segment (IoU >= 0.8)"
+        )
+    click.echo(f"[5/6] fusing depth into {root / 'store.zarr'}")
     lines += [
         "",
         "| scan | points in | 5 cm voxels | chunks | objects with points | instance purity |",
@@ -163,7 +205,7 @@ def main(out: str, scenes: int, frames: int) -> None:
     click.echo(
         f"  store {'valid' if not problems else 'INVALID: ' + '; '.join(problems)}; PLYs in {root / 'ply'}"
     )
-    click.echo("[5/5] writing the report")
+    click.echo("[6/6] writing the report")
     lines += ["", f"Total time: {time.perf_counter() - start:.1f} s", ""]
     (root / "REPORT.md").write_text("\n".join(lines))
     click.echo(f"done in {time.perf_counter() - start:.1f} s: {root / 'REPORT.md'}")
