@@ -13,12 +13,13 @@ from __future__ import annotations
 
 import math
 import time
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
 
-from labeler.bundles import SamBundle
+from labeler.bundles import SamBundle, SamImage
 
 
 @dataclass(frozen=True)
@@ -95,12 +96,9 @@ def generate_crop_boxes(
 
 
 def stability_score(logits: np.ndarray, threshold: float, offset: float) -> np.ndarray:
-    """[N, ...] logits -> [N] area(logits > t + offset) / area(logits > t - offset) (1 for empty unions)."""
-    if len(logits) == 0:
-        return np.zeros(0, np.float64)
-    flat = logits.reshape(len(logits), -1)
-    inter = (flat > threshold + offset).sum(axis=1)
-    union = (flat > threshold - offset).sum(axis=1)
+    """[..., H, W] logits -> [...] area(logits > t + offset) / area(logits > t - offset); 1 when empty."""
+    inter = np.count_nonzero(logits > threshold + offset, axis=(-2, -1))
+    union = np.count_nonzero(logits > threshold - offset, axis=(-2, -1))
     return np.where(union > 0, inter / np.maximum(union, 1), 1.0)
 
 
@@ -187,6 +185,7 @@ class MaskGenerator:
             for i in range(c.crop_n_layers + 1)
         ]
         self.timings = AmgTimings()
+        self._pool = ThreadPoolExecutor(max_workers=1)
 
     def generate(self, image: np.ndarray) -> list[Mask]:
         """image: [H,W,3] uint8 RGB -> masks, before painting (segment-anything's output order)."""
@@ -226,45 +225,33 @@ class MaskGenerator:
         points = self.point_grids[layer] * np.array([cw, ch])
         nh, nw = encoded.input_size
         low_h, low_w = math.ceil(nh / 4), math.ceil(nw / 4)  # unpadded part of the 256x256 low-res frame
-        kept_low, kept_iou, kept_stab, kept_pts = [], [], [], []
+        kept: list[tuple[np.ndarray, ...]] = []
+        pending: Future | None = None
         for lo in range(0, len(points), c.points_per_batch):
             batch = points[lo : lo + c.points_per_batch]
             t = time.perf_counter()
             low, iou = self.sam.decode_points(encoded, batch)
             self.timings.decoder_s += time.perf_counter() - t
             self.timings.decoder_calls += 1 if self.sam.batched else len(batch)
-            if low.shape[1] == 4:  # multimask export: outputs 1..3 (0 is the single-mask token)
-                low, iou = low[:, 1:], iou[:, 1:]
-            n_masks = low.shape[1]
-            low = low.reshape(-1, *low.shape[2:])
-            iou = iou.reshape(-1)
-            pts = np.repeat(batch, n_masks, axis=0)
-            keep = iou > c.pred_iou_thresh
-            stab = stability_score(low[keep][:, :low_h, :low_w], c.mask_threshold, c.stability_score_offset)
-            good = stab >= c.stability_score_thresh
-            index = np.flatnonzero(keep)[good]
-            kept_low.append(low[index])
-            kept_iou.append(iou[index])
-            kept_stab.append(stab[good])
-            kept_pts.append(pts[index])
+            # filter this batch in a worker while the decoder runs the next one (both release the GIL)
+            if pending is not None:
+                kept.append(pending.result())
+            pending = self._pool.submit(self._filter, encoded, low, iou, batch, low_h, low_w)
+        if pending is not None:
+            kept.append(pending.result())
         t = time.perf_counter()
-        if not kept_low or sum(len(k) for k in kept_low) == 0:
+        if sum(len(k[0]) for k in kept) == 0:
             return []
-        low = np.concatenate(kept_low)
-        seg = self.sam.upsample(encoded, low, threshold=c.mask_threshold)  # [K, ch, cw] bool
-        boxes = mask_boxes(seg)
-        ok = ~is_box_near_crop_edge(boxes, crop_box, orig_box) & seg.reshape(len(seg), -1).any(axis=1)
-        seg, boxes = seg[ok], boxes[ok]
-        iou, stab, pts = (
-            np.concatenate(kept_iou)[ok],
-            np.concatenate(kept_stab)[ok],
-            np.concatenate(kept_pts)[ok],
-        )
+        low = [m for block in kept for m in block[0]]  # views into each batch's kept logits, no copy
+        iou, stab, pts, boxes = (np.concatenate([k[i] for k in kept]) for i in range(1, 5))
+        ok = ~is_box_near_crop_edge(boxes, crop_box, orig_box) & (boxes[:, 2] >= 0)
+        low = [low[k] for k in np.flatnonzero(ok)]
+        iou, stab, pts, boxes = iou[ok], stab[ok], pts[ok], boxes[ok]
         order = nms(boxes, iou, c.box_nms_thresh)
         full_h, full_w = orig_box[3], orig_box[2]
         out = []
         for i in order:
-            mask = seg[i]
+            mask = self.sam.upsample_one(encoded, low[i]) > c.mask_threshold
             if crop_box != orig_box:
                 full = np.zeros((full_h, full_w), bool)
                 full[y0:y1, x0:x1] = mask
@@ -283,6 +270,32 @@ class MaskGenerator:
             )
         self.timings.other_s += time.perf_counter() - t
         return out
+
+    def _filter(
+        self, encoded: SamImage, low: np.ndarray, iou: np.ndarray, points: np.ndarray, low_h: int, low_w: int
+    ) -> tuple[np.ndarray, ...]:
+        """Predicted-IoU then stability filter of one decoder batch on the low-res logits inside the
+        unpadded area, then the full-size box of each kept mask (one mask at a time, no [K,H,W] stack).
+
+        low [B,M,256,256], iou [B,M], points [B,2] -> kept (logits [K,256,256], iou [K], stability [K],
+        points [K,2], boxes [K,4] xyxy inclusive, -1 for an empty mask); only candidates are copied."""
+        c = self.config
+        first = 1 if low.shape[1] == 4 else 0  # multimask export: outputs 1..3 (0 = single-mask token)
+        scores = iou[:, first:]
+        rows, cols = np.nonzero(scores > c.pred_iou_thresh)
+        stab = stability_score(
+            low[rows, cols + first, :low_h, :low_w], c.mask_threshold, c.stability_score_offset
+        )
+        good = stab >= c.stability_score_thresh
+        rows, cols = rows[good], cols[good]
+        kept = low[rows, cols + first]
+        boxes = np.full((len(kept), 4), -1.0)
+        for k, logits in enumerate(kept):
+            mask = (self.sam.upsample_one(encoded, logits) > c.mask_threshold).view(np.uint8)
+            x, y, bw, bh = cv2.boundingRect(mask)
+            if bw > 0:
+                boxes[k] = (x, y, x + bw - 1, y + bh - 1)
+        return kept, scores[rows, cols], stab[good], points[rows], boxes
 
     @staticmethod
     def _postprocess_small_regions(masks: list[Mask], min_area: int, nms_thresh: float) -> list[Mask]:

@@ -300,24 +300,31 @@ class SamBundle:
             return np.zeros((0, 4, 256, 256), np.float32), np.zeros((0, 4), np.float32)
         return np.concatenate(lows), np.concatenate(ious)
 
-    def upsample(self, image: SamImage, low_res: np.ndarray, threshold: float | None = None) -> np.ndarray:
-        """[B,256,256] low-res logits of the padded frame -> [B,H,W] float32 logits at original size, or
-        bool masks (logits > threshold) when a threshold is given (no float stack is kept then).
+    def upsample_one(self, image: SamImage, logits: np.ndarray) -> np.ndarray:
+        """[256,256] low-res logits of the padded frame -> [H,W] float32 logits at original size.
 
         segment-anything upsamples to image_size, crops the padding and resizes to the original size; the
         composition of those two coordinate maps is one affine map, sampled here once (bilinear, pixel
         centres), so no image_size x image_size intermediate is made for every mask."""
         h, w = image.original_size
-        if len(low_res) == 0:
-            return np.zeros((0, h, w), np.float32)
         nh, nw = image.input_size
-        stride = self.spec.image_size / low_res.shape[-1]  # 4: one low-res pixel per 4 input pixels
+        stride = self.spec.image_size / logits.shape[-1]  # 4: one low-res pixel per 4 input pixels
         ax, ay = nw / (w * stride), nh / (h * stride)
         inverse = np.array([[ax, 0.0, 0.5 * ax - 0.5], [0.0, ay, 0.5 * ay - 0.5]])
-        flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
-        out = np.empty((len(low_res), h, w), np.float32 if threshold is None else bool)
-        for k, logits in enumerate(np.asarray(low_res, np.float32)):
-            up = cv2.warpAffine(logits, inverse, (w, h), flags=flags, borderMode=cv2.BORDER_REPLICATE)
+        return cv2.warpAffine(
+            np.asarray(logits, np.float32),
+            inverse,
+            (w, h),
+            flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+            borderMode=cv2.BORDER_REPLICATE,
+        )
+
+    def upsample(self, image: SamImage, low_res: np.ndarray, threshold: float | None = None) -> np.ndarray:
+        """[B,256,256] low-res logits -> [B,H,W] float32 logits at original size (see `upsample_one`), or
+        bool masks (logits > threshold) when a threshold is given (no float stack is kept then)."""
+        out = np.empty((len(low_res), *image.original_size), np.float32 if threshold is None else bool)
+        for k, logits in enumerate(low_res):
+            up = self.upsample_one(image, logits)
             out[k] = up if threshold is None else up > threshold
         return out
 

@@ -7,6 +7,7 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.ndimage import find_objects
 
 from labeler.amg import Mask
 from labeler.bundles import ClipBundle
@@ -47,15 +48,10 @@ def paint_semantics(
 def segment_boxes(semantics: np.ndarray, n: int) -> np.ndarray:
     """[n,4] float32 xyxy boxes (inclusive max) of the painted pixels of segments 0..n-1."""
     boxes = np.zeros((n, 4), np.float32)
-    ys, xs = np.nonzero(semantics >= 0)
-    ids = semantics[ys, xs]
-    if n:
-        boxes[:, 0] = np.full(n, np.inf)
-        boxes[:, 1] = np.full(n, np.inf)
-        np.minimum.at(boxes[:, 0], ids, xs)
-        np.minimum.at(boxes[:, 1], ids, ys)
-        np.maximum.at(boxes[:, 2], ids, xs)
-        np.maximum.at(boxes[:, 3], ids, ys)
+    for s, found in enumerate(find_objects(semantics + 1, max_label=n)):
+        if found is not None:
+            ys, xs = found
+            boxes[s] = (xs.start, ys.start, xs.stop - 1, ys.stop - 1)
     return boxes
 
 

@@ -177,3 +177,15 @@ def test_packaged_config_matches_the_dataclass_defaults():
     assert cfg.amg.points_per_side == 8 and cfg.max_side == 320
     with pytest.raises(ValueError, match="unknown setting 'nope'"):
         load_label_config(overrides=["amg.nope=1"])
+
+
+def test_segment_boxes_brute_force():
+    from labeler.segments import segment_boxes
+
+    semantics = RNG.integers(-1, 5, (30, 40)).astype(np.int32)
+    semantics[semantics == 3] = -1  # segment 3 absent
+    boxes = segment_boxes(semantics, 5)
+    for s in range(5):
+        ys, xs = np.nonzero(semantics == s)
+        expected = [xs.min(), ys.min(), xs.max(), ys.max()] if len(xs) else [0, 0, 0, 0]
+        np.testing.assert_array_equal(boxes[s], expected)
