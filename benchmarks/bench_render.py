@@ -1,0 +1,90 @@
+"""Rendering benchmark: forward+backward of the torch backend against the dense reference at a size the
+reference can hold, then the torch backend alone at the trainer's size, and how it grows.
+
+    .venv/bin/python benchmarks/bench_render.py
+"""
+
+from __future__ import annotations
+
+import contextlib
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from trainer.render import render
+
+
+def scene(n: int, c: int, seed: int = 0):
+    g = torch.Generator().manual_seed(seed)
+    means = torch.randn(n, 3, generator=g) * torch.tensor([1.0, 0.8, 0.5]) + torch.tensor([0.0, 0.0, 4.0])
+    quats = torch.randn(n, 4, generator=g)
+    scales = torch.rand(n, 3, generator=g) * 0.03 + 0.01
+    opac = torch.rand(n, generator=g) * 0.9
+    values = torch.rand(n, c, generator=g)
+    return [t.requires_grad_(True) for t in (means, quats, scales, opac, values)]
+
+
+def cameras(v: int, size: int):
+    c2w = torch.eye(4).repeat(v, 1, 1)
+    c2w[:, 0, 3] = torch.linspace(-0.2, 0.2, v)
+    K = torch.tensor([[1.1 * size, 0, (size - 1) / 2], [0, 1.1 * size, (size - 1) / 2], [0, 0, 1]]).repeat(
+        v, 1, 1
+    )
+    return c2w, K
+
+
+def peak_rss_mb() -> float:
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmHWM"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def reset_peak() -> None:
+    with contextlib.suppress(OSError):  # Linux: "5" resets the peak resident set size
+        Path("/proc/self/clear_refs").write_text("5")
+
+
+def step(n: int, size: int, c: int, backend: str, views: int = 1, repeats: int = 2) -> tuple[float, float]:
+    """(seconds per forward+backward, peak RSS MB during it)."""
+    params = scene(n, c)
+    c2w, K = cameras(views, size)
+    best = float("inf")
+    reset_peak()
+    for _ in range(repeats):
+        t = time.perf_counter()
+        out = render(*params, c2w, K, size, size, backend=backend)
+        (out.values.sum() + out.alpha.sum()).backward()
+        best = min(best, time.perf_counter() - t)
+    return best, peak_rss_mb()
+
+
+def main() -> None:
+    torch.set_num_threads(max(1, torch.get_num_threads()))
+    print(f"render benchmark (forward + backward, CPU, {torch.get_num_threads()} threads)")
+    t_torch, _ = step(5000, 64, 16, "torch")
+    t_dense, _ = step(5000, 64, 16, "dense", repeats=1)
+    print(
+        f"  5k Gaussians, 64x64, 16 channels: torch {t_torch:.3f} s, dense reference {t_dense:.3f} s "
+        f"-> {t_dense / t_torch:.1f}x faster (target >= 10x)"
+    )
+    t_big, mem = step(50_000, 128, 64, "torch")
+    print(
+        f"  trainer size, 50k Gaussians, 128x128, 64 channels: {t_big:.3f} s per step, peak RSS {mem:.0f} MB"
+    )
+    base = t_big
+    for label, args in (
+        ("2x pixels (181x181)", (50_000, 181, 64)),
+        ("2x Gaussians (100k)", (100_000, 128, 64)),
+        ("2x channels (128)", (50_000, 128, 128)),
+    ):
+        t, mem = step(*args, "torch")
+        print(f"  {label}: {t:.3f} s ({t / base:.2f}x the trainer size), peak RSS {mem:.0f} MB")
+
+
+if __name__ == "__main__":
+    main()

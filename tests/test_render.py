@@ -1,0 +1,170 @@
+"""Gaussian splatting: the torch backend against a dense float64 reference, gradients, geometry, edge cases."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from scipy.spatial.transform import Rotation
+
+from trainer.render import render
+from trainer.render.projection import quat_to_rotmat
+
+
+def _scene(n: int, c: int, seed: int, dtype=torch.float64):
+    g = torch.Generator().manual_seed(seed)
+    means = torch.randn(n, 3, generator=g, dtype=dtype) * 0.6 + torch.tensor([0.0, 0.0, 3.0], dtype=dtype)
+    quats = torch.randn(n, 4, generator=g, dtype=dtype)
+    scales = torch.rand(n, 3, generator=g, dtype=dtype) * 0.12 + 0.02
+    opacities = torch.rand(n, generator=g, dtype=dtype) * 0.95
+    values = torch.rand(n, c, generator=g, dtype=dtype)
+    return means, quats, scales, opacities, values
+
+
+def _cameras(v: int, w: int, h: int, dtype=torch.float64):
+    c2w = torch.eye(4, dtype=dtype).repeat(v, 1, 1)
+    for i in range(v):
+        c2w[i, :3, :3] = torch.from_numpy(Rotation.from_euler("y", 0.15 * i).as_matrix())
+        c2w[i, 0, 3] = 0.3 * i
+    K = torch.tensor([[0.9 * w, 0, (w - 1) / 2], [0, 0.9 * w, (h - 1) / 2], [0, 0, 1]], dtype=dtype).repeat(
+        v, 1, 1
+    )
+    return c2w, K
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_torch_backend_matches_dense_reference(seed):
+    scene = _scene(300, 4, seed)
+    c2w, K = _cameras(2, 40, 30)
+    bg = torch.tensor([0.1, 0.2, 0.3, 0.4], dtype=torch.float64)
+    ours = render(*scene, c2w, K, 40, 30, background=bg, backend="torch")
+    ref = render(*scene, c2w, K, 40, 30, background=bg, backend="dense")
+    for a, b in ((ours.values, ref.values), (ours.alpha, ref.alpha), (ours.depth, ref.depth)):
+        rel = (a - b).abs().max() / b.abs().max()
+        assert rel < 1e-4
+    assert 0.2 < ours.alpha.mean() < 1.0
+
+
+def test_gradcheck_tiny_scene():
+    means, quats, scales, opacities, values = _scene(4, 2, 3)
+    c2w, K = _cameras(2, 10, 8)
+
+    def f(m, q, s, o, v):
+        out = render(m, q, s, o, v, c2w, K, 10, 8, backend="torch")
+        return out.values, out.alpha, out.depth
+
+    inputs = tuple(t.clone().requires_grad_(True) for t in (means, quats, scales, opacities, values))
+    assert torch.autograd.gradcheck(f, inputs, eps=1e-6, atol=1e-5, rtol=1e-4)
+
+
+def test_gradients_match_dense_reference():
+    scene = [t.clone().requires_grad_(True) for t in _scene(60, 3, 4)]
+    c2w, K = _cameras(2, 24, 18)
+    weights = torch.rand(2, 18, 24, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    grads = []
+    for backend in ("torch", "dense"):
+        out = render(*scene, c2w, K, 24, 18, backend=backend)
+        loss = (out.values * weights).sum() + out.alpha.sum() + 0.1 * out.depth.sum()
+        grads.append(torch.autograd.grad(loss, scene))
+    for a, b in zip(*grads, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-8)
+
+
+def test_plane_of_small_gaussians_renders_the_plane_from_two_poses():
+    # a 2 m x 2 m plane at z = 0 (world), coloured by x, made of a dense grid of small flat Gaussians
+    xs = torch.linspace(-1, 1, 161, dtype=torch.float64)
+    gx, gy = torch.meshgrid(xs, xs, indexing="xy")
+    means = torch.stack([gx.ravel(), gy.ravel(), torch.zeros(gx.numel(), dtype=torch.float64)], dim=1)
+    n = len(means)
+    quats = torch.tensor([[1.0, 0, 0, 0]], dtype=torch.float64).repeat(n, 1)
+    scales = torch.tensor([[0.008, 0.008, 1e-4]], dtype=torch.float64).repeat(n, 1)
+    opacities = torch.full((n,), 0.9, dtype=torch.float64)
+    values = ((means[:, :1] + 1) / 2).repeat(1, 3)
+    w = h = 96
+    f, c = 120.0, 47.5
+    for angle, dist in ((0.0, 2.5), (0.4, 3.0)):
+        # camera looking at the plane's centre from +z tilted about the y axis (OpenCV: +z forward)
+        R = Rotation.from_euler("y", angle).as_matrix() @ np.diag([1.0, -1.0, -1.0])
+        c2w = torch.eye(4, dtype=torch.float64)
+        c2w[:3, :3] = torch.from_numpy(R)
+        c2w[:3, 3] = torch.from_numpy(-R[:, 2] * dist)
+        K = torch.tensor([[f, 0, c], [0, f, c], [0, 0, 1]], dtype=torch.float64)
+        out = render(means, quats, scales, opacities, values, c2w[None], K[None], w, h, backend="torch")
+        # expected image: intersect each pixel ray with z = 0
+        v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+        rays = np.stack([(u - c) / f, (v - c) / f, np.ones_like(u)], -1) @ R.T
+        origin = -R[:, 2] * dist
+        t = -origin[2] / rays[..., 2]
+        hit = origin + t[..., None] * rays
+        inside = (np.abs(hit[..., 0]) < 0.95) & (np.abs(hit[..., 1]) < 0.95)
+        depth = t  # ray direction has camera z = 1, so t is the z-depth
+        got = out.values[0, ..., 0].numpy()
+        assert np.abs(got[inside] - (hit[inside, 0] + 1) / 2).max() < 0.03
+        assert np.all(out.alpha[0, ..., 0].numpy()[inside] > 0.97)
+        # expected depth is that of the Gaussian centres, weighted front to back: within 2 cm on a slope
+        np.testing.assert_allclose(out.depth[0, ..., 0].numpy()[inside], depth[inside], atol=0.02)
+
+
+def test_edge_cases_behind_offscreen_zero_opacity_empty_and_wide():
+    c2w, K = _cameras(1, 16, 12)
+    means = torch.tensor([[0.0, 0.0, -2.0], [50.0, 0.0, 3.0], [0.0, 0.0, 3.0]], dtype=torch.float64)
+    quats = torch.tensor([[1.0, 0, 0, 0]] * 3, dtype=torch.float64)
+    scales = torch.full((3, 3), 0.2, dtype=torch.float64)
+    values = torch.ones(3, 1, dtype=torch.float64)
+    behind_and_off = render(
+        means[:2], quats[:2], scales[:2], torch.ones(2, dtype=torch.float64) * 0.9, values[:2], c2w, K, 16, 12
+    )
+    assert behind_and_off.alpha.abs().max() == 0 and behind_and_off.values.abs().max() == 0
+    zero = render(
+        means[2:], quats[2:], scales[2:], torch.zeros(1, dtype=torch.float64), values[2:], c2w, K, 16, 12
+    )
+    assert zero.alpha.abs().max() == 0
+    empty = render(
+        means[:0],
+        quats[:0],
+        scales[:0],
+        torch.zeros(0, dtype=torch.float64),
+        values[:0],
+        c2w,
+        K,
+        16,
+        12,
+        background=torch.tensor([0.5], dtype=torch.float64),
+    )
+    assert empty.values.shape == (1, 12, 16, 1) and torch.all(empty.values == 0.5) and empty.alpha.sum() == 0
+    scene = _scene(80, 300, 5, dtype=torch.float32)
+    c2w32, K32 = _cameras(2, 20, 16, dtype=torch.float32)
+    wide = render(*scene, c2w32, K32, 20, 16)
+    assert wide.values.shape == (2, 16, 20, 300)
+    narrow = render(*scene[:4], scene[4][:, 7:8].contiguous(), c2w32, K32, 20, 16)
+    torch.testing.assert_close(wide.values[..., 7:8], narrow.values)
+
+
+def test_gsplat_backend_needs_cuda():
+    scene = _scene(5, 3, 0, dtype=torch.float32)
+    c2w, K = _cameras(1, 8, 8, dtype=torch.float32)
+    with pytest.raises(RuntimeError, match="CUDA"):
+        render(*scene, c2w, K, 8, 8, backend="gsplat")
+
+
+def test_quaternion_convention():
+    q = torch.tensor([[math.cos(0.25), 0.0, 0.0, math.sin(0.25)]], dtype=torch.float64)  # 0.5 rad about z
+    np.testing.assert_allclose(
+        quat_to_rotmat(q)[0].numpy(), Rotation.from_euler("z", 0.5).as_matrix(), atol=1e-12
+    )
+
+
+def test_deterministic_across_thread_counts():
+    scene = _scene(500, 8, 6, dtype=torch.float32)
+    c2w, K = _cameras(2, 32, 24, dtype=torch.float32)
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        one = render(*scene, c2w, K, 32, 24).values
+        torch.set_num_threads(2)
+        two = render(*scene, c2w, K, 32, 24).values
+    finally:
+        torch.set_num_threads(before)
+    assert torch.equal(one, two)

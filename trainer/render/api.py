@@ -1,0 +1,79 @@
+"""`render`: 3D Gaussians + pinhole cameras -> images of any number of channels, alpha and expected depth."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+
+from trainer.render.projection import project
+
+Backend = Literal["auto", "torch", "gsplat", "dense"]
+
+
+@dataclass
+class RenderOutput:
+    """values [V,H,W,C], alpha [V,H,W,1] (accumulated opacity), depth [V,H,W,1] (expected depth: the
+    alpha-weighted mean z of the composited Gaussians, 0 where nothing was hit)."""
+
+    values: torch.Tensor
+    alpha: torch.Tensor
+    depth: torch.Tensor
+
+
+def gsplat_available() -> bool:
+    try:
+        import gsplat  # noqa: F401
+    except ImportError:
+        return False
+    return torch.cuda.is_available()
+
+
+def render(
+    means: torch.Tensor,
+    quats: torch.Tensor,
+    scales: torch.Tensor,
+    opacities: torch.Tensor,
+    values: torch.Tensor,
+    cam_to_world: torch.Tensor,
+    K: torch.Tensor,
+    width: int,
+    height: int,
+    background: torch.Tensor | None = None,
+    backend: Backend = "auto",
+) -> RenderOutput:
+    """Splat N Gaussians into V views.
+
+    means [N,3] world metres, quats [N,4] (w,x,y,z; normalised here), scales [N,3] metres, opacities [N]
+    in [0,1], values [N,C] (RGB, mask probabilities, features...), cam_to_world [V,4,4] (OpenCV camera), K [V,3,3]
+    (pixel centres at integer coordinates), background [C] or None. Differentiable in means, quats, scales,
+    opacities and values. `backend`: "torch" (any device), "gsplat" (CUDA), "dense" (float64-friendly
+    reference, O(pixels x Gaussians)), "auto" = gsplat when installed and the tensors are on CUDA.
+    """
+    if values.ndim != 2 or values.shape[0] != means.shape[0]:
+        raise ValueError(f"values must be [N, C] with N = {means.shape[0]}, got {tuple(values.shape)}")
+    if backend == "auto":
+        backend = "gsplat" if means.is_cuda and gsplat_available() else "torch"
+    if backend == "gsplat":
+        from trainer.render.gsplat_backend import render_gsplat
+
+        return render_gsplat(
+            means, quats, scales, opacities, values, cam_to_world, K, width, height, background
+        )
+    V = cam_to_world.shape[0]
+    if means.shape[0] == 0:
+        zeros = values.new_zeros(V, height, width, 1)
+        img = values.new_zeros(V, height, width, values.shape[1])
+        if background is not None:
+            img = img + background.reshape(1, 1, 1, -1)
+        return RenderOutput(img, zeros, zeros.clone())
+    proj = project(means, quats, scales, cam_to_world.to(means.dtype), K.to(means.dtype), width, height)
+    if backend == "torch":
+        from trainer.render.torch_backend import rasterize
+    elif backend == "dense":
+        from trainer.render.reference import rasterize_dense as rasterize
+    else:
+        raise ValueError(f"unknown render backend {backend!r}; expected auto, torch, gsplat or dense")
+    image, alpha, depth = rasterize(proj, opacities, values, width, height, background)
+    return RenderOutput(image, alpha, depth)
