@@ -1,4 +1,4 @@
-"""Gaussian splatting: the torch backend against a dense float64 reference, gradients, geometry, edge cases."""
+"""Gaussian splatting: torch backend against a dense float64 reference, gradients, geometry, edge cases."""
 
 from __future__ import annotations
 
