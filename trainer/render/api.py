@@ -48,7 +48,7 @@ def render(
     means [N,3] world metres, quats [N,4] (w,x,y,z; normalised here), scales [N,3] metres, opacities [N]
     in [0,1], values [N,C] (RGB, mask probabilities, features...), cam_to_world [V,4,4] (OpenCV camera),
     K [V,3,3] (pixel centres at integer coordinates), background [C] or None. Differentiable in means,
-    quats, scales, opacities and values. `backend`: "torch" (any device), "gsplat" (CUDA), "dense" (float64-friendly
+    quats, scales, opacities and values. `backend`: "torch" (any device), "gsplat" (CUDA), "dense" (the
     reference, O(pixels x Gaussians)), "auto" = gsplat when installed and the tensors are on CUDA.
     """
     if values.ndim != 2 or values.shape[0] != means.shape[0]:
