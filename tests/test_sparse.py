@@ -1,0 +1,125 @@
+"""Sparse convolution against dense torch.nn.functional.conv3d / conv_transpose3d in float64."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from trainer.sparse import BatchNormReLU, SparseConv3d, SparseInverseConv3d, SparseTensor, SubMConv3d, collate
+
+GRID = 8
+
+
+def _random_sites(seed: int, batch: int = 2, per_batch: int = 60, c: int = 3):
+    g = torch.Generator().manual_seed(seed)
+    clouds = []
+    for _ in range(batch):
+        flat = torch.randperm(GRID**3, generator=g)[:per_batch]
+        xyz = torch.stack([flat // (GRID * GRID), (flat // GRID) % GRID, flat % GRID], 1)
+        clouds.append((xyz, torch.randn(per_batch, c, generator=g, dtype=torch.float64)))
+    return collate(clouds)
+
+
+def _dense(x: SparseTensor, size: int = GRID) -> torch.Tensor:
+    b = int(x.coords[:, 0].max()) + 1
+    vol = torch.zeros(b, x.features.shape[1], size, size, size, dtype=x.features.dtype)
+    c = x.coords
+    vol[c[:, 0], :, c[:, 1], c[:, 2], c[:, 3]] = x.features
+    return vol
+
+
+def _at(vol: torch.Tensor, coords: torch.Tensor) -> torch.Tensor:
+    return vol[coords[:, 0], :, coords[:, 1], coords[:, 2], coords[:, 3]]
+
+
+@pytest.mark.parametrize("kernel", [3, 5])
+def test_submanifold_matches_dense_forward_and_backward(kernel):
+    x, offsets = _random_sites(kernel)
+    assert offsets.tolist() == [0, 60, 120]
+    conv = SubMConv3d(3, 4, kernel).double()
+    feats = x.features.clone().requires_grad_(True)
+    out = conv(x.replace(feats))
+    dense_in = _dense(x.replace(feats))
+    dense_w = conv.weight.permute(0, 4, 1, 2, 3)
+    ref = _at(F.conv3d(dense_in, dense_w, padding=kernel // 2), x.coords)
+    torch.testing.assert_close(out.features, ref, rtol=1e-10, atol=1e-10)
+    g = torch.randn_like(ref)
+    grads = torch.autograd.grad((out.features * g).sum(), (feats, conv.weight))
+    ref_grads = torch.autograd.grad((ref * g).sum(), (feats, conv.weight))
+    for a, b in zip(grads, ref_grads, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-10)
+
+
+def test_strided_and_inverse_match_dense_and_restore_sites():
+    x, _ = _random_sites(7)
+    down = SparseConv3d(3, 5).double()
+    up = SparseInverseConv3d(5, 2).double()
+    feats = x.features.clone().requires_grad_(True)
+    coarse = down(x.replace(feats))
+    assert coarse.stride == 2
+    dense_coarse = F.conv3d(_dense(x.replace(feats)), down.weight.permute(0, 4, 1, 2, 3), stride=2)
+    # coarse sites are exactly the cells holding at least one input site
+    expected = {
+        tuple(r) for r in torch.unique(torch.cat([x.coords[:, :1], x.coords[:, 1:] // 2], 1), dim=0).tolist()
+    }
+    assert {tuple(r) for r in coarse.coords.tolist()} == expected
+    torch.testing.assert_close(coarse.features, _at(dense_coarse, coarse.coords), rtol=1e-10, atol=1e-10)
+    restored = up(coarse)
+    assert torch.equal(restored.coords, x.coords) and restored.stride == 1
+    dense_up = F.conv_transpose3d(_dense(coarse, GRID // 2), up.weight.permute(4, 0, 1, 2, 3), stride=2)
+    ref = _at(dense_up, x.coords)
+    torch.testing.assert_close(restored.features, ref, rtol=1e-10, atol=1e-10)
+    g = torch.randn_like(ref)
+    grads = torch.autograd.grad((restored.features * g).sum(), (feats, down.weight, up.weight))
+    # the same computation through dense ops
+    dense_c = F.conv3d(_dense(x.replace(feats)), down.weight.permute(0, 4, 1, 2, 3), stride=2)
+    mask = torch.zeros_like(dense_c[:, :1])
+    mask[coarse.coords[:, 0], :, coarse.coords[:, 1], coarse.coords[:, 2], coarse.coords[:, 3]] = 1
+    ref2 = _at(F.conv_transpose3d(dense_c * mask, up.weight.permute(4, 0, 1, 2, 3), stride=2), x.coords)
+    ref_grads = torch.autograd.grad((ref2 * g).sum(), (feats, down.weight, up.weight))
+    for a, b in zip(grads, ref_grads, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-10)
+
+
+def test_deterministic_for_any_thread_count():
+    x, _ = _random_sites(3, batch=2, per_batch=300, c=16)
+    x = x.replace(x.features.float())
+    conv = SubMConv3d(16, 32, 3)
+    down = SparseConv3d(32, 32)
+    before = torch.get_num_threads()
+    results = []
+    try:
+        for threads in (1, 2):
+            torch.set_num_threads(threads)
+            feats = x.features.clone().requires_grad_(True)
+            out = down(conv(x.replace(feats)))
+            out.features.square().sum().backward()
+            results.append((out.features.detach(), feats.grad, conv.weight.grad.clone()))
+            conv.weight.grad = None
+            down.weight.grad = None
+    finally:
+        torch.set_num_threads(before)
+    for a, b in zip(*results, strict=True):
+        assert torch.equal(a, b)
+
+
+def test_empty_input_and_single_point():
+    empty, offsets = collate([(torch.zeros(0, 3, dtype=torch.int64), torch.zeros(0, 4))])
+    assert offsets.tolist() == [0, 0]
+    conv, down = SubMConv3d(4, 6), SparseConv3d(4, 6)
+    assert conv(empty).features.shape == (0, 6) and down(empty).features.shape == (0, 6)
+    one = SparseTensor.from_coords(torch.tensor([[0, 3, -2, 5]]), torch.ones(1, 4))
+    out = conv(one)
+    torch.testing.assert_close(out.features[0], conv.weight[:, 1, 1, 1, :].sum(-1))  # only the centre tap
+    coarse = down(one)
+    assert coarse.coords.tolist() == [[0, 1, -1, 2]]
+    torch.testing.assert_close(coarse.features[0], down.weight[:, 1, 0, 1, :].sum(-1))  # 3 = 2+1, -2 = -2+0
+    assert SparseInverseConv3d(6, 2)(coarse).coords.tolist() == [[0, 3, -2, 5]]
+    normed = BatchNormReLU(6).eval()(out)
+    assert torch.all(normed.features >= 0)
+
+
+def test_duplicate_sites_are_refused():
+    with pytest.raises(ValueError, match="duplicate voxel coordinates"):
+        SparseTensor.from_coords(torch.tensor([[0, 1, 1, 1], [0, 1, 1, 1]]), torch.ones(2, 1))

@@ -1,0 +1,8 @@
+"""Sparse 3D convolution for the SpUNet encoder (DESIGN section 7): a pure-torch backend (hashed
+coordinates, kernel maps per offset, gather-GEMM-scatter) that runs anywhere and is the test oracle, and
+spconv on CUDA, with one parameter layout."""
+
+from trainer.sparse.layers import BatchNormReLU, SparseConv3d, SparseInverseConv3d, SubMConv3d
+from trainer.sparse.tensor import SparseTensor, collate
+
+__all__ = ["BatchNormReLU", "SparseConv3d", "SparseInverseConv3d", "SparseTensor", "SubMConv3d", "collate"]

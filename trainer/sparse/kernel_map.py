@@ -1,0 +1,57 @@
+"""Kernel maps: for every kernel offset, the (input row, output row) pairs a sparse convolution connects.
+
+Offset order (shared with the weight layout [out, k, k, k, in]): index (i, j, l) on axes (x, y, z), row
+major, i slowest. Submanifold offsets are (i, j, l) - k//2; strided (k = 2) offsets are (i, j, l) in {0, 1}.
+Within one offset every output row appears at most once, so per-offset accumulation has no write conflicts
+and results do not depend on the thread count.
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import torch
+
+from trainer.sparse.tensor import CoordinateSet
+
+Pairs = list[tuple[torch.Tensor, torch.Tensor]]  # per offset: (input rows [P], output rows [P]) int64
+
+
+def offsets(kernel: int, centred: bool) -> torch.Tensor:
+    """[k^3, 3] int64 kernel offsets in weight order."""
+    shift = kernel // 2 if centred else 0
+    return torch.tensor(list(itertools.product(range(kernel), repeat=3)), dtype=torch.int64) - shift
+
+
+def submanifold_map(sites: CoordinateSet, kernel: int) -> Pairs:
+    """Pairs of a submanifold conv: output sites = input sites, input p + offset feeds output p."""
+    key = ("subm", kernel)
+    if key not in sites.maps:
+        out_rows = torch.arange(len(sites.coords))
+        pairs = []
+        for off in offsets(kernel, centred=True):
+            neighbour = sites.coords.clone()
+            neighbour[:, 1:] += off
+            rows = sites.lookup(neighbour)
+            hit = rows >= 0
+            pairs.append((rows[hit], out_rows[hit]))
+        sites.maps[key] = pairs
+    return sites.maps[key]
+
+
+def downsample_map(sites: CoordinateSet) -> tuple[CoordinateSet, Pairs]:
+    """Coarse sites (floor(p / 2) per axis, sorted) and pairs of a kernel-2 stride-2 conv: input p feeds
+    output floor(p / 2) through offset p - 2 floor(p / 2)."""
+    key = ("down",)
+    if key not in sites.maps:
+        fine = sites.coords
+        coarse_xyz = torch.div(fine[:, 1:], 2, rounding_mode="floor")
+        coarse_all = torch.cat([fine[:, :1], coarse_xyz], 1)
+        coarse = CoordinateSet(torch.unique(coarse_all, dim=0))
+        out_rows = coarse.lookup(coarse_all)
+        d = fine[:, 1:] - 2 * coarse_xyz  # {0,1}^3
+        index = d[:, 0] * 4 + d[:, 1] * 2 + d[:, 2]
+        in_rows = torch.arange(len(fine))
+        pairs = [(in_rows[index == k], out_rows[index == k]) for k in range(8)]
+        sites.maps[key] = (coarse, pairs)
+    return sites.maps[key]

@@ -1,0 +1,109 @@
+"""SpUNet building blocks over SparseTensor: submanifold conv (k = 3, 5), strided conv (k = 2, stride 2),
+inverse conv back to the finer sites, BatchNorm + ReLU. Weight layout [out, k, k, k, in] (spconv's).
+
+Each conv is gather-GEMM-scatter: for every kernel offset, gather the input rows, multiply by that
+offset's [in, out] slice, add into the output rows.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+from trainer.sparse.kernel_map import Pairs, downsample_map, submanifold_map
+from trainer.sparse.tensor import SparseTensor
+
+
+def gather_gemm_scatter(
+    features: torch.Tensor, weight: torch.Tensor, pairs: Pairs, n_out: int, transpose: bool = False
+) -> torch.Tensor:
+    """features [N_in, C_in], weight [out, k, k, k, in], pairs per offset -> [n_out, C_out].
+    transpose=True runs the pairs backwards (output rows feed input rows), for inverse convs."""
+    w = weight.reshape(weight.shape[0], -1, weight.shape[-1])  # [out, K, in]
+    out = features.new_zeros(n_out, weight.shape[0])
+    for k, (src, dst) in enumerate(pairs):
+        if transpose:
+            src, dst = dst, src
+        if len(src):
+            out.index_add_(0, dst, features[src] @ w[:, k, :].T)
+    return out
+
+
+def _init(weight: torch.Tensor) -> None:
+    fan_in = weight.shape[-1] * math.prod(weight.shape[1:-1])
+    bound = 1.0 / math.sqrt(fan_in)
+    nn.init.uniform_(weight, -bound, bound)
+
+
+class SubMConv3d(nn.Module):
+    """Submanifold conv: output on the input's sites. kernel 3 or 5 (odd)."""
+
+    def __init__(self, in_channels: int, out_channels: int, kernel_size: int = 3, bias: bool = False):
+        super().__init__()
+        if kernel_size % 2 == 0:
+            raise ValueError("submanifold kernels must be odd")
+        self.kernel_size = kernel_size
+        self.weight = nn.Parameter(
+            torch.empty(out_channels, kernel_size, kernel_size, kernel_size, in_channels)
+        )
+        self.bias = nn.Parameter(torch.zeros(out_channels)) if bias else None
+        _init(self.weight)
+
+    def forward(self, x: SparseTensor) -> SparseTensor:
+        pairs = submanifold_map(x.coord_set, self.kernel_size)
+        out = gather_gemm_scatter(x.features, self.weight, pairs, len(x.coords))
+        return x.replace(out if self.bias is None else out + self.bias)
+
+
+class SparseConv3d(nn.Module):
+    """Kernel-2, stride-2 conv: output on floor(p / 2) of the input sites (tensor stride doubles)."""
+
+    def __init__(self, in_channels: int, out_channels: int, bias: bool = False):
+        super().__init__()
+        self.weight = nn.Parameter(torch.empty(out_channels, 2, 2, 2, in_channels))
+        self.bias = nn.Parameter(torch.zeros(out_channels)) if bias else None
+        _init(self.weight)
+
+    def forward(self, x: SparseTensor) -> SparseTensor:
+        coarse, pairs = downsample_map(x.coord_set)
+        out = gather_gemm_scatter(x.features, self.weight, pairs, len(coarse.coords))
+        if self.bias is not None:
+            out = out + self.bias
+        return SparseTensor(out, coarse, x.stride * 2, parent=x)
+
+
+class SparseInverseConv3d(nn.Module):
+    """Transposed kernel-2 conv back onto the exact sites of the tensor the matching SparseConv3d read."""
+
+    def __init__(self, in_channels: int, out_channels: int, bias: bool = False):
+        super().__init__()
+        self.weight = nn.Parameter(torch.empty(out_channels, 2, 2, 2, in_channels))
+        self.bias = nn.Parameter(torch.zeros(out_channels)) if bias else None
+        _init(self.weight)
+
+    def forward(self, x: SparseTensor) -> SparseTensor:
+        if x.parent is None:
+            raise ValueError(
+                "SparseInverseConv3d needs a tensor made by SparseConv3d (it restores those sites)"
+            )
+        fine = x.parent
+        _, pairs = downsample_map(fine.coord_set)
+        out = gather_gemm_scatter(x.features, self.weight, pairs, len(fine.coords), transpose=True)
+        if self.bias is not None:
+            out = out + self.bias
+        return SparseTensor(out, fine.coord_set, fine.stride, fine.parent)
+
+
+class BatchNormReLU(nn.Module):
+    """BatchNorm over the sites of the batch, then ReLU (features only; sites unchanged)."""
+
+    def __init__(self, channels: int, momentum: float = 0.1):
+        super().__init__()
+        self.norm = nn.BatchNorm1d(channels, momentum=momentum)
+
+    def forward(self, x: SparseTensor) -> SparseTensor:
+        if len(x.features) == 0:
+            return x
+        return x.replace(torch.relu(self.norm(x.features)))

@@ -1,0 +1,94 @@
+"""Sparse voxel tensors: integer coordinates (batch, x, y, z) with features, and their kernel maps.
+
+Coordinates are hashed into one int64 per site (16 bits for the batch index, 16 per axis, offset so
+negative coordinates work) and looked up by binary search in the sorted keys: vectorised, deterministic.
+Kernel maps are cached on the coordinate set, so the layers of one resolution share them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+
+_AXIS_BITS = 16
+_AXIS_OFFSET = 1 << (_AXIS_BITS - 1)
+
+
+def hash_coords(coords: torch.Tensor) -> torch.Tensor:
+    """[N,4] int64 (batch, x, y, z), |x|,|y|,|z| < 32768, 0 <= batch < 32768 -> [N] int64 keys."""
+    c = coords.to(torch.int64)
+    xyz = c[:, 1:] + _AXIS_OFFSET
+    if len(c) and (int(xyz.min()) < 0 or int(xyz.max()) >= (1 << _AXIS_BITS) or int(c[:, 0].min()) < 0):
+        raise ValueError("voxel coordinates must lie within +-32767 and batch indices be >= 0")
+    return (
+        (c[:, 0] << (3 * _AXIS_BITS))
+        | (xyz[:, 0] << (2 * _AXIS_BITS))
+        | (xyz[:, 1] << _AXIS_BITS)
+        | xyz[:, 2]
+    )
+
+
+@dataclass
+class CoordinateSet:
+    """One set of active sites: coords [N,4] int64, their sorted keys and the permutation that sorts them,
+    plus cached kernel maps {(kind, kernel, ...): list of (in_index, out_index) per kernel offset}."""
+
+    coords: torch.Tensor
+    keys_sorted: torch.Tensor = field(init=False)
+    order: torch.Tensor = field(init=False)
+    maps: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        keys = hash_coords(self.coords)
+        self.keys_sorted, self.order = torch.sort(keys)
+        if len(keys) > 1 and bool((self.keys_sorted[1:] == self.keys_sorted[:-1]).any()):
+            raise ValueError("duplicate voxel coordinates: voxelise (average per voxel) before convolving")
+
+    def lookup(self, coords: torch.Tensor) -> torch.Tensor:
+        """[M,4] coords -> [M] int64 row of each site in this set, -1 where absent."""
+        if len(self.keys_sorted) == 0:
+            return torch.full((len(coords),), -1, dtype=torch.int64)
+        keys = hash_coords(coords)
+        pos = torch.searchsorted(self.keys_sorted, keys).clamp(max=len(self.keys_sorted) - 1)
+        found = self.keys_sorted[pos] == keys
+        return torch.where(found, self.order[pos], torch.full_like(pos, -1))
+
+
+@dataclass
+class SparseTensor:
+    """features [N,C] on the sites of `coord_set` (coords [N,4] = batch, x, y, z in units of `stride`
+    input voxels). `parent` links a strided tensor to the finer one it came from (for inverse convs)."""
+
+    features: torch.Tensor
+    coord_set: CoordinateSet
+    stride: int = 1
+    parent: SparseTensor | None = None
+
+    @property
+    def coords(self) -> torch.Tensor:
+        return self.coord_set.coords
+
+    def replace(self, features: torch.Tensor) -> SparseTensor:
+        """Same sites, new features [N,C']."""
+        return SparseTensor(features, self.coord_set, self.stride, self.parent)
+
+    @classmethod
+    def from_coords(cls, coords: torch.Tensor, features: torch.Tensor) -> SparseTensor:
+        if len(coords) != len(features):
+            raise ValueError(f"{len(coords)} coordinates but {len(features)} feature rows")
+        return cls(features, CoordinateSet(coords.to(torch.int64)))
+
+
+def collate(clouds: list[tuple[torch.Tensor, torch.Tensor]]) -> tuple[SparseTensor, torch.Tensor]:
+    """Offset-based batching: clouds [(coords [Ni,3] int, features [Ni,C])] -> (SparseTensor with batch index
+    b prepended, offsets [B+1] int64 cumulative site counts; cloud b is rows offsets[b]:offsets[b+1])."""
+    coords = [
+        torch.cat([torch.full((len(c), 1), b, dtype=torch.int64), c.to(torch.int64)], 1)
+        for b, (c, _) in enumerate(clouds)
+    ]
+    counts = torch.tensor([len(c) for c, _ in clouds], dtype=torch.int64)
+    offsets = torch.cat([torch.zeros(1, dtype=torch.int64), torch.cumsum(counts, 0)])
+    feats = torch.cat([f for _, f in clouds]) if clouds else torch.zeros(0, 0)
+    all_coords = torch.cat(coords) if coords else torch.zeros(0, 4, dtype=torch.int64)
+    return SparseTensor.from_coords(all_coords, feats), offsets
