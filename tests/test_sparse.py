@@ -123,3 +123,34 @@ def test_empty_input_and_single_point():
 def test_duplicate_sites_are_refused():
     with pytest.raises(ValueError, match="duplicate voxel coordinates"):
         SparseTensor.from_coords(torch.tensor([[0, 1, 1, 1], [0, 1, 1, 1]]), torch.ones(2, 1))
+
+
+def test_same_weights_same_outputs_as_spconv_cpu_forward():
+    """spconv's CPU forward (one thread; its CPU backward needs CUDA) is the upstream reference for the
+    parameter layout and kernel-offset order: a checkpoint trained on one backend runs on the other."""
+    spconv = pytest.importorskip("spconv.pytorch")
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        x, _ = _random_sites(11, batch=2, per_batch=200, c=8)
+        x = x.replace(x.features.float())
+        tensor = spconv.SparseConvTensor(x.features, x.coords.int(), [GRID] * 3, 2)
+        for kernel in (3, 5):
+            ours = SubMConv3d(8, 16, kernel)
+            theirs = spconv.SubMConv3d(8, 16, kernel, bias=False, indice_key=f"subm{kernel}")
+            assert tuple(theirs.weight.shape) == tuple(ours.weight.shape)
+            with torch.no_grad():
+                theirs.weight.copy_(ours.weight)
+                torch.testing.assert_close(theirs(tensor).features, ours(x).features, rtol=1e-5, atol=1e-5)
+        ours_down = SparseConv3d(8, 16)
+        theirs_down = spconv.SparseConv3d(8, 16, 2, stride=2, bias=False)
+        with torch.no_grad():
+            theirs_down.weight.copy_(ours_down.weight)
+            out = theirs_down(tensor)
+            mine = ours_down(x)
+        rows = {tuple(c): i for i, c in enumerate(out.indices.long().tolist())}
+        assert set(rows) == {tuple(c) for c in mine.coords.tolist()}
+        index = torch.tensor([rows[tuple(c)] for c in mine.coords.tolist()])
+        torch.testing.assert_close(out.features[index], mine.features, rtol=1e-5, atol=1e-5)
+    finally:
+        torch.set_num_threads(before)

@@ -2,8 +2,8 @@
 
 Offset order (shared with the weight layout [out, k, k, k, in]): index (i, j, l) on axes (x, y, z), row
 major, i slowest. Submanifold offsets are (i, j, l) - k//2; strided (k = 2) offsets are (i, j, l) in {0, 1}.
-Within one offset every output row appears at most once, so per-offset accumulation has no write conflicts
-and results do not depend on the thread count.
+Within one offset every output row (and every input row) appears at most once, so per-offset accumulation
+has no write conflicts and results do not depend on the thread count.
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ import itertools
 
 import torch
 
-from trainer.sparse.tensor import CoordinateSet
+from trainer.sparse.tensor import CoordinateSet, neighbour_rows
 
 Pairs = list[tuple[torch.Tensor, torch.Tensor]]  # per offset: (input rows [P], output rows [P]) int64
 
@@ -27,15 +27,12 @@ def submanifold_map(sites: CoordinateSet, kernel: int) -> Pairs:
     """Pairs of a submanifold conv: output sites = input sites, input p + offset feeds output p."""
     key = ("subm", kernel)
     if key not in sites.maps:
-        out_rows = torch.arange(len(sites.coords))
-        pairs = []
-        for off in offsets(kernel, centred=True):
-            neighbour = sites.coords.clone()
-            neighbour[:, 1:] += off
-            rows = sites.lookup(neighbour)
-            hit = rows >= 0
-            pairs.append((rows[hit], out_rows[hit]))
-        sites.maps[key] = pairs
+        rows = neighbour_rows(sites, offsets(kernel, centred=True))  # [K, N], one vectorised lookup
+        k_index, out_rows = torch.nonzero(rows >= 0, as_tuple=True)  # sorted by offset, then output row
+        counts = torch.bincount(k_index, minlength=len(rows)).tolist()
+        sites.maps[key] = list(
+            zip(rows[k_index, out_rows].split(counts), out_rows.split(counts), strict=True)
+        )
     return sites.maps[key]
 
 

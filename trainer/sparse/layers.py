@@ -16,19 +16,46 @@ from trainer.sparse.kernel_map import Pairs, downsample_map, submanifold_map
 from trainer.sparse.tensor import SparseTensor
 
 
+class _GatherGemmScatter(torch.autograd.Function):
+    """Per kernel offset k: out[dst] += features[src] @ W_k^T. The backward accumulates into one gradient
+    buffer per input (autograd would allocate and add a full-size buffer per offset)."""
+
+    @staticmethod
+    def forward(ctx, features, weight, pairs, n_out):  # type: ignore[override]
+        w = weight.reshape(weight.shape[0], -1, weight.shape[-1])  # [out, K, in]
+        out = features.new_zeros(n_out, weight.shape[0])
+        for k, (src, dst) in enumerate(pairs):
+            if len(src):
+                out.index_add_(0, dst, features[src] @ w[:, k, :].T)
+        ctx.pairs = pairs
+        ctx.save_for_backward(features, weight)
+        return out
+
+    @staticmethod
+    def backward(ctx, grad):  # type: ignore[override]
+        features, weight = ctx.saved_tensors
+        w = weight.reshape(weight.shape[0], -1, weight.shape[-1])
+        grad_x = torch.zeros_like(features) if ctx.needs_input_grad[0] else None
+        grad_w = torch.zeros_like(w) if ctx.needs_input_grad[1] else None
+        for k, (src, dst) in enumerate(ctx.pairs):
+            if not len(src):
+                continue
+            g = grad[dst]
+            if grad_w is not None:
+                grad_w[:, k, :] = g.T @ features[src]
+            if grad_x is not None:
+                grad_x.index_add_(0, src, g @ w[:, k, :])
+        return grad_x, None if grad_w is None else grad_w.reshape(weight.shape), None, None
+
+
 def gather_gemm_scatter(
     features: torch.Tensor, weight: torch.Tensor, pairs: Pairs, n_out: int, transpose: bool = False
 ) -> torch.Tensor:
     """features [N_in, C_in], weight [out, k, k, k, in], pairs per offset -> [n_out, C_out].
     transpose=True runs the pairs backwards (output rows feed input rows), for inverse convs."""
-    w = weight.reshape(weight.shape[0], -1, weight.shape[-1])  # [out, K, in]
-    out = features.new_zeros(n_out, weight.shape[0])
-    for k, (src, dst) in enumerate(pairs):
-        if transpose:
-            src, dst = dst, src
-        if len(src):
-            out.index_add_(0, dst, features[src] @ w[:, k, :].T)
-    return out
+    if transpose:
+        pairs = [(dst, src) for src, dst in pairs]
+    return _GatherGemmScatter.apply(features, weight, pairs, n_out)
 
 
 def _init(weight: torch.Tensor) -> None:

@@ -13,6 +13,7 @@ import torch
 
 _AXIS_BITS = 16
 _AXIS_OFFSET = 1 << (_AXIS_BITS - 1)
+DENSE_LIMIT = 1 << 25  # cells of a direct-address lookup table (256 MB of int64 at most)
 
 
 def hash_coords(coords: torch.Tensor) -> torch.Tensor:
@@ -46,13 +47,45 @@ class CoordinateSet:
             raise ValueError("duplicate voxel coordinates: voxelise (average per voxel) before convolving")
 
     def lookup(self, coords: torch.Tensor) -> torch.Tensor:
-        """[M,4] coords -> [M] int64 row of each site in this set, -1 where absent."""
+        """[M,4] coords -> [M] int64 row of each site in this set, -1 where absent (binary search)."""
         if len(self.keys_sorted) == 0:
             return torch.full((len(coords),), -1, dtype=torch.int64)
         keys = hash_coords(coords)
         pos = torch.searchsorted(self.keys_sorted, keys).clamp(max=len(self.keys_sorted) - 1)
         found = self.keys_sorted[pos] == keys
         return torch.where(found, self.order[pos], torch.full_like(pos, -1))
+
+
+def neighbour_rows(sites: CoordinateSet, offsets: torch.Tensor) -> torch.Tensor:
+    """[K,3] xyz offsets -> [K,N] row of site n shifted by offset k in `sites`, -1 where absent.
+
+    Fast path: a direct-address table over the sites' bounding box grown by the largest offset, so every
+    shifted site falls inside it and the lookup is one gather of [K,N] linear indices."""
+    n = len(sites.coords)
+    if n == 0:
+        return torch.zeros(len(offsets), 0, dtype=torch.int64)
+    pad = int(offsets.abs().max()) if len(offsets) else 0
+    key = ("table", pad)
+    if key not in sites.maps:
+        lo = sites.coords.min(0).values - torch.tensor([0, pad, pad, pad])
+        extent = sites.coords.max(0).values + torch.tensor([0, pad, pad, pad]) - lo + 1
+        cells = int(torch.prod(extent))
+        if cells <= DENSE_LIMIT:
+            strides = torch.tensor([extent[1] * extent[2] * extent[3], extent[2] * extent[3], extent[3], 1])
+            lin = ((sites.coords - lo) * strides).sum(1)
+            table = torch.full((cells,), -1, dtype=torch.int64)
+            table[lin] = torch.arange(n)
+            sites.maps[key] = (table, lin, strides)
+        else:
+            sites.maps[key] = None
+    packed = sites.maps[key]
+    if packed is None:  # huge extent: hashed binary search
+        shifted = sites.coords[None].expand(len(offsets), n, 4).clone()
+        shifted[..., 1:] += offsets[:, None, :]
+        return sites.lookup(shifted.reshape(-1, 4)).reshape(len(offsets), n)
+    table, lin, strides = packed
+    delta = (offsets * strides[1:]).sum(1)
+    return table[lin[None, :] + delta[:, None]]
 
 
 @dataclass

@@ -1,0 +1,82 @@
+"""Sparse-conv benchmark: forward + backward of the torch backend on 50k voxels x 32 channels, against
+spconv's CPU forward with one thread (the only spconv CPU path that works), in the same run.
+
+    .venv/bin/python benchmarks/bench_sparse.py
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from trainer.sparse import SubMConv3d, collate
+
+
+def sites(n: int, c: int, seed: int = 0):
+    """n voxels on a noisy 2-manifold (a wavy floor), like a fused indoor scan."""
+    g = torch.Generator().manual_seed(seed)
+    side = int(n**0.5 * 1.2)
+    xy = torch.stack(torch.meshgrid(torch.arange(side), torch.arange(side), indexing="ij"), -1).reshape(-1, 2)
+    z = (8 * torch.sin(xy[:, :1] / 9.0) * torch.cos(xy[:, 1:] / 7.0)).round().long() + 20
+    xyz = torch.unique(torch.cat([xy, z], 1), dim=0)[torch.randperm(len(xy), generator=g)[:n]]
+    return collate([(xyz, torch.randn(len(xyz), c, generator=g))])[0]
+
+
+def best(f, repeats: int = 3) -> float:
+    out = float("inf")
+    for _ in range(repeats):
+        t = time.perf_counter()
+        f()
+        out = min(out, time.perf_counter() - t)
+    return out
+
+
+def main() -> None:
+    x = sites(50_000, 32)
+    conv = SubMConv3d(32, 32, 3)
+    print(f"sparse conv benchmark: {len(x.coords):,} voxels x 32 channels, submanifold k=3")
+
+    def ours_fwd_bwd() -> None:
+        x.coord_set.maps.clear()  # include building the kernel map, as a new batch does
+        feats = x.features.clone().requires_grad_(True)
+        conv(x.replace(feats)).features.sum().backward()
+
+    def ours_fwd() -> None:
+        x.coord_set.maps.clear()
+        with torch.no_grad():
+            conv(x)
+
+    threads = torch.get_num_threads()
+    t_ours = best(ours_fwd_bwd)
+    torch.set_num_threads(1)
+    t_ours_fwd_1 = best(ours_fwd)
+    try:
+        import spconv.pytorch as spconv
+    except ImportError:
+        print(f"  torch backend forward+backward: {t_ours:.3f} s ({threads} threads); spconv not installed")
+        return
+    theirs = spconv.SubMConv3d(32, 32, 3, bias=False)
+    with torch.no_grad():
+        theirs.weight.copy_(conv.weight)
+    spatial = (x.coords[:, 1:].max(0).values + 1).tolist()
+
+    def spconv_fwd() -> None:
+        with torch.no_grad():
+            theirs(spconv.SparseConvTensor(x.features, x.coords.int(), spatial, 1))
+
+    t_sp = best(spconv_fwd)
+    torch.set_num_threads(threads)
+    print(f"  torch backend forward+backward: {t_ours:.3f} s ({threads} threads)")
+    print(f"  one thread, forward only: torch backend {t_ours_fwd_1:.3f} s, spconv CPU {t_sp:.3f} s")
+    print(
+        f"  torch fwd+bwd ({threads} threads) / spconv CPU fwd (1 thread): {t_ours / t_sp:.2f}x (target <= 2x)"
+    )
+
+
+if __name__ == "__main__":
+    main()
