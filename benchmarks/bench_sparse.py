@@ -74,7 +74,8 @@ def main() -> None:
     print(f"  torch backend forward+backward: {t_ours:.3f} s ({threads} threads)")
     print(f"  one thread, forward only: torch backend {t_ours_fwd_1:.3f} s, spconv CPU {t_sp:.3f} s")
     print(
-        f"  torch fwd+bwd ({threads} threads) / spconv CPU fwd (1 thread): {t_ours / t_sp:.2f}x (target <= 2x)"
+        f"  torch fwd+bwd ({threads} threads) / spconv CPU fwd (1 thread): {t_ours / t_sp:.2f}x "
+        "(target <= 2x)"
     )
 
 
