@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.liftgs-setup
 TORCH  ?= torch==2.13.0
 PYTEST_ARGS ?=
 
-.PHONY: setup demo test test-slow lint bench labels fuse clean
+.PHONY: setup demo test test-slow test-gpu lint bench labels fuse clean
 
 setup: $(STAMP)
 
@@ -27,7 +27,11 @@ test: setup
 	$(PY) -m pytest -q $(PYTEST_ARGS)
 
 test-slow: setup
-	$(PY) -m pytest -q -m slow $(PYTEST_ARGS)
+	$(PY) -m pytest -q -m slow $(PYTEST_ARGS) || [ $$? -eq 5 ]  # 5: no test marked slow yet
+
+# CUDA checks (gsplat, spconv on GPU); skipped without CUDA. Needs: pip install -e '.[gpu]'
+test-gpu: setup
+	$(PY) -m pytest -q -m gpu $(PYTEST_ARGS) || [ $$? -eq 5 ]
 
 lint: setup
 	$(VENV)/bin/ruff check .
