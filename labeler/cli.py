@@ -11,8 +11,8 @@ from tqdm import tqdm
 from labeler.bundles import BundleError, ClipBundle, SamBundle, write_inferred_bundle_json
 from labeler.config import load_label_config
 from labeler.label import SceneLabelStats, label_scan
-from labeler.scans import LAYOUTS, FrameError, ScanError, find_scans, open_scan
-from pipelines.sharding import in_shard, parse_shard
+from labeler.scans import LAYOUTS, FrameError, ScanError, open_scan
+from pipelines.sharding import parse_shard, scans_in_shard
 from schemas.store import SceneLockedError, Store, StoreError
 
 
@@ -65,7 +65,7 @@ def main(
     start = time.perf_counter()
     try:
         config = load_label_config(config_path, overrides)
-        shard_spec = parse_shard(shard)
+        parse_shard(shard)  # a malformed --shard fails before the bundles load
         sam = SamBundle(sam_dir, providers, threads)  # bundles are validated before any frame is read
         clip = ClipBundle(clip_dir, providers, threads)
         for bundle in (sam, clip):
@@ -75,12 +75,7 @@ def main(
                     f"{write_inferred_bundle_json(bundle)}; check it",
                     err=True,
                 )
-        folders = [f for f in find_scans(list(scans), layout) if in_shard(f.name, shard_spec)]
-        names = [f.name for f in folders]
-        if len(set(names)) != len(names):
-            raise ScanError(
-                f"several scans share a folder name ({sorted({n for n in names if names.count(n) > 1})})"
-            )
+        folders = scans_in_shard(list(scans), layout, shard)
         store = Store.create(out)
     except (ValueError, BundleError, ScanError, StoreError) as exc:
         click.echo(f"liftgs-label: {exc}", err=True)

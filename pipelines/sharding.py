@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+from pathlib import Path
 
 
 def parse_shard(text: str | None) -> tuple[int, int]:
@@ -23,3 +24,18 @@ def in_shard(scene: str, shard: tuple[int, int]) -> bool:
     one shard and keeps its shard when other scenes are added or removed."""
     i, n = shard
     return int(hashlib.sha256(scene.encode()).hexdigest(), 16) % n == i
+
+
+def scans_in_shard(paths: list[str], layout: str | None, shard: str | None) -> list[Path]:
+    """The scan folders under `paths` (see labeler.scans.find_scans) that belong to `--shard I/N`.
+
+    Scene names are the folder names, so two scans with one name are refused (they would share a group)."""
+    from labeler.scans import ScanError, find_scans
+
+    spec = parse_shard(shard)
+    folders = [f for f in find_scans(list(paths), layout) if in_shard(f.name, spec)]
+    names = [f.name for f in folders]
+    if len(set(names)) != len(names):
+        dup = sorted({n for n in names if names.count(n) > 1})
+        raise ScanError(f"several scans share the folder name(s) {dup}: scene names must be unique")
+    return folders

@@ -12,8 +12,8 @@ from tqdm import tqdm
 
 from labeler.fusion.fuse import FuseOptions, fuse_scan
 from labeler.fusion.write import write_ply, write_points_part
-from labeler.scans import LAYOUTS, FrameError, ScanError, find_scans, open_scan
-from pipelines.sharding import in_shard, parse_shard
+from labeler.scans import LAYOUTS, FrameError, ScanError, open_scan
+from pipelines.sharding import scans_in_shard
 from schemas import TOOL_VERSION
 from schemas.store import SceneLockedError, Store, StoreError
 
@@ -55,12 +55,7 @@ def main(
     """
     start = time.perf_counter()
     try:
-        shard_spec = parse_shard(shard)
-        folders = [f for f in find_scans(list(scans), layout) if in_shard(f.name, shard_spec)]
-        names = [f.name for f in folders]
-        if len(set(names)) != len(names):
-            dup = sorted({n for n in names if names.count(n) > 1})
-            raise ScanError(f"several scans share the folder name(s) {dup}: scene names must be unique")
+        folders = scans_in_shard(list(scans), layout, shard)
         store = Store.create(out)
     except (ValueError, ScanError, StoreError) as exc:
         click.echo(f"liftgs-fuse: {exc}", err=True)
