@@ -64,13 +64,11 @@ def _init(weight: torch.Tensor) -> None:
     nn.init.uniform_(weight, -bound, bound)
 
 
-class SubMConv3d(nn.Module):
-    """Submanifold conv: output on the input's sites. kernel 3 or 5 (odd)."""
+class _SparseConvBase(nn.Module):
+    """Weight [out, k, k, k, in] (spconv's layout), optional bias, uniform init scaled by the fan-in."""
 
-    def __init__(self, in_channels: int, out_channels: int, kernel_size: int = 3, bias: bool = False):
+    def __init__(self, in_channels: int, out_channels: int, kernel_size: int, bias: bool):
         super().__init__()
-        if kernel_size % 2 == 0:
-            raise ValueError("submanifold kernels must be odd")
         self.kernel_size = kernel_size
         self.weight = nn.Parameter(
             torch.empty(out_channels, kernel_size, kernel_size, kernel_size, in_channels)
@@ -78,37 +76,40 @@ class SubMConv3d(nn.Module):
         self.bias = nn.Parameter(torch.zeros(out_channels)) if bias else None
         _init(self.weight)
 
+    def _bias(self, out: torch.Tensor) -> torch.Tensor:
+        return out if self.bias is None else out + self.bias
+
+
+class SubMConv3d(_SparseConvBase):
+    """Submanifold conv: output on the input's sites. kernel 3 or 5 (odd)."""
+
+    def __init__(self, in_channels: int, out_channels: int, kernel_size: int = 3, bias: bool = False):
+        if kernel_size % 2 == 0:
+            raise ValueError("submanifold kernels must be odd")
+        super().__init__(in_channels, out_channels, kernel_size, bias)
+
     def forward(self, x: SparseTensor) -> SparseTensor:
         pairs = submanifold_map(x.coord_set, self.kernel_size)
-        out = gather_gemm_scatter(x.features, self.weight, pairs, len(x.coords))
-        return x.replace(out if self.bias is None else out + self.bias)
+        return x.replace(self._bias(gather_gemm_scatter(x.features, self.weight, pairs, len(x.coords))))
 
 
-class SparseConv3d(nn.Module):
+class SparseConv3d(_SparseConvBase):
     """Kernel-2, stride-2 conv: output on floor(p / 2) of the input sites (tensor stride doubles)."""
 
     def __init__(self, in_channels: int, out_channels: int, bias: bool = False):
-        super().__init__()
-        self.weight = nn.Parameter(torch.empty(out_channels, 2, 2, 2, in_channels))
-        self.bias = nn.Parameter(torch.zeros(out_channels)) if bias else None
-        _init(self.weight)
+        super().__init__(in_channels, out_channels, 2, bias)
 
     def forward(self, x: SparseTensor) -> SparseTensor:
         coarse, pairs = downsample_map(x.coord_set)
-        out = gather_gemm_scatter(x.features, self.weight, pairs, len(coarse.coords))
-        if self.bias is not None:
-            out = out + self.bias
+        out = self._bias(gather_gemm_scatter(x.features, self.weight, pairs, len(coarse.coords)))
         return SparseTensor(out, coarse, x.stride * 2, parent=x)
 
 
-class SparseInverseConv3d(nn.Module):
+class SparseInverseConv3d(_SparseConvBase):
     """Transposed kernel-2 conv back onto the exact sites of the tensor the matching SparseConv3d read."""
 
     def __init__(self, in_channels: int, out_channels: int, bias: bool = False):
-        super().__init__()
-        self.weight = nn.Parameter(torch.empty(out_channels, 2, 2, 2, in_channels))
-        self.bias = nn.Parameter(torch.zeros(out_channels)) if bias else None
-        _init(self.weight)
+        super().__init__(in_channels, out_channels, 2, bias)
 
     def forward(self, x: SparseTensor) -> SparseTensor:
         if x.parent is None:
@@ -118,9 +119,7 @@ class SparseInverseConv3d(nn.Module):
         fine = x.parent
         _, pairs = downsample_map(fine.coord_set)
         out = gather_gemm_scatter(x.features, self.weight, pairs, len(fine.coords), transpose=True)
-        if self.bias is not None:
-            out = out + self.bias
-        return SparseTensor(out, fine.coord_set, fine.stride, fine.parent)
+        return SparseTensor(self._bias(out), fine.coord_set, fine.stride, fine.parent)
 
 
 class BatchNormReLU(nn.Module):
