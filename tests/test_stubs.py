@@ -156,3 +156,18 @@ def test_stubs_cli(tmp_path: Path):
     assert result.exit_code == 0, result.output
     assert {"sam", "sam-batched", "clip"} <= {line.split()[0] for line in result.output.splitlines()}
     assert (tmp_path / "b" / "clip" / "tokenizer.json").exists()
+
+
+def test_encoder_with_its_own_preprocessing_gives_the_same_embeddings(stub_bundles, tmp_path: Path):
+    from labeler.stubs.sam import export_sam_preprocess_encoder
+
+    folder = tmp_path / "sam-preprocess"
+    shutil.copytree(stub_bundles["sam"], folder)
+    export_sam_preprocess_encoder(folder / "encoder.onnx")
+    (folder / "bundle.json").unlink()  # the convention is told apart by the input's name and rank
+    other = SamBundle(folder)
+    assert other.spec.encoder_input == "input_image"
+    rgb = np.random.default_rng(3).integers(0, 255, (240, 320, 3), dtype=np.uint8)
+    ours, theirs = SamBundle(stub_bundles["sam"]).encode(rgb), other.encode(rgb)
+    assert theirs.input_size == ours.input_size == (768, 1024)
+    np.testing.assert_allclose(theirs.embeddings, ours.embeddings, atol=1e-4)

@@ -46,6 +46,33 @@ class StubSamEncoder(nn.Module):
         return torch.cat([packed, pad], dim=1)
 
 
+class StubSamEncoderWithPreprocess(nn.Module):
+    """samexporter's --use-preprocess convention: input_image [H,W,3] float32 RGB 0-255 with the long side
+    already 1024; the graph normalises and zero-pads to 1024x1024 itself -> image_embeddings [1,256,64,64]."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.inner = StubSamEncoder()
+
+    def forward(self, input_image: torch.Tensor) -> torch.Tensor:
+        x = (input_image.permute(2, 0, 1)[None] - self.inner.mean) / self.inner.std
+        h, w = input_image.shape[0], input_image.shape[1]
+        x = F.pad(x, (0, 1024 - w, 0, 1024 - h))
+        return self.inner(x)
+
+
+def export_sam_preprocess_encoder(path: Path) -> None:
+    """Write an encoder of the `input_image` convention (to swap into a SAM bundle)."""
+    export_onnx(
+        StubSamEncoderWithPreprocess(),
+        (torch.zeros(768, 1024, 3),),
+        path,
+        input_names=["input_image"],
+        output_names=["image_embeddings"],
+        dynamic_axes={"input_image": {0: "height", 1: "width"}},
+    )
+
+
 class StubSamDecoder(nn.Module):
     """segment-anything ONNX decoder signature -> (masks [B,4,H,W], iou_predictions [B,4],
     low_res_masks [B,4,256,256]). Prompt axis B is 1 for the official export, dynamic for the batched one."""
