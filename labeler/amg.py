@@ -14,7 +14,7 @@ from __future__ import annotations
 import math
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -58,7 +58,6 @@ class AmgTimings:
     decoder_s: float = 0.0
     decoder_calls: int = 0
     other_s: float = 0.0
-    extra: dict[str, float] = field(default_factory=dict)
 
 
 # ---- geometry helpers (numpy versions of segment-anything's amg utilities) --------------------------
