@@ -58,3 +58,28 @@ def test_torch_sparse_conv_matches_spconv_cuda():
         theirs.weight.copy_(ours.weight)
     out = theirs(spconv.SparseConvTensor(x.features.cuda(), x.coords.int().cuda(), [32, 32, 32], 1))
     torch.testing.assert_close(out.features.cpu(), ours(x).features, rtol=1e-3, atol=1e-3)
+
+
+def test_spconv_backend_layers_match_torch_backend_with_gradients():
+    pytest.importorskip("spconv.pytorch")
+    from trainer.sparse import SparseConv3d, SparseInverseConv3d, SparseTensor, SubMConv3d, collate
+
+    g = torch.Generator().manual_seed(1)
+    flat = torch.randperm(32**3, generator=g)[:4000]
+    xyz = torch.stack([flat // 1024, (flat // 32) % 32, flat % 32], 1) - 7
+    x, _ = collate([(xyz, torch.randn(4000, 8, generator=g))])
+    layers = torch.nn.ModuleList(
+        [SubMConv3d(8, 16), SparseConv3d(16, 16), SubMConv3d(16, 16), SparseInverseConv3d(16, 4)]
+    ).cuda()
+    results = {}
+    for backend in ("torch", "spconv"):
+        feats = x.features.cuda().requires_grad_(True)
+        h = SparseTensor.from_coords(x.coords, feats)
+        for layer in layers:
+            layer.backend = backend
+            h = layer(h)
+        grads = torch.autograd.grad(h.features.square().sum(), [feats, *layers.parameters()])
+        results[backend] = (h.features.detach(), grads)
+    torch.testing.assert_close(results["spconv"][0], results["torch"][0], rtol=1e-3, atol=1e-3)
+    for a, b in zip(results["spconv"][1], results["torch"][1], strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-3, atol=1e-3)

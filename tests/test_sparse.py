@@ -154,3 +154,29 @@ def test_same_weights_same_outputs_as_spconv_cpu_forward():
         torch.testing.assert_close(out.features[index], mine.features, rtol=1e-5, atol=1e-5)
     finally:
         torch.set_num_threads(before)
+
+
+def test_spconv_backend_runs_the_same_network_with_the_same_weights():
+    """The spconv backend (forward, on the CPU with one thread here; CUDA in training) against the torch
+    backend through subm -> down -> subm -> inverse, on sites with negative coordinates."""
+    pytest.importorskip("spconv.pytorch")
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        x, _ = _random_sites(13, batch=2, per_batch=150, c=4)
+        x = SparseTensor.from_coords(x.coords - torch.tensor([0, 5, 3, 9]), x.features.float())
+        layers = [SubMConv3d(4, 8, 3), SparseConv3d(8, 8), SubMConv3d(8, 8, 5), SparseInverseConv3d(8, 6)]
+        outputs = {}
+        for backend in ("torch", "spconv"):
+            h = SparseTensor.from_coords(x.coords, x.features)
+            with torch.no_grad():
+                for layer in layers:
+                    layer.backend = backend
+                    h = layer(h)
+            outputs[backend] = h
+        assert torch.equal(outputs["torch"].coords, outputs["spconv"].coords)
+        torch.testing.assert_close(
+            outputs["spconv"].features, outputs["torch"].features, rtol=1e-5, atol=1e-5
+        )
+    finally:
+        torch.set_num_threads(before)

@@ -20,7 +20,9 @@ def rasterize_dense(
     """Same contract as torch_backend.rasterize."""
     V = proj.depth.shape[0]
     ys, xs = torch.meshgrid(
-        torch.arange(height, dtype=values.dtype), torch.arange(width, dtype=values.dtype), indexing="ij"
+        torch.arange(height, dtype=values.dtype, device=values.device),
+        torch.arange(width, dtype=values.dtype, device=values.device),
+        indexing="ij",
     )
     px, py = xs.reshape(-1, 1), ys.reshape(-1, 1)  # [HW,1]
     images, alphas, depths = [], [], []
@@ -31,11 +33,11 @@ def rasterize_dense(
         sigma = 0.5 * (q[None, :, 0] * dx * dx + q[None, :, 2] * dy * dy) + q[None, :, 1] * dx * dy
         alpha = torch.clamp(opacities[None] * torch.exp(-sigma), max=ALPHA_MAX)
         alpha = torch.where(inside & (sigma >= 0) & (alpha >= ALPHA_MIN), alpha, torch.zeros_like(alpha))
-        T = torch.ones(px.shape[0], dtype=values.dtype)
-        done = torch.zeros(px.shape[0], dtype=torch.bool)
-        color = torch.zeros(px.shape[0], values.shape[1], dtype=values.dtype)
-        acc = torch.zeros(px.shape[0], dtype=values.dtype)
-        dsum = torch.zeros(px.shape[0], dtype=values.dtype)
+        T = torch.ones(px.shape[0], dtype=values.dtype, device=values.device)
+        done = torch.zeros(px.shape[0], dtype=torch.bool, device=values.device)
+        color = torch.zeros(px.shape[0], values.shape[1], dtype=values.dtype, device=values.device)
+        acc = torch.zeros(px.shape[0], dtype=values.dtype, device=values.device)
+        dsum = torch.zeros(px.shape[0], dtype=values.dtype, device=values.device)
         for g in torch.sort(proj.depth[v].detach(), stable=True).indices.tolist():
             a = alpha[:, g]
             test_T = T * (1 - a)

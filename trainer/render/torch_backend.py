@@ -59,9 +59,9 @@ def footprint_pairs(proj: Projected, width: int, height: int) -> tuple[torch.Ten
     y1 = torch.clamp(torch.floor(m[:, 1] + r), max=height - 1).long()
     wx, wy = (x1 - x0 + 1).clamp(min=0), (y1 - y0 + 1).clamp(min=0)
     count = wx * wy
-    owner = torch.repeat_interleave(torch.arange(len(vi)), count)
+    owner = torch.repeat_interleave(torch.arange(len(vi), device=vi.device), count)
     start = torch.cumsum(count, 0) - count
-    local = torch.arange(int(count.sum())) - start[owner]
+    local = torch.arange(int(count.sum()), device=vi.device) - start[owner]
     px = x0[owner] + local % wx[owner]
     py = y0[owner] + local // wx[owner]
     return vi[owner], gi[owner], px, py
@@ -89,11 +89,12 @@ def rasterize(
     view, gauss, px, py, alpha = view[keep], gauss[keep], px[keep], py[keep], alpha[keep]
     pixel = (view * height + py) * width + px
     # depth order within each view (ties by index), then group pairs by pixel
-    rank = torch.empty((V, N), dtype=torch.long)
+    device = values.device
+    rank = torch.empty((V, N), dtype=torch.long, device=device)
     rank.scatter_(
         1,
         torch.sort(proj.depth.detach(), dim=1, stable=True).indices,
-        torch.arange(N).expand(V, N).contiguous(),
+        torch.arange(N, device=device).expand(V, N).contiguous(),
     )
     order = torch.argsort(pixel * N + rank[view, gauss])
     view, gauss, pixel, alpha = view[order], gauss[order], pixel[order], alpha[order]
@@ -102,15 +103,17 @@ def rasterize(
     csum = torch.cumsum(log_keep, 0)
     first = torch.ones_like(pixel, dtype=torch.bool)
     first[1:] = pixel[1:] != pixel[:-1]
-    seg_start = torch.cummax(torch.where(first, torch.arange(len(pixel)), torch.zeros_like(pixel)), 0).values
+    seg_start = torch.cummax(
+        torch.where(first, torch.arange(len(pixel), device=device), torch.zeros_like(pixel)), 0
+    ).values
     before = csum - log_keep - (csum[seg_start] - log_keep[seg_start])
     T = torch.exp(before)
     included = (T * (1 - alpha)) >= T_MIN  # 3DGS stops before the pair that would drop T below 1e-4
     weight = torch.where(included, alpha * T, torch.zeros_like(alpha))
     image = WeightedScatter.apply(weight, gauss, pixel, values, n_pix)
     depth_v = proj.depth[view, gauss]
-    acc = torch.zeros(n_pix, dtype=values.dtype).index_add(0, pixel, weight)
-    depth_sum = torch.zeros(n_pix, dtype=values.dtype).index_add(0, pixel, weight * depth_v)
+    acc = torch.zeros(n_pix, dtype=values.dtype, device=device).index_add(0, pixel, weight)
+    depth_sum = torch.zeros(n_pix, dtype=values.dtype, device=device).index_add(0, pixel, weight * depth_v)
     if background is not None:
         image = image + (1 - acc)[:, None] * background.reshape(1, C)
     depth = depth_sum / acc.clamp(min=1e-10)

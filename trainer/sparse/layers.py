@@ -12,6 +12,7 @@ import math
 import torch
 from torch import nn
 
+from trainer.sparse import spconv_backend
 from trainer.sparse.kernel_map import Pairs, downsample_map, submanifold_map
 from trainer.sparse.tensor import SparseTensor
 
@@ -22,6 +23,7 @@ class _GatherGemmScatter(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, features, weight, pairs, n_out):  # type: ignore[override]
+        pairs = [(src.to(features.device), dst.to(features.device)) for src, dst in pairs]  # maps live on CPU
         w = weight.reshape(weight.shape[0], -1, weight.shape[-1])  # [out, K, in]
         out = features.new_zeros(n_out, weight.shape[0])
         for k, (src, dst) in enumerate(pairs):
@@ -65,10 +67,17 @@ def _init(weight: torch.Tensor) -> None:
 
 
 class _SparseConvBase(nn.Module):
-    """Weight [out, k, k, k, in] (spconv's layout), optional bias, uniform init scaled by the fan-in."""
+    """Weight [out, k, k, k, in] (spconv's layout), optional bias, uniform init scaled by the fan-in.
 
-    def __init__(self, in_channels: int, out_channels: int, kernel_size: int, bias: bool):
+    backend: "torch", "spconv", or "auto" (spconv for CUDA tensors when installed, else torch)."""
+
+    def __init__(
+        self, in_channels: int, out_channels: int, kernel_size: int, bias: bool, backend: str = "auto"
+    ):
         super().__init__()
+        if backend not in ("auto", "torch", "spconv"):
+            raise ValueError(f"backend must be auto, torch or spconv, got {backend!r}")
+        self.backend = backend
         self.kernel_size = kernel_size
         self.weight = nn.Parameter(
             torch.empty(out_channels, kernel_size, kernel_size, kernel_size, in_channels)
@@ -79,16 +88,34 @@ class _SparseConvBase(nn.Module):
     def _bias(self, out: torch.Tensor) -> torch.Tensor:
         return out if self.bias is None else out + self.bias
 
+    def _use_spconv(self, x: SparseTensor) -> bool:
+        if self.backend == "torch" or len(x.coords) == 0:
+            return False
+        if self.backend == "spconv":
+            if not spconv_backend.available():
+                raise RuntimeError("backend='spconv' needs spconv: pip install 'liftgs[gpu]'")
+            return True
+        return x.features.is_cuda and spconv_backend.available()
+
 
 class SubMConv3d(_SparseConvBase):
     """Submanifold conv: output on the input's sites. kernel 3 or 5 (odd)."""
 
-    def __init__(self, in_channels: int, out_channels: int, kernel_size: int = 3, bias: bool = False):
+    def __init__(
+        self,
+        in_channels: int,
+        out_channels: int,
+        kernel_size: int = 3,
+        bias: bool = False,
+        backend: str = "auto",
+    ):
         if kernel_size % 2 == 0:
             raise ValueError("submanifold kernels must be odd")
-        super().__init__(in_channels, out_channels, kernel_size, bias)
+        super().__init__(in_channels, out_channels, kernel_size, bias, backend)
 
     def forward(self, x: SparseTensor) -> SparseTensor:
+        if self._use_spconv(x):
+            return x.replace(self._bias(spconv_backend.subm_forward(self, x)))
         pairs = submanifold_map(x.coord_set, self.kernel_size)
         return x.replace(self._bias(gather_gemm_scatter(x.features, self.weight, pairs, len(x.coords))))
 
@@ -96,10 +123,13 @@ class SubMConv3d(_SparseConvBase):
 class SparseConv3d(_SparseConvBase):
     """Kernel-2, stride-2 conv: output on floor(p / 2) of the input sites (tensor stride doubles)."""
 
-    def __init__(self, in_channels: int, out_channels: int, bias: bool = False):
-        super().__init__(in_channels, out_channels, 2, bias)
+    def __init__(self, in_channels: int, out_channels: int, bias: bool = False, backend: str = "auto"):
+        super().__init__(in_channels, out_channels, 2, bias, backend)
 
     def forward(self, x: SparseTensor) -> SparseTensor:
+        if self._use_spconv(x):
+            out = spconv_backend.down_forward(self, x)
+            return out.replace(self._bias(out.features))
         coarse, pairs = downsample_map(x.coord_set)
         out = self._bias(gather_gemm_scatter(x.features, self.weight, pairs, len(coarse.coords)))
         return SparseTensor(out, coarse, x.stride * 2, parent=x)
@@ -108,8 +138,8 @@ class SparseConv3d(_SparseConvBase):
 class SparseInverseConv3d(_SparseConvBase):
     """Transposed kernel-2 conv back onto the exact sites of the tensor the matching SparseConv3d read."""
 
-    def __init__(self, in_channels: int, out_channels: int, bias: bool = False):
-        super().__init__(in_channels, out_channels, 2, bias)
+    def __init__(self, in_channels: int, out_channels: int, bias: bool = False, backend: str = "auto"):
+        super().__init__(in_channels, out_channels, 2, bias, backend)
 
     def forward(self, x: SparseTensor) -> SparseTensor:
         if x.parent is None:
@@ -117,6 +147,9 @@ class SparseInverseConv3d(_SparseConvBase):
                 "SparseInverseConv3d needs a tensor made by SparseConv3d (it restores those sites)"
             )
         fine = x.parent
+        if self._use_spconv(x):
+            out = spconv_backend.inverse_forward(self, x)
+            return SparseTensor(self._bias(out), fine.coord_set, fine.stride, fine.parent)
         _, pairs = downsample_map(fine.coord_set)
         out = gather_gemm_scatter(x.features, self.weight, pairs, len(fine.coords), transpose=True)
         return SparseTensor(self._bias(out), fine.coord_set, fine.stride, fine.parent)
