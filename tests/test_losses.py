@@ -1,0 +1,101 @@
+"""Losses: the matcher against brute force over permutations, each loss against hand-computed values,
+SSIM against an independent (scipy) implementation."""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import numpy as np
+import pytest
+import torch
+from scipy.ndimage import gaussian_filter
+
+from trainer.losses.feature import feature_infonce
+from trainer.losses.grounding import dice_loss, mask_bce, soft_token_loss
+from trainer.losses.matching import MatchWeights, hungarian_match, match_cost, pairwise_bce, pairwise_dice
+from trainer.losses.photometric import rgb_loss, ssim
+
+G = torch.Generator().manual_seed(0)
+
+
+def test_pairwise_costs_against_per_pair_formulas():
+    logits = torch.randn(4, 30, generator=G, dtype=torch.float64)
+    targets = (torch.rand(3, 30, generator=G) > 0.5).double()
+    bce, dice = pairwise_bce(logits, targets), pairwise_dice(logits, targets)
+    for i, k in itertools.product(range(4), range(3)):
+        p = torch.sigmoid(logits[i])
+        ref_bce = -(targets[k] * torch.log(p) + (1 - targets[k]) * torch.log(1 - p)).mean()
+        ref_dice = 1 - (2 * (p * targets[k]).sum() + 1) / (p.sum() + targets[k].sum() + 1)
+        assert bce[i, k].item() == pytest.approx(ref_bce.item(), rel=1e-10)
+        assert dice[i, k].item() == pytest.approx(ref_dice.item(), rel=1e-10)
+
+
+@pytest.mark.parametrize(("m", "k"), [(5, 3), (4, 4), (6, 2)])
+def test_hungarian_matches_brute_force(m, k):
+    for trial in range(5):
+        g = torch.Generator().manual_seed(trial)
+        logits = torch.randn(m, 20, generator=g)
+        targets = (torch.rand(k, 20, generator=g) > 0.6).float()
+        corr = torch.randn(m, k + 1, generator=g)
+        cost = match_cost(logits, targets, corr, torch.arange(k), MatchWeights())
+        pred, tgt = hungarian_match(cost)
+        best = min(
+            itertools.permutations(range(m), k), key=lambda rows: sum(cost[r, c] for c, r in enumerate(rows))
+        )
+        assert list(tgt) == list(range(k))
+        assert sum(cost[r, c] for r, c in zip(pred, tgt, strict=True)) == pytest.approx(
+            float(sum(cost[r, c] for c, r in enumerate(best))), abs=1e-6
+        )
+
+
+def test_mask_losses_hand_values():
+    logits = torch.tensor([[0.0, 2.0]])
+    targets = torch.tensor([[1.0, 0.0]])
+    # BCE: (log 2 + log(1 + e^2)) / 2
+    assert mask_bce(logits, targets).item() == pytest.approx((math.log(2) + math.log(1 + math.e**2)) / 2)
+    p = [0.5, 1 / (1 + math.exp(-2))]
+    assert dice_loss(logits, targets).item() == pytest.approx(1 - (2 * 0.5 + 1) / (p[0] + p[1] + 1 + 1))
+    empty = torch.zeros(0, 5)
+    assert mask_bce(empty, empty).item() == 0 and dice_loss(empty, empty).item() == 0
+
+
+def test_soft_token_loss_hand_value():
+    corr = torch.tensor([[2.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, 3.0, 0.0]])  # 2 tokens + no-match
+    loss = soft_token_loss(corr, torch.tensor([2]), torch.tensor([1]), no_match_weight=0.1)
+    lsm = torch.log_softmax(corr, -1)
+    expected = -(0.1 * lsm[0, 2] + 0.1 * lsm[1, 2] + 1.0 * lsm[2, 1]) / 1.2
+    assert loss.item() == pytest.approx(expected.item())
+
+
+def _ssim_scipy(a: np.ndarray, b: np.ndarray) -> float:
+    """Independent SSIM: scipy Gaussian filters (truncate so the window is 11x11), valid region only."""
+    c1, c2 = 0.01**2, 0.03**2
+    vals = []
+    for v in range(a.shape[0]):
+        for c in range(a.shape[3]):
+            x, y = a[v, ..., c], b[v, ..., c]
+
+            def f(t):
+                return gaussian_filter(t, 1.5, truncate=5 / 1.5, mode="constant")[5:-5, 5:-5]
+
+            mx, my = f(x), f(y)
+            sxx, syy, sxy = f(x * x) - mx**2, f(y * y) - my**2, f(x * y) - mx * my
+            vals.append(((2 * mx * my + c1) * (2 * sxy + c2)) / ((mx**2 + my**2 + c1) * (sxx + syy + c2)))
+    return float(np.mean(vals))
+
+
+def test_ssim_against_an_independent_implementation():
+    a = torch.rand(2, 24, 30, 3, generator=G, dtype=torch.float64)
+    b = (a + 0.1 * torch.randn(2, 24, 30, 3, generator=G, dtype=torch.float64)).clamp(0, 1)
+    assert ssim(a, b).item() == pytest.approx(_ssim_scipy(a.numpy(), b.numpy()), rel=1e-6)
+    assert ssim(a, a).item() == pytest.approx(1.0)
+    assert rgb_loss(a, a).item() == pytest.approx(0.0, abs=1e-12)
+
+
+def test_feature_infonce_hand_value():
+    rendered = torch.tensor([[1.0, 0.0], [0.0, 2.0]])
+    bank = torch.tensor([[1.0, 0.0], [0.0, 1.0]])
+    loss = feature_infonce(rendered, torch.tensor([0, 1]), bank)
+    expected = (-math.log(math.e / (math.e + 1)) - math.log(math.e**2 / (1 + math.e**2))) / 2
+    assert loss.item() == pytest.approx(expected)
