@@ -1,0 +1,106 @@
+"""Grounding decoder (UniVLG / Mask2Former style, paper section 3.4 and appendix A.1).
+
+m learnable mask queries and the text tokens form one query sequence. Each layer: masked cross-attention
+of the sequence to the Gaussian tokens (a query attends only to Gaussians its previous mask prediction
+holds; a query whose mask is empty attends everywhere), self-attention over the sequence, FFN, each
+followed by a residual and LayerNorm. After the input projection and after every layer the decoder
+predicts (deep supervision):
+    M = mask_embed(q) . gaussian_tokens^T                       [m, N] mask logits
+    C = normalize(q) . normalize([text tokens; no-match]) / tau  [m, T + 1] correspondence logits
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+@dataclass(frozen=True)
+class DecoderConfig:
+    layers: int = 8
+    width: int = 512
+    queries: int = 256
+    heads: int = 8
+    ffn: int = 2048
+    dropout: float = 0.15
+    text_dim: int = 768
+    temperature: float = 0.07
+
+
+SMALL_DECODER = DecoderConfig(layers=2, width=64, queries=16, heads=4, ffn=128, dropout=0.0, text_dim=64)
+
+
+@dataclass
+class Prediction:
+    """One decoder layer's outputs: masks [m, N] logits, correspondence [m, T+1] logits."""
+
+    masks: torch.Tensor
+    correspondence: torch.Tensor
+
+
+class _Layer(nn.Module):
+    def __init__(self, c: DecoderConfig):
+        super().__init__()
+        self.cross = nn.MultiheadAttention(c.width, c.heads, dropout=c.dropout, batch_first=True)
+        self.self_attn = nn.MultiheadAttention(c.width, c.heads, dropout=c.dropout, batch_first=True)
+        self.ffn = nn.Sequential(
+            nn.Linear(c.width, c.ffn), nn.ReLU(), nn.Dropout(c.dropout), nn.Linear(c.ffn, c.width)
+        )
+        self.norms = nn.ModuleList(nn.LayerNorm(c.width) for _ in range(3))
+        self.drop = nn.Dropout(c.dropout)
+
+    def forward(
+        self, seq: torch.Tensor, memory: torch.Tensor, attn_mask: torch.Tensor | None
+    ) -> torch.Tensor:
+        """seq [S, D], memory [N, D], attn_mask [S, N] bool (True = blocked) or None."""
+        mask = None if attn_mask is None else attn_mask.repeat(self.cross.num_heads, 1, 1)
+        h, _ = self.cross(seq[None], memory[None], memory[None], attn_mask=mask, need_weights=False)
+        seq = self.norms[0](seq + self.drop(h[0]))
+        h, _ = self.self_attn(seq[None], seq[None], seq[None], need_weights=False)
+        seq = self.norms[1](seq + self.drop(h[0]))
+        return self.norms[2](seq + self.drop(self.ffn(seq)))
+
+
+class GroundingDecoder(nn.Module):
+    def __init__(self, gaussian_dim: int, config: DecoderConfig = DecoderConfig()):
+        super().__init__()
+        self.config = config
+        self.queries = nn.Parameter(torch.randn(config.queries, config.width) * 0.02)
+        self.gaussian_proj = nn.Linear(gaussian_dim, config.width)
+        self.text_proj = nn.Linear(config.text_dim, config.width)
+        self.no_match = nn.Parameter(torch.randn(1, config.width) * 0.02)
+        self.layers = nn.ModuleList(_Layer(config) for _ in range(config.layers))
+        self.out_norm = nn.LayerNorm(config.width)
+        self.mask_embed = nn.Sequential(
+            nn.Linear(config.width, config.width), nn.ReLU(), nn.Linear(config.width, config.width)
+        )
+
+    def _predict(self, seq: torch.Tensor, memory: torch.Tensor, n_text: int) -> Prediction:
+        q = self.out_norm(seq[: self.config.queries])
+        text = self.out_norm(seq[self.config.queries :])
+        masks = self.mask_embed(q) @ memory.T
+        tokens = torch.cat([text, self.no_match], dim=0)
+        corr = F.normalize(q, dim=-1) @ F.normalize(tokens, dim=-1).T / self.config.temperature
+        return Prediction(masks, corr)
+
+    def forward(self, gaussian_features: torch.Tensor, text: torch.Tensor) -> list[Prediction]:
+        """gaussian_features [N, gaussian_dim], text [T, text_dim] -> predictions of the input projection and
+        of every layer (the last is the model's output)."""
+        if len(gaussian_features) == 0:
+            raise ValueError("the grounding decoder needs at least one Gaussian (empty point cloud)")
+        memory = self.gaussian_proj(gaussian_features)
+        seq = torch.cat([self.queries, self.text_proj(text)], dim=0)
+        n_text = len(text)
+        outputs = [self._predict(seq, memory, n_text)]
+        for layer in self.layers:
+            # queries attend to the Gaussians of their previous mask; text tokens attend everywhere
+            blocked = torch.zeros(len(seq), len(memory), dtype=torch.bool, device=memory.device)
+            keep = outputs[-1].masks.detach().sigmoid() >= 0.5
+            keep[~keep.any(dim=1)] = True  # an empty mask would block everything
+            blocked[: self.config.queries] = ~keep
+            seq = layer(seq, memory, blocked)
+            outputs.append(self._predict(seq, memory, n_text))
+        return outputs
