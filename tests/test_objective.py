@@ -1,0 +1,96 @@
+"""The training objective end to end on one synthetic sample labeled by the stub bundles: a small model
+overfits it, i.e. the matched queries' rendered masks reach IoU > 0.8 with their pseudo-label masks."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from click.testing import CliRunner
+
+from labeler.cli import main as label_main
+from labeler.fusion.cli import main as fuse_main
+from schemas.store import Store
+from trainer.data.views import make_view, points_in_view
+from trainer.model.lift_gs import LiftGS, small_config
+from trainer.objective import LossWeights, matched_masks, sample_loss
+
+
+@pytest.fixture(scope="module")
+def labeled_store(stub_bundles, synth_scan: Path, tmp_path_factory) -> Store:
+    out = tmp_path_factory.mktemp("train") / "store.zarr"
+    args = [str(synth_scan), "--out", str(out)]
+    result = CliRunner().invoke(
+        label_main,
+        [
+            *args,
+            "--sam",
+            str(stub_bundles["sam-batched"]),
+            "--clip",
+            str(stub_bundles["clip"]),
+            "--frame-stride",
+            "3",
+            "--set",
+            "amg.points_per_side=16",
+        ],
+    )
+    assert result.exit_code == 0, result.output
+    assert CliRunner().invoke(fuse_main, args).exit_code == 0
+    return Store.open(out)
+
+
+def test_loss_terms_are_finite_and_switchable(labeled_store):
+    scene = labeled_store.scene("synth0000_00")
+    view, queries = make_view(
+        scene.frame(0), scene.segments(0), 40, 30, min_pixels=30, rng=np.random.default_rng(0)
+    )
+    chunk = scene.chunk(0)
+    keep = points_in_view(chunk.xyz, view)
+    torch.manual_seed(0)
+    model = LiftGS(small_config(queries.shape[1]))
+    out = model(
+        torch.from_numpy(chunk.xyz[keep]),
+        torch.from_numpy(chunk.rgb[keep]),
+        torch.tensor([0, len(keep)]),
+        [queries],
+    )[0]
+    terms = sample_loss(out, [view], queries, LossWeights(pixels=600))
+    assert set(terms) == {"mask_bce", "dice", "token", "rgb", "feature", "total"}
+    assert all(torch.isfinite(v) for v in terms.values())
+    off = sample_loss(out, [view], queries, LossWeights(pixels=600, rgb=0.0, feature=0.0))
+    assert set(off) == {"mask_bce", "dice", "token", "total"}
+    terms["total"].backward()
+    assert all(p.grad is not None for p in model.decoder.parameters() if p.requires_grad)
+
+
+@pytest.mark.slow  # about 3 minutes on 2 cores: `make test-slow`
+def test_small_model_overfits_one_sample(labeled_store):
+    scene = labeled_store.scene("synth0000_00")
+    view, queries = make_view(
+        scene.frame(0), scene.segments(0), 48, 36, min_pixels=40, rng=np.random.default_rng(0)
+    )
+    assert len(queries) >= 3
+    chunk = scene.chunk(0)
+    keep = points_in_view(chunk.xyz, view)
+    xyz, rgb = torch.from_numpy(chunk.xyz[keep]), torch.from_numpy(chunk.rgb[keep])
+    torch.manual_seed(0)
+    model = LiftGS(small_config(queries.shape[1]))
+    optimiser = torch.optim.AdamW(model.parameters(), lr=1e-3, weight_decay=1e-4)
+    weights = LossWeights(pixels=48 * 36)
+    generator = torch.Generator().manual_seed(0)
+    offsets = torch.tensor([0, len(xyz)])
+    first = None
+    for _ in range(150):
+        terms = sample_loss(model(xyz, rgb, offsets, [queries])[0], [view], queries, weights, generator)
+        first = first if first is not None else terms["total"].item()
+        optimiser.zero_grad()
+        terms["total"].backward()
+        optimiser.step()
+    model.eval()
+    with torch.no_grad():
+        probs, targets = matched_masks(model(xyz, rgb, offsets, [queries])[0], view)
+    iou = ((probs > 0.5) & targets).sum((1, 2)).float() / ((probs > 0.5) | targets).sum((1, 2)).float()
+    assert terms["total"].item() < 0.3 * first
+    assert torch.all(iou > 0.8), iou

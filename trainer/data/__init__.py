@@ -1,0 +1,1 @@
+"""Training samples from the shard store (DESIGN section 10)."""

@@ -1,0 +1,60 @@
+"""Target views and pseudo-queries from stored frames (paper appendix A.1): the frame's image and
+Semantics resized to the render resolution, up to `max_segments` random segments of at least
+`min_pixels` pixels (at that resolution) as the pseudo-language queries (their CLIP features) and their
+target 2D masks. Sampling a random subset matters: with every segment as a query, the model could just
+reconstruct the image."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import torch
+
+from schemas.frame import scale_intrinsics
+from schemas.reader import Segments, StoredFrame
+from trainer.objective import View
+
+
+def make_view(
+    frame: StoredFrame,
+    segments: Segments,
+    width: int,
+    height: int,
+    *,
+    max_segments: int = 8,
+    min_pixels: int = 1024,
+    rng: np.random.Generator,
+) -> tuple[View, torch.Tensor]:
+    """-> (View at width x height, query features [S,F] float32 of its sampled segments)."""
+    h0, w0 = frame.color.shape[:2]
+    image = cv2.resize(frame.color, (width, height), interpolation=cv2.INTER_AREA).astype(np.float32) / 255.0
+    semantics = cv2.resize(frame.semantics, (width, height), interpolation=cv2.INTER_NEAREST)
+    K = scale_intrinsics(frame.K_color, (w0, h0), (width, height))
+    counts = np.bincount(semantics[semantics >= 0].ravel(), minlength=len(segments.features))
+    eligible = np.flatnonzero(counts >= min_pixels)
+    chosen = rng.permutation(eligible)[:max_segments] if len(eligible) else eligible
+    lookup = np.full(len(segments.features) + 1, -1, np.int64)  # index -1 (no segment) maps to -1
+    lookup[chosen] = np.arange(len(chosen))
+    pixel_segment = lookup[semantics]
+    masks = np.stack([semantics == s for s in chosen]) if len(chosen) else np.zeros((0, height, width), bool)
+    view = View(
+        image=torch.from_numpy(image),
+        cam_to_world=torch.from_numpy(frame.cam_to_world),
+        K=torch.from_numpy(K),
+        masks=torch.from_numpy(masks),
+        tokens=torch.arange(len(chosen)),
+        pixel_segment=torch.from_numpy(pixel_segment),
+    )
+    return view, torch.from_numpy(segments.features[chosen].astype(np.float32))
+
+
+def points_in_view(xyz: np.ndarray, view: View, margin: float = 0.1) -> np.ndarray:
+    """Indices of the points [P,3] that project inside the view (grown by `margin` of its size), in front."""
+    world_to_cam = np.linalg.inv(view.cam_to_world.numpy())
+    cam = xyz @ world_to_cam[:3, :3].T + world_to_cam[:3, 3]
+    K = view.K.numpy()
+    z = np.maximum(cam[:, 2], 1e-6)
+    u, v = K[0, 0] * cam[:, 0] / z + K[0, 2], K[1, 1] * cam[:, 1] / z + K[1, 2]
+    h, w = view.image.shape[:2]
+    mu, mv = margin * w, margin * h
+    return np.flatnonzero((cam[:, 2] > 0.05) & (u > -mu) & (u < w + mu) & (v > -mv) & (v < h + mv))

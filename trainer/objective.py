@@ -1,0 +1,137 @@
+"""The LIFT-GS training objective for one sample: render the predicted masks (every decoder layer), RGB
+and features into the target views, Hungarian-match predictions to the sampled segments on sampled pixels,
+then mask BCE x15 + dice x6 + soft-token CE x2 per layer (deep supervision), L1 + SSIM x1, feature
+InfoNCE x0.1 (paper appendix A.1). Every term can be switched off (weight 0), as in the paper's ablation.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+
+from trainer.losses.feature import feature_infonce
+from trainer.losses.grounding import dice_loss, mask_bce, soft_token_loss
+from trainer.losses.matching import MatchWeights, hungarian_match, match_cost
+from trainer.losses.photometric import rgb_loss
+from trainer.model.lift_gs import SampleOutput
+from trainer.render import render
+
+
+@dataclass(frozen=True)
+class LossWeights:
+    mask_bce: float = 15.0
+    dice: float = 6.0
+    token: float = 2.0
+    rgb: float = 1.0
+    feature: float = 0.1
+    no_match: float = 0.1  # weight of unmatched queries' no-match target in the token loss
+    match: MatchWeights = field(default_factory=MatchWeights)
+    pixels: int = 4096  # pixels sampled per view for matching and the mask losses
+
+
+@dataclass
+class View:
+    """A target view: image [H,W,3] float 0-1, cam_to_world [4,4], K [3,3] at (W,H), segment masks [S,H,W]
+    bool of the sampled segments, their query-token indices [S] int64, the per-pixel segment row into
+    `bank` for the feature loss [H,W] int64 (-1 = none)."""
+
+    image: torch.Tensor
+    cam_to_world: torch.Tensor
+    K: torch.Tensor
+    masks: torch.Tensor
+    tokens: torch.Tensor
+    pixel_segment: torch.Tensor
+
+
+def sample_loss(
+    out: SampleOutput,
+    views: list[View],
+    bank: torch.Tensor,
+    weights: LossWeights,
+    generator: torch.Generator | None = None,
+    backend: str = "auto",
+) -> dict[str, torch.Tensor]:
+    """Loss terms of one sample (each already weighted) and their sum under "total".
+
+    bank [U,F]: the unique segment features of the batch (feature-loss negatives)."""
+    g = out.gaussians
+    layers = out.predictions
+    m = layers[0].masks.shape[0]
+    mask_probs = torch.cat([p.masks.sigmoid().T for p in layers], dim=1)  # [N, L*m]
+    values = torch.cat([mask_probs, g.rgb, g.features], dim=1)
+    h, w = views[0].image.shape[:2]
+    rendered = render(
+        g.means,
+        g.quats,
+        g.scales,
+        g.opacities,
+        values,
+        torch.stack([v.cam_to_world for v in views]).float(),
+        torch.stack([v.K for v in views]).float(),
+        w,
+        h,
+        backend=backend,
+    ).values  # [V,H,W,C]
+    n_mask = len(layers) * m
+    terms: dict[str, torch.Tensor] = {}
+    zero = rendered.sum() * 0.0
+    bce_sum, dice_sum, token_sum = zero, zero, zero
+    for v, view in enumerate(views):
+        flat = rendered[v].reshape(h * w, -1)
+        pix = torch.randperm(h * w, generator=generator)[: weights.pixels]
+        targets = view.masks.reshape(len(view.masks), -1)[:, pix].float()  # [S,P]
+        for layer, pred in enumerate(layers):
+            prob = flat[pix, layer * m : (layer + 1) * m].T.clamp(1e-6, 1 - 1e-6)  # [m,P]
+            logits = torch.logit(prob)
+            if len(targets):
+                cost = match_cost(logits, targets, pred.correspondence, view.tokens, weights.match)
+                rows, cols = hungarian_match(cost)
+                rows_t, cols_t = torch.from_numpy(rows), torch.from_numpy(cols)
+                bce_sum = bce_sum + mask_bce(logits[rows_t], targets[cols_t])
+                dice_sum = dice_sum + dice_loss(logits[rows_t], targets[cols_t])
+                matched_tokens = view.tokens[cols_t]
+            else:
+                rows_t = torch.zeros(0, dtype=torch.long)
+                matched_tokens = torch.zeros(0, dtype=torch.long)
+            token_sum = token_sum + soft_token_loss(
+                pred.correspondence, rows_t, matched_tokens, weights.no_match
+            )
+    n = len(views) * len(layers)
+    terms["mask_bce"] = weights.mask_bce * bce_sum / n
+    terms["dice"] = weights.dice * dice_sum / n
+    terms["token"] = weights.token * token_sum / n
+    if weights.rgb:
+        terms["rgb"] = weights.rgb * rgb_loss(
+            rendered[..., n_mask : n_mask + 3], torch.stack([v.image for v in views])
+        )
+    if weights.feature and len(bank):
+        feats = rendered[..., n_mask + 3 :].reshape(-1, bank.shape[1])
+        seg = torch.cat([v.pixel_segment.reshape(-1) for v in views])
+        keep = seg >= 0
+        terms["feature"] = weights.feature * feature_infonce(feats[keep], seg[keep], bank)
+    terms["total"] = sum(terms.values())
+    return terms
+
+
+def matched_masks(out: SampleOutput, view: View, backend: str = "auto") -> tuple[torch.Tensor, torch.Tensor]:
+    """The last layer's rendered mask probabilities [S,H,W] of the queries matched (on all pixels) to the
+    view's segments, and the segments' masks [S,H,W]; for evaluating how well masks were learned."""
+    g, pred = out.gaussians, out.predictions[-1]
+    h, w = view.image.shape[:2]
+    probs = render(
+        g.means,
+        g.quats,
+        g.scales,
+        g.opacities,
+        pred.masks.sigmoid().T.contiguous(),
+        view.cam_to_world[None].float(),
+        view.K[None].float(),
+        w,
+        h,
+        backend=backend,
+    ).values[0]
+    probs = probs.reshape(h * w, -1).T.clamp(1e-6, 1 - 1e-6)
+    targets = view.masks.reshape(len(view.masks), -1).float()
+    rows, cols = hungarian_match(match_cost(torch.logit(probs), targets, pred.correspondence, view.tokens))
+    return probs[rows].reshape(-1, h, w), view.masks[cols]
