@@ -4,8 +4,8 @@
 3. read every scan back through the scan readers, prompt the stub SAM inside each ground-truth object and
 match stub-CLIP crop embeddings against colour words, 4. label every 3rd frame with the stub bundles
 into demo-out/store.zarr (liftgs-label), 5. fuse the depth into 5 cm point chunks in the same store
-(liftgs-fuse) with a PLY per scene, 6. write demo-out/REPORT.md.
-Training and queries join here as their issues land.
+(liftgs-fuse) with a PLY per scene, 6. pretrain a small model briefly (liftgs-train), 7. write
+demo-out/REPORT.md. Queries and evaluation join here as their issue lands.
 """
 
 from __future__ import annotations
@@ -29,6 +29,8 @@ from labeler.synth.cli import scene_name
 from labeler.synth.scan import SynthOptions, read_ground_truth, write_synthetic_scan
 from schemas.store import Store
 from schemas.validate import validate_store
+from trainer.data.dataset import DataConfig
+from trainer.train import TrainConfig, train
 
 
 def interior_point(mask: np.ndarray) -> tuple[float, float]:
@@ -113,17 +115,18 @@ def instance_purity(xyz: np.ndarray, instance: np.ndarray, gt: dict) -> float:
 @click.option("--out", default="demo-out", show_default=True, type=click.Path(file_okay=False))
 @click.option("--scenes", default=2, show_default=True)
 @click.option("--frames", default=12, show_default=True)
-def main(out: str, scenes: int, frames: int) -> None:
+@click.option("--train-steps", default=20, show_default=True)
+def main(out: str, scenes: int, frames: int, train_steps: int) -> None:
     """Run the demo into OUT and print a summary."""
     start = time.perf_counter()
     root = Path(out)
     opts = SynthOptions(frames=frames, width=640, height=480, depth_width=640, depth_height=480)
-    click.echo(f"[1/6] synthesizing {scenes} room(s) of {frames} frames into {root / 'scans'}")
+    click.echo(f"[1/7] synthesizing {scenes} room(s) of {frames} frames into {root / 'scans'}")
     scans = [write_synthetic_scan(root / "scans" / scene_name(i), i, opts) for i in range(scenes)]
-    click.echo(f"[2/6] building stub bundles into {root / 'bundles'}")
+    click.echo(f"[2/7] building stub bundles into {root / 'bundles'}")
     bundles = build_stubs(root / "bundles")
     sam, clip = SamBundle(bundles["sam-batched"]), ClipBundle(bundles["clip"])
-    click.echo("[3/6] reading the scans back and checking the stub bundles on them")
+    click.echo("[3/7] reading the scans back and checking the stub bundles on them")
     lines = [
         "# liftgs demo report",
         "",
@@ -159,7 +162,7 @@ def main(out: str, scenes: int, frames: int) -> None:
             f"  {scan.name}: {report.summary()}; stub SAM IoU min {min(ious):.3f} mean {np.mean(ious):.3f}; "
             f"CLIP colour match {hits}/{checked}"
         )
-    click.echo(f"[4/6] labeling every 3rd frame with the stub SAM + CLIP into {root / 'store.zarr'}")
+    click.echo(f"[4/7] labeling every 3rd frame with the stub SAM + CLIP into {root / 'store.zarr'}")
     store = Store.create(root / "store.zarr")
     config = load_label_config(overrides=["amg.points_per_side=16"])
     lines += [
@@ -178,7 +181,7 @@ def main(out: str, scenes: int, frames: int) -> None:
             f"  {scan.name}: {stats.labeled} frames, {stats.segments / max(stats.labeled, 1):.1f} "
             f"segments/frame, {covered}/{total} ground-truth objects covered by a segment (IoU >= 0.8)"
         )
-    click.echo(f"[5/6] fusing depth into {root / 'store.zarr'}")
+    click.echo(f"[5/7] fusing depth into {root / 'store.zarr'}")
     lines += [
         "",
         "| scan | points in | 5 cm voxels | chunks | objects with points | instance purity |",
@@ -205,7 +208,22 @@ def main(out: str, scenes: int, frames: int) -> None:
     click.echo(
         f"  store {'valid' if not problems else 'INVALID: ' + '; '.join(problems)}; PLYs in {root / 'ply'}"
     )
-    click.echo("[6/6] writing the report")
+    click.echo(f"[6/7] pretraining a small LIFT-GS briefly with render supervision into {root / 'run'}")
+    train_config = TrainConfig(
+        steps=train_steps,
+        checkpoint_every=train_steps,
+        warmup=2,
+        lr=1e-3,
+        data=DataConfig(width=48, height=36, min_pixels=30),
+    )
+    losses = train([store], root / "run", train_config, progress=False)
+    head, tail = np.mean(losses[:3]), np.mean(losses[-3:])
+    click.echo(f"  {train_steps} steps: loss {head:.3f} (first 3) -> {tail:.3f} (last 3)")
+    lines += [
+        "",
+        f"Pretraining ({train_steps} steps, small model, 48x36 renders): loss {head:.3f} -> {tail:.3f}",
+    ]
+    click.echo("[7/7] writing the report")
     lines += ["", f"Total time: {time.perf_counter() - start:.1f} s", ""]
     (root / "REPORT.md").write_text("\n".join(lines))
     click.echo(f"done in {time.perf_counter() - start:.1f} s: {root / 'REPORT.md'}")
