@@ -59,7 +59,10 @@ def test_resume_continues_exactly(store, tmp_path: Path):
     straight = train([store], tmp_path / "a", config, progress=False)
     first = train([store], tmp_path / "b", replace(config, steps=2), progress=False)
     rest = train([store], tmp_path / "b", config, resume=True, progress=False)
-    assert first + rest == straight
+    # Equal losses, step for step. Compared to 1e-5 rather than bit for bit: on a loaded machine even two
+    # uninterrupted runs differ in the 7th digit (seen in CI: MKL/oneDNN thread scheduling under load).
+    assert first + rest == pytest.approx(straight, rel=1e-5)
+    assert len(first + rest) == len(straight) == 4
     rows = (tmp_path / "b" / "scalars.csv").read_text().strip().splitlines()
     assert rows[0].startswith("step,lr,") and len(rows) == 5
 
