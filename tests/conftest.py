@@ -43,3 +43,32 @@ def synth_scan_full_res(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
     opts = SynthOptions(frames=4, width=640, height=480, depth_width=640, depth_height=480, objects=6)
     return write_synthetic_scan(tmp_path_factory.mktemp("synth_full") / "synth0001_00", 1, opts)
+
+
+@pytest.fixture(scope="session")
+def labeled_store(stub_bundles, synth_scan, tmp_path_factory):
+    """The synthetic scan labeled with the stub bundles, fused with training windows (3 frames, stride 2)."""
+    from click.testing import CliRunner
+
+    from labeler.cli import main as label_main
+    from labeler.fusion.cli import main as fuse_main
+    from schemas.store import Store
+
+    out = tmp_path_factory.mktemp("labeled") / "store.zarr"
+    args = [str(synth_scan), "--out", str(out)]
+    result = CliRunner().invoke(
+        label_main,
+        [
+            *args,
+            "--sam",
+            str(stub_bundles["sam-batched"]),
+            "--clip",
+            str(stub_bundles["clip"]),
+            "--set",
+            "amg.points_per_side=16",
+        ],
+    )
+    assert result.exit_code == 0, result.output
+    result = CliRunner().invoke(fuse_main, [*args, "--window", "3", "--window-stride", "2"])
+    assert result.exit_code == 0, result.output
+    return Store.open(out)

@@ -3,42 +3,13 @@ overfits it, i.e. the matched queries' rendered masks reach IoU > 0.8 with their
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 import torch
-from click.testing import CliRunner
 
-from labeler.cli import main as label_main
-from labeler.fusion.cli import main as fuse_main
-from schemas.store import Store
 from trainer.data.views import make_view, points_in_view
 from trainer.model.lift_gs import LiftGS, small_config
 from trainer.objective import LossWeights, matched_masks, sample_loss
-
-
-@pytest.fixture(scope="module")
-def labeled_store(stub_bundles, synth_scan: Path, tmp_path_factory) -> Store:
-    out = tmp_path_factory.mktemp("train") / "store.zarr"
-    args = [str(synth_scan), "--out", str(out)]
-    result = CliRunner().invoke(
-        label_main,
-        [
-            *args,
-            "--sam",
-            str(stub_bundles["sam-batched"]),
-            "--clip",
-            str(stub_bundles["clip"]),
-            "--frame-stride",
-            "3",
-            "--set",
-            "amg.points_per_side=16",
-        ],
-    )
-    assert result.exit_code == 0, result.output
-    assert CliRunner().invoke(fuse_main, args).exit_code == 0
-    return Store.open(out)
 
 
 def test_loss_terms_are_finite_and_switchable(labeled_store):

@@ -9,56 +9,28 @@ from pathlib import Path
 import pytest
 from click.testing import CliRunner
 
-from labeler.cli import main as label_main
-from labeler.fusion.cli import main as fuse_main
-from schemas.store import Store
 from trainer.data.dataset import DataConfig, StoreDataset, index_samples
 from trainer.train import TrainConfig, TrainingDivergedError, train
 
 DATA = DataConfig(width=32, height=24, min_pixels=20)
 
 
-@pytest.fixture(scope="module")
-def store(stub_bundles, synth_scan: Path, tmp_path_factory) -> Store:
-    out = tmp_path_factory.mktemp("train-store") / "store.zarr"
-    args = [str(synth_scan), "--out", str(out)]
-    assert (
-        CliRunner()
-        .invoke(
-            label_main,
-            [
-                *args,
-                "--sam",
-                str(stub_bundles["sam-batched"]),
-                "--clip",
-                str(stub_bundles["clip"]),
-                "--set",
-                "amg.points_per_side=12",
-            ],
-        )
-        .exit_code
-        == 0
-    )
-    assert CliRunner().invoke(fuse_main, [*args, "--window", "3", "--window-stride", "2"]).exit_code == 0
-    return Store.open(out)
-
-
-def test_samples_index_windows_and_split_by_rank(store):
-    refs = index_samples([store])
+def test_samples_index_windows_and_split_by_rank(labeled_store):
+    refs = index_samples([labeled_store])
     assert refs and all(r.chunk > 0 for r in refs)  # window chunks when the scene has them
-    a = StoreDataset([store], DATA, rank=0, world=2)
-    b = StoreDataset([store], DATA, rank=1, world=2)
+    a = StoreDataset([labeled_store], DATA, rank=0, world=2)
+    b = StoreDataset([labeled_store], DATA, rank=1, world=2)
     ia, ib = iter(a), iter(b)
     pos_a = [next(ia)[0] for _ in range(3)]
     pos_b = [next(ib)[0] for _ in range(3)]
     assert not set(pos_a) & set(pos_b), "ranks see disjoint samples"
 
 
-def test_resume_continues_exactly(store, tmp_path: Path):
+def test_resume_continues_exactly(labeled_store, tmp_path: Path):
     config = TrainConfig(steps=4, checkpoint_every=2, warmup=2, lr=1e-3, data=DATA)
-    straight = train([store], tmp_path / "a", config, progress=False)
-    first = train([store], tmp_path / "b", replace(config, steps=2), progress=False)
-    rest = train([store], tmp_path / "b", config, resume=True, progress=False)
+    straight = train([labeled_store], tmp_path / "a", config, progress=False)
+    first = train([labeled_store], tmp_path / "b", replace(config, steps=2), progress=False)
+    rest = train([labeled_store], tmp_path / "b", config, resume=True, progress=False)
     # Equal losses, step for step. Compared to 1e-5 rather than bit for bit: on a loaded machine even two
     # uninterrupted runs differ in the 7th digit (seen in CI: MKL/oneDNN thread scheduling under load).
     assert first + rest == pytest.approx(straight, rel=1e-5)
@@ -68,14 +40,14 @@ def test_resume_continues_exactly(store, tmp_path: Path):
 
 
 @pytest.mark.slow  # about 2 minutes on 2 cores
-def test_loss_falls(store, tmp_path: Path):
+def test_loss_falls(labeled_store, tmp_path: Path):
     config = TrainConfig(steps=30, checkpoint_every=30, warmup=3, lr=1e-3, data=DATA)
-    losses = train([store], tmp_path / "run", config, progress=False)
+    losses = train([labeled_store], tmp_path / "run", config, progress=False)
     assert sum(losses[-5:]) / 5 < 0.8 * sum(losses[:5]) / 5
     assert (tmp_path / "run" / "checkpoint.pt").exists()
 
 
-def test_non_finite_loss_names_step_and_scene(store, tmp_path: Path, monkeypatch):
+def test_non_finite_loss_names_step_and_scene(labeled_store, tmp_path: Path, monkeypatch):
     import trainer.train as train_module
 
     real = train_module.sample_loss
@@ -89,17 +61,17 @@ def test_non_finite_loss_names_step_and_scene(store, tmp_path: Path, monkeypatch
     with pytest.raises(
         TrainingDivergedError, match=r"step 0 on scene synth0000_00.*last good checkpoint: none yet"
     ):
-        train([store], tmp_path / "nan", TrainConfig(steps=2, data=DATA), progress=False)
+        train([labeled_store], tmp_path / "nan", TrainConfig(steps=2, data=DATA), progress=False)
 
 
-def test_train_cli(store, tmp_path: Path):
+def test_train_cli(labeled_store, tmp_path: Path):
     from trainer.cli import main as train_main
 
     config = tmp_path / "train.json"
     config.write_text('{"lr": 0.001, "warmup": 1, "data": {"width": 32, "height": 24, "min_pixels": 20}}')
     args = [
         "--store",
-        str(store.root),
+        str(labeled_store.root),
         "--out",
         str(tmp_path / "run"),
         "--config",
