@@ -23,16 +23,8 @@ from labeler.scans import FrameError, FrameRecord, OnError, ScanReader
 from labeler.segments import frame_segments
 from schemas import TOOL_VERSION
 from schemas.frame import Frame, scale_intrinsics
+from schemas.layout import PER_FRAME_ARRAYS
 from schemas.store import Store
-
-PER_FRAME = (
-    "frames/cam_to_world",
-    "frames/K_color",
-    "frames/K_depth",
-    "frames/color",
-    "frames/depth",
-    "semantics",
-)
 
 
 @dataclass
@@ -139,7 +131,7 @@ def label_scan(
                 "frames/depth": item.depth,
                 "semantics": segs.semantics,
             }
-            for name in PER_FRAME:
+            for name in PER_FRAME_ARRAYS:
                 if name not in appenders:
                     value = rows[name]
                     appenders[name] = writer.appender(

@@ -62,6 +62,16 @@ POINTS: dict[str, ArraySpec] = {
     "gt_label": ArraySpec("int32", ("P",), required=False),
 }
 
+# labels arrays with one row per frame, written frame by frame (one chunk per frame)
+PER_FRAME_ARRAYS = (
+    "frames/cam_to_world",
+    "frames/K_color",
+    "frames/K_depth",
+    "frames/color",
+    "frames/depth",
+    "semantics",
+)
+
 PART_LAYOUTS: dict[str, dict[str, ArraySpec]] = {"labels": LABELS, "points": POINTS}
 
 # offset array -> (symbol of the ragged dimension it indexes, arrays whose rows it slices)

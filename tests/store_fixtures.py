@@ -8,6 +8,7 @@ import time
 
 import numpy as np
 
+from schemas.layout import PER_FRAME_ARRAYS
 from schemas.store import Store
 
 T, H, W, h, w, F = 5, 12, 16, 6, 8, 8
@@ -34,20 +35,12 @@ def write_labels(store: Store, scene: str, seed: int = 0, sleep: float = 0.0) ->
     }
     ids = [f"frame-{2 * t:06d}" for t in range(T)]
     with store.write_part(scene, "labels", source_layout="scannet", source_path=f"/scans/{scene}") as writer:
-        per_frame = [
-            "frames/cam_to_world",
-            "frames/K_color",
-            "frames/K_depth",
-            "frames/color",
-            "frames/depth",
-            "semantics",
-        ]
         apps = {
             k: writer.appender(k, str(data[k].dtype), data[k].shape[1:], chunk_rows=1, shard_rows=2)
-            for k in per_frame
+            for k in PER_FRAME_ARRAYS
         }
         for t in range(T):
-            for k in per_frame:
+            for k in PER_FRAME_ARRAYS:
                 apps[k].append(data[k][t : t + 1])
             writer.record_frame(2 * t, ids[t], "ok", seconds=0.1)
             time.sleep(sleep)
