@@ -6,28 +6,28 @@ from __future__ import annotations
 from dataclasses import replace
 from pathlib import Path
 
+import cv2
 import pytest
+import torch
 from click.testing import CliRunner
 
-from trainer.data.dataset import DataConfig, StoreDataset, index_samples
+from trainer.data.dataset import DataConfig
 from trainer.train import TrainConfig, TrainingDivergedError, train
 
 DATA = DataConfig(width=32, height=24, min_pixels=20)
 
 
-def test_samples_index_windows_and_split_by_rank(labeled_store):
-    refs = index_samples([labeled_store])
-    assert refs and all(r.chunk > 0 for r in refs)  # window chunks when the scene has them
-    a = StoreDataset([labeled_store], DATA, rank=0, world=2)
-    b = StoreDataset([labeled_store], DATA, rank=1, world=2)
-    ia, ib = iter(a), iter(b)
-    pos_a = [next(ia)[0] for _ in range(3)]
-    pos_b = [next(ib)[0] for _ in range(3)]
-    assert not set(pos_a) & set(pos_b), "ranks see disjoint samples"
-
-
 def test_resume_continues_exactly(labeled_store, tmp_path: Path):
-    config = TrainConfig(steps=4, checkpoint_every=2, warmup=2, lr=1e-3, data=DATA)
+    # batches of two 2-view samples, loaded by a worker process, augmented
+    config = TrainConfig(
+        steps=4,
+        checkpoint_every=2,
+        warmup=2,
+        lr=1e-3,
+        batch_size=2,
+        num_workers=1,
+        data=replace(DATA, views=2),
+    )
     straight = train([labeled_store], tmp_path / "a", config, progress=False)
     first = train([labeled_store], tmp_path / "b", replace(config, steps=2), progress=False)
     rest = train([labeled_store], tmp_path / "b", config, resume=True, progress=False)
@@ -87,3 +87,44 @@ def test_train_cli(labeled_store, tmp_path: Path):
     bad.write_text('{"learning_rate": 1}')
     result = CliRunner().invoke(train_main, [*args[:-4], "--config", str(bad)])
     assert result.exit_code != 0 and "unknown settings ['learning_rate']" in result.output
+
+
+def test_previews_and_tensorboard(labeled_store, tmp_path: Path):
+    config = TrainConfig(steps=2, preview_every=2, warmup=1, data=DATA)
+    train([labeled_store], tmp_path / "run", config, progress=False)
+    previews = sorted((tmp_path / "run" / "previews").glob("*.png"))
+    assert [p.name for p in previews] == ["step_000001.png", "step_000002.png"]
+    panel = cv2.imread(str(previews[-1]))
+    assert panel.shape == (DATA.height, 4 * DATA.width, 3)
+    assert panel[:, : DATA.width].std() > 5, "the target image is not blank"
+    accumulator = pytest.importorskip("tensorboard.backend.event_processing.event_accumulator")
+    events = accumulator.EventAccumulator(str(tmp_path / "run" / "tensorboard"))
+    events.Reload()
+    assert [e.step for e in events.Scalars("loss/total")] == [1, 2]
+
+
+def test_torchrun_two_processes_gloo(labeled_store, tmp_path: Path):
+    """`torchrun --nproc-per-node 2` on CPU: ranks train on disjoint samples, stay in sync (checked at the
+    end of train), rank 0 alone writes the checkpoint and the scalars, averaged over the ranks."""
+    import socket
+    import subprocess
+    import sys
+
+    config = tmp_path / "train.json"
+    config.write_text(
+        '{"warmup": 1, "preview_every": 0, "data": {"width": 32, "height": 24, "min_pixels": 20}}'
+    )
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    command = [
+        sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-addr", "127.0.0.1",
+        "--master-port", str(port), "-m", "trainer.cli", "--store", str(labeled_store.root),
+        "--out", str(tmp_path / "run"), "--config", str(config), "--steps", "2",
+    ]  # fmt: skip
+    done = subprocess.run(command, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert done.stdout.count("trained to step 2") == 1, "rank 0 reports"
+    state = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)
+    assert state["world"] == 2 and len(state["generators"]) == 2 and state["position"] == [0, 2]
+    assert len((tmp_path / "run" / "scalars.csv").read_text().strip().splitlines()) == 3

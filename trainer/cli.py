@@ -1,8 +1,11 @@
-"""`liftgs-train --store STORE [--store ...] --out RUN [--config FILE] [--steps N] [--resume]`."""
+"""`liftgs-train --store STORE [--store ...] --out RUN [--config FILE] [--steps N] [--resume]`.
+
+Data-parallel: `torchrun --nproc-per-node N -m trainer.cli ...` (or `$(which liftgs-train)`)."""
 
 from __future__ import annotations
 
 import json
+import os
 import sys
 from dataclasses import fields, replace
 from pathlib import Path
@@ -10,7 +13,9 @@ from pathlib import Path
 import click
 
 from schemas.store import Store, StoreError
+from trainer.data.augment import AugmentConfig
 from trainer.data.dataset import DataConfig
+from trainer.losses.matching import MatchWeights
 from trainer.objective import LossWeights
 from trainer.train import TrainConfig, TrainingDivergedError, train
 
@@ -28,11 +33,28 @@ def load_train_config(path: str | None) -> TrainConfig:
     unknown = set(data) - known
     if unknown:
         raise click.BadParameter(f"{path}: unknown settings {sorted(unknown)} (known: {sorted(known)})")
-    nested = {"data": DataConfig, "losses": LossWeights}
-    for key, cls in nested.items():
-        if key in data:
-            data[key] = cls(**data[key])
-    return replace(config, **data)
+    try:
+        if "data" in data:
+            data["data"] = _data_config(data["data"])
+        if "losses" in data:
+            losses = dict(data["losses"])
+            if "match" in losses:
+                losses["match"] = MatchWeights(**losses["match"])
+            data["losses"] = LossWeights(**losses)
+        return replace(config, **data)
+    except TypeError as exc:
+        raise click.BadParameter(f"{path}: {exc}") from None
+
+
+def _data_config(settings: dict) -> DataConfig:
+    settings = dict(settings)
+    augment = settings.get("augment", {})
+    if augment is not None:
+        augment = dict(augment)
+        if "scale" in augment:
+            augment["scale"] = tuple(augment["scale"])
+        settings["augment"] = AugmentConfig(**augment)
+    return DataConfig(**settings)
 
 
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})
@@ -45,6 +67,8 @@ def load_train_config(path: str | None) -> TrainConfig:
 @click.option("--config", "config_path", default=None, type=click.Path(dir_okay=False, exists=True))
 @click.option("--steps", type=int, default=None, help="Total steps (overrides the config).")
 @click.option("--model", type=click.Choice(["small", "paper"]), default=None, help="Model size.")
+@click.option("--batch-size", type=int, default=None, help="Samples per step and rank.")
+@click.option("--device", default=None, help="auto (CUDA when available), cpu, cuda, cuda:N.")
 @click.option("--resume", is_flag=True, help="Continue from RUN/checkpoint.pt exactly.")
 def main(
     stores: tuple[str, ...],
@@ -52,14 +76,14 @@ def main(
     config_path: str | None,
     steps: int | None,
     model: str | None,
+    batch_size: int | None,
+    device: str | None,
     resume: bool,
 ) -> None:
     """Train LIFT-GS with render supervision on the labeled, fused scenes of the stores."""
     config = load_train_config(config_path)
-    if steps is not None:
-        config = replace(config, steps=steps)
-    if model is not None:
-        config = replace(config, model=model)
+    overrides = {"steps": steps, "model": model, "batch_size": batch_size, "device": device}
+    config = replace(config, **{k: v for k, v in overrides.items() if v is not None})
     try:
         opened = [Store.open(s) for s in stores]
         losses = train(opened, Path(out), config, resume=resume)
@@ -69,6 +93,8 @@ def main(
     except TrainingDivergedError as exc:
         click.echo(f"liftgs-train: {exc}", err=True)
         sys.exit(1)
+    if os.environ.get("RANK", "0") != "0":  # under torchrun, rank 0 reports
+        return
     if losses:
         click.echo(
             f"trained to step {config.steps}: loss {losses[0]:.3f} -> {losses[-1]:.3f}; checkpoint in "

@@ -43,6 +43,10 @@ class View:
     tokens: torch.Tensor
     pixel_segment: torch.Tensor
 
+    def to(self, device: torch.device) -> View:
+        fields = (self.image, self.cam_to_world, self.K, self.masks, self.tokens, self.pixel_segment)
+        return View(*(t.to(device) for t in fields))
+
 
 def sample_loss(
     out: SampleOutput,
@@ -52,9 +56,10 @@ def sample_loss(
     generator: torch.Generator | None = None,
     backend: str = "auto",
 ) -> dict[str, torch.Tensor]:
-    """Loss terms of one sample (each already weighted) and their sum under "total".
+    """Loss terms of one sample (each already weighted) and their sum under "total", in float32.
 
-    bank [U,F]: the unique segment features of the batch (feature-loss negatives)."""
+    bank [U,F]: the sampled segment features of the batch (feature-loss candidates)."""
+    out = out.float()
     g = out.gaussians
     layers = out.predictions
     m = layers[0].masks.shape[0]

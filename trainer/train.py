@@ -1,5 +1,7 @@
-"""The training loop: AdamW with warmup + cosine decay, gradient clipping, atomic checkpoints and exact
-resume (model, optimiser, scheduler, RNG states and the data position), scalars to CSV, NaN stop."""
+"""The training loop: AdamW with warmup + cosine decay, gradient clipping, bf16 autocast on CUDA, atomic
+checkpoints and exact resume (model, optimiser, scheduler, RNG states and the data position), scalars to
+CSV (and TensorBoard when installed), preview PNGs, NaN stop, and data parallelism under torchrun (gloo on
+CPU, NCCL on GPU; rank 0 writes checkpoints, logs and previews)."""
 
 from __future__ import annotations
 
@@ -7,32 +9,41 @@ import csv
 import math
 import os
 import time
+from contextlib import nullcontext
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any
 
 import torch
+import torch.distributed as dist
 from tqdm import tqdm
 
 from schemas.store import Store
-from trainer.data.dataset import DataConfig, StoreDataset
-from trainer.model.lift_gs import LiftGS, ModelConfig, small_config
+from trainer.data.dataset import Batch, DataConfig, Sample, StoreDataset, collate
+from trainer.model.lift_gs import LiftGS, ModelConfig, SampleOutput, small_config
 from trainer.objective import LossWeights, sample_loss
+from trainer.preview import preview_panel, write_preview
 
 CHECKPOINT = "checkpoint.pt"
 
 
 class TrainingDivergedError(RuntimeError):
-    """A non-finite loss: names the step, the sample's scene and the last good checkpoint."""
+    """A non-finite loss: names the step, the batch's scenes and the last good checkpoint."""
 
 
 @dataclass(frozen=True)
 class TrainConfig:
     steps: int = 1000
+    batch_size: int = 1  # samples per step and rank
     lr: float = 1e-4
     weight_decay: float = 1e-4
     warmup: int = 100
     grad_clip: float = 1.0
     checkpoint_every: int = 100
+    preview_every: int = 100  # preview PNGs in RUN/previews every K steps (0 = never)
+    num_workers: int = 0  # DataLoader worker processes
+    device: str = "auto"  # "auto" (CUDA when available), "cpu", "cuda", "cuda:1", ...
+    amp: bool = True  # bf16 autocast of the model's forward pass on CUDA (losses in float32)
     model: str = "small"  # "small" (CPU) or "paper"
     seed: int = 0
     data: DataConfig = field(default_factory=DataConfig)
@@ -63,50 +74,188 @@ def _save_atomic(path: Path, state: dict) -> None:
     os.replace(tmp, path)
 
 
+def _keep(item: Any) -> Any:  # DataLoader collate_fn: samples are collated into batches by the loop
+    return item
+
+
+def batch_loss(
+    model: torch.nn.Module,
+    batch: Batch,
+    weights: LossWeights,
+    generator: torch.Generator,
+    amp: bool = False,
+) -> tuple[dict[str, torch.Tensor], list[SampleOutput]]:
+    """Forward pass (bf16 autocast when amp, on CUDA) and the loss terms averaged over the batch's samples
+    (float32), with the model's outputs."""
+    device = batch.xyz.device
+    autocast = (
+        torch.autocast("cuda", dtype=torch.bfloat16) if amp and device.type == "cuda" else nullcontext()
+    )
+    with autocast:
+        outs = model(batch.xyz, batch.rgb, batch.offsets, batch.queries)
+    per_sample = [
+        sample_loss(out, views, batch.bank, weights, generator)
+        for out, views in zip(outs, batch.views, strict=True)
+    ]
+    terms = {k: sum(t[k] for t in per_sample) / len(per_sample) for k in per_sample[0]}
+    return terms, outs
+
+
+@dataclass(frozen=True)
+class Ranks:
+    """Where this process stands under torchrun: rank, world size, device, and whether this run
+    initialised the process group (and so tears it down)."""
+
+    rank: int
+    world: int
+    device: torch.device
+    owns_group: bool
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+
+def setup_ranks(device: str) -> Ranks:
+    """Reads torchrun's RANK / WORLD_SIZE / LOCAL_RANK; joins the process group (NCCL on CUDA, gloo on
+    CPU) when the world has more than one process."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    local = int(os.environ.get("LOCAL_RANK", "0"))
+    if device == "auto":
+        device = f"cuda:{local}" if torch.cuda.is_available() else "cpu"
+    elif device == "cuda" and world > 1:
+        device = f"cuda:{local}"
+    dev = torch.device(device)
+    if dev.type == "cuda":
+        torch.cuda.set_device(dev)
+    owns = False
+    if world > 1 and not dist.is_initialized():
+        dist.init_process_group("nccl" if dev.type == "cuda" else "gloo")
+        owns = True
+    return Ranks(rank, world, dev, owns)
+
+
+def _check_in_sync(model: torch.nn.Module, ranks: Ranks) -> None:
+    """Data parallelism keeps every rank's weights equal; a mismatch means something bypassed it."""
+    checksum = torch.stack([p.detach().double().sum() for p in model.parameters()]).sum().reshape(1)
+    gathered = [torch.zeros_like(checksum) for _ in range(ranks.world)]
+    dist.all_gather(gathered, checksum)
+    if any(not torch.equal(g, gathered[0]) for g in gathered):
+        raise RuntimeError(f"ranks' weights diverged: parameter checksums {[g.item() for g in gathered]}")
+
+
+class _Logs:
+    """Rank 0's scalars.csv (appended on resume) and TensorBoard events (when tensorboard is installed)."""
+
+    def __init__(self, out_dir: Path, resume: bool):
+        path = out_dir / "scalars.csv"
+        self.new = not path.exists() or not resume
+        self.file = open(path, "w" if self.new else "a", newline="")  # noqa: SIM115 - closed in close()
+        self.writer: csv.DictWriter | None = None
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+        except ImportError:  # tensorboard is optional
+            self.board = None
+        else:
+            self.board = SummaryWriter(str(out_dir / "tensorboard"))
+
+    def write(self, row: dict[str, float]) -> None:
+        if self.writer is None:
+            self.writer = csv.DictWriter(self.file, fieldnames=list(row))
+            if self.new:
+                self.writer.writeheader()
+        self.writer.writerow(row)
+        self.file.flush()
+        if self.board is not None:
+            for key, value in row.items():
+                if key != "step":
+                    self.board.add_scalar(key if key == "lr" else f"loss/{key}", value, int(row["step"]))
+
+    def close(self) -> None:
+        self.file.close()
+        if self.board is not None:
+            self.board.close()
+
+
 def train(
     stores: list[Store], out_dir: Path, config: TrainConfig, resume: bool = False, progress: bool = True
 ) -> list[float]:
-    """Train for config.steps steps (counting those before a resume); returns this run's total losses."""
+    """Train for config.steps steps (counting those before a resume); returns this run's total losses
+    (averaged over ranks)."""
+    ranks = setup_ranks(config.device)
+    try:
+        return _train(stores, out_dir, config, resume, progress, ranks)
+    finally:
+        if ranks.owns_group:
+            dist.destroy_process_group()
+
+
+def _train(
+    stores: list[Store], out_dir: Path, config: TrainConfig, resume: bool, progress: bool, ranks: Ranks
+) -> list[float]:
     out_dir.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(config.seed)
     probe = StoreDataset(stores, config.data)
-    text_dim = probe.load(probe.refs[0], 0, 0).queries.shape[1] if probe.refs else 0
-    model = build_model(config.model, text_dim)
+    text_dim = probe.load(probe.refs[0], 0, 0).queries.shape[1]
+    model = build_model(config.model, text_dim).to(ranks.device)
     optimiser = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     scheduler = torch.optim.lr_scheduler.LambdaLR(
         optimiser, lambda s: lr_factor(s, config.warmup, config.steps)
     )
-    generator = torch.Generator().manual_seed(config.seed)
+    generator = torch.Generator().manual_seed(config.seed + ranks.rank)
     step, position = 0, (0, 0)
     ckpt_path = out_dir / CHECKPOINT
     if resume and ckpt_path.exists():
-        state = torch.load(ckpt_path, weights_only=False)
+        state = torch.load(ckpt_path, weights_only=False, map_location=ranks.device)
         model.load_state_dict(state["model"])
         optimiser.load_state_dict(state["optimiser"])
         scheduler.load_state_dict(state["scheduler"])
         torch.set_rng_state(state["torch_rng"])
-        generator.set_state(state["generator"])
         step, position = state["step"], tuple(state["position"])
-    dataset = StoreDataset(stores, config.data, start=position)
-    samples = iter(dataset)
+        if state.get("world", 1) == ranks.world:
+            generator.set_state(state["generators"][ranks.rank])
+        else:  # the same samples overall: each rank takes its share of those not yet seen
+            position = (position[0], position[1] * state["world"] // ranks.world)
+    trained = model
+    if ranks.world > 1:
+        ids = [ranks.device.index] if ranks.device.type == "cuda" else None
+        trained = torch.nn.parallel.DistributedDataParallel(model, device_ids=ids)
+    dataset = StoreDataset(stores, config.data, rank=ranks.rank, world=ranks.world, start=position)
+    loader = torch.utils.data.DataLoader(
+        dataset,
+        batch_size=None,
+        collate_fn=_keep,
+        num_workers=config.num_workers,
+        persistent_workers=config.num_workers > 0,
+    )
+    samples = iter(loader)
     losses: list[float] = []
-    log_path = out_dir / "scalars.csv"
-    new_log = not log_path.exists() or not resume
-    with open(log_path, "w" if new_log else "a", newline="") as log:
-        writer = None
-        bar = tqdm(total=config.steps, initial=step, desc="train", unit="step", disable=not progress)
-        start = time.perf_counter()
+    logs = _Logs(out_dir, resume) if ranks.is_main else None
+    bar = tqdm(
+        total=config.steps, initial=step, desc="train", unit="step", disable=not (progress and ranks.is_main)
+    )
+    start, seen = time.perf_counter(), 0
+    try:
         while step < config.steps:
-            position, sample = next(samples)
+            items: list[Sample] = []
+            for _ in range(config.batch_size):
+                position, sample = next(samples)
+                items.append(sample)
+            batch = collate(items).to(ranks.device)
             model.train()
-            out = model(sample.xyz, sample.rgb, torch.tensor([0, len(sample.xyz)]), [sample.queries])[0]
-            terms = sample_loss(out, sample.views, sample.queries, config.losses, generator)
+            terms, outs = batch_loss(trained, batch, config.losses, generator, config.amp)
             total = terms["total"]
-            if not torch.isfinite(total):
+            logged = torch.stack([t.detach() for t in terms.values()])
+            if ranks.world > 1:  # averaged for the logs; a NaN on any rank stops every rank
+                dist.all_reduce(logged)
+                logged /= ranks.world
+            if not torch.isfinite(logged).all():
                 last = ckpt_path if ckpt_path.exists() else "none yet"
+                where = ", ".join(f"{r.scene} chunk {r.chunk}" for r in batch.refs)
                 raise TrainingDivergedError(
-                    f"non-finite loss at step {step} on scene {sample.ref.scene} chunk "
-                    f"{sample.ref.chunk}; last good checkpoint: {last}"
+                    f"non-finite loss at step {step} on scene {where} (rank {ranks.rank}); "
+                    f"last good checkpoint: {last}"
                 )
             optimiser.zero_grad()
             total.backward()
@@ -114,36 +263,68 @@ def train(
             optimiser.step()
             scheduler.step()
             step += 1
-            losses.append(total.item())
-            row = {
-                "step": step,
-                "lr": scheduler.get_last_lr()[0],
-                **{k: round(v.item(), 6) for k, v in terms.items()},
-            }
-            if writer is None:
-                writer = csv.DictWriter(log, fieldnames=list(row))
-                if new_log:
-                    writer.writeheader()
-            writer.writerow(row)
-            log.flush()
+            seen += len(items) * ranks.world
+            values = dict(zip(terms, logged.tolist(), strict=True))
+            losses.append(values["total"])
             bar.set_postfix(
-                loss=f"{total.item():.3f}", samples_s=f"{len(losses) / (time.perf_counter() - start):.2f}"
+                loss=f"{values['total']:.3f}", samples_s=f"{seen / (time.perf_counter() - start):.2f}"
             )
             bar.update(1)
-            if step % config.checkpoint_every == 0 or step == config.steps:
-                _save_atomic(
-                    ckpt_path,
+            if logs is not None:
+                logs.write(
                     {
-                        "model": model.state_dict(),
-                        "optimiser": optimiser.state_dict(),
-                        "scheduler": scheduler.state_dict(),
-                        "torch_rng": torch.get_rng_state(),
-                        "generator": generator.get_state(),
                         "step": step,
-                        "position": list(position),
-                        "config": asdict(config),
-                        "text_dim": text_dim,
-                    },
+                        "lr": scheduler.get_last_lr()[0],
+                        **{k: round(v, 6) for k, v in values.items()},
+                    }
                 )
+                if config.preview_every and (step % config.preview_every == 0 or step == 1):
+                    panel = preview_panel(outs[0], batch.views[0][0])
+                    write_preview(out_dir / "previews" / f"step_{step:06d}.png", panel)
+            if step % config.checkpoint_every == 0 or step == config.steps:
+                _checkpoint(
+                    ckpt_path, model, optimiser, scheduler, generator, step, position, config, text_dim, ranks
+                )
+        if ranks.world > 1:
+            _check_in_sync(model, ranks)
+    finally:
         bar.close()
+        if logs is not None:
+            logs.close()
     return losses
+
+
+def _checkpoint(
+    path: Path,
+    model: torch.nn.Module,
+    optimiser: torch.optim.Optimizer,
+    scheduler: torch.optim.lr_scheduler.LRScheduler,
+    generator: torch.Generator,
+    step: int,
+    position: tuple[int, int],
+    config: TrainConfig,
+    text_dim: int,
+    ranks: Ranks,
+) -> None:
+    """Rank 0 writes the checkpoint atomically, with every rank's pixel-sampling generator state."""
+    generators = [generator.get_state()]
+    if ranks.world > 1:
+        generators = [None] * ranks.world
+        dist.all_gather_object(generators, generator.get_state())
+    if not ranks.is_main:
+        return
+    _save_atomic(
+        path,
+        {
+            "model": model.state_dict(),
+            "optimiser": optimiser.state_dict(),
+            "scheduler": scheduler.state_dict(),
+            "torch_rng": torch.get_rng_state(),
+            "generators": generators,
+            "step": step,
+            "position": list(position),
+            "world": ranks.world,
+            "config": asdict(config),
+            "text_dim": text_dim,
+        },
+    )

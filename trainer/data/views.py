@@ -23,9 +23,11 @@ def make_view(
     *,
     max_segments: int = 8,
     min_pixels: int = 1024,
+    first_token: int = 0,
     rng: np.random.Generator,
 ) -> tuple[View, torch.Tensor]:
-    """-> (View at width x height, query features [S,F] float32 of its sampled segments)."""
+    """-> (View at width x height, query features [S,F] float32 of its sampled segments). The segments
+    become query tokens first_token .. first_token + S - 1 (several views share one query list)."""
     h0, w0 = frame.color.shape[:2]
     image = cv2.resize(frame.color, (width, height), interpolation=cv2.INTER_AREA).astype(np.float32) / 255.0
     semantics = cv2.resize(frame.semantics, (width, height), interpolation=cv2.INTER_NEAREST)
@@ -34,7 +36,7 @@ def make_view(
     eligible = np.flatnonzero(counts >= min_pixels)
     chosen = rng.permutation(eligible)[:max_segments] if len(eligible) else eligible
     lookup = np.full(len(segments.features) + 1, -1, np.int64)  # index -1 (no segment) maps to -1
-    lookup[chosen] = np.arange(len(chosen))
+    lookup[chosen] = first_token + np.arange(len(chosen))
     pixel_segment = lookup[semantics]
     masks = np.stack([semantics == s for s in chosen]) if len(chosen) else np.zeros((0, height, width), bool)
     view = View(
@@ -42,7 +44,7 @@ def make_view(
         cam_to_world=torch.from_numpy(frame.cam_to_world),
         K=torch.from_numpy(K),
         masks=torch.from_numpy(masks),
-        tokens=torch.arange(len(chosen)),
+        tokens=first_token + torch.arange(len(chosen)),
         pixel_segment=torch.from_numpy(pixel_segment),
     )
     return view, torch.from_numpy(segments.features[chosen].astype(np.float32))

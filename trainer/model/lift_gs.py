@@ -33,6 +33,16 @@ class SampleOutput:
     gaussians: Gaussians
     predictions: list[Prediction]
 
+    def float(self) -> SampleOutput:
+        """Every tensor in float32 (outputs of a mixed-precision forward, before the losses)."""
+        g = self.gaussians
+        gaussians = Gaussians(
+            *(t.float() for t in (g.means, g.quats, g.scales, g.opacities, g.rgb, g.features))
+        )
+        return SampleOutput(
+            gaussians, [Prediction(p.masks.float(), p.correspondence.float()) for p in self.predictions]
+        )
+
 
 class LiftGS(nn.Module):
     def __init__(self, config: ModelConfig = ModelConfig()):

@@ -1,0 +1,131 @@
+"""The training data stream: rank and worker splits, resumable positions, multi-view samples, consistent
+augmentations, offset collation."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from itertools import islice
+
+import numpy as np
+import pytest
+import torch
+
+from trainer.data.augment import AugmentConfig, augment, vertical_rotation
+from trainer.data.dataset import DataConfig, StoreDataset, collate, index_samples
+from trainer.data.views import points_in_view
+
+PLAIN = DataConfig(width=32, height=24, min_pixels=20, augment=None)
+
+
+def _indices(dataset, n: int, workers: int = 0) -> list[tuple[int, int]]:
+    loader = torch.utils.data.DataLoader(
+        dataset, batch_size=None, collate_fn=lambda x: x, num_workers=workers
+    )
+    return [sample.index for _, sample in islice(iter(loader), n)]
+
+
+def test_ranks_split_each_epoch_and_agree_on_position(labeled_store):
+    refs = index_samples([labeled_store])
+    assert refs and all(r.chunk > 0 for r in refs)  # window chunks when the scene has them
+    ranks = [StoreDataset([labeled_store], PLAIN, rank=r, world=2) for r in range(2)]
+    per_epoch = len(ranks[0].order(0)) // 2
+    streams = [list(islice(iter(d), per_epoch + 1)) for d in ranks]
+    seen = [[s.index for _, s in stream[:per_epoch]] for stream in streams]
+    assert not set(seen[0]) & set(seen[1]), "ranks see disjoint samples"
+    assert sorted(seen[0] + seen[1]) == [(0, i) for i in range(2 * per_epoch)]  # together: the epoch
+    assert [p for p, _ in streams[0]] == [p for p, _ in streams[1]]  # one position for every rank
+    assert streams[0][-1][1].index[0] == 1  # then the next epoch
+
+
+def test_workers_deliver_the_single_process_order_and_resume(labeled_store):
+    dataset = StoreDataset([labeled_store], PLAIN)
+    n = len(dataset.refs) + 3  # across an epoch boundary
+    single = _indices(dataset, n)
+    assert _indices(dataset, n, workers=2) == single
+    positions = [p for p, _ in islice(iter(dataset), 5)]
+    resumed = StoreDataset([labeled_store], PLAIN, start=positions[-1])
+    assert _indices(resumed, n - 5, workers=2) == single[5:]
+
+
+def test_multi_view_samples_share_out_the_queries(labeled_store):
+    config = replace(PLAIN, views=3, max_segments=7)
+    dataset = StoreDataset([labeled_store], config)
+    scene = labeled_store.scene(dataset.refs[0].scene)
+    for _, sample in islice(iter(dataset), 4):
+        assert len(sample.views) == 3
+        tokens = torch.cat([v.tokens for v in sample.views])
+        assert tokens.tolist() == list(range(len(sample.queries))) and len(tokens) <= 7
+        ref = sample.ref
+        lo, hi = scene.chunk_frame_offsets[ref.chunk], scene.chunk_frame_offsets[ref.chunk + 1]
+        visible = set(scene.array("points", "chunk_frames")[int(lo) : int(hi)].tolist())
+        frames = [tuple(v.cam_to_world.flatten().tolist()) for v in sample.views]
+        assert len(set(frames)) == 3, "three different frames"
+        labeled_visible = {t for t, f in enumerate(scene.frame_indices) if int(f) in visible}
+        poses = {tuple(scene.frame(t).cam_to_world.flatten().tolist()) for t in labeled_visible}
+        assert set(frames) <= poses, "every view sees the chunk"
+        for v in sample.views:  # each view's masks are its own segments' pixels
+            for mask, token in zip(v.masks, v.tokens, strict=True):
+                assert torch.equal(mask, v.pixel_segment == token)
+
+
+def _project(xyz: np.ndarray, cam_to_world: np.ndarray, K: np.ndarray) -> np.ndarray:
+    cam = (xyz - cam_to_world[:3, 3]) @ cam_to_world[:3, :3]  # R^T (x - t), row vectors
+    return (cam @ K.T)[:, :2] / cam[:, 2:3]
+
+
+def test_augmentation_keeps_every_point_on_its_pixel(labeled_store):
+    dataset = StoreDataset([labeled_store], PLAIN)
+    sample = dataset.load(dataset.refs[0], 0, 0)
+    view = sample.views[0]
+    xyz, rgb = sample.xyz.numpy(), sample.rgb.numpy()
+    inside = points_in_view(xyz, view)
+    assert len(inside) > 100
+    config = AugmentConfig(scale=(0.5, 2.0), brightness=0.2, contrast=0.3)
+    rng = np.random.default_rng(3)
+    xyz2, rgb2, views2 = augment(xyz, rgb, [view], config, rng)
+    before = _project(
+        xyz[inside].astype(np.float64), view.cam_to_world.double().numpy(), view.K.double().numpy()
+    )
+    after = _project(
+        xyz2[inside].astype(np.float64), views2[0].cam_to_world.double().numpy(), view.K.double().numpy()
+    )
+    np.testing.assert_allclose(after, before, atol=1e-3)
+    pose = views2[0].cam_to_world.double().numpy()
+    np.testing.assert_allclose(pose[:3, :3] @ pose[:3, :3].T, np.eye(3), atol=1e-6)  # still rigid
+    # rotation about z (up) and a uniform scale: heights scale, horizontal distances from the origin too
+    s = xyz2[:, 2].sum() / xyz[:, 2].sum()
+    np.testing.assert_allclose(xyz2[:, 2], s * xyz[:, 2], rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(np.hypot(*xyz2[:, :2].T), s * np.hypot(*xyz[:, :2].T), rtol=1e-4, atol=1e-5)
+    assert 0.5 <= s <= 2.0
+    # one colour transform for points and images: the same affine map (where nothing clips)
+    a, b = np.polyfit(view.image.numpy().ravel(), views2[0].image.numpy().ravel(), 1)
+    unclipped = (rgb2 > 5) & (rgb2 < 250)
+    np.testing.assert_allclose(rgb2[unclipped] / 255, a * rgb[unclipped] / 255 + b, atol=3 / 255)
+
+
+def test_vertical_rotation_is_about_the_named_axis():
+    for axis in range(3):
+        R = vertical_rotation(0.7, axis)
+        assert np.allclose(R @ R.T, np.eye(3)) and np.isclose(np.linalg.det(R), 1)
+        assert np.allclose(R[:, axis], np.eye(3)[axis])
+
+
+def test_collate_offsets_and_feature_bank(labeled_store):
+    dataset = StoreDataset([labeled_store], replace(PLAIN, views=2))
+    samples = [s for _, s in islice(iter(dataset), 3)]
+    batch = collate(samples)
+    counts = [len(s.xyz) for s in samples]
+    assert batch.offsets.tolist() == np.cumsum([0, *counts]).tolist()
+    assert torch.equal(batch.xyz[counts[0] : counts[0] + counts[1]], samples[1].xyz)
+    assert torch.equal(batch.bank, torch.cat([s.queries for s in samples]))
+    first = np.cumsum([0] + [len(s.queries) for s in samples])
+    for b, s in enumerate(samples):
+        for v, orig in zip(batch.views[b], s.views, strict=True):
+            rows = v.pixel_segment[v.pixel_segment >= 0]
+            assert torch.equal(batch.bank[rows], s.queries[orig.pixel_segment[orig.pixel_segment >= 0]])
+            assert (rows >= first[b]).all() and (rows < first[b + 1]).all()
+
+
+def test_too_few_samples_for_the_world_is_an_error(labeled_store):
+    with pytest.raises(ValueError, match="cannot be split over"):
+        StoreDataset([labeled_store], PLAIN, rank=0, world=10_000)
