@@ -42,6 +42,7 @@ bench: setup
 	$(PY) benchmarks/bench_label.py
 	$(PY) benchmarks/bench_render.py
 	$(PY) benchmarks/bench_sparse.py
+	$(PY) benchmarks/bench_train.py
 
 # pseudo-labels then fusion: make labels SCENES="scans/a scans/b" SAM=bundles/sam CLIP=bundles/clip STORE=store.zarr
 labels: setup

@@ -31,9 +31,7 @@ def test_resume_continues_exactly(labeled_store, tmp_path: Path):
     straight = train([labeled_store], tmp_path / "a", config, progress=False)
     first = train([labeled_store], tmp_path / "b", replace(config, steps=2), progress=False)
     rest = train([labeled_store], tmp_path / "b", config, resume=True, progress=False)
-    # Equal losses, step for step. Compared to 1e-5 rather than bit for bit: on a loaded machine even two
-    # uninterrupted runs differ in the 7th digit (seen in CI: MKL/oneDNN thread scheduling under load).
-    assert first + rest == pytest.approx(straight, rel=1e-5)
+    assert first + rest == straight  # bit for bit, step for step
     assert len(first + rest) == len(straight) == 4
     rows = (tmp_path / "b" / "scalars.csv").read_text().strip().splitlines()
     assert rows[0].startswith("step,lr,") and len(rows) == 5
@@ -68,7 +66,10 @@ def test_train_cli(labeled_store, tmp_path: Path):
     from trainer.cli import main as train_main
 
     config = tmp_path / "train.json"
-    config.write_text('{"lr": 0.001, "warmup": 1, "data": {"width": 32, "height": 24, "min_pixels": 20}}')
+    config.write_text(
+        '{"lr": 0.001, "warmup": 1, "batch_size": 2, "data": {"width": 32, "height": 24, "min_pixels": 20, '
+        '"augment": {"scale": [0.95, 1.05], "up_axis": 2}}, "losses": {"match": {"dice": 4.0}}}'
+    )
     args = [
         "--store",
         str(labeled_store.root),

@@ -184,9 +184,18 @@ def train(
     """Train for config.steps steps (counting those before a resume); returns this run's total losses
     (averaged over ranks)."""
     ranks = setup_ranks(config.device)
+    previous = (
+        torch.are_deterministic_algorithms_enabled(),
+        torch.is_deterministic_algorithms_warn_only_enabled(),
+    )
+    if ranks.device.type == "cpu":
+        # Accumulating index_put (the backward of every gather) adds with atomics across threads unless
+        # deterministic algorithms are on; with them, CPU runs and resumed runs repeat bit for bit.
+        torch.use_deterministic_algorithms(True, warn_only=True)
     try:
         return _train(stores, out_dir, config, resume, progress, ranks)
     finally:
+        torch.use_deterministic_algorithms(previous[0], warn_only=previous[1])
         if ranks.owns_group:
             dist.destroy_process_group()
 
@@ -228,6 +237,7 @@ def _train(
         collate_fn=_keep,
         num_workers=config.num_workers,
         persistent_workers=config.num_workers > 0,
+        generator=torch.Generator().manual_seed(config.seed),  # workers' seeds; leaves the global RNG alone
     )
     samples = iter(loader)
     losses: list[float] = []
