@@ -1,0 +1,91 @@
+"""Evaluation metrics against hand-worked cases: ScanNet-protocol instance AP, box IoU and grounding Acc@k."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from evaluation.grounding import GroundingResult, box_iou, grounding_accuracy, points_box
+from evaluation.instance_ap import OVERLAPS, InstancePrediction, average_precision, summarize
+
+# 1000 points: instance 1 (class 4) on 0..199, instance 2 (class 5) on 200..449, void (class 1) 450..999
+GT_INSTANCE = np.zeros(1000, int)
+GT_INSTANCE[:200], GT_INSTANCE[200:450] = 1, 2
+GT_LABEL = np.ones(1000, int)
+GT_LABEL[:200], GT_LABEL[200:450] = 4, 5
+LABELS = [4, 5]
+
+
+def mask(*ranges: tuple[int, int]) -> np.ndarray:
+    m = np.zeros(1000, bool)
+    for lo, hi in ranges:
+        m[lo:hi] = True
+    return m
+
+
+def ap_of(preds: list[InstancePrediction]) -> np.ndarray:
+    return average_precision([(GT_INSTANCE, GT_LABEL, preds)], LABELS)
+
+
+def test_perfect_predictions_score_one_and_missing_class_zero():
+    ap = ap_of([InstancePrediction(mask((0, 200)), 4, 0.9)])
+    assert np.all(ap[0] == 1.0) and np.all(ap[1] == 0.0)  # class 5 has ground truth, no prediction
+    summary = summarize(ap, ["box", "table"])
+    assert summary["mAP"] == 0.5 and summary["classes"]["box"] == {"AP": 1.0, "AP50": 1.0, "AP25": 1.0}
+
+
+def test_duplicate_is_a_false_positive_below_the_match():
+    # A: IoU 0.78 (points 0..155 of 200), B: IoU 0.6 (0..120); B's lower score makes it the FP, ranked
+    # after the TP: precision 1 at every recall, AP 1 while A matches (thresholds 0.50 .. 0.75), then 0
+    preds = [InstancePrediction(mask((0, 156)), 4, 0.9), InstancePrediction(mask((0, 120)), 4, 0.5)]
+    ap = ap_of(preds)[0]
+    expected = np.where(OVERLAPS < 0.78, 1.0, 0.0)
+    np.testing.assert_allclose(ap, expected)
+    assert summarize(ap_of(preds), ["box", "table"])["classes"]["box"]["AP"] == pytest.approx(6 / 9)
+
+
+def test_higher_scored_false_positive_by_the_benchmark_integration():
+    # A false positive (class 5's points predicted as class 4) scored 0.95 above a TP scored 0.5.
+    # Scores ascending [0.5 TP, 0.95 FP]: curve points (p 0.5, r 1), (p 0, r 0), then the artificial
+    # (p 1, r 0); recall padded [1, 1, 0, 0, 0] gives step widths [0.5, 0.5, 0]:
+    # AP = 0.5 * 0.5 + 0 * 0.5 + 1 * 0 = 0.25.
+    preds = [InstancePrediction(mask((0, 200)), 4, 0.5), InstancePrediction(mask((200, 450)), 4, 0.95)]
+    np.testing.assert_allclose(ap_of(preds)[0], 0.25)
+
+
+def test_predictions_on_void_and_tiny_ones_are_not_counted():
+    void = InstancePrediction(mask((500, 900)), 4, 0.99)  # all on void points: ignored, not a FP
+    tiny = InstancePrediction(mask((300, 350)), 4, 0.99)  # 50 points < 100: dropped
+    ap = ap_of([InstancePrediction(mask((0, 200)), 4, 0.5), void, tiny])
+    np.testing.assert_allclose(ap[0], 1.0)
+
+
+def test_small_ground_truth_is_not_evaluated():
+    gt_instance = GT_INSTANCE.copy()
+    gt_instance[:150] = 3  # instance 1 shrinks to 50 points: below 100, class 4's only other is 3
+    gt_label = GT_LABEL.copy()
+    ap = average_precision([(gt_instance, gt_label, [InstancePrediction(mask((150, 200)), 4, 0.9)])], LABELS)
+    assert ap[0, 0] == 0.0  # instance 3 (150 points) is evaluated and missed; the tiny prediction dropped
+    gt_instance[:150] = 0
+    gt_label[:150] = 1  # now class 4 has only the 50-point instance: no evaluated ground truth
+    ap = average_precision([(gt_instance, gt_label, [])], LABELS)
+    assert np.isnan(ap[0]).all()
+    assert summarize(ap, ["box", "table"])["classes"]["box"]["AP"] is None
+
+
+def test_box_iou_by_hand():
+    a = np.array([[0, 0, 0], [2, 2, 2]], float)
+    b = np.array([[1, 1, 1], [3, 3, 3]], float)
+    assert box_iou(a, b) == pytest.approx(1 / 15)  # 1 / (8 + 8 - 1)
+    assert box_iou(a, a) == 1.0 and box_iou(a, a + 5) == 0.0
+    xyz = np.array([[0, 1, 2], [1, -1, 0.5], [0.5, 0, 3]])
+    np.testing.assert_array_equal(points_box(xyz), [[0, -1, 0.5], [1, 1, 3]])
+
+
+def test_grounding_accuracy_splits():
+    results = [GroundingResult(0.6, False), GroundingResult(0.3, False), GroundingResult(0.1, True)]
+    acc = grounding_accuracy(results)
+    assert acc["overall"] == {"Acc@0.25": pytest.approx(2 / 3), "Acc@0.5": pytest.approx(1 / 3), "count": 3}
+    assert acc["unique"]["Acc@0.25"] == 1.0 and acc["unique"]["Acc@0.5"] == 0.5
+    assert acc["multiple"] == {"Acc@0.25": 0.0, "Acc@0.5": 0.0, "count": 1}
+    assert grounding_accuracy([])["overall"]["Acc@0.5"] is None
