@@ -72,3 +72,17 @@ def labeled_store(stub_bundles, synth_scan, tmp_path_factory):
     result = CliRunner().invoke(fuse_main, [*args, "--window", "3", "--window-stride", "2"])
     assert result.exit_code == 0, result.output
     return Store.open(out)
+
+
+@pytest.fixture(scope="session")
+def trained_run(labeled_store, tmp_path_factory) -> Path:
+    """A run folder: the small model trained for 3 steps on labeled_store."""
+    from trainer.data.dataset import DataConfig
+    from trainer.train import TrainConfig, train
+
+    run = tmp_path_factory.mktemp("trained") / "run"
+    config = TrainConfig(
+        steps=3, warmup=1, lr=1e-3, preview_every=0, data=DataConfig(width=32, height=24, min_pixels=20)
+    )
+    train([labeled_store], run, config, progress=False)
+    return run

@@ -1,0 +1,1 @@
+"""Using a trained model: zero-shot text queries (liftgs-query)."""

@@ -1,0 +1,100 @@
+"""Zero-shot text queries against a trained model (paper section 3.3): embed the queries with the CLIP
+text tower, run the model once on a scene's whole cloud with the queries as its text tokens, and give
+each query the mask whose correspondence to the query's tokens is highest.
+
+Pooled mode: one token per query, its pooled CLIP embedding (what pretraining used: segment CLIP
+features). Token mode (bundles whose text tower also outputs per-token embeddings [B,77,F]): a query is
+the span of its non-padding tokens, all queries' spans in one sequence, and a mask's score for a query is
+its correspondence probability summed over the span (paper Figure 2)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from labeler.bundles import ClipBundle
+from trainer.model.decoder import Prediction
+from trainer.model.lift_gs import LiftGS, SampleOutput
+from trainer.train import CHECKPOINT, build_model
+
+
+class RunError(Exception):
+    """A run folder without a usable checkpoint."""
+
+
+def load_model(run: Path, device: str = "cpu") -> tuple[LiftGS, dict]:
+    """The model of RUN/checkpoint.pt in eval mode, and the checkpoint's metadata (config, step)."""
+    path = Path(run) / CHECKPOINT if Path(run).is_dir() else Path(run)
+    if not path.is_file():
+        raise RunError(f"{path}: no checkpoint (expected a liftgs-train run folder or a checkpoint.pt)")
+    try:
+        state = torch.load(path, map_location=device, weights_only=False)
+        model = build_model(state["config"]["model"], state["text_dim"])
+        model.load_state_dict(state["model"])
+    except (KeyError, RuntimeError, OSError) as exc:
+        raise RunError(f"{path}: not a liftgs-train checkpoint: {exc}") from None
+    return model.to(device).eval(), {k: state[k] for k in ("config", "step", "text_dim")}
+
+
+@dataclass(frozen=True)
+class TextTokens:
+    """tokens [T,F] float32 L2-normalised; spans: per query, the token rows [start, stop) it owns."""
+
+    tokens: torch.Tensor
+    spans: list[tuple[int, int]]
+
+
+def embed_queries(clip: ClipBundle, texts: list[str], per_token: bool = False) -> TextTokens:
+    """Queries -> text tokens for the model: pooled (one row per query) or the per-token embeddings of
+    each query's non-padding tokens."""
+    pooled, tokens = clip.encode_texts(texts)
+    if not per_token:
+        return TextTokens(torch.from_numpy(pooled), [(q, q + 1) for q in range(len(texts))])
+    if tokens is None:
+        raise ValueError(f"{clip.folder}: this CLIP export has no per-token output; query without --tokens")
+    ids = clip.tokenize(texts)
+    rows, spans = [], []
+    for q in range(len(texts)):
+        keep = tokens[q][ids[q] != clip.spec.pad_id]
+        keep = keep / np.maximum(np.linalg.norm(keep, axis=-1, keepdims=True), 1e-12)
+        spans.append((sum(len(r) for r in rows), sum(len(r) for r in rows) + len(keep)))
+        rows.append(keep.astype(np.float32))
+    return TextTokens(torch.from_numpy(np.concatenate(rows)), spans)
+
+
+@dataclass(frozen=True)
+class QueryAnswer:
+    """The chosen mask for one query: its row among the model's masks, score (correspondence
+    probability over the query's span), per-point probabilities [N] float32 and the mask [N] bool."""
+
+    mask_index: int
+    score: float
+    probabilities: np.ndarray
+    mask: np.ndarray
+
+
+def select_masks(
+    prediction: Prediction, spans: list[tuple[int, int]], threshold: float = 0.5
+) -> list[QueryAnswer]:
+    """prediction: masks [m,N] logits, correspondence [m,T+1] logits (last column = no match) -> per query
+    span the mask with the highest correspondence probability summed over the span."""
+    probs = prediction.correspondence.float().softmax(-1)  # [m, T+1]
+    masks = prediction.masks.float().sigmoid()
+    answers = []
+    for lo, hi in spans:
+        score = probs[:, lo:hi].sum(-1)
+        best = int(score.argmax())
+        p = masks[best].detach().cpu().numpy()
+        answers.append(QueryAnswer(best, float(score[best]), p, p > threshold))
+    return answers
+
+
+@torch.no_grad()
+def run_model(model: LiftGS, xyz: np.ndarray, rgb: np.ndarray, text: TextTokens) -> SampleOutput:
+    """xyz [P,3] float32, rgb [P,3] uint8 -> the model's output on that one cloud."""
+    device = next(model.parameters()).device
+    x, c = torch.from_numpy(xyz).to(device), torch.from_numpy(rgb).to(device)
+    return model(x, c, torch.tensor([0, len(x)]), [text.tokens.to(device)])[0].float()

@@ -1,0 +1,131 @@
+"""liftgs-query and liftgs-eval on a briefly trained model: mask selection by correspondence, the files
+they write, and their errors."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import open3d as o3d
+import torch
+from click.testing import CliRunner
+
+from evaluation.cli import main as eval_main
+from evaluation.run import instance_predictions
+from inference.cli import main as query_main
+from inference.query import embed_queries, select_masks
+from labeler.bundles import ClipBundle
+from trainer.model.decoder import Prediction
+
+
+def test_select_masks_by_correspondence_over_spans():
+    masks = torch.tensor([[5.0, -5, 5], [-5.0, 5, 5], [5.0, 5, -5]])  # [m=3, N=3]
+    # tokens: query A = token 0, query B = tokens 1-2, column 3 = no match
+    corr = torch.tensor([[0.0, 2, 2, 0], [0.0, 2.5, -9, 0], [4.0, 0, 0, 0]])
+    answers = select_masks(Prediction(masks, corr), [(0, 1), (1, 3)])
+    assert [a.mask_index for a in answers] == [2, 0]  # mask 0's span sum beats mask 1's single peak
+    probs = corr.softmax(-1)
+    assert answers[1].score == float(probs[0, 1:3].sum())
+    np.testing.assert_array_equal(answers[0].mask, [True, True, False])
+
+
+def test_instance_predictions_take_the_best_class():
+    masks = torch.tensor([[5.0, 5, -5, -5], [-5.0, -5, -5, -5], [-5.0, 5, 5, 5]])
+    corr = torch.tensor([[0.0, 3, 0], [5.0, 0, 0], [2.0, 0, 0]])  # 2 classes + no match
+    preds = instance_predictions(Prediction(masks, corr), classes=[7, 9])
+    assert [p.label for p in preds] == [9, 7]  # the empty mask is dropped
+    expected = corr[0].softmax(-1)[1] * masks[0, :2].sigmoid().mean()
+    assert abs(preds[0].score - float(expected)) < 1e-6
+
+
+def test_embed_queries_pooled_and_per_token(stub_bundles):
+    clip = ClipBundle(stub_bundles["clip"])
+    pooled = embed_queries(clip, ["red box", "the blue ball near the wall"])
+    assert pooled.tokens.shape[0] == 2 and pooled.spans == [(0, 1), (1, 2)]
+    per_token = embed_queries(clip, ["red box", "the blue ball near the wall"], per_token=True)
+    ids = clip.tokenize(["red box", "the blue ball near the wall"])
+    lengths = (ids != clip.spec.pad_id).sum(1).tolist()
+    assert per_token.spans == [(0, lengths[0]), (lengths[0], lengths[0] + lengths[1])]
+    norms = per_token.tokens.norm(dim=1)  # unit length; the stub maps non-colour words to zero vectors
+    assert torch.allclose(norms[norms > 0], torch.ones(int((norms > 0).sum())), atol=1e-5)
+    assert int((norms > 0).sum()) == 2  # "red" and "blue"
+
+
+def test_query_cli_writes_answers_ply_and_png(trained_run, stub_bundles, labeled_store, tmp_path: Path):
+    scene = labeled_store.scenes()[0]
+    out = tmp_path / "q"
+    args = [
+        "--ckpt",
+        str(trained_run),
+        "--clip",
+        str(stub_bundles["clip"]),
+        "--store",
+        str(labeled_store.root),
+    ]
+    result = CliRunner().invoke(
+        query_main, [*args, "--scene", scene, "--out", str(out), "red box", "green ball"]
+    )
+    assert result.exit_code == 0, result.output
+    assert "latency: load" in result.output
+    answers = json.loads((out / "answers.json").read_text())
+    assert set(answers["latency"]) == {"load_s", "encode_s", "decode_s"}
+    cloud = labeled_store.scene(scene).chunk(0)
+    for a in answers["answers"]:
+        assert 0 <= a["score"] <= 1
+        ply = o3d.io.read_point_cloud(str(out / a["ply"]))
+        assert len(ply.points) == len(cloud.xyz)
+        highlighted = (np.asarray(ply.colors)[:, 0] > 0.99) & (np.asarray(ply.colors)[:, 2] < 0.5)
+        assert highlighted.sum() >= a["points"] * 0.99  # the masked points (plus any already that colour)
+        if a["points"]:
+            picked = cloud.xyz[highlighted]
+            assert np.all(np.asarray(a["box_min"]) <= picked.min(0) + 1e-3)
+        png = cv2.imread(str(out / a["png"]))
+        assert png.shape[1] == 4 * 320 and png.shape[0] == 240
+    tokens = CliRunner().invoke(
+        query_main, [*args, "--scene", scene, "--out", str(out), "--tokens", "red box"]
+    )
+    assert tokens.exit_code == 0, tokens.output
+    bad = CliRunner().invoke(query_main, [*args[:-2], "--store", str(tmp_path), "--scene", scene, "x"])
+    assert bad.exit_code == 2 and "liftgs-query:" in bad.output
+    missing = CliRunner().invoke(query_main, ["--ckpt", str(tmp_path), *args[2:], "--scene", scene, "x"])
+    assert missing.exit_code == 2 and "no checkpoint" in missing.output
+
+
+def test_eval_cli_instseg_and_refer(trained_run, stub_bundles, labeled_store, tmp_path: Path):
+    args = [
+        "--ckpt",
+        str(trained_run),
+        "--clip",
+        str(stub_bundles["clip"]),
+        "--store",
+        str(labeled_store.root),
+    ]
+    out = tmp_path / "e"
+    result = CliRunner().invoke(eval_main, [*args, "--task", "instseg", "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    report = json.loads((out / "instseg.json").read_text())
+    assert set(report["classes"]) == {"box", "table", "cylinder", "sphere"}  # room surfaces left out
+    assert report["mAP"] is None or 0 <= report["mAP"] <= 1
+    scene = labeled_store.scenes()[0]
+    points = len(labeled_store.scene(scene).chunk(0).xyz)
+    for line in (out / "scannet_pred" / f"{scene}.txt").read_text().splitlines():
+        mask_file, label, score = line.split()
+        assert int(label) in {4, 5, 6, 7} and 0 <= float(score) <= 1
+        assert len((out / "scannet_pred" / mask_file).read_text().split()) == points
+    cloud = labeled_store.scene(scene).chunk(0)
+    objects = [int(i) for i in np.unique(cloud.gt_instance) if i > 0]
+    refer = tmp_path / "refer.json"
+    refer.write_text(
+        json.dumps([{"scene_id": scene, "object_id": i, "description": "the red box"} for i in objects])
+    )
+    result = CliRunner().invoke(
+        eval_main, [*args, "--task", "refer", "--refer", str(refer), "--out", str(out)]
+    )
+    assert result.exit_code == 0, result.output
+    acc = json.loads((out / "refer.json").read_text())
+    assert acc["overall"]["count"] == len(objects)
+    assert acc["unique"]["count"] + acc["multiple"]["count"] == len(objects)
+    missing = CliRunner().invoke(eval_main, [*args, "--task", "refer", "--out", str(out)])
+    assert missing.exit_code == 2 and "needs --refer" in missing.output
