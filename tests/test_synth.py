@@ -89,3 +89,41 @@ def test_reads_like_a_scannet_export(synth_scan: Path):
     label_of = {i["instance_id"]: i["label_id"] for i in gt["instances"]}
     for iid in np.unique(frame.instance[frame.instance > 0]):
         assert np.all(frame.label[frame.instance == iid] == label_of[int(iid)])
+
+
+def test_referring_expressions_single_out_the_target():
+    from labeler.synth.refer import referring_expressions
+
+    def obj(i, category, color, x, y):
+        return {"instance_id": i, "category": category, "color": color, "box_min": [x - 0.2, y - 0.2, 0],
+                "box_max": [x + 0.2, y + 0.2, 0.5]}  # fmt: skip
+
+    gt = {
+        "scene": "s",
+        "instances": [
+            obj(1, "box", "red", 1, 1),
+            obj(2, "box", "blue", 3, 1),
+            obj(3, "sphere", "green", 1.2, 1.5),
+        ],
+    }
+    rows = referring_expressions(gt)
+    got = {r["description"]: (r["object_id"], r["anchor_ids"]) for r in rows}
+    assert got == {
+        "the red box": (1, []),
+        "the blue box": (2, []),
+        "the green sphere": (3, []),
+        "the box closest to the green sphere": (1, [3]),
+        "the box farthest from the green sphere": (2, [3]),
+    }
+    assert all(r["scene_id"] == "s" and r["object_name"] in ("box", "sphere") for r in rows)
+    gt["instances"][1]["color"] = "red"  # two red boxes: colour alone no longer names one
+    assert "the red box" not in {r["description"] for r in referring_expressions(gt)}
+
+
+def test_scans_carry_scanrefer_style_expressions(synth_scan: Path):
+    import json
+
+    rows = json.loads((synth_scan / "liftgs_refer.json").read_text())
+    ids = {o["instance_id"] for o in read_ground_truth(synth_scan)["instances"]}
+    assert rows and {r["object_id"] for r in rows} <= ids
+    assert {"scene_id", "object_id", "object_name", "ann_id", "description", "anchor_ids"} <= set(rows[0])

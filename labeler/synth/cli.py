@@ -34,7 +34,8 @@ def scene_name(index: int) -> str:
 @click.option("--holes", default=0.0, show_default=True, help="Fraction of depth pixels dropped in blobs.")
 def main(out: str, scenes: int, seed: int, **kwargs: object) -> None:
     """Write SCENES synthetic rooms as ScanNet exports (color/ depth/ pose/ intrinsic/ instance-filt/
-    label-filt/) plus liftgs_gt.json (instances, categories, colours, 3D boxes) and mesh.ply."""
+    label-filt/) plus liftgs_gt.json (instances, categories, colours, 3D boxes), liftgs_refer.json
+    (ScanRefer-style referring expressions) and mesh.ply."""
     names = {f.name for f in fields(SynthOptions)}
     opts = SynthOptions(**{k: v for k, v in kwargs.items() if k in names})  # type: ignore[arg-type]
     start = time.perf_counter()

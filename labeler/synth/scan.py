@@ -10,6 +10,7 @@ import cv2
 import numpy as np
 import open3d as o3d
 
+from labeler.synth.refer import REFER_FILE, referring_expressions
 from labeler.synth.render import RoomRenderer
 from labeler.synth.room import CATEGORIES, make_room, trajectory
 
@@ -122,6 +123,7 @@ def write_synthetic_scan(out_dir: Path, seed: int, opts: SynthOptions) -> Path:
         ],
     }
     (out_dir / GT_FILE).write_text(json.dumps(gt, indent=2))
+    (out_dir / REFER_FILE).write_text(json.dumps(referring_expressions(gt), indent=1))
     return out_dir
 
 
