@@ -22,7 +22,6 @@ from evaluation.run import (
     ROOM_SURFACES,
     EvalDataError,
     ground_expressions,
-    load_categories,
     load_expressions,
     predict_instances,
     scene_cloud,
@@ -30,20 +29,8 @@ from evaluation.run import (
 )
 from inference.query import RunError, load_model
 from labeler.bundles import BundleError, ClipBundle
-from labeler.synth.scan import GT_FILE
+from schemas.categories import CategoryError, find_categories
 from schemas.store import Store, StoreError
-
-
-def _categories(store: Store, scenes: list[str], path: str | None) -> dict[int, str]:
-    if path:
-        return load_categories(Path(path))
-    for name in scenes:
-        gt = Path(store.scene(name).attrs.get("source_path", "")) / GT_FILE
-        if gt.is_file():
-            return load_categories(gt)
-    raise EvalDataError(
-        "no --categories file given and no scene's scan has a liftgs_gt.json to read them from"
-    )
 
 
 def evaluate_instseg(model, clip, store, scenes, categories, classes, out_dir: Path) -> dict:
@@ -98,7 +85,7 @@ def main(
         opened = Store.open(store)
         names = list(scenes) or [s for s in opened.scenes() if opened.has_part(s, "points")]
         if task == "instseg":
-            table = _categories(opened, names, categories)
+            table = find_categories(opened, names, categories)
             if classes:
                 by_name = {v: k for k, v in table.items()}
                 unknown = [c for c in classes.split(",") if c not in by_name]
@@ -128,7 +115,7 @@ def main(
             result = grounding_accuracy(results)
             rows = [["split", "Acc@0.25", "Acc@0.5", "count"]]
             rows += [[k, _fmt(v["Acc@0.25"]), _fmt(v["Acc@0.5"]), str(v["count"])] for k, v in result.items()]
-    except (RunError, BundleError, StoreError, EvalDataError) as exc:
+    except (RunError, BundleError, StoreError, EvalDataError, CategoryError) as exc:
         click.echo(f"liftgs-eval: {exc}", err=True)
         sys.exit(2)
     result = {"task": task, "checkpoint_step": meta["step"], "scenes": names, **result}

@@ -45,17 +45,6 @@ def scene_cloud(scene: SceneReader) -> Chunk:
     return cloud
 
 
-def load_categories(path: Path) -> dict[int, str]:
-    """{label id: name} from a JSON file: {"3": "cabinet", ...}, or a synthetic scan's liftgs_gt.json
-    (its "categories" table)."""
-    try:
-        data = json.loads(Path(path).read_text())
-        table = data.get("categories", data)
-        return {int(k): str(v) for k, v in table.items()}
-    except (OSError, ValueError, AttributeError) as exc:
-        raise EvalDataError(f"{path}: expected a JSON object {{label id: category name}}: {exc}") from None
-
-
 def instance_predictions(
     prediction: Prediction, classes: list[int], threshold: float = 0.5
 ) -> list[InstancePrediction]:

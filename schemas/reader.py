@@ -167,6 +167,11 @@ class SceneReader:
     def num_chunks(self) -> int:
         return len(self.chunk_offsets) - 1 if self.has("points") else 0
 
+    @property
+    def has_ground_truth(self) -> bool:
+        """Whether the points part carries per-point gt_instance / gt_label."""
+        return self.has("points") and "gt_instance" in self._group("points")
+
     def chunk(self, c: int) -> Chunk:
         """Chunk c (0 = the whole-scene cloud when fusion wrote one)."""
         if not 0 <= c < self.num_chunks:

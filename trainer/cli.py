@@ -1,5 +1,8 @@
 """`liftgs-train --store STORE [--store ...] --out RUN [--config FILE] [--steps N] [--resume]`.
 
+Fine-tuning with 3D labels: `liftgs-train --finetune [--init RUN] --clip BUNDLE --store STORE --out RUN2
+[--task instseg|refer|both] [--data-ratio R] [--refer FILE ...] [--categories FILE]`.
+
 Data-parallel: `torchrun --nproc-per-node N -m trainer.cli ...` (or `$(which liftgs-train)`)."""
 
 from __future__ import annotations
@@ -12,9 +15,11 @@ from pathlib import Path
 
 import click
 
+from labeler.bundles import BundleError
 from schemas.store import Store, StoreError
 from trainer.data.augment import AugmentConfig
 from trainer.data.dataset import DataConfig
+from trainer.finetune import FinetuneConfig
 from trainer.losses.matching import MatchWeights
 from trainer.objective import LossWeights
 from trainer.train import TrainConfig, TrainingDivergedError, train
@@ -41,6 +46,10 @@ def load_train_config(path: str | None) -> TrainConfig:
             if "match" in losses:
                 losses["match"] = MatchWeights(**losses["match"])
             data["losses"] = LossWeights(**losses)
+        if data.get("finetune") is not None:
+            tune = dict(data["finetune"])
+            tune["refer"] = tuple(tune.get("refer", ()))
+            data["finetune"] = FinetuneConfig(**tune)
         return replace(config, **data)
     except TypeError as exc:
         raise click.BadParameter(f"{path}: {exc}") from None
@@ -70,6 +79,13 @@ def _data_config(settings: dict) -> DataConfig:
 @click.option("--batch-size", type=int, default=None, help="Samples per step and rank.")
 @click.option("--device", default=None, help="auto (CUDA when available), cpu, cuda, cuda:N.")
 @click.option("--resume", is_flag=True, help="Continue from RUN/checkpoint.pt exactly.")
+@click.option("--finetune", is_flag=True, help="Train with 3D labels (per-point ground truth), no rendering.")
+@click.option("--init", default=None, type=click.Path(exists=True), help="Fine-tune from this run's weights.")
+@click.option("--clip", default=None, type=click.Path(file_okay=False, exists=True), help="CLIP bundle.")
+@click.option("--task", type=click.Choice(["instseg", "refer", "both"]), default=None)
+@click.option("--data-ratio", type=float, default=None, help="Fraction of the labeled scenes (seeded).")
+@click.option("--refer", multiple=True, type=click.Path(dir_okay=False, exists=True), help="ScanRefer JSON.")
+@click.option("--categories", default=None, type=click.Path(dir_okay=False, exists=True))
 def main(
     stores: tuple[str, ...],
     out: str,
@@ -79,15 +95,30 @@ def main(
     batch_size: int | None,
     device: str | None,
     resume: bool,
+    finetune: bool,
+    init: str | None,
+    clip: str | None,
+    task: str | None,
+    data_ratio: float | None,
+    refer: tuple[str, ...],
+    categories: str | None,
 ) -> None:
-    """Train LIFT-GS with render supervision on the labeled, fused scenes of the stores."""
+    """Train LIFT-GS with render supervision on the labeled, fused scenes of the stores (or, with
+    --finetune, with their 3D ground truth)."""
     config = load_train_config(config_path)
     overrides = {"steps": steps, "model": model, "batch_size": batch_size, "device": device}
     config = replace(config, **{k: v for k, v in overrides.items() if v is not None})
+    if finetune or config.finetune is not None:
+        tune = config.finetune or FinetuneConfig()
+        given = {"init": init, "clip": clip, "task": task, "data_ratio": data_ratio, "categories": categories}
+        tune = replace(tune, **{k: v for k, v in given.items() if v is not None}, refer=refer or tune.refer)
+        if not tune.clip:
+            raise click.UsageError("--finetune needs --clip BUNDLE (the text tower embeds the queries)")
+        config = replace(config, finetune=tune)
     try:
         opened = [Store.open(s) for s in stores]
         losses = train(opened, Path(out), config, resume=resume)
-    except (StoreError, ValueError) as exc:
+    except (StoreError, BundleError, ValueError) as exc:
         click.echo(f"liftgs-train: {exc}", err=True)
         sys.exit(2)
     except TrainingDivergedError as exc:

@@ -48,6 +48,27 @@ class View:
         return View(*(t.to(device) for t in fields))
 
 
+def matched_terms(
+    logits: torch.Tensor,
+    targets: torch.Tensor,
+    correspondence: torch.Tensor,
+    tokens: torch.Tensor,
+    weights: LossWeights,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """One decoder layer against its targets: Hungarian matching, then (mask BCE, dice, soft-token CE),
+    unweighted. logits [m,P] mask logits at the P sampled pixels or points, targets [S,P] float,
+    correspondence [m,T+1] logits, tokens [S] int64 token of each target."""
+    if len(targets):
+        rows, cols = hungarian_match(match_cost(logits, targets, correspondence, tokens, weights.match))
+        rows_t, cols_t = torch.from_numpy(rows).to(logits.device), torch.from_numpy(cols).to(logits.device)
+        bce, dice = mask_bce(logits[rows_t], targets[cols_t]), dice_loss(logits[rows_t], targets[cols_t])
+        matched_tokens = tokens[cols_t]
+    else:
+        rows_t = matched_tokens = torch.zeros(0, dtype=torch.long, device=logits.device)
+        bce = dice = logits.sum() * 0.0
+    return bce, dice, soft_token_loss(correspondence, rows_t, matched_tokens, weights.no_match)
+
+
 def sample_loss(
     out: SampleOutput,
     views: list[View],
@@ -84,24 +105,14 @@ def sample_loss(
     bce_sum, dice_sum, token_sum = zero, zero, zero
     for v, view in enumerate(views):
         flat = rendered[v].reshape(h * w, -1)
-        pix = torch.randperm(h * w, generator=generator)[: weights.pixels]
+        pix = torch.randperm(h * w, generator=generator)[: weights.pixels].to(rendered.device)
         targets = view.masks.reshape(len(view.masks), -1)[:, pix].float()  # [S,P]
         for layer, pred in enumerate(layers):
             prob = flat[pix, layer * m : (layer + 1) * m].T.clamp(1e-6, 1 - 1e-6)  # [m,P]
-            logits = torch.logit(prob)
-            if len(targets):
-                cost = match_cost(logits, targets, pred.correspondence, view.tokens, weights.match)
-                rows, cols = hungarian_match(cost)
-                rows_t, cols_t = torch.from_numpy(rows), torch.from_numpy(cols)
-                bce_sum = bce_sum + mask_bce(logits[rows_t], targets[cols_t])
-                dice_sum = dice_sum + dice_loss(logits[rows_t], targets[cols_t])
-                matched_tokens = view.tokens[cols_t]
-            else:
-                rows_t = torch.zeros(0, dtype=torch.long)
-                matched_tokens = torch.zeros(0, dtype=torch.long)
-            token_sum = token_sum + soft_token_loss(
-                pred.correspondence, rows_t, matched_tokens, weights.no_match
+            bce, dice, token = matched_terms(
+                torch.logit(prob), targets, pred.correspondence, view.tokens, weights
             )
+            bce_sum, dice_sum, token_sum = bce_sum + bce, dice_sum + dice, token_sum + token
     n = len(views) * len(layers)
     terms["mask_bce"] = weights.mask_bce * bce_sum / n
     terms["dice"] = weights.dice * dice_sum / n

@@ -9,7 +9,6 @@ import csv
 import math
 import os
 import time
-from contextlib import nullcontext
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -19,8 +18,9 @@ import torch.distributed as dist
 from tqdm import tqdm
 
 from schemas.store import Store
-from trainer.data.dataset import Batch, DataConfig, Sample, StoreDataset, collate
-from trainer.model.lift_gs import LiftGS, ModelConfig, SampleOutput, small_config
+from trainer.data.dataset import Batch, DataConfig, StoreDataset, collate
+from trainer.finetune import FinetuneConfig, LabeledDataset, collate_labeled, labeled_batch_loss
+from trainer.model.lift_gs import LiftGS, ModelConfig, SampleOutput, mixed_precision, small_config
 from trainer.objective import LossWeights, sample_loss
 from trainer.preview import preview_panel, write_preview
 
@@ -48,6 +48,7 @@ class TrainConfig:
     seed: int = 0
     data: DataConfig = field(default_factory=DataConfig)
     losses: LossWeights = field(default_factory=LossWeights)
+    finetune: FinetuneConfig | None = None  # set: 3D-label fine-tuning (trainer.finetune), no rendering
 
 
 def build_model(name: str, text_dim: int) -> LiftGS:
@@ -87,11 +88,7 @@ def batch_loss(
 ) -> tuple[dict[str, torch.Tensor], list[SampleOutput]]:
     """Forward pass (bf16 autocast when amp, on CUDA) and the loss terms averaged over the batch's samples
     (float32), with the model's outputs."""
-    device = batch.xyz.device
-    autocast = (
-        torch.autocast("cuda", dtype=torch.bfloat16) if amp and device.type == "cuda" else nullcontext()
-    )
-    with autocast:
+    with mixed_precision(batch.xyz.device, amp):
         outs = model(batch.xyz, batch.rgb, batch.offsets, batch.queries)
     per_sample = [
         sample_loss(out, views, batch.bank, weights, generator)
@@ -205,8 +202,13 @@ def _train(
 ) -> list[float]:
     out_dir.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(config.seed)
-    probe = StoreDataset(stores, config.data)
-    text_dim = probe.load(probe.refs[0], 0, 0).queries.shape[1]
+    tune = config.finetune
+    if tune is None:
+        probe = StoreDataset(stores, config.data)
+        text_dim = probe.load(probe.refs[0], 0, 0).queries.shape[1]
+    else:
+        labeled = LabeledDataset(stores, tune, config.data.seed, config.data.augment)
+        text_dim = labeled.text_dim
     model = build_model(config.model, text_dim).to(ranks.device)
     optimiser = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     scheduler = torch.optim.lr_scheduler.LambdaLR(
@@ -226,11 +228,20 @@ def _train(
             generator.set_state(state["generators"][ranks.rank])
         else:  # the same samples overall: each rank takes its share of those not yet seen
             position = (position[0], position[1] * state["world"] // ranks.world)
+    elif tune is not None and tune.init:
+        init_weights(model, Path(tune.init), text_dim)
     trained = model
     if ranks.world > 1:
         ids = [ranks.device.index] if ranks.device.type == "cuda" else None
         trained = torch.nn.parallel.DistributedDataParallel(model, device_ids=ids)
-    dataset = StoreDataset(stores, config.data, rank=ranks.rank, world=ranks.world, start=position)
+    if tune is None:
+        dataset = StoreDataset(stores, config.data, rank=ranks.rank, world=ranks.world, start=position)
+        collate_fn, loss_fn = collate, batch_loss
+    else:
+        dataset = LabeledDataset(
+            stores, tune, config.data.seed, config.data.augment, ranks.rank, ranks.world, position
+        )
+        collate_fn, loss_fn = collate_labeled, labeled_batch_loss
     loader = torch.utils.data.DataLoader(
         dataset,
         batch_size=None,
@@ -248,13 +259,13 @@ def _train(
     start, seen = time.perf_counter(), 0
     try:
         while step < config.steps:
-            items: list[Sample] = []
+            items: list = []
             for _ in range(config.batch_size):
                 position, sample = next(samples)
                 items.append(sample)
-            batch = collate(items).to(ranks.device)
+            batch = collate_fn(items).to(ranks.device)
             model.train()
-            terms, outs = batch_loss(trained, batch, config.losses, generator, config.amp)
+            terms, outs = loss_fn(trained, batch, config.losses, generator, config.amp)
             total = terms["total"]
             logged = torch.stack([t.detach() for t in terms.values()])
             if ranks.world > 1:  # averaged for the logs; a NaN on any rank stops every rank
@@ -288,7 +299,7 @@ def _train(
                         **{k: round(v, 6) for k, v in values.items()},
                     }
                 )
-                if config.preview_every and (step % config.preview_every == 0 or step == 1):
+                if tune is None and config.preview_every and (step % config.preview_every == 0 or step == 1):
                     panel = preview_panel(outs[0], batch.views[0][0])
                     write_preview(out_dir / "previews" / f"step_{step:06d}.png", panel)
             if step % config.checkpoint_every == 0 or step == config.steps:
@@ -302,6 +313,22 @@ def _train(
         if logs is not None:
             logs.close()
     return losses
+
+
+def init_weights(model: LiftGS, source: Path, text_dim: int) -> None:
+    """Start fine-tuning from a run's weights (not its optimiser or position)."""
+    path = source / CHECKPOINT if source.is_dir() else source
+    if not path.is_file():
+        raise ValueError(
+            f"{path}: no checkpoint to initialise from (--init expects a liftgs-train run folder)"
+        )
+    state = torch.load(path, map_location="cpu", weights_only=False)
+    if state.get("text_dim") != text_dim:
+        raise ValueError(
+            f"{path}: trained with {state.get('text_dim')}-dim text embeddings, the fine-tuning CLIP bundle "
+            f"gives {text_dim}"
+        )
+    model.load_state_dict(state["model"])
 
 
 def _checkpoint(

@@ -2,16 +2,12 @@
 
 A sample is one training chunk's points and 1..V posed target views among the labeled frames that see the
 chunk, with their pseudo-queries (trainer.data.views), augmented consistently (trainer.data.augment). The
-sample list is a cheap index (store, scene, chunk, frame) built from offsets only; its order is a seeded
-permutation per epoch, cut to a multiple of the world size so every rank gets as many samples; rank r takes
-every R-th, and its DataLoader workers deal that stream round-robin, which is the order the DataLoader
-returns them in. The position (epoch, samples this rank took in that epoch) is the same on every rank and
-is saved with checkpoints, so a resumed run continues with the next sample.
+sample list is a cheap index (store, scene, chunk, frame) built from offsets only; the order, the rank and
+worker split and the resumable position are trainer.data.stream's.
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterator
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -20,6 +16,7 @@ import torch
 from schemas.layout import CHUNK_WINDOW
 from schemas.store import Store
 from trainer.data.augment import AugmentConfig, augment
+from trainer.data.stream import SeededStream
 from trainer.data.views import make_view
 from trainer.objective import View
 
@@ -75,7 +72,7 @@ def index_samples(stores: list[Store]) -> list[SampleRef]:
     return refs
 
 
-class StoreDataset(torch.utils.data.IterableDataset):
+class StoreDataset(SeededStream):
     """Iterates (position, Sample) forever, epoch after epoch, from `start` = (epoch, samples taken)."""
 
     def __init__(
@@ -86,18 +83,10 @@ class StoreDataset(torch.utils.data.IterableDataset):
         world: int = 1,
         start: tuple[int, int] = (0, 0),
     ):
-        super().__init__()
-        self.stores, self.config, self.rank, self.world, self.start = stores, config, rank, world, start
+        super().__init__(config.seed, rank, world, start)
+        self.stores, self.config = stores, config
         self.refs = index_samples(stores)
-        if not self.refs:
-            raise ValueError("no training samples: the stores need scenes with both labels and points parts")
-        if len(self.refs) < world:
-            raise ValueError(f"{len(self.refs)} training samples cannot be split over {world} ranks")
-
-    def order(self, epoch: int) -> np.ndarray:
-        """Sample indices of an epoch, cut to a multiple of the world size."""
-        order = np.random.default_rng([self.config.seed, epoch]).permutation(len(self.refs))
-        return order[: len(order) - len(order) % self.world]
+        self.check_split("the stores need scenes with both labels and points parts")
 
     def view_rows(self, ref: SampleRef, rng: np.random.Generator) -> list[int]:
         """Label rows of the sample's views: the primary frame, then up to views - 1 other labeled frames
@@ -138,23 +127,6 @@ class StoreDataset(torch.utils.data.IterableDataset):
         return Sample(
             torch.from_numpy(xyz), torch.from_numpy(rgb), views, torch.cat(queries), ref, (epoch, index)
         )
-
-    def rank_stream(self) -> Iterator[tuple[tuple[int, int], int, int]]:
-        """This rank's (position after it, ref index, epoch index) from `start`, forever."""
-        epoch, taken = self.start
-        while True:
-            order = self.order(epoch)
-            for n in range(taken, len(order) // self.world):
-                i = n * self.world + self.rank
-                yield (epoch, n + 1), int(order[i]), i
-            epoch, taken = epoch + 1, 0
-
-    def __iter__(self) -> Iterator[tuple[tuple[int, int], Sample]]:
-        info = torch.utils.data.get_worker_info()
-        workers, worker = (info.num_workers, info.id) if info else (1, 0)
-        for k, (position, ref, i) in enumerate(self.rank_stream()):
-            if k % workers == worker:
-                yield position, self.load(self.refs[ref], position[0], i)
 
 
 @dataclass

@@ -3,6 +3,7 @@ their correspondence to the query tokens out (paper eq. 2)."""
 
 from __future__ import annotations
 
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass, field
 
 import torch
@@ -67,3 +68,11 @@ class LiftGS(nn.Module):
             gaussians = self.gaussian_head(xyz[lo:hi].float(), features[lo:hi])
             out.append(SampleOutput(gaussians, self.decoder(features[lo:hi], texts[b])))
         return out
+
+
+def mixed_precision(device: torch.device, enabled: bool) -> AbstractContextManager:
+    """bf16 autocast for the model's forward pass on CUDA when enabled; nothing otherwise (CPU runs stay
+    float32 and deterministic)."""
+    return (
+        torch.autocast("cuda", dtype=torch.bfloat16) if enabled and device.type == "cuda" else nullcontext()
+    )

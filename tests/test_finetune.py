@@ -1,0 +1,133 @@
+"""Fine-tuning with 3D labels: scene selection by data ratio, the labeled samples (category and
+expression queries, per-point targets), the 3D loss, --init and the CLI."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from itertools import islice
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from click.testing import CliRunner
+
+from labeler.bundles import ClipBundle
+from trainer.cli import main as train_main
+from trainer.finetune import FinetuneConfig, LabeledDataset, point_loss, select_scenes
+from trainer.losses.grounding import dice_loss, mask_bce
+from trainer.model.decoder import Prediction
+from trainer.model.gaussians import Gaussians
+from trainer.model.lift_gs import SampleOutput
+from trainer.objective import LossWeights
+from trainer.train import build_model, init_weights
+
+
+def test_select_scenes_is_seeded_nested_and_at_least_one():
+    names = [f"s{i}" for i in range(20)]
+    assert select_scenes(names, 0.1, 0) == select_scenes(names, 0.1, 0)
+    assert len(select_scenes(names, 0.2, 0)) == 4 and len(select_scenes(names, 0.01, 0)) == 1
+    assert set(select_scenes(names, 0.2, 0)) <= set(select_scenes(names, 0.5, 0))  # more data adds scenes
+    assert select_scenes(names, 1.0, 3) == sorted(names)
+    with pytest.raises(ValueError, match="data_ratio"):
+        select_scenes(names, 0.0, 0)
+
+
+def test_instseg_samples_query_categories_of_gt_instances(labeled_store, stub_bundles):
+    config = FinetuneConfig(clip=str(stub_bundles["clip"]), task="instseg", min_points=5)
+    dataset = LabeledDataset([labeled_store], config)
+    clip = ClipBundle(stub_bundles["clip"])
+    scene = labeled_store.scene(labeled_store.scenes()[0])
+    for _, sample in islice(iter(dataset), 3):
+        chunk = scene.chunk(sample.ref.chunk)
+        assert len(sample.targets) and sample.targets.shape[1] == len(chunk.xyz)
+        for target, token in zip(sample.targets.numpy(), sample.target_tokens.tolist(), strict=True):
+            ids = np.unique(chunk.gt_instance[target])
+            assert len(ids) == 1 and ids[0] > 0 and target.sum() == (chunk.gt_instance == ids[0]).sum()
+            label = np.bincount(chunk.gt_label[target]).argmax()
+            name = dataset.names[int(label)]
+            assert name not in ("wall", "floor", "ceiling")
+            expected = torch.from_numpy(clip.encode_texts([name])[0][0])
+            assert torch.allclose(sample.tokens[token], expected)
+
+
+def test_refer_samples_target_the_expressions_object(labeled_store, stub_bundles, synth_scan):
+    config = FinetuneConfig(clip=str(stub_bundles["clip"]), task="refer", min_points=5)
+    dataset = LabeledDataset([labeled_store], config)
+    rows = {
+        r["description"]: r["object_id"] for r in json.loads((synth_scan / "liftgs_refer.json").read_text())
+    }
+    clip = ClipBundle(stub_bundles["clip"])
+    embedded = {d: clip.encode_texts([d])[0][0] for d in rows}
+    scene = labeled_store.scene(labeled_store.scenes()[0])
+    checked = 0
+    for _, sample in islice(iter(dataset), 4):
+        chunk = scene.chunk(sample.ref.chunk)
+        for target, token in zip(sample.targets.numpy(), sample.target_tokens.tolist(), strict=True):
+            (object_id,) = np.unique(chunk.gt_instance[target])
+            candidates = [d for d, e in embedded.items() if np.allclose(e, sample.tokens[token].numpy())]
+            assert any(rows[d] == object_id for d in candidates)
+            checked += 1
+    assert checked
+
+
+def test_point_loss_matches_the_terms_on_a_known_assignment():
+    n = 50
+    targets = torch.zeros(2, n, dtype=torch.bool)
+    targets[0, :20], targets[1, 30:] = True, True
+    masks = torch.randn(3, n)
+    masks[2] = torch.where(targets[0], 6.0, -6.0)  # mask 2 is target 0, mask 0 is target 1
+    masks[0] = torch.where(targets[1], 6.0, -6.0)
+    corr = torch.full((3, 3), -4.0)
+    corr[2, 0] = corr[0, 1] = 4.0
+    corr[1, 2] = 4.0  # mask 1: no match
+    g = Gaussians(
+        *(torch.zeros(n, k) for k in (3, 4, 3)), torch.zeros(n), torch.zeros(n, 3), torch.zeros(n, 2)
+    )
+    out = SampleOutput(g, [Prediction(masks, corr)])
+    weights = LossWeights(pixels=n)
+    terms = point_loss(out, targets, torch.tensor([0, 1]), weights)
+    matched = masks[[2, 0]]
+    assert terms["mask_bce"] == pytest.approx(15 * float(mask_bce(matched, targets.float())), rel=1e-5)
+    assert terms["dice"] == pytest.approx(6 * float(dice_loss(matched, targets.float())), rel=1e-5)
+    assert float(terms["total"]) < 1.0
+
+
+def test_init_weights_loads_the_pretrained_model(trained_run):
+    state = torch.load(trained_run / "checkpoint.pt", weights_only=False)
+    model = build_model("small", state["text_dim"])
+    init_weights(model, trained_run, state["text_dim"])
+    for k, v in model.state_dict().items():
+        assert torch.equal(v, state["model"][k]), k
+    with pytest.raises(ValueError, match="text embeddings"):
+        init_weights(model, trained_run, state["text_dim"] + 1)
+
+
+def test_finetune_cli_from_a_pretrained_run(trained_run, labeled_store, stub_bundles, tmp_path: Path):
+    config = tmp_path / "ft.json"
+    config.write_text('{"warmup": 1, "losses": {"pixels": 512}}')
+    args = ["--store", str(labeled_store.root), "--config", str(config), "--steps", "2", "--finetune"]
+    args += ["--clip", str(stub_bundles["clip"])]
+    result = CliRunner().invoke(
+        train_main, [*args, "--out", str(tmp_path / "ft"), "--init", str(trained_run)]
+    )
+    assert result.exit_code == 0, result.output
+    state = torch.load(tmp_path / "ft" / "checkpoint.pt", weights_only=False)
+    assert state["config"]["finetune"]["init"] == str(trained_run)
+    rows = (tmp_path / "ft" / "scalars.csv").read_text().splitlines()
+    assert rows[0].split(",")[2:] == ["mask_bce", "dice", "token", "total"] and len(rows) == 3
+    missing = CliRunner().invoke(train_main, [*args[:-2], "--out", str(tmp_path / "x")])
+    assert missing.exit_code != 0 and "needs --clip" in missing.output
+    bad = CliRunner().invoke(train_main, [*args, "--out", str(tmp_path / "y"), "--data-ratio", "0"])
+    assert bad.exit_code == 2 and "data_ratio" in bad.output
+
+
+def test_finetune_loss_falls_from_scratch(labeled_store, stub_bundles, tmp_path: Path):
+    from trainer.train import TrainConfig, train
+
+    tune = FinetuneConfig(clip=str(stub_bundles["clip"]), task="instseg", min_points=5)
+    config = TrainConfig(steps=12, warmup=2, lr=1e-3, preview_every=0, finetune=tune)
+    config = replace(config, data=replace(config.data, augment=None))
+    losses = train([labeled_store], tmp_path / "run", config, progress=False)
+    assert np.mean(losses[-3:]) < 0.8 * np.mean(losses[:3])
