@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.liftgs-setup
 TORCH  ?= torch==2.13.0
 PYTEST_ARGS ?=
 
-.PHONY: setup demo test test-slow test-gpu lint bench labels fuse clean
+.PHONY: setup demo test test-slow test-gpu lint bench bench-learning labels fuse clean
 
 setup: $(STAMP)
 
@@ -43,6 +43,10 @@ bench: setup
 	$(PY) benchmarks/bench_render.py
 	$(PY) benchmarks/bench_sparse.py
 	$(PY) benchmarks/bench_train.py
+
+# the paper's claims in miniature (zero-shot queries; fine-tuning data scaling), about 30 minutes on 2 cores
+bench-learning: setup
+	$(PY) benchmarks/bench_learning.py --out benchmarks/learning.json $(LEARNING_ARGS)
 
 # pseudo-labels then fusion: make labels SCENES="scans/a scans/b" SAM=bundles/sam CLIP=bundles/clip STORE=store.zarr
 labels: setup

@@ -1,6 +1,7 @@
 """`liftgs-query --ckpt RUN --clip BUNDLE --store STORE --scene SCENE [--out DIR] "red chair" ...`
 
-Writes DIR/answers.json (per query: score, mask row, point count, axis-aligned box), DIR/<k>_<query>.ply
+Writes DIR/answers.json (per query: score, mask row, point count, axis-aligned box), DIR/masks.npz
+("masks": [queries, points] bool over the scene's fused points, in store order), DIR/<k>_<query>.ply
 (the scene's points, the mask highlighted) and DIR/<k>_<query>.png (input points | 3D mask | rendered RGB |
 rendered mask, from a labeled frame's pose), and prints the latency split into load, encode, decode."""
 
@@ -91,8 +92,8 @@ def main(
                 "score": round(answer.score, 6),
                 "mask_index": answer.mask_index,
                 "points": int(answer.mask.sum()),
-                "box_min": picked.min(0).round(4).tolist() if len(picked) else None,
-                "box_max": picked.max(0).round(4).tolist() if len(picked) else None,
+                "box_min": picked.min(0).astype(np.float64).round(3).tolist() if len(picked) else None,
+                "box_max": picked.max(0).astype(np.float64).round(3).tolist() if len(picked) else None,
                 "ply": f"{name}.ply",
                 "png": f"{name}.png" if view else None,
             }
@@ -105,6 +106,7 @@ def main(
                 cloud.xyz, cloud.rgb, output.gaussians, answer.probabilities, pose, K, width, height
             )
             cv2.imwrite(str(out_dir / f"{name}.png"), cv2.cvtColor(panel, cv2.COLOR_RGB2BGR))
+    np.savez_compressed(out_dir / "masks.npz", masks=np.stack([a.mask for a in answers]))
     latency = {"load_s": round(t1 - t0, 4), "encode_s": round(t2 - t1, 4), "decode_s": round(t3 - t2, 4)}
     summary = {"scene": scene, "points": len(cloud.xyz), "checkpoint_step": meta["step"], "latency": latency}
     (out_dir / "answers.json").write_text(json.dumps({**summary, "answers": records}, indent=2))

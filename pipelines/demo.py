@@ -1,15 +1,18 @@
-"""`liftgs-demo --out demo-out` (what `make demo` runs): the stages that exist so far, end to end.
+"""`liftgs-demo --out demo-out` (what `make demo` runs): every stage end to end.
 
 1. synthesize rooms with ground truth (liftgs-synth), 2. build the stub SAM/CLIP bundles (liftgs-stubs),
 3. read every scan back through the scan readers, prompt the stub SAM inside each ground-truth object and
 match stub-CLIP crop embeddings against colour words, 4. label every 3rd frame with the stub bundles
 into demo-out/store.zarr (liftgs-label), 5. fuse the depth into 5 cm point chunks in the same store
-(liftgs-fuse) with a PLY per scene, 6. pretrain a small model briefly (liftgs-train), 7. write
-demo-out/REPORT.md. Queries and evaluation join here as their issue lands.
+(liftgs-fuse) with a PLY per scene, 6. pretrain a small model briefly with render supervision
+(liftgs-train), 7. answer text queries on the first room (liftgs-query) and score their masks against
+the ground truth, 8. evaluate instance AP and referential grounding (liftgs-eval), 9. write
+demo-out/REPORT.md with the numbers and pictures.
 """
 
 from __future__ import annotations
 
+import json
 import time
 from dataclasses import asdict
 from pathlib import Path
@@ -18,6 +21,8 @@ import click
 import cv2
 import numpy as np
 
+from evaluation.cli import main as eval_main
+from inference.cli import main as query_main
 from labeler.bundles import ClipBundle, SamBundle
 from labeler.config import load_label_config
 from labeler.fusion.fuse import FuseOptions, fuse_scan
@@ -26,6 +31,7 @@ from labeler.label import label_scan
 from labeler.scans import ScanReport, iter_frames, open_scan
 from labeler.stubs.cli import build_stubs
 from labeler.synth.cli import scene_name
+from labeler.synth.refer import REFER_FILE
 from labeler.synth.scan import SynthOptions, read_ground_truth, write_synthetic_scan
 from schemas.store import Store
 from schemas.validate import validate_store
@@ -115,18 +121,18 @@ def instance_purity(xyz: np.ndarray, instance: np.ndarray, gt: dict) -> float:
 @click.option("--out", default="demo-out", show_default=True, type=click.Path(file_okay=False))
 @click.option("--scenes", default=2, show_default=True)
 @click.option("--frames", default=12, show_default=True)
-@click.option("--train-steps", default=20, show_default=True)
+@click.option("--train-steps", default=60, show_default=True)
 def main(out: str, scenes: int, frames: int, train_steps: int) -> None:
     """Run the demo into OUT and print a summary."""
     start = time.perf_counter()
     root = Path(out)
     opts = SynthOptions(frames=frames, width=640, height=480, depth_width=640, depth_height=480)
-    click.echo(f"[1/7] synthesizing {scenes} room(s) of {frames} frames into {root / 'scans'}")
+    click.echo(f"[1/9] synthesizing {scenes} room(s) of {frames} frames into {root / 'scans'}")
     scans = [write_synthetic_scan(root / "scans" / scene_name(i), i, opts) for i in range(scenes)]
-    click.echo(f"[2/7] building stub bundles into {root / 'bundles'}")
+    click.echo(f"[2/9] building stub bundles into {root / 'bundles'}")
     bundles = build_stubs(root / "bundles")
     sam, clip = SamBundle(bundles["sam-batched"]), ClipBundle(bundles["clip"])
-    click.echo("[3/7] reading the scans back and checking the stub bundles on them")
+    click.echo("[3/9] reading the scans back and checking the stub bundles on them")
     lines = [
         "# liftgs demo report",
         "",
@@ -162,7 +168,7 @@ def main(out: str, scenes: int, frames: int, train_steps: int) -> None:
             f"  {scan.name}: {report.summary()}; stub SAM IoU min {min(ious):.3f} mean {np.mean(ious):.3f}; "
             f"CLIP colour match {hits}/{checked}"
         )
-    click.echo(f"[4/7] labeling every 3rd frame with the stub SAM + CLIP into {root / 'store.zarr'}")
+    click.echo(f"[4/9] labeling every 3rd frame with the stub SAM + CLIP into {root / 'store.zarr'}")
     store = Store.create(root / "store.zarr")
     config = load_label_config(overrides=["amg.points_per_side=16"])
     lines += [
@@ -181,7 +187,7 @@ def main(out: str, scenes: int, frames: int, train_steps: int) -> None:
             f"  {scan.name}: {stats.labeled} frames, {stats.segments / max(stats.labeled, 1):.1f} "
             f"segments/frame, {covered}/{total} ground-truth objects covered by a segment (IoU >= 0.8)"
         )
-    click.echo(f"[5/7] fusing depth into {root / 'store.zarr'}")
+    click.echo(f"[5/9] fusing depth into {root / 'store.zarr'}")
     lines += [
         "",
         "| scan | points in | 5 cm voxels | chunks | objects with points | instance purity |",
@@ -208,22 +214,105 @@ def main(out: str, scenes: int, frames: int, train_steps: int) -> None:
     click.echo(
         f"  store {'valid' if not problems else 'INVALID: ' + '; '.join(problems)}; PLYs in {root / 'ply'}"
     )
-    click.echo(f"[6/7] pretraining a small LIFT-GS briefly with render supervision into {root / 'run'}")
+    click.echo(f"[6/9] pretraining a small LIFT-GS briefly with render supervision into {root / 'run'}")
     train_config = TrainConfig(
         steps=train_steps,
         checkpoint_every=train_steps,
-        warmup=2,
+        preview_every=max(1, train_steps // 2),
+        warmup=3,
         lr=1e-3,
-        data=DataConfig(width=48, height=36, min_pixels=30),
+        data=DataConfig(width=64, height=48, min_pixels=40),
     )
-    losses = train([store], root / "run", train_config, progress=False)
+    run = root / "run"
+    losses = train([store], run, train_config, progress=False)
     head, tail = np.mean(losses[:3]), np.mean(losses[-3:])
     click.echo(f"  {train_steps} steps: loss {head:.3f} (first 3) -> {tail:.3f} (last 3)")
+    previews = sorted((run / "previews").glob("*.png"))
     lines += [
         "",
-        f"Pretraining ({train_steps} steps, small model, 48x36 renders): loss {head:.3f} -> {tail:.3f}",
+        f"## Pretraining ({train_steps} steps, small model, 64x48 renders)",
+        "",
+        f"Loss {head:.3f} (first 3 steps) -> {tail:.3f} (last 3). Preview at step "
+        f"{int(previews[-1].stem.split('_')[1])} (target | rendered RGB | rendered masks of the matched "
+        "queries | pseudo-label masks):",
+        "",
+        f"![preview](run/previews/{previews[-1].name})",
     ]
-    click.echo("[7/7] writing the report")
+    first = scans[0]
+    click.echo(f"[7/9] answering text queries on {first.name} (liftgs-query) into {root / 'query'}")
+    gt = read_ground_truth(first)
+    objects = sorted(gt["instances"], key=lambda o: o["instance_id"])[:3]
+    queries = [f"the {o['color']} {o['category']}" for o in objects]
+    query_args = ["--ckpt", str(run), "--clip", str(bundles["clip"]), "--store", str(root / "store.zarr")]
+    query_main.main(
+        [*query_args, "--scene", first.name, "--out", str(root / "query"), *queries], standalone_mode=False
+    )
+    answers = json.loads((root / "query" / "answers.json").read_text())
+    cloud = store.scene(first.name).chunk(0)
+    lines += [
+        "",
+        "## Zero-shot text queries (first room)",
+        "",
+        "| query | score | points | mask IoU with the object |",
+    ]
+    lines.append("|---|---|---|---|")
+    ious = []
+    masks = np.load(root / "query" / "masks.npz")
+    for obj, answer, predicted in zip(objects, answers["answers"], masks["masks"], strict=True):
+        target = cloud.gt_instance == obj["instance_id"]
+        iou = float((predicted & target).sum() / max((predicted | target).sum(), 1))
+        ious.append(iou)
+        lines.append(f"| {answer['query']} | {answer['score']:.3f} | {answer['points']} | {iou:.3f} |")
+    latency = answers["latency"]
+    lines += [
+        "",
+        f"Mean IoU {np.mean(ious):.3f}. Latency: load {latency['load_s']:.2f} s, "
+        f"encode {latency['encode_s']:.3f} s, decode {latency['decode_s']:.3f} s. Input points | 3D mask | "
+        "rendered RGB | rendered mask:",
+        "",
+        f"![query](query/{max(answers['answers'], key=lambda a: a['points'])['png']})",
+    ]
+    click.echo(f"  mean mask IoU of the {len(ious)} queries with their objects: {np.mean(ious):.3f}")
+    click.echo("[8/9] evaluating instance AP and referential grounding (liftgs-eval)")
+    refer = root / "scanrefer.json"
+    refer.write_text(
+        json.dumps([row for scan in scans for row in json.loads((scan / REFER_FILE).read_text())])
+    )
+    eval_args = [*query_args, "--out", str(root / "eval")]
+    eval_main.main([*eval_args, "--task", "instseg"], standalone_mode=False)
+    eval_main.main([*eval_args, "--task", "refer", "--refer", str(refer)], standalone_mode=False)
+    inst = json.loads((root / "eval" / "instseg.json").read_text())
+    acc = json.loads((root / "eval" / "refer.json").read_text())
+
+    splits = ("overall", "unique", "multiple")
+
+    def fmt(x: float | None) -> str:
+        return "-" if x is None else f"{x:.3f}"
+
+    lines += [
+        "",
+        "## Evaluation (zero-shot, after the brief pretraining)",
+        "",
+        "| class | AP | AP50 | AP25 |",
+        "|---|---|---|---|",
+        *[
+            f"| {n} | {fmt(v['AP'])} | {fmt(v['AP50'])} | {fmt(v['AP25'])} |"
+            for n, v in inst["classes"].items()
+        ],
+        f"| **mean** | {fmt(inst['mAP'])} | {fmt(inst['AP50'])} | {fmt(inst['AP25'])} |",
+        "",
+        "| referring expressions | Acc@0.25 | Acc@0.5 | count |",
+        "|---|---|---|---|",
+        *[
+            f"| {k} | {fmt(v['Acc@0.25'])} | {fmt(v['Acc@0.5'])} | {v['count']} |"
+            for k, v in acc.items()
+            if k in splits
+        ],
+        "",
+        "Predictions in the ScanNet benchmark's format: `eval/scannet_pred/`. A brief pretraining with "
+        "stub bundles is a smoke run, not a model: the numbers show the pipeline, not LIFT-GS's accuracy.",
+    ]
+    click.echo("[9/9] writing the report")
     lines += ["", f"Total time: {time.perf_counter() - start:.1f} s", ""]
     (root / "REPORT.md").write_text("\n".join(lines))
     click.echo(f"done in {time.perf_counter() - start:.1f} s: {root / 'REPORT.md'}")

@@ -48,9 +48,9 @@ def test_embed_queries_pooled_and_per_token(stub_bundles):
     ids = clip.tokenize(["red box", "the blue ball near the wall"])
     lengths = (ids != clip.spec.pad_id).sum(1).tolist()
     assert per_token.spans == [(0, lengths[0]), (lengths[0], lengths[0] + lengths[1])]
-    norms = per_token.tokens.norm(dim=1)  # unit length; the stub maps non-colour words to zero vectors
+    norms = per_token.tokens.norm(dim=1)  # unit length; the stub maps other words to zero vectors
     assert torch.allclose(norms[norms > 0], torch.ones(int((norms > 0).sum())), atol=1e-5)
-    assert int((norms > 0).sum()) == 2  # "red" and "blue"
+    assert int((norms > 0).sum()) == 4  # colours "red", "blue" and categories "box", "wall"
 
 
 def test_query_cli_writes_answers_ply_and_png(trained_run, stub_bundles, labeled_store, tmp_path: Path):
@@ -72,6 +72,10 @@ def test_query_cli_writes_answers_ply_and_png(trained_run, stub_bundles, labeled
     answers = json.loads((out / "answers.json").read_text())
     assert set(answers["latency"]) == {"load_s", "encode_s", "decode_s"}
     cloud = labeled_store.scene(scene).chunk(0)
+    masks = np.load(out / "masks.npz")["masks"]
+    assert masks.shape == (2, len(cloud.xyz)) and masks.sum(1).tolist() == [
+        a["points"] for a in answers["answers"]
+    ]
     for a in answers["answers"]:
         assert 0 <= a["score"] <= 1
         ply = o3d.io.read_point_cloud(str(out / a["ply"]))

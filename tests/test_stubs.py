@@ -171,3 +171,16 @@ def test_encoder_with_its_own_preprocessing_gives_the_same_embeddings(stub_bundl
     ours, theirs = SamBundle(stub_bundles["sam"]).encode(rgb), other.encode(rgb)
     assert theirs.input_size == ours.input_size == (768, 1024)
     np.testing.assert_allclose(theirs.embeddings, ours.embeddings, atol=1e-4)
+
+
+def test_category_words_are_their_own_directions(stub_bundles):
+    clip = ClipBundle(stub_bundles["clip"])
+    pooled, _ = clip.encode_texts(["box", "table", "red", "the red box", "the"])
+    box, table, red, red_box, nothing = pooled
+    assert (
+        abs(box @ table) < 1e-5 and abs(box @ red) < 1e-5
+    )  # categories orthogonal to colours and each other
+    assert red_box @ red == pytest.approx(2**-0.5, abs=1e-3) and red_box @ box == pytest.approx(
+        2**-0.5, abs=1e-3
+    )
+    assert abs(nothing @ red) < 5e-3 and abs(nothing @ box) < 5e-3  # "no colour" direction

@@ -3,8 +3,11 @@
 Image tower: un-normalises the crop, averages the colour of its non-black pixels (the labeler blanks the
 background and pads with black), and soft-assigns it to the palette by chromaticity and brightness; the
 embedding is that mixture of the palette's orthonormal directions. Text tower: each colour word's token maps
-to its palette direction, other tokens to nothing; the pooled output is the normalised sum (a fixed
-"no colour" direction when a text names none), the per-token output is every token's vector.
+to its palette direction, each category word ("box", "table", ...) to a direction of its own orthogonal to
+every colour, other tokens to nothing; the pooled output is the normalised sum (a fixed "no colour"
+direction when a text names nothing), the per-token output is every token's vector. So colour words match
+crops of that colour, while category words match no image at all: the stub image tower sees colour, not
+shape, and only 3D labels can teach a model what a "box" is.
 """
 
 from __future__ import annotations
@@ -104,6 +107,16 @@ class StubClipImage(nn.Module):
         return weights @ self.directions
 
 
+def category_directions(seed: int = 1) -> np.ndarray:
+    """[C, F] orthonormal rows, one per category name, orthogonal to every palette direction."""
+    palette = palette_directions().astype(np.float64)
+    rng = np.random.default_rng(seed)
+    x = rng.standard_normal((EMBED_DIM, len(CATEGORIES)))
+    x -= palette.T @ (palette @ x)  # remove the palette's span
+    q, _ = np.linalg.qr(x)
+    return q.T.astype(np.float32)
+
+
 class StubClipText(nn.Module):
     """[B,77] int64 token ids -> (pooled [B,F], per-token [B,77,F])."""
 
@@ -113,6 +126,8 @@ class StubClipText(nn.Module):
         table = torch.zeros(len(vocab), EMBED_DIM)
         for i, name in enumerate(COLOR_NAMES):
             table[vocab[name]] = dirs[i]
+        for name, direction in zip(CATEGORIES.values(), category_directions(), strict=True):
+            table[vocab[name]] = torch.from_numpy(direction)
         self.register_buffer("table", table)
         self.register_buffer("no_color", dirs[-1])
 
