@@ -127,3 +127,10 @@ def test_scans_carry_scanrefer_style_expressions(synth_scan: Path):
     ids = {o["instance_id"] for o in read_ground_truth(synth_scan)["instances"]}
     assert rows and {r["object_id"] for r in rows} <= ids
     assert {"scene_id", "object_id", "object_name", "ann_id", "description", "anchor_ids"} <= set(rows[0])
+
+
+def test_crowded_draws_restart_the_layout():
+    from labeler.synth.room import make_room
+
+    room = make_room(3, 6)  # seed 3's first layout draw cannot fit 6 objects
+    assert sum(o.instance_id > 0 for o in room.objects) == 6

@@ -107,24 +107,38 @@ def make_room(seed: int, objects_per_room: int = 6) -> Room:
     objects = [SceneObject(mesh, 0, cat, color, SURFACE_COLORS[color]) for cat, color, mesh in surfaces]
     colors = list(rng.permutation(list(OBJECT_COLORS)))
     categories = [OBJECT_CATEGORIES[i % len(OBJECT_CATEGORIES)] for i in range(objects_per_room)]
-    placed: list[tuple[float, float, float]] = []
-    for i, category in enumerate(categories):
+    for _ in range(20):  # a crowded draw restarts the layout (the same stream continues: seeds that fit stay)
+        layout = _place(categories, width, depth, rng)
+        if layout is not None:
+            break
+    else:
+        raise RuntimeError(f"seed {seed}: could not place {objects_per_room} objects without overlap")
+    for i, (category, (mesh, _)) in enumerate(zip(categories, layout, strict=True)):
+        color = str(colors[i])
+        objects.append(SceneObject(mesh, i + 1, category, color, OBJECT_COLORS[color]))
+    return Room(width, depth, ROOM_HEIGHT, objects)
+
+
+def _place(
+    categories: list[str], width: float, depth: float, rng: np.random.Generator
+) -> list[tuple[o3d.geometry.TriangleMesh, tuple[float, float, float]]] | None:
+    """Meshes placed without overlap (500 tries per object), with their (x, y, radius); None if one fails."""
+    placed: list[tuple[o3d.geometry.TriangleMesh, tuple[float, float, float]]] = []
+    for category in categories:
         for _ in range(500):
             mesh, radius = _object_mesh(category, rng)
             x = rng.uniform(WALL_MARGIN + radius, width - WALL_MARGIN - radius)
             y = rng.uniform(WALL_MARGIN + radius, depth - WALL_MARGIN - radius)
-            if all(np.hypot(x - px, y - py) > radius + pr + 0.15 for px, py, pr in placed):
+            if all(np.hypot(x - px, y - py) > radius + pr + 0.15 for _, (px, py, pr) in placed):
                 break
         else:
-            raise RuntimeError(f"seed {seed}: could not place {objects_per_room} objects without overlap")
+            return None
         mesh.rotate(
             o3d.geometry.get_rotation_matrix_from_xyz((0.0, 0.0, rng.uniform(0, np.pi))), center=(0, 0, 0)
         )
         mesh.translate((x, y, 0.0))
-        placed.append((x, y, radius))
-        color = str(colors[i])
-        objects.append(SceneObject(mesh, i + 1, category, color, OBJECT_COLORS[color]))
-    return Room(width, depth, ROOM_HEIGHT, objects)
+        placed.append((mesh, (x, y, radius)))
+    return placed
 
 
 def look_at(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
