@@ -104,9 +104,11 @@ def test_previews_and_tensorboard(labeled_store, tmp_path: Path):
     assert [e.step for e in events.Scalars("loss/total")] == [1, 2]
 
 
-def test_torchrun_two_processes_gloo(labeled_store, tmp_path: Path):
+@pytest.mark.parametrize("mode", ["render", "finetune"])
+def test_torchrun_two_processes_gloo(labeled_store, stub_bundles, tmp_path: Path, mode: str):
     """`torchrun --nproc-per-node 2` on CPU: ranks train on disjoint samples, stay in sync (checked at the
-    end of train), rank 0 alone writes the checkpoint and the scalars, averaged over the ranks."""
+    end of train), rank 0 alone writes the checkpoint and the scalars, averaged over the ranks. Also with
+    3D-label fine-tuning, whose loss leaves parameters unused."""
     import socket
     import subprocess
     import sys
@@ -123,9 +125,13 @@ def test_torchrun_two_processes_gloo(labeled_store, tmp_path: Path):
         "--master-port", str(port), "-m", "trainer.cli", "--store", str(labeled_store.root),
         "--out", str(tmp_path / "run"), "--config", str(config), "--steps", "2",
     ]  # fmt: skip
+    if mode == "finetune":
+        command += ["--finetune", "--clip", str(stub_bundles["clip"])]
     done = subprocess.run(command, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-3000:]
     assert done.stdout.count("trained to step 2") == 1, "rank 0 reports"
     state = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)
-    assert state["world"] == 2 and len(state["generators"]) == 2 and state["position"] == [0, 2]
+    assert state["world"] == 2 and len(state["generators"]) == 2
+    if mode == "render":  # each rank took 2 of the epoch's many (chunk, frame) samples
+        assert state["position"] == [0, 2]
     assert len((tmp_path / "run" / "scalars.csv").read_text().strip().splitlines()) == 3

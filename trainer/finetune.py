@@ -30,7 +30,7 @@ from trainer.data.augment import AugmentConfig, similarity
 from trainer.data.dataset import SampleRef
 from trainer.data.stream import SeededStream
 from trainer.model.lift_gs import SampleOutput, mixed_precision
-from trainer.objective import LossWeights, matched_terms
+from trainer.objective import LossWeights, average_terms, matched_terms
 
 ROOM_SURFACES = ("wall", "floor", "ceiling")
 REFER_TABLE = "liftgs_refer.json"  # written by liftgs-synth next to each scan
@@ -199,7 +199,11 @@ def point_loss(
         "dice": weights.dice * dice_sum / layers,
         "token": weights.token * token_sum / layers,
     }
-    terms["total"] = sum(terms.values())
+    # The Gaussians' appearance is not supervised here; a zero-weighted term keeps every parameter in
+    # the graph, which data-parallel training needs (it reduces the gradients of all of them).
+    g = out.gaussians
+    unused = sum(t.sum() for t in (g.means, g.quats, g.scales, g.opacities, g.rgb, g.features)) * 0.0
+    terms["total"] = sum(terms.values()) + unused
     return terms
 
 
@@ -255,4 +259,4 @@ def labeled_batch_loss(
         point_loss(out, targets, tokens, weights, generator)
         for out, targets, tokens in zip(outs, batch.targets, batch.target_tokens, strict=True)
     ]
-    return {k: sum(t[k] for t in per_sample) / len(per_sample) for k in per_sample[0]}, outs
+    return average_terms(per_sample), outs

@@ -130,6 +130,11 @@ def sample_loss(
     return terms
 
 
+def average_terms(per_sample: list[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
+    """The batch's loss terms: each term averaged over its samples."""
+    return {k: sum(t[k] for t in per_sample) / len(per_sample) for k in per_sample[0]}
+
+
 def matched_masks(out: SampleOutput, view: View, backend: str = "auto") -> tuple[torch.Tensor, torch.Tensor]:
     """The last layer's rendered mask probabilities [S,H,W] of the queries matched (on all pixels) to the
     view's segments, and the segments' masks [S,H,W]; for evaluating how well masks were learned."""

@@ -21,7 +21,7 @@ from schemas.store import Store
 from trainer.data.dataset import Batch, DataConfig, StoreDataset, collate
 from trainer.finetune import FinetuneConfig, LabeledDataset, collate_labeled, labeled_batch_loss
 from trainer.model.lift_gs import LiftGS, ModelConfig, SampleOutput, mixed_precision, small_config
-from trainer.objective import LossWeights, sample_loss
+from trainer.objective import LossWeights, average_terms, sample_loss
 from trainer.preview import preview_panel, write_preview
 
 CHECKPOINT = "checkpoint.pt"
@@ -94,8 +94,7 @@ def batch_loss(
         sample_loss(out, views, batch.bank, weights, generator)
         for out, views in zip(outs, batch.views, strict=True)
     ]
-    terms = {k: sum(t[k] for t in per_sample) / len(per_sample) for k in per_sample[0]}
-    return terms, outs
+    return average_terms(per_sample), outs
 
 
 @dataclass(frozen=True)
