@@ -126,7 +126,7 @@ def main() -> None:
             preview_every=0,
             warmup=10,
             lr=1e-3,
-            data=DataConfig(width=64, height=48, min_pixels=40),
+            data=DataConfig(width=64, height=48),
         )
         t0 = time.perf_counter()
         train([train_store], work / "pretrained", pre, progress=False)

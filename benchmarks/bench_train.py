@@ -164,7 +164,7 @@ def main() -> None:
     parser.add_argument("--width", type=int, default=128)
     parser.add_argument("--height", type=int, default=96)
     args = parser.parse_args()
-    data = DataConfig(width=args.width, height=args.height, min_pixels=64)
+    data = DataConfig(width=args.width, height=args.height)
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
         t0 = time.perf_counter()

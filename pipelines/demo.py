@@ -221,7 +221,7 @@ def main(out: str, scenes: int, frames: int, train_steps: int) -> None:
         preview_every=max(1, train_steps // 2),
         warmup=3,
         lr=1e-3,
-        data=DataConfig(width=64, height=48, min_pixels=40),
+        data=DataConfig(width=64, height=48),
     )
     run = root / "run"
     losses = train([store], run, train_config, progress=False)

@@ -129,3 +129,9 @@ def test_collate_offsets_and_feature_bank(labeled_store):
 def test_too_few_samples_for_the_world_is_an_error(labeled_store):
     with pytest.raises(ValueError, match="cannot be split over"):
         StoreDataset([labeled_store], PLAIN, rank=0, world=10_000)
+
+
+def test_segment_size_threshold_scales_the_papers_with_resolution():
+    assert DataConfig(width=512, height=512).segment_min_pixels == 1024  # appendix A.1
+    assert DataConfig(width=64, height=48).segment_min_pixels == 12
+    assert DataConfig(width=64, height=48, min_pixels=100).segment_min_pixels == 100

@@ -42,15 +42,25 @@ class Sample:
     index: tuple[int, int]
 
 
+PAPER_MIN_PIXELS, PAPER_RENDER_PIXELS = 1024, 512 * 512  # appendix A.1: segments of >= 1024 px at 512x512
+
+
 @dataclass(frozen=True)
 class DataConfig:
     width: int = 128
     height: int = 96
     views: int = 1  # target views per sample: the primary frame plus views - 1 others that see the chunk
     max_segments: int = 8  # per sample, shared out between its views
-    min_pixels: int = 1024  # at the render resolution (the paper's 1024 at 512x512)
+    min_pixels: int | None = None  # a segment's pixels at the render resolution to be a query; None: the
+    # paper's 1024 px at 512x512 scaled to width x height (12 px at 64x48)
     augment: AugmentConfig | None = field(default_factory=AugmentConfig)  # None = off
     seed: int = 0
+
+    @property
+    def segment_min_pixels(self) -> int:
+        if self.min_pixels is not None:
+            return self.min_pixels
+        return max(1, round(PAPER_MIN_PIXELS / PAPER_RENDER_PIXELS * self.width * self.height))
 
 
 def index_samples(stores: list[Store]) -> list[SampleRef]:
@@ -115,7 +125,7 @@ class StoreDataset(SeededStream):
                 config.width,
                 config.height,
                 max_segments=quota,
-                min_pixels=config.min_pixels,
+                min_pixels=config.segment_min_pixels,
                 first_token=sum(len(q) for q in queries),
                 rng=rng,
             )
