@@ -35,7 +35,7 @@ def test_select_scenes_is_seeded_nested_and_at_least_one():
 
 
 def test_instseg_samples_query_categories_of_gt_instances(labeled_store, stub_bundles):
-    config = FinetuneConfig(clip=str(stub_bundles["clip"]), task="instseg", min_points=5)
+    config = FinetuneConfig(clip=str(stub_bundles["clip"]), task="instseg", min_points=5, max_targets=2)
     dataset = LabeledDataset([labeled_store], config)
     clip = ClipBundle(stub_bundles["clip"])
     scene = labeled_store.scene(labeled_store.scenes()[0])
@@ -50,6 +50,17 @@ def test_instseg_samples_query_categories_of_gt_instances(labeled_store, stub_bu
             assert name not in ("wall", "floor", "ceiling")
             expected = torch.from_numpy(clip.encode_texts([name])[0][0])
             assert torch.allclose(sample.tokens[token], expected)
+        # every category name is a query, as at evaluation; absent ones have no target
+        # every category name is a query, as at evaluation; those without a target are distractors
+        assert len(sample.tokens) == len(set(dataset.names.values())) > len(sample.targets)
+
+
+def test_instseg_samples_can_query_only_the_chunks_categories(labeled_store, stub_bundles):
+    config = FinetuneConfig(
+        clip=str(stub_bundles["clip"]), task="instseg", min_points=5, max_targets=2, all_categories=False
+    )
+    for _, sample in islice(iter(LabeledDataset([labeled_store], config)), 3):
+        assert sorted(set(sample.target_tokens.tolist())) == list(range(len(sample.tokens)))
 
 
 def test_refer_samples_target_the_expressions_object(labeled_store, stub_bundles, synth_scan):

@@ -1,9 +1,10 @@
 """Fine-tuning with 3D labels (paper section 4.2-4.3): the same model, supervised directly on the Gaussian
 centres (the points) instead of through rendering.
 
-- Instance segmentation: the chunk's categories (room surfaces excluded) are the text queries (their
-  CLIP text embeddings); every ground-truth instance with at least `min_points` points in the chunk is a
-  target whose token is its category's.
+- Instance segmentation: every category name (room surfaces excluded) is a text query (its CLIP text
+  embedding), as at evaluation, so the names absent from the chunk teach the model to leave them
+  unmatched (`all_categories=False`: only the chunk's categories); every ground-truth instance with at
+  least `min_points` points in the chunk is a target whose token is its category's.
 - Referential grounding: ScanRefer-style expressions whose target lies in the chunk, each its own query
   and target.
 Per sample one of the two is drawn (task "both"), up to `max_targets` targets. Losses: Hungarian matching
@@ -46,6 +47,7 @@ class FinetuneConfig:
     categories: str | None = None  # {label id: name} JSON; default: the scans' liftgs_gt.json
     max_targets: int = 8
     min_points: int = 20  # an instance's points in the chunk to be a target
+    all_categories: bool = True  # instseg queries every category name, not only the chunk's
 
 
 @dataclass
@@ -152,7 +154,8 @@ class LabeledDataset(SeededStream):
             label = {i: int(np.bincount(chunk.gt_label[chunk.gt_instance == i]).argmax()) for i in instances}
             chosen = [i for i in instances if label[i] in self.names]
             chosen = [chosen[k] for k in rng.permutation(len(chosen))[: self.config.max_targets]]
-            texts = sorted({self.names[label[i]] for i in chosen})
+            present = {self.names[label[i]] for i in chosen}
+            texts = sorted(set(self.names.values()) if self.config.all_categories else present)
             target_tokens = [texts.index(self.names[label[i]]) for i in chosen]
         else:
             picked = [expressions[k] for k in rng.permutation(len(expressions))[: self.config.max_targets]]
