@@ -43,13 +43,14 @@ from labeler.synth.cli import scene_name  # noqa: E402
 from labeler.synth.refer import REFER_FILE  # noqa: E402
 from labeler.synth.room import CATEGORIES  # noqa: E402
 from labeler.synth.scan import SynthOptions, read_ground_truth, write_synthetic_scan  # noqa: E402
+from schemas.categories import ROOM_SURFACES  # noqa: E402
 from schemas.store import Store  # noqa: E402
 from trainer.data.dataset import DataConfig  # noqa: E402
 from trainer.finetune import FinetuneConfig  # noqa: E402
 from trainer.train import TrainConfig, build_model, train  # noqa: E402
 
 RATIOS = (0.1, 0.2, 0.5, 1.0)
-CLASSES = [c for c, n in CATEGORIES.items() if n not in ("wall", "floor", "ceiling")]
+CLASSES = [c for c, n in CATEGORIES.items() if n not in ROOM_SURFACES]
 
 
 def build_split(

@@ -19,7 +19,6 @@ import click
 from evaluation.grounding import grounding_accuracy
 from evaluation.instance_ap import average_precision, summarize
 from evaluation.run import (
-    ROOM_SURFACES,
     EvalDataError,
     ground_expressions,
     load_expressions,
@@ -29,7 +28,7 @@ from evaluation.run import (
 )
 from inference.query import RunError, load_model
 from labeler.bundles import BundleError, ClipBundle
-from schemas.categories import CategoryError, find_categories
+from schemas.categories import ROOM_SURFACES, CategoryError, find_categories
 from schemas.store import Store, StoreError
 
 

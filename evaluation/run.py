@@ -15,17 +15,14 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from evaluation.grounding import GroundingResult, box_iou, points_box
 from evaluation.instance_ap import InstancePrediction
-from inference.query import TextTokens, run_model, select_masks
+from inference.query import embed_queries, run_model, select_masks
 from labeler.bundles import ClipBundle
 from schemas.reader import Chunk, SceneReader
 from trainer.model.decoder import Prediction
 from trainer.model.lift_gs import LiftGS
-
-ROOM_SURFACES = ("wall", "floor", "ceiling")  # not instances: left out of instance AP by default
 
 
 class EvalDataError(ValueError):
@@ -67,8 +64,7 @@ def instance_predictions(
 def predict_instances(
     model: LiftGS, clip: ClipBundle, cloud: Chunk, classes: list[int], names: dict[int, str]
 ) -> list[InstancePrediction]:
-    pooled, _ = clip.encode_texts([names[c] for c in classes])
-    text = TextTokens(torch.from_numpy(pooled), [(q, q + 1) for q in range(len(classes))])
+    text = embed_queries(clip, [names[c] for c in classes])
     output = run_model(model, cloud.xyz, cloud.rgb, text)
     return instance_predictions(output.predictions[-1], classes)
 
@@ -117,8 +113,7 @@ def ground_expressions(
     label_of = {int(i): int(np.bincount(cloud.gt_label[cloud.gt_instance == i]).argmax()) for i in instances}
     for start in range(0, len(expressions), group):
         batch = expressions[start : start + group]
-        pooled, _ = clip.encode_texts([e.description for e in batch])
-        text = TextTokens(torch.from_numpy(pooled), [(q, q + 1) for q in range(len(batch))])
+        text = embed_queries(clip, [e.description for e in batch])
         answers = select_masks(run_model(model, cloud.xyz, cloud.rgb, text).predictions[-1], text.spans)
         for e, answer in zip(batch, answers, strict=True):
             target = cloud.gt_instance == e.object_id

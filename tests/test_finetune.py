@@ -14,6 +14,7 @@ import torch
 from click.testing import CliRunner
 
 from labeler.bundles import ClipBundle
+from schemas.categories import ROOM_SURFACES
 from trainer.cli import main as train_main
 from trainer.finetune import FinetuneConfig, LabeledDataset, point_loss, select_scenes
 from trainer.losses.grounding import dice_loss, mask_bce
@@ -47,7 +48,7 @@ def test_instseg_samples_query_categories_of_gt_instances(labeled_store, stub_bu
             assert len(ids) == 1 and ids[0] > 0 and target.sum() == (chunk.gt_instance == ids[0]).sum()
             label = np.bincount(chunk.gt_label[target]).argmax()
             name = dataset.names[int(label)]
-            assert name not in ("wall", "floor", "ceiling")
+            assert name not in ROOM_SURFACES
             expected = torch.from_numpy(clip.encode_texts([name])[0][0])
             assert torch.allclose(sample.tokens[token], expected)
         # every category name is a query, as at evaluation; absent ones have no target

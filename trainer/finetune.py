@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from labeler.bundles import ClipBundle
-from schemas.categories import find_categories
+from schemas.categories import ROOM_SURFACES, find_categories
 from schemas.layout import CHUNK_WINDOW
 from schemas.store import Store
 from trainer.data.augment import AugmentConfig, similarity
@@ -33,7 +33,6 @@ from trainer.data.stream import SeededStream
 from trainer.model.lift_gs import SampleOutput, mixed_precision
 from trainer.objective import LossWeights, average_terms, matched_terms
 
-ROOM_SURFACES = ("wall", "floor", "ceiling")
 REFER_TABLE = "liftgs_refer.json"  # written by liftgs-synth next to each scan
 
 
