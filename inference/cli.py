@@ -3,7 +3,8 @@
 Writes DIR/answers.json (per query: score, mask row, point count, axis-aligned box), DIR/masks.npz
 ("masks": [queries, points] bool over the scene's fused points, in store order), DIR/<k>_<query>.ply
 (the scene's points, the mask highlighted) and DIR/<k>_<query>.png (input points | 3D mask | rendered RGB |
-rendered mask, from a labeled frame's pose), and prints the latency split into load, encode, decode."""
+rendered mask, from a labeled frame's pose), and prints the latency split into loading, the text tower and
+the model's forward pass."""
 
 from __future__ import annotations
 
@@ -107,7 +108,7 @@ def main(
             )
             cv2.imwrite(str(out_dir / f"{name}.png"), cv2.cvtColor(panel, cv2.COLOR_RGB2BGR))
     np.savez_compressed(out_dir / "masks.npz", masks=np.stack([a.mask for a in answers]))
-    latency = {"load_s": round(t1 - t0, 4), "encode_s": round(t2 - t1, 4), "decode_s": round(t3 - t2, 4)}
+    latency = {"load_s": round(t1 - t0, 4), "text_s": round(t2 - t1, 4), "model_s": round(t3 - t2, 4)}
     summary = {"scene": scene, "points": len(cloud.xyz), "checkpoint_step": meta["step"], "latency": latency}
     (out_dir / "answers.json").write_text(json.dumps({**summary, "answers": records}, indent=2))
     for r in records:
@@ -116,8 +117,8 @@ def main(
             f"box {r['box_min']} - {r['box_max']}"
         )
     click.echo(
-        f"latency: load {latency['load_s']:.3f} s, encode {latency['encode_s']:.3f} s, decode "
-        f"{latency['decode_s']:.3f} s; wrote {out_dir / 'answers.json'}"
+        f"latency: load {latency['load_s']:.3f} s, text tower {latency['text_s']:.3f} s, model (point "
+        f"encoder + grounding decoder) {latency['model_s']:.3f} s; wrote {out_dir / 'answers.json'}"
     )
 
 

@@ -70,7 +70,7 @@ def test_query_cli_writes_answers_ply_and_png(trained_run, stub_bundles, labeled
     assert result.exit_code == 0, result.output
     assert "latency: load" in result.output
     answers = json.loads((out / "answers.json").read_text())
-    assert set(answers["latency"]) == {"load_s", "encode_s", "decode_s"}
+    assert set(answers["latency"]) == {"load_s", "text_s", "model_s"}
     cloud = labeled_store.scene(scene).chunk(0)
     masks = np.load(out / "masks.npz")["masks"]
     assert masks.shape == (2, len(cloud.xyz)) and masks.sum(1).tolist() == [
