@@ -6,7 +6,7 @@
     pretrained model: instance mAP / AP50 and referential-grounding Acc@0.25 / 0.5 on the held-out rooms.
 
     .venv/bin/python benchmarks/bench_learning.py [--train-scenes 6 --eval-scenes 2 --pretrain-steps 150
-        --finetune-steps 100 --out benchmarks/learning.json]
+        --finetune-steps 300 --out benchmarks/learning.json]
 
 Stub SAM/CLIP bundles stand in for the real models (the stub CLIP knows colour words only), everything is
 seeded; the script prints one table and writes the numbers as JSON. It reports what it measures.
@@ -104,7 +104,7 @@ def main() -> None:
     parser.add_argument("--train-scenes", type=int, default=6)
     parser.add_argument("--eval-scenes", type=int, default=2)
     parser.add_argument("--pretrain-steps", type=int, default=150)
-    parser.add_argument("--finetune-steps", type=int, default=100)
+    parser.add_argument("--finetune-steps", type=int, default=300)
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "learning.json")
     args = parser.parse_args()
     start = time.perf_counter()

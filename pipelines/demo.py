@@ -224,7 +224,7 @@ def main(out: str, scenes: int, frames: int, train_steps: int) -> None:
         data=DataConfig(width=64, height=48),
     )
     run = root / "run"
-    losses = train([store], run, train_config, progress=False)
+    losses = train([store], run, train_config, progress=False, overwrite=True)  # demo-out is scratch
     head, tail = np.mean(losses[:3]), np.mean(losses[-3:])
     click.echo(f"  {train_steps} steps: loss {head:.3f} (first 3) -> {tail:.3f} (last 3)")
     previews = sorted((run / "previews").glob("*.png"))

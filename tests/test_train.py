@@ -84,6 +84,14 @@ def test_train_cli(labeled_store, tmp_path: Path):
     assert result.exit_code == 0 and "trained to step 2" in result.output, result.output
     again = CliRunner().invoke(train_main, [*args, "--resume"])
     assert again.exit_code == 0 and "already at step 2" in again.output
+    # a second run into the same folder without --resume must not replace the trained checkpoint
+    checkpoint = tmp_path / "run" / "checkpoint.pt"
+    before = checkpoint.read_bytes()
+    refused = CliRunner().invoke(train_main, args)
+    assert refused.exit_code == 2 and "already holds a checkpoint" in refused.output, refused.output
+    assert "--resume" in refused.output and checkpoint.read_bytes() == before
+    redo = CliRunner().invoke(train_main, [*args, "--overwrite"])
+    assert redo.exit_code == 0 and "trained to step 2" in redo.output, redo.output
     bad = tmp_path / "bad.json"
     bad.write_text('{"learning_rate": 1}')
     result = CliRunner().invoke(train_main, [*args[:-4], "--config", str(bad)])

@@ -1,4 +1,4 @@
-"""`liftgs-train --store STORE [--store ...] --out RUN [--config FILE] [--steps N] [--resume]`.
+"""`liftgs-train --store STORE [--store ...] --out RUN [--config FILE] [--steps N] [--resume | --overwrite]`.
 
 Fine-tuning with 3D labels: `liftgs-train --finetune [--init RUN] --clip BUNDLE --store STORE --out RUN2
 [--task instseg|refer|both] [--data-ratio R] [--refer FILE ...] [--categories FILE]`.
@@ -79,6 +79,9 @@ def _data_config(settings: dict) -> DataConfig:
 @click.option("--batch-size", type=int, default=None, help="Samples per step and rank.")
 @click.option("--device", default=None, help="auto (CUDA when available), cpu, cuda, cuda:N.")
 @click.option("--resume", is_flag=True, help="Continue from RUN/checkpoint.pt exactly.")
+@click.option(
+    "--overwrite", is_flag=True, help="Train again from the start into a RUN that has a checkpoint."
+)
 @click.option("--finetune", is_flag=True, help="Train with 3D labels (per-point ground truth), no rendering.")
 @click.option("--init", default=None, type=click.Path(exists=True), help="Fine-tune from this run's weights.")
 @click.option("--clip", default=None, type=click.Path(file_okay=False, exists=True), help="CLIP bundle.")
@@ -95,6 +98,7 @@ def main(
     batch_size: int | None,
     device: str | None,
     resume: bool,
+    overwrite: bool,
     finetune: bool,
     init: str | None,
     clip: str | None,
@@ -117,7 +121,7 @@ def main(
         config = replace(config, finetune=tune)
     try:
         opened = [Store.open(s) for s in stores]
-        losses = train(opened, Path(out), config, resume=resume)
+        losses = train(opened, Path(out), config, resume=resume, overwrite=overwrite)
     except (StoreError, BundleError, ValueError) as exc:
         click.echo(f"liftgs-train: {exc}", err=True)
         sys.exit(2)

@@ -31,6 +31,10 @@ class TrainingDivergedError(RuntimeError):
     """A non-finite loss: names the step, the batch's scenes and the last good checkpoint."""
 
 
+class RunExistsError(ValueError):
+    """The run folder already holds a checkpoint and neither resume nor overwrite was asked for."""
+
+
 @dataclass(frozen=True)
 class TrainConfig:
     steps: int = 1000
@@ -175,10 +179,23 @@ class _Logs:
 
 
 def train(
-    stores: list[Store], out_dir: Path, config: TrainConfig, resume: bool = False, progress: bool = True
+    stores: list[Store],
+    out_dir: Path,
+    config: TrainConfig,
+    resume: bool = False,
+    progress: bool = True,
+    overwrite: bool = False,
 ) -> list[float]:
     """Train for config.steps steps (counting those before a resume); returns this run's total losses
-    (averaged over ranks)."""
+    (averaged over ranks). A run folder that already holds a checkpoint is continued with `resume`,
+    started again with `overwrite`, and otherwise refused (RunExistsError), so a trained model is never
+    replaced by accident."""
+    existing = Path(out_dir) / CHECKPOINT
+    if existing.exists() and not (resume or overwrite):
+        raise RunExistsError(
+            f"{existing}: this run folder already holds a checkpoint; pass --resume to continue it, "
+            "--overwrite to train it again from the start, or choose another --out"
+        )
     ranks = setup_ranks(config.device)
     previous = (
         torch.are_deterministic_algorithms_enabled(),
