@@ -18,7 +18,7 @@ import numpy as np
 
 from evaluation.grounding import GroundingResult, box_iou, points_box
 from evaluation.instance_ap import InstancePrediction
-from inference.query import embed_queries, run_model, select_masks
+from inference.query import decode_queries, embed_queries, encode_cloud, run_model, select_masks
 from labeler.bundles import ClipBundle
 from schemas.reader import Chunk, SceneReader
 from trainer.model.decoder import Prediction
@@ -111,10 +111,11 @@ def ground_expressions(
     results = []
     instances = [i for i in np.unique(cloud.gt_instance) if i > 0]
     label_of = {int(i): int(np.bincount(cloud.gt_label[cloud.gt_instance == i]).argmax()) for i in instances}
+    encoded = encode_cloud(model, cloud.xyz, cloud.rgb)  # once per scene; each group only decodes
     for start in range(0, len(expressions), group):
         batch = expressions[start : start + group]
         text = embed_queries(clip, [e.description for e in batch])
-        answers = select_masks(run_model(model, cloud.xyz, cloud.rgb, text).predictions[-1], text.spans)
+        answers = select_masks(decode_queries(model, encoded, text).predictions[-1], text.spans)
         for e, answer in zip(batch, answers, strict=True):
             target = cloud.gt_instance == e.object_id
             if not target.any():

@@ -3,8 +3,9 @@
 Writes DIR/answers.json (per query: score, mask row, point count, axis-aligned box), DIR/masks.npz
 ("masks": [queries, points] bool over the scene's fused points, in store order), DIR/<k>_<query>.ply
 (the scene's points, the mask highlighted) and DIR/<k>_<query>.png (input points | 3D mask | rendered RGB |
-rendered mask, from a labeled frame's pose), and prints the latency split into loading, the text tower and
-the model's forward pass."""
+rendered mask, from a labeled frame's pose), and prints the latency split into load (checkpoint, bundle,
+store), the text tower, encode (sparse-conv encoder + Gaussian head, once per scene) and decode (grounding
+decoder)."""
 
 from __future__ import annotations
 
@@ -24,7 +25,7 @@ from schemas.frame import scale_intrinsics
 from schemas.store import Store, StoreError
 
 from .figure import HIGHLIGHT, query_panels
-from .query import RunError, embed_queries, load_model, run_model, select_masks
+from .query import RunError, decode_queries, embed_queries, encode_cloud, load_model, select_masks
 
 
 def slug(text: str) -> str:
@@ -69,9 +70,11 @@ def main(
                 f"{meta['text_dim']}"
             )
         t2 = time.perf_counter()
-        output = run_model(model, cloud.xyz, cloud.rgb, text)
-        answers = select_masks(output.predictions[-1], text.spans)
+        encoded = encode_cloud(model, cloud.xyz, cloud.rgb)
         t3 = time.perf_counter()
+        output = decode_queries(model, encoded, text)
+        answers = select_masks(output.predictions[-1], text.spans)
+        t4 = time.perf_counter()
     except (RunError, BundleError, StoreError, ValueError) as exc:
         click.echo(f"liftgs-query: {exc}", err=True)
         sys.exit(2)
@@ -108,7 +111,12 @@ def main(
             )
             cv2.imwrite(str(out_dir / f"{name}.png"), cv2.cvtColor(panel, cv2.COLOR_RGB2BGR))
     np.savez_compressed(out_dir / "masks.npz", masks=np.stack([a.mask for a in answers]))
-    latency = {"load_s": round(t1 - t0, 4), "text_s": round(t2 - t1, 4), "model_s": round(t3 - t2, 4)}
+    latency = {
+        "load_s": round(t1 - t0, 4),
+        "text_s": round(t2 - t1, 4),
+        "encode_s": round(t3 - t2, 4),
+        "decode_s": round(t4 - t3, 4),
+    }
     summary = {"scene": scene, "points": len(cloud.xyz), "checkpoint_step": meta["step"], "latency": latency}
     (out_dir / "answers.json").write_text(json.dumps({**summary, "answers": records}, indent=2))
     for r in records:
@@ -117,8 +125,9 @@ def main(
             f"box {r['box_min']} - {r['box_max']}"
         )
     click.echo(
-        f"latency: load {latency['load_s']:.3f} s, text tower {latency['text_s']:.3f} s, model (point "
-        f"encoder + grounding decoder) {latency['model_s']:.3f} s; wrote {out_dir / 'answers.json'}"
+        f"latency: load {latency['load_s']:.3f} s, text tower {latency['text_s']:.3f} s, encode (sparse-conv "
+        f"encoder + Gaussian head) {latency['encode_s']:.3f} s, decode (grounding decoder, {len(queries)} "
+        f"queries) {latency['decode_s']:.3f} s; wrote {out_dir / 'answers.json'}"
     )
 
 

@@ -17,6 +17,7 @@ import torch
 
 from labeler.bundles import ClipBundle
 from trainer.model.decoder import Prediction
+from trainer.model.gaussians import Gaussians
 from trainer.model.lift_gs import LiftGS, SampleOutput
 from trainer.train import CHECKPOINT, build_model
 
@@ -92,9 +93,31 @@ def select_masks(
     return answers
 
 
+@dataclass(frozen=True)
+class EncodedCloud:
+    """A cloud after the point encoder: gaussians (one per point) and per-point features [P,C] for the
+    grounding decoder. Encode a scene once, decode any number of query sets against it."""
+
+    gaussians: Gaussians
+    features: torch.Tensor
+
+
 @torch.no_grad()
-def run_model(model: LiftGS, xyz: np.ndarray, rgb: np.ndarray, text: TextTokens) -> SampleOutput:
-    """xyz [P,3] float32, rgb [P,3] uint8 -> the model's output on that one cloud."""
+def encode_cloud(model: LiftGS, xyz: np.ndarray, rgb: np.ndarray) -> EncodedCloud:
+    """xyz [P,3] float32, rgb [P,3] uint8 -> the sparse-conv encoder's and Gaussian head's output."""
     device = next(model.parameters()).device
     x, c = torch.from_numpy(xyz).to(device), torch.from_numpy(rgb).to(device)
-    return model(x, c, torch.tensor([0, len(x)]), [text.tokens.to(device)])[0].float()
+    gaussians, features = model.encode(x, c, torch.tensor([0, len(x)]))[0]
+    return EncodedCloud(gaussians, features)
+
+
+@torch.no_grad()
+def decode_queries(model: LiftGS, cloud: EncodedCloud, text: TextTokens) -> SampleOutput:
+    """The grounding decoder's masks [m,P] and correspondence [m,T+1] per layer for these text tokens."""
+    device = cloud.features.device
+    return SampleOutput(cloud.gaussians, model.decoder(cloud.features, text.tokens.to(device))).float()
+
+
+def run_model(model: LiftGS, xyz: np.ndarray, rgb: np.ndarray, text: TextTokens) -> SampleOutput:
+    """xyz [P,3] float32, rgb [P,3] uint8 -> the model's output on that one cloud (encode + decode)."""
+    return decode_queries(model, encode_cloud(model, xyz, rgb), text)

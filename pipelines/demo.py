@@ -267,7 +267,8 @@ def main(out: str, scenes: int, frames: int, train_steps: int) -> None:
     lines += [
         "",
         f"Mean IoU {np.mean(ious):.3f}. Latency: load {latency['load_s']:.2f} s, "
-        f"text tower {latency['text_s']:.3f} s, model {latency['model_s']:.3f} s. Input points | 3D mask | "
+        f"text tower {latency['text_s']:.3f} s, encode {latency['encode_s']:.3f} s, decode "
+        f"{latency['decode_s']:.3f} s. Input points | 3D mask | "
         "rendered RGB | rendered mask:",
         "",
         f"![query](query/{max(answers['answers'], key=lambda a: a['points'])['png']})",

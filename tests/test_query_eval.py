@@ -15,7 +15,7 @@ from click.testing import CliRunner
 from evaluation.cli import main as eval_main
 from evaluation.run import instance_predictions
 from inference.cli import main as query_main
-from inference.query import embed_queries, select_masks
+from inference.query import decode_queries, embed_queries, encode_cloud, load_model, select_masks
 from labeler.bundles import ClipBundle
 from trainer.model.decoder import Prediction
 
@@ -53,6 +53,24 @@ def test_embed_queries_pooled_and_per_token(stub_bundles):
     assert int((norms > 0).sum()) == 4  # colours "red", "blue" and categories "box", "wall"
 
 
+def test_one_encoding_answers_every_query_set_as_the_full_forward(trained_run, stub_bundles, labeled_store):
+    model = load_model(trained_run)[0]
+    clip = ClipBundle(stub_bundles["clip"])
+    cloud = labeled_store.scene(labeled_store.scenes()[0]).chunk(0)
+    encoded = encode_cloud(model, cloud.xyz, cloud.rgb)
+    x, c = torch.from_numpy(cloud.xyz), torch.from_numpy(cloud.rgb)
+    for texts in (["red box"], ["blue wall", "green ball", "the box"]):
+        text = embed_queries(clip, texts)
+        decoded = decode_queries(model, encoded, text)
+        with torch.no_grad():
+            full = model(x, c, torch.tensor([0, len(x)]), [text.tokens])[0]
+        assert torch.equal(decoded.gaussians.means, full.gaussians.means)
+        for ours, reference in zip(decoded.predictions, full.predictions, strict=True):
+            assert ours.correspondence.shape == (len(reference.masks), len(texts) + 1)
+            assert torch.allclose(ours.masks, reference.masks, atol=1e-5)
+            assert torch.allclose(ours.correspondence, reference.correspondence, atol=1e-5)
+
+
 def test_query_cli_writes_answers_ply_and_png(trained_run, stub_bundles, labeled_store, tmp_path: Path):
     scene = labeled_store.scenes()[0]
     out = tmp_path / "q"
@@ -70,7 +88,7 @@ def test_query_cli_writes_answers_ply_and_png(trained_run, stub_bundles, labeled
     assert result.exit_code == 0, result.output
     assert "latency: load" in result.output
     answers = json.loads((out / "answers.json").read_text())
-    assert set(answers["latency"]) == {"load_s", "text_s", "model_s"}
+    assert set(answers["latency"]) == {"load_s", "text_s", "encode_s", "decode_s"}
     cloud = labeled_store.scene(scene).chunk(0)
     masks = np.load(out / "masks.npz")["masks"]
     assert masks.shape == (2, len(cloud.xyz)) and masks.sum(1).tolist() == [

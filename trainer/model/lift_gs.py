@@ -53,11 +53,12 @@ class LiftGS(nn.Module):
         self.gaussian_head = GaussianHead(config.encoder.out_channels, config.feature_dim)
         self.decoder = GroundingDecoder(config.encoder.out_channels, config.decoder)
 
-    def forward(
-        self, xyz: torch.Tensor, rgb: torch.Tensor, offsets: torch.Tensor, texts: list[torch.Tensor]
-    ) -> list[SampleOutput]:
-        """xyz [P,3], rgb [P,3] (uint8 or 0-1), offsets [B+1] cumulative point counts of the B clouds,
-        texts: B tensors [T_b, text_dim] of query token embeddings -> B SampleOutputs."""
+    def encode(
+        self, xyz: torch.Tensor, rgb: torch.Tensor, offsets: torch.Tensor
+    ) -> list[tuple[Gaussians, torch.Tensor]]:
+        """xyz [P,3], rgb [P,3] (uint8 or 0-1), offsets [B+1] cumulative point counts of the B clouds ->
+        per cloud its Gaussians (one per point) and per-point features [P_b, C] for the decoder. Queries
+        do not enter: a scene is encoded once and any number of queries decoded against it."""
         counts = offsets[1:] - offsets[:-1]
         batch = torch.repeat_interleave(torch.arange(len(counts), device=xyz.device), counts.to(xyz.device))
         sites, point_to_site = voxelize_points(xyz, rgb, batch, self.config.encoder.voxel)
@@ -65,9 +66,19 @@ class LiftGS(nn.Module):
         out = []
         for b in range(len(counts)):
             lo, hi = int(offsets[b]), int(offsets[b + 1])
-            gaussians = self.gaussian_head(xyz[lo:hi].float(), features[lo:hi])
-            out.append(SampleOutput(gaussians, self.decoder(features[lo:hi], texts[b])))
+            out.append((self.gaussian_head(xyz[lo:hi].float(), features[lo:hi]), features[lo:hi]))
         return out
+
+    def forward(
+        self, xyz: torch.Tensor, rgb: torch.Tensor, offsets: torch.Tensor, texts: list[torch.Tensor]
+    ) -> list[SampleOutput]:
+        """xyz [P,3], rgb [P,3] (uint8 or 0-1), offsets [B+1] cumulative point counts of the B clouds,
+        texts: B tensors [T_b, text_dim] of query token embeddings -> B SampleOutputs."""
+        encoded = self.encode(xyz, rgb, offsets)
+        return [
+            SampleOutput(gaussians, self.decoder(features, text))
+            for (gaussians, features), text in zip(encoded, texts, strict=True)
+        ]
 
 
 def mixed_precision(device: torch.device, enabled: bool) -> AbstractContextManager:
