@@ -44,7 +44,7 @@ bench: setup
 	$(PY) benchmarks/bench_sparse.py
 	$(PY) benchmarks/bench_train.py
 
-# the paper's claims in miniature (zero-shot queries; fine-tuning data scaling), about 45 minutes on 2 cores
+# the paper's claims in miniature (zero-shot queries; fine-tuning data scaling), about 40 minutes on 2 cores
 bench-learning: setup
 	$(PY) benchmarks/bench_learning.py --out benchmarks/learning.json $(LEARNING_ARGS)
 

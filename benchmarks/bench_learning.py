@@ -8,8 +8,9 @@
     .venv/bin/python benchmarks/bench_learning.py [--train-scenes 6 --eval-scenes 2 --pretrain-steps 150
         --finetune-steps 300 --out benchmarks/learning.json]
 
-Stub SAM/CLIP bundles stand in for the real models (the stub CLIP knows colour words only), everything is
-seeded; the script prints one table and writes the numbers as JSON. It reports what it measures.
+Stub SAM/CLIP bundles stand in for the real models (the stub CLIP knows colour and category words only,
+not relations), everything is seeded; the script prints one table and writes the numbers as JSON. It
+reports what it measures (about 40 minutes on 2 cores).
 """
 
 from __future__ import annotations

@@ -51,7 +51,6 @@ def test_instseg_samples_query_categories_of_gt_instances(labeled_store, stub_bu
             assert name not in ROOM_SURFACES
             expected = torch.from_numpy(clip.encode_texts([name])[0][0])
             assert torch.allclose(sample.tokens[token], expected)
-        # every category name is a query, as at evaluation; absent ones have no target
         # every category name is a query, as at evaluation; those without a target are distractors
         assert len(sample.tokens) == len(set(dataset.names.values())) > len(sample.targets)
 
