@@ -36,6 +36,37 @@ def test_loss_terms_are_finite_and_switchable(labeled_store):
     assert all(p.grad is not None for p in model.decoder.parameters() if p.requires_grad)
 
 
+def test_bf16_autocast_forward_trains(labeled_store):
+    """The model's forward under bf16 autocast (what liftgs-train does on CUDA; CPU autocast runs the same
+    casts) with the losses in float32: finite terms near the float32 ones and float32 gradients for every
+    parameter. The torch sparse backend used to fail here (bf16 products added into float32 rows)."""
+    scene = labeled_store.scene("synth0000_00")
+    view, queries = make_view(
+        scene.frame(0), scene.segments(0), 40, 30, min_pixels=30, rng=np.random.default_rng(0)
+    )
+    chunk = scene.chunk(0)
+    keep = points_in_view(chunk.xyz, view)
+    inputs = (
+        torch.from_numpy(chunk.xyz[keep]),
+        torch.from_numpy(chunk.rgb[keep]),
+        torch.tensor([0, len(keep)]),
+        [queries],
+    )
+    torch.manual_seed(0)
+    model = LiftGS(small_config(queries.shape[1]))
+    weights = LossWeights(pixels=600)
+    reference = sample_loss(model(*inputs)[0], [view], queries, weights, torch.Generator().manual_seed(0))
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = model(*inputs)[0]
+    assert out.predictions[-1].masks.dtype == torch.bfloat16  # autocast did reach the decoder
+    terms = sample_loss(out, [view], queries, weights, torch.Generator().manual_seed(0))
+    assert all(torch.isfinite(v) for v in terms.values())
+    assert abs(terms["total"].item() - reference["total"].item()) < 0.1 * reference["total"].item()
+    terms["total"].backward()
+    grads = [p.grad for p in model.parameters() if p.requires_grad]
+    assert all(g is not None and g.dtype == torch.float32 and torch.isfinite(g).all() for g in grads)
+
+
 @pytest.mark.slow  # about 3 minutes on 2 cores: `make test-slow`
 def test_small_model_overfits_one_sample(labeled_store):
     scene = labeled_store.scene("synth0000_00")

@@ -51,6 +51,25 @@ def test_submanifold_matches_dense_forward_and_backward(kernel):
         torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-10)
 
 
+@pytest.mark.parametrize("input_dtype", [torch.float32, torch.bfloat16])
+def test_convs_under_bf16_autocast_match_float32(input_dtype):
+    """Under autocast (bf16 training on CUDA; CPU autocast applies the same casts) the convs run, give
+    float32-close outputs and return gradients in each input's own dtype, also for bf16 inputs."""
+    x, _ = _random_sites(11, c=8)
+    layers = torch.nn.ModuleList([SubMConv3d(8, 16), SparseConv3d(16, 16), SparseInverseConv3d(16, 4)])
+    feats32 = x.features.float().requires_grad_(True)
+    ref = layers[2](layers[1](layers[0](x.replace(feats32)))).features
+    ref_grad = torch.autograd.grad(ref.square().sum(), feats32)[0]
+    feats = x.features.to(input_dtype).requires_grad_(True)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = layers[2](layers[1](layers[0](x.replace(feats)))).features
+    grads = torch.autograd.grad(out.float().square().sum(), [feats, *layers.parameters()])
+    torch.testing.assert_close(out.float(), ref, rtol=0.05, atol=0.05)
+    torch.testing.assert_close(grads[0].float(), ref_grad, rtol=0.1, atol=0.1)
+    assert grads[0].dtype == input_dtype
+    assert all(g.dtype == torch.float32 for g in grads[1:])
+
+
 def test_strided_and_inverse_match_dense_and_restore_sites():
     x, _ = _random_sites(7)
     down = SparseConv3d(3, 5).double()

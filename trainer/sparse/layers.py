@@ -19,7 +19,10 @@ from trainer.sparse.tensor import SparseTensor
 
 class _GatherGemmScatter(torch.autograd.Function):
     """Per kernel offset k: out[dst] += features[src] @ W_k^T. The backward accumulates into one gradient
-    buffer per input (autograd would allocate and add a full-size buffer per offset)."""
+    buffer per input (autograd would allocate and add a full-size buffer per offset).
+
+    Under autocast the products come out in bf16/fp16: they are accumulated in the features' dtype, and the
+    gradients are returned in each input's own dtype."""
 
     @staticmethod
     def forward(ctx, features, weight, pairs, n_out):  # type: ignore[override]
@@ -28,7 +31,7 @@ class _GatherGemmScatter(torch.autograd.Function):
         out = features.new_zeros(n_out, weight.shape[0])
         for k, (src, dst) in enumerate(pairs):
             if len(src):
-                out.index_add_(0, dst, features[src] @ w[:, k, :].T)
+                out.index_add_(0, dst, (features[src] @ w[:, k, :].T).to(out.dtype))
         ctx.pairs = pairs
         ctx.save_for_backward(features, weight)
         return out
@@ -44,9 +47,9 @@ class _GatherGemmScatter(torch.autograd.Function):
                 continue
             g = grad[dst]
             if grad_w is not None:
-                grad_w[:, k, :] = g.T @ features[src]
+                grad_w[:, k, :] = g.T @ features[src].to(g.dtype)
             if grad_x is not None:
-                grad_x.index_add_(0, src, g @ w[:, k, :])
+                grad_x.index_add_(0, src, (g @ w[:, k, :].to(g.dtype)).to(grad_x.dtype))
         return grad_x, None if grad_w is None else grad_w.reshape(weight.shape), None, None
 
 
