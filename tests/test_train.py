@@ -112,6 +112,28 @@ def test_previews_and_tensorboard(labeled_store, tmp_path: Path):
     assert [e.step for e in events.Scalars("loss/total")] == [1, 2]
 
 
+def test_pretraining_and_finetuning_steps_under_bf16_autocast(
+    labeled_store, stub_bundles, tmp_path: Path, monkeypatch
+):
+    """The loops as they run on CUDA with amp (the default there), with CPU autocast in its place: finite
+    losses and a checkpoint, previews included."""
+    import trainer.finetune
+    import trainer.train
+    from trainer.finetune import FinetuneConfig
+
+    def cpu_autocast(device: torch.device, enabled: bool):
+        return torch.autocast("cpu", dtype=torch.bfloat16, enabled=enabled)
+
+    monkeypatch.setattr(trainer.train, "mixed_precision", cpu_autocast)
+    monkeypatch.setattr(trainer.finetune, "mixed_precision", cpu_autocast)
+    config = TrainConfig(steps=2, warmup=1, preview_every=2, amp=True, data=DATA)
+    tune = FinetuneConfig(clip=str(stub_bundles["clip"]), task="instseg", min_points=5)
+    for name, run_config in (("render", config), ("finetune", replace(config, finetune=tune))):
+        losses = train([labeled_store], tmp_path / name, run_config, progress=False)
+        assert len(losses) == 2 and all(torch.isfinite(torch.tensor(losses))), (name, losses)
+        assert (tmp_path / name / "checkpoint.pt").exists()
+
+
 @pytest.mark.parametrize("mode", ["render", "finetune"])
 def test_torchrun_two_processes_gloo(labeled_store, stub_bundles, tmp_path: Path, mode: str):
     """`torchrun --nproc-per-node 2` on CPU: ranks train on disjoint samples, stay in sync (checked at the
