@@ -149,6 +149,34 @@ def test_gsplat_backend_needs_cuda():
         render(*scene, c2w, K, 8, 8, backend="gsplat")
 
 
+@pytest.mark.parametrize("max_opacity", [0.35, 0.95])
+def test_footprint_rule_against_gsplats(max_opacity):
+    """gsplat counts every pixel where alpha >= 1/255 and clamps at 0.999; ours bounds footprints by the
+    3-sigma square of 3DGS and clamps at 0.99. Below opacity 0.35 alpha < 1/255 beyond 3 sigma, so the
+    rules give the same images and gradients (what the GPU parity test relies on); above they differ in
+    the faint rims only."""
+    from trainer.render.projection import project
+    from trainer.render.reference import rasterize_dense
+
+    scene = [t.requires_grad_(True) for t in _scene(200, 3, 5)]
+    with torch.no_grad():
+        scene[3].mul_(max_opacity / 0.95)
+    c2w, K = _cameras(1, 32, 24)
+    ours = render(*scene, c2w, K, 32, 24, backend="torch")
+    proj = project(*scene[:3], c2w, K, 32, 24)
+    theirs = rasterize_dense(proj, scene[3], scene[4], 32, 24, None, alpha_max=0.999, bounded=False)
+    grads = [
+        torch.autograd.grad(v.square().sum() + a.sum(), scene)
+        for v, a in ((ours.values, ours.alpha), theirs[:2])
+    ]
+    diffs = [float((a - b).norm() / b.norm()) for a, b in zip(*grads, strict=True)]
+    diffs.append(float((ours.values - theirs[0]).detach().norm() / theirs[0].detach().norm()))
+    if max_opacity <= 0.35:
+        assert max(diffs) < 1e-10
+    else:
+        assert 1e-6 < diffs[-1] < 2e-3
+
+
 def test_quaternion_convention():
     q = torch.tensor([[math.cos(0.25), 0.0, 0.0, math.sin(0.25)]], dtype=torch.float64)  # 0.5 rad about z
     np.testing.assert_allclose(

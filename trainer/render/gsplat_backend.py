@@ -1,10 +1,14 @@
 """gsplat backend (CUDA): `gsplat.rasterization` with the same inputs and outputs as the torch backend.
 
 gsplat puts pixel centres at +0.5 (pixel j spans [j, j+1]); ours are at integers (OpenCV), so the principal
-point is shifted by half a pixel on the way in. Wide values are rendered in chunks of 32 channels (gsplat's
-kernels are specialised for up to 32+ channels and memory grows with the channel count). Known difference:
-gsplat clamps alpha at 0.999 (the torch backend at 0.99, as 3DGS) and evaluates every pixel of the 16x16
-tiles a footprint touches, so results agree to ~1e-3 for opacities below 0.99, not bit for bit.
+point is shifted by half a pixel on the way in. Wide values (masks + features: 300+ channels) go through
+gsplat's own channel chunking (32 at a time), which projects and bins the Gaussians once for all chunks.
+
+Where the two backends differ, by design: the torch backend bounds a footprint by the 3-sigma square of
+3DGS and clamps alpha at 0.99; gsplat keeps every pixel where alpha >= 1/255 (its box reaches 3.33 sigma)
+and clamps at 0.999. For opacities below 0.35 the footprints coincide (beyond 3 sigma alpha < 1/255) and
+the outputs agree to float32 rounding; above, gsplat adds the faint rims (alpha up to 0.011) the torch
+backend drops.
 """
 
 from __future__ import annotations
@@ -28,6 +32,7 @@ def render_gsplat(
     height: int,
     background: torch.Tensor | None,
 ) -> RenderOutput:
+    """Same shapes as `render`: values [V,H,W,C], alpha [V,H,W,1], expected depth [V,H,W,1]."""
     if not means.is_cuda:
         raise RuntimeError(
             "the gsplat backend needs CUDA tensors (gsplat has no CPU path); use backend='torch'"
@@ -40,35 +45,22 @@ def render_gsplat(
     Ks = K.clone()
     Ks[:, 0, 2] += 0.5
     Ks[:, 1, 2] += 0.5
-    outs, alpha, depth = [], None, None
-    for lo in range(0, values.shape[1], CHANNEL_CHUNK):
-        chunk = values[:, lo : lo + CHANNEL_CHUNK]
-        mode = "RGB+ED" if alpha is None else "RGB"
-        bg = (
-            None
-            if background is None
-            else background[lo : lo + CHANNEL_CHUNK][None].expand(len(viewmats), -1)
-        )
-        img, alphas, _ = rasterization(
-            means,
-            quats,
-            scales,
-            opacities,
-            chunk,
-            viewmats,
-            Ks,
-            width,
-            height,
-            near_plane=0.01,
-            eps2d=0.3,
-            render_mode=mode,
-            backgrounds=bg,
-            packed=False,
-            rasterize_mode="classic",
-        )
-        if alpha is None:
-            depth = img[..., -1:]
-            img = img[..., :-1]
-            alpha = alphas
-        outs.append(img)
-    return RenderOutput(torch.cat(outs, dim=-1), alpha, depth)
+    image, alpha, _ = rasterization(
+        means,
+        quats,
+        scales,
+        opacities,
+        values,
+        viewmats,
+        Ks,
+        width,
+        height,
+        near_plane=0.01,
+        eps2d=0.3,
+        render_mode="RGB+ED",
+        backgrounds=None if background is None else background[None].expand(len(viewmats), -1),
+        packed=False,
+        rasterize_mode="classic",
+        channel_chunk=CHANNEL_CHUNK,
+    )
+    return RenderOutput(image[..., :-1], alpha, image[..., -1:])

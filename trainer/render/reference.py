@@ -16,8 +16,11 @@ def rasterize_dense(
     width: int,
     height: int,
     background: torch.Tensor | None,
+    alpha_max: float = ALPHA_MAX,
+    bounded: bool = True,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Same contract as torch_backend.rasterize."""
+    """Same contract as torch_backend.rasterize. With bounded=False and alpha_max=0.999 it follows gsplat's
+    rule instead: every pixel where alpha >= 1/255 counts, however many sigmas from the centre."""
     V = proj.depth.shape[0]
     ys, xs = torch.meshgrid(
         torch.arange(height, dtype=values.dtype, device=values.device),
@@ -29,9 +32,9 @@ def rasterize_dense(
     for v in range(V):
         m, q, r = proj.mean2d[v], proj.conic[v], proj.radius[v]
         dx, dy = px - m[None, :, 0], py - m[None, :, 1]  # [HW,N]
-        inside = (dx.abs() <= r[None]) & (dy.abs() <= r[None]) & proj.valid[v][None]
+        inside = ((dx.abs() <= r[None]) & (dy.abs() <= r[None]) | (not bounded)) & proj.valid[v][None]
         sigma = 0.5 * (q[None, :, 0] * dx * dx + q[None, :, 2] * dy * dy) + q[None, :, 1] * dx * dy
-        alpha = torch.clamp(opacities[None] * torch.exp(-sigma), max=ALPHA_MAX)
+        alpha = torch.clamp(opacities[None] * torch.exp(-sigma), max=alpha_max)
         alpha = torch.where(inside & (sigma >= 0) & (alpha >= ALPHA_MIN), alpha, torch.zeros_like(alpha))
         T = torch.ones(px.shape[0], dtype=values.dtype, device=values.device)
         done = torch.zeros(px.shape[0], dtype=torch.bool, device=values.device)
