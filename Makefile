@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.liftgs-setup
 TORCH  ?= torch==2.13.0
 PYTEST_ARGS ?=
 
-.PHONY: setup demo test test-slow test-gpu lint bench bench-learning labels fuse clean
+.PHONY: setup demo test test-slow test-gpu gpu-pack gpu-check bench-gpu lint bench bench-learning labels fuse clean
 
 setup: $(STAMP)
 
@@ -32,6 +32,18 @@ test-slow: setup
 # CUDA checks (gsplat, spconv on GPU); skipped without CUDA. Needs: pip install -e '.[gpu]'
 test-gpu: setup
 	$(PY) -m pytest -q -m gpu $(PYTEST_ARGS) || [ $$? -eq 5 ]
+
+# CUDA backends against the torch backends on the same GPU (exits 0 without CUDA)
+bench-gpu: setup
+	$(PY) benchmarks/bench_gpu.py $(BENCH_GPU_ARGS)
+
+# the whole GPU check on a CUDA machine without a package index: make gpu-pack here, then on that machine
+# (its own python3 with a CUDA torch): bash scripts/gpu_check.sh .gpu-pack
+gpu-pack: setup
+	bash scripts/gpu_pack.sh .gpu-pack
+
+gpu-check:
+	bash scripts/gpu_check.sh .gpu-pack
 
 lint: setup
 	$(VENV)/bin/ruff check .

@@ -62,6 +62,30 @@ def test_non_finite_loss_names_step_and_scene(labeled_store, tmp_path: Path, mon
         train([labeled_store], tmp_path / "nan", TrainConfig(steps=2, data=DATA), progress=False)
 
 
+def test_device_cuda_means_this_processs_gpu(monkeypatch):
+    """--device cuda used to reach torch.cuda.set_device without an index, which refuses it."""
+    from trainer.train import setup_ranks
+
+    chosen = []
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 2)
+    monkeypatch.setattr(torch.cuda, "set_device", chosen.append)
+    monkeypatch.setenv("LOCAL_RANK", "1")
+    assert setup_ranks("cuda").device == torch.device("cuda:1") and chosen == [torch.device("cuda:1")]
+    with pytest.raises(ValueError, match="'cuda:2': 2 CUDA device"):
+        setup_ranks("cuda:2")
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the machine without CUDA")
+def test_cuda_device_without_cuda_is_a_clear_error(labeled_store, tmp_path: Path):
+    from trainer.cli import main as train_main
+
+    args = ["--store", str(labeled_store.root), "--out", str(tmp_path / "run"), "--device", "cuda"]
+    result = CliRunner().invoke(train_main, args)
+    assert result.exit_code == 2 and "0 CUDA device(s) visible" in result.output, result.output
+    assert "--device cpu" in result.output and not (tmp_path / "run" / "checkpoint.pt").exists()
+
+
 def test_train_cli(labeled_store, tmp_path: Path):
     from trainer.cli import main as train_main
 

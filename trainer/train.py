@@ -124,10 +124,15 @@ def setup_ranks(device: str) -> Ranks:
     local = int(os.environ.get("LOCAL_RANK", "0"))
     if device == "auto":
         device = f"cuda:{local}" if torch.cuda.is_available() else "cpu"
-    elif device == "cuda" and world > 1:
+    elif device == "cuda":  # this process's GPU (set_device needs an index)
         device = f"cuda:{local}"
     dev = torch.device(device)
     if dev.type == "cuda":
+        if not torch.cuda.is_available() or dev.index >= torch.cuda.device_count():
+            raise ValueError(
+                f"device {device!r}: {torch.cuda.device_count()} CUDA device(s) visible (torch "
+                f"{torch.__version__}, built for CUDA {torch.version.cuda or 'none'}); use --device cpu"
+            )
         torch.cuda.set_device(dev)
     owns = False
     if world > 1 and not dist.is_initialized():

@@ -1,0 +1,95 @@
+#!/usr/bin/env bash
+# The CUDA checks of issue #5 in one run, on a machine with a GPU, its CUDA build of torch and nvcc, and no
+# package index (the pack from scripts/gpu_pack.sh brings spconv, gsplat, zarr and a training store):
+#
+#   bash scripts/gpu_check.sh [PACK_DIR]      # about 8 minutes on an H100, half of it gsplat's JIT build
+#
+# 1. installs the pack into /tmp, prints the card and versions;
+# 2. starts gsplat's CUDA build in the background and meanwhile, without gsplat on the path: spconv's GPU
+#    tests, then liftgs-train on CUDA with spconv, the torch renderer and bf16 autocast;
+# 3. when gsplat is built: every GPU test (tests/test_gpu.py), benchmarks/bench_gpu.py (CUDA backends vs
+#    torch backends, fp32 vs bf16), and liftgs-train with gsplat + spconv.
+# Everything goes to $OUT/gpu-check.log (OUT defaults to gpu-check-out/); bench rows to
+# $OUT/gpu-results.md for benchmarks/RESULTS.md. A step that fails is reported and the next one runs.
+set -u
+cd "$(dirname "$0")/.."
+PACK=${1:-.gpu-pack}
+PY=${PY:-python3}
+OUT_DIR=${OUT:-gpu-check-out}
+SITE=/tmp/liftgs-gpu-site
+GSPLAT_SITE=/tmp/liftgs-gpu-gsplat
+mkdir -p "$OUT_DIR"
+exec > >(tee "$OUT_DIR/gpu-check.log") 2>&1
+export PYTHONUNBUFFERED=1 MAX_JOBS=${MAX_JOBS:-$(nproc)}
+export TORCH_CUDA_ARCH_LIST=${TORCH_CUDA_ARCH_LIST:-$($PY -c 'import torch; print("%d.%d" % torch.cuda.get_device_capability())' 2>/dev/null || echo 9.0)}
+failed=()
+step() { echo; echo "=== $(date +%T) $*"; }
+run() {  # run NAME TIMEOUT_S COMMAND...: a step that may fail without stopping the check
+  local name=$1 limit=$2
+  shift 2
+  step "$name"
+  local t0=$SECONDS
+  timeout "$limit" "$@"
+  local rc=$?
+  echo "--- $name: exit $rc after $((SECONDS - t0)) s"
+  [ "$rc" -eq 0 ] || failed+=("$name (exit $rc)")
+}
+
+step "install the pack"
+test -f "$PACK/site.tar.xz" || { echo "no $PACK/site.tar.xz: run scripts/gpu_pack.sh first"; exit 2; }
+rm -rf "$SITE" "$GSPLAT_SITE" && mkdir -p "$SITE" "$GSPLAT_SITE"
+tar -xJf "$PACK/site.tar.xz" -C "$SITE" && tar -xJf "$PACK/gsplat.tar.xz" -C "$GSPLAT_SITE" || exit 2
+export PYTHONPATH="$SITE:$PWD"
+nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader || true
+$PY - <<'EOF'
+import platform
+import torch
+print(f"python {platform.python_version()}, torch {torch.__version__}, CUDA {torch.version.cuda}, "
+      f"device {torch.cuda.get_device_name() if torch.cuda.is_available() else 'none'}")
+for name in ("spconv", "cumm", "zarr", "onnxruntime"):
+    try:
+        module = __import__(name)
+        print(f"{name} {getattr(module, '__version__', '?')}")
+    except Exception as exc:  # report and go on: the steps below say what it breaks
+        print(f"{name}: cannot import: {exc!r}")
+EOF
+
+step "gsplat: CUDA build started in the background (TORCH_CUDA_ARCH_LIST=$TORCH_CUDA_ARCH_LIST)"
+(
+  PYTHONPATH="$GSPLAT_SITE:$PYTHONPATH" timeout 480 $PY -c '
+import time
+t = time.time()
+from gsplat.cuda._backend import _C
+assert _C is not None, "gsplat found no CUDA toolkit (nvcc)"
+print(f"gsplat CUDA build: done in {time.time() - t:.0f} s")
+' >"$OUT_DIR/gsplat-build.log" 2>&1
+  echo $? >/tmp/liftgs-gsplat-build.rc
+) &
+build=$!
+
+run "spconv GPU tests" 180 $PY -m pytest -q -p no:cacheprovider -m gpu tests/test_gpu.py -k spconv
+run "liftgs-train on CUDA: spconv, torch renderer, bf16" 240 \
+  $PY -m trainer.cli --store "$PACK/store.zarr" --out /tmp/liftgs-run-torch-render --overwrite \
+  --steps 20 --device cuda
+
+step "waiting for the gsplat build"
+wait $build
+tail -n 30 "$OUT_DIR/gsplat-build.log"
+if [ "$(cat /tmp/liftgs-gsplat-build.rc)" = 0 ]; then
+  export PYTHONPATH="$GSPLAT_SITE:$PYTHONPATH"
+else
+  failed+=("gsplat build (exit $(cat /tmp/liftgs-gsplat-build.rc); see gsplat-build.log)")
+fi
+run "every GPU test" 240 $PY -m pytest -q -p no:cacheprovider -m gpu tests/test_gpu.py -rs
+run "bench_gpu" 300 $PY benchmarks/bench_gpu.py --store "$PACK/store.zarr" --steps 20 \
+  --markdown "$OUT_DIR/gpu-results.md"
+run "liftgs-train on CUDA: gsplat, spconv, bf16" 180 \
+  $PY -m trainer.cli --store "$PACK/store.zarr" --out /tmp/liftgs-run-gsplat --overwrite --steps 20 --device cuda
+
+step "summary"
+if [ ${#failed[@]} -eq 0 ]; then
+  echo "gpu_check: every step passed"
+else
+  printf 'gpu_check: failed: %s\n' "${failed[@]}"
+  exit 1
+fi
