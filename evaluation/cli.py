@@ -30,6 +30,7 @@ from inference.query import RunError, load_model
 from labeler.bundles import BundleError, ClipBundle
 from schemas.categories import ROOM_SURFACES, CategoryError, find_categories
 from schemas.store import Store, StoreError
+from trainer.devices import DeviceError, resolve_device
 
 
 def evaluate_instseg(model, clip, store, scenes, categories, classes, out_dir: Path) -> dict:
@@ -63,6 +64,7 @@ def _fmt(x: float | None) -> str:
 @click.option("--classes", default=None, help="Comma-separated category names to evaluate (instseg).")
 @click.option("--refer", "refer_path", default=None, type=click.Path(dir_okay=False, exists=True))
 @click.option("--out", default="eval-out", type=click.Path(file_okay=False), show_default=True)
+@click.option("--device", default="auto", show_default=True, help="auto (CUDA if available), cpu, cuda[:N].")
 def main(
     ckpt: str,
     clip_dir: str,
@@ -73,13 +75,14 @@ def main(
     classes: str | None,
     refer_path: str | None,
     out: str,
+    device: str,
 ) -> None:
     """Evaluate a trained model: open-vocabulary instance AP or referential-grounding accuracy."""
     start = time.perf_counter()
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
     try:
-        model, meta = load_model(Path(ckpt))
+        model, meta = load_model(Path(ckpt), resolve_device(device))
         clip = ClipBundle(clip_dir)
         opened = Store.open(store)
         names = list(scenes) or [s for s in opened.scenes() if opened.has_part(s, "points")]
@@ -114,7 +117,7 @@ def main(
             result = grounding_accuracy(results)
             rows = [["split", "Acc@0.25", "Acc@0.5", "count"]]
             rows += [[k, _fmt(v["Acc@0.25"]), _fmt(v["Acc@0.5"]), str(v["count"])] for k, v in result.items()]
-    except (RunError, BundleError, StoreError, EvalDataError, CategoryError) as exc:
+    except (RunError, BundleError, StoreError, EvalDataError, CategoryError, DeviceError) as exc:
         click.echo(f"liftgs-eval: {exc}", err=True)
         sys.exit(2)
     result = {"task": task, "checkpoint_step": meta["step"], "scenes": names, **result}

@@ -23,6 +23,7 @@ from labeler.bundles import BundleError, ClipBundle
 from labeler.fusion.write import write_ply
 from schemas.frame import scale_intrinsics
 from schemas.store import Store, StoreError
+from trainer.devices import resolve_device, synchronize
 
 from .figure import HIGHLIGHT, query_panels
 from .query import RunError, decode_queries, embed_queries, encode_cloud, load_model, select_masks
@@ -41,6 +42,7 @@ def slug(text: str) -> str:
 @click.option("--tokens", is_flag=True, help="Attend to per-token text embeddings (bundles that have them).")
 @click.option("--frame", type=int, default=0, help="Labeled frame (row) whose pose the figures use.")
 @click.option("--width", type=int, default=320, help="Figure panel width (height follows the frame).")
+@click.option("--device", default="auto", show_default=True, help="auto (CUDA if available), cpu, cuda[:N].")
 @click.argument("queries", nargs=-1, required=True)
 def main(
     ckpt: str,
@@ -51,12 +53,14 @@ def main(
     tokens: bool,
     frame: int,
     width: int,
+    device: str,
     queries: tuple[str, ...],
 ) -> None:
     """Answer text queries with 3D masks on a scene's point cloud."""
     t0 = time.perf_counter()
     try:
-        model, meta = load_model(Path(ckpt))
+        dev = resolve_device(device)
+        model, meta = load_model(Path(ckpt), dev)
         clip = ClipBundle(clip_dir)
         reader = Store.open(store).scene(scene)
         if not reader.has("points"):
@@ -71,9 +75,10 @@ def main(
             )
         t2 = time.perf_counter()
         encoded = encode_cloud(model, cloud.xyz, cloud.rgb)
+        synchronize(dev)
         t3 = time.perf_counter()
         output = decode_queries(model, encoded, text)
-        answers = select_masks(output.predictions[-1], text.spans)
+        answers = select_masks(output.predictions[-1], text.spans)  # on the CPU: waits for the GPU
         t4 = time.perf_counter()
     except (RunError, BundleError, StoreError, ValueError) as exc:
         click.echo(f"liftgs-query: {exc}", err=True)

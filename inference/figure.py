@@ -61,8 +61,8 @@ def query_panels(
         g.scales,
         g.opacities,
         values,
-        torch.from_numpy(cam_to_world).float()[None],
-        torch.from_numpy(K).float()[None],
+        torch.from_numpy(cam_to_world).to(g.means)[None],
+        torch.from_numpy(K).to(g.means)[None],
         width,
         height,
     ).values[0]

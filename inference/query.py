@@ -26,8 +26,9 @@ class RunError(Exception):
     """A run folder without a usable checkpoint."""
 
 
-def load_model(run: Path, device: str = "cpu") -> tuple[LiftGS, dict]:
-    """The model of RUN/checkpoint.pt in eval mode, and the checkpoint's metadata (config, step)."""
+def load_model(run: Path, device: str | torch.device = "cpu") -> tuple[LiftGS, dict]:
+    """The model of RUN/checkpoint.pt in eval mode on `device`, and the checkpoint's metadata (config,
+    step). A checkpoint trained on any device loads on any other."""
     path = Path(run) / CHECKPOINT if Path(run).is_dir() else Path(run)
     if not path.is_file():
         raise RunError(f"{path}: no checkpoint (expected a liftgs-train run folder or a checkpoint.pt)")

@@ -113,6 +113,9 @@ def test_query_cli_writes_answers_ply_and_png(trained_run, stub_bundles, labeled
     assert bad.exit_code == 2 and "liftgs-query:" in bad.output
     missing = CliRunner().invoke(query_main, ["--ckpt", str(tmp_path), *args[2:], "--scene", scene, "x"])
     assert missing.exit_code == 2 and "no checkpoint" in missing.output
+    if not torch.cuda.is_available():
+        no_gpu = CliRunner().invoke(query_main, [*args, "--scene", scene, "--device", "cuda", "x"])
+        assert no_gpu.exit_code == 2 and "0 CUDA device(s) visible" in no_gpu.output, no_gpu.output
 
 
 def test_eval_cli_instseg_and_refer(trained_run, stub_bundles, labeled_store, tmp_path: Path):
@@ -151,3 +154,6 @@ def test_eval_cli_instseg_and_refer(trained_run, stub_bundles, labeled_store, tm
     assert acc["unique"]["count"] + acc["multiple"]["count"] == len(objects)
     missing = CliRunner().invoke(eval_main, [*args, "--task", "refer", "--out", str(out)])
     assert missing.exit_code == 2 and "needs --refer" in missing.output
+    if not torch.cuda.is_available():
+        no_gpu = CliRunner().invoke(eval_main, [*args, "--task", "instseg", "--device", "cuda:0"])
+        assert no_gpu.exit_code == 2 and "use --device cpu" in no_gpu.output, no_gpu.output

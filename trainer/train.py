@@ -19,6 +19,7 @@ from tqdm import tqdm
 
 from schemas.store import Store
 from trainer.data.dataset import Batch, DataConfig, StoreDataset, collate
+from trainer.devices import resolve_device
 from trainer.finetune import FinetuneConfig, LabeledDataset, collate_labeled, labeled_batch_loss
 from trainer.model.lift_gs import LiftGS, ModelConfig, SampleOutput, mixed_precision, small_config
 from trainer.objective import LossWeights, average_terms, sample_loss
@@ -122,17 +123,8 @@ def setup_ranks(device: str) -> Ranks:
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
     local = int(os.environ.get("LOCAL_RANK", "0"))
-    if device == "auto":
-        device = f"cuda:{local}" if torch.cuda.is_available() else "cpu"
-    elif device == "cuda":  # this process's GPU (set_device needs an index)
-        device = f"cuda:{local}"
-    dev = torch.device(device)
+    dev = resolve_device(device, local)
     if dev.type == "cuda":
-        if not torch.cuda.is_available() or dev.index >= torch.cuda.device_count():
-            raise ValueError(
-                f"device {device!r}: {torch.cuda.device_count()} CUDA device(s) visible (torch "
-                f"{torch.__version__}, built for CUDA {torch.version.cuda or 'none'}); use --device cpu"
-            )
         torch.cuda.set_device(dev)
     owns = False
     if world > 1 and not dist.is_initialized():
