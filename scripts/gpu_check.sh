@@ -8,7 +8,7 @@
 # 2. starts gsplat's CUDA build in the background and meanwhile, without gsplat on the path: spconv's GPU
 #    tests, then liftgs-train on CUDA with spconv, the torch renderer and bf16 autocast;
 # 3. when gsplat is built: every GPU test (tests/test_gpu.py), benchmarks/bench_gpu.py (CUDA backends vs
-#    torch backends, fp32 vs bf16), and liftgs-train with gsplat + spconv.
+#    torch backends, fp32 vs bf16), liftgs-train with gsplat + spconv, and liftgs-query on that run.
 # Everything goes to $OUT/gpu-check.log (OUT defaults to gpu-check-out/); bench rows to
 # $OUT/gpu-results.md for benchmarks/RESULTS.md. A step that fails is reported and the next one runs.
 set -u
@@ -85,6 +85,9 @@ run "bench_gpu" 300 $PY benchmarks/bench_gpu.py --store "$PACK/store.zarr" --ste
   --markdown "$OUT_DIR/gpu-results.md"
 run "liftgs-train on CUDA: gsplat, spconv, bf16" 180 \
   $PY -m trainer.cli --store "$PACK/store.zarr" --out /tmp/liftgs-run-gsplat --overwrite --steps 20 --device cuda
+run "liftgs-query on CUDA" 120 $PY -m inference.cli --ckpt /tmp/liftgs-run-gsplat --clip "$PACK/clip" \
+  --store "$PACK/store.zarr" --scene synth0000_00 --out /tmp/liftgs-query --device cuda "the red box" "a blue ball"
+cp /tmp/liftgs-query/answers.json "$OUT_DIR/query-answers.json" 2>/dev/null  # $OUT: 8 files at most
 
 step "summary"
 if [ ${#failed[@]} -eq 0 ]; then

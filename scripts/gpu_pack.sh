@@ -8,6 +8,7 @@
 #                         spconv wheel alone is 76 MB; xz brings everything to about 35 MB)
 # PACK_DIR/gsplat.tar.xz  gsplat (pure Python; it compiles its CUDA kernels on first use, a few minutes)
 # PACK_DIR/store.zarr     one synthetic room labeled with the stub bundles and fused (bench_train's store)
+# PACK_DIR/clip           the stub CLIP bundle it was labeled with (for liftgs-query)
 # PY_VERSION=3.11 builds the same pack for Python 3.11 (a dry run of gpu_check.sh on this machine).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -50,6 +51,7 @@ pack = Path(sys.argv[1])
 with tempfile.TemporaryDirectory() as work:
     store = build_store(Path(work))
     shutil.move(store.root, pack / "store.zarr")
+    shutil.move(Path(work) / "bundles" / "clip", pack / "clip")
 EOF
 du -sh "$PACK"/*
 echo "gpu-pack: done; on the CUDA machine run: bash scripts/gpu_check.sh $PACK"
