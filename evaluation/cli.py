@@ -2,7 +2,8 @@
 
 instseg: `--categories FILE` ({label id: name}; defaults to each synthetic scan's liftgs_gt.json),
 `--classes a,b,...` (default: every category but wall/floor/ceiling). Writes DIR/instseg.json and the
-ScanNet benchmark's prediction files in DIR/scannet_pred/.
+ScanNet benchmark's prediction files in DIR/scannet_pred/: over the fused points, or with `--meshes DIR`
+(ScanNet's scans/ folder) over each scene's <scene>_vh_clean_2.ply vertices, as the benchmark scores.
 refer: `--refer FILE` (ScanRefer-style JSON). Writes DIR/refer.json. Both print a table.
 """
 
@@ -24,7 +25,13 @@ from evaluation.run import (
     load_expressions,
     predict_instances,
     scene_cloud,
-    write_scannet_predictions,
+)
+from evaluation.scannet_format import (
+    MeshError,
+    find_mesh,
+    point_for_vertex,
+    read_mesh_vertices,
+    write_predictions,
 )
 from inference.query import RunError, load_model
 from labeler.bundles import BundleError, ClipBundle
@@ -33,15 +40,29 @@ from schemas.store import Store, StoreError
 from trainer.devices import DeviceError, resolve_device
 
 
-def evaluate_instseg(model, clip, store, scenes, categories, classes, out_dir: Path) -> dict:
+def evaluate_instseg(
+    model, clip, store, scenes, categories, classes, out_dir: Path, meshes: Path | None = None
+) -> dict:
+    """AP over the fused points' ground truth; predictions also written in the ScanNet benchmark's format,
+    over mesh vertices when `meshes` holds the scenes' meshes (checked before any model runs)."""
     names = {c: categories[c] for c in classes}
+    mesh_paths = {name: find_mesh(meshes, name) for name in scenes} if meshes else {}
     per_scene = []
     for name in scenes:
         cloud = scene_cloud(store.scene(name))
+        vertex_points = None
+        if name in mesh_paths:
+            vertices = read_mesh_vertices(mesh_paths[name])
+            vertex_points = point_for_vertex(cloud.xyz, vertices, source=str(mesh_paths[name]))
         predictions = predict_instances(model, clip, cloud, classes, names)
-        write_scannet_predictions(out_dir / "scannet_pred", name, predictions)
+        write_predictions(out_dir / "scannet_pred", name, predictions, vertex_points)
         per_scene.append((cloud.gt_instance, cloud.gt_label, predictions))
-    return summarize(average_precision(per_scene, classes), [names[c] for c in classes])
+    result = summarize(average_precision(per_scene, classes), [names[c] for c in classes])
+    result["scannet_pred"] = {
+        "indexes": "mesh vertices" if meshes else "fused points",
+        "meshes": {name: str(path) for name, path in mesh_paths.items()},
+    }
+    return result
 
 
 def _table(rows: list[list[str]]) -> str:
@@ -63,6 +84,12 @@ def _fmt(x: float | None) -> str:
 @click.option("--categories", default=None, type=click.Path(dir_okay=False, exists=True))
 @click.option("--classes", default=None, help="Comma-separated category names to evaluate (instseg).")
 @click.option("--refer", "refer_path", default=None, type=click.Path(dir_okay=False, exists=True))
+@click.option(
+    "--meshes",
+    default=None,
+    type=click.Path(file_okay=False, exists=True),
+    help="Folder of the scenes' meshes (ScanNet's scans/): instseg predictions over their vertices.",
+)
 @click.option("--out", default="eval-out", type=click.Path(file_okay=False), show_default=True)
 @click.option("--device", default="auto", show_default=True, help="auto (CUDA if available), cpu, cuda[:N].")
 def main(
@@ -74,6 +101,7 @@ def main(
     categories: str | None,
     classes: str | None,
     refer_path: str | None,
+    meshes: str | None,
     out: str,
     device: str,
 ) -> None:
@@ -96,7 +124,8 @@ def main(
                 ids = [by_name[c] for c in classes.split(",")]
             else:
                 ids = sorted(k for k, v in table.items() if v not in ROOM_SURFACES)
-            result = evaluate_instseg(model, clip, opened, names, table, ids, out_dir)
+            mesh_dir = Path(meshes) if meshes else None
+            result = evaluate_instseg(model, clip, opened, names, table, ids, out_dir, mesh_dir)
             rows = [["class", "AP", "AP50", "AP25"]]
             rows += [
                 [n, _fmt(v["AP"]), _fmt(v["AP50"]), _fmt(v["AP25"])] for n, v in result["classes"].items()
@@ -117,7 +146,7 @@ def main(
             result = grounding_accuracy(results)
             rows = [["split", "Acc@0.25", "Acc@0.5", "count"]]
             rows += [[k, _fmt(v["Acc@0.25"]), _fmt(v["Acc@0.5"]), str(v["count"])] for k, v in result.items()]
-    except (RunError, BundleError, StoreError, EvalDataError, CategoryError, DeviceError) as exc:
+    except (RunError, BundleError, StoreError, EvalDataError, CategoryError, DeviceError, MeshError) as exc:
         click.echo(f"liftgs-eval: {exc}", err=True)
         sys.exit(2)
     result = {"task": task, "checkpoint_step": meta["step"], "scenes": names, **result}

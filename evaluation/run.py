@@ -69,22 +69,6 @@ def predict_instances(
     return instance_predictions(output.predictions[-1], classes)
 
 
-def write_scannet_predictions(out_dir: Path, scene: str, predictions: list[InstancePrediction]) -> Path:
-    """The ScanNet benchmark's instance format: out_dir/<scene>.txt with one line per instance,
-    "pred_mask/<scene>_<k>.txt <label id> <confidence>", and one 0/1 line per point in each mask file.
-    Masks are over the store's fused points (in their order), not over ScanNet's mesh vertices."""
-    masks = out_dir / "pred_mask"
-    masks.mkdir(parents=True, exist_ok=True)
-    lines = []
-    for k, p in enumerate(predictions):
-        name = f"{scene}_{k:03d}.txt"
-        np.savetxt(masks / name, p.mask.astype(np.uint8), fmt="%d")
-        lines.append(f"pred_mask/{name} {p.label} {p.score:.6f}")
-    path = out_dir / f"{scene}.txt"
-    path.write_text("\n".join(lines) + ("\n" if lines else ""))
-    return path
-
-
 @dataclass(frozen=True)
 class Expression:
     scene: str

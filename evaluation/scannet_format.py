@@ -1,0 +1,84 @@
+"""Instance predictions in the ScanNet benchmark's text format, over the store's fused points or, given the
+scene's mesh, over the mesh vertices that the benchmark's evaluate_semantic_instance.py scores.
+
+A mesh vertex takes the masks of its nearest fused point (scipy cKDTree) when that point lies within
+`max_distance`; vertices farther from every point (parts of the mesh the labeled frames never saw) are in
+no mask. The mesh must be in the frame of the scan's poses: ScanNet's <scene>_vh_clean_2.ply is, an
+axis-aligned copy is not, and a mesh that the fused points barely cover is refused as probably misaligned.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+from scipy.spatial import cKDTree
+
+from evaluation.instance_ap import InstancePrediction
+
+MESH_SUFFIX = "_vh_clean_2.ply"
+MAX_DISTANCE = 0.1  # metres: two 5 cm voxels
+MIN_COVERED = 0.5  # fraction of the mesh's vertices that must lie near a fused point
+
+
+class MeshError(ValueError):
+    """A scene mesh that is missing, unreadable or not in the frame of the fused points."""
+
+
+def find_mesh(meshes: Path, scene: str) -> Path:
+    """DIR/<scene>/<scene>_vh_clean_2.ply (ScanNet's scans/ folder) or DIR/<scene>_vh_clean_2.ply."""
+    for path in (meshes / scene / f"{scene}{MESH_SUFFIX}", meshes / f"{scene}{MESH_SUFFIX}"):
+        if path.is_file():
+            return path
+    raise MeshError(
+        f"{meshes}: no mesh for scene {scene} (expected {scene}/{scene}{MESH_SUFFIX} or {scene}{MESH_SUFFIX})"
+    )
+
+
+def read_mesh_vertices(path: Path) -> np.ndarray:
+    """[V,3] float64 vertex positions of a PLY mesh, in the file's vertex order (the order ScanNet's
+    ground-truth files and the benchmark's mask files use)."""
+    mesh = o3d.io.read_triangle_mesh(str(path))
+    vertices = np.asarray(mesh.vertices)
+    if len(vertices) == 0:
+        raise MeshError(f"{path}: no vertices (expected a PLY mesh such as ScanNet's {MESH_SUFFIX})")
+    return vertices
+
+
+def point_for_vertex(
+    points: np.ndarray, vertices: np.ndarray, max_distance: float = MAX_DISTANCE, source: str = "mesh"
+) -> np.ndarray:
+    """points [P,3], vertices [V,3] (same frame, metres) -> [V] int64: the nearest point of each vertex,
+    -1 where it is farther than max_distance. MeshError when under half the vertices are covered."""
+    distance, nearest = cKDTree(points).query(vertices, k=1, distance_upper_bound=max_distance)
+    covered = np.isfinite(distance)
+    if covered.mean() < MIN_COVERED:
+        raise MeshError(
+            f"{source}: only {covered.mean():.0%} of its {len(vertices):,} vertices lie within "
+            f"{max_distance} m of the fused points; is the mesh in the frame of the scan's poses (ScanNet's "
+            f"{MESH_SUFFIX} is, an axis-aligned copy is not)?"
+        )
+    return np.where(covered, nearest, -1).astype(np.int64)
+
+
+def write_predictions(
+    out_dir: Path,
+    scene: str,
+    predictions: list[InstancePrediction],
+    vertex_points: np.ndarray | None = None,
+) -> Path:
+    """out_dir/<scene>.txt with one line per instance, "pred_mask/<scene>_<k>.txt <label id> <confidence>",
+    and one 0/1 line per point in each mask file: per fused point, or per mesh vertex when vertex_points
+    ([V] int64 from point_for_vertex) is given."""
+    masks = out_dir / "pred_mask"
+    masks.mkdir(parents=True, exist_ok=True)
+    lines = []
+    for k, p in enumerate(predictions):
+        mask = p.mask if vertex_points is None else np.where(vertex_points >= 0, p.mask[vertex_points], False)
+        name = f"{scene}_{k:03d}.txt"
+        np.savetxt(masks / name, mask.astype(np.uint8), fmt="%d")
+        lines.append(f"pred_mask/{name} {p.label} {p.score:.6f}")
+    path = out_dir / f"{scene}.txt"
+    path.write_text("\n".join(lines) + ("\n" if lines else ""))
+    return path

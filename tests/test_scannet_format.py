@@ -1,0 +1,95 @@
+"""ScanNet-format predictions over mesh vertices: nearest-point transfer against brute force, vertex
+order of a binary PLY in ScanNet's layout, a misaligned mesh refused, and liftgs-eval --meshes."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from evaluation.scannet_format import MeshError, point_for_vertex, read_mesh_vertices
+
+
+def write_scannet_ply(path: Path, vertices: np.ndarray) -> None:
+    """A binary PLY laid out as ScanNet's _vh_clean_2.ply (xyz float, rgba uchar, int faces), written
+    without open3d."""
+    v = np.zeros(len(vertices), [("xyz", "<f4", 3), ("rgba", "u1", 4)])
+    v["xyz"], v["rgba"] = vertices, 128
+    faces = np.zeros(len(vertices) // 3, [("n", "u1"), ("idx", "<i4", 3)])
+    faces["n"], faces["idx"] = 3, np.arange(len(faces) * 3).reshape(-1, 3)
+    header = (
+        "ply\nformat binary_little_endian 1.0\n"
+        f"element vertex {len(v)}\nproperty float x\nproperty float y\nproperty float z\n"
+        "property uchar red\nproperty uchar green\nproperty uchar blue\nproperty uchar alpha\n"
+        f"element face {len(faces)}\nproperty list uchar int vertex_indices\nend_header\n"
+    )
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(header.encode() + v.tobytes() + faces.tobytes())
+
+
+def test_vertices_take_their_nearest_point_within_the_distance():
+    rng = np.random.default_rng(0)
+    points = rng.uniform(0, 4, (3000, 3))
+    vertices = np.concatenate(
+        [points[rng.permutation(3000)[:2000]] + rng.normal(0, 0.02, (2000, 3)), rng.uniform(10, 11, (300, 3))]
+    )  # a part of the room no frame saw
+    nearest = point_for_vertex(points, vertices, max_distance=0.1)
+    distances = np.linalg.norm(vertices[:, None] - points[None], axis=-1)  # brute force [V,P]
+    expected = np.where(distances.min(1) <= 0.1, distances.argmin(1), -1)
+    np.testing.assert_array_equal(nearest, expected)
+    assert (nearest[2000:] == -1).all()
+
+
+def test_mesh_vertex_order_and_a_misaligned_mesh(tmp_path: Path):
+    rng = np.random.default_rng(1)
+    vertices = rng.uniform(0, 3, (999, 3)).astype(np.float32)
+    write_scannet_ply(tmp_path / "scene0000_00_vh_clean_2.ply", vertices)
+    read = read_mesh_vertices(tmp_path / "scene0000_00_vh_clean_2.ply")
+    np.testing.assert_array_equal(read, vertices.astype(np.float64))
+    with pytest.raises(
+        MeshError, match=r"aligned.ply: only 0% of its 999 vertices.*frame of the scan's poses"
+    ):
+        point_for_vertex(vertices + np.float32(5.0), read, source="aligned.ply")
+
+
+def test_eval_cli_writes_predictions_over_mesh_vertices(trained_run, stub_bundles, labeled_store, tmp_path):
+    from evaluation.cli import main as eval_main
+
+    scene = labeled_store.scenes()[0]
+    xyz = labeled_store.scene(scene).chunk(0).xyz
+    rng = np.random.default_rng(2)
+    vertices = np.concatenate([xyz[rng.permutation(len(xyz))] + rng.normal(0, 0.01, xyz.shape), xyz[:30] + 9])
+    write_scannet_ply(tmp_path / "scans" / scene / f"{scene}_vh_clean_2.ply", vertices)
+    args = [
+        "--ckpt",
+        str(trained_run),
+        "--clip",
+        str(stub_bundles["clip"]),
+        "--store",
+        str(labeled_store.root),
+    ]
+    args += ["--task", "instseg"]
+    points_run = CliRunner().invoke(eval_main, [*args, "--out", str(tmp_path / "points")])
+    mesh_run = CliRunner().invoke(
+        eval_main, [*args, "--out", str(tmp_path / "mesh"), "--meshes", str(tmp_path / "scans")]
+    )
+    assert points_run.exit_code == 0 and mesh_run.exit_code == 0, mesh_run.output
+    report = json.loads((tmp_path / "mesh" / "instseg.json").read_text())
+    assert report["scannet_pred"]["indexes"] == "mesh vertices" and scene in report["scannet_pred"]["meshes"]
+    nearest = point_for_vertex(
+        xyz, read_mesh_vertices(tmp_path / "scans" / scene / f"{scene}_vh_clean_2.ply")
+    )
+    listing = (tmp_path / "mesh" / "scannet_pred" / f"{scene}.txt").read_text()
+    assert listing.count("\n") >= 1  # at least one predicted instance to compare
+    assert listing == (tmp_path / "points" / "scannet_pred" / f"{scene}.txt").read_text()
+    for line in listing.splitlines():
+        mask_file = line.split()[0]
+        on_points = np.loadtxt(tmp_path / "points" / "scannet_pred" / mask_file, dtype=np.uint8)
+        on_vertices = np.loadtxt(tmp_path / "mesh" / "scannet_pred" / mask_file, dtype=np.uint8)
+        assert len(on_vertices) == len(vertices)
+        np.testing.assert_array_equal(on_vertices, np.where(nearest >= 0, on_points[nearest], 0))
+    missing = CliRunner().invoke(eval_main, [*args, "--out", str(tmp_path / "x"), "--meshes", str(tmp_path)])
+    assert missing.exit_code == 2 and f"no mesh for scene {scene}" in missing.output
