@@ -2,13 +2,13 @@
 # The CUDA checks of issue #5 in one run, on a machine with a GPU, its CUDA build of torch and nvcc, and no
 # package index (the pack from scripts/gpu_pack.sh brings spconv, gsplat, zarr and a training store):
 #
-#   bash scripts/gpu_check.sh [PACK_DIR]      # about 8 minutes on an H100, half of it gsplat's JIT build
+#   bash scripts/gpu_check.sh [PACK_DIR]      # at most DEADLINE_S (560) seconds; gsplat's JIT build is most
 #
 # 1. installs the pack into /tmp, prints the card and versions;
 # 2. starts gsplat's CUDA build in the background and meanwhile, without gsplat on the path: spconv's GPU
 #    tests, then liftgs-train on CUDA with spconv, the torch renderer and bf16 autocast;
-# 3. when gsplat is built: every GPU test (tests/test_gpu.py), benchmarks/bench_gpu.py (CUDA backends vs
-#    torch backends, fp32 vs bf16), liftgs-train with gsplat + spconv, and liftgs-query on that run.
+# 3. when gsplat is built: every GPU test (tests/test_gpu.py), liftgs-train with gsplat + spconv,
+#    liftgs-query on that run, and benchmarks/bench_gpu.py (CUDA vs torch backends, fp32 vs bf16).
 # Everything goes to $OUT/gpu-check.log (OUT defaults to gpu-check-out/); bench rows to
 # $OUT/gpu-results.md for benchmarks/RESULTS.md. A step that fails is reported and the next one runs.
 set -u
@@ -24,10 +24,18 @@ export PYTHONUNBUFFERED=1 MAX_JOBS=${MAX_JOBS:-$(nproc)}
 export TORCH_CUDA_ARCH_LIST=${TORCH_CUDA_ARCH_LIST:-$($PY -c 'import torch; print("%d.%d" % torch.cuda.get_device_capability())' 2>/dev/null || echo 9.0)}
 failed=()
 step() { echo; echo "=== $(date +%T) $*"; }
+DEADLINE_S=${DEADLINE_S:-560}  # the whole check, so it ends inside a 10-minute call with time to copy back
 run() {  # run NAME TIMEOUT_S COMMAND...: a step that may fail without stopping the check
   local name=$1 limit=$2
   shift 2
   step "$name"
+  local left=$((DEADLINE_S - SECONDS - 10))
+  if [ "$left" -lt 20 ]; then
+    echo "--- $name: skipped, ${DEADLINE_S} s deadline reached"
+    failed+=("$name (not run: deadline)")
+    return
+  fi
+  [ "$limit" -le "$left" ] || limit=$left
   local t0=$SECONDS
   timeout "$limit" "$@"
   local rc=$?
@@ -56,7 +64,7 @@ EOF
 
 step "gsplat: CUDA build started in the background (TORCH_CUDA_ARCH_LIST=$TORCH_CUDA_ARCH_LIST)"
 (
-  PYTHONPATH="$GSPLAT_SITE:$PYTHONPATH" timeout 480 $PY -c '
+  PYTHONPATH="$GSPLAT_SITE:$PYTHONPATH" timeout $((DEADLINE_S > 300 ? DEADLINE_S - 150 : DEADLINE_S / 2)) $PY -c '
 import time
 t = time.time()
 from gsplat.cuda._backend import _C
@@ -81,13 +89,14 @@ else
   failed+=("gsplat build (exit $(cat /tmp/liftgs-gsplat-build.rc); see gsplat-build.log)")
 fi
 run "every GPU test" 240 $PY -m pytest -q -p no:cacheprovider -m gpu tests/test_gpu.py -rs
-run "bench_gpu" 300 $PY benchmarks/bench_gpu.py --store "$PACK/store.zarr" --steps 20 \
-  --markdown "$OUT_DIR/gpu-results.md"
 run "liftgs-train on CUDA: gsplat, spconv, bf16" 180 \
   $PY -m trainer.cli --store "$PACK/store.zarr" --out /tmp/liftgs-run-gsplat --overwrite --steps 20 --device cuda
 run "liftgs-query on CUDA" 120 $PY -m inference.cli --ckpt /tmp/liftgs-run-gsplat --clip "$PACK/clip" \
   --store "$PACK/store.zarr" --scene synth0000_00 --out /tmp/liftgs-query --device cuda "the red box" "a blue ball"
 cp /tmp/liftgs-query/answers.json "$OUT_DIR/query-answers.json" 2>/dev/null  # $OUT: 8 files at most
+
+run "bench_gpu" 300 $PY benchmarks/bench_gpu.py --store "$PACK/store.zarr" --steps 20 \
+  --markdown "$OUT_DIR/gpu-results.md"
 
 step "summary"
 if [ ${#failed[@]} -eq 0 ]; then
