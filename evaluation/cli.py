@@ -44,7 +44,7 @@ def evaluate_instseg(
     model, clip, store, scenes, categories, classes, out_dir: Path, meshes: Path | None = None
 ) -> dict:
     """AP over the fused points' ground truth; predictions also written in the ScanNet benchmark's format,
-    over mesh vertices when `meshes` holds the scenes' meshes (checked before any model runs)."""
+    over mesh vertices when `meshes` holds the scenes' meshes (all found before the first scene runs)."""
     names = {c: categories[c] for c in classes}
     mesh_paths = {name: find_mesh(meshes, name) for name in scenes} if meshes else {}
     per_scene = []
