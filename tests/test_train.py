@@ -3,6 +3,8 @@ non-finite loss stops with the step and scene named."""
 
 from __future__ import annotations
 
+import gc
+import os
 from dataclasses import replace
 from pathlib import Path
 
@@ -84,6 +86,43 @@ def test_cuda_device_without_cuda_is_a_clear_error(labeled_store, tmp_path: Path
     result = CliRunner().invoke(train_main, args)
     assert result.exit_code == 2 and "0 CUDA device(s) visible" in result.output, result.output
     assert "--device cpu" in result.output and not (tmp_path / "run" / "checkpoint.pt").exists()
+
+
+class _Finalised:
+    """Garbage in a reference cycle that records, when finalised, the process that finalised it."""
+
+    def __init__(self, record: Path):
+        self.record, self.me = record, self
+
+    def __del__(self) -> None:
+        with open(self.record, "a") as f:
+            f.write(f"{os.getpid()}\n")
+
+
+def test_workers_never_finalise_what_they_inherit(labeled_store, tmp_path: Path, monkeypatch):
+    """A DataLoader worker that collects garbage it inherited runs that object's destructor in the fork;
+    for an ONNX Runtime session left over from earlier work that hung the worker for good (seen in CI).
+    Garbage is now freed before the fork, and the workers never collect what they inherited."""
+    import trainer.data.stream as stream
+
+    real_iter = stream.SeededStream.__iter__
+
+    def collecting_iter(self):
+        gc.collect()  # what a worker's own allocations trigger sooner or later
+        yield from real_iter(self)
+
+    monkeypatch.setattr(stream.SeededStream, "__iter__", collecting_iter)
+    record = tmp_path / "finalised.txt"
+    held = _Finalised(record)
+    gc.collect(1)  # out of the young generations, as long-lived objects are
+    gc.disable()  # nothing frees it before the workers start but the trainer itself
+    del held  # garbage now, in a cycle
+    try:
+        config = TrainConfig(steps=2, warmup=1, preview_every=0, num_workers=2, data=DATA)
+        train([labeled_store], tmp_path / "run", config, progress=False)
+    finally:
+        gc.enable()
+    assert record.read_text().split() == [str(os.getpid())]
 
 
 def test_train_cli(labeled_store, tmp_path: Path):

@@ -6,9 +6,11 @@ CPU, NCCL on GPU; rank 0 writes checkpoints, logs and previews)."""
 from __future__ import annotations
 
 import csv
+import gc
 import math
 import os
 import time
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -131,6 +133,21 @@ def setup_ranks(device: str) -> Ranks:
         dist.init_process_group("nccl" if dev.type == "cuda" else "gloo")
         owns = True
     return Ranks(rank, world, dev, owns)
+
+
+def start_workers(loader: torch.utils.data.DataLoader) -> Iterator:
+    """iter(loader), with the DataLoader's worker processes forked while the garbage collector ignores
+    every object alive at the fork. A worker must never run the destructor of an object it inherited:
+    an ONNX Runtime session left as garbage by earlier work destroys a condition variable that the fork
+    copied mid-wait, and the worker hangs for good. Garbage is freed here first, in this process."""
+    if loader.num_workers == 0:
+        return iter(loader)
+    gc.collect()
+    gc.freeze()  # the workers inherit these objects in the permanent generation: never collected there
+    try:
+        return iter(loader)
+    finally:
+        gc.unfreeze()
 
 
 def _check_in_sync(model: torch.nn.Module, ranks: Ranks) -> None:
@@ -263,7 +280,7 @@ def _train(
         persistent_workers=config.num_workers > 0,
         generator=torch.Generator().manual_seed(config.seed),  # workers' seeds; leaves the global RNG alone
     )
-    samples = iter(loader)
+    samples = start_workers(loader)
     losses: list[float] = []
     logs = _Logs(out_dir, resume) if ranks.is_main else None
     bar = tqdm(
