@@ -12,7 +12,6 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-import open3d as o3d
 from scipy.spatial import cKDTree
 
 from evaluation.instance_ap import InstancePrediction
@@ -39,6 +38,8 @@ def find_mesh(meshes: Path, scene: str) -> Path:
 def read_mesh_vertices(path: Path) -> np.ndarray:
     """[V,3] float64 vertex positions of a PLY mesh, in the file's vertex order (the order ScanNet's
     ground-truth files and the benchmark's mask files use)."""
+    import open3d as o3d  # here: the commands that never read a mesh start without it
+
     mesh = o3d.io.read_triangle_mesh(str(path))
     vertices = np.asarray(mesh.vertices)
     if len(vertices) == 0:

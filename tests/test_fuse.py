@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import open3d as o3d
+import pytest
 
 from labeler.fusion.fuse import FuseOptions, fuse_scan, window_starts
 from labeler.fusion.write import write_ply
@@ -38,6 +39,19 @@ def test_synthetic_scene_points_lie_on_the_surfaces_and_keep_instances(synth_sca
     assert len(windows) == 3 and all(c.kind == 1 for c in windows)
     for start, chunk in zip([0, 2, 3], windows, strict=True):
         assert set(range(start, start + 3)) <= set(chunk.frames), "a window's own frames see it"
+
+
+def test_ply_opens_in_open3d_with_points_and_colours(tmp_path: Path):
+    rng = np.random.default_rng(0)
+    xyz = rng.normal(size=(500, 3)).astype(np.float32)
+    rgb = rng.integers(0, 256, (500, 3), dtype=np.uint8)
+    write_ply(tmp_path / "cloud.ply", xyz, rgb)
+    ply = o3d.io.read_point_cloud(str(tmp_path / "cloud.ply"))
+    np.testing.assert_array_equal(np.asarray(ply.points), xyz.astype(np.float64))
+    np.testing.assert_allclose(np.asarray(ply.colors) * 255, rgb, atol=1e-6)
+    assert [p.name for p in tmp_path.iterdir()] == ["cloud.ply"]  # no partial file left
+    with pytest.raises(ValueError, match=r"bad.ply: expected xyz and rgb of shape \[P, 3\]"):
+        write_ply(tmp_path / "bad.ply", xyz, rgb[:10])
 
 
 def test_real_7scenes_sample_fuses_to_a_plausible_cloud(seven_scenes: Path, tmp_path: Path):

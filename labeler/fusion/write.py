@@ -6,7 +6,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import open3d as o3d
 
 from labeler.fusion.fuse import FusedScene
 from labeler.scans import ScanReader
@@ -48,9 +47,18 @@ def write_points_part(
 
 
 def write_ply(path: Path, xyz: np.ndarray, rgb: np.ndarray) -> None:
-    """A coloured binary PLY that MeshLab, CloudCompare and open3d open. xyz [P,3], rgb [P,3] uint8."""
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz.astype(np.float64)))
-    pcd.colors = o3d.utility.Vector3dVector(rgb.astype(np.float64) / 255.0)
+    """A coloured binary little-endian PLY (float32 x y z, uchar red green blue) that MeshLab,
+    CloudCompare and open3d open; written to a temporary name and renamed. xyz [P,3], rgb [P,3] uint8."""
+    if xyz.ndim != 2 or xyz.shape[1] != 3 or rgb.shape != xyz.shape:
+        raise ValueError(f"{path}: expected xyz and rgb of shape [P, 3], got {xyz.shape} and {rgb.shape}")
+    vertices = np.empty(len(xyz), [("xyz", "<f4", 3), ("rgb", "u1", 3)])
+    vertices["xyz"], vertices["rgb"] = xyz, rgb
+    header = (
+        f"ply\nformat binary_little_endian 1.0\nelement vertex {len(xyz)}\n"
+        "property float x\nproperty float y\nproperty float z\n"
+        "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n"
+    )
     path.parent.mkdir(parents=True, exist_ok=True)
-    if not o3d.io.write_point_cloud(str(path), pcd):
-        raise OSError(f"{path}: could not write PLY")
+    partial = path.with_name(path.name + ".partial")
+    partial.write_bytes(header.encode("ascii") + vertices.tobytes())
+    partial.replace(path)
