@@ -123,6 +123,19 @@ def test_deterministic_for_any_thread_count():
         assert torch.equal(a, b)
 
 
+def test_kernel_maps_are_copied_to_a_device_once_per_coordinate_set():
+    from trainer.sparse.kernel_map import downsample_map, submanifold_map
+
+    x, _ = _random_sites(4)
+    meta = torch.device("meta")  # stands in for a GPU: a real copy, no memory
+    first = submanifold_map(x.coord_set, 3, meta)
+    assert submanifold_map(x.coord_set, 3, meta) is first and all(s.device == meta for s, _ in first)
+    on_cpu = submanifold_map(x.coord_set, 3)
+    assert [len(s) for s, _ in on_cpu] == [len(s) for s, _ in first] and on_cpu[0][0].device.type == "cpu"
+    coarse, pairs = downsample_map(x.coord_set, meta)
+    assert downsample_map(x.coord_set)[0] is coarse and pairs[0][1].device == meta
+
+
 def test_empty_input_and_single_point():
     empty, offsets = collate([(torch.zeros(0, 3, dtype=torch.int64), torch.zeros(0, 4))])
     assert offsets.tolist() == [0, 0]

@@ -23,8 +23,20 @@ def offsets(kernel: int, centred: bool) -> torch.Tensor:
     return torch.tensor(list(itertools.product(range(kernel), repeat=3)), dtype=torch.int64) - shift
 
 
-def submanifold_map(sites: CoordinateSet, kernel: int) -> Pairs:
-    """Pairs of a submanifold conv: output sites = input sites, input p + offset feeds output p."""
+def pairs_on(sites: CoordinateSet, key: tuple, pairs: Pairs, device: torch.device | None) -> Pairs:
+    """The pairs on `device`, copied there once per coordinate set: maps are built on the CPU, and every
+    layer at one resolution shares them (on a GPU, one copy per batch instead of one per layer)."""
+    if device is None or device.type == "cpu":
+        return pairs
+    cache_key = (*key, str(device))
+    if cache_key not in sites.maps:
+        sites.maps[cache_key] = [(src.to(device), dst.to(device)) for src, dst in pairs]
+    return sites.maps[cache_key]
+
+
+def submanifold_map(sites: CoordinateSet, kernel: int, device: torch.device | None = None) -> Pairs:
+    """Pairs of a submanifold conv: output sites = input sites, input p + offset feeds output p
+    (on `device`; built on the CPU)."""
     key = ("subm", kernel)
     if key not in sites.maps:
         rows = neighbour_rows(sites, offsets(kernel, centred=True))  # [K, N], one vectorised lookup
@@ -33,12 +45,12 @@ def submanifold_map(sites: CoordinateSet, kernel: int) -> Pairs:
         sites.maps[key] = list(
             zip(rows[k_index, out_rows].split(counts), out_rows.split(counts), strict=True)
         )
-    return sites.maps[key]
+    return pairs_on(sites, key, sites.maps[key], device)
 
 
-def downsample_map(sites: CoordinateSet) -> tuple[CoordinateSet, Pairs]:
+def downsample_map(sites: CoordinateSet, device: torch.device | None = None) -> tuple[CoordinateSet, Pairs]:
     """Coarse sites (floor(p / 2) per axis, sorted) and pairs of a kernel-2 stride-2 conv: input p feeds
-    output floor(p / 2) through offset p - 2 floor(p / 2)."""
+    output floor(p / 2) through offset p - 2 floor(p / 2) (pairs on `device`; built on the CPU)."""
     key = ("down",)
     if key not in sites.maps:
         fine = sites.coords
@@ -51,4 +63,5 @@ def downsample_map(sites: CoordinateSet) -> tuple[CoordinateSet, Pairs]:
         in_rows = torch.arange(len(fine))
         pairs = [(in_rows[index == k], out_rows[index == k]) for k in range(8)]
         sites.maps[key] = (coarse, pairs)
-    return sites.maps[key]
+    coarse, pairs = sites.maps[key]
+    return coarse, pairs_on(sites, key, pairs, device)

@@ -26,7 +26,8 @@ class _GatherGemmScatter(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, features, weight, pairs, n_out):  # type: ignore[override]
-        pairs = [(src.to(features.device), dst.to(features.device)) for src, dst in pairs]  # maps live on CPU
+        # the layers pass pairs already on the features' device (kernel_map.pairs_on); others may not
+        pairs = [(src.to(features.device), dst.to(features.device)) for src, dst in pairs]
         w = weight.reshape(weight.shape[0], -1, weight.shape[-1])  # [out, K, in]
         out = features.new_zeros(n_out, weight.shape[0])
         for k, (src, dst) in enumerate(pairs):
@@ -119,7 +120,7 @@ class SubMConv3d(_SparseConvBase):
     def forward(self, x: SparseTensor) -> SparseTensor:
         if self._use_spconv(x):
             return x.replace(self._bias(spconv_backend.subm_forward(self, x)))
-        pairs = submanifold_map(x.coord_set, self.kernel_size)
+        pairs = submanifold_map(x.coord_set, self.kernel_size, x.features.device)
         return x.replace(self._bias(gather_gemm_scatter(x.features, self.weight, pairs, len(x.coords))))
 
 
@@ -133,7 +134,7 @@ class SparseConv3d(_SparseConvBase):
         if self._use_spconv(x):
             out = spconv_backend.down_forward(self, x)
             return out.replace(self._bias(out.features))
-        coarse, pairs = downsample_map(x.coord_set)
+        coarse, pairs = downsample_map(x.coord_set, x.features.device)
         out = self._bias(gather_gemm_scatter(x.features, self.weight, pairs, len(coarse.coords)))
         return SparseTensor(out, coarse, x.stride * 2, parent=x)
 
@@ -153,7 +154,7 @@ class SparseInverseConv3d(_SparseConvBase):
         if self._use_spconv(x):
             out = spconv_backend.inverse_forward(self, x)
             return SparseTensor(self._bias(out), fine.coord_set, fine.stride, fine.parent)
-        _, pairs = downsample_map(fine.coord_set)
+        _, pairs = downsample_map(fine.coord_set, x.features.device)
         out = gather_gemm_scatter(x.features, self.weight, pairs, len(fine.coords), transpose=True)
         return SparseTensor(self._bias(out), fine.coord_set, fine.stride, fine.parent)
 
