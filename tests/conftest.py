@@ -86,3 +86,10 @@ def trained_run(labeled_store, tmp_path_factory) -> Path:
     )
     train([labeled_store], run, config, progress=False)
     return run
+
+
+@pytest.fixture(scope="session")
+def run_args(trained_run, stub_bundles, labeled_store) -> list[str]:
+    """The arguments liftgs-query and liftgs-eval share: trained_run, the stub CLIP, labeled_store."""
+    clip, store = str(stub_bundles["clip"]), str(labeled_store.root)
+    return ["--ckpt", str(trained_run), "--clip", clip, "--store", store]

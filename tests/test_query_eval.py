@@ -71,17 +71,10 @@ def test_one_encoding_answers_every_query_set_as_the_full_forward(trained_run, s
             assert torch.allclose(ours.correspondence, reference.correspondence, atol=1e-5)
 
 
-def test_query_cli_writes_answers_ply_and_png(trained_run, stub_bundles, labeled_store, tmp_path: Path):
+def test_query_cli_writes_answers_ply_and_png(run_args, labeled_store, tmp_path: Path):
     scene = labeled_store.scenes()[0]
     out = tmp_path / "q"
-    args = [
-        "--ckpt",
-        str(trained_run),
-        "--clip",
-        str(stub_bundles["clip"]),
-        "--store",
-        str(labeled_store.root),
-    ]
+    args = run_args
     result = CliRunner().invoke(
         query_main, [*args, "--scene", scene, "--out", str(out), "red box", "green ball"]
     )
@@ -118,15 +111,8 @@ def test_query_cli_writes_answers_ply_and_png(trained_run, stub_bundles, labeled
         assert no_gpu.exit_code == 2 and "0 CUDA device(s) visible" in no_gpu.output, no_gpu.output
 
 
-def test_eval_cli_instseg_and_refer(trained_run, stub_bundles, labeled_store, tmp_path: Path):
-    args = [
-        "--ckpt",
-        str(trained_run),
-        "--clip",
-        str(stub_bundles["clip"]),
-        "--store",
-        str(labeled_store.root),
-    ]
+def test_eval_cli_instseg_and_refer(run_args, labeled_store, tmp_path: Path):
+    args = run_args
     out = tmp_path / "e"
     result = CliRunner().invoke(eval_main, [*args, "--task", "instseg", "--out", str(out)])
     assert result.exit_code == 0, result.output

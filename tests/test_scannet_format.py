@@ -55,7 +55,7 @@ def test_mesh_vertex_order_and_a_misaligned_mesh(tmp_path: Path):
         point_for_vertex(vertices + np.float32(5.0), read, source="aligned.ply")
 
 
-def test_eval_cli_writes_predictions_over_mesh_vertices(trained_run, stub_bundles, labeled_store, tmp_path):
+def test_eval_cli_writes_predictions_over_mesh_vertices(run_args, labeled_store, tmp_path):
     from evaluation.cli import main as eval_main
 
     scene = labeled_store.scenes()[0]
@@ -63,15 +63,7 @@ def test_eval_cli_writes_predictions_over_mesh_vertices(trained_run, stub_bundle
     rng = np.random.default_rng(2)
     vertices = np.concatenate([xyz[rng.permutation(len(xyz))] + rng.normal(0, 0.01, xyz.shape), xyz[:30] + 9])
     write_scannet_ply(tmp_path / "scans" / scene / f"{scene}_vh_clean_2.ply", vertices)
-    args = [
-        "--ckpt",
-        str(trained_run),
-        "--clip",
-        str(stub_bundles["clip"]),
-        "--store",
-        str(labeled_store.root),
-    ]
-    args += ["--task", "instseg"]
+    args = [*run_args, "--task", "instseg"]
     points_run = CliRunner().invoke(eval_main, [*args, "--out", str(tmp_path / "points")])
     mesh_run = CliRunner().invoke(
         eval_main, [*args, "--out", str(tmp_path / "mesh"), "--meshes", str(tmp_path / "scans")]
