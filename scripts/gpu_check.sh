@@ -1,8 +1,12 @@
 #!/usr/bin/env bash
-# The CUDA checks of issue #5 in one run, on a machine with a GPU, its CUDA build of torch and nvcc, and no
-# package index (the pack from scripts/gpu_pack.sh brings spconv, gsplat, zarr and a training store):
+# Every CUDA check in one run (gsplat and spconv against the torch backends, bf16 training, a query, the GPU
+# benchmark), on a machine with a GPU, a CUDA build of torch and nvcc, and no package index: the pack from
+# scripts/gpu_pack.sh brings spconv, gsplat, zarr, a training store and the stub CLIP.
 #
-#   bash scripts/gpu_check.sh [PACK_DIR]      # at most DEADLINE_S (560) seconds; gsplat's JIT build is most
+#   bash scripts/gpu_check.sh [PACK_DIR]      # at most DEADLINE_S (560) seconds
+#
+# gsplat's JIT build is the longest step: its slowest file took 53 s on one core of the CPU machine
+# (benchmarks/RESULTS.md), so a minute or two with 16 cores.
 #
 # 1. installs the pack into /tmp, prints the card and versions;
 # 2. starts gsplat's CUDA build in the background and meanwhile, without gsplat on the path: spconv's GPU
@@ -45,6 +49,11 @@ run() {  # run NAME TIMEOUT_S COMMAND...: a step that may fail without stopping 
 
 step "install the pack"
 test -f "$PACK/site.tar.xz" || { echo "no $PACK/site.tar.xz: run scripts/gpu_pack.sh first"; exit 2; }
+here=$($PY -c 'import sys; print("%d.%d" % sys.version_info[:2])')
+if [ "$here" != "$(cat "$PACK/python-version")" ]; then
+  echo "the pack is for Python $(cat "$PACK/python-version"), $PY is $here: PY_VERSION=$here bash scripts/gpu_pack.sh"
+  exit 2
+fi
 rm -rf "$SITE" "$GSPLAT_SITE" && mkdir -p "$SITE" "$GSPLAT_SITE"
 tar -xJf "$PACK/site.tar.xz" -C "$SITE" && tar -xJf "$PACK/gsplat.tar.xz" -C "$GSPLAT_SITE" || exit 2
 export PYTHONPATH="$SITE:$PWD"
@@ -99,9 +108,12 @@ run "bench_gpu" 300 $PY benchmarks/bench_gpu.py --store "$PACK/store.zarr" --ste
   --markdown "$OUT_DIR/gpu-results.md"
 
 step "summary"
+status=0
 if [ ${#failed[@]} -eq 0 ]; then
   echo "gpu_check: every step passed"
 else
   printf 'gpu_check: failed: %s\n' "${failed[@]}"
-  exit 1
+  status=1
 fi
+sleep 1  # let tee write the last lines to gpu-check.log
+exit $status

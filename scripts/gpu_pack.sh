@@ -37,6 +37,7 @@ stage "$tmp/gsplat" "$GSPLAT"
 echo "gpu-pack: compressing (xz)"
 tar -cf - -C "$tmp/site" . | xz -9 -T0 >"$PACK/site.tar.xz"
 tar -cf - -C "$tmp/gsplat" . | xz -9 -T0 >"$PACK/gsplat.tar.xz"
+echo "$PY_VERSION" >"$PACK/python-version"
 echo "gpu-pack: building the training store"
 .venv/bin/python - "$PACK" <<'EOF'
 import shutil
