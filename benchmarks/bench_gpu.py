@@ -105,6 +105,14 @@ def sparse_rows(device: torch.device, backends: list[str]) -> list[str]:
         )
     if "spconv" in times:
         rows.append(f"  -> spconv {times['torch'] / times['spconv']:.1f}x faster than the torch backend")
+    conv.backend = "torch"
+    x.coord_set.maps.clear()
+
+    def reused() -> None:  # the kernel map built once (on the CPU) and kept: the GEMMs alone
+        feats = features.clone().requires_grad_(True)
+        conv(x.replace(feats)).features.sum().backward()
+
+    rows.append(f"  torch backend with its kernel map reused: {timed(device, reused) * 1e3:.1f} ms")
     return rows
 
 
