@@ -31,6 +31,7 @@ from bench_sparse import sites  # noqa: E402
 import trainer.objective as objective  # noqa: E402
 from schemas.store import Store  # noqa: E402
 from trainer.data.dataset import DataConfig, StoreDataset, collate  # noqa: E402
+from trainer.devices import synchronize  # noqa: E402
 from trainer.objective import LossWeights  # noqa: E402
 from trainer.render import render  # noqa: E402
 from trainer.render.api import gsplat_available  # noqa: E402
@@ -43,12 +44,10 @@ def timed(device: torch.device, f: Callable[[], None], repeats: int = 5) -> floa
     f()
     best = float("inf")
     for _ in range(repeats):
-        if device.type == "cuda":
-            torch.cuda.synchronize(device)
+        synchronize(device)
         t = time.perf_counter()
         f()
-        if device.type == "cuda":
-            torch.cuda.synchronize(device)
+        synchronize(device)
         best = min(best, time.perf_counter() - t)
     return best
 
@@ -135,16 +134,14 @@ def train_rate(store: Store, device: torch.device, steps: int, cuda_backends: bo
     try:
         for s, sample in enumerate(samples):
             if s == 2:
-                if device.type == "cuda":
-                    torch.cuda.synchronize(device)
+                synchronize(device)
                 start = time.perf_counter()
             batch = collate([sample]).to(device)
             terms, _ = batch_loss(model, batch, LossWeights(), generator, amp)
             optimiser.zero_grad()
             terms["total"].backward()
             optimiser.step()
-        if device.type == "cuda":
-            torch.cuda.synchronize(device)
+        synchronize(device)
         return steps / (time.perf_counter() - start)
     finally:
         objective.render = real_render
