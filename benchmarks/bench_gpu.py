@@ -30,13 +30,15 @@ from bench_sparse import sites  # noqa: E402
 
 import trainer.objective as objective  # noqa: E402
 from schemas.store import Store  # noqa: E402
+from trainer.checkpoint import build_model  # noqa: E402
 from trainer.data.dataset import DataConfig, StoreDataset, collate  # noqa: E402
 from trainer.devices import synchronize  # noqa: E402
 from trainer.objective import LossWeights  # noqa: E402
+from trainer.pretrain import PretrainTask  # noqa: E402
 from trainer.render import render  # noqa: E402
 from trainer.render.api import gsplat_available  # noqa: E402
 from trainer.sparse import SparseConv3d, SparseInverseConv3d, SubMConv3d, spconv_backend  # noqa: E402
-from trainer.train import batch_loss, build_model  # noqa: E402
+from trainer.task import batch_loss  # noqa: E402
 
 
 def timed(device: torch.device, f: Callable[[], None], repeats: int = 5) -> float:
@@ -123,6 +125,7 @@ def train_rate(store: Store, device: torch.device, steps: int, cuda_backends: bo
     samples = [next(stream)[1] for _ in range(steps + 2)]
     text_dim = samples[0].queries.shape[1]
     model = build_model("small", text_dim).to(device)
+    task = PretrainTask([store], DataConfig(width=128, height=96))
     for module in model.modules():
         if isinstance(module, SubMConv3d | SparseConv3d | SparseInverseConv3d):
             module.backend = "spconv" if cuda_backends else "torch"
@@ -137,7 +140,7 @@ def train_rate(store: Store, device: torch.device, steps: int, cuda_backends: bo
                 synchronize(device)
                 start = time.perf_counter()
             batch = collate([sample]).to(device)
-            terms, _ = batch_loss(model, batch, LossWeights(), generator, amp)
+            terms, _ = batch_loss(model, batch, task, LossWeights(), generator, amp)
             optimiser.zero_grad()
             terms["total"].backward()
             optimiser.step()

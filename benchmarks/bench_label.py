@@ -28,13 +28,14 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from labeler.amg import AmgConfig  # noqa: E402
-from labeler.bundles import SamBundle, SamSpec  # noqa: E402
+from labeler.bundles import ClipImageTower, SamBundle  # noqa: E402
 from labeler.config import LabelConfig  # noqa: E402
 from labeler.label import label_scan  # noqa: E402
 from labeler.scans import open_scan  # noqa: E402
 from labeler.stubs import export_onnx  # noqa: E402
-from labeler.stubs.cli import build_stubs  # noqa: E402
+from labeler.stubs.build import build_stubs  # noqa: E402
 from labeler.synth.scan import SynthOptions, write_synthetic_scan  # noqa: E402
+from schemas.bundles import SAM_DECODER_INPUTS, SAM_DECODER_OUTPUTS, SamSpec  # noqa: E402
 from schemas.store import Store  # noqa: E402
 
 
@@ -97,14 +98,7 @@ def export_realistic_sam(folder: Path, batched: bool) -> Path:
         input_names=["image"],
         output_names=["image_embeddings"],
     )
-    names = [
-        "image_embeddings",
-        "point_coords",
-        "point_labels",
-        "mask_input",
-        "has_mask_input",
-        "orig_im_size",
-    ]
+    names = [sig.name for sig in SAM_DECODER_INPUTS]
     dummy = (
         torch.zeros(1, 256, 64, 64),
         torch.zeros(1, 2, 2),
@@ -134,7 +128,7 @@ def export_realistic_sam(folder: Path, batched: bool) -> Path:
         dummy,
         folder / "decoder.onnx",
         input_names=names,
-        output_names=["masks", "iou_predictions", "low_res_masks"],
+        output_names=[sig.name for sig in SAM_DECODER_OUTPUTS],
         dynamic_axes=dynamic,
     )
     (folder / "bundle.json").write_text(json.dumps({**SamSpec().__dict__, "note": "benchmark model"}))
@@ -142,9 +136,8 @@ def export_realistic_sam(folder: Path, batched: bool) -> Path:
 
 
 def run(scan: Path, sam_dir: Path, clip_dir: Path, frames: int, points: int) -> dict[str, float]:
-    from labeler.bundles import ClipBundle
 
-    sam, clip = SamBundle(sam_dir), ClipBundle(clip_dir)
+    sam, clip = SamBundle(sam_dir), ClipImageTower(clip_dir)
     config = LabelConfig(amg=AmgConfig(points_per_side=points), max_side=640)
     reader = open_scan(scan)
     reader.records = reader.records[:frames]

@@ -33,29 +33,35 @@ from evaluation.grounding import grounding_accuracy  # noqa: E402
 from evaluation.instance_ap import average_precision, summarize  # noqa: E402
 from evaluation.run import Expression, ground_expressions, predict_instances  # noqa: E402
 from inference.query import embed_queries, load_model, run_model, select_masks  # noqa: E402
-from labeler.bundles import ClipBundle, SamBundle  # noqa: E402
+from labeler.bundles import ClipImageTower, SamBundle  # noqa: E402
 from labeler.config import load_label_config  # noqa: E402
 from labeler.fusion.fuse import FuseOptions, fuse_scan  # noqa: E402
 from labeler.fusion.write import write_points_part  # noqa: E402
 from labeler.label import label_scan  # noqa: E402
 from labeler.scans import open_scan  # noqa: E402
-from labeler.stubs.cli import build_stubs  # noqa: E402
-from labeler.synth.cli import scene_name  # noqa: E402
+from labeler.stubs.build import build_stubs  # noqa: E402
 from labeler.synth.refer import REFER_FILE  # noqa: E402
 from labeler.synth.room import CATEGORIES  # noqa: E402
-from labeler.synth.scan import SynthOptions, read_ground_truth, write_synthetic_scan  # noqa: E402
+from labeler.synth.scan import (  # noqa: E402
+    SynthOptions,
+    read_ground_truth,
+    scene_name,
+    write_synthetic_scan,
+)
 from schemas.categories import ROOM_SURFACES  # noqa: E402
 from schemas.store import Store  # noqa: E402
+from trainer.checkpoint import build_model  # noqa: E402
 from trainer.data.dataset import DataConfig  # noqa: E402
 from trainer.finetune import FinetuneConfig  # noqa: E402
-from trainer.train import TrainConfig, build_model, train  # noqa: E402
+from trainer.text_tower import ClipTextTower  # noqa: E402
+from trainer.train import TrainConfig, train  # noqa: E402
 
 RATIOS = (0.1, 0.2, 0.5, 1.0)
 CLASSES = [c for c, n in CATEGORIES.items() if n not in ROOM_SURFACES]
 
 
 def build_split(
-    work: Path, name: str, seeds: range, sam: SamBundle, clip: ClipBundle
+    work: Path, name: str, seeds: range, sam: SamBundle, clip: ClipImageTower
 ) -> tuple[Store, list[Path]]:
     """Synthesize, label (every 2nd frame) and fuse (6-frame windows) the rooms of one split."""
     opts = SynthOptions(frames=12, width=320, height=240)
@@ -69,7 +75,7 @@ def build_split(
     return store, scans
 
 
-def zero_shot_iou(model, clip: ClipBundle, store: Store, scans: list[Path]) -> float:
+def zero_shot_iou(model, clip: ClipTextTower, store: Store, scans: list[Path]) -> float:
     """Mean IoU over every ground-truth object of its query "the <colour> <category>"."""
     ious = []
     for scan in scans:
@@ -83,7 +89,7 @@ def zero_shot_iou(model, clip: ClipBundle, store: Store, scans: list[Path]) -> f
     return float(np.mean(ious))
 
 
-def evaluate(model, clip: ClipBundle, store: Store, scans: list[Path]) -> dict:
+def evaluate(model, clip: ClipTextTower, store: Store, scans: list[Path]) -> dict:
     names = dict(CATEGORIES)
     per_scene, results = [], []
     for scan in scans:
@@ -113,7 +119,8 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
         bundles = build_stubs(work / "bundles")
-        sam, clip = SamBundle(bundles["sam-batched"]), ClipBundle(bundles["clip"])
+        sam, clip = SamBundle(bundles["sam-batched"]), ClipImageTower(bundles["clip"])
+        text_tower = ClipTextTower(bundles["clip"])
         train_store, _ = build_split(work, "train", range(args.train_scenes), sam, clip)
         n = args.train_scenes
         eval_store, eval_scans = build_split(work, "eval", range(100, 100 + args.eval_scenes), sam, clip)
@@ -135,8 +142,8 @@ def main() -> None:
         pretrain_s = time.perf_counter() - t0
         pretrained = load_model(work / "pretrained")[0]
         zero = {
-            "untrained": zero_shot_iou(untrained, clip, eval_store, eval_scans),
-            "pretrained": zero_shot_iou(pretrained, clip, eval_store, eval_scans),
+            "untrained": zero_shot_iou(untrained, text_tower, eval_store, eval_scans),
+            "pretrained": zero_shot_iou(pretrained, text_tower, eval_store, eval_scans),
         }
         print(
             f"(a) zero-shot mean IoU: untrained {zero['untrained']:.3f}, pretrained {zero['pretrained']:.3f}"
@@ -155,7 +162,7 @@ def main() -> None:
                 )
                 run = work / f"ft-{ratio}-{init}"
                 train([train_store], run, config, progress=False)
-                metrics = evaluate(load_model(run)[0], clip, eval_store, eval_scans)
+                metrics = evaluate(load_model(run)[0], text_tower, eval_store, eval_scans)
                 rows.append(
                     {"ratio": ratio, "scenes": max(1, int(np.ceil(ratio * n))), "init": init, **metrics}
                 )

@@ -25,25 +25,27 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import trainer.objective as objective  # noqa: E402
-from labeler.bundles import ClipBundle, SamBundle  # noqa: E402
+from labeler.bundles import ClipImageTower, SamBundle  # noqa: E402
 from labeler.config import load_label_config  # noqa: E402
 from labeler.fusion.fuse import FuseOptions, fuse_scan  # noqa: E402
 from labeler.fusion.write import write_points_part  # noqa: E402
 from labeler.label import label_scan  # noqa: E402
 from labeler.scans import open_scan  # noqa: E402
-from labeler.stubs.cli import build_stubs  # noqa: E402
+from labeler.stubs.build import build_stubs  # noqa: E402
 from labeler.synth.scan import SynthOptions, write_synthetic_scan  # noqa: E402
 from schemas.store import Store  # noqa: E402
+from trainer.checkpoint import build_model  # noqa: E402
 from trainer.data.dataset import DataConfig, StoreDataset, collate  # noqa: E402
 from trainer.objective import LossWeights  # noqa: E402
-from trainer.train import batch_loss, build_model  # noqa: E402
+from trainer.pretrain import PretrainTask  # noqa: E402
+from trainer.task import batch_loss  # noqa: E402
 
 
 def build_store(work: Path) -> Store:
     scan = write_synthetic_scan(work / "synth0000_00", 0, SynthOptions(frames=24, width=320, height=240))
     bundles = build_stubs(work / "bundles")
     store = Store.create(work / "store.zarr")
-    sam, clip = SamBundle(bundles["sam-batched"]), ClipBundle(bundles["clip"])
+    sam, clip = SamBundle(bundles["sam-batched"]), ClipImageTower(bundles["clip"])
     config = load_label_config(overrides=["amg.points_per_side=16"])
     label_scan(open_scan(scan), store, sam, clip, config, frame_stride=2)
     reader = open_scan(scan)
@@ -93,6 +95,7 @@ def bench_steps(store: Store, data: DataConfig, steps: int) -> tuple[float, dict
     samples = iter(dataset)
     text_dim = dataset.load(dataset.refs[0], 0, 0).queries.shape[1]
     model = build_model("small", text_dim)
+    task = PretrainTask([store], data)
     optimiser = torch.optim.AdamW(model.parameters(), lr=1e-4)
     generator = torch.Generator().manual_seed(0)
     timer = Timer()
@@ -100,9 +103,9 @@ def bench_steps(store: Store, data: DataConfig, steps: int) -> tuple[float, dict
     timer.hook("decoder", model.decoder)
     real_render, real_loss = objective.render, objective.sample_loss
     objective.render = timer.wrap("render", real_render)
-    import trainer.train as train_module
+    import trainer.pretrain as pretrain_module
 
-    train_module.sample_loss = timer.wrap("render + losses", real_loss)
+    pretrain_module.sample_loss = timer.wrap("render + losses", real_loss)
     try:
         for s in range(steps + 2):
             if s == 2:
@@ -111,7 +114,7 @@ def bench_steps(store: Store, data: DataConfig, steps: int) -> tuple[float, dict
             t0 = time.perf_counter()
             batch = collate([next(samples)[1]])
             timer.seconds["data"] += time.perf_counter() - t0
-            terms, _ = batch_loss(model, batch, LossWeights(), generator)
+            terms, _ = batch_loss(model, batch, task, LossWeights(), generator)
             t0 = time.perf_counter()
             optimiser.zero_grad()
             terms["total"].backward()
@@ -119,7 +122,7 @@ def bench_steps(store: Store, data: DataConfig, steps: int) -> tuple[float, dict
             timer.seconds["backward + optimiser"] += time.perf_counter() - t0
         wall = time.perf_counter() - start
     finally:
-        objective.render, train_module.sample_loss = real_render, real_loss
+        objective.render, pretrain_module.sample_loss = real_render, real_loss
     phases = dict(timer.seconds)
     phases["losses (matching, terms)"] = phases.pop("render + losses") - phases["render"]
     return steps / wall, {k: v / steps for k, v in phases.items()}

@@ -9,60 +9,20 @@ refer: `--refer FILE` (ScanRefer-style JSON). Writes DIR/refer.json. Both print 
 
 from __future__ import annotations
 
-import json
 import sys
 import time
-from collections import defaultdict
 from pathlib import Path
 
 import click
 
-from evaluation.grounding import grounding_accuracy
-from evaluation.instance_ap import average_precision, summarize
-from evaluation.run import (
-    EvalDataError,
-    ground_expressions,
-    load_expressions,
-    predict_instances,
-    scene_cloud,
-)
-from evaluation.scannet_format import (
-    MeshError,
-    find_mesh,
-    point_for_vertex,
-    read_mesh_vertices,
-    write_predictions,
-)
-from inference.query import RunError, load_model
-from labeler.bundles import BundleError, ClipBundle
-from schemas.categories import ROOM_SURFACES, CategoryError, find_categories
-from schemas.store import Store, StoreError
-from trainer.devices import DeviceError, resolve_device
-
-
-def evaluate_instseg(
-    model, clip, store, scenes, categories, classes, out_dir: Path, meshes: Path | None = None
-) -> dict:
-    """AP over the fused points' ground truth; predictions also written in the ScanNet benchmark's format,
-    over mesh vertices when `meshes` holds the scenes' meshes (all found before the first scene runs)."""
-    names = {c: categories[c] for c in classes}
-    mesh_paths = {name: find_mesh(meshes, name) for name in scenes} if meshes else {}
-    per_scene = []
-    for name in scenes:
-        cloud = scene_cloud(store.scene(name))
-        vertex_points = None
-        if name in mesh_paths:
-            vertices = read_mesh_vertices(mesh_paths[name])
-            vertex_points = point_for_vertex(cloud.xyz, vertices, source=str(mesh_paths[name]))
-        predictions = predict_instances(model, clip, cloud, classes, names)
-        write_predictions(out_dir / "scannet_pred", name, predictions, vertex_points)
-        per_scene.append((cloud.gt_instance, cloud.gt_label, predictions))
-    result = summarize(average_precision(per_scene, classes), [names[c] for c in classes])
-    result["scannet_pred"] = {
-        "indexes": "mesh vertices" if meshes else "fused points",
-        "meshes": {name: str(path) for name, path in mesh_paths.items()},
-    }
-    return result
+from evaluation.evaluate import evaluate
+from evaluation.run import EvalDataError
+from evaluation.scannet_format import MeshError
+from inference.query import RunError
+from schemas.bundles import BundleError
+from schemas.categories import CategoryError
+from schemas.store import StoreError
+from trainer.devices import DeviceError
 
 
 def _table(rows: list[list[str]]) -> str:
@@ -107,53 +67,35 @@ def main(
 ) -> None:
     """Evaluate a trained model: open-vocabulary instance AP or referential-grounding accuracy."""
     start = time.perf_counter()
-    out_dir = Path(out)
-    out_dir.mkdir(parents=True, exist_ok=True)
     try:
-        model, meta = load_model(Path(ckpt), resolve_device(device))
-        clip = ClipBundle(clip_dir)
-        opened = Store.open(store)
-        names = list(scenes) or [s for s in opened.scenes() if opened.has_part(s, "points")]
-        if task == "instseg":
-            table = find_categories(opened, names, categories)
-            if classes:
-                by_name = {v: k for k, v in table.items()}
-                unknown = [c for c in classes.split(",") if c not in by_name]
-                if unknown:
-                    raise EvalDataError(f"unknown classes {unknown}; known: {sorted(by_name)}")
-                ids = [by_name[c] for c in classes.split(",")]
-            else:
-                ids = sorted(k for k, v in table.items() if v not in ROOM_SURFACES)
-            mesh_dir = Path(meshes) if meshes else None
-            result = evaluate_instseg(model, clip, opened, names, table, ids, out_dir, mesh_dir)
-            rows = [["class", "AP", "AP50", "AP25"]]
-            rows += [
-                [n, _fmt(v["AP"]), _fmt(v["AP50"]), _fmt(v["AP25"])] for n, v in result["classes"].items()
-            ]
-            rows.append(["mean", _fmt(result["mAP"]), _fmt(result["AP50"]), _fmt(result["AP25"])])
-        else:
-            if refer_path is None:
-                raise EvalDataError("--task refer needs --refer FILE (ScanRefer-style JSON)")
-            by_scene = defaultdict(list)
-            for e in load_expressions(Path(refer_path)):
-                if e.scene in names:
-                    by_scene[e.scene].append(e)
-            if not by_scene:
-                raise EvalDataError(f"{refer_path}: no expressions for the scenes {names}")
-            results = []
-            for name, expressions in sorted(by_scene.items()):
-                results += ground_expressions(model, clip, scene_cloud(opened.scene(name)), expressions)
-            result = grounding_accuracy(results)
-            rows = [["split", "Acc@0.25", "Acc@0.5", "count"]]
-            rows += [[k, _fmt(v["Acc@0.25"]), _fmt(v["Acc@0.5"]), str(v["count"])] for k, v in result.items()]
+        result = evaluate(
+            ckpt,
+            clip_dir,
+            store,
+            task,
+            out,
+            scenes=list(scenes),
+            categories=categories,
+            classes=classes.split(",") if classes else None,
+            refer=refer_path,
+            meshes=meshes,
+            device=device,
+        )
     except (RunError, BundleError, StoreError, EvalDataError, CategoryError, DeviceError, MeshError) as exc:
         click.echo(f"liftgs-eval: {exc}", err=True)
         sys.exit(2)
-    result = {"task": task, "checkpoint_step": meta["step"], "scenes": names, **result}
-    (out_dir / f"{task}.json").write_text(json.dumps(result, indent=2))
+    if task == "instseg":
+        rows = [["class", "AP", "AP50", "AP25"]]
+        rows += [[n, _fmt(v["AP"]), _fmt(v["AP50"]), _fmt(v["AP25"])] for n, v in result["classes"].items()]
+        rows.append(["mean", _fmt(result["mAP"]), _fmt(result["AP50"]), _fmt(result["AP25"])])
+    else:
+        splits = {k: v for k, v in result.items() if isinstance(v, dict) and "Acc@0.25" in v}
+        rows = [["split", "Acc@0.25", "Acc@0.5", "count"]]
+        rows += [[k, _fmt(v["Acc@0.25"]), _fmt(v["Acc@0.5"]), str(v["count"])] for k, v in splits.items()]
     click.echo(_table(rows))
     click.echo(
-        f"{len(names)} scene(s) in {time.perf_counter() - start:.1f} s; wrote {out_dir / f'{task}.json'}"
+        f"{len(result['scenes'])} scene(s) in {time.perf_counter() - start:.1f} s; "
+        f"wrote {Path(out) / f'{task}.json'}"
     )
 
 

@@ -19,10 +19,10 @@ import numpy as np
 from evaluation.grounding import GroundingResult, box_iou, points_box
 from evaluation.instance_ap import InstancePrediction
 from inference.query import decode_queries, embed_queries, encode_cloud, run_model, select_masks
-from labeler.bundles import ClipBundle
 from schemas.reader import Chunk, SceneReader
 from trainer.model.decoder import Prediction
 from trainer.model.lift_gs import LiftGS
+from trainer.text_tower import ClipTextTower
 
 
 class EvalDataError(ValueError):
@@ -62,7 +62,7 @@ def instance_predictions(
 
 
 def predict_instances(
-    model: LiftGS, clip: ClipBundle, cloud: Chunk, classes: list[int], names: dict[int, str]
+    model: LiftGS, clip: ClipTextTower, cloud: Chunk, classes: list[int], names: dict[int, str]
 ) -> list[InstancePrediction]:
     text = embed_queries(clip, [names[c] for c in classes])
     output = run_model(model, cloud.xyz, cloud.rgb, text)
@@ -88,7 +88,7 @@ def load_expressions(path: Path) -> list[Expression]:
 
 
 def ground_expressions(
-    model: LiftGS, clip: ClipBundle, cloud: Chunk, expressions: list[Expression], group: int = 8
+    model: LiftGS, clip: ClipTextTower, cloud: Chunk, expressions: list[Expression], group: int = 8
 ) -> list[GroundingResult]:
     """Box IoU of each expression's chosen mask with its target, and whether the target's category repeats
     in the scene."""

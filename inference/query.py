@@ -15,11 +15,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from labeler.bundles import ClipBundle
+from trainer.checkpoint import checkpoint_path, load_state, model_from_state
 from trainer.model.decoder import Prediction
 from trainer.model.gaussians import Gaussians
 from trainer.model.lift_gs import LiftGS, SampleOutput
-from trainer.train import CHECKPOINT, build_model
+from trainer.text_tower import ClipTextTower
 
 
 class RunError(Exception):
@@ -29,13 +29,12 @@ class RunError(Exception):
 def load_model(run: Path, device: str | torch.device = "cpu") -> tuple[LiftGS, dict]:
     """The model of RUN/checkpoint.pt in eval mode on `device`, and the checkpoint's metadata (config,
     step). A checkpoint trained on any device loads on any other."""
-    path = Path(run) / CHECKPOINT if Path(run).is_dir() else Path(run)
+    path = checkpoint_path(run)
     if not path.is_file():
         raise RunError(f"{path}: no checkpoint (expected a liftgs-train run folder or a checkpoint.pt)")
     try:
-        state = torch.load(path, map_location=device, weights_only=False)
-        model = build_model(state["config"]["model"], state["text_dim"])
-        model.load_state_dict(state["model"])
+        state = load_state(path, device)
+        model = model_from_state(state)
     except (KeyError, RuntimeError, OSError) as exc:
         raise RunError(f"{path}: not a liftgs-train checkpoint: {exc}") from None
     return model.to(device).eval(), {k: state[k] for k in ("config", "step", "text_dim")}
@@ -49,7 +48,7 @@ class TextTokens:
     spans: list[tuple[int, int]]
 
 
-def embed_queries(clip: ClipBundle, texts: list[str], per_token: bool = False) -> TextTokens:
+def embed_queries(clip: ClipTextTower, texts: list[str], per_token: bool = False) -> TextTokens:
     """Queries -> text tokens for the model: pooled (one row per query) or the per-token embeddings of
     each query's non-padding tokens."""
     pooled, tokens = clip.encode_texts(texts)

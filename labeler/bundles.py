@@ -1,90 +1,39 @@
-"""Model bundles (DESIGN section 3): folders of ONNX exports plus a small `bundle.json`.
-
-Each bundle is validated when it is opened, before any frame is read: every input and output the labeler
-uses must exist with the expected rank and dtype, and a mismatch lists what was expected and what was found.
-A folder without `bundle.json` still opens: the file names and constants are inferred from the ONNX
-signatures (SAM / OpenAI-CLIP defaults) and `write_inferred_bundle_json` saves them for the user to check.
-"""
+"""ONNX runtimes of the labeler's bundles (the contract is `schemas.bundles`): the SAM encoder + decoder
+and the CLIP image tower, validated when opened, before any frame is read. A folder without `bundle.json`
+still opens: names and constants are inferred from the ONNX signatures (SAM / OpenAI-CLIP defaults); the
+labeler logs the inferred spec and records it in the store's provenance (it never writes into the model
+folder). The CLIP text tower lives on the trainer side (`trainer.text_tower`)."""
 
 from __future__ import annotations
 
-import hashlib
-import json
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import cv2
 import numpy as np
 import onnxruntime as ort
 
-SAM_PIXEL_MEAN = (123.675, 116.28, 103.53)
-SAM_PIXEL_STD = (58.395, 57.12, 57.375)
-CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)
-CLIP_STD = (0.26862954, 0.26130258, 0.27577711)
-ONNX_DTYPES = {
-    "tensor(float)": "float32",
-    "tensor(int64)": "int64",
-    "tensor(int32)": "int32",
-    "tensor(float16)": "float16",
-    "tensor(double)": "float64",
-    "tensor(bool)": "bool",
-}
+from schemas.bundles import (
+    SAM_DECODER_INPUTS,
+    SAM_DECODER_OUTPUTS,
+    SAM_LOW_RES,
+    BundleError,
+    ClipSpec,
+    SamSpec,
+    check_sam_encoder,
+    check_signature,
+    clip_hashes,
+    describe,
+    embed_dim_of,
+    image_tower_signature,
+    infer_sam_encoder_input,
+    load_spec,
+    sha256,
+)
 
 
-class BundleError(Exception):
-    """A bundle that cannot be used; the message names the file and lists expected vs found signatures."""
-
-
-@dataclass(frozen=True)
-class Sig:
-    """Expected tensor: name, rank, dtype ("float32" / "int64")."""
-
-    name: str
-    rank: int
-    dtype: str
-
-    def __str__(self) -> str:
-        return f"{self.name} rank {self.rank} {self.dtype}"
-
-
-def _found(nodes: list[Any]) -> list[str]:
-    return [f"{n.name} rank {len(n.shape)} {ONNX_DTYPES.get(n.type, n.type)} shape {n.shape}" for n in nodes]
-
-
-def check_signature(session: ort.InferenceSession, path: Path, inputs: list[Sig], outputs: list[Sig]) -> None:
-    """Raise BundleError unless `session` has every expected input and output (name, rank, dtype)."""
-    problems = []
-    for kind, expected, nodes in (
-        ("input", inputs, session.get_inputs()),
-        ("output", outputs, session.get_outputs()),
-    ):
-        by_name = {n.name: n for n in nodes}
-        for sig in expected:
-            node = by_name.get(sig.name)
-            if node is None:
-                problems.append(f"missing {kind} {sig.name!r}")
-            elif len(node.shape) != sig.rank or ONNX_DTYPES.get(node.type, node.type) != sig.dtype:
-                problems.append(
-                    f"{kind} {sig.name!r} is rank {len(node.shape)} {ONNX_DTYPES.get(node.type, node.type)}, "
-                    f"expected rank {sig.rank} {sig.dtype}"
-                )
-    if problems:
-        raise BundleError(
-            f"{path}: ONNX signature does not match: {'; '.join(problems)}.\n"
-            f"  expected inputs:  {', '.join(map(str, inputs))}\n"
-            f"  expected outputs: {', '.join(map(str, outputs))}\n"
-            f"  found inputs:     {', '.join(_found(session.get_inputs()))}\n"
-            f"  found outputs:    {', '.join(_found(session.get_outputs()))}"
-        )
-
-
-def sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
+def check_session(session: ort.InferenceSession, path: Path, inputs: list, outputs: list) -> None:
+    check_signature(path, describe(session.get_inputs()), describe(session.get_outputs()), inputs, outputs)
 
 
 def providers_for(name: str) -> list[str]:
@@ -134,57 +83,9 @@ def pruned_session(
     )
 
 
-def _read_json(folder: Path) -> dict[str, Any] | None:
-    path = folder / "bundle.json"
-    if not path.exists():
-        return None
-    try:
-        data = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise BundleError(f"{path}: invalid JSON: {exc}") from None
-    if not isinstance(data, dict):
-        raise BundleError(f"{path}: expected a JSON object")
-    return data
-
-
 # ---------------------------------------------------------------------------------------------------------
 # SAM
 # ---------------------------------------------------------------------------------------------------------
-SAM_DECODER_INPUTS = [
-    Sig("image_embeddings", 4, "float32"),
-    Sig("point_coords", 3, "float32"),
-    Sig("point_labels", 2, "float32"),
-    Sig("mask_input", 4, "float32"),
-    Sig("has_mask_input", 1, "float32"),
-    Sig("orig_im_size", 1, "float32"),
-]
-SAM_DECODER_OUTPUTS = [
-    Sig("masks", 4, "float32"),
-    Sig("iou_predictions", 2, "float32"),
-    Sig("low_res_masks", 4, "float32"),
-]
-SAM_ENCODER_CONVENTIONS = {
-    # segment-anything style: normalised, padded NCHW batch
-    "image": ([Sig("image", 4, "float32")], [Sig("image_embeddings", 4, "float32")]),
-    # samexporter --use-preprocess: HWC RGB 0-255 with the long side already 1024; the graph normalises, pads
-    "input_image": ([Sig("input_image", 3, "float32")], [Sig("image_embeddings", 4, "float32")]),
-}
-
-
-@dataclass
-class SamSpec:
-    """bundle.json of a SAM bundle."""
-
-    kind: str = "sam"
-    encoder: str = "encoder.onnx"
-    decoder: str = "decoder.onnx"
-    encoder_input: str = "image"  # "image" (NCHW normalised) or "input_image" (HWC 0-255)
-    image_size: int = 1024
-    pixel_mean: tuple[float, float, float] = SAM_PIXEL_MEAN
-    pixel_std: tuple[float, float, float] = SAM_PIXEL_STD
-    mask_threshold: float = 0.0
-
-
 @dataclass(frozen=True)
 class SamImage:
     """An image encoded for the decoder: embeddings [1,256,64,64], original (h, w), resized (h, w)."""
@@ -200,32 +101,22 @@ class SamBundle:
 
     def __init__(self, folder: str | Path, providers: str = "cpu", threads: int = 0):
         self.folder = Path(folder)
-        if not self.folder.is_dir():
-            raise BundleError(f"{self.folder}: SAM bundle folder is missing")
-        data = _read_json(self.folder)
-        self.inferred = data is None
-        self.spec = SamSpec(**{k: v for k, v in (data or {}).items() if k in SamSpec.__dataclass_fields__})
-        if self.spec.kind != "sam":
-            raise BundleError(f"{self.folder / 'bundle.json'}: kind is {self.spec.kind!r}, expected 'sam'")
+        self.spec, self.inferred = load_spec(self.folder, SamSpec, "SAM")
         self.encoder_path = self.folder / self.spec.encoder
         self.decoder_path = self.folder / self.spec.decoder
         self.encoder = open_session(self.encoder_path, providers, threads)
         self.decoder = open_session(self.decoder_path, providers, threads)
         if self.inferred:
-            first = self.encoder.get_inputs()[0]
-            self.spec.encoder_input = "input_image" if len(first.shape) == 3 else "image"
-            if first.name != self.spec.encoder_input:
-                raise BundleError(
-                    f"{self.encoder_path}: cannot infer the encoder convention from input "
-                    f"{first.name!r} rank {len(first.shape)}; write a bundle.json"
-                )
-        if self.spec.encoder_input not in SAM_ENCODER_CONVENTIONS:
-            raise BundleError(
-                f"{self.folder / 'bundle.json'}: encoder_input {self.spec.encoder_input!r}, expected "
-                f"one of {sorted(SAM_ENCODER_CONVENTIONS)}"
-            )
-        check_signature(self.encoder, self.encoder_path, *SAM_ENCODER_CONVENTIONS[self.spec.encoder_input])
-        check_signature(self.decoder, self.decoder_path, SAM_DECODER_INPUTS, SAM_DECODER_OUTPUTS)
+            first = describe(self.encoder.get_inputs())[0]
+            self.spec.encoder_input = infer_sam_encoder_input(self.encoder_path, first)
+        check_sam_encoder(
+            self.spec,
+            self.encoder_path,
+            describe(self.encoder.get_inputs()),
+            describe(self.encoder.get_outputs()),
+            self.folder / "bundle.json",
+        )
+        check_session(self.decoder, self.decoder_path, SAM_DECODER_INPUTS, SAM_DECODER_OUTPUTS)
         first_axis = {n.name: n.shape[0] for n in self.decoder.get_inputs()}["point_coords"]
         self.batched = not isinstance(first_axis, int)
         # The official export also upsamples every mask to the original image size ("masks"); the labeler
@@ -279,7 +170,7 @@ class SamBundle:
                 **common,
                 "point_coords": pc,
                 "point_labels": pl,
-                "mask_input": np.zeros((n, 1, 256, 256), np.float32),
+                "mask_input": np.zeros((n, 1, SAM_LOW_RES, SAM_LOW_RES), np.float32),
                 "has_mask_input": np.zeros(n, np.float32),
             }
             low, iou = self.decoder_low_res.run(["low_res_masks", "iou_predictions"], feed)
@@ -290,14 +181,14 @@ class SamBundle:
                 **common,
                 "point_coords": pc[i : i + 1],
                 "point_labels": pl[i : i + 1],
-                "mask_input": np.zeros((1, 1, 256, 256), np.float32),
+                "mask_input": np.zeros((1, 1, SAM_LOW_RES, SAM_LOW_RES), np.float32),
                 "has_mask_input": np.zeros(1, np.float32),
             }
             low, iou = self.decoder_low_res.run(["low_res_masks", "iou_predictions"], feed)
             lows.append(low)
             ious.append(iou)
         if not lows:
-            return np.zeros((0, 4, 256, 256), np.float32), np.zeros((0, 4), np.float32)
+            return np.zeros((0, 4, SAM_LOW_RES, SAM_LOW_RES), np.float32), np.zeros((0, 4), np.float32)
         return np.concatenate(lows), np.concatenate(ious)
 
     def upsample_one(self, image: SamImage, logits: np.ndarray) -> np.ndarray:
@@ -330,89 +221,26 @@ class SamBundle:
 
 
 # ---------------------------------------------------------------------------------------------------------
-# CLIP
+# CLIP image tower
 # ---------------------------------------------------------------------------------------------------------
-@dataclass
-class ClipSpec:
-    """bundle.json of a CLIP bundle."""
-
-    kind: str = "clip"
-    image: str = "image.onnx"
-    text: str = "text.onnx"
-    tokenizer: str = "tokenizer.json"
-    embed_dim: int = 0  # 0 = read from the image tower's output
-    image_size: int = 224
-    mean: tuple[float, float, float] = CLIP_MEAN
-    std: tuple[float, float, float] = CLIP_STD
-    context_length: int = 77
-    pad_id: int = 0
-    image_input: str = "image"
-    image_output: str = "image_embeds"
-    text_input: str = "text"
-    text_output: str = "text_embeds"
-    token_output: str = ""  # per-token [B,77,F] output name, "" when the export has none
-
-
-class ClipBundle:
-    """CLIP image and text towers plus tokenizer, validated at open. Features are L2-normalised here."""
+class ClipImageTower:
+    """The CLIP image tower of a bundle (preprocessing + image session), validated at open. Embeddings are
+    L2-normalised here."""
 
     def __init__(self, folder: str | Path, providers: str = "cpu", threads: int = 0):
-        from tokenizers import Tokenizer
-
         self.folder = Path(folder)
-        if not self.folder.is_dir():
-            raise BundleError(f"{self.folder}: CLIP bundle folder is missing")
-        data = _read_json(self.folder)
-        self.inferred = data is None
-        self.spec = ClipSpec(**{k: v for k, v in (data or {}).items() if k in ClipSpec.__dataclass_fields__})
-        if self.spec.kind != "clip":
-            raise BundleError(f"{self.folder / 'bundle.json'}: kind is {self.spec.kind!r}, expected 'clip'")
+        self.spec, self.inferred = load_spec(self.folder, ClipSpec, "CLIP")
         self.image_path = self.folder / self.spec.image
-        self.text_path = self.folder / self.spec.text
-        self.tokenizer_path = self.folder / self.spec.tokenizer
-        self.image_session = open_session(self.image_path, providers, threads)
-        self.text_session = open_session(self.text_path, providers, threads)
+        self.session = open_session(self.image_path, providers, threads)
         if self.inferred:
-            self.spec.image_input = self.image_session.get_inputs()[0].name
-            self.spec.image_output = self.image_session.get_outputs()[0].name
-            self.spec.text_input = self.text_session.get_inputs()[0].name
-            outs = self.text_session.get_outputs()
-            self.spec.text_output = next((o.name for o in outs if len(o.shape) == 2), outs[0].name)
-            self.spec.token_output = next((o.name for o in outs if len(o.shape) == 3), "")
-        check_signature(
-            self.image_session,
-            self.image_path,
-            [Sig(self.spec.image_input, 4, "float32")],
-            [Sig(self.spec.image_output, 2, "float32")],
-        )
-        text_outputs = [Sig(self.spec.text_output, 2, "float32")]
-        if self.spec.token_output:
-            text_outputs.append(Sig(self.spec.token_output, 3, "float32"))
-        check_signature(
-            self.text_session, self.text_path, [Sig(self.spec.text_input, 2, "int64")], text_outputs
-        )
-        dim = self.image_session.get_outputs()[0].shape[1]
-        if not self.spec.embed_dim:
-            if not isinstance(dim, int):
-                raise BundleError(
-                    f"{self.image_path}: embedding size is dynamic; set embed_dim in bundle.json"
-                )
-            self.spec.embed_dim = dim
-        if not self.tokenizer_path.is_file():
-            raise BundleError(f"{self.tokenizer_path}: tokenizer.json is missing")
-        try:
-            self.tokenizer = Tokenizer.from_file(str(self.tokenizer_path))
-        except Exception as exc:
-            raise BundleError(f"{self.tokenizer_path}: not a Hugging Face tokenizer.json: {exc}") from None
-        self.tokenizer.no_padding()
-        self.tokenizer.no_truncation()
-
-    @property
-    def has_tokens(self) -> bool:
-        return bool(self.spec.token_output)
+            self.spec.image_input = self.session.get_inputs()[0].name
+            self.spec.image_output = self.session.get_outputs()[0].name
+        check_session(self.session, self.image_path, *image_tower_signature(self.spec))
+        pooled = next(o for o in describe(self.session.get_outputs()) if o.name == self.spec.image_output)
+        self.spec.embed_dim = embed_dim_of(self.spec, self.image_path, pooled)
 
     def hashes(self) -> dict[str, str]:
-        return {p.name: sha256(p) for p in (self.image_path, self.text_path, self.tokenizer_path)}
+        return clip_hashes(self.folder, self.spec)
 
     def preprocess(self, crops: list[np.ndarray]) -> np.ndarray:
         """Square uint8 RGB crops [S,S,3] -> [B,3,size,size] float32 normalised (bicubic resize)."""
@@ -426,37 +254,6 @@ class ClipBundle:
 
     def encode_images(self, pixels: np.ndarray) -> np.ndarray:
         """[B,3,size,size] preprocessed -> [B,F] float32 L2-normalised."""
-        (emb,) = self.image_session.run([self.spec.image_output], {self.spec.image_input: pixels})
-        return _l2(emb)
-
-    def tokenize(self, texts: list[str]) -> np.ndarray:
-        """[B, context_length] int64 ids, truncated (keeping the end token) and padded with pad_id."""
-        n = self.spec.context_length
-        ids = np.full((len(texts), n), self.spec.pad_id, dtype=np.int64)
-        for i, enc in enumerate(self.tokenizer.encode_batch(texts)):
-            row = enc.ids
-            if len(row) > n:
-                row = [*row[: n - 1], row[-1]]
-            ids[i, : len(row)] = row
-        return ids
-
-    def encode_texts(self, texts: list[str]) -> tuple[np.ndarray, np.ndarray | None]:
-        """(pooled [B,F] L2-normalised, per-token [B,77,F] or None when the export has none)."""
-        names = [self.spec.text_output] + ([self.spec.token_output] if self.spec.token_output else [])
-        outs = self.text_session.run(names, {self.spec.text_input: self.tokenize(texts)})
-        return _l2(outs[0]), (outs[1] if len(outs) > 1 else None)
-
-
-def _l2(x: np.ndarray) -> np.ndarray:
-    x = x.astype(np.float32)
-    return x / np.maximum(np.linalg.norm(x, axis=-1, keepdims=True), 1e-12)
-
-
-def write_inferred_bundle_json(bundle: SamBundle | ClipBundle) -> Path:
-    """Save the spec a bundle was opened with as `bundle.json` (only when the folder had none)."""
-    path = bundle.folder / "bundle.json"
-    if path.exists():
-        return path
-    spec = asdict(bundle.spec)
-    path.write_text(json.dumps(spec, indent=2) + "\n")
-    return path
+        (emb,) = self.session.run([self.spec.image_output], {self.spec.image_input: pixels})
+        emb = emb.astype(np.float32)
+        return emb / np.maximum(np.linalg.norm(emb, axis=-1, keepdims=True), 1e-12)

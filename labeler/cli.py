@@ -2,18 +2,16 @@
 
 from __future__ import annotations
 
+import functools
 import sys
-import time
 
 import click
-from tqdm import tqdm
 
-from labeler.bundles import BundleError, ClipBundle, SamBundle, write_inferred_bundle_json
-from labeler.config import load_label_config
-from labeler.label import SceneLabelStats, label_scan
-from labeler.scans import LAYOUTS, FrameError, ScanError, open_scan
-from pipelines.sharding import parse_shard, scans_in_shard
-from schemas.store import SceneLockedError, Store, StoreError
+from labeler.driver import SceneFailedError, SceneWriteError
+from labeler.jobs import label_scenes
+from labeler.scans import LAYOUTS, ScanError
+from schemas.bundles import BundleError
+from schemas.store import StoreError
 
 
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})
@@ -33,7 +31,7 @@ from schemas.store import SceneLockedError, Store, StoreError
     "config_path",
     default=None,
     type=click.Path(dir_okay=False, exists=True),
-    help="JSON file overriding pipelines/configs/label.json.",
+    help="JSON file overriding labeler/configs/label.json.",
 )
 @click.option(
     "--set",
@@ -62,72 +60,33 @@ def main(
     """Label SCANS (scan folders, or folders of them) with the SAM and CLIP bundles into STORE.
 
     Resumable: scenes whose labels are committed are skipped; a killed run leaves no partial scene."""
-    start = time.perf_counter()
     try:
-        config = load_label_config(config_path, overrides)
-        parse_shard(shard)  # a malformed --shard fails before the bundles load
-        sam = SamBundle(sam_dir, providers, threads)  # bundles are validated before any frame is read
-        clip = ClipBundle(clip_dir, providers, threads)
-        for bundle in (sam, clip):
-            if bundle.inferred:
-                click.echo(
-                    f"no bundle.json in {bundle.folder}: wrote the inferred one to "
-                    f"{write_inferred_bundle_json(bundle)}; check it",
-                    err=True,
-                )
-        folders = scans_in_shard(list(scans), layout, shard)
-        store = Store.create(out)
+        summary = label_scenes(
+            list(scans),
+            out,
+            sam_dir,
+            clip_dir,
+            frame_stride=frame_stride,
+            shard=shard,
+            providers=providers,
+            threads=threads,
+            on_error=on_error,  # type: ignore[arg-type]
+            config_path=config_path,
+            overrides=overrides,
+            layout=layout,
+            overwrite=overwrite,
+            log=functools.partial(click.echo, err=True),
+        )
     except (ValueError, BundleError, ScanError, StoreError) as exc:
         click.echo(f"liftgs-label: {exc}", err=True)
         sys.exit(2)
-    provenance = {"models": {"sam": sam.hashes(), "clip": clip.hashes()}, "providers": providers}
-    done: list[SceneLabelStats] = []
-    already = locked = 0
-    for folder in tqdm(folders, desc="scenes", unit="scene", disable=len(folders) < 2):
-        if store.has_part(folder.name, "labels") and not overwrite:
-            already += 1
-            continue
-        try:
-            reader = open_scan(folder, layout)
-            done.append(
-                label_scan(
-                    reader,
-                    store,
-                    sam,
-                    clip,
-                    config,
-                    frame_stride=frame_stride,
-                    on_error=on_error,
-                    provenance=provenance,
-                    progress=True,  # type: ignore[arg-type]
-                    overwrite=overwrite,
-                )
-            )
-        except SceneLockedError as exc:
-            click.echo(f"  {folder.name}: skipped, {exc}", err=True)
-            locked += 1
-        except (ScanError, FrameError) as exc:
-            click.echo(f"liftgs-label: {exc} (--on-error fail); committed scenes are intact", err=True)
-            sys.exit(1)
-        except OSError as exc:
-            click.echo(
-                f"liftgs-label: writing {folder.name} into {out} failed: {exc}. Committed scenes are intact; "
-                "free space or fix permissions and rerun to resume.",
-                err=True,
-            )
-            sys.exit(1)
-    labeled = sum(s.labeled for s in done)
-    model_s = sum(s.model_s for s in done)
-    busy_s = sum(s.total_s for s in done)
-    elapsed = time.perf_counter() - start
-    click.echo(
-        f"labeled {len(done)} scene(s) ({already} already done, {locked} locked elsewhere) in "
-        f"{elapsed:.1f} s: {labeled} frames labeled, {sum(len(s.failed) for s in done)} failed, "
-        f"{sum(s.invalid_poses for s in done)} skipped for invalid poses; "
-        f"{sum(s.segments for s in done) / max(labeled, 1):.1f} segments/frame; "
-        f"{labeled / busy_s if busy_s else 0:.2f} frames/s; "
-        f"{100 * model_s / busy_s if busy_s else 0:.0f}% of the time in model calls"
-    )
+    except SceneFailedError as exc:
+        click.echo(f"liftgs-label: {exc} (--on-error fail); committed scenes are intact", err=True)
+        sys.exit(1)
+    except SceneWriteError as exc:
+        click.echo(f"liftgs-label: {exc}", err=True)
+        sys.exit(1)
+    click.echo(summary.text())
 
 
 if __name__ == "__main__":

@@ -1,4 +1,4 @@
-"""The labeler's thresholds in one place: pipelines/configs/label.json, a user's --config file on top,
+"""The labeler's thresholds in one place: labeler/configs/label.json, a user's --config file on top,
 then --set key=value overrides (dotted keys reach into "amg")."""
 
 from __future__ import annotations
@@ -45,7 +45,7 @@ def load_label_config(
     path: str | Path | None = None, overrides: list[str] | tuple[str, ...] = ()
 ) -> LabelConfig:
     """Defaults from the packaged label.json, then the file at `path`, then "key=value" overrides."""
-    data = json.loads(resources.files("pipelines").joinpath("configs/label.json").read_text())
+    data = json.loads(resources.files("labeler").joinpath("configs/label.json").read_text())
     if path is not None:
         try:
             user = json.loads(Path(path).read_text())

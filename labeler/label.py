@@ -17,13 +17,13 @@ import numpy as np
 from tqdm import tqdm
 
 from labeler.amg import MaskGenerator
-from labeler.bundles import ClipBundle, SamBundle
+from labeler.bundles import ClipImageTower, SamBundle
 from labeler.config import LabelConfig
 from labeler.scans import FrameError, FrameRecord, OnError, ScanReader
 from labeler.segments import frame_segments
 from schemas import TOOL_VERSION
 from schemas.frame import Frame, scale_intrinsics
-from schemas.layout import PER_FRAME_ARRAYS
+from schemas.layout import LABELS, PER_FRAME_ARRAYS, empty_row_shape
 from schemas.store import Store
 
 
@@ -76,7 +76,7 @@ def label_scan(
     reader: ScanReader,
     store: Store,
     sam: SamBundle,
-    clip: ClipBundle,
+    clip: ClipImageTower,
     config: LabelConfig,
     *,
     frame_stride: int = 1,
@@ -150,24 +150,16 @@ def label_scan(
         for frame_id, reason in reader.invalid_poses:
             writer.record_frame(-1, frame_id, "skipped", reason)
         if not appenders:  # no frame could be read: keep the layout's ranks with empty arrays
-            for name, shape, dtype in (
-                ("frames/cam_to_world", (4, 4), "float64"),
-                ("frames/K_color", (3, 3), "float64"),
-                ("frames/K_depth", (3, 3), "float64"),
-                ("frames/color", (1, 1, 3), "uint8"),
-                ("frames/depth", (1, 1), "float32"),
-                ("semantics", (1, 1), "int32"),
-            ):
-                writer.appender(name, dtype, shape)
-        dim = clip.spec.embed_dim
-        writer.write("frames/frame_index", np.asarray(frame_index, np.int64))
+            for name in PER_FRAME_ARRAYS:
+                spec = LABELS[name]
+                writer.appender(name, spec.dtype, empty_row_shape(spec))
+        writer.write("frames/frame_index", np.asarray(frame_index, LABELS["frames/frame_index"].dtype))
         writer.write("frames/frame_id", np.asarray(frame_ids), dtype="str")
-        writer.write("segments/frame_offset", np.asarray(offsets, np.int64))
-        writer.write("segments/features", _cat(seg_rows["features"], (0, dim), np.float16))
-        writer.write("segments/area", _cat(seg_rows["area"], (0,), np.int64))
-        writer.write("segments/box", _cat(seg_rows["box"], (0, 4), np.float32))
-        writer.write("segments/pred_iou", _cat(seg_rows["pred_iou"], (0,), np.float32))
-        writer.write("segments/stability", _cat(seg_rows["stability"], (0,), np.float32))
+        writer.write("segments/frame_offset", np.asarray(offsets, LABELS["segments/frame_offset"].dtype))
+        for key, parts in seg_rows.items():
+            spec = LABELS[f"segments/{key}"]
+            empty = (0, clip.spec.embed_dim) if key == "features" else (0, *empty_row_shape(spec))
+            writer.write(f"segments/{key}", _cat(parts, empty, spec.dtype))
         writer.commit(
             {
                 "stage": "label",
@@ -181,5 +173,5 @@ def label_scan(
     return stats
 
 
-def _cat(parts: list[np.ndarray], empty_shape: tuple[int, ...], dtype: type) -> np.ndarray:
+def _cat(parts: list[np.ndarray], empty_shape: tuple[int, ...], dtype: str) -> np.ndarray:
     return np.concatenate(parts).astype(dtype) if parts else np.zeros(empty_shape, dtype)

@@ -10,7 +10,7 @@ import numpy as np
 from scipy.ndimage import find_objects
 
 from labeler.amg import Mask
-from labeler.bundles import ClipBundle
+from labeler.bundles import ClipImageTower
 
 
 @dataclass
@@ -77,7 +77,7 @@ def segment_crop(image: np.ndarray, segment: np.ndarray, box: np.ndarray, margin
 def frame_segments(
     image: np.ndarray,
     masks: list[Mask],
-    clip: ClipBundle,
+    clip: ClipImageTower,
     *,
     min_pixels: int = 100,
     margin: float = 0.1,

@@ -14,28 +14,28 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict
 from pathlib import Path
 
 import click
 import cv2
 import numpy as np
 
-from evaluation.cli import main as eval_main
-from inference.cli import main as query_main
-from labeler.bundles import ClipBundle, SamBundle
+from evaluation.evaluate import evaluate
+from inference.answer import answer_lines, answer_queries
+from labeler.bundles import ClipImageTower, SamBundle
 from labeler.config import load_label_config
 from labeler.fusion.fuse import FuseOptions, fuse_scan
-from labeler.fusion.write import write_ply, write_points_part
+from labeler.fusion.write import write_points_part
 from labeler.label import label_scan
 from labeler.scans import ScanReport, iter_frames, open_scan
-from labeler.stubs.cli import build_stubs
-from labeler.synth.cli import scene_name
+from labeler.stubs.build import build_stubs
 from labeler.synth.refer import REFER_FILE
-from labeler.synth.scan import SynthOptions, read_ground_truth, write_synthetic_scan
+from labeler.synth.scan import SynthOptions, read_ground_truth, scene_name, write_synthetic_scan
+from schemas.ply import write_ply
 from schemas.store import Store
 from schemas.validate import validate_store
 from trainer.data.dataset import DataConfig
+from trainer.text_tower import ClipTextTower
 from trainer.train import TrainConfig, train
 
 
@@ -48,7 +48,8 @@ def interior_point(mask: np.ndarray) -> tuple[float, float]:
 
 def check_stubs_on_frame(
     sam: SamBundle,
-    clip: ClipBundle,
+    clip: ClipImageTower,
+    text_tower: ClipTextTower,
     color: np.ndarray,
     instance: np.ndarray,
     colors: dict[int, str],
@@ -69,7 +70,7 @@ def check_stubs_on_frame(
         for m, i in zip(masks, ids, strict=True)
     ]
     words = sorted(set(colors.values()))
-    text, _ = clip.encode_texts(words)
+    text, _ = text_tower.encode_texts(words)
     crops = []
     for i in ids:
         ys, xs = np.nonzero(instance == i)
@@ -131,7 +132,8 @@ def main(out: str, scenes: int, frames: int, train_steps: int) -> None:
     scans = [write_synthetic_scan(root / "scans" / scene_name(i), i, opts) for i in range(scenes)]
     click.echo(f"[2/9] building stub bundles into {root / 'bundles'}")
     bundles = build_stubs(root / "bundles")
-    sam, clip = SamBundle(bundles["sam-batched"]), ClipBundle(bundles["clip"])
+    sam, clip = SamBundle(bundles["sam-batched"]), ClipImageTower(bundles["clip"])
+    text_tower = ClipTextTower(bundles["clip"])
     click.echo("[3/9] reading the scans back and checking the stub bundles on them")
     lines = [
         "# liftgs demo report",
@@ -152,7 +154,7 @@ def main(out: str, scenes: int, frames: int, train_steps: int) -> None:
             depths.append(frame.depth[frame.depth > 0])
             if k % 4 == 0:
                 f_ious, f_hits, f_checked = check_stubs_on_frame(
-                    sam, clip, frame.color, frame.instance, colors
+                    sam, clip, text_tower, frame.color, frame.instance, colors
                 )
                 ious += f_ious
                 hits += f_hits
@@ -197,7 +199,7 @@ def main(out: str, scenes: int, frames: int, train_steps: int) -> None:
         reader = open_scan(scan)
         opts = FuseOptions(window=max(2, frames // 2))
         fused = fuse_scan(reader, opts)
-        write_points_part(store, reader, fused, {"stage": "demo", **asdict(opts)}, overwrite=True)
+        write_points_part(store, reader, fused, {"stage": "demo"}, overwrite=True)
         write_ply(root / "ply" / f"{scan.name}.ply", fused.chunks[0].xyz, fused.chunks[0].rgb)
         chunk = store.scene(scan.name).chunk(0)
         purity = instance_purity(chunk.xyz, chunk.gt_instance, read_ground_truth(scan))
@@ -243,11 +245,9 @@ def main(out: str, scenes: int, frames: int, train_steps: int) -> None:
     gt = read_ground_truth(first)
     objects = sorted(gt["instances"], key=lambda o: o["instance_id"])[:3]
     queries = [f"the {o['color']} {o['category']}" for o in objects]
-    query_args = ["--ckpt", str(run), "--clip", str(bundles["clip"]), "--store", str(root / "store.zarr")]
-    query_main.main(
-        [*query_args, "--scene", first.name, "--out", str(root / "query"), *queries], standalone_mode=False
-    )
-    answers = json.loads((root / "query" / "answers.json").read_text())
+    answers = answer_queries(run, bundles["clip"], root / "store.zarr", first.name, queries, root / "query")
+    for line in answer_lines(answers, root / "query"):
+        click.echo(line)
     cloud = store.scene(first.name).chunk(0)
     lines += [
         "",
@@ -279,16 +279,19 @@ def main(out: str, scenes: int, frames: int, train_steps: int) -> None:
     refer.write_text(
         json.dumps([row for scan in scans for row in json.loads((scan / REFER_FILE).read_text())])
     )
-    eval_args = [*query_args, "--out", str(root / "eval")]
-    eval_main.main([*eval_args, "--task", "instseg"], standalone_mode=False)
-    eval_main.main([*eval_args, "--task", "refer", "--refer", str(refer)], standalone_mode=False)
-    inst = json.loads((root / "eval" / "instseg.json").read_text())
-    acc = json.loads((root / "eval" / "refer.json").read_text())
-
+    inst = evaluate(run, bundles["clip"], root / "store.zarr", "instseg", root / "eval")
+    acc = evaluate(run, bundles["clip"], root / "store.zarr", "refer", root / "eval", refer=refer)
     splits = ("overall", "unique", "multiple")
 
     def fmt(x: float | None) -> str:
         return "-" if x is None else f"{x:.3f}"
+
+    overall = acc["overall"]
+    click.echo(
+        f"  instances: mAP {fmt(inst['mAP'])}, AP50 {fmt(inst['AP50'])}, AP25 {fmt(inst['AP25'])} "
+        f"over {len(inst['classes'])} classes; referring expressions: Acc@0.25 {fmt(overall['Acc@0.25'])}, "
+        f"Acc@0.5 {fmt(overall['Acc@0.5'])} over {overall['count']}; files in {root / 'eval'}"
+    )
 
     lines += [
         "",

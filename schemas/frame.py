@@ -1,7 +1,8 @@
 """The one `Frame` type every scan reader yields, and the camera helpers that go with it.
 
-Conventions (DESIGN section 2): OpenCV camera (+x right, +y down, +z forward), `cam_to_world` maps camera
-coordinates to world coordinates in metres, pixel centres at integer coordinates.
+Conventions (docs/DESIGN.md, "Scan readers"): OpenCV camera (+x right, +y down, +z forward),
+`cam_to_world` maps camera coordinates to world coordinates in metres, pixel centres at integer
+coordinates.
 """
 
 from __future__ import annotations

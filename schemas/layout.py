@@ -1,4 +1,5 @@
-"""The store's array layout (DESIGN section 5) as data: every array a part holds, its dtype and shape.
+"""The store's array layout (docs/DESIGN.md, "Data contracts") as data: every array a part holds, its
+dtype and shape.
 
 A shape is a tuple of ints and symbols. A symbol ("T", "S", ...) must take the same value everywhere in a
 part; "X+1" means one more than X (offset arrays). `liftgs-inspect` validates against these tables.
@@ -32,6 +33,7 @@ class ArraySpec:
     required: bool = True
 
 
+ATTR_KEY = "liftgs"  # the attributes key of every liftgs group (store, scene, part)
 PARTS = ("labels", "points")
 
 LABELS: dict[str, ArraySpec] = {
@@ -79,6 +81,12 @@ OFFSETS: dict[str, dict[str, str]] = {
     "labels": {"segments/frame_offset": "S"},
     "points": {"chunk_offset": "P", "chunk_frames_offset": "L"},
 }
+
+
+def empty_row_shape(spec: ArraySpec) -> tuple[int, ...]:
+    """The row shape (all axes but the first) with every symbol set to 1: the rows of an empty array."""
+    return tuple(d if isinstance(d, int) else 1 for d in spec.shape[1:])
+
 
 CHUNK_SCENE = 0
 CHUNK_WINDOW = 1

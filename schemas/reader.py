@@ -8,15 +8,14 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 import zarr
 
-from schemas.store import ATTR_KEY, StoreError
-
-if TYPE_CHECKING:
-    from schemas.store import Store
+from schemas.errors import StoreError
+from schemas.layout import ATTR_KEY
 
 
 @dataclass(frozen=True)
@@ -65,17 +64,17 @@ class Chunk:
 class SceneReader:
     """Read-only view of one scene. Arrays open lazily; each accessor reads only the rows it needs."""
 
-    def __init__(self, store: Store, scene: str):
-        self.store = store
+    def __init__(self, path: Path, scene: str):
+        """path: the scene's folder in the store (`Store.scene` makes readers)."""
         self.name = scene
-        self.path = store.scene_dir(scene)
+        self.path = Path(path)
 
     @functools.cached_property
     def attrs(self) -> dict[str, Any]:
         return dict(zarr.open_group(str(self.path), mode="r").attrs.get(ATTR_KEY, {}))
 
     def has(self, part: str) -> bool:
-        return self.store.has_part(self.name, part)
+        return (self.path / part / "zarr.json").exists()
 
     @functools.cache  # noqa: B019 - one reader per scene, cache lives as long as the reader
     def _group(self, part: str) -> zarr.Group:

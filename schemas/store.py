@@ -26,7 +26,7 @@ import uuid
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 import pyarrow as pa
@@ -34,12 +34,10 @@ import pyarrow.parquet as pq
 import zarr
 
 from schemas import SCHEMA_VERSION, TOOL_VERSION
-from schemas.layout import PARTS
+from schemas.errors import SceneLockedError, StoreError, StoreVersionError  # re-exported: the store's errors
+from schemas.layout import ATTR_KEY, PART_LAYOUTS, PARTS
+from schemas.reader import SceneReader
 
-if TYPE_CHECKING:
-    from schemas.reader import SceneReader
-
-ATTR_KEY = "liftgs"
 FRAME_TABLE_SCHEMA = pa.schema(
     [
         ("scene", pa.string()),
@@ -51,18 +49,6 @@ FRAME_TABLE_SCHEMA = pa.schema(
         ("seconds", pa.float64()),
     ]
 )
-
-
-class StoreError(Exception):
-    """A store that cannot be opened, read or written; the message names the path and the problem."""
-
-
-class StoreVersionError(StoreError):
-    """The store was written with another schema version."""
-
-
-class SceneLockedError(StoreError):
-    """Another process is writing this scene."""
 
 
 def _now() -> str:
@@ -186,6 +172,7 @@ class PartWriter:
         """An array grown by rows (frames, segments, points). Shape [0, *row_shape] until rows arrive."""
         if name in self._appenders:
             return self._appenders[name]
+        self._check_layout(name, dtype, 1 + len(row_shape))
         array = create_array(
             self.group, name, (0, *row_shape), dtype, chunk_rows=chunk_rows, shard_rows=shard_rows
         )
@@ -194,6 +181,7 @@ class PartWriter:
 
     def write(self, name: str, data: np.ndarray, dtype: str | None = None) -> None:
         """A whole array at once (offsets, ids, small tables)."""
+        self._check_layout(name, dtype or str(np.asarray(data).dtype), np.ndim(data))
         if dtype == "str":
             values = np.asarray([str(v) for v in data], dtype=object)
             array = create_array(self.group, name, (len(values),), "str")
@@ -204,6 +192,19 @@ class PartWriter:
         array = create_array(self.group, name, data.shape, str(data.dtype))
         if data.size:
             array[...] = data
+
+    def _check_layout(self, name: str, dtype: str, rank: int) -> None:
+        """Every array a part holds is in schemas.layout with its dtype and rank: the writer refuses others,
+        so what a stage writes and what the readers expect cannot drift apart."""
+        layout = PART_LAYOUTS[self.part]
+        spec = layout.get(name)
+        if spec is None:
+            raise StoreError(f"part {self.part!r} has no array {name!r} (schemas.layout: {sorted(layout)})")
+        if spec.dtype != dtype or len(spec.shape) != rank:
+            raise StoreError(
+                f"{self.part}/{name}: writing rank {rank} {dtype}, schemas.layout says "
+                f"rank {len(spec.shape)} {spec.dtype}"
+            )
 
     def record_frame(
         self, frame_index: int, frame_id: str, status: str, reason: str = "", seconds: float = 0.0
@@ -314,13 +315,11 @@ class Store:
         return (self.scene_dir(scene) / part / "zarr.json").exists()
 
     def scene(self, scene: str) -> SceneReader:
-        from schemas.reader import SceneReader
-
         if not (self.scene_dir(scene) / "zarr.json").exists():
             raise StoreError(
                 f"{self.root}: no scene {scene!r} (scenes: {', '.join(self.scenes()) or 'none'})"
             )
-        return SceneReader(self, scene)
+        return SceneReader(self.scene_dir(scene), scene)
 
     def frame_table(self) -> pa.Table:
         """All frame-table rows of committed parts (columns: FRAME_TABLE_SCHEMA)."""
@@ -418,11 +417,9 @@ class Store:
         )
 
     def _scene_rows_table(self) -> pa.Table:
-        from schemas.reader import SceneReader
-
         rows = []
         for name in self.scenes():
-            reader = SceneReader(self, name)
+            reader = SceneReader(self.scene_dir(name), name)
             rows.append(reader.summary())
         schema = pa.schema(
             [

@@ -22,7 +22,7 @@ def seven_scenes() -> Path:
 
 @pytest.fixture(scope="session")
 def stub_bundles(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
-    from labeler.stubs.cli import build_stubs
+    from labeler.stubs.build import build_stubs
 
     return build_stubs(tmp_path_factory.mktemp("stubs"))
 

@@ -77,7 +77,7 @@ def write_points(store: Store, scene: str, seed: int = 0) -> dict[str, np.ndarra
     with store.write_part(scene, "points", source_layout="scannet") as writer:
         for k, v in data.items():
             writer.write(k, v)
-        writer.commit({"voxel_size": 0.05})
+        writer.commit({"voxel": 0.05})
     return data
 
 

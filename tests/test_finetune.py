@@ -13,16 +13,18 @@ import pytest
 import torch
 from click.testing import CliRunner
 
-from labeler.bundles import ClipBundle
 from schemas.categories import ROOM_SURFACES
+from trainer.checkpoint import build_model
 from trainer.cli import main as train_main
-from trainer.finetune import FinetuneConfig, LabeledDataset, point_loss, select_scenes
+from trainer.data.labeled import FinetuneConfig, LabeledDataset, select_scenes
+from trainer.finetune import point_loss
 from trainer.losses.grounding import dice_loss, mask_bce
 from trainer.model.decoder import Prediction
 from trainer.model.gaussians import Gaussians
 from trainer.model.lift_gs import SampleOutput
 from trainer.objective import LossWeights
-from trainer.train import build_model, init_weights
+from trainer.text_tower import ClipTextTower
+from trainer.train import init_weights
 
 
 def test_select_scenes_is_seeded_nested_and_at_least_one():
@@ -38,7 +40,7 @@ def test_select_scenes_is_seeded_nested_and_at_least_one():
 def test_instseg_samples_query_categories_of_gt_instances(labeled_store, stub_bundles):
     config = FinetuneConfig(clip=str(stub_bundles["clip"]), task="instseg", min_points=5, max_targets=2)
     dataset = LabeledDataset([labeled_store], config)
-    clip = ClipBundle(stub_bundles["clip"])
+    clip = ClipTextTower(stub_bundles["clip"])
     scene = labeled_store.scene(labeled_store.scenes()[0])
     for _, sample in islice(iter(dataset), 3):
         chunk = scene.chunk(sample.ref.chunk)
@@ -69,7 +71,7 @@ def test_refer_samples_target_the_expressions_object(labeled_store, stub_bundles
     rows = {
         r["description"]: r["object_id"] for r in json.loads((synth_scan / "liftgs_refer.json").read_text())
     }
-    clip = ClipBundle(stub_bundles["clip"])
+    clip = ClipTextTower(stub_bundles["clip"])
     embedded = {d: clip.encode_texts([d])[0][0] for d in rows}
     scene = labeled_store.scene(labeled_store.scenes()[0])
     checked = 0
@@ -108,11 +110,11 @@ def test_point_loss_matches_the_terms_on_a_known_assignment():
 def test_init_weights_loads_the_pretrained_model(trained_run):
     state = torch.load(trained_run / "checkpoint.pt", weights_only=False)
     model = build_model("small", state["text_dim"])
-    init_weights(model, trained_run, state["text_dim"])
+    init_weights(model, trained_run, state["text_dim"], 0.05)
     for k, v in model.state_dict().items():
         assert torch.equal(v, state["model"][k]), k
     with pytest.raises(ValueError, match="text embeddings"):
-        init_weights(model, trained_run, state["text_dim"] + 1)
+        init_weights(model, trained_run, state["text_dim"] + 1, 0.05)
 
 
 def test_finetune_cli_from_a_pretrained_run(trained_run, labeled_store, stub_bundles, tmp_path: Path):

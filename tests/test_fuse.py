@@ -9,9 +9,9 @@ import open3d as o3d
 import pytest
 
 from labeler.fusion.fuse import FuseOptions, fuse_scan, window_starts
-from labeler.fusion.write import write_ply
 from labeler.scans import open_scan
 from labeler.synth.scan import MESH_FILE, read_ground_truth
+from schemas.ply import write_ply
 
 
 def test_synthetic_scene_points_lie_on_the_surfaces_and_keep_instances(synth_scan: Path):

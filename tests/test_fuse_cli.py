@@ -14,8 +14,8 @@ import open3d as o3d
 from click.testing import CliRunner
 
 from labeler.fusion.cli import main as fuse_main
+from labeler.sharding import in_shard, parse_shard
 from labeler.synth.scan import SynthOptions, write_synthetic_scan
-from pipelines.sharding import in_shard, parse_shard
 from schemas.inspect_cli import main as inspect_main
 from schemas.store import Store
 from schemas.validate import validate_store

@@ -15,12 +15,12 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from labeler.bundles import ClipBundle
 from labeler.cli import main as label_main
 from labeler.synth.scan import SynthOptions, read_ground_truth, write_synthetic_scan
 from schemas.inspect_cli import main as inspect_main
 from schemas.store import PartWriter, Store
 from schemas.validate import validate_store
+from trainer.text_tower import ClipTextTower
 
 SMALL = SynthOptions(frames=3, width=160, height=120, depth_width=160, depth_height=120, objects=4)
 FAST = ["--set", "amg.points_per_side=8", "--set", "min_segment_pixels=30"]
@@ -79,7 +79,7 @@ def test_pseudo_labels_cover_objects_and_match_colour_words(stub_bundles, synth_
     scene = store.scene(synth_scan.name)
     prov = scene.part_attrs("labels")["provenance"]
     assert prov["config"]["amg"]["points_per_side"] == 16 and len(prov["models"]["sam"]["decoder.onnx"]) == 64
-    clip = ClipBundle(stub_bundles["clip"])
+    clip = ClipTextTower(stub_bundles["clip"])
     gt = {i["instance_id"]: i["color"] for i in read_ground_truth(synth_scan)["instances"]}
     words = sorted(set(gt.values()))
     text, _ = clip.encode_texts(words)

@@ -16,8 +16,8 @@ from evaluation.cli import main as eval_main
 from evaluation.run import instance_predictions
 from inference.cli import main as query_main
 from inference.query import decode_queries, embed_queries, encode_cloud, load_model, select_masks
-from labeler.bundles import ClipBundle
 from trainer.model.decoder import Prediction
+from trainer.text_tower import ClipTextTower
 
 
 def test_select_masks_by_correspondence_over_spans():
@@ -41,7 +41,7 @@ def test_instance_predictions_take_the_best_class():
 
 
 def test_embed_queries_pooled_and_per_token(stub_bundles):
-    clip = ClipBundle(stub_bundles["clip"])
+    clip = ClipTextTower(stub_bundles["clip"])
     pooled = embed_queries(clip, ["red box", "the blue ball near the wall"])
     assert pooled.tokens.shape[0] == 2 and pooled.spans == [(0, 1), (1, 2)]
     per_token = embed_queries(clip, ["red box", "the blue ball near the wall"], per_token=True)
@@ -55,7 +55,7 @@ def test_embed_queries_pooled_and_per_token(stub_bundles):
 
 def test_one_encoding_answers_every_query_set_as_the_full_forward(trained_run, stub_bundles, labeled_store):
     model = load_model(trained_run)[0]
-    clip = ClipBundle(stub_bundles["clip"])
+    clip = ClipTextTower(stub_bundles["clip"])
     cloud = labeled_store.scene(labeled_store.scenes()[0]).chunk(0)
     encoded = encode_cloud(model, cloud.xyz, cloud.rgb)
     x, c = torch.from_numpy(cloud.xyz), torch.from_numpy(cloud.rgb)

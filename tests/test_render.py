@@ -163,7 +163,7 @@ def test_footprint_rule_against_gsplats(max_opacity):
         scene[3].mul_(max_opacity / 0.95)
     c2w, K = _cameras(1, 32, 24)
     ours = render(*scene, c2w, K, 32, 24, backend="torch")
-    proj = project(*scene[:3], c2w, K, 32, 24)
+    proj = project(*scene[:3], c2w, K, 32, 24, near_plane=0.01, eps2d=0.3)
     theirs = rasterize_dense(proj, scene[3], scene[4], 32, 24, None, alpha_max=0.999, bounded=False)
     grads = [
         torch.autograd.grad(v.square().sum() + a.sum(), scene)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -59,7 +60,7 @@ def test_round_trip_every_array(tmp_path: Path):
         flo, fhi = points["chunk_frames_offset"][c], points["chunk_frames_offset"][c + 1]
         np.testing.assert_array_equal(chunk.frames, points["chunk_frames"][flo:fhi])
         assert chunk.kind == points["chunk_kind"][c] and chunk.gt_label is None
-    assert scene.part_attrs("points")["provenance"] == {"voxel_size": 0.05}
+    assert scene.part_attrs("points")["provenance"] == {"voxel": 0.05}
     assert validate_store(store) == []
     # manifests
     table = store.frame_table().to_pylist()
@@ -189,9 +190,26 @@ def test_inspect_cli_prints_counts_and_provenance(tmp_path: Path):
     assert "schema v1" in result.output and "2 scene(s)" in result.output and "valid" in result.output
     row = next(line for line in result.output.splitlines() if line.startswith("scene0000_00"))
     assert row.split()[2:6] == [str(T), str(int(store.scene("scene0000_00").segment_offsets[-1])), "100", "3"]
-    assert '"voxel_size": 0.05' in result.output
+    assert '"voxel": 0.05' in result.output
     result = CliRunner().invoke(inspect_main, [str(store.root), "scene0001_00", "--json"])
     doc = json.loads(result.output)
     assert [s["scene"] for s in doc["scenes"]] == ["scene0001_00"] and doc["problems"] == []
     result = CliRunner().invoke(inspect_main, [str(store.root), "nope"])
     assert result.exit_code == 2 and "no scene 'nope'" in result.output
+
+
+def test_part_writer_refuses_arrays_the_layout_does_not_have(tmp_path: Path):
+    """schemas/layout.py owns names, dtypes and ranks: a writer cannot drift from what readers expect."""
+    store = Store.create(tmp_path / "s.zarr")
+    cases = [
+        (
+            lambda w: w.write("segments/area", np.zeros(3, np.float32)),
+            "rank 1 float32, schemas.layout says rank 1 int64",
+        ),
+        (lambda w: w.write("bogus", np.zeros(3)), "has no array 'bogus'"),
+        (lambda w: w.appender("frames/color", "uint8", (4, 4)), "rank 3 uint8, schemas.layout says rank 4"),
+    ]
+    for write, message in cases:
+        with pytest.raises(StoreError, match=re.escape(message)), store.write_part("a", "labels") as writer:
+            write(writer)
+    assert not store.has_part("a", "labels")

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import shutil
 from pathlib import Path
 
@@ -11,12 +10,14 @@ import pytest
 import torch
 from click.testing import CliRunner
 
-from labeler.bundles import BundleError, ClipBundle, SamBundle, write_inferred_bundle_json
+from labeler.bundles import ClipImageTower, SamBundle
 from labeler.scans import open_scan
 from labeler.stubs import export_onnx
 from labeler.stubs.cli import main as stubs_main
 from labeler.synth.scan import read_ground_truth
 from pipelines.demo import interior_point
+from schemas.bundles import BundleError
+from trainer.text_tower import ClipTextTower
 
 
 def _shapes(session) -> dict[str, list]:
@@ -73,11 +74,11 @@ def test_prompt_inside_an_object_returns_its_mask(stub_bundles, synth_scan_full_
 
 
 def test_colour_word_is_nearest_to_its_object_crop(stub_bundles, synth_scan_full_res: Path):
-    clip = ClipBundle(stub_bundles["clip"])
-    assert clip.spec.embed_dim == 64 and clip.has_tokens
+    clip, text_tower = ClipImageTower(stub_bundles["clip"]), ClipTextTower(stub_bundles["clip"])
+    assert clip.spec.embed_dim == 64 and text_tower.spec.embed_dim == 64 and text_tower.has_tokens
     gt = {i["instance_id"]: i["color"] for i in read_ground_truth(synth_scan_full_res)["instances"]}
     words = sorted(set(gt.values()))
-    text, tokens = clip.encode_texts([f"the {w} object" for w in words])
+    text, tokens = text_tower.encode_texts([f"the {w} object" for w in words])
     assert text.shape == (len(words), 64) and tokens.shape == (len(words), 77, 64)
     np.testing.assert_allclose(np.linalg.norm(text, axis=1), 1.0, atol=1e-5)
     reader = open_scan(synth_scan_full_res)
@@ -105,7 +106,7 @@ def test_colour_word_is_nearest_to_its_object_crop(stub_bundles, synth_scan_full
 
 
 def test_tokenizer_pads_and_truncates(stub_bundles):
-    clip = ClipBundle(stub_bundles["clip"])
+    clip = ClipTextTower(stub_bundles["clip"])
     ids = clip.tokenize(["Red box", " ".join(["red"] * 100)])
     assert ids.shape == (2, 77) and ids.dtype == np.int64
     assert ids[0, 0] == 1 and ids[0, 3] == 2 and np.all(ids[0, 4:] == 0)  # start, red, box, end, padding
@@ -141,10 +142,11 @@ def test_plain_exports_without_bundle_json(stub_bundles, tmp_path: Path):
     folder = tmp_path / "clip-plain"
     shutil.copytree(stub_bundles["clip"], folder)
     (folder / "bundle.json").unlink()
-    clip = ClipBundle(folder)
-    assert clip.inferred and clip.spec.token_output == "token_embeds" and clip.spec.embed_dim == 64
-    written = json.loads(write_inferred_bundle_json(clip).read_text())
-    assert written["kind"] == "clip" and written["image_input"] == "image" and written["pad_id"] == 0
+    text = ClipTextTower(folder)
+    assert text.inferred and text.spec.token_output == "token_embeds" and text.spec.embed_dim == 64
+    image = ClipImageTower(folder)
+    assert image.inferred and image.spec.image_input == "image" and image.spec.embed_dim == 64
+    assert not (folder / "bundle.json").exists()  # nothing is written into the user's model folder
     sam_folder = tmp_path / "sam-plain"
     shutil.copytree(stub_bundles["sam"], sam_folder)
     (sam_folder / "bundle.json").unlink()
@@ -174,7 +176,7 @@ def test_encoder_with_its_own_preprocessing_gives_the_same_embeddings(stub_bundl
 
 
 def test_category_words_are_their_own_directions(stub_bundles):
-    clip = ClipBundle(stub_bundles["clip"])
+    clip = ClipTextTower(stub_bundles["clip"])
     pooled, _ = clip.encode_texts(["box", "table", "red", "the red box", "the"])
     box, table, red, red_box, nothing = pooled
     assert (

@@ -48,16 +48,16 @@ def test_loss_falls(labeled_store, tmp_path: Path):
 
 
 def test_non_finite_loss_names_step_and_scene(labeled_store, tmp_path: Path, monkeypatch):
-    import trainer.train as train_module
+    import trainer.pretrain as pretrain_module
 
-    real = train_module.sample_loss
+    real = pretrain_module.sample_loss
 
     def poisoned(*args, **kwargs):
         terms = real(*args, **kwargs)
         terms["total"] = terms["total"] * float("nan")
         return terms
 
-    monkeypatch.setattr(train_module, "sample_loss", poisoned)
+    monkeypatch.setattr(pretrain_module, "sample_loss", poisoned)
     with pytest.raises(
         TrainingDivergedError, match=r"step 0 on scene synth0000_00.*last good checkpoint: none yet"
     ):
@@ -180,15 +180,13 @@ def test_pretraining_and_finetuning_steps_under_bf16_autocast(
 ):
     """The loops as they run on CUDA with amp (the default there), with CPU autocast in its place: finite
     losses and a checkpoint, previews included."""
-    import trainer.finetune
-    import trainer.train
+    import trainer.task
     from trainer.finetune import FinetuneConfig
 
     def cpu_autocast(device: torch.device, enabled: bool):
         return torch.autocast("cpu", dtype=torch.bfloat16, enabled=enabled)
 
-    monkeypatch.setattr(trainer.train, "mixed_precision", cpu_autocast)
-    monkeypatch.setattr(trainer.finetune, "mixed_precision", cpu_autocast)
+    monkeypatch.setattr(trainer.task, "mixed_precision", cpu_autocast)  # the one forward of both tasks
     config = TrainConfig(steps=2, warmup=1, preview_every=2, amp=True, data=DATA)
     tune = FinetuneConfig(clip=str(stub_bundles["clip"]), task="instseg", min_points=5)
     for name, run_config in (("render", config), ("finetune", replace(config, finetune=tune))):
@@ -228,3 +226,35 @@ def test_torchrun_two_processes_gloo(labeled_store, stub_bundles, tmp_path: Path
     if mode == "render":  # each rank took 2 of the epoch's many (chunk, frame) samples
         assert state["position"] == [0, 2]
     assert len((tmp_path / "run" / "scalars.csv").read_text().strip().splitlines()) == 3
+
+
+def test_the_encoder_voxelises_at_the_stores_fusion_voxel_size(tmp_path: Path):
+    """The voxel size has one owner, fusion: the trainer reads it from the points parts and refuses a mix."""
+    from store_fixtures import write_labels, write_points
+
+    from schemas.store import Store, StoreError
+    from trainer.data.dataset import voxel_size
+
+    a, b = Store.create(tmp_path / "a.zarr"), Store.create(tmp_path / "b.zarr")
+    for store in (a, b):
+        write_labels(store, "scene0000_00")
+        write_points(store, "scene0000_00")
+    assert voxel_size([a, b]) == 0.05
+    with b.write_part("scene0001_00", "points") as writer:  # the same arrays, fused at 2 cm
+        for name, values in write_points(Store.create(tmp_path / "c.zarr"), "x").items():
+            writer.write(name, values)
+        writer.commit({"voxel": 0.02})
+    with pytest.raises(StoreError, match=r"mix fusion voxel sizes \(0.02 m: .*scene0001_00; 0.05 m"):
+        voxel_size([a, b])
+    with pytest.raises(StoreError, match="mix fusion voxel sizes"):
+        train([a, b], tmp_path / "run", TrainConfig(steps=1, data=DATA), progress=False)
+    assert voxel_size([Store.open(tmp_path / "c.zarr")]) == 0.05
+
+
+def test_a_checkpoint_records_the_voxel_size_it_was_trained_at(trained_run):
+    state = torch.load(trained_run / "checkpoint.pt", weights_only=False)
+    assert state["voxel"] == 0.05
+    from inference.query import load_model
+
+    model, _ = load_model(trained_run)
+    assert model.config.encoder.voxel == 0.05

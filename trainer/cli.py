@@ -7,63 +7,18 @@ Data-parallel: `torchrun --nproc-per-node N -m trainer.cli ...` (or `$(which lif
 
 from __future__ import annotations
 
-import json
 import os
 import sys
-from dataclasses import fields, replace
+from dataclasses import replace
 from pathlib import Path
 
 import click
 
-from labeler.bundles import BundleError
+from schemas.bundles import BundleError
 from schemas.store import Store, StoreError
-from trainer.data.augment import AugmentConfig
-from trainer.data.dataset import DataConfig
-from trainer.finetune import FinetuneConfig
-from trainer.losses.matching import MatchWeights
-from trainer.objective import LossWeights
-from trainer.train import TrainConfig, TrainingDivergedError, train
-
-
-def load_train_config(path: str | None) -> TrainConfig:
-    """TrainConfig defaults, overridden by a JSON file ({"lr": ..., "data": {...}, "losses": {...}})."""
-    config = TrainConfig()
-    if path is None:
-        return config
-    try:
-        data = json.loads(Path(path).read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise click.BadParameter(f"{path}: cannot read the config: {exc}") from None
-    known = {f.name for f in fields(TrainConfig)}
-    unknown = set(data) - known
-    if unknown:
-        raise click.BadParameter(f"{path}: unknown settings {sorted(unknown)} (known: {sorted(known)})")
-    try:
-        if "data" in data:
-            data["data"] = _data_config(data["data"])
-        if "losses" in data:
-            losses = dict(data["losses"])
-            if "match" in losses:
-                losses["match"] = MatchWeights(**losses["match"])
-            data["losses"] = LossWeights(**losses)
-        if data.get("finetune") is not None:
-            tune = dict(data["finetune"])
-            tune["refer"] = tuple(tune.get("refer", ()))
-            data["finetune"] = FinetuneConfig(**tune)
-        return replace(config, **data)
-    except TypeError as exc:
-        raise click.BadParameter(f"{path}: {exc}") from None
-
-
-def _data_config(settings: dict) -> DataConfig:
-    settings = dict(settings)
-    augment = settings.get("augment", {})
-    if augment is not None:
-        augment = dict(augment)
-        if "scale" in augment:
-            augment["scale"] = tuple(augment["scale"])
-        settings["augment"] = AugmentConfig(**augment)
-    return DataConfig(**settings)
+from trainer.config import load_train_config
+from trainer.data.labeled import FinetuneConfig
+from trainer.train import TrainingDivergedError, train
 
 
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})
@@ -109,7 +64,10 @@ def main(
 ) -> None:
     """Train LIFT-GS with render supervision on the labeled, fused scenes of the stores (or, with
     --finetune, with their 3D ground truth)."""
-    config = load_train_config(config_path)
+    try:
+        config = load_train_config(config_path)
+    except ValueError as exc:
+        raise click.BadParameter(str(exc), param_hint="--config") from None
     overrides = {"steps": steps, "model": model, "batch_size": batch_size, "device": device}
     config = replace(config, **{k: v for k, v in overrides.items() if v is not None})
     if finetune or config.finetune is not None:

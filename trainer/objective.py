@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 
 import torch
 
+from trainer.data.batch import View
 from trainer.losses.feature import feature_infonce
 from trainer.losses.grounding import dice_loss, mask_bce, soft_token_loss
 from trainer.losses.matching import MatchWeights, hungarian_match, match_cost
@@ -28,24 +29,6 @@ class LossWeights:
     no_match: float = 0.1  # weight of unmatched queries' no-match target in the token loss
     match: MatchWeights = field(default_factory=MatchWeights)
     pixels: int = 4096  # pixels sampled per view for matching and the mask losses
-
-
-@dataclass
-class View:
-    """A target view: image [H,W,3] float 0-1, cam_to_world [4,4], K [3,3] at (W,H), segment masks [S,H,W]
-    bool of the sampled segments, their query-token indices [S] int64, the per-pixel segment row into
-    `bank` for the feature loss [H,W] int64 (-1 = none)."""
-
-    image: torch.Tensor
-    cam_to_world: torch.Tensor
-    K: torch.Tensor
-    masks: torch.Tensor
-    tokens: torch.Tensor
-    pixel_segment: torch.Tensor
-
-    def to(self, device: torch.device) -> View:
-        fields = (self.image, self.cam_to_world, self.K, self.masks, self.tokens, self.pixel_segment)
-        return View(*(t.to(device) for t in fields))
 
 
 def matched_terms(

@@ -10,8 +10,9 @@ import cv2
 import numpy as np
 import torch
 
+from trainer.data.batch import View
 from trainer.model.lift_gs import SampleOutput
-from trainer.objective import View, matched_masks
+from trainer.objective import matched_masks
 from trainer.render import render
 
 

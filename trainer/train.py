@@ -11,7 +11,7 @@ import math
 import os
 import time
 from collections.abc import Iterator
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -20,14 +20,14 @@ import torch.distributed as dist
 from tqdm import tqdm
 
 from schemas.store import Store
-from trainer.data.dataset import Batch, DataConfig, StoreDataset, collate
+from trainer.checkpoint import CHECKPOINT, build_model, init_weights, load_state, save_atomic
+from trainer.config import TrainConfig
+from trainer.data.dataset import voxel_size
 from trainer.devices import resolve_device
-from trainer.finetune import FinetuneConfig, LabeledDataset, collate_labeled, labeled_batch_loss
-from trainer.model.lift_gs import LiftGS, ModelConfig, SampleOutput, mixed_precision, small_config
-from trainer.objective import LossWeights, average_terms, sample_loss
-from trainer.preview import preview_panel, write_preview
-
-CHECKPOINT = "checkpoint.pt"
+from trainer.finetune import FinetuneTask
+from trainer.pretrain import PretrainTask
+from trainer.preview import write_preview
+from trainer.task import TrainingTask, batch_loss
 
 
 class TrainingDivergedError(RuntimeError):
@@ -38,34 +38,11 @@ class RunExistsError(ValueError):
     """The run folder already holds a checkpoint and neither resume nor overwrite was asked for."""
 
 
-@dataclass(frozen=True)
-class TrainConfig:
-    steps: int = 1000
-    batch_size: int = 1  # samples per step and rank
-    lr: float = 1e-4
-    weight_decay: float = 1e-4
-    warmup: int = 100
-    grad_clip: float = 1.0
-    checkpoint_every: int = 100
-    preview_every: int = 100  # preview PNGs in RUN/previews every K steps (0 = never)
-    num_workers: int = 0  # DataLoader worker processes
-    device: str = "auto"  # "auto" (CUDA when available), "cpu", "cuda", "cuda:1", ...
-    amp: bool = True  # bf16 autocast of the model's forward pass on CUDA (losses in float32)
-    model: str = "small"  # "small" (CPU) or "paper"
-    seed: int = 0
-    data: DataConfig = field(default_factory=DataConfig)
-    losses: LossWeights = field(default_factory=LossWeights)
-    finetune: FinetuneConfig | None = None  # set: 3D-label fine-tuning (trainer.finetune), no rendering
-
-
-def build_model(name: str, text_dim: int) -> LiftGS:
-    if name == "small":
-        return LiftGS(small_config(text_dim))
-    if name == "paper":
-        from trainer.model.decoder import DecoderConfig
-
-        return LiftGS(ModelConfig(decoder=DecoderConfig(text_dim=text_dim), feature_dim=text_dim))
-    raise ValueError(f"unknown model {name!r}; expected 'small' or 'paper'")
+def make_task(stores: list[Store], config: TrainConfig) -> TrainingTask:
+    """The task the config asks for: pretraining, or fine-tuning when `config.finetune` is set."""
+    if config.finetune is None:
+        return PretrainTask(stores, config.data)
+    return FinetuneTask(stores, config.finetune, config.data.seed, config.data.augment)
 
 
 def lr_factor(step: int, warmup: int, total: int) -> float:
@@ -76,32 +53,8 @@ def lr_factor(step: int, warmup: int, total: int) -> float:
     return 0.5 * (1 + math.cos(math.pi * min(1.0, progress)))
 
 
-def _save_atomic(path: Path, state: dict) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    torch.save(state, tmp)
-    os.replace(tmp, path)
-
-
 def _keep(item: Any) -> Any:  # DataLoader collate_fn: samples are collated into batches by the loop
     return item
-
-
-def batch_loss(
-    model: torch.nn.Module,
-    batch: Batch,
-    weights: LossWeights,
-    generator: torch.Generator,
-    amp: bool = False,
-) -> tuple[dict[str, torch.Tensor], list[SampleOutput]]:
-    """Forward pass (bf16 autocast when amp, on CUDA) and the loss terms averaged over the batch's samples
-    (float32), with the model's outputs."""
-    with mixed_precision(batch.xyz.device, amp):
-        outs = model(batch.xyz, batch.rgb, batch.offsets, batch.queries)
-    per_sample = [
-        sample_loss(out, views, batch.bank, weights, generator)
-        for out, views in zip(outs, batch.views, strict=True)
-    ]
-    return average_terms(per_sample), outs
 
 
 @dataclass(frozen=True)
@@ -232,14 +185,10 @@ def _train(
 ) -> list[float]:
     out_dir.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(config.seed)
-    tune = config.finetune
-    if tune is None:
-        probe = StoreDataset(stores, config.data)
-        text_dim = probe.load(probe.refs[0], 0, 0).queries.shape[1]
-    else:
-        labeled = LabeledDataset(stores, tune, config.data.seed, config.data.augment)
-        text_dim = labeled.text_dim
-    model = build_model(config.model, text_dim).to(ranks.device)
+    voxel = voxel_size(stores)  # the encoder voxelises at the size the clouds were fused at
+    task = make_task(stores, config)
+    text_dim = task.text_dim
+    model = build_model(config.model, text_dim, voxel).to(ranks.device)
     optimiser = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     scheduler = torch.optim.lr_scheduler.LambdaLR(
         optimiser, lambda s: lr_factor(s, config.warmup, config.steps)
@@ -248,7 +197,7 @@ def _train(
     step, position = 0, (0, 0)
     ckpt_path = out_dir / CHECKPOINT
     if resume and ckpt_path.exists():
-        state = torch.load(ckpt_path, weights_only=False, map_location=ranks.device)
+        state = load_state(ckpt_path, ranks.device)
         model.load_state_dict(state["model"])
         optimiser.load_state_dict(state["optimiser"])
         scheduler.load_state_dict(state["scheduler"])
@@ -258,20 +207,13 @@ def _train(
             generator.set_state(state["generators"][ranks.rank])
         else:  # the same samples overall: each rank takes its share of those not yet seen
             position = (position[0], position[1] * state["world"] // ranks.world)
-    elif tune is not None and tune.init:
-        init_weights(model, Path(tune.init), text_dim)
+    elif task.init is not None:
+        init_weights(model, task.init, text_dim, voxel)
     trained = model
     if ranks.world > 1:
         ids = [ranks.device.index] if ranks.device.type == "cuda" else None
         trained = torch.nn.parallel.DistributedDataParallel(model, device_ids=ids)
-    if tune is None:
-        dataset = StoreDataset(stores, config.data, rank=ranks.rank, world=ranks.world, start=position)
-        collate_fn, loss_fn = collate, batch_loss
-    else:
-        dataset = LabeledDataset(
-            stores, tune, config.data.seed, config.data.augment, ranks.rank, ranks.world, position
-        )
-        collate_fn, loss_fn = collate_labeled, labeled_batch_loss
+    dataset = task.dataset(ranks.rank, ranks.world, position)
     loader = torch.utils.data.DataLoader(
         dataset,
         batch_size=None,
@@ -293,9 +235,9 @@ def _train(
             for _ in range(config.batch_size):
                 position, sample = next(samples)
                 items.append(sample)
-            batch = collate_fn(items).to(ranks.device)
+            batch = task.collate(items).to(ranks.device)
             model.train()
-            terms, outs = loss_fn(trained, batch, config.losses, generator, config.amp)
+            terms, outs = batch_loss(trained, batch, task, config.losses, generator, config.amp)
             total = terms["total"]
             logged = torch.stack([t.detach() for t in terms.values()])
             if ranks.world > 1:  # averaged for the logs; a NaN on any rank stops every rank
@@ -329,12 +271,23 @@ def _train(
                         **{k: round(v, 6) for k, v in values.items()},
                     }
                 )
-                if tune is None and config.preview_every and (step % config.preview_every == 0 or step == 1):
-                    panel = preview_panel(outs[0], batch.views[0][0])
-                    write_preview(out_dir / "previews" / f"step_{step:06d}.png", panel)
+                if config.preview_every and (step % config.preview_every == 0 or step == 1):
+                    panel = task.preview(outs, batch)
+                    if panel is not None:
+                        write_preview(out_dir / "previews" / f"step_{step:06d}.png", panel)
             if step % config.checkpoint_every == 0 or step == config.steps:
                 _checkpoint(
-                    ckpt_path, model, optimiser, scheduler, generator, step, position, config, text_dim, ranks
+                    ckpt_path,
+                    model,
+                    optimiser,
+                    scheduler,
+                    generator,
+                    step,
+                    position,
+                    config,
+                    text_dim,
+                    voxel,
+                    ranks,
                 )
         if ranks.world > 1:
             _check_in_sync(model, ranks)
@@ -343,22 +296,6 @@ def _train(
         if logs is not None:
             logs.close()
     return losses
-
-
-def init_weights(model: LiftGS, source: Path, text_dim: int) -> None:
-    """Start fine-tuning from a run's weights (not its optimiser or position)."""
-    path = source / CHECKPOINT if source.is_dir() else source
-    if not path.is_file():
-        raise ValueError(
-            f"{path}: no checkpoint to initialise from (--init expects a liftgs-train run folder)"
-        )
-    state = torch.load(path, map_location="cpu", weights_only=False)
-    if state.get("text_dim") != text_dim:
-        raise ValueError(
-            f"{path}: trained with {state.get('text_dim')}-dim text embeddings, the fine-tuning CLIP bundle "
-            f"gives {text_dim}"
-        )
-    model.load_state_dict(state["model"])
 
 
 def _checkpoint(
@@ -371,6 +308,7 @@ def _checkpoint(
     position: tuple[int, int],
     config: TrainConfig,
     text_dim: int,
+    voxel: float,
     ranks: Ranks,
 ) -> None:
     """Rank 0 writes the checkpoint atomically, with every rank's pixel-sampling generator state."""
@@ -380,7 +318,7 @@ def _checkpoint(
         dist.all_gather_object(generators, generator.get_state())
     if not ranks.is_main:
         return
-    _save_atomic(
+    save_atomic(
         path,
         {
             "model": model.state_dict(),
@@ -393,5 +331,6 @@ def _checkpoint(
             "world": ranks.world,
             "config": asdict(config),
             "text_dim": text_dim,
+            "voxel": voxel,
         },
     )

@@ -2,20 +2,16 @@
 
 from __future__ import annotations
 
+import functools
 import sys
-import time
-from dataclasses import asdict
-from pathlib import Path
 
 import click
-from tqdm import tqdm
 
-from labeler.fusion.fuse import FuseOptions, fuse_scan
-from labeler.fusion.write import write_ply, write_points_part
-from labeler.scans import LAYOUTS, FrameError, ScanError, open_scan
-from pipelines.sharding import scans_in_shard
-from schemas import TOOL_VERSION
-from schemas.store import SceneLockedError, Store, StoreError
+from labeler.driver import SceneFailedError, SceneWriteError
+from labeler.fusion.fuse import FuseOptions
+from labeler.jobs import fuse_scenes
+from labeler.scans import LAYOUTS, ScanError
+from schemas.store import StoreError
 
 
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})
@@ -53,13 +49,6 @@ def main(
 
     Resumable: scenes whose points are already committed are skipped; a killed run leaves no partial scene.
     """
-    start = time.perf_counter()
-    try:
-        folders = scans_in_shard(list(scans), layout, shard)
-        store = Store.create(out)
-    except (ValueError, ScanError, StoreError) as exc:
-        click.echo(f"liftgs-fuse: {exc}", err=True)
-        sys.exit(2)
     opts = FuseOptions(
         voxel=voxel,
         frame_stride=frame_stride,
@@ -69,64 +58,25 @@ def main(
         window_stride=window_stride,
         min_visible=min_visible,
     )
-    totals = {
-        "fused": 0,
-        "already": 0,
-        "locked": 0,
-        "frames": 0,
-        "invalid_pose": 0,
-        "failed": 0,
-        "points_in": 0,
-        "points_out": 0,
-        "chunks": 0,
-        "seconds": 0.0,
-    }
-    for folder in tqdm(folders, desc="scenes", unit="scene", disable=len(folders) < 2):
-        if store.has_part(folder.name, "points") and not overwrite:
-            totals["already"] += 1
-            continue
-        try:
-            reader = open_scan(folder, layout)
-            fused = fuse_scan(reader, opts, on_error=on_error, progress=True)  # type: ignore[arg-type]
-            write_points_part(
-                store,
-                reader,
-                fused,
-                {"stage": "fuse", "tool_version": TOOL_VERSION, **asdict(opts)},
-                overwrite=overwrite,
-            )
-            if ply_dir:
-                write_ply(Path(ply_dir) / f"{folder.name}.ply", fused.chunks[0].xyz, fused.chunks[0].rgb)
-        except SceneLockedError as exc:
-            click.echo(f"  {folder.name}: skipped, {exc}", err=True)
-            totals["locked"] += 1
-            continue
-        except (ScanError, FrameError) as exc:
-            click.echo(f"liftgs-fuse: {exc}", err=True)
-            sys.exit(1)
-        except OSError as exc:
-            click.echo(
-                f"liftgs-fuse: writing {folder.name} into {out} failed: {exc}. Committed scenes are intact; "
-                "rerun to resume.",
-                err=True,
-            )
-            sys.exit(1)
-        totals["fused"] += 1
-        totals["frames"] += fused.report.frames_read
-        totals["invalid_pose"] += len(fused.report.invalid_poses)
-        totals["failed"] += len(fused.report.failed)
-        totals["points_in"] += fused.points_in
-        totals["points_out"] += len(fused.chunks[0].xyz)
-        totals["chunks"] += len(fused.chunks)
-        totals["seconds"] += fused.seconds
-    elapsed = time.perf_counter() - start
-    rate = totals["points_in"] / totals["seconds"] if totals["seconds"] else 0.0
-    click.echo(
-        f"fused {totals['fused']} scene(s) ({totals['already']} already done, {totals['locked']} locked "
-        f"elsewhere) in {elapsed:.1f} s: {totals['frames']} frames used, {totals['invalid_pose']} skipped "
-        f"for invalid poses, {totals['failed']} failed to read; {totals['points_in']:,} points -> "
-        f"{totals['points_out']:,} voxels in scene clouds, {totals['chunks']} chunks, {rate:,.0f} points/s"
-    )
+    try:
+        summary = fuse_scenes(
+            list(scans),
+            out,
+            opts,
+            shard=shard,
+            ply_dir=ply_dir,
+            layout=layout,
+            on_error=on_error,  # type: ignore[arg-type]
+            overwrite=overwrite,
+            log=functools.partial(click.echo, err=True),
+        )
+    except (ValueError, ScanError, StoreError) as exc:
+        click.echo(f"liftgs-fuse: {exc}", err=True)
+        sys.exit(2)
+    except (SceneFailedError, SceneWriteError) as exc:
+        click.echo(f"liftgs-fuse: {exc}", err=True)
+        sys.exit(1)
+    click.echo(summary.text())
 
 
 if __name__ == "__main__":

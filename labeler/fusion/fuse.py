@@ -53,6 +53,7 @@ class FusedChunk:
 class FusedScene:
     chunks: list[FusedChunk]
     report: ScanReport
+    options: FuseOptions  # what it was fused with (the points part's provenance: voxel size, windows)
     frames_used: list[int] = field(default_factory=list)
     points_in: int = 0
     seconds: float = 0.0
@@ -216,4 +217,4 @@ def fuse_scan(
         for s in window_starts(len(usable), opts.window, stride):
             cloud, _ = _fuse(reader, usable[s : s + opts.window], opts, "skip", ScanReport())
             chunks.append(_chunk(cloud, visible_frames(cloud.xyz, views, opts), 1))
-    return FusedScene(chunks, report, [v.index for v in views], points_in, time.perf_counter() - start)
+    return FusedScene(chunks, report, opts, [v.index for v in views], points_in, time.perf_counter() - start)

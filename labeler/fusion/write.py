@@ -1,8 +1,8 @@
-"""Fused chunks into the store's `points` part, and scene clouds into PLY files."""
+"""Fused chunks into the store's `points` part."""
 
 from __future__ import annotations
 
-from pathlib import Path
+from dataclasses import asdict
 from typing import Any
 
 import numpy as np
@@ -15,7 +15,9 @@ from schemas.store import Store
 def write_points_part(
     store: Store, reader: ScanReader, fused: FusedScene, provenance: dict[str, Any], overwrite: bool = False
 ) -> None:
-    """Commit `fused` as the scene's `points` part (atomic), with one frame-table row per frame."""
+    """Commit `fused` as the scene's `points` part (atomic), with one frame-table row per frame. The
+    provenance always records the fusion options (the trainer reads the voxel size there), then
+    `provenance` (stage, tool version...)."""
     chunks = fused.chunks
     sizes = [len(c.xyz) for c in chunks]
     frame_counts = [len(c.frames) for c in chunks]
@@ -43,22 +45,4 @@ def write_points_part(
                 writer.record_frame(record.index, record.frame_id, "skipped", "frame stride")
         for k, (frame_id, reason) in enumerate(invalid.items()):
             writer.record_frame(-1 - k, frame_id, "skipped", reason)
-        writer.commit(provenance)
-
-
-def write_ply(path: Path, xyz: np.ndarray, rgb: np.ndarray) -> None:
-    """A coloured binary little-endian PLY (float32 x y z, uchar red green blue) that MeshLab,
-    CloudCompare and open3d open; written to a temporary name and renamed. xyz [P,3], rgb [P,3] uint8."""
-    if xyz.ndim != 2 or xyz.shape[1] != 3 or rgb.shape != xyz.shape:
-        raise ValueError(f"{path}: expected xyz and rgb of shape [P, 3], got {xyz.shape} and {rgb.shape}")
-    vertices = np.empty(len(xyz), [("xyz", "<f4", 3), ("rgb", "u1", 3)])
-    vertices["xyz"], vertices["rgb"] = xyz, rgb
-    header = (
-        f"ply\nformat binary_little_endian 1.0\nelement vertex {len(xyz)}\n"
-        "property float x\nproperty float y\nproperty float z\n"
-        "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n"
-    )
-    path.parent.mkdir(parents=True, exist_ok=True)
-    partial = path.with_name(path.name + ".partial")
-    partial.write_bytes(header.encode("ascii") + vertices.tobytes())
-    partial.replace(path)
+        writer.commit({**asdict(fused.options), **provenance})

@@ -1,4 +1,4 @@
-"""Scan readers: one `Frame` iterator for every supported layout (DESIGN section 2).
+"""Scan readers: one `Frame` iterator for every supported layout (docs/DESIGN.md, "Scan readers").
 
 reader = open_scan("scans/scene0000_00")          # layout auto-detected, or layout="scannet"
 for frame in iter_frames(reader, on_error="skip", report=report): ...

@@ -1,4 +1,5 @@
-"""Stub ONNX bundles with the exact signatures of real SAM and CLIP exports (DESIGN section 3)."""
+"""Stub ONNX bundles with the exact signatures of real SAM and CLIP exports (docs/DESIGN.md,
+"Model bundles")."""
 
 from __future__ import annotations
 

@@ -19,8 +19,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from labeler.bundles import SAM_PIXEL_MEAN, SAM_PIXEL_STD
 from labeler.stubs import export_onnx
+from schemas.bundles import SAM_DECODER_INPUTS, SAM_DECODER_OUTPUTS, SAM_PIXEL_MEAN, SAM_PIXEL_STD
 
 LOW = 256  # low-res mask size
 RADII = (0.0, 24.0, 64.0, 1.0e4)  # per output token; index 0 reuses the medium radius below
@@ -178,14 +178,7 @@ def export_sam_stub(out_dir: Path, *, batched_decoder: bool) -> None:
         StubSamDecoder(),
         dummy,
         out_dir / "decoder.onnx",
-        input_names=[
-            "image_embeddings",
-            "point_coords",
-            "point_labels",
-            "mask_input",
-            "has_mask_input",
-            "orig_im_size",
-        ],
-        output_names=["masks", "iou_predictions", "low_res_masks"],
+        input_names=[sig.name for sig in SAM_DECODER_INPUTS],
+        output_names=[sig.name for sig in SAM_DECODER_OUTPUTS],
         dynamic_axes=dynamic,
     )

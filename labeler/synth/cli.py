@@ -9,11 +9,7 @@ from pathlib import Path
 import click
 from tqdm import tqdm
 
-from labeler.synth.scan import SynthOptions, write_synthetic_scan
-
-
-def scene_name(index: int) -> str:
-    return f"synth{index:04d}_00"
+from labeler.synth.scan import SynthOptions, scene_name, write_synthetic_scan
 
 
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})

@@ -32,6 +32,11 @@ class SynthOptions:
     jpeg_quality: int = 95
 
 
+def scene_name(index: int) -> str:
+    """The scene (folder) name of synthetic room `index`, ScanNet-style."""
+    return f"synth{index:04d}_00"
+
+
 def intrinsics(width: int, height: int, hfov_deg: float) -> np.ndarray:
     """[3,3] pinhole intrinsics with square pixels and the principal point at the image centre."""
     f = (width / 2) / np.tan(np.radians(hfov_deg) / 2)

@@ -1,1 +1,1 @@
-"""Training samples from the shard store (DESIGN section 10)."""
+"""Training samples from the shard store (docs/DESIGN.md, "Training")."""

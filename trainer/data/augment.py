@@ -14,7 +14,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 import torch
 
-from trainer.objective import View
+from trainer.data.batch import View
 
 
 @dataclass(frozen=True)

@@ -14,11 +14,11 @@ import numpy as np
 import torch
 
 from schemas.layout import CHUNK_WINDOW
-from schemas.store import Store
+from schemas.store import Store, StoreError
 from trainer.data.augment import AugmentConfig, augment
+from trainer.data.batch import View, to_device
 from trainer.data.stream import SeededStream
 from trainer.data.views import make_view
-from trainer.objective import View
 
 
 @dataclass(frozen=True)
@@ -80,6 +80,31 @@ def index_samples(stores: list[Store]) -> list[SampleRef]:
                 frames = scene.array("points", "chunk_frames")[int(lo) : int(hi)]
                 refs += [SampleRef(s, name, c, labeled[int(f)]) for f in frames if int(f) in labeled]
     return refs
+
+
+def voxel_size(stores: list[Store]) -> float:
+    """The fusion voxel size (metres) of every scene with points in the stores, read from the points
+    part's provenance: the encoder must voxelise at the size the clouds were fused at. A mix of sizes is
+    refused (one model, one voxel grid)."""
+    sizes: dict[float, list[str]] = {}
+    for store in stores:
+        for name in store.scenes():
+            scene = store.scene(name)
+            if not scene.has("points"):
+                continue
+            voxel = scene.part_attrs("points").get("provenance", {}).get("voxel")
+            if not isinstance(voxel, int | float) or voxel <= 0:
+                raise StoreError(
+                    f"{scene.path / 'points'}: no fusion voxel size in the provenance (expected a positive "
+                    f"'voxel', as liftgs-fuse records); found {voxel!r}"
+                )
+            sizes.setdefault(float(voxel), []).append(f"{store.root}:{name}")
+    if not sizes:
+        raise StoreError(f"{', '.join(str(s.root) for s in stores)}: no scene has a points part")
+    if len(sizes) > 1:
+        found = "; ".join(f"{v} m: {', '.join(names[:3])}" for v, names in sorted(sizes.items()))
+        raise StoreError(f"the stores mix fusion voxel sizes ({found}); fuse every scene at one --voxel")
+    return next(iter(sizes))
 
 
 class StoreDataset(SeededStream):
@@ -154,15 +179,7 @@ class Batch:
     refs: list[SampleRef]
 
     def to(self, device: torch.device) -> Batch:
-        return Batch(
-            self.xyz.to(device),
-            self.rgb.to(device),
-            self.offsets,
-            [q.to(device) for q in self.queries],
-            [[v.to(device) for v in views] for views in self.views],
-            self.bank.to(device),
-            self.refs,
-        )
+        return to_device(self, device)
 
 
 def collate(samples: list[Sample]) -> Batch:

@@ -12,7 +12,7 @@ import torch
 
 from schemas.frame import scale_intrinsics
 from schemas.reader import Segments, StoredFrame
-from trainer.objective import View
+from trainer.data.batch import View
 
 
 def make_view(

@@ -2,24 +2,14 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Literal
 
 import torch
 
+from trainer.render.output import RenderOutput
 from trainer.render.projection import project
 
 Backend = Literal["auto", "torch", "gsplat", "dense"]
-
-
-@dataclass
-class RenderOutput:
-    """values [V,H,W,C], alpha [V,H,W,1] (accumulated opacity), depth [V,H,W,1] (expected depth: the
-    alpha-weighted mean z of the composited Gaussians, 0 where nothing was hit)."""
-
-    values: torch.Tensor
-    alpha: torch.Tensor
-    depth: torch.Tensor
 
 
 def gsplat_available() -> bool:
@@ -42,6 +32,8 @@ def render(
     height: int,
     background: torch.Tensor | None = None,
     backend: Backend = "auto",
+    near_plane: float = 0.01,
+    eps2d: float = 0.3,
 ) -> RenderOutput:
     """Splat N Gaussians into V views.
 
@@ -50,6 +42,8 @@ def render(
     K [V,3,3] (pixel centres at integer coordinates), background [C] or None. Differentiable in means,
     quats, scales, opacities and values. `backend`: "torch" (any device), "gsplat" (CUDA), "dense" (the
     reference, O(pixels x Gaussians)), "auto" = gsplat when installed and the tensors are on CUDA.
+    near_plane (metres) culls Gaussians at or behind it; eps2d (px^2) is the 2D low-pass filter of 3DGS
+    (gsplat's names and defaults; every backend gets the same values from here).
     """
     if values.ndim != 2 or values.shape[0] != means.shape[0]:
         raise ValueError(f"values must be [N, C] with N = {means.shape[0]}, got {tuple(values.shape)}")
@@ -59,7 +53,18 @@ def render(
         from trainer.render.gsplat_backend import render_gsplat
 
         return render_gsplat(
-            means, quats, scales, opacities, values, cam_to_world, K, width, height, background
+            means,
+            quats,
+            scales,
+            opacities,
+            values,
+            cam_to_world,
+            K,
+            width,
+            height,
+            background,
+            near_plane=near_plane,
+            eps2d=eps2d,
         )
     V = cam_to_world.shape[0]
     if means.shape[0] == 0:
@@ -68,7 +73,17 @@ def render(
         if background is not None:
             img = img + background.reshape(1, 1, 1, -1)
         return RenderOutput(img, zeros, zeros.clone())
-    proj = project(means, quats, scales, cam_to_world.to(means.dtype), K.to(means.dtype), width, height)
+    proj = project(
+        means,
+        quats,
+        scales,
+        cam_to_world.to(means.dtype),
+        K.to(means.dtype),
+        width,
+        height,
+        near_plane=near_plane,
+        eps2d=eps2d,
+    )
     if backend == "torch":
         from trainer.render.torch_backend import rasterize
     elif backend == "dense":

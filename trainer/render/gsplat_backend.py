@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import torch
 
-from trainer.render.api import RenderOutput
+from trainer.render.output import RenderOutput
 
 CHANNEL_CHUNK = 32
 
@@ -31,6 +31,9 @@ def render_gsplat(
     width: int,
     height: int,
     background: torch.Tensor | None,
+    *,
+    near_plane: float,
+    eps2d: float,
 ) -> RenderOutput:
     """Same shapes as `render`: values [V,H,W,C], alpha [V,H,W,1], expected depth [V,H,W,1]."""
     if not means.is_cuda:
@@ -55,8 +58,8 @@ def render_gsplat(
         Ks,
         width,
         height,
-        near_plane=0.01,
-        eps2d=0.3,
+        near_plane=near_plane,
+        eps2d=eps2d,
         render_mode="RGB+ED",
         backgrounds=None if background is None else background[None].expand(len(viewmats), -1),
         packed=False,

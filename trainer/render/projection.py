@@ -2,8 +2,8 @@
 
 Conventions: OpenCV camera (+x right, +y down, +z forward), `cam_to_world` [V,4,4], intrinsics K [V,3,3]
 with pixel centres at integer coordinates, quaternions (w, x, y, z), scales in metres (not log).
-The Jacobian clamps x/z and y/z slightly beyond the image as gsplat does, and 0.3 px^2 is added to the
-2D covariance (the low-pass filter of 3DGS).
+The Jacobian clamps x/z and y/z slightly beyond the image as gsplat does, and eps2d px^2 is added to the
+2D covariance (the low-pass filter of 3DGS; `render` passes gsplat's 0.3).
 """
 
 from __future__ import annotations
@@ -12,8 +12,6 @@ from dataclasses import dataclass
 
 import torch
 
-EPS2D = 0.3
-NEAR = 0.01
 SIGMA_BOUND = 3.0
 
 
@@ -64,13 +62,17 @@ def project(
     K: torch.Tensor,
     width: int,
     height: int,
+    *,
+    near_plane: float,
+    eps2d: float,
 ) -> Projected:
-    """means [N,3] world, quats [N,4], scales [N,3], cam_to_world [V,4,4], K [V,3,3] -> Projected."""
+    """means [N,3] world, quats [N,4], scales [N,3], cam_to_world [V,4,4], K [V,3,3] -> Projected.
+    Gaussians with camera z <= near_plane (metres) are culled; eps2d px^2 is added to the 2D covariance."""
     world_to_cam = torch.linalg.inv(cam_to_world)
     R, t = world_to_cam[:, :3, :3], world_to_cam[:, :3, 3]
     cam = torch.einsum("vij,nj->vni", R, means) + t[:, None, :]  # [V,N,3]
     x, y, z = cam.unbind(-1)
-    valid = z > NEAR
+    valid = z > near_plane
     zs = torch.where(valid, z, torch.ones_like(z))
     fx, fy = K[:, 0, 0][:, None], K[:, 1, 1][:, None]
     cx, cy = K[:, 0, 2][:, None], K[:, 1, 2][:, None]
@@ -86,9 +88,9 @@ def project(
     )
     cov_cam = R[:, None] @ covariance3d(quats, scales)[None] @ R[:, None].transpose(-1, -2)  # [V,N,3,3]
     cov2d = J @ cov_cam @ J.transpose(-1, -2)
-    a = cov2d[..., 0, 0] + EPS2D
+    a = cov2d[..., 0, 0] + eps2d
     b = cov2d[..., 0, 1]
-    c = cov2d[..., 1, 1] + EPS2D
+    c = cov2d[..., 1, 1] + eps2d
     det = a * c - b * b
     valid = valid & (det > 0)
     det_safe = torch.where(valid, det, torch.ones_like(det))

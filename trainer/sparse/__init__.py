@@ -1,4 +1,4 @@
-"""Sparse 3D convolution for the SpUNet encoder (DESIGN section 7): a pure-torch backend (hashed
+"""Sparse 3D convolution for the SpUNet encoder (docs/DESIGN.md, "Model"): a pure-torch backend (hashed
 coordinates, kernel maps per offset, gather-GEMM-scatter) that runs anywhere and is the test oracle, and
 spconv on CUDA, with one parameter layout."""
 

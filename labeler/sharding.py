@@ -5,6 +5,8 @@ from __future__ import annotations
 import hashlib
 from pathlib import Path
 
+from labeler.scans import ScanError, find_scans
+
 
 def parse_shard(text: str | None) -> tuple[int, int]:
     """ "I/N" (0 <= I < N) -> (I, N); None -> (0, 1)."""
@@ -30,8 +32,6 @@ def scans_in_shard(paths: list[str], layout: str | None, shard: str | None) -> l
     """The scan folders under `paths` (see labeler.scans.find_scans) that belong to `--shard I/N`.
 
     Scene names are the folder names, so two scans with one name are refused (they would share a group)."""
-    from labeler.scans import ScanError, find_scans
-
     spec = parse_shard(shard)
     folders = [f for f in find_scans(list(paths), layout) if in_shard(f.name, spec)]
     names = [f.name for f in folders]

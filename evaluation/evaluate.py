@@ -1,0 +1,104 @@
+"""What `liftgs-eval` computes, as functions: open-vocabulary instance AP over a store's scenes (with the
+ScanNet benchmark's prediction files) and referential-grounding accuracy, from a run folder and a CLIP
+bundle. Errors are ordinary exceptions (RunError, BundleError, StoreError, EvalDataError, CategoryError,
+DeviceError, MeshError)."""
+
+from __future__ import annotations
+
+import json
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+from evaluation.grounding import grounding_accuracy
+from evaluation.instance_ap import average_precision, summarize
+from evaluation.run import EvalDataError, ground_expressions, load_expressions, predict_instances, scene_cloud
+from evaluation.scannet_format import find_mesh, point_for_vertex, read_mesh_vertices, write_predictions
+from inference.query import load_model
+from schemas.categories import ROOM_SURFACES, find_categories
+from schemas.store import Store
+from trainer.devices import resolve_device
+from trainer.text_tower import ClipTextTower
+
+
+def evaluate_instseg(
+    model, clip, store, scenes, categories, classes, out_dir: Path, meshes: Path | None = None
+) -> dict:
+    """AP over the fused points' ground truth; predictions also written in the ScanNet benchmark's format,
+    over mesh vertices when `meshes` holds the scenes' meshes (all found before the first scene runs)."""
+    names = {c: categories[c] for c in classes}
+    mesh_paths = {name: find_mesh(meshes, name) for name in scenes} if meshes else {}
+    per_scene = []
+    for name in scenes:
+        cloud = scene_cloud(store.scene(name))
+        vertex_points = None
+        if name in mesh_paths:
+            vertices = read_mesh_vertices(mesh_paths[name])
+            vertex_points = point_for_vertex(cloud.xyz, vertices, source=str(mesh_paths[name]))
+        predictions = predict_instances(model, clip, cloud, classes, names)
+        write_predictions(out_dir / "scannet_pred", name, predictions, vertex_points)
+        per_scene.append((cloud.gt_instance, cloud.gt_label, predictions))
+    result = summarize(average_precision(per_scene, classes), [names[c] for c in classes])
+    result["scannet_pred"] = {
+        "indexes": "mesh vertices" if meshes else "fused points",
+        "meshes": {name: str(path) for name, path in mesh_paths.items()},
+    }
+    return result
+
+
+def class_ids(table: dict[int, str], classes: list[str] | None) -> list[int]:
+    """The label ids to score: the named classes, or every category but the room surfaces."""
+    if not classes:
+        return sorted(k for k, v in table.items() if v not in ROOM_SURFACES)
+    by_name = {v: k for k, v in table.items()}
+    unknown = [c for c in classes if c not in by_name]
+    if unknown:
+        raise EvalDataError(f"unknown classes {unknown}; known: {sorted(by_name)}")
+    return [by_name[c] for c in classes]
+
+
+def evaluate(
+    ckpt: str | Path,
+    clip_dir: str | Path,
+    store: str | Path,
+    task: str,
+    out: str | Path,
+    *,
+    scenes: list[str] | None = None,
+    categories: str | None = None,
+    classes: list[str] | None = None,
+    refer: str | Path | None = None,
+    meshes: str | Path | None = None,
+    device: str = "auto",
+) -> dict[str, Any]:
+    """Evaluate the run on the store's scenes (default: all with points) for task "instseg" or "refer";
+    writes OUT/<task>.json (and OUT/scannet_pred/ for instseg) and returns its contents."""
+    out_dir = Path(out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    model, meta = load_model(Path(ckpt), resolve_device(device))
+    clip = ClipTextTower(clip_dir)
+    opened = Store.open(store)
+    names = list(scenes or []) or [s for s in opened.scenes() if opened.has_part(s, "points")]
+    if task == "instseg":
+        table = find_categories(opened, names, categories)
+        ids = class_ids(table, classes)
+        mesh_dir = Path(meshes) if meshes else None
+        result = evaluate_instseg(model, clip, opened, names, table, ids, out_dir, mesh_dir)
+    elif task == "refer":
+        if refer is None:
+            raise EvalDataError("--task refer needs --refer FILE (ScanRefer-style JSON)")
+        by_scene = defaultdict(list)
+        for e in load_expressions(Path(refer)):
+            if e.scene in names:
+                by_scene[e.scene].append(e)
+        if not by_scene:
+            raise EvalDataError(f"{refer}: no expressions for the scenes {names}")
+        results = []
+        for name, expressions in sorted(by_scene.items()):
+            results += ground_expressions(model, clip, scene_cloud(opened.scene(name)), expressions)
+        result = grounding_accuracy(results)
+    else:
+        raise ValueError(f"unknown task {task!r}; expected instseg or refer")
+    result = {"task": task, "checkpoint_step": meta["step"], "scenes": names, **result}
+    (out_dir / f"{task}.json").write_text(json.dumps(result, indent=2))
+    return result

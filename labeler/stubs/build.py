@@ -1,0 +1,39 @@
+"""The stub SAM and CLIP bundles for tests, benchmarks and the demo (what `liftgs-stubs` writes).
+
+DIR/sam (official batch-1 decoder), DIR/sam-batched (decoder with a dynamic prompt axis) and DIR/clip
+(image + text towers, per-token text output, tokenizer.json), each with its bundle.json.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict
+from pathlib import Path
+
+from labeler.bundles import ClipImageTower, SamBundle
+from labeler.stubs.clip import CONTEXT, EMBED_DIM, export_clip_stub
+from labeler.stubs.sam import export_sam_stub
+from schemas.bundles import ClipSpec, SamSpec
+
+
+def _write_spec(folder: Path, spec: object) -> None:
+    data = asdict(spec)  # type: ignore[call-overload]
+    data["note"] = "liftgs stub bundle: stands in for a real export, meaningful only on liftgs-synth scenes"
+    (folder / "bundle.json").write_text(json.dumps(data, indent=2) + "\n")
+
+
+def build_stubs(out: Path) -> dict[str, Path]:
+    """Export all stub bundles under `out`, check each opens and validates, return {name: folder}."""
+    out = Path(out)
+    folders = {"sam": out / "sam", "sam-batched": out / "sam-batched", "clip": out / "clip"}
+    for name in ("sam", "sam-batched"):
+        export_sam_stub(folders[name], batched_decoder=name == "sam-batched")
+        _write_spec(folders[name], SamSpec())
+    export_clip_stub(folders["clip"])
+    _write_spec(
+        folders["clip"], ClipSpec(embed_dim=EMBED_DIM, context_length=CONTEXT, token_output="token_embeds")
+    )
+    SamBundle(folders["sam"])
+    SamBundle(folders["sam-batched"])
+    ClipImageTower(folders["clip"])  # the text tower is the trainer side's (its tests open it)
+    return folders

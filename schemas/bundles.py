@@ -1,0 +1,248 @@
+"""The model-bundle contract (docs/DESIGN.md, "Model bundles"): a folder of ONNX exports plus an optional
+`bundle.json`, shared by the labeler (SAM, CLIP image tower) and the trainer side (CLIP text tower).
+
+Everything here is pure: specs, constants, expected signatures and the checks against a model's found
+signature (`TensorInfo` lists). Opening ONNX sessions is each runtime's job (`labeler.bundles`,
+`trainer.text_tower`); schemas never imports onnxruntime.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, TypeVar
+
+SAM_PIXEL_MEAN = (123.675, 116.28, 103.53)
+SAM_PIXEL_STD = (58.395, 57.12, 57.375)
+CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)
+CLIP_STD = (0.26862954, 0.26130258, 0.27577711)
+ONNX_DTYPES = {
+    "tensor(float)": "float32",
+    "tensor(int64)": "int64",
+    "tensor(int32)": "int32",
+    "tensor(float16)": "float16",
+    "tensor(double)": "float64",
+    "tensor(bool)": "bool",
+}
+
+
+class BundleError(Exception):
+    """A bundle that cannot be used; the message names the file and lists expected vs found signatures."""
+
+
+@dataclass(frozen=True)
+class Sig:
+    """Expected tensor: name, rank, dtype ("float32" / "int64")."""
+
+    name: str
+    rank: int
+    dtype: str
+
+    def __str__(self) -> str:
+        return f"{self.name} rank {self.rank} {self.dtype}"
+
+
+@dataclass(frozen=True)
+class TensorInfo:
+    """A found tensor of an ONNX model: name, shape (ints and symbolic axis names), ONNX type string."""
+
+    name: str
+    shape: tuple[Any, ...]
+    type: str
+
+    @property
+    def dtype(self) -> str:
+        return ONNX_DTYPES.get(self.type, self.type)
+
+    def __str__(self) -> str:
+        return f"{self.name} rank {len(self.shape)} {self.dtype} shape {list(self.shape)}"
+
+
+def describe(nodes: list[Any]) -> list[TensorInfo]:
+    """A runtime's tensor descriptions (onnxruntime's NodeArg: .name, .shape, .type) as TensorInfo."""
+    return [TensorInfo(n.name, tuple(n.shape), n.type) for n in nodes]
+
+
+def check_signature(
+    path: Path,
+    found_inputs: list[TensorInfo],
+    found_outputs: list[TensorInfo],
+    inputs: list[Sig],
+    outputs: list[Sig],
+) -> None:
+    """Raise BundleError unless the model at `path` has every expected input and output (name, rank,
+    dtype)."""
+    problems = []
+    for kind, expected, nodes in (("input", inputs, found_inputs), ("output", outputs, found_outputs)):
+        by_name = {n.name: n for n in nodes}
+        for sig in expected:
+            node = by_name.get(sig.name)
+            if node is None:
+                problems.append(f"missing {kind} {sig.name!r}")
+            elif len(node.shape) != sig.rank or node.dtype != sig.dtype:
+                problems.append(
+                    f"{kind} {sig.name!r} is rank {len(node.shape)} {node.dtype}, "
+                    f"expected rank {sig.rank} {sig.dtype}"
+                )
+    if problems:
+        raise BundleError(
+            f"{path}: ONNX signature does not match: {'; '.join(problems)}.\n"
+            f"  expected inputs:  {', '.join(map(str, inputs))}\n"
+            f"  expected outputs: {', '.join(map(str, outputs))}\n"
+            f"  found inputs:     {', '.join(map(str, found_inputs))}\n"
+            f"  found outputs:    {', '.join(map(str, found_outputs))}"
+        )
+
+
+def sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def read_bundle_json(folder: Path) -> dict[str, Any] | None:
+    """folder/bundle.json as a dict, or None when the folder has none."""
+    path = folder / "bundle.json"
+    if not path.exists():
+        return None
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise BundleError(f"{path}: invalid JSON: {exc}") from None
+    if not isinstance(data, dict):
+        raise BundleError(f"{path}: expected a JSON object")
+    return data
+
+
+SpecT = TypeVar("SpecT", "SamSpec", "ClipSpec")
+
+
+def load_spec(folder: Path, spec_type: type[SpecT], what: str) -> tuple[SpecT, bool]:
+    """(the spec of the bundle in `folder`, whether it was inferred: no bundle.json). `what` names the
+    bundle in errors ("SAM", "CLIP")."""
+    if not folder.is_dir():
+        raise BundleError(f"{folder}: {what} bundle folder is missing")
+    data = read_bundle_json(folder)
+    spec = spec_type(**{k: v for k, v in (data or {}).items() if k in spec_type.__dataclass_fields__})
+    expected = spec_type.__dataclass_fields__["kind"].default
+    if spec.kind != expected:
+        raise BundleError(f"{folder / 'bundle.json'}: kind is {spec.kind!r}, expected {expected!r}")
+    return spec, data is None
+
+
+# ---------------------------------------------------------------------------------------------------------
+# SAM (segment-anything's official decoder export; encoder exports in two conventions)
+# ---------------------------------------------------------------------------------------------------------
+SAM_DECODER_INPUTS = [
+    Sig("image_embeddings", 4, "float32"),
+    Sig("point_coords", 3, "float32"),
+    Sig("point_labels", 2, "float32"),
+    Sig("mask_input", 4, "float32"),
+    Sig("has_mask_input", 1, "float32"),
+    Sig("orig_im_size", 1, "float32"),
+]
+SAM_DECODER_OUTPUTS = [
+    Sig("masks", 4, "float32"),
+    Sig("iou_predictions", 2, "float32"),
+    Sig("low_res_masks", 4, "float32"),
+]
+SAM_ENCODER_CONVENTIONS = {
+    # segment-anything style: normalised, padded NCHW batch
+    "image": ([Sig("image", 4, "float32")], [Sig("image_embeddings", 4, "float32")]),
+    # samexporter --use-preprocess: HWC RGB 0-255 with the long side already 1024; the graph normalises, pads
+    "input_image": ([Sig("input_image", 3, "float32")], [Sig("image_embeddings", 4, "float32")]),
+}
+SAM_LOW_RES = 256  # the decoder's low-res mask side ([B,M,256,256] logits)
+
+
+@dataclass
+class SamSpec:
+    """bundle.json of a SAM bundle."""
+
+    kind: str = "sam"
+    encoder: str = "encoder.onnx"
+    decoder: str = "decoder.onnx"
+    encoder_input: str = "image"  # "image" (NCHW normalised) or "input_image" (HWC 0-255)
+    image_size: int = 1024
+    pixel_mean: tuple[float, float, float] = SAM_PIXEL_MEAN
+    pixel_std: tuple[float, float, float] = SAM_PIXEL_STD
+    mask_threshold: float = 0.0
+
+
+def infer_sam_encoder_input(path: Path, first_input: TensorInfo) -> str:
+    """The encoder convention of a bundle without bundle.json, from its first input."""
+    convention = "input_image" if len(first_input.shape) == 3 else "image"
+    if first_input.name != convention:
+        raise BundleError(
+            f"{path}: cannot infer the encoder convention from input "
+            f"{first_input.name!r} rank {len(first_input.shape)}; write a bundle.json"
+        )
+    return convention
+
+
+def check_sam_encoder(
+    spec: SamSpec, path: Path, inputs: list[TensorInfo], outputs: list[TensorInfo], bundle_json: Path
+) -> None:
+    if spec.encoder_input not in SAM_ENCODER_CONVENTIONS:
+        raise BundleError(
+            f"{bundle_json}: encoder_input {spec.encoder_input!r}, expected "
+            f"one of {sorted(SAM_ENCODER_CONVENTIONS)}"
+        )
+    check_signature(path, inputs, outputs, *SAM_ENCODER_CONVENTIONS[spec.encoder_input])
+
+
+# ---------------------------------------------------------------------------------------------------------
+# CLIP (open_clip / OpenAI-style image and text towers, Hugging Face tokenizer.json)
+# ---------------------------------------------------------------------------------------------------------
+@dataclass
+class ClipSpec:
+    """bundle.json of a CLIP bundle."""
+
+    kind: str = "clip"
+    image: str = "image.onnx"
+    text: str = "text.onnx"
+    tokenizer: str = "tokenizer.json"
+    embed_dim: int = 0  # 0 = read from the tower's output
+    image_size: int = 224
+    mean: tuple[float, float, float] = CLIP_MEAN
+    std: tuple[float, float, float] = CLIP_STD
+    context_length: int = 77
+    pad_id: int = 0
+    image_input: str = "image"
+    image_output: str = "image_embeds"
+    text_input: str = "text"
+    text_output: str = "text_embeds"
+    token_output: str = ""  # per-token [B,77,F] output name, "" when the export has none
+
+
+def clip_hashes(folder: Path, spec: ClipSpec) -> dict[str, str]:
+    """SHA-256 of the bundle's three files (the labels' provenance)."""
+    paths = (folder / spec.image, folder / spec.text, folder / spec.tokenizer)
+    return {p.name: sha256(p) for p in paths}
+
+
+def image_tower_signature(spec: ClipSpec) -> tuple[list[Sig], list[Sig]]:
+    """[B,3,S,S] float32 pixels -> [B,F] float32 embeddings."""
+    return [Sig(spec.image_input, 4, "float32")], [Sig(spec.image_output, 2, "float32")]
+
+
+def text_tower_signature(spec: ClipSpec) -> tuple[list[Sig], list[Sig]]:
+    """[B,context] int64 ids -> [B,F] float32 pooled (+ [B,context,F] per token when the export has it)."""
+    outputs = [Sig(spec.text_output, 2, "float32")]
+    if spec.token_output:
+        outputs.append(Sig(spec.token_output, 3, "float32"))
+    return [Sig(spec.text_input, 2, "int64")], outputs
+
+
+def embed_dim_of(spec: ClipSpec, path: Path, pooled: TensorInfo) -> int:
+    """The embedding size: bundle.json's embed_dim, else the static second axis of a pooled output."""
+    if spec.embed_dim:
+        return spec.embed_dim
+    dim = pooled.shape[1]
+    if not isinstance(dim, int):
+        raise BundleError(f"{path}: embedding size is dynamic; set embed_dim in bundle.json")
+    return dim

@@ -1,0 +1,15 @@
+"""The store's errors (schemas.store raises them, schemas.reader too)."""
+
+from __future__ import annotations
+
+
+class StoreError(Exception):
+    """A store that cannot be opened, read or written; the message names the path and the problem."""
+
+
+class StoreVersionError(StoreError):
+    """The store was written with another schema version."""
+
+
+class SceneLockedError(StoreError):
+    """Another process is writing this scene."""

@@ -1,0 +1,162 @@
+"""The house rules of docs/DESIGN.md ("Packages and import rules"), checked over the source tree with an
+AST walk: every import, at module level or inside a function, counts. And every pointer into
+docs/DESIGN.md names a section it has."""
+
+from __future__ import annotations
+
+import ast
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+PACKAGES = ("schemas", "labeler", "trainer", "inference", "evaluation", "pipelines")
+# package -> the project packages it may import (besides itself)
+ALLOWED = {
+    "schemas": set(),
+    "labeler": {"schemas"},
+    "trainer": {"schemas"},
+    "inference": {"schemas", "trainer"},
+    "evaluation": {"schemas", "trainer", "inference"},
+    "pipelines": {"schemas", "labeler", "trainer", "inference", "evaluation"},
+    "benchmarks": {"schemas", "labeler", "trainer", "inference", "evaluation"},
+}
+ONNXRUNTIME_OUTSIDE_LABELER = {"trainer.text_tower"}
+
+
+def module_name(path: Path) -> str:
+    parts = path.relative_to(ROOT).with_suffix("").parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def source_files(folders: tuple[str, ...] = PACKAGES) -> dict[str, Path]:
+    return {module_name(p): p for folder in folders for p in sorted((ROOT / folder).rglob("*.py"))}
+
+
+def imports_of(path: Path, modules: set[str]) -> set[str]:
+    return imports_in(path.read_text(), module_name(path), path.name == "__init__.py", modules)
+
+
+def imports_in(source: str, name: str, is_package: bool, modules: set[str]) -> set[str]:
+    """Every module the source of module `name` imports: project modules by full name (`from pkg import
+    submodule` counts as the submodule), other packages by their top-level name."""
+    tree = ast.parse(source, name)
+    package = name if is_package else name.rpartition(".")[0]
+    found: set[str] = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            found |= {
+                alias.name if alias.name in modules else alias.name.split(".")[0] for alias in node.names
+            }
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = package.split(".")[: len(package.split(".")) - node.level + 1]
+                target = ".".join([*base, node.module] if node.module else base)
+            else:
+                target = node.module or ""
+            if target not in modules:
+                found.add(target.split(".")[0])
+                continue
+            for alias in node.names:
+                sub = f"{target}.{alias.name}"
+                found.add(sub if sub in modules else target)
+    found.discard(name)
+    return found
+
+
+def graph(folders: tuple[str, ...] = PACKAGES) -> dict[str, set[str]]:
+    files = source_files(folders)
+    modules = set(files) | set(source_files())
+    return {name: imports_of(path, modules) for name, path in files.items()}
+
+
+def test_packages_import_only_what_the_rules_allow():
+    problems = []
+    for name, deps in graph((*PACKAGES, "benchmarks")).items():
+        top = name.split(".")[0]
+        for dep in deps:
+            other = dep.split(".")[0]
+            if other in ALLOWED and other != top and other not in ALLOWED[top]:
+                problems.append(f"{name} imports {dep}")
+    assert not problems, problems
+
+
+def test_only_the_labeler_and_the_text_tower_import_onnxruntime():
+    offenders = [
+        name
+        for name, deps in graph().items()
+        if "onnxruntime" in deps
+        and not name.startswith("labeler")
+        and name not in ONNXRUNTIME_OUTSIDE_LABELER
+    ]
+    assert not offenders, offenders
+
+
+def test_nothing_imports_a_cli():
+    deps = graph((*PACKAGES, "benchmarks"))
+    clis = {n for n in deps if n.endswith(".cli") or n.endswith("_cli")}
+    assert {"labeler.cli", "trainer.cli", "inference.cli", "evaluation.cli", "schemas.inspect_cli"} <= clis
+    offenders = [f"{name} imports {d}" for name, ds in deps.items() for d in ds if d in clis]
+    assert not offenders, offenders
+
+
+def test_no_import_cycles():
+    deps = {name: {d for d in ds if d.split(".")[0] in PACKAGES} for name, ds in graph().items()}
+    cycles, state = [], {}
+
+    def visit(node: str, stack: list[str]) -> None:
+        state[node] = "open"
+        for dep in sorted(deps.get(node, ())):
+            if state.get(dep) == "open":
+                cycles.append([*stack[stack.index(dep) :], dep])
+            elif dep not in state:
+                visit(dep, [*stack, dep])
+        state[node] = "done"
+
+    for node in sorted(deps):
+        if node not in state:
+            visit(node, [node])
+    assert not cycles, cycles
+
+
+@pytest.mark.parametrize(
+    ("source", "expected"),
+    [
+        ("from schemas.store import Store\n", {"schemas.store"}),
+        ("from trainer.sparse import spconv_backend\n", {"trainer.sparse.spconv_backend"}),
+        ("def f():\n    from labeler.scans import open_scan\n", {"labeler.scans"}),
+        ("import onnxruntime as ort\n", {"onnxruntime"}),
+        ("from .query import load_model\n", {"inference.query"}),
+    ],
+)
+def test_the_walk_sees_every_kind_of_import(source: str, expected: set[str]):
+    """The checker itself: module-level, function-level, submodule and relative imports are all seen."""
+    assert imports_in(source, "inference.probe", False, set(source_files())) == expected
+
+
+def test_every_pointer_to_the_design_names_one_of_its_sections():
+    headings = [
+        line[3:].strip()
+        for line in (ROOT / "docs" / "DESIGN.md").read_text().splitlines()
+        if line.startswith("## ")
+    ]
+    pointers = []
+    for path in [*source_files((*PACKAGES, "benchmarks", "tests")).values(), ROOT / "README.md"]:
+        text = " ".join(path.read_text().split())  # docstrings wrap
+        for section in re.findall(r'docs/DESIGN\.md[,]? \(?"([^"]+)"', text):
+            pointers.append((path.name, section))
+    assert len(pointers) >= 9
+    missing = [(f, s) for f, s in pointers if not any(h.startswith(s) for h in headings)]
+    assert not missing, (missing, headings)
+
+
+def test_importing_the_trainer_loads_neither_the_labeler_nor_onnxruntime():
+    code = (
+        "import sys, trainer.train, inference.query, evaluation.evaluate\n"
+        "print(sorted(m for m in sys.modules if m.split('.')[0] in ('labeler', 'onnxruntime')))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, check=True)
+    assert out.stdout.strip() == "[]", out.stdout

@@ -1,0 +1,39 @@
+"""Pretraining with render supervision (paper section 3.2) as a training task: samples of chunks and
+target views from the stores (trainer.data.dataset), the rendered objective (trainer.objective), previews
+of the first sample's first view."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from schemas.store import Store
+from trainer.data.dataset import Batch, DataConfig, StoreDataset, collate
+from trainer.model.lift_gs import SampleOutput
+from trainer.objective import LossWeights, sample_loss
+from trainer.preview import preview_panel
+
+
+class PretrainTask:
+    """trainer.task.TrainingTask for render-supervised pretraining on pseudo-labels."""
+
+    init = None
+
+    def __init__(self, stores: list[Store], config: DataConfig):
+        self.stores, self.config = stores, config
+        probe = StoreDataset(stores, config)
+        self.text_dim = int(probe.load(probe.refs[0], 0, 0).queries.shape[1])
+
+    def dataset(self, rank: int, world: int, start: tuple[int, int]) -> StoreDataset:
+        return StoreDataset(self.stores, self.config, rank=rank, world=world, start=start)
+
+    def collate(self, samples: list) -> Batch:
+        return collate(samples)
+
+    def sample_loss(
+        self, out: SampleOutput, batch: Batch, index: int, weights: LossWeights, generator: torch.Generator
+    ) -> dict[str, torch.Tensor]:
+        return sample_loss(out, batch.views[index], batch.bank, weights, generator)
+
+    def preview(self, outs: list[SampleOutput], batch: Batch) -> np.ndarray | None:
+        return preview_panel(outs[0], batch.views[0][0])

@@ -1,0 +1,84 @@
+"""The CLIP text tower of a bundle (tokenizer + text session): what the trainer, queries and evaluation
+need of CLIP. The only module outside the labeler that imports onnxruntime; the bundle contract it
+validates against is `schemas.bundles`."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from schemas.bundles import (
+    BundleError,
+    ClipSpec,
+    check_signature,
+    describe,
+    embed_dim_of,
+    load_spec,
+    text_tower_signature,
+)
+
+
+class ClipTextTower:
+    """Tokenizer and text session of the CLIP bundle in `folder`, validated at open (CPU)."""
+
+    def __init__(self, folder: str | Path, threads: int = 0):
+        # imported here: `import trainer.train` (and a GPU box that only trains) needs neither
+        import onnxruntime as ort
+        from tokenizers import Tokenizer
+
+        self.folder = Path(folder)
+        self.spec, self.inferred = load_spec(self.folder, ClipSpec, "CLIP")
+        self.text_path = self.folder / self.spec.text
+        self.tokenizer_path = self.folder / self.spec.tokenizer
+        if not self.text_path.is_file():
+            raise BundleError(f"{self.text_path}: ONNX file is missing")
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = threads
+        options.log_severity_level = 3
+        try:
+            self.session = ort.InferenceSession(
+                str(self.text_path), sess_options=options, providers=["CPUExecutionProvider"]
+            )
+        except Exception as exc:
+            raise BundleError(f"{self.text_path}: not a loadable ONNX model: {exc}") from None
+        inputs, outputs = describe(self.session.get_inputs()), describe(self.session.get_outputs())
+        if self.inferred:
+            self.spec.text_input = inputs[0].name
+            self.spec.text_output = next((o.name for o in outputs if len(o.shape) == 2), outputs[0].name)
+            self.spec.token_output = next((o.name for o in outputs if len(o.shape) == 3), "")
+        check_signature(self.text_path, inputs, outputs, *text_tower_signature(self.spec))
+        pooled = next(o for o in outputs if o.name == self.spec.text_output)
+        self.spec.embed_dim = embed_dim_of(self.spec, self.text_path, pooled)
+        if not self.tokenizer_path.is_file():
+            raise BundleError(f"{self.tokenizer_path}: tokenizer.json is missing")
+        try:
+            self.tokenizer = Tokenizer.from_file(str(self.tokenizer_path))
+        except Exception as exc:
+            raise BundleError(f"{self.tokenizer_path}: not a Hugging Face tokenizer.json: {exc}") from None
+        self.tokenizer.no_padding()
+        self.tokenizer.no_truncation()
+
+    @property
+    def has_tokens(self) -> bool:
+        return bool(self.spec.token_output)
+
+    def tokenize(self, texts: list[str]) -> np.ndarray:
+        """[B, context_length] int64 ids, truncated (keeping the end token) and padded with pad_id."""
+        n = self.spec.context_length
+        ids = np.full((len(texts), n), self.spec.pad_id, dtype=np.int64)
+        for i, enc in enumerate(self.tokenizer.encode_batch(texts)):
+            row = enc.ids
+            if len(row) > n:
+                row = [*row[: n - 1], row[-1]]
+            ids[i, : len(row)] = row
+        return ids
+
+    def encode_texts(self, texts: list[str]) -> tuple[np.ndarray, np.ndarray | None]:
+        """(pooled [B,F] float32 L2-normalised, per-token [B,context,F] float32 or None when the export has
+        none)."""
+        names = [self.spec.text_output] + ([self.spec.token_output] if self.spec.token_output else [])
+        outs = self.session.run(names, {self.spec.text_input: self.tokenize(texts)})
+        pooled = outs[0].astype(np.float32)
+        pooled = pooled / np.maximum(np.linalg.norm(pooled, axis=-1, keepdims=True), 1e-12)
+        return pooled, (outs[1] if len(outs) > 1 else None)
