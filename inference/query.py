@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from trainer.checkpoint import checkpoint_path, load_state, model_from_state
+from trainer.checkpoint import CheckpointError, checkpoint_path, load_state, model_from_state
 from trainer.model.decoder import Prediction
 from trainer.model.gaussians import Gaussians
 from trainer.model.lift_gs import LiftGS, SampleOutput
@@ -34,9 +34,9 @@ def load_model(run: Path, device: str | torch.device = "cpu") -> tuple[LiftGS, d
         raise RunError(f"{path}: no checkpoint (expected a liftgs-train run folder or a checkpoint.pt)")
     try:
         state = load_state(path, device)
-        model = model_from_state(state)
-    except (KeyError, RuntimeError, OSError) as exc:
-        raise RunError(f"{path}: not a liftgs-train checkpoint: {exc}") from None
+        model = model_from_state(state, path)
+    except CheckpointError as exc:
+        raise RunError(str(exc)) from None
     return model.to(device).eval(), {k: state[k] for k in ("config", "step", "text_dim")}
 
 

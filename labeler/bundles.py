@@ -11,7 +11,6 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import onnxruntime as ort
 
 from schemas.bundles import (
     SAM_DECODER_INPUTS,
@@ -28,8 +27,14 @@ from schemas.bundles import (
     image_tower_signature,
     infer_sam_encoder_input,
     load_spec,
+    no_onnxruntime_telemetry,
     sha256,
 )
+
+no_onnxruntime_telemetry()  # before onnxruntime loads
+import onnxruntime as ort  # noqa: E402
+
+ort.disable_telemetry_events()
 
 
 def check_session(session: ort.InferenceSession, path: Path, inputs: list, outputs: list) -> None:

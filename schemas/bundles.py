@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TypeVar
@@ -26,6 +27,14 @@ ONNX_DTYPES = {
     "tensor(double)": "float64",
     "tensor(bool)": "bool",
 }
+
+
+def no_onnxruntime_telemetry() -> None:
+    """Call before onnxruntime is imported: onnxruntime 1.32 looks up Microsoft's telemetry host
+    (mobile.events.data.microsoft.com) unless ORT_DISABLE_TELEMETRY is set when it loads. liftgs runs on
+    users' private scans and never phones home; the runtimes also call
+    `onnxruntime.disable_telemetry_events()` once it is loaded."""
+    os.environ["ORT_DISABLE_TELEMETRY"] = "1"
 
 
 class BundleError(Exception):

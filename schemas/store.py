@@ -60,6 +60,20 @@ def _check_name(name: str, what: str) -> None:
         raise StoreError(f"invalid {what} name {name!r}: no '/', '~', leading '.' or '__'")
 
 
+STORE_FOLDERS = ("scenes", ".staging", ".locks", "manifests", "manifests/frames")
+
+
+def _refuse_symlinks(root: Path) -> None:
+    """The store writes, renames and deletes inside these folders only: a symlink among them would take
+    those operations outside the store (the root itself may be a symlink)."""
+    for sub in STORE_FOLDERS:
+        if (root / sub).is_symlink():
+            raise StoreError(
+                f"{root / sub}: is a symlink; a store's own folders must be real folders inside it "
+                f"(liftgs never writes or deletes through a link). Replace it with the folder it points to."
+            )
+
+
 def _atomic_write_bytes(path: Path, data: bytes) -> None:
     tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
     with open(tmp, "wb") as f:
@@ -290,6 +304,7 @@ class Store:
             )
         for sub in (".staging", ".locks", "manifests/frames"):
             (root / sub).mkdir(parents=True, exist_ok=True)
+        _refuse_symlinks(root)
         return cls(root)
 
     @property
@@ -388,13 +403,22 @@ class Store:
 
     def _ensure_scene_group(self, scene: str, source_layout: str, source_path: str) -> None:
         target = self.scene_dir(scene)
+        if target.is_symlink():
+            raise StoreError(
+                f"{target}: is a symlink; liftgs writes a scene only into a real folder inside the store"
+            )
         if (target / "zarr.json").exists():
             return
+        if target.exists() or target.is_symlink():
+            # The store makes a scene group with one rename of a complete staging folder, so this is not
+            # the store's: never delete what the store did not create.
+            raise StoreError(
+                f"{target}: exists but is not a liftgs scene group (no zarr.json), so liftgs did not create "
+                "it and will not delete it; move it out of the store's scenes/ folder and rerun"
+            )
         staging = self.root / ".staging" / f"{scene}~group~{uuid.uuid4().hex}"
         group = zarr.open_group(str(staging), mode="w")
         group.attrs[ATTR_KEY] = {"scene": scene, "source_layout": source_layout, "source_path": source_path}
-        if target.exists():  # a folder without zarr.json: debris, never visible as a scene
-            shutil.rmtree(target)
         os.rename(staging, target)
 
     def _install_part(self, scene: str, part: str, staging: Path) -> None:

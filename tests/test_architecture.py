@@ -160,3 +160,19 @@ def test_importing_the_trainer_loads_neither_the_labeler_nor_onnxruntime():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, check=True)
     assert out.stdout.strip() == "[]", out.stdout
+
+
+def test_every_torch_load_is_weights_only():
+    """Checkpoints are untrusted files: torch.load must never unpickle arbitrary objects."""
+    offenders = []
+    for name, path in source_files((*PACKAGES, "benchmarks", "tests")).items():
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Call) and getattr(node.func, "attr", None) == "load":
+                owner = getattr(node.func.value, "id", None)
+                safe = any(
+                    k.arg == "weights_only" and isinstance(k.value, ast.Constant) and k.value.value is True
+                    for k in node.keywords
+                )
+                if owner == "torch" and not safe:
+                    offenders.append(f"{name}:{node.lineno}")
+    assert not offenders, offenders

@@ -108,7 +108,7 @@ def test_point_loss_matches_the_terms_on_a_known_assignment():
 
 
 def test_init_weights_loads_the_pretrained_model(trained_run):
-    state = torch.load(trained_run / "checkpoint.pt", weights_only=False)
+    state = torch.load(trained_run / "checkpoint.pt", weights_only=True)
     model = build_model("small", state["text_dim"])
     init_weights(model, trained_run, state["text_dim"], 0.05)
     for k, v in model.state_dict().items():
@@ -126,7 +126,7 @@ def test_finetune_cli_from_a_pretrained_run(trained_run, labeled_store, stub_bun
         train_main, [*args, "--out", str(tmp_path / "ft"), "--init", str(trained_run)]
     )
     assert result.exit_code == 0, result.output
-    state = torch.load(tmp_path / "ft" / "checkpoint.pt", weights_only=False)
+    state = torch.load(tmp_path / "ft" / "checkpoint.pt", weights_only=True)
     assert state["config"]["finetune"]["init"] == str(trained_run)
     rows = (tmp_path / "ft" / "scalars.csv").read_text().splitlines()
     assert rows[0].split(",")[2:] == ["mask_bce", "dice", "token", "total"] and len(rows) == 3

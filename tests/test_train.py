@@ -221,7 +221,7 @@ def test_torchrun_two_processes_gloo(labeled_store, stub_bundles, tmp_path: Path
     done = subprocess.run(command, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-3000:]
     assert done.stdout.count("trained to step 2") == 1, "rank 0 reports"
-    state = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)
+    state = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=True)
     assert state["world"] == 2 and len(state["generators"]) == 2
     if mode == "render":  # each rank took 2 of the epoch's many (chunk, frame) samples
         assert state["position"] == [0, 2]
@@ -252,7 +252,7 @@ def test_the_encoder_voxelises_at_the_stores_fusion_voxel_size(tmp_path: Path):
 
 
 def test_a_checkpoint_records_the_voxel_size_it_was_trained_at(trained_run):
-    state = torch.load(trained_run / "checkpoint.pt", weights_only=False)
+    state = torch.load(trained_run / "checkpoint.pt", weights_only=True)
     assert state["voxel"] == 0.05
     from inference.query import load_model
 

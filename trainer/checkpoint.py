@@ -8,6 +8,7 @@ voxel size the encoder was trained at.
 from __future__ import annotations
 
 import os
+import pickle
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -50,15 +51,58 @@ def save_atomic(path: Path, state: dict[str, Any]) -> None:
     os.replace(tmp, path)
 
 
-def load_state(path: Path, device: str | torch.device = "cpu") -> dict[str, Any]:
-    """The checkpoint's contents, tensors mapped to `device`."""
-    return torch.load(path, map_location=device, weights_only=False)
+MODEL_KEYS = ("model", "config", "text_dim", "step")  # what a checkpoint needs to answer queries
+RESUME_KEYS = (*MODEL_KEYS, "optimiser", "scheduler", "torch_rng", "generators", "position", "world")
 
 
-def model_from_state(state: dict[str, Any]) -> LiftGS:
-    """The model a checkpoint describes, with its weights."""
-    model = build_model(state["config"]["model"], state["text_dim"], state.get("voxel", DEFAULT_VOXEL))
-    model.load_state_dict(state["model"])
+def load_state(
+    path: Path, device: str | torch.device = "cpu", required: tuple[str, ...] = MODEL_KEYS
+) -> dict[str, Any]:
+    """The checkpoint's contents, tensors mapped to `device`.
+
+    Checkpoints are shared between people, so they are untrusted files: they load with
+    `weights_only=True` (tensors and plain values only; a pickle that would build any other object, and
+    so could run code, is refused before it has any effect). A truncated, empty or foreign file, or one
+    without the `required` keys, is a CheckpointError naming the file."""
+    try:
+        state = torch.load(path, map_location=device, weights_only=True)
+    except pickle.UnpicklingError as exc:
+        raise CheckpointError(
+            f"{path}: refused: it holds Python objects other than tensors and plain values, which could "
+            f"run code when loaded; a liftgs checkpoint never does (torch: {str(exc).splitlines()[0]})"
+        ) from None
+    except Exception as exc:  # torch raises EOFError, RuntimeError, ValueError... for damaged files
+        raise CheckpointError(
+            f"{path}: not a readable checkpoint (empty, truncated or not written by torch.save): "
+            f"{type(exc).__name__}: {exc}"
+        ) from None
+    if not isinstance(state, dict):
+        raise CheckpointError(f"{path}: not a liftgs-train checkpoint (a {type(state).__name__}, not a dict)")
+    missing = [k for k in required if k not in state]
+    if missing or not isinstance(state.get("config"), dict) or "model" not in state["config"]:
+        raise CheckpointError(
+            f"{path}: not a liftgs-train checkpoint: missing {missing or ['config.model']} "
+            f"(found keys {sorted(state)})"
+        )
+    return state
+
+
+def load_weights(model: LiftGS, state: dict[str, Any], path: Path) -> None:
+    """The checkpoint's weights into `model`; weights of another shape are a CheckpointError."""
+    try:
+        model.load_state_dict(state["model"])
+    except (RuntimeError, TypeError, AttributeError) as exc:
+        first = str(exc).splitlines()[0]
+        raise CheckpointError(f"{path}: its weights do not fit the model ({first})") from None
+
+
+def model_from_state(state: dict[str, Any], path: Path) -> LiftGS:
+    """The model a checkpoint (read from `path`) describes, with its weights."""
+    try:
+        model = build_model(state["config"]["model"], state["text_dim"], state.get("voxel", DEFAULT_VOXEL))
+    except (ValueError, TypeError) as exc:
+        raise CheckpointError(f"{path}: {exc}") from None
+    load_weights(model, state, path)
     return model
 
 
@@ -70,9 +114,9 @@ def init_weights(model: LiftGS, source: Path, text_dim: int, voxel: float) -> No
             f"{path}: no checkpoint to initialise from (--init expects a liftgs-train run folder)"
         )
     state = load_state(path)
-    if state.get("text_dim") != text_dim:
+    if state["text_dim"] != text_dim:
         raise ValueError(
-            f"{path}: trained with {state.get('text_dim')}-dim text embeddings, the fine-tuning CLIP bundle "
+            f"{path}: trained with {state['text_dim']}-dim text embeddings, the fine-tuning CLIP bundle "
             f"gives {text_dim}"
         )
     if state.get("voxel", DEFAULT_VOXEL) != voxel:
@@ -80,4 +124,4 @@ def init_weights(model: LiftGS, source: Path, text_dim: int, voxel: float) -> No
             f"{path}: trained on clouds fused at {state.get('voxel', DEFAULT_VOXEL)} m voxels, the "
             f"fine-tuning stores are fused at {voxel} m"
         )
-    model.load_state_dict(state["model"])
+    load_weights(model, state, path)

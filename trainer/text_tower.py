@@ -15,6 +15,7 @@ from schemas.bundles import (
     describe,
     embed_dim_of,
     load_spec,
+    no_onnxruntime_telemetry,
     text_tower_signature,
 )
 
@@ -24,8 +25,11 @@ class ClipTextTower:
 
     def __init__(self, folder: str | Path, threads: int = 0):
         # imported here: `import trainer.train` (and a GPU box that only trains) needs neither
+        no_onnxruntime_telemetry()  # before onnxruntime loads
         import onnxruntime as ort
         from tokenizers import Tokenizer
+
+        ort.disable_telemetry_events()
 
         self.folder = Path(folder)
         self.spec, self.inferred = load_spec(self.folder, ClipSpec, "CLIP")

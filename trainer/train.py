@@ -20,7 +20,15 @@ import torch.distributed as dist
 from tqdm import tqdm
 
 from schemas.store import Store
-from trainer.checkpoint import CHECKPOINT, build_model, init_weights, load_state, save_atomic
+from trainer.checkpoint import (
+    CHECKPOINT,
+    RESUME_KEYS,
+    build_model,
+    init_weights,
+    load_state,
+    load_weights,
+    save_atomic,
+)
 from trainer.config import TrainConfig
 from trainer.data.dataset import voxel_size
 from trainer.devices import resolve_device
@@ -197,8 +205,8 @@ def _train(
     step, position = 0, (0, 0)
     ckpt_path = out_dir / CHECKPOINT
     if resume and ckpt_path.exists():
-        state = load_state(ckpt_path, ranks.device)
-        model.load_state_dict(state["model"])
+        state = load_state(ckpt_path, ranks.device, RESUME_KEYS)
+        load_weights(model, state, ckpt_path)
         optimiser.load_state_dict(state["optimiser"])
         scheduler.load_state_dict(state["scheduler"])
         torch.set_rng_state(state["torch_rng"])
