@@ -56,7 +56,8 @@ bench: setup
 	$(PY) benchmarks/bench_sparse.py
 	$(PY) benchmarks/bench_train.py
 
-# the paper's claims in miniature (zero-shot queries; fine-tuning data scaling), about 40 minutes on 2 cores
+# the paper's claims in miniature (zero-shot on training vs held-out rooms; fine-tuning data scaling), 3 seeds,
+# trained to a plateau: several hours on 2 cores; LEARNING_ARGS="--train-rooms 8 --seeds 1" for less
 bench-learning: setup
 	$(PY) benchmarks/bench_learning.py --out benchmarks/learning.json $(LEARNING_ARGS)
 

@@ -1,25 +1,35 @@
-"""The paper's claims in miniature, on synthetic rooms with ground truth (`make bench-learning`):
+"""The paper's claims in miniature, measured as learning (`make bench-learning`), on synthetic rooms with
+ground truth labeled by the stub SAM/CLIP bundles:
 
-(a) zero-shot text queries ("the red box", one per ground-truth object of the held-out rooms): mean mask
-    IoU after pseudo-label pretraining (render supervision only) against the same model untrained;
-(b) fine-tuning with 3D labels on 10/20/50/100% of the labeled training rooms, from scratch and from the
+(a) zero-shot grounding: pretraining with render supervision only, then "the <colour> <category>" for
+    every object, on training rooms and on held-out rooms side by side: mask IoU, the best slot's IoU
+    (oracle), text sensitivity, box Acc@0.25 / 0.5 (evaluation.zero_shot), and the untrained model;
+(b) fine-tuning with 3D labels on 10/20/50/100% of the training rooms, from scratch and from the
     pretrained model: instance mAP / AP50 and referential-grounding Acc@0.25 / 0.5 on the held-out rooms.
 
-    .venv/bin/python benchmarks/bench_learning.py [--train-scenes 6 --eval-scenes 2 --pretrain-steps 150
-        --finetune-steps 300 --out benchmarks/learning.json]
+Every run is trained to a plateau, not a fixed step count: every --eval-every steps the model is scored on
+a validation room (zero-shot mask IoU for pretraining, mAP + Acc@0.25 for fine-tuning), the best step is
+kept, and training stops after --patience scores without improvement (or at the step cap). Every cell is
+mean ± std over --seeds seeds (model initialisation, data order, augmentation). Rooms vary per seed of the
+generator: layout, sizes, colours drawn from the palette, 3 to 8 objects.
 
-Stub SAM/CLIP bundles stand in for the real models (the stub CLIP knows colour and category words only,
-not relations), everything is seeded; the script prints one table and writes the numbers as JSON. It
-reports what it measures (about 40 minutes on 2 cores).
+    .venv/bin/python benchmarks/bench_learning.py [--train-rooms 24 --heldout-rooms 4 --seeds 3
+        --text-queries --out benchmarks/learning.json]
+
+The defaults take several hours on 2 cores (the script prints its time); smaller settings measure less.
+The stub CLIP knows colour and category words only, not relations, so grounding of "closest to"
+expressions measures the pipeline, not the paper's model.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
@@ -32,7 +42,8 @@ sys.path.insert(0, str(ROOT))
 from evaluation.grounding import grounding_accuracy  # noqa: E402
 from evaluation.instance_ap import average_precision, summarize  # noqa: E402
 from evaluation.run import Expression, ground_expressions, predict_instances  # noqa: E402
-from inference.query import embed_queries, load_model, run_model, select_masks  # noqa: E402
+from evaluation.zero_shot import summarize_zero_shot, zero_shot_queries  # noqa: E402
+from inference.query import load_model  # noqa: E402
 from labeler.bundles import ClipImageTower, SamBundle  # noqa: E402
 from labeler.config import load_label_config  # noqa: E402
 from labeler.fusion.fuse import FuseOptions, fuse_scan  # noqa: E402
@@ -42,54 +53,53 @@ from labeler.scans import open_scan  # noqa: E402
 from labeler.stubs.build import build_stubs  # noqa: E402
 from labeler.synth.refer import REFER_FILE  # noqa: E402
 from labeler.synth.room import CATEGORIES  # noqa: E402
-from labeler.synth.scan import (  # noqa: E402
-    SynthOptions,
-    read_ground_truth,
-    scene_name,
-    write_synthetic_scan,
-)
+from labeler.synth.scan import SynthOptions, read_ground_truth, scene_name, write_synthetic_scan  # noqa: E402
 from schemas.categories import ROOM_SURFACES  # noqa: E402
 from schemas.store import Store  # noqa: E402
 from trainer.checkpoint import build_model  # noqa: E402
+from trainer.config import TrainConfig  # noqa: E402
 from trainer.data.dataset import DataConfig  # noqa: E402
-from trainer.finetune import FinetuneConfig  # noqa: E402
+from trainer.data.labeled import FinetuneConfig  # noqa: E402
+from trainer.model.lift_gs import LiftGS  # noqa: E402
 from trainer.text_tower import ClipTextTower  # noqa: E402
-from trainer.train import TrainConfig, train  # noqa: E402
+from trainer.train import train  # noqa: E402
 
 RATIOS = (0.1, 0.2, 0.5, 1.0)
 CLASSES = [c for c, n in CATEGORIES.items() if n not in ROOM_SURFACES]
+SPLIT_SEEDS = {"train": 0, "val": 500, "heldout": 100}  # room generator seeds start here per split
 
 
 def build_split(
-    work: Path, name: str, seeds: range, sam: SamBundle, clip: ClipImageTower
+    work: Path, name: str, rooms: int, sam: SamBundle, clip: ClipImageTower
 ) -> tuple[Store, list[Path]]:
-    """Synthesize, label (every 2nd frame) and fuse (6-frame windows) the rooms of one split."""
-    opts = SynthOptions(frames=12, width=320, height=240)
-    scans = [write_synthetic_scan(work / "scans" / scene_name(i), i, opts) for i in seeds]
+    """Synthesize, label (every 2nd frame) and fuse (6-frame windows) the rooms of one split; rooms have
+    3 to 8 objects."""
     store = Store.create(work / f"{name}.zarr")
     config = load_label_config(overrides=["amg.points_per_side=16"])
-    for scan in scans:
+    scans = []
+    for seed in range(SPLIT_SEEDS[name], SPLIT_SEEDS[name] + rooms):
+        opts = SynthOptions(frames=12, width=320, height=240, objects=3 + seed % 6)
+        scan = write_synthetic_scan(work / "scans" / scene_name(seed), seed, opts)
         label_scan(open_scan(scan), store, sam, clip, config, frame_stride=2)
         reader = open_scan(scan)
         write_points_part(store, reader, fuse_scan(reader, FuseOptions(window=6)), {"stage": "bench"})
+        scans.append(scan)
     return store, scans
 
 
-def zero_shot_iou(model, clip: ClipTextTower, store: Store, scans: list[Path]) -> float:
-    """Mean IoU over every ground-truth object of its query "the <colour> <category>"."""
-    ious = []
+def zero_shot(model: LiftGS, clip: ClipTextTower, store: Store, scans: list[Path]) -> dict:
+    """ "the <colour> <category>" for every ground-truth object (evaluation.zero_shot's summary)."""
+    results = []
     for scan in scans:
-        cloud = store.scene(scan.name).chunk(0)
         objects = read_ground_truth(scan)["instances"]
-        text = embed_queries(clip, [f"the {o['color']} {o['category']}" for o in objects])
-        answers = select_masks(run_model(model, cloud.xyz, cloud.rgb, text).predictions[-1], text.spans)
-        for o, a in zip(objects, answers, strict=True):
-            target = cloud.gt_instance == o["instance_id"]
-            ious.append((a.mask & target).sum() / max((a.mask | target).sum(), 1))
-    return float(np.mean(ious))
+        queries = [f"the {o['color']} {o['category']}" for o in objects]
+        cloud = store.scene(scan.name).chunk(0)
+        results += zero_shot_queries(model, clip, cloud, queries, [o["instance_id"] for o in objects])
+    return summarize_zero_shot(results)
 
 
-def evaluate(model, clip: ClipTextTower, store: Store, scans: list[Path]) -> dict:
+def finetune_metrics(model: LiftGS, clip: ClipTextTower, store: Store, scans: list[Path]) -> dict:
+    """Instance mAP / AP50 over the category names, Acc@0.25 / 0.5 of the rooms' referring expressions."""
     names = dict(CATEGORIES)
     per_scene, results = [], []
     for scan in scans:
@@ -106,82 +116,187 @@ def evaluate(model, clip: ClipTextTower, store: Store, scans: list[Path]) -> dic
     return {"mAP": inst["mAP"], "AP50": inst["AP50"], "Acc@0.25": acc["Acc@0.25"], "Acc@0.5": acc["Acc@0.5"]}
 
 
+def train_to_plateau(
+    stores: list[Store],
+    run: Path,
+    config: TrainConfig,
+    score: Callable[[LiftGS], float],
+    eval_every: int,
+    patience: int,
+) -> tuple[Path, list[tuple[int, float]]]:
+    """Train in pieces of `eval_every` steps on one schedule (config.steps is the cap), scoring the model
+    after each; returns the best step's checkpoint (RUN/best.pt) and the (step, score) history."""
+    history: list[tuple[int, float]] = []
+    best, bad = -np.inf, 0
+    for until in range(eval_every, config.steps + eval_every, eval_every):
+        first = until == eval_every
+        train(stores, run, config, resume=not first, overwrite=first, progress=False, until=until)
+        value = score(load_model(run)[0])
+        history.append((min(until, config.steps), value))
+        if value > best:
+            best, bad = value, 0
+            shutil.copy(run / "checkpoint.pt", run / "best.pt")
+        else:
+            bad += 1
+        if bad >= patience:
+            break
+    return run / "best.pt", history
+
+
+def mean_std(rows: list[dict], key: str) -> str:
+    values = [r[key] for r in rows if r.get(key) is not None]
+    return f"{np.mean(values):.3f} ± {np.std(values):.3f}" if values else "-"
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--train-scenes", type=int, default=6)
-    parser.add_argument("--eval-scenes", type=int, default=2)
-    parser.add_argument("--pretrain-steps", type=int, default=150)
-    parser.add_argument("--finetune-steps", type=int, default=300)
+    parser.add_argument("--train-rooms", type=int, default=24)
+    parser.add_argument("--heldout-rooms", type=int, default=4)
+    parser.add_argument("--report-train-rooms", type=int, default=4, help="Training rooms scored in (a).")
+    parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--text-queries", action=argparse.BooleanOptionalAction, default=True)
+    parser.add_argument("--max-steps", type=int, default=2000, help="Pretraining step cap.")
+    parser.add_argument("--finetune-max-steps", type=int, default=800)
+    parser.add_argument("--eval-every", type=int, default=100)
+    parser.add_argument("--patience", type=int, default=3)
+    parser.add_argument("--ratios", default=",".join(map(str, RATIOS)))
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "learning.json")
     args = parser.parse_args()
+    ratios = [float(r) for r in args.ratios.split(",") if r]
     start = time.perf_counter()
-    torch.manual_seed(0)
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
         bundles = build_stubs(work / "bundles")
         sam, clip = SamBundle(bundles["sam-batched"]), ClipImageTower(bundles["clip"])
-        text_tower = ClipTextTower(bundles["clip"])
-        train_store, _ = build_split(work, "train", range(args.train_scenes), sam, clip)
-        n = args.train_scenes
-        eval_store, eval_scans = build_split(work, "eval", range(100, 100 + args.eval_scenes), sam, clip)
+        text = ClipTextTower(bundles["clip"])
+        train_store, train_scans = build_split(work, "train", args.train_rooms, sam, clip)
+        val_store, val_scans = build_split(work, "val", 1, sam, clip)
+        held_store, held_scans = build_split(work, "heldout", args.heldout_rooms, sam, clip)
+        reported = train_scans[: args.report_train_rooms]
         print(
-            f"data: {n} training + {args.eval_scenes} held-out rooms in {time.perf_counter() - start:.0f} s"
+            f"data: {args.train_rooms} training, 1 validation and {args.heldout_rooms} held-out rooms in "
+            f"{time.perf_counter() - start:.0f} s",
+            flush=True,
         )
-        text_dim = clip.spec.embed_dim
-        untrained = build_model("small", text_dim).eval()
-        pre = TrainConfig(
-            steps=args.pretrain_steps,
-            checkpoint_every=args.pretrain_steps,
+        base = TrainConfig(
+            steps=args.max_steps,
+            checkpoint_every=args.max_steps,
             preview_every=0,
-            warmup=10,
+            warmup=20,
             lr=1e-3,
+            text_queries=args.text_queries,
             data=DataConfig(width=64, height=48),
         )
-        t0 = time.perf_counter()
-        train([train_store], work / "pretrained", pre, progress=False)
-        pretrain_s = time.perf_counter() - t0
-        pretrained = load_model(work / "pretrained")[0]
-        zero = {
-            "untrained": zero_shot_iou(untrained, text_tower, eval_store, eval_scans),
-            "pretrained": zero_shot_iou(pretrained, text_tower, eval_store, eval_scans),
-        }
-        print(
-            f"(a) zero-shot mean IoU: untrained {zero['untrained']:.3f}, pretrained {zero['pretrained']:.3f}"
-        )
-        rows = []
-        for ratio in RATIOS:
-            for init in ("scratch", "pretrained"):
-                tune = FinetuneConfig(
-                    clip=str(bundles["clip"]),
-                    init=str(work / "pretrained") if init == "pretrained" else None,
-                    data_ratio=ratio,
-                    min_points=20,
+        zero_rows, tune_rows, pretrained = [], [], {}
+        for seed in range(args.seeds):
+            t0 = time.perf_counter()
+            config = replace(base, seed=seed, data=replace(base.data, seed=seed))
+            torch.manual_seed(seed)
+            untrained = build_model(
+                "small", text.spec.embed_dim, FuseOptions().voxel, args.text_queries
+            ).eval()
+            best, history = train_to_plateau(
+                [train_store],
+                work / f"pretrain-{seed}",
+                config,
+                lambda m: zero_shot(m, text, val_store, val_scans)["mask_iou"],
+                args.eval_every,
+                args.patience,
+            )
+            model = load_model(best)[0]
+            pretrained[seed] = best
+            for split, store, scans in (
+                ("train", train_store, reported),
+                ("heldout", held_store, held_scans),
+            ):
+                zero_rows.append(
+                    {
+                        "seed": seed,
+                        "model": "pretrained",
+                        "split": split,
+                        **zero_shot(model, text, store, scans),
+                    }
                 )
-                config = replace(
-                    pre, steps=args.finetune_steps, checkpoint_every=args.finetune_steps, finetune=tune
+                zero_rows.append(
+                    {
+                        "seed": seed,
+                        "model": "untrained",
+                        "split": split,
+                        **zero_shot(untrained, text, store, scans),
+                    }
                 )
-                run = work / f"ft-{ratio}-{init}"
-                train([train_store], run, config, progress=False)
-                metrics = evaluate(load_model(run)[0], text_tower, eval_store, eval_scans)
-                rows.append(
-                    {"ratio": ratio, "scenes": max(1, int(np.ceil(ratio * n))), "init": init, **metrics}
-                )
-                print(
-                    f"  fine-tune {ratio:>4.0%} ({rows[-1]['scenes']} rooms) from {init:10s}: "
-                    + ", ".join(f"{k} {v:.3f}" if v is not None else f"{k} -" for k, v in metrics.items())
-                )
+            best_step = max(history, key=lambda h: h[1])[0]
+            zero_rows[-4]["best_step"] = best_step
+            zero_rows[-4]["history"] = history
+            print(
+                f"seed {seed}: pretrained to step {best_step} of {history[-1][0]} in "
+                f"{time.perf_counter() - t0:.0f} s; held-out IoU {zero_rows[-2]['mask_iou']:.3f}, "
+                f"training-room IoU {zero_rows[-4]['mask_iou']:.3f}",
+                flush=True,
+            )
+        for seed in range(args.seeds):
+            for ratio in ratios:
+                for init in ("scratch", "pretrained"):
+                    tune = FinetuneConfig(
+                        clip=str(bundles["clip"]),
+                        init=str(pretrained[seed]) if init == "pretrained" else None,
+                        data_ratio=ratio,
+                        min_points=20,
+                    )
+                    config = replace(
+                        base,
+                        steps=args.finetune_max_steps,
+                        checkpoint_every=args.finetune_max_steps,
+                        seed=seed,
+                        data=replace(base.data, seed=seed),
+                        finetune=tune,
+                    )
+
+                    def score(m: LiftGS) -> float:
+                        metrics = finetune_metrics(m, text, val_store, val_scans)
+                        return (metrics["mAP"] or 0.0) + (metrics["Acc@0.25"] or 0.0)
+
+                    best, history = train_to_plateau(
+                        [train_store],
+                        work / f"ft-{seed}-{ratio}-{init}",
+                        config,
+                        score,
+                        args.eval_every,
+                        args.patience,
+                    )
+                    metrics = finetune_metrics(load_model(best)[0], text, held_store, held_scans)
+                    tune_rows.append(
+                        {
+                            "seed": seed,
+                            "ratio": ratio,
+                            "init": init,
+                            "best_step": max(history, key=lambda h: h[1])[0],
+                            **metrics,
+                        }
+                    )
+                    print(f"  seed {seed} fine-tune {ratio:.0%} {init}: {metrics}", flush=True)
     total = time.perf_counter() - start
-    print(f"\n(b) fine-tuning ({args.finetune_steps} steps each), held-out rooms:")
+    print(f"\n(a) zero-shot, mean ± std over {args.seeds} seeds (text_queries={args.text_queries}):")
+    print("| model | rooms | mask IoU | best slot IoU | text sensitivity | Acc@0.25 | Acc@0.5 |")
+    print("|---|---|---|---|---|---|---|")
+    for model in ("untrained", "pretrained"):
+        for split in ("train", "heldout"):
+            rows = [r for r in zero_rows if r["model"] == model and r["split"] == split]
+            keys = ("mask_iou", "oracle_iou", "text_sensitivity", "Acc@0.25", "Acc@0.5")
+            print(f"| {model} | {split} | " + " | ".join(mean_std(rows, k) for k in keys) + " |")
+    print("\n(b) fine-tuning, held-out rooms, mean ± std over seeds:")
     print("| data | init | mAP | AP50 | Acc@0.25 | Acc@0.5 |\n|---|---|---|---|---|---|")
-    for r in rows:
-        cells = [f"{r[k]:.3f}" if r[k] is not None else "-" for k in ("mAP", "AP50", "Acc@0.25", "Acc@0.5")]
-        print(f"| {r['ratio']:.0%} ({r['scenes']} rooms) | {r['init']} | " + " | ".join(cells) + " |")
-    print(f"\npretraining {args.pretrain_steps} steps in {pretrain_s:.0f} s; total {total:.0f} s")
+    for ratio in ratios:
+        for init in ("scratch", "pretrained"):
+            rows = [r for r in tune_rows if r["ratio"] == ratio and r["init"] == init]
+            cells = [mean_std(rows, k) for k in ("mAP", "AP50", "Acc@0.25", "Acc@0.5")]
+            print(f"| {ratio:.0%} | {init} | " + " | ".join(cells) + " |")
+    print(f"\ntotal {total:.0f} s")
     args.out.write_text(
         json.dumps(
             {
-                "zero_shot_iou": zero,
-                "finetune": rows,
+                "zero_shot": zero_rows,
+                "finetune": tune_rows,
                 "args": {k: str(v) for k, v in vars(args).items()},
                 "seconds": round(total),
             },

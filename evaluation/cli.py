@@ -18,6 +18,7 @@ import click
 from evaluation.evaluate import evaluate
 from evaluation.run import EvalDataError
 from evaluation.scannet_format import MeshError
+from inference.cleanup import COMPONENT_RADIUS
 from inference.query import RunError
 from schemas.bundles import BundleError
 from schemas.categories import CategoryError
@@ -52,6 +53,13 @@ def _fmt(x: float | None) -> str:
 )
 @click.option("--out", default="eval-out", type=click.Path(file_okay=False), show_default=True)
 @click.option("--device", default="auto", show_default=True, help="auto (CUDA if available), cpu, cuda[:N].")
+@click.option(
+    "--component-radius",
+    type=click.FloatRange(min=0),
+    default=COMPONENT_RADIUS,
+    show_default=True,
+    help="Keep each mask's largest piece of points linked within this many metres (0: keep every fragment).",
+)
 def main(
     ckpt: str,
     clip_dir: str,
@@ -64,6 +72,7 @@ def main(
     meshes: str | None,
     out: str,
     device: str,
+    component_radius: float,
 ) -> None:
     """Evaluate a trained model: open-vocabulary instance AP or referential-grounding accuracy."""
     start = time.perf_counter()
@@ -80,6 +89,7 @@ def main(
             refer=refer_path,
             meshes=meshes,
             device=device,
+            component_radius=component_radius,
         )
     except (RunError, BundleError, StoreError, EvalDataError, CategoryError, DeviceError, MeshError) as exc:
         click.echo(f"liftgs-eval: {exc}", err=True)

@@ -14,6 +14,7 @@ from evaluation.grounding import grounding_accuracy
 from evaluation.instance_ap import average_precision, summarize
 from evaluation.run import EvalDataError, ground_expressions, load_expressions, predict_instances, scene_cloud
 from evaluation.scannet_format import find_mesh, point_for_vertex, read_mesh_vertices, write_predictions
+from inference.cleanup import COMPONENT_RADIUS
 from inference.query import load_model
 from schemas.categories import ROOM_SURFACES, find_categories
 from schemas.store import Store
@@ -22,7 +23,15 @@ from trainer.text_tower import ClipTextTower
 
 
 def evaluate_instseg(
-    model, clip, store, scenes, categories, classes, out_dir: Path, meshes: Path | None = None
+    model,
+    clip,
+    store,
+    scenes,
+    categories,
+    classes,
+    out_dir: Path,
+    meshes: Path | None = None,
+    component_radius: float = COMPONENT_RADIUS,
 ) -> dict:
     """AP over the fused points' ground truth; predictions also written in the ScanNet benchmark's format,
     over mesh vertices when `meshes` holds the scenes' meshes (all found before the first scene runs)."""
@@ -35,7 +44,7 @@ def evaluate_instseg(
         if name in mesh_paths:
             vertices = read_mesh_vertices(mesh_paths[name])
             vertex_points = point_for_vertex(cloud.xyz, vertices, source=str(mesh_paths[name]))
-        predictions = predict_instances(model, clip, cloud, classes, names)
+        predictions = predict_instances(model, clip, cloud, classes, names, component_radius)
         write_predictions(out_dir / "scannet_pred", name, predictions, vertex_points)
         per_scene.append((cloud.gt_instance, cloud.gt_label, predictions))
     result = summarize(average_precision(per_scene, classes), [names[c] for c in classes])
@@ -70,9 +79,11 @@ def evaluate(
     refer: str | Path | None = None,
     meshes: str | Path | None = None,
     device: str = "auto",
+    component_radius: float = COMPONENT_RADIUS,
 ) -> dict[str, Any]:
     """Evaluate the run on the store's scenes (default: all with points) for task "instseg" or "refer";
-    writes OUT/<task>.json (and OUT/scannet_pred/ for instseg) and returns its contents."""
+    writes OUT/<task>.json (and OUT/scannet_pred/ for instseg) and returns its contents. Predicted masks
+    keep their largest piece of points linked within `component_radius` metres (0: every fragment)."""
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
     model, meta = load_model(Path(ckpt), resolve_device(device))
@@ -83,7 +94,7 @@ def evaluate(
         table = find_categories(opened, names, categories)
         ids = class_ids(table, classes)
         mesh_dir = Path(meshes) if meshes else None
-        result = evaluate_instseg(model, clip, opened, names, table, ids, out_dir, mesh_dir)
+        result = evaluate_instseg(model, clip, opened, names, table, ids, out_dir, mesh_dir, component_radius)
     elif task == "refer":
         if refer is None:
             raise EvalDataError("--task refer needs --refer FILE (ScanRefer-style JSON)")
@@ -95,10 +106,17 @@ def evaluate(
             raise EvalDataError(f"{refer}: no expressions for the scenes {names}")
         results = []
         for name, expressions in sorted(by_scene.items()):
-            results += ground_expressions(model, clip, scene_cloud(opened.scene(name)), expressions)
+            cloud = scene_cloud(opened.scene(name))
+            results += ground_expressions(model, clip, cloud, expressions, component_radius=component_radius)
         result = grounding_accuracy(results)
     else:
         raise ValueError(f"unknown task {task!r}; expected instseg or refer")
-    result = {"task": task, "checkpoint_step": meta["step"], "scenes": names, **result}
+    result = {
+        "task": task,
+        "checkpoint_step": meta["step"],
+        "scenes": names,
+        "component_radius": component_radius,
+        **result,
+    }
     (out_dir / f"{task}.json").write_text(json.dumps(result, indent=2))
     return result

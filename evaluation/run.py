@@ -11,14 +11,22 @@ gt_label, from the scans' instance and label images).
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
 from evaluation.grounding import GroundingResult, box_iou, points_box
 from evaluation.instance_ap import InstancePrediction
-from inference.query import decode_queries, embed_queries, encode_cloud, run_model, select_masks
+from inference.cleanup import COMPONENT_RADIUS, largest_component
+from inference.query import (
+    clean_answers,
+    decode_queries,
+    embed_queries,
+    encode_cloud,
+    run_model,
+    select_masks,
+)
 from schemas.reader import Chunk, SceneReader
 from trainer.model.decoder import Prediction
 from trainer.model.lift_gs import LiftGS
@@ -62,11 +70,20 @@ def instance_predictions(
 
 
 def predict_instances(
-    model: LiftGS, clip: ClipTextTower, cloud: Chunk, classes: list[int], names: dict[int, str]
+    model: LiftGS,
+    clip: ClipTextTower,
+    cloud: Chunk,
+    classes: list[int],
+    names: dict[int, str],
+    component_radius: float = COMPONENT_RADIUS,
 ) -> list[InstancePrediction]:
+    """Instance predictions over the cloud's points, each mask cut to its largest connected piece."""
     text = embed_queries(clip, [names[c] for c in classes])
     output = run_model(model, cloud.xyz, cloud.rgb, text)
-    return instance_predictions(output.predictions[-1], classes)
+    return [
+        replace(p, mask=largest_component(cloud.xyz, p.mask, component_radius))
+        for p in instance_predictions(output.predictions[-1], classes)
+    ]
 
 
 @dataclass(frozen=True)
@@ -88,7 +105,12 @@ def load_expressions(path: Path) -> list[Expression]:
 
 
 def ground_expressions(
-    model: LiftGS, clip: ClipTextTower, cloud: Chunk, expressions: list[Expression], group: int = 8
+    model: LiftGS,
+    clip: ClipTextTower,
+    cloud: Chunk,
+    expressions: list[Expression],
+    group: int = 8,
+    component_radius: float = COMPONENT_RADIUS,
 ) -> list[GroundingResult]:
     """Box IoU of each expression's chosen mask with its target, and whether the target's category repeats
     in the scene."""
@@ -100,6 +122,7 @@ def ground_expressions(
         batch = expressions[start : start + group]
         text = embed_queries(clip, [e.description for e in batch])
         answers = select_masks(decode_queries(model, encoded, text).predictions[-1], text.spans)
+        answers = clean_answers(answers, cloud.xyz, component_radius)
         for e, answer in zip(batch, answers, strict=True):
             target = cloud.gt_instance == e.object_id
             if not target.any():

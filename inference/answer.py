@@ -16,8 +16,16 @@ from typing import Any
 import cv2
 import numpy as np
 
+from inference.cleanup import COMPONENT_RADIUS
 from inference.figure import HIGHLIGHT, query_panels
-from inference.query import decode_queries, embed_queries, encode_cloud, load_model, select_masks
+from inference.query import (
+    clean_answers,
+    decode_queries,
+    embed_queries,
+    encode_cloud,
+    load_model,
+    select_masks,
+)
 from schemas.bundles import BundleError
 from schemas.frame import scale_intrinsics
 from schemas.ply import write_ply
@@ -42,9 +50,11 @@ def answer_queries(
     frame: int = 0,
     width: int = 320,
     device: str = "auto",
+    component_radius: float = COMPONENT_RADIUS,
 ) -> dict[str, Any]:
     """Answer `queries` on `scene` with the run's model and write the answers into `out`; returns the
-    contents of answers.json (scene, points, checkpoint_step, latency, answers). Raises RunError,
+    contents of answers.json (scene, points, checkpoint_step, latency, answers). Each mask keeps its
+    largest piece of points linked within `component_radius` metres (0: every fragment). Raises RunError,
     BundleError, StoreError, DeviceError or ValueError before anything is written."""
     t0 = time.perf_counter()
     dev = resolve_device(device)
@@ -67,6 +77,7 @@ def answer_queries(
     t3 = time.perf_counter()
     output = decode_queries(model, encoded, text)
     answers = select_masks(output.predictions[-1], text.spans)  # on the CPU: waits for the GPU
+    answers = clean_answers(answers, cloud.xyz, component_radius)
     t4 = time.perf_counter()
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -107,7 +118,13 @@ def answer_queries(
         "encode_s": round(t3 - t2, 4),
         "decode_s": round(t4 - t3, 4),
     }
-    summary = {"scene": scene, "points": len(cloud.xyz), "checkpoint_step": meta["step"], "latency": latency}
+    summary = {
+        "scene": scene,
+        "points": len(cloud.xyz),
+        "checkpoint_step": meta["step"],
+        "component_radius": component_radius,
+        "latency": latency,
+    }
     report = {**summary, "answers": records}
     (out_dir / "answers.json").write_text(json.dumps(report, indent=2))
     return report

@@ -15,6 +15,7 @@ import sys
 import click
 
 from inference.answer import answer_lines, answer_queries
+from inference.cleanup import COMPONENT_RADIUS
 from inference.query import RunError
 from schemas.bundles import BundleError
 from schemas.store import StoreError
@@ -30,6 +31,13 @@ from schemas.store import StoreError
 @click.option("--frame", type=int, default=0, help="Labeled frame (row) whose pose the figures use.")
 @click.option("--width", type=int, default=320, help="Figure panel width (height follows the frame).")
 @click.option("--device", default="auto", show_default=True, help="auto (CUDA if available), cpu, cuda[:N].")
+@click.option(
+    "--component-radius",
+    type=click.FloatRange(min=0),
+    default=COMPONENT_RADIUS,
+    show_default=True,
+    help="Keep each mask's largest piece of points linked within this many metres (0: keep every fragment).",
+)
 @click.argument("queries", nargs=-1, required=True)
 def main(
     ckpt: str,
@@ -41,6 +49,7 @@ def main(
     frame: int,
     width: int,
     device: str,
+    component_radius: float,
     queries: tuple[str, ...],
 ) -> None:
     """Answer text queries with 3D masks on a scene's point cloud."""
@@ -56,6 +65,7 @@ def main(
             frame=frame,
             width=width,
             device=device,
+            component_radius=component_radius,
         )
     except (RunError, BundleError, StoreError, ValueError) as exc:
         click.echo(f"liftgs-query: {exc}", err=True)

@@ -9,12 +9,13 @@ its correspondence probability summed over the span (paper Figure 2)."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from inference.cleanup import COMPONENT_RADIUS, largest_component
 from trainer.checkpoint import CheckpointError, checkpoint_path, load_state, model_from_state
 from trainer.model.decoder import Prediction
 from trainer.model.gaussians import Gaussians
@@ -91,6 +92,14 @@ def select_masks(
         p = masks[best].detach().cpu().numpy()
         answers.append(QueryAnswer(best, float(score[best]), p, p > threshold))
     return answers
+
+
+def clean_answers(
+    answers: list[QueryAnswer], xyz: np.ndarray, radius: float = COMPONENT_RADIUS
+) -> list[QueryAnswer]:
+    """Each answer's mask cut to its largest connected piece (inference.cleanup); xyz [N,3] the cloud's
+    points. The probabilities stay as the model gave them."""
+    return [replace(a, mask=largest_component(xyz, a.mask, radius)) for a in answers]
 
 
 @dataclass(frozen=True)

@@ -4,7 +4,7 @@
 3. read every scan back through the scan readers, prompt the stub SAM inside each ground-truth object and
 match stub-CLIP crop embeddings against colour words, 4. label every 3rd frame with the stub bundles
 into demo-out/store.zarr (liftgs-label), 5. fuse the depth into 5 cm point chunks in the same store
-(liftgs-fuse) with a PLY per scene, 6. pretrain a small model briefly with render supervision
+(liftgs-fuse) with a PLY per scene, 6. pretrain a small model with render supervision (the CPU settings)
 (liftgs-train), 7. answer text queries on the first room (liftgs-query) and score their masks against
 the ground truth, 8. evaluate instance AP and referential grounding (liftgs-eval), 9. write
 demo-out/REPORT.md with the numbers and pictures.
@@ -21,7 +21,9 @@ import cv2
 import numpy as np
 
 from evaluation.evaluate import evaluate
+from evaluation.zero_shot import summarize_zero_shot, zero_shot_queries
 from inference.answer import answer_lines, answer_queries
+from inference.query import load_model
 from labeler.bundles import ClipImageTower, SamBundle
 from labeler.config import load_label_config
 from labeler.fusion.fuse import FuseOptions, fuse_scan
@@ -34,9 +36,9 @@ from labeler.synth.scan import SynthOptions, read_ground_truth, scene_name, writ
 from schemas.ply import write_ply
 from schemas.store import Store
 from schemas.validate import validate_store
-from trainer.data.dataset import DataConfig
+from trainer.config import cpu_train_config
 from trainer.text_tower import ClipTextTower
-from trainer.train import TrainConfig, train
+from trainer.train import train
 
 
 def interior_point(mask: np.ndarray) -> tuple[float, float]:
@@ -122,7 +124,7 @@ def instance_purity(xyz: np.ndarray, instance: np.ndarray, gt: dict) -> float:
 @click.option("--out", default="demo-out", show_default=True, type=click.Path(file_okay=False))
 @click.option("--scenes", default=2, show_default=True)
 @click.option("--frames", default=12, show_default=True)
-@click.option("--train-steps", default=60, show_default=True)
+@click.option("--train-steps", default=240, show_default=True)
 def main(out: str, scenes: int, frames: int, train_steps: int) -> None:
     """Run the demo into OUT and print a summary."""
     start = time.perf_counter()
@@ -197,7 +199,7 @@ def main(out: str, scenes: int, frames: int, train_steps: int) -> None:
     ]
     for scan in scans:
         reader = open_scan(scan)
-        opts = FuseOptions(window=max(2, frames // 2))
+        opts = FuseOptions()  # whole-room chunks: each sample sees a whole room (4-6 labeled views)
         fused = fuse_scan(reader, opts)
         write_points_part(store, reader, fused, {"stage": "demo"}, overwrite=True)
         write_ply(root / "ply" / f"{scan.name}.ply", fused.chunks[0].xyz, fused.chunks[0].rgb)
@@ -216,14 +218,13 @@ def main(out: str, scenes: int, frames: int, train_steps: int) -> None:
     click.echo(
         f"  store {'valid' if not problems else 'INVALID: ' + '; '.join(problems)}; PLYs in {root / 'ply'}"
     )
-    click.echo(f"[6/9] pretraining a small LIFT-GS briefly with render supervision into {root / 'run'}")
-    train_config = TrainConfig(
-        steps=train_steps,
-        checkpoint_every=train_steps,
-        preview_every=max(1, train_steps // 2),
-        warmup=3,
-        lr=1e-3,
-        data=DataConfig(width=64, height=48),
+    click.echo(
+        f"[6/9] pretraining a small LIFT-GS ({train_steps} steps, the CPU settings) with render supervision "
+        f"into {root / 'run'}"
+    )
+    # the README's recommended CPU settings (trainer/configs/cpu.json): small model, text-seeded queries
+    train_config = cpu_train_config(
+        steps=train_steps, checkpoint_every=train_steps, preview_every=max(1, train_steps // 2)
     )
     run = root / "run"
     losses = train([store], run, train_config, progress=False, overwrite=True)  # demo-out is scratch
@@ -249,31 +250,38 @@ def main(out: str, scenes: int, frames: int, train_steps: int) -> None:
     for line in answer_lines(answers, root / "query"):
         click.echo(line)
     cloud = store.scene(first.name).chunk(0)
+    zero_shot = zero_shot_queries(
+        load_model(run)[0], text_tower, cloud, queries, [o["instance_id"] for o in objects]
+    )
+    summary = summarize_zero_shot(zero_shot)
     lines += [
         "",
         "## Zero-shot text queries (first room)",
         "",
-        "| query | score | points | mask IoU with the object |",
+        "| query | score | points | mask IoU with the object | best slot's IoU | text sensitivity |",
+        "|---|---|---|---|---|---|",
     ]
-    lines.append("|---|---|---|---|")
-    ious = []
-    masks = np.load(root / "query" / "masks.npz")
-    for obj, answer, predicted in zip(objects, answers["answers"], masks["masks"], strict=True):
-        target = cloud.gt_instance == obj["instance_id"]
-        iou = float((predicted & target).sum() / max((predicted | target).sum(), 1))
-        ious.append(iou)
-        lines.append(f"| {answer['query']} | {answer['score']:.3f} | {answer['points']} | {iou:.3f} |")
+    for answer, result in zip(answers["answers"], zero_shot, strict=True):
+        lines.append(
+            f"| {answer['query']} | {answer['score']:.3f} | {answer['points']} | {result.iou:.3f} | "
+            f"{result.oracle_iou:.3f} | {result.sensitivity:.3f} |"
+        )
     latency = answers["latency"]
     lines += [
         "",
-        f"Mean IoU {np.mean(ious):.3f}. Latency: load {latency['load_s']:.2f} s, "
+        f"Mean IoU {summary['mask_iou']:.3f} (best slot {summary['oracle_iou']:.3f}), text sensitivity "
+        f"{summary['text_sensitivity']:.3f} (1 - IoU of a slot's mask with its own text and with another "
+        f"object's), box Acc@0.25 {summary['Acc@0.25']:.2f}. Latency: load {latency['load_s']:.2f} s, "
         f"text tower {latency['text_s']:.3f} s, encode {latency['encode_s']:.3f} s, decode "
-        f"{latency['decode_s']:.3f} s. Input points | 3D mask | "
-        "rendered RGB | rendered mask:",
+        f"{latency['decode_s']:.3f} s. Input points | 3D mask | rendered RGB | rendered mask:",
         "",
         f"![query](query/{max(answers['answers'], key=lambda a: a['points'])['png']})",
     ]
-    click.echo(f"  mean mask IoU of the {len(ious)} queries with their objects: {np.mean(ious):.3f}")
+    click.echo(
+        f"  mean mask IoU of the {len(zero_shot)} queries with their objects: {summary['mask_iou']:.3f} "
+        f"(best slot {summary['oracle_iou']:.3f}); text sensitivity {summary['text_sensitivity']:.3f}; "
+        f"box Acc@0.25 {summary['Acc@0.25']:.2f}"
+    )
     click.echo("[8/9] evaluating instance AP and referential grounding (liftgs-eval)")
     refer = root / "scanrefer.json"
     refer.write_text(
@@ -295,7 +303,7 @@ def main(out: str, scenes: int, frames: int, train_steps: int) -> None:
 
     lines += [
         "",
-        "## Evaluation (zero-shot, after the brief pretraining)",
+        "## Evaluation (zero-shot, after the pretraining: no 3D labels)",
         "",
         "| class | AP | AP50 | AP25 |",
         "|---|---|---|---|",
@@ -313,8 +321,9 @@ def main(out: str, scenes: int, frames: int, train_steps: int) -> None:
             if k in splits
         ],
         "",
-        "Predictions in the ScanNet benchmark's format: `eval/scannet_pred/`. A brief pretraining with "
-        "stub bundles is a smoke run, not a model: the numbers show the pipeline, not LIFT-GS's accuracy.",
+        "Predictions in the ScanNet benchmark's format: `eval/scannet_pred/`. The rooms are the ones the "
+        "model trained on, labeled by stub bundles: the numbers show the pipeline learning, not LIFT-GS's "
+        "accuracy on new scenes (`make bench-learning` measures held-out rooms).",
     ]
     click.echo("[9/9] writing the report")
     lines += ["", f"Total time: {time.perf_counter() - start:.1f} s", ""]

@@ -99,3 +99,35 @@ def test_feature_infonce_hand_value():
     loss = feature_infonce(rendered, torch.tensor([0, 1]), bank)
     expected = (-math.log(math.e / (math.e + 1)) - math.log(math.e**2 / (1 + math.e**2))) / 2
     assert loss.item() == pytest.approx(expected)
+
+
+def test_masked_ssim_is_the_ssim_of_the_windows_inside_the_mask():
+    """Masking out a band of columns equals SSIM of the images cut to the rest (their valid windows)."""
+    rng = np.random.default_rng(4)
+    a = torch.from_numpy(rng.random((2, 24, 32, 3)))
+    b = torch.from_numpy(rng.random((2, 24, 32, 3)))
+    mask = torch.ones(2, 24, 32, dtype=torch.bool)
+    mask[:, :, :9] = False
+    assert ssim(a, b, mask=mask).item() == pytest.approx(ssim(a[:, :, 9:], b[:, :, 9:]).item(), rel=1e-12)
+    assert ssim(a, b, mask=torch.ones_like(mask)).item() == pytest.approx(ssim(a, b).item(), rel=1e-12)
+
+
+def test_text_seeded_slots_take_their_own_tokens_targets():
+    """With text-seeded slots (the last rows, one per token) each target is matched to its token's slot,
+    even where another slot would match it better; with repeated tokens matching is Hungarian again."""
+    from trainer.losses.grounding import dice_loss, mask_bce
+    from trainer.objective import LossWeights, matched_terms
+
+    targets = torch.tensor([[1.0, 1, 0, 0], [0.0, 0, 1, 1]])
+    perfect = 20 * (targets - 0.5)
+    # rows 0-1: learnable slots that fit the targets perfectly; rows 2-3: the slots of tokens 0 and 1
+    logits = torch.cat([perfect, torch.zeros(2, 4)])
+    corr = torch.zeros(4, 3)
+    tokens = torch.tensor([1, 0])  # target 0 is token 1's segment, target 1 token 0's
+    bce, dice, _ = matched_terms(logits, targets, corr, tokens, LossWeights(), text_slots=2)
+    seeded = logits[[3, 2]]
+    assert bce == pytest.approx(float(mask_bce(seeded, targets))) and dice == pytest.approx(
+        float(dice_loss(seeded, targets))
+    )
+    hungarian, _, _ = matched_terms(logits, targets, corr, torch.tensor([0, 0]), LossWeights(), text_slots=2)
+    assert hungarian < 0.01  # repeated tokens: the perfect learnable slots are matched

@@ -89,3 +89,27 @@ def test_decoder_masks_come_from_the_previous_layer():
         dec(feats[:0], torch.randn(2, 64))
     assert all(torch.isfinite(p.masks).all() and torch.isfinite(p.correspondence).all() for p in outs)
     assert (outs[0].correspondence.abs().max() * SMALL_DECODER.temperature) <= 1.0 + 1e-5  # cosine / tau
+
+
+def test_text_seeded_queries_make_masks_depend_on_the_text():
+    """With text_queries each text token seeds one more mask query; that slot's mask follows its text."""
+    from dataclasses import replace
+
+    torch.manual_seed(0)
+    features = torch.randn(200, 32)
+    text, other = torch.randn(3, 64), torch.randn(3, 64)
+    plain = GroundingDecoder(32, SMALL_DECODER)
+    seeded = GroundingDecoder(32, replace(SMALL_DECODER, text_queries=True))
+    assert plain(features, text)[-1].masks.shape == (16, 200)
+    out = seeded(features, text)
+    assert out[-1].masks.shape == (16 + 3, 200) and out[-1].correspondence.shape == (19, 4)
+    again = seeded(features, other)[-1].masks
+    # the text-seeded slots' masks change with their text far more than the learnable slots' masks do
+    seeded_change = (out[-1].masks[16:] - again[16:]).abs().mean()
+    learnable_change = (out[-1].masks[:16] - again[:16]).abs().mean()
+    assert seeded_change > 3 * learnable_change
+    assert set(seeded.state_dict()) - set(plain.state_dict()) == {
+        "text_seed.weight",
+        "text_seed.bias",
+        "seed_embed",
+    }

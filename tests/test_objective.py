@@ -96,3 +96,52 @@ def test_small_model_overfits_one_sample(labeled_store):
     iou = ((probs > 0.5) & targets).sum((1, 2)).float() / ((probs > 0.5) | targets).sum((1, 2)).float()
     assert terms["total"].item() < 0.3 * first
     assert torch.all(iou > 0.8), iou
+
+
+def test_coverage_marks_the_pixels_the_points_reach():
+    from trainer.data.views import coverage
+
+    K = np.array([[20.0, 0, 15.5], [0, 20.0, 11.5], [0, 0, 1]])
+    # three points 2 m ahead: at the principal point, 10 px right, and one behind the camera
+    xyz = np.array([[0.0, 0, 2], [1.0, 0, 2], [0.0, 0, -2]])
+    hit = coverage(xyz, np.eye(4), K, 32, 24, grow=0)
+    assert hit.sum() == 2 and hit[12, 16] and hit[12, 26]  # rint(15.5) = 16, 15.5 + 10 = 25.5 -> 26
+    grown = coverage(xyz, np.eye(4), K, 32, 24, grow=1)
+    assert grown.sum() == 18 and grown[11:14, 15:18].all()
+
+
+def test_pixels_the_chunk_cannot_explain_are_ignored(labeled_store):
+    """Targets where no point of the sample projects carry no gradient: changing them changes no loss."""
+    from dataclasses import replace
+
+    scene = labeled_store.scene("synth0000_00")
+    chunk = scene.chunk(0)
+    view, queries = make_view(
+        scene.frame(0),
+        scene.segments(0),
+        40,
+        30,
+        min_pixels=30,
+        rng=np.random.default_rng(0),
+        points=chunk.xyz,
+    )
+    assert view.valid.all()  # the whole-scene cloud explains every pixel of its own frame
+    half = view.valid.clone()
+    half[:, :20] = False
+    view = replace(view, valid=half)
+    changed = replace(
+        view,
+        image=torch.where(half[..., None], view.image, 1.0 - view.image),
+        masks=torch.where(half[None], view.masks, ~view.masks),
+        pixel_segment=torch.where(half, view.pixel_segment, -1),
+    )
+    torch.manual_seed(0)
+    model = LiftGS(small_config(queries.shape[1]))
+    out = model(
+        torch.from_numpy(chunk.xyz), torch.from_numpy(chunk.rgb), torch.tensor([0, len(chunk.xyz)]), [queries]
+    )[0]
+    weights = LossWeights(pixels=300)
+    a = sample_loss(out, [view], queries, weights, torch.Generator().manual_seed(1))
+    b = sample_loss(out, [changed], queries, weights, torch.Generator().manual_seed(1))
+    for key in a:
+        assert torch.equal(a[key], b[key]), key

@@ -143,3 +143,24 @@ def test_eval_cli_instseg_and_refer(run_args, labeled_store, tmp_path: Path):
     if not torch.cuda.is_available():
         no_gpu = CliRunner().invoke(eval_main, [*args, "--task", "instseg", "--device", "cuda:0"])
         assert no_gpu.exit_code == 2 and "use --device cpu" in no_gpu.output, no_gpu.output
+
+
+def test_zero_shot_metrics_on_a_trained_model(trained_run, stub_bundles, labeled_store, synth_scan):
+    from evaluation.zero_shot import summarize_zero_shot, zero_shot_queries
+    from labeler.synth.scan import read_ground_truth
+
+    model = load_model(trained_run)[0]
+    clip = ClipTextTower(stub_bundles["clip"])
+    cloud = labeled_store.scene(synth_scan.name).chunk(0)
+    objects = read_ground_truth(synth_scan)["instances"]
+    queries = [f"the {o['color']} {o['category']}" for o in objects]
+    results = zero_shot_queries(model, clip, cloud, queries, [o["instance_id"] for o in objects])
+    assert len(results) == len(objects)
+    for r in results:
+        assert 0 <= r.iou <= 1 and 0 <= r.sensitivity <= 1 and 0 <= r.box_iou <= 1
+        assert r.oracle_iou >= r.iou  # the chosen slot is one of those the oracle picks from
+    summary = summarize_zero_shot(results)
+    assert summary["queries"] == len(objects) and 0 <= summary["Acc@0.5"] <= summary["Acc@0.25"] <= 1
+    # the same query repeated for every object: rotating the texts changes nothing, so sensitivity is 0
+    same = zero_shot_queries(model, clip, cloud, [queries[0]] * 3, [objects[0]["instance_id"]] * 3)
+    assert all(r.sensitivity == 0.0 for r in same)

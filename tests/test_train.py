@@ -39,6 +39,16 @@ def test_resume_continues_exactly(labeled_store, tmp_path: Path):
     assert rows[0].startswith("step,lr,") and len(rows) == 5
 
 
+def test_training_in_pieces_with_until_equals_one_run(labeled_store, tmp_path: Path):
+    """Early stopping trains in pieces (`until`) on one schedule: the pieces equal one uninterrupted run."""
+    config = TrainConfig(steps=4, checkpoint_every=4, warmup=1, lr=1e-3, data=DATA)
+    straight = train([labeled_store], tmp_path / "a", config, progress=False)
+    first = train([labeled_store], tmp_path / "b", config, progress=False, until=2)
+    assert torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=True)["step"] == 2
+    rest = train([labeled_store], tmp_path / "b", config, resume=True, progress=False, until=10)
+    assert first + rest == straight
+
+
 @pytest.mark.slow  # about 2 minutes on 2 cores
 def test_loss_falls(labeled_store, tmp_path: Path):
     config = TrainConfig(steps=30, checkpoint_every=30, warmup=3, lr=1e-3, data=DATA)

@@ -26,16 +26,19 @@ class CheckpointError(ValueError):
     """A checkpoint that cannot be used; the message names the file."""
 
 
-def build_model(name: str, text_dim: int, voxel: float = DEFAULT_VOXEL) -> LiftGS:
+def build_model(name: str, text_dim: int, voxel: float = DEFAULT_VOXEL, text_queries: bool = False) -> LiftGS:
     """A fresh model: "small" (CPU) or "paper" (appendix A.1), for `text_dim`-dim text tokens, encoding
-    points at `voxel` metres (the store's fusion voxel size)."""
+    points at `voxel` metres (the store's fusion voxel size); `text_queries` adds the decoder's
+    text-seeded mask queries (trainer.model.decoder)."""
     if name == "small":
         config = small_config(text_dim)
     elif name == "paper":
         config = ModelConfig(decoder=DecoderConfig(text_dim=text_dim), feature_dim=text_dim)
     else:
         raise ValueError(f"unknown model {name!r}; expected 'small' or 'paper'")
-    return LiftGS(replace(config, encoder=replace(config.encoder, voxel=voxel)))
+    encoder = replace(config.encoder, voxel=voxel)
+    decoder = replace(config.decoder, text_queries=text_queries)
+    return LiftGS(replace(config, encoder=encoder, decoder=decoder))
 
 
 def checkpoint_path(run: Path) -> Path:
@@ -99,7 +102,12 @@ def load_weights(model: LiftGS, state: dict[str, Any], path: Path) -> None:
 def model_from_state(state: dict[str, Any], path: Path) -> LiftGS:
     """The model a checkpoint (read from `path`) describes, with its weights."""
     try:
-        model = build_model(state["config"]["model"], state["text_dim"], state.get("voxel", DEFAULT_VOXEL))
+        model = build_model(
+            state["config"]["model"],
+            state["text_dim"],
+            state.get("voxel", DEFAULT_VOXEL),
+            bool(state["config"].get("text_queries", False)),
+        )
     except (ValueError, TypeError) as exc:
         raise CheckpointError(f"{path}: {exc}") from None
     load_weights(model, state, path)

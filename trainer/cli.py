@@ -32,6 +32,11 @@ from trainer.train import TrainingDivergedError, train
 @click.option("--steps", type=int, default=None, help="Total steps (overrides the config).")
 @click.option("--model", type=click.Choice(["small", "paper"]), default=None, help="Model size.")
 @click.option("--batch-size", type=int, default=None, help="Samples per step and rank.")
+@click.option(
+    "--text-queries/--no-text-queries",
+    default=None,
+    help="Seed one extra mask query from each text token (off: the paper's decoder; README 'Training').",
+)
 @click.option("--device", default=None, help="auto (CUDA when available), cpu, cuda, cuda:N.")
 @click.option("--resume", is_flag=True, help="Continue from RUN/checkpoint.pt exactly.")
 @click.option(
@@ -51,6 +56,7 @@ def main(
     steps: int | None,
     model: str | None,
     batch_size: int | None,
+    text_queries: bool | None,
     device: str | None,
     resume: bool,
     overwrite: bool,
@@ -68,7 +74,13 @@ def main(
         config = load_train_config(config_path)
     except ValueError as exc:
         raise click.BadParameter(str(exc), param_hint="--config") from None
-    overrides = {"steps": steps, "model": model, "batch_size": batch_size, "device": device}
+    overrides = {
+        "steps": steps,
+        "model": model,
+        "batch_size": batch_size,
+        "text_queries": text_queries,
+        "device": device,
+    }
     config = replace(config, **{k: v for k, v in overrides.items() if v is not None})
     if finetune or config.finetune is not None:
         tune = config.finetune or FinetuneConfig()

@@ -1,10 +1,13 @@
 """liftgs-train's settings: `TrainConfig` (loop, model, data, losses, fine-tuning) and reading it from a
-JSON file of overrides."""
+JSON file of overrides. The defaults are the paper's (for GPUs: 76k steps at lr 1e-4); CPU_CONFIG
+(trainer/configs/cpu.json) is what a CPU run should use: the small model with text-seeded queries,
+lr 1e-3, 20 warmup steps, 64x48 renders."""
 
 from __future__ import annotations
 
 import json
 from dataclasses import dataclass, field, fields, replace
+from importlib import resources
 from pathlib import Path
 
 from trainer.data.augment import AugmentConfig
@@ -28,6 +31,7 @@ class TrainConfig:
     device: str = "auto"  # "auto" (CUDA when available), "cpu", "cuda", "cuda:1", ...
     amp: bool = True  # bf16 autocast of the model's forward pass on CUDA (losses in float32)
     model: str = "small"  # "small" (CPU) or "paper"
+    text_queries: bool = False  # text-seeded mask queries in the decoder (off: the paper's decoder)
     seed: int = 0
     data: DataConfig = field(default_factory=DataConfig)
     losses: LossWeights = field(default_factory=LossWeights)
@@ -73,3 +77,11 @@ def _data_config(settings: dict) -> DataConfig:
             augment["scale"] = tuple(augment["scale"])
         settings["augment"] = AugmentConfig(**augment)
     return DataConfig(**settings)
+
+
+CPU_CONFIG = resources.files("trainer").joinpath("configs/cpu.json")
+
+
+def cpu_train_config(**overrides: object) -> TrainConfig:
+    """The recommended CPU settings (trainer/configs/cpu.json), then `overrides` (steps, data...)."""
+    return replace(load_train_config(str(CPU_CONFIG)), **overrides)  # type: ignore[arg-type]

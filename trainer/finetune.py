@@ -35,7 +35,9 @@ def point_loss(
     t = targets[:, pts].float()
     bce_sum = dice_sum = token_sum = out.predictions[0].masks.sum() * 0.0
     for pred in out.predictions:
-        bce, dice, token = matched_terms(pred.masks[:, pts], t, pred.correspondence, target_tokens, weights)
+        bce, dice, token = matched_terms(
+            pred.masks[:, pts], t, pred.correspondence, target_tokens, weights, pred.text_slots
+        )
         bce_sum, dice_sum, token_sum = bce_sum + bce, dice_sum + dice, token_sum + token
     layers = len(out.predictions)
     terms = {

@@ -37,11 +37,19 @@ def matched_terms(
     correspondence: torch.Tensor,
     tokens: torch.Tensor,
     weights: LossWeights,
+    text_slots: int = 0,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """One decoder layer against its targets: Hungarian matching, then (mask BCE, dice, soft-token CE),
     unweighted. logits [m,P] mask logits at the P sampled pixels or points, targets [S,P] float,
-    correspondence [m,T+1] logits, tokens [S] int64 token of each target."""
-    if len(targets):
+    correspondence [m,T+1] logits, tokens [S] int64 token of each target. With text-seeded slots (the
+    last `text_slots` rows, one per token) and one target per token, each target takes its token's slot
+    instead of a Hungarian match: a mask then has to come from its text (trainer.model.decoder)."""
+    if len(targets) and text_slots and len(torch.unique(tokens)) == len(tokens):
+        cols_t = torch.arange(len(targets), device=logits.device)
+        rows_t = (len(logits) - text_slots + tokens).to(logits.device)
+        bce, dice = mask_bce(logits[rows_t], targets), dice_loss(logits[rows_t], targets)
+        matched_tokens = tokens
+    elif len(targets):
         rows, cols = hungarian_match(match_cost(logits, targets, correspondence, tokens, weights.match))
         rows_t, cols_t = torch.from_numpy(rows).to(logits.device), torch.from_numpy(cols).to(logits.device)
         bce, dice = mask_bce(logits[rows_t], targets[cols_t]), dice_loss(logits[rows_t], targets[cols_t])
@@ -88,12 +96,15 @@ def sample_loss(
     bce_sum, dice_sum, token_sum = zero, zero, zero
     for v, view in enumerate(views):
         flat = rendered[v].reshape(h * w, -1)
-        pix = torch.randperm(h * w, generator=generator)[: weights.pixels].to(rendered.device)
+        # pixels the sample's points can explain; the others carry no gradient, only a constant
+        candidates = torch.nonzero(view.valid.reshape(-1).cpu()).squeeze(1)
+        pix = candidates[torch.randperm(len(candidates), generator=generator)[: weights.pixels]]
+        pix = pix.to(rendered.device)
         targets = view.masks.reshape(len(view.masks), -1)[:, pix].float()  # [S,P]
         for layer, pred in enumerate(layers):
             prob = flat[pix, layer * m : (layer + 1) * m].T.clamp(1e-6, 1 - 1e-6)  # [m,P]
             bce, dice, token = matched_terms(
-                torch.logit(prob), targets, pred.correspondence, view.tokens, weights
+                torch.logit(prob), targets, pred.correspondence, view.tokens, weights, pred.text_slots
             )
             bce_sum, dice_sum, token_sum = bce_sum + bce, dice_sum + dice, token_sum + token
     n = len(views) * len(layers)
@@ -102,12 +113,14 @@ def sample_loss(
     terms["token"] = weights.token * token_sum / n
     if weights.rgb:
         terms["rgb"] = weights.rgb * rgb_loss(
-            rendered[..., n_mask : n_mask + 3], torch.stack([v.image for v in views])
+            rendered[..., n_mask : n_mask + 3],
+            torch.stack([v.image for v in views]),
+            mask=torch.stack([v.valid for v in views]),
         )
     if weights.feature and len(bank):
         feats = rendered[..., n_mask + 3 :].reshape(-1, bank.shape[1])
         seg = torch.cat([v.pixel_segment.reshape(-1) for v in views])
-        keep = seg >= 0
+        keep = (seg >= 0) & torch.cat([v.valid.reshape(-1) for v in views])
         terms["feature"] = weights.feature * feature_infonce(feats[keep], seg[keep], bank)
     terms["total"] = sum(terms.values())
     return terms

@@ -160,11 +160,13 @@ def train(
     resume: bool = False,
     progress: bool = True,
     overwrite: bool = False,
+    until: int | None = None,
 ) -> list[float]:
     """Train for config.steps steps (counting those before a resume); returns this run's total losses
     (averaged over ranks). A run folder that already holds a checkpoint is continued with `resume`,
     started again with `overwrite`, and otherwise refused (RunExistsError), so a trained model is never
-    replaced by accident."""
+    replaced by accident. `until` stops (with a checkpoint) at that step of the same schedule: training
+    in pieces with validation in between (early stopping) gives the run an uninterrupted one would."""
     existing = Path(out_dir) / CHECKPOINT
     if existing.exists() and not (resume or overwrite):
         raise RunExistsError(
@@ -181,7 +183,7 @@ def train(
         # deterministic algorithms are on; with them, CPU runs and resumed runs repeat bit for bit.
         torch.use_deterministic_algorithms(True, warn_only=True)
     try:
-        return _train(stores, out_dir, config, resume, progress, ranks)
+        return _train(stores, out_dir, config, resume, progress, ranks, until)
     finally:
         torch.use_deterministic_algorithms(previous[0], warn_only=previous[1])
         if ranks.owns_group:
@@ -189,14 +191,20 @@ def train(
 
 
 def _train(
-    stores: list[Store], out_dir: Path, config: TrainConfig, resume: bool, progress: bool, ranks: Ranks
+    stores: list[Store],
+    out_dir: Path,
+    config: TrainConfig,
+    resume: bool,
+    progress: bool,
+    ranks: Ranks,
+    until: int | None,
 ) -> list[float]:
     out_dir.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(config.seed)
     voxel = voxel_size(stores)  # the encoder voxelises at the size the clouds were fused at
     task = make_task(stores, config)
     text_dim = task.text_dim
-    model = build_model(config.model, text_dim, voxel).to(ranks.device)
+    model = build_model(config.model, text_dim, voxel, config.text_queries).to(ranks.device)
     optimiser = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     scheduler = torch.optim.lr_scheduler.LambdaLR(
         optimiser, lambda s: lr_factor(s, config.warmup, config.steps)
@@ -238,7 +246,8 @@ def _train(
     )
     start, seen = time.perf_counter(), 0
     try:
-        while step < config.steps:
+        stop = config.steps if until is None else min(until, config.steps)
+        while step < stop:
             items: list = []
             for _ in range(config.batch_size):
                 position, sample = next(samples)
@@ -283,7 +292,7 @@ def _train(
                     panel = task.preview(outs, batch)
                     if panel is not None:
                         write_preview(out_dir / "previews" / f"step_{step:06d}.png", panel)
-            if step % config.checkpoint_every == 0 or step == config.steps:
+            if step % config.checkpoint_every == 0 or step == stop:
                 _checkpoint(
                     ckpt_path,
                     model,

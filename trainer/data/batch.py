@@ -38,7 +38,8 @@ def to_device(batch: T, device: torch.device) -> T:
 class View:
     """A target view: image [H,W,3] float 0-1, cam_to_world [4,4], K [3,3] at (W,H), segment masks [S,H,W]
     bool of the sampled segments, their query-token indices [S] int64, the per-pixel segment row into
-    `bank` for the feature loss [H,W] int64 (-1 = none)."""
+    `bank` for the feature loss [H,W] int64 (-1 = none), and valid [H,W] bool: the pixels the sample's
+    points can explain (some point projects there); the losses ignore the others."""
 
     image: torch.Tensor
     cam_to_world: torch.Tensor
@@ -46,3 +47,4 @@ class View:
     masks: torch.Tensor
     tokens: torch.Tensor
     pixel_segment: torch.Tensor
+    valid: torch.Tensor

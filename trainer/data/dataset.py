@@ -153,6 +153,7 @@ class StoreDataset(SeededStream):
                 min_pixels=config.segment_min_pixels,
                 first_token=sum(len(q) for q in queries),
                 rng=rng,
+                points=chunk.xyz,
             )
             views.append(view)
             queries.append(features)

@@ -25,9 +25,12 @@ def make_view(
     min_pixels: int = 1024,
     first_token: int = 0,
     rng: np.random.Generator,
+    points: np.ndarray | None = None,
 ) -> tuple[View, torch.Tensor]:
     """-> (View at width x height, query features [S,F] float32 of its sampled segments). The segments
-    become query tokens first_token .. first_token + S - 1 (several views share one query list)."""
+    become query tokens first_token .. first_token + S - 1 (several views share one query list).
+    points [P,3] world metres: the sample's cloud; pixels none of them reaches are marked invalid (a
+    window chunk does not cover every pixel of a frame that sees it); None: every pixel is valid."""
     h0, w0 = frame.color.shape[:2]
     image = cv2.resize(frame.color, (width, height), interpolation=cv2.INTER_AREA).astype(np.float32) / 255.0
     semantics = cv2.resize(frame.semantics, (width, height), interpolation=cv2.INTER_NEAREST)
@@ -46,8 +49,32 @@ def make_view(
         masks=torch.from_numpy(masks),
         tokens=first_token + torch.arange(len(chosen)),
         pixel_segment=torch.from_numpy(pixel_segment),
+        valid=torch.from_numpy(
+            np.ones((height, width), bool)
+            if points is None
+            else coverage(points, frame.cam_to_world, K, width, height)
+        ),
     )
     return view, torch.from_numpy(segments.features[chosen].astype(np.float32))
+
+
+def coverage(
+    xyz: np.ndarray, cam_to_world: np.ndarray, K: np.ndarray, width: int, height: int, grow: int = 1
+) -> np.ndarray:
+    """[H,W] bool: pixels some point of xyz [P,3] projects to (in front of the camera), grown by `grow`
+    pixels (a point's Gaussian covers about its voxel). K [3,3] at (width, height), integer pixel centres."""
+    world_to_cam = np.linalg.inv(cam_to_world)
+    cam = xyz @ world_to_cam[:3, :3].T + world_to_cam[:3, 3]
+    front = cam[:, 2] > 0.05
+    z = cam[front, 2]
+    u = np.rint(K[0, 0] * cam[front, 0] / z + K[0, 2]).astype(np.int64)
+    v = np.rint(K[1, 1] * cam[front, 1] / z + K[1, 2]).astype(np.int64)
+    inside = (u >= 0) & (u < width) & (v >= 0) & (v < height)
+    hit = np.zeros((height, width), np.uint8)
+    hit[v[inside], u[inside]] = 1
+    if grow > 0:
+        hit = cv2.dilate(hit, np.ones((2 * grow + 1, 2 * grow + 1), np.uint8))
+    return hit.astype(bool)
 
 
 def points_in_view(xyz: np.ndarray, view: View, margin: float = 0.1) -> np.ndarray:

@@ -41,7 +41,8 @@ class SampleOutput:
             *(t.float() for t in (g.means, g.quats, g.scales, g.opacities, g.rgb, g.features))
         )
         return SampleOutput(
-            gaussians, [Prediction(p.masks.float(), p.correspondence.float()) for p in self.predictions]
+            gaussians,
+            [Prediction(p.masks.float(), p.correspondence.float(), p.text_slots) for p in self.predictions],
         )
 
 

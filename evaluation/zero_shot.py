@@ -1,0 +1,93 @@
+"""Zero-shot grounding measured on scenes with ground truth: for each object a text query (e.g. "the red
+box"), the mask the model answers with, the best mask among all its slots (the oracle: what a perfect
+choice of slot would give; masks cleaned alike), and text sensitivity.
+
+Text sensitivity is 1 - IoU between the mask a query's chosen slot predicts with the query's own text and
+the mask the same slot predicts when the scene's queries are rotated by one (each slot is decoded with
+another object's text). 0: the slot's mask ignores the text (slot identity alone decides it, and a fixed
+colour -> slot table learned on the training rooms is wrong on new ones); 1: the mask follows the text
+entirely.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from evaluation.grounding import box_iou, points_box
+from inference.cleanup import COMPONENT_RADIUS, largest_component
+from inference.query import clean_answers, decode_queries, embed_queries, encode_cloud, select_masks
+from schemas.reader import Chunk
+from trainer.model.lift_gs import LiftGS
+from trainer.text_tower import ClipTextTower
+
+
+@dataclass(frozen=True)
+class ZeroShotResult:
+    """Per query: mask IoU with its object, best IoU over every slot, text sensitivity, box IoU."""
+
+    iou: float
+    oracle_iou: float
+    sensitivity: float
+    box_iou: float
+
+
+def _iou(a: np.ndarray, b: np.ndarray, empty: float = 0.0) -> float:
+    """IoU of two bool masks; `empty` when both are empty."""
+    union = (a | b).sum()
+    return float((a & b).sum() / union) if union else empty
+
+
+def zero_shot_queries(
+    model: LiftGS,
+    clip: ClipTextTower,
+    cloud: Chunk,
+    queries: list[str],
+    instance_ids: list[int],
+    component_radius: float = COMPONENT_RADIUS,
+) -> list[ZeroShotResult]:
+    """Each query against its object (instance id in cloud.gt_instance), the cloud encoded once."""
+    encoded = encode_cloud(model, cloud.xyz, cloud.rgb)
+    text = embed_queries(clip, queries)
+    prediction = decode_queries(model, encoded, text).predictions[-1]
+    answers = clean_answers(select_masks(prediction, text.spans), cloud.xyz, component_radius)
+    all_masks = prediction.masks.sigmoid().cpu().numpy() > 0.5  # [m', N] every slot
+    rolled = queries[1:] + queries[:1]
+    other = decode_queries(model, encoded, embed_queries(clip, rolled)).predictions[-1]
+    other_masks = other.masks.sigmoid().cpu().numpy() > 0.5
+    cleaned = [largest_component(cloud.xyz, m, component_radius) for m in all_masks]
+    out = []
+    for answer, instance in zip(answers, instance_ids, strict=True):
+        target = cloud.gt_instance == instance
+        raw = all_masks[answer.mask_index]
+        box = (
+            box_iou(points_box(cloud.xyz[answer.mask]), points_box(cloud.xyz[target]))
+            if answer.mask.any()
+            else 0.0
+        )
+        out.append(
+            ZeroShotResult(
+                iou=_iou(answer.mask, target),
+                oracle_iou=max(_iou(m, target) for m in cleaned),
+                sensitivity=1.0 - _iou(raw, other_masks[answer.mask_index], empty=1.0)
+                if len(queries) > 1
+                else 0.0,
+                box_iou=box,
+            )
+        )
+    return out
+
+
+def summarize_zero_shot(results: list[ZeroShotResult]) -> dict[str, float]:
+    """Means over the queries, and box accuracy at IoU 0.25 and 0.5."""
+    if not results:
+        return {"queries": 0}
+    return {
+        "queries": len(results),
+        "mask_iou": float(np.mean([r.iou for r in results])),
+        "oracle_iou": float(np.mean([r.oracle_iou for r in results])),
+        "text_sensitivity": float(np.mean([r.sensitivity for r in results])),
+        "Acc@0.25": float(np.mean([r.box_iou >= 0.25 for r in results])),
+        "Acc@0.5": float(np.mean([r.box_iou >= 0.5 for r in results])),
+    }

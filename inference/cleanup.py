@@ -1,0 +1,29 @@
+"""Clean answers: a predicted 3D mask keeps its largest connected piece. Points that no labeled frame saw
+get no supervision and scatter into masks (on walls, across the room); one stray point far away ruins an
+axis-aligned box. Points are linked when closer than `radius` metres (about three 5 cm voxels), and the
+largest linked piece is kept; radius 0 keeps every fragment."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+
+COMPONENT_RADIUS = 0.16  # metres
+
+
+def largest_component(xyz: np.ndarray, mask: np.ndarray, radius: float = COMPONENT_RADIUS) -> np.ndarray:
+    """xyz [P,3] float32 metres, mask [P] bool -> [P] bool: the mask's largest piece of points linked
+    within `radius` (ties: the piece with the lowest point index). radius <= 0 returns the mask."""
+    mask = np.asarray(mask, bool)
+    members = np.flatnonzero(mask)
+    if radius <= 0 or len(members) < 2:
+        return mask.copy()
+    pairs = cKDTree(xyz[members]).query_pairs(radius, output_type="ndarray")
+    n = len(members)
+    graph = coo_matrix((np.ones(len(pairs), np.int8), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    _, labels = connected_components(graph, directed=False)
+    out = np.zeros_like(mask)
+    out[members[labels == np.bincount(labels).argmax()]] = True
+    return out
