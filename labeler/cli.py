@@ -21,10 +21,18 @@ from schemas.store import StoreError
     "--clip", "clip_dir", required=True, type=click.Path(file_okay=False), help="CLIP bundle folder."
 )
 @click.option("--out", "out", required=True, type=click.Path(file_okay=False), help="Store to write into.")
-@click.option("--frame-stride", default=1, show_default=True, help="Label every k-th frame.")
+@click.option(
+    "--frame-stride", type=click.IntRange(min=1), default=1, show_default=True, help="Label every k-th frame."
+)
 @click.option("--shard", default=None, help="I/N: label only this deterministic share of the scenes.")
 @click.option("--providers", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True)
-@click.option("--threads", default=0, show_default=True, help="onnxruntime intra-op threads (0: all cores).")
+@click.option(
+    "--threads",
+    type=click.IntRange(min=0),
+    default=0,
+    show_default=True,
+    help="onnxruntime intra-op threads (0: all cores).",
+)
 @click.option("--on-error", type=click.Choice(["skip", "fail"]), default="skip", show_default=True)
 @click.option(
     "--config",

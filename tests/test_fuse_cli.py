@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import open3d as o3d
+import pytest
 from click.testing import CliRunner
 
 from labeler.fusion.cli import main as fuse_main
@@ -132,3 +133,22 @@ def test_bad_arguments_and_unreadable_frames(tmp_path: Path):
         ("3", "ok"),
     ]
     assert "truncated PNG" in rows[1]["reason"]
+
+
+@pytest.mark.parametrize(
+    ("option", "message"),
+    [
+        (["--frame-stride", "0"], "--frame-stride"),
+        (["--frame-stride", "-2"], "--frame-stride"),
+        (["--voxel", "0"], "--voxel"),
+        (["--voxel", "-1"], "--voxel"),
+        (["--depth-range", "5", "1"], "MIN must be below MAX"),
+        (["--window", "-3"], "--window"),
+        (["--min-visible", "1.5"], "--min-visible"),
+    ],
+)
+def test_bad_options_are_refused_before_any_work(synth_scan, tmp_path: Path, option, message):
+    out = tmp_path / "store.zarr"
+    result = CliRunner().invoke(fuse_main, [str(synth_scan), "--out", str(out), *option])
+    assert result.exit_code == 2 and message in result.output, result.output
+    assert not out.exists()

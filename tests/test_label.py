@@ -276,3 +276,11 @@ def test_cuda_provider_without_onnxruntime_gpu_is_a_clear_error(stub_bundles, tm
         [str(tmp_path), *_bundles(stub_bundles), "--out", str(tmp_path / "s"), "--providers", providers],
     )
     assert result.exit_code == 2 and "onnxruntime-gpu" in result.output
+
+
+def test_a_bad_frame_stride_is_refused_before_the_bundles_load(synth_scan, tmp_path: Path):
+    for stride in ("0", "-2"):
+        args = [str(synth_scan), "--sam", "nowhere", "--clip", "nowhere", "--out", str(tmp_path / "s.zarr")]
+        result = CliRunner().invoke(label_main, [*args, "--frame-stride", stride])
+        assert result.exit_code == 2 and "--frame-stride" in result.output, result.output
+    assert not (tmp_path / "s.zarr").exists()

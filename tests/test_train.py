@@ -49,6 +49,60 @@ def test_training_in_pieces_with_until_equals_one_run(labeled_store, tmp_path: P
     assert first + rest == straight
 
 
+def test_resume_after_a_kill_between_checkpoints_writes_each_step_once(labeled_store, tmp_path: Path):
+    """A run killed after logging steps its last checkpoint does not hold: the resume drops those rows."""
+    config = TrainConfig(steps=4, checkpoint_every=2, warmup=1, lr=1e-3, data=DATA, preview_every=0)
+    train([labeled_store], tmp_path / "run", config, progress=False, until=2)
+    scalars = tmp_path / "run" / "scalars.csv"
+    scalars.write_text(scalars.read_text() + "3," + ",".join(["0.5"] * 7) + "\n")  # logged, then killed
+    train([labeled_store], tmp_path / "run", config, resume=True, progress=False)
+    steps = [int(line.split(",")[0]) for line in scalars.read_text().splitlines()[1:]]
+    assert steps == [1, 2, 3, 4]
+
+
+def test_a_full_disk_during_a_checkpoint_is_a_message_and_leaves_nothing(
+    labeled_store, tmp_path, monkeypatch
+):
+    import errno
+
+    import trainer.checkpoint
+    from trainer.checkpoint import CheckpointError
+
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / ".checkpoint.pt.999.tmp").write_bytes(b"left by a killed save")
+
+    def full(state, path):
+        Path(path).write_bytes(b"partial")
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(trainer.checkpoint.torch, "save", full)
+    config = TrainConfig(steps=1, checkpoint_every=1, warmup=1, data=DATA, preview_every=0)
+    with pytest.raises(
+        CheckpointError, match=r"checkpoint.pt: writing the checkpoint failed .*No space left"
+    ):
+        train([labeled_store], run, config, progress=False)
+    assert not list(run.glob(".checkpoint.pt.*")) and not (run / "checkpoint.pt").exists()
+
+
+def test_training_refuses_an_invalid_store_before_the_first_step(labeled_store, tmp_path: Path):
+    import shutil
+
+    import zarr
+
+    from schemas.store import Store, StoreError
+
+    copy = tmp_path / "store.zarr"
+    shutil.copytree(labeled_store.root, copy)
+    group = zarr.open_group(str(copy / "scenes" / "synth0000_00" / "labels"), mode="a")
+    area = group["segments/area"][:]
+    del group["segments/area"]
+    group.create_array("segments/area", data=area.astype("float32"))
+    with pytest.raises(StoreError, match=r"not a valid store: .*area.*dtype float32, expected int64"):
+        train([Store.open(copy)], tmp_path / "run", TrainConfig(steps=1, data=DATA), progress=False)
+    assert not (tmp_path / "run" / "checkpoint.pt").exists()
+
+
 @pytest.mark.slow  # about 2 minutes on 2 cores
 def test_loss_falls(labeled_store, tmp_path: Path):
     config = TrainConfig(steps=30, checkpoint_every=30, warmup=3, lr=1e-3, data=DATA)

@@ -48,10 +48,25 @@ def checkpoint_path(run: Path) -> Path:
 
 
 def save_atomic(path: Path, state: dict[str, Any]) -> None:
-    """Write `state` to `path` through a temporary sibling and a rename: a kill never leaves half a file."""
+    """Write `state` to `path` through a temporary sibling and a rename: a kill never leaves half a file,
+    and a failed write (a full disk) removes its temporary and leaves the previous checkpoint as it was."""
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    torch.save(state, tmp)
-    os.replace(tmp, path)
+    try:
+        torch.save(state, tmp)
+        os.replace(tmp, path)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        raise CheckpointError(
+            f"{path}: writing the checkpoint failed ({exc}); the previous checkpoint, if any, is "
+            "intact: free space and rerun with --resume"
+        ) from None
+
+
+def remove_stale_temporaries(run: Path) -> None:
+    """Delete the temporaries a killed save left in a run folder (only names save_atomic makes)."""
+    for tmp in Path(run).glob(f".{CHECKPOINT}.*.tmp"):
+        if tmp.is_file() and not tmp.is_symlink():
+            tmp.unlink()
 
 
 MODEL_KEYS = ("model", "config", "text_dim", "step")  # what a checkpoint needs to answer queries

@@ -19,7 +19,8 @@ import torch
 import torch.distributed as dist
 from tqdm import tqdm
 
-from schemas.store import Store
+from schemas.store import Store, StoreError
+from schemas.validate import validate_store
 from trainer.checkpoint import (
     CHECKPOINT,
     RESUME_KEYS,
@@ -27,6 +28,7 @@ from trainer.checkpoint import (
     init_weights,
     load_state,
     load_weights,
+    remove_stale_temporaries,
     save_atomic,
 )
 from trainer.config import TrainConfig
@@ -121,11 +123,16 @@ def _check_in_sync(model: torch.nn.Module, ranks: Ranks) -> None:
 
 
 class _Logs:
-    """Rank 0's scalars.csv (appended on resume) and TensorBoard events (when tensorboard is installed)."""
+    """Rank 0's scalars.csv (appended on resume) and TensorBoard events (when tensorboard is installed).
 
-    def __init__(self, out_dir: Path, resume: bool):
+    A resume continues from the checkpoint's step: rows a killed run wrote after its last checkpoint
+    are dropped first (the resumed run writes those steps again)."""
+
+    def __init__(self, out_dir: Path, resume: bool, step: int):
         path = out_dir / "scalars.csv"
         self.new = not path.exists() or not resume
+        if not self.new:
+            _truncate_rows(path, step)
         self.file = open(path, "w" if self.new else "a", newline="")  # noqa: SIM115 - closed in close()
         self.writer: csv.DictWriter | None = None
         try:
@@ -151,6 +158,18 @@ class _Logs:
         self.file.close()
         if self.board is not None:
             self.board.close()
+
+
+def _truncate_rows(path: Path, step: int) -> None:
+    """Keep the header and the rows of steps <= `step` of a scalars.csv (rewritten atomically)."""
+    lines = path.read_text().splitlines(keepends=True)
+    keep = lines[:1] + [
+        line for line in lines[1:] if line.split(",", 1)[0].isdigit() and int(line.split(",", 1)[0]) <= step
+    ]
+    if len(keep) != len(lines):
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        tmp.write_text("".join(keep))
+        os.replace(tmp, path)
 
 
 def train(
@@ -200,6 +219,15 @@ def _train(
     until: int | None,
 ) -> list[float]:
     out_dir.mkdir(parents=True, exist_ok=True)
+    if ranks.is_main:
+        remove_stale_temporaries(out_dir)
+    for store in stores:  # what the data pipeline reads must be what schemas.layout says, before step 1
+        problems = validate_store(store)
+        if problems:
+            more = f" (and {len(problems) - 3} more)" if len(problems) > 3 else ""
+            raise StoreError(
+                f"{store.root}: not a valid store: {'; '.join(problems[:3])}{more}; liftgs-inspect lists them"
+            )
     torch.manual_seed(config.seed)
     voxel = voxel_size(stores)  # the encoder voxelises at the size the clouds were fused at
     task = make_task(stores, config)
@@ -240,7 +268,7 @@ def _train(
     )
     samples = start_workers(loader)
     losses: list[float] = []
-    logs = _Logs(out_dir, resume) if ranks.is_main else None
+    logs = _Logs(out_dir, resume, step) if ranks.is_main else None
     bar = tqdm(
         total=config.steps, initial=step, desc="train", unit="step", disable=not (progress and ranks.is_main)
     )

@@ -17,12 +17,37 @@ from schemas.store import StoreError
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})
 @click.argument("scans", nargs=-1, required=True, type=click.Path(exists=True, file_okay=False))
 @click.option("--out", "out", required=True, type=click.Path(file_okay=False), help="Store to write into.")
-@click.option("--voxel", default=0.05, show_default=True, help="Voxel size in metres.")
-@click.option("--frame-stride", default=1, show_default=True, help="Use every k-th frame.")
-@click.option("--depth-range", nargs=2, type=float, default=(0.1, 6.0), show_default=True, help="Metres.")
-@click.option("--window", default=0, show_default=True, help="Frames per training window (0: none).")
-@click.option("--window-stride", default=0, show_default=True, help="Frames between windows (0: window/2).")
-@click.option("--min-visible", default=0.1, show_default=True, help="Share of a chunk a frame must see.")
+@click.option(
+    "--voxel", type=click.FloatRange(min=0, min_open=True), default=0.05, show_default=True, help="Metres."
+)
+@click.option(
+    "--frame-stride", type=click.IntRange(min=1), default=1, show_default=True, help="Every k-th frame."
+)
+@click.option(
+    "--depth-range",
+    nargs=2,
+    type=click.FloatRange(min=0),
+    default=(0.1, 6.0),
+    show_default=True,
+    help="MIN MAX metres (MIN < MAX).",
+)
+@click.option(
+    "--window", type=click.IntRange(min=0), default=0, show_default=True, help="Frames per window (0: none)."
+)
+@click.option(
+    "--window-stride",
+    type=click.IntRange(min=0),
+    default=0,
+    show_default=True,
+    help="Frames between windows (0: window/2).",
+)
+@click.option(
+    "--min-visible",
+    type=click.FloatRange(min=0, max=1),
+    default=0.1,
+    show_default=True,
+    help="Share of a chunk a frame must see.",
+)
 @click.option("--shard", default=None, help="I/N: fuse only this deterministic share of the scenes.")
 @click.option(
     "--ply", "ply_dir", default=None, type=click.Path(file_okay=False), help="Write scene PLYs here."
@@ -49,6 +74,10 @@ def main(
 
     Resumable: scenes whose points are already committed are skipped; a killed run leaves no partial scene.
     """
+    if depth_range[0] >= depth_range[1]:
+        raise click.BadParameter(
+            f"{depth_range[0]} {depth_range[1]}: MIN must be below MAX (metres)", param_hint="--depth-range"
+        )
     opts = FuseOptions(
         voxel=voxel,
         frame_stride=frame_stride,
