@@ -25,13 +25,62 @@ class LabelConfig:
         return asdict(self)
 
 
-def _merge(base: dict[str, Any], update: dict[str, Any], where: str) -> dict[str, Any]:
+# the range every numeric setting must lie in (inclusive); None: unbounded on that side
+RANGES: dict[str, tuple[float | None, float | None]] = {
+    "amg.points_per_side": (1, None),
+    "amg.points_per_batch": (1, None),
+    "amg.pred_iou_thresh": (0, 1),
+    "amg.stability_score_thresh": (0, 1),
+    "amg.stability_score_offset": (0, None),
+    "amg.box_nms_thresh": (0, 1),
+    "amg.crop_n_layers": (0, None),
+    "amg.crop_nms_thresh": (0, 1),
+    "amg.crop_overlap_ratio": (0, 1),
+    "amg.crop_n_points_downscale_factor": (1, None),
+    "amg.min_mask_region_area": (0, None),
+    "amg.mask_threshold": (None, None),
+    "min_segment_pixels": (0, None),
+    "crop_margin": (0, None),
+    "clip_batch": (1, None),
+    "max_side": (0, None),
+    "prefetch": (1, None),
+}
+
+
+def _merge(base: dict[str, Any], update: dict[str, Any], source: str, prefix: str = "") -> dict[str, Any]:
+    """`update` over `base`; every key must exist and every value have its default's type and range.
+    `source` (a file, "--set") and the dotted key name the setting in errors."""
+    if not isinstance(update, dict):
+        raise ValueError(
+            f"{source}: {prefix.rstrip('.') or 'the config'} must be a JSON object, got {update!r}"
+        )
     out = dict(base)
     for key, value in update.items():
+        name = f"{prefix}{key}"
         if key not in base:
-            raise ValueError(f"{where}: unknown setting {key!r} (known: {', '.join(sorted(base))})")
-        out[key] = _merge(base[key], value, f"{where}.{key}") if isinstance(base[key], dict) else value
+            raise ValueError(f"{source}: unknown setting {name!r} (known: {', '.join(sorted(base))})")
+        if isinstance(base[key], dict):
+            out[key] = _merge(base[key], value, source, f"{name}.")
+        else:
+            out[key] = _checked(name, value, base[key], source)
     return out
+
+
+def _checked(name: str, value: Any, default: Any, source: str) -> Any:
+    """value, when it has the type of `default` (an int for an int, a number for a float) and lies in
+    RANGES[name]; otherwise a ValueError naming the setting and what was expected."""
+    if isinstance(default, bool) or not isinstance(default, int | float):
+        return value
+    is_int = isinstance(value, int) and not isinstance(value, bool)
+    if isinstance(default, int) and not is_int:
+        raise ValueError(f"{source}: {name} must be an integer, got {value!r}")
+    if isinstance(default, float) and not (is_int or isinstance(value, float)):
+        raise ValueError(f"{source}: {name} must be a number, got {value!r}")
+    lo, hi = RANGES.get(name, (None, None))
+    if (lo is not None and value < lo) or (hi is not None and value > hi):
+        bounds = f">= {lo}" if hi is None else f"in [{lo}, {hi}]" if lo is not None else f"<= {hi}"
+        raise ValueError(f"{source}: {name} must be {bounds}, got {value!r}")
+    return value
 
 
 def _parse_value(text: str) -> Any:
@@ -62,6 +111,6 @@ def load_label_config(
         for part in parts[:-1]:
             cursor = cursor.setdefault(part, {})
         cursor[parts[-1]] = _parse_value(value)
-        data = _merge(data, nested, f"--set {key}")
+        data = _merge(data, nested, "--set")
     amg_names = {f.name for f in fields(AmgConfig)}
     return LabelConfig(amg=AmgConfig(**{k: v for k, v in data.pop("amg").items() if k in amg_names}), **data)

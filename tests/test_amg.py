@@ -175,8 +175,27 @@ def test_packaged_config_matches_the_dataclass_defaults():
     assert load_label_config() == LabelConfig()
     cfg = load_label_config(overrides=["amg.points_per_side=8", "max_side=320"])
     assert cfg.amg.points_per_side == 8 and cfg.max_side == 320
-    with pytest.raises(ValueError, match="unknown setting 'nope'"):
+    with pytest.raises(ValueError, match=r"^--set: unknown setting 'amg.nope'"):
         load_label_config(overrides=["amg.nope=1"])
+
+
+@pytest.mark.parametrize(
+    ("override", "message"),
+    [
+        ("amg.points_per_side=abc", "--set: amg.points_per_side must be an integer, got 'abc'"),
+        ("amg.points_per_side=-4", "--set: amg.points_per_side must be >= 1, got -4"),
+        ("amg.pred_iou_thresh=high", "--set: amg.pred_iou_thresh must be a number, got 'high'"),
+        ("amg.pred_iou_thresh=1.5", "--set: amg.pred_iou_thresh must be in [0, 1], got 1.5"),
+        ("max_side=2.5", "--set: max_side must be an integer, got 2.5"),
+    ],
+)
+def test_settings_of_the_wrong_type_or_range_are_refused(override: str, message: str):
+    with pytest.raises(ValueError) as err:
+        load_label_config(overrides=[override])
+    assert str(err.value) == message
+    assert (
+        load_label_config(overrides=["amg.pred_iou_thresh=1"]).amg.pred_iou_thresh == 1
+    )  # an int is a number
 
 
 def test_segment_boxes_brute_force():

@@ -284,3 +284,19 @@ def test_a_bad_frame_stride_is_refused_before_the_bundles_load(synth_scan, tmp_p
         result = CliRunner().invoke(label_main, [*args, "--frame-stride", stride])
         assert result.exit_code == 2 and "--frame-stride" in result.output, result.output
     assert not (tmp_path / "s.zarr").exists()
+
+
+def test_a_bad_setting_is_refused_before_any_frame(synth_scan, stub_bundles, tmp_path: Path):
+    out = tmp_path / "s.zarr"
+    args = [
+        str(synth_scan),
+        "--sam",
+        str(stub_bundles["sam"]),
+        "--clip",
+        str(stub_bundles["clip"]),
+        "--out",
+        str(out),
+    ]
+    result = CliRunner().invoke(label_main, [*args, "--set", "amg.pred_iou_thresh=high"])
+    assert result.exit_code == 2 and "amg.pred_iou_thresh must be a number, got 'high'" in result.output
+    assert not out.exists()
