@@ -18,7 +18,7 @@ import click
 from evaluation.evaluate import evaluate
 from evaluation.run import EvalDataError
 from evaluation.scannet_format import MeshError
-from inference.cleanup import COMPONENT_RADIUS
+from inference.cleanup import COMPONENT_RADIUS, COMPONENT_RADIUS_HELP
 from inference.query import RunError
 from schemas.bundles import BundleError
 from schemas.categories import CategoryError
@@ -58,7 +58,7 @@ def _fmt(x: float | None) -> str:
     type=click.FloatRange(min=0),
     default=COMPONENT_RADIUS,
     show_default=True,
-    help="Keep each mask's largest piece of points linked within this many metres (0: keep every fragment).",
+    help=COMPONENT_RADIUS_HELP,
 )
 def main(
     ckpt: str,

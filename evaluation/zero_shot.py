@@ -56,10 +56,14 @@ def zero_shot_queries(
     rolled = queries[1:] + queries[:1]
     other = decode_queries(model, encoded, embed_queries(clip, rolled)).predictions[-1]
     other_masks = other.masks.sigmoid().cpu().numpy() > 0.5
-    cleaned = [largest_component(cloud.xyz, m, component_radius) for m in all_masks]
+    cleaned: dict[int, np.ndarray] = {}  # slot -> cleaned mask, made only for slots that touch a target
     out = []
     for answer, instance in zip(answers, instance_ids, strict=True):
         target = cloud.gt_instance == instance
+        touching = np.flatnonzero(all_masks[:, target].any(axis=1))  # other slots have IoU 0 with it
+        for slot in touching:
+            if slot not in cleaned:
+                cleaned[slot] = largest_component(cloud.xyz, all_masks[slot], component_radius)
         raw = all_masks[answer.mask_index]
         box = (
             box_iou(points_box(cloud.xyz[answer.mask]), points_box(cloud.xyz[target]))
@@ -69,7 +73,7 @@ def zero_shot_queries(
         out.append(
             ZeroShotResult(
                 iou=_iou(answer.mask, target),
-                oracle_iou=max(_iou(m, target) for m in cleaned),
+                oracle_iou=max((_iou(cleaned[slot], target) for slot in touching), default=0.0),
                 sensitivity=1.0 - _iou(raw, other_masks[answer.mask_index], empty=1.0)
                 if len(queries) > 1
                 else 0.0,

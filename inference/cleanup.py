@@ -11,6 +11,9 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 COMPONENT_RADIUS = 0.16  # metres
+COMPONENT_RADIUS_HELP = (
+    "Keep each mask's largest piece of points linked within this many metres (0: keep every fragment)."
+)
 
 
 def largest_component(xyz: np.ndarray, mask: np.ndarray, radius: float = COMPONENT_RADIUS) -> np.ndarray:

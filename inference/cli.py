@@ -15,7 +15,7 @@ import sys
 import click
 
 from inference.answer import answer_lines, answer_queries
-from inference.cleanup import COMPONENT_RADIUS
+from inference.cleanup import COMPONENT_RADIUS, COMPONENT_RADIUS_HELP
 from inference.query import RunError
 from schemas.bundles import BundleError
 from schemas.store import StoreError
@@ -36,7 +36,7 @@ from schemas.store import StoreError
     type=click.FloatRange(min=0),
     default=COMPONENT_RADIUS,
     show_default=True,
-    help="Keep each mask's largest piece of points linked within this many metres (0: keep every fragment).",
+    help=COMPONENT_RADIUS_HELP,
 )
 @click.argument("queries", nargs=-1, required=True)
 def main(

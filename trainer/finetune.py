@@ -58,13 +58,12 @@ class FinetuneTask:
     3D point loss; no previews (nothing is rendered)."""
 
     def __init__(self, stores: list[Store], config: FinetuneConfig, seed: int, augment: AugmentConfig | None):
-        self.stores, self.config, self.seed, self.augment = stores, config, seed, augment
-        self.probe = LabeledDataset(stores, config, seed, augment)
-        self.text_dim = self.probe.text_dim
+        self.samples = LabeledDataset(stores, config, seed, augment)  # texts embedded once, here
+        self.text_dim = self.samples.text_dim
         self.init = Path(config.init) if config.init else None
 
     def dataset(self, rank: int, world: int, start: tuple[int, int]) -> LabeledDataset:
-        return LabeledDataset(self.stores, self.config, self.seed, self.augment, rank, world, start)
+        return self.samples.split(rank, world, start)  # type: ignore[return-value]
 
     def collate(self, samples: list) -> LabeledBatch:
         return collate_labeled(samples)

@@ -20,12 +20,11 @@ class PretrainTask:
     init = None
 
     def __init__(self, stores: list[Store], config: DataConfig):
-        self.stores, self.config = stores, config
-        probe = StoreDataset(stores, config)
-        self.text_dim = int(probe.load(probe.refs[0], 0, 0).queries.shape[1])
+        self.samples = StoreDataset(stores, config)  # the sample index, built once
+        self.text_dim = int(self.samples.load(self.samples.refs[0], 0, 0).queries.shape[1])
 
     def dataset(self, rank: int, world: int, start: tuple[int, int]) -> StoreDataset:
-        return StoreDataset(self.stores, self.config, rank=rank, world=world, start=start)
+        return self.samples.split(rank, world, start)  # type: ignore[return-value]
 
     def collate(self, samples: list) -> Batch:
         return collate(samples)

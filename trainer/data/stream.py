@@ -6,6 +6,7 @@ continues with the next sample."""
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Iterator
 from typing import Any
 
@@ -27,6 +28,15 @@ class SeededStream(torch.utils.data.IterableDataset):
             raise ValueError(f"no training samples: {what}")
         if len(self.refs) < self.world:
             raise ValueError(f"{len(self.refs)} training samples cannot be split over {self.world} ranks")
+
+    def split(self, rank: int, world: int, start: tuple[int, int]) -> SeededStream:
+        """This stream for one rank of `world` from position `start`: a copy sharing the sample list (and
+        whatever the subclass prepared, e.g. text embeddings), so nothing is indexed or embedded again."""
+        stream = copy.copy(self)
+        stream.rank, stream.world, stream.start = rank, world, start
+        if len(stream.refs) < world:
+            raise ValueError(f"{len(stream.refs)} training samples cannot be split over {world} ranks")
+        return stream
 
     def load(self, ref: Any, epoch: int, index: int) -> Any:
         raise NotImplementedError
