@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.liftgs-setup
 TORCH  ?= torch==2.13.0
 PYTEST_ARGS ?=
 
-.PHONY: setup demo test test-slow test-gpu gpu-pack gpu-check bench-gpu lint bench bench-learning labels fuse clean
+.PHONY: setup demo test test-slow test-faults test-gpu gpu-pack gpu-check bench-gpu lint bench bench-learning labels fuse clean
 
 setup: $(STAMP)
 
@@ -28,6 +28,15 @@ test: setup
 
 test-slow: setup
 	$(PY) -m pytest -q -m slow $(PYTEST_ARGS) || [ $$? -eq 5 ]  # 5: no test marked slow yet
+
+# every fault-injection test: kills at each store mutation of fusion, --overwrite and labeling, racing
+# writers; then real kill -9 of liftgs-label / liftgs-fuse / liftgs-train at random moments, rerun, compare
+# with an uninterrupted run, printing "<stage>: N/N identical". FAULT_KILLS kills per stage, FAULT_SEED.
+FAULT_KILLS ?= 10
+FAULT_SEED ?= 0
+test-faults: setup
+	LIFTGS_KILLS=$(FAULT_KILLS) LIFTGS_KILL_SEED=$(FAULT_SEED) $(PY) -m pytest -q -s -m "slow or not slow" \
+		tests/test_faults.py tests/test_kill_campaign.py $(PYTEST_ARGS)
 
 # CUDA checks (gsplat, spconv on GPU); skipped without CUDA. Needs: pip install -e '.[gpu]'
 test-gpu: setup

@@ -23,7 +23,7 @@ from labeler.scans import OnError, open_scan
 from labeler.sharding import parse_shard, scans_in_shard
 from schemas import TOOL_VERSION
 from schemas.ply import write_ply
-from schemas.store import Store
+from schemas.store import SceneLock, Store
 
 
 def _quiet(_: str) -> None:
@@ -41,8 +41,8 @@ class LabelSummary:
         model_s = sum(s.model_s for s in done)
         busy_s = sum(s.total_s for s in done)
         return (
-            f"labeled {len(done)} scene(s) ({self.scenes.already} already done, {self.scenes.locked} locked "
-            f"elsewhere) in {self.seconds:.1f} s: {labeled} frames labeled, "
+            f"labeled {len(done)} scene(s) ({self.scenes.skipped_text()}) in {self.seconds:.1f} s: "
+            f"{labeled} frames labeled, "
             f"{sum(len(s.failed) for s in done)} failed, "
             f"{sum(s.invalid_poses for s in done)} skipped for invalid poses; "
             f"{sum(s.segments for s in done) / max(labeled, 1):.1f} segments/frame; "
@@ -89,7 +89,7 @@ def label_scenes(
         "bundles": {"sam": asdict(sam.spec), "clip": asdict(clip.spec)},
     }
 
-    def label_one(folder: Path) -> SceneLabelStats:
+    def label_one(folder: Path, lock: SceneLock) -> SceneLabelStats:
         return label_scan(
             open_scan(folder, layout),
             store,
@@ -101,9 +101,10 @@ def label_scenes(
             provenance=provenance,
             progress=True,
             overwrite=overwrite,
+            lock=lock,
         )
 
-    scenes = run_scenes(folders, store, "labels", label_one, overwrite=overwrite, log=log)
+    scenes = run_scenes(folders, store, "labels", label_one, overwrite=overwrite, on_error=on_error, log=log)
     return LabelSummary(scenes, time.perf_counter() - start)
 
 
@@ -118,8 +119,8 @@ class FuseSummary:
         fuse_s = sum(f.seconds for f in done)
         rate = points_in / fuse_s if fuse_s else 0.0
         return (
-            f"fused {len(done)} scene(s) ({self.scenes.already} already done, {self.scenes.locked} locked "
-            f"elsewhere) in {self.seconds:.1f} s: {sum(f.report.frames_read for f in done)} frames used, "
+            f"fused {len(done)} scene(s) ({self.scenes.skipped_text()}) in {self.seconds:.1f} s: "
+            f"{sum(f.report.frames_read for f in done)} frames used, "
             f"{sum(len(f.report.invalid_poses) for f in done)} skipped for invalid poses, "
             f"{sum(len(f.report.failed) for f in done)} failed to read; {points_in:,} points -> "
             f"{sum(len(f.chunks[0].xyz) for f in done):,} voxels in scene clouds, "
@@ -146,13 +147,13 @@ def fuse_scenes(
     store = Store.create(out)
     provenance = {"stage": "fuse", "tool_version": TOOL_VERSION}
 
-    def fuse_one(folder: Path) -> FusedScene:
+    def fuse_one(folder: Path, lock: SceneLock) -> FusedScene:
         reader = open_scan(folder, layout)
         fused = fuse_scan(reader, options, on_error=on_error, progress=True)
-        write_points_part(store, reader, fused, provenance, overwrite=overwrite)
+        write_points_part(store, reader, fused, provenance, overwrite=overwrite, lock=lock)
         if ply_dir:
             write_ply(Path(ply_dir) / f"{folder.name}.ply", fused.chunks[0].xyz, fused.chunks[0].rgb)
         return fused
 
-    scenes = run_scenes(folders, store, "points", fuse_one, overwrite=overwrite, log=log)
+    scenes = run_scenes(folders, store, "points", fuse_one, overwrite=overwrite, on_error=on_error, log=log)
     return FuseSummary(scenes, time.perf_counter() - start)

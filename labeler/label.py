@@ -24,7 +24,7 @@ from labeler.segments import frame_segments
 from schemas import TOOL_VERSION
 from schemas.frame import Frame, scale_intrinsics
 from schemas.layout import LABELS, PER_FRAME_ARRAYS, empty_row_shape
-from schemas.store import Store
+from schemas.store import SceneLock, Store
 
 
 @dataclass
@@ -84,14 +84,21 @@ def label_scan(
     provenance: dict[str, Any] | None = None,
     progress: bool = False,
     overwrite: bool = False,
+    lock: SceneLock | None = None,
 ) -> SceneLabelStats:
-    """Label every `frame_stride`-th frame of `reader` and commit the scene's labels part."""
+    """Label every `frame_stride`-th frame of `reader` and commit the scene's labels part (`lock`: the
+    scene's lock when the caller holds it, see Store.write_part)."""
     start = time.perf_counter()
     stats = SceneLabelStats(reader.name, invalid_poses=len(reader.invalid_poses))
     generator = MaskGenerator(sam, config.amg)
     records = reader.records[:: max(1, frame_stride)]
     with store.write_part(
-        reader.name, "labels", source_layout=reader.layout, source_path=str(reader.root), overwrite=overwrite
+        reader.name,
+        "labels",
+        source_layout=reader.layout,
+        source_path=str(reader.root),
+        overwrite=overwrite,
+        lock=lock,
     ) as writer:
         appenders: dict[str, Any] = {}
         offsets = [0]

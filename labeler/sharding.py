@@ -6,6 +6,7 @@ import hashlib
 from pathlib import Path
 
 from labeler.scans import ScanError, find_scans
+from schemas.store import scene_name_problem
 
 
 def parse_shard(text: str | None) -> tuple[int, int]:
@@ -31,9 +32,20 @@ def in_shard(scene: str, shard: tuple[int, int]) -> bool:
 def scans_in_shard(paths: list[str], layout: str | None, shard: str | None) -> list[Path]:
     """The scan folders under `paths` (see labeler.scans.find_scans) that belong to `--shard I/N`.
 
-    Scene names are the folder names, so two scans with one name are refused (they would share a group)."""
+    Scene names are the folder names: a name the store cannot hold (schemas.store.scene_name_problem) and
+    two scans with one name (they would share a group) are refused before any work."""
     spec = parse_shard(shard)
     folders = [f for f in find_scans(list(paths), layout) if in_shard(f.name, spec)]
+    bad = [(f, problem) for f in folders if (problem := scene_name_problem(f.name))]
+    if bad:
+        listed = "; ".join(f"{f}: the name {problem}" for f, problem in bad[:10]) + (
+            " ..." if len(bad) > 10 else ""
+        )
+        raise ScanError(
+            f"{len(bad)} scan folder name(s) cannot be scene names ({listed}). "
+            "Scene names are the scan folder names: rename the folder, or link it under another name "
+            "(liftgs follows symlinked scan folders)"
+        )
     names = [f.name for f in folders]
     if len(set(names)) != len(names):
         dup = sorted({n for n in names if names.count(n) > 1})

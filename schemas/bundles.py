@@ -202,6 +202,35 @@ def check_sam_encoder(
             f"one of {sorted(SAM_ENCODER_CONVENTIONS)}"
         )
     check_signature(path, inputs, outputs, *SAM_ENCODER_CONVENTIONS[spec.encoder_input])
+    check_sam_encoder_size(spec, path, next(t for t in inputs if t.name == spec.encoder_input), bundle_json)
+
+
+def check_sam_encoder_size(spec: SamSpec, path: Path, image: TensorInfo, bundle_json: Path) -> None:
+    """The encoder's declared (static) image axes against what the labeler feeds: [1,3,S,S] for "image",
+    [H,W,3] with max(H,W) = S for "input_image" (S = image_size). Dynamic axes accept anything."""
+    s = spec.image_size
+    if spec.encoder_input == "image":
+        expected: tuple[Any, ...] = (1, 3, s, s)
+        where = "[batch, channels, height, width]"
+    else:
+        expected = ("H", "W", 3)
+        where = "[height, width, channels]"
+    for axis, (found, want) in enumerate(zip(image.shape, expected, strict=True)):
+        if not isinstance(found, int) or found <= 0:
+            continue
+        if isinstance(want, int) and found != want:
+            raise BundleError(
+                f"{path}: input {image.name!r} {where} is declared {list(image.shape)}, but the labeler "
+                f"feeds {list(expected)} (axis {axis} is {found}, expected {want}); "
+                f"set image_size in {bundle_json} to the size the encoder was exported for"
+            )
+    if spec.encoder_input == "input_image":
+        static = [d for d in image.shape[:2] if isinstance(d, int) and d > 0]
+        if static and max(static) > s:
+            raise BundleError(
+                f"{path}: input {image.name!r} {where} is declared {list(image.shape)}, larger than the "
+                f"long side {s} the labeler resizes to; set image_size in {bundle_json}"
+            )
 
 
 # ---------------------------------------------------------------------------------------------------------

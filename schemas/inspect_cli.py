@@ -16,8 +16,9 @@ from schemas.validate import validate_store
 @click.argument("scenes", nargs=-1)
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON document instead of a table.")
 def main(store_path: str, scenes: tuple[str, ...], as_json: bool) -> None:
-    """Print scenes, frame/segment/point counts, schema version and provenance; validate shapes, dtypes
-    and offsets. Exits 1 with the reasons when the store is invalid, 2 when it cannot be opened."""
+    """Print scenes, frame/segment/point counts, schema version and provenance; validate shapes, dtypes,
+    offsets and the scene manifest. Exits 1 with the reasons when the store is invalid, 2 when it cannot be
+    opened."""
     try:
         store = Store.open(store_path)
         names = list(scenes) or store.scenes()
@@ -25,6 +26,9 @@ def main(store_path: str, scenes: tuple[str, ...], as_json: bool) -> None:
         rows = [r.summary() for r in readers]
         provenance = {r.name: {p: r.part_attrs(p) for p in ("labels", "points") if r.has(p)} for r in readers}
         problems = validate_store(store, names)
+        stale = store.scene_table_problem()
+        if stale:
+            problems.append(f"{stale}; any liftgs-label or liftgs-fuse run on this store rebuilds it")
         frame_table = store.frame_table()
     except StoreError as exc:
         click.echo(f"liftgs-inspect: {exc}", err=True)

@@ -5,22 +5,34 @@ On disk (`STORE/`):
     scenes/<scene>/zarr.json       scene group; attrs["liftgs"] = {scene, source_layout, source_path}
     scenes/<scene>/labels/...      part written by the labeler  (layout: schemas.layout.LABELS)
     scenes/<scene>/points/...      part written by fusion        (layout: schemas.layout.POINTS)
-    manifests/scenes.parquet       scene table, rebuilt after every commit
-    manifests/frames/<scene>.<part>.parquet   frame table of one part (status and reason per frame)
+    manifests/scenes.parquet       scene table: derived from the scenes, rebuilt after every commit and
+                                   at the start of every run (liftgs-inspect reports a stale one)
+    manifests/frames/<scene>.<part>.<commit>.parquet   frame table of one committed part (status and reason
+                                   per frame); <commit> is the part's attrs["liftgs"]["commit"]
     .staging/  .locks/             work in progress and per-scene locks; never part of the hierarchy
 
-A part is built under `.staging/` and committed by one `os.rename` into its scene: a killed writer leaves
-nothing visible, and the next writer of that scene clears its leftovers. Arrays use the sharding codec
-(many chunks per file), so a scene is a handful of files rather than one per frame.
+Every change is one rename (or link) of something complete, so a kill at any moment leaves the store as it
+was before or after that step, and the next writer finishes or undoes it:
+- creation: the folders first, then `scenes/zarr.json`, then the root `zarr.json` by `os.link` (which never
+  replaces), so a half-created store has no `zarr.json` and two creators cannot wipe each other;
+- a part is built under `.staging/` and committed by one `os.rename` into its scene; its frame table is
+  written first under the part's commit id, so table and part always match;
+- replacing a part (`overwrite=True`) moves the old part aside under `.staging/<scene>~<part>~old~...` and
+  the new one in; the scene's next lock holder puts the old part back if the new one is not there.
+Writers take the scene's lock before anything else and clear the scene's leftovers under it. Arrays use
+the sharding codec (many chunks per file), so a scene is a handful of files rather than one per frame.
 """
 
 from __future__ import annotations
 
 import contextlib
 import fcntl
+import glob
 import json
 import os
+import re
 import shutil
+import socket
 import time
 import uuid
 from collections.abc import Iterator
@@ -55,12 +67,35 @@ def _now() -> str:
     return time.strftime("%Y-%m-%dT%H:%M:%S%z")
 
 
+MAX_NAME_BYTES = 200  # a file name is at most 255 bytes; the staging and lock names add up to 55
+
+
+def scene_name_problem(name: str) -> str | None:
+    """Why `name` cannot be a scene name, or None. Scene names are file names inside the store: no '/',
+    no '~' (the staging names' separator), no leading '.' (hidden, the store's own folders) or '__' (Zarr
+    reserves those), at most MAX_NAME_BYTES bytes of UTF-8."""
+    if not name:
+        return "is empty"
+    for bad, why in (("/", "a '/'"), ("~", "a '~'"), ("\0", "a NUL byte")):
+        if bad in name:
+            return f"contains {why}"
+    if name.startswith("."):
+        return "starts with '.'"
+    if name.startswith("__"):
+        return "starts with '__' (reserved by Zarr)"
+    if len(name.encode()) > MAX_NAME_BYTES:
+        return f"is {len(name.encode())} bytes long, at most {MAX_NAME_BYTES}"
+    return None
+
+
 def _check_name(name: str, what: str) -> None:
-    if not name or "/" in name or name.startswith(".") or "~" in name or name.startswith("__"):
-        raise StoreError(f"invalid {what} name {name!r}: no '/', '~', leading '.' or '__'")
+    problem = scene_name_problem(name)
+    if problem:
+        raise StoreError(f"invalid {what} name {name!r}: it {problem}")
 
 
 STORE_FOLDERS = ("scenes", ".staging", ".locks", "manifests", "manifests/frames")
+_HEX32 = re.compile(r"[0-9a-f]{32}")
 
 
 def _refuse_symlinks(root: Path) -> None:
@@ -75,12 +110,62 @@ def _refuse_symlinks(root: Path) -> None:
 
 
 def _atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Replace `path` by a complete file (temporary `.<name>.<hex32>.tmp` beside it, then os.replace)."""
     tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
     with open(tmp, "wb") as f:
         f.write(data)
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)
+
+
+def _scratch_name(what: str) -> str:
+    """A `.staging/` name for scratch that belongs to no scene: '.'-prefixed (no scene name is), with the
+    host and pid so that `Store.recover` deletes only the leftovers of dead processes of this host."""
+    return f".{what}~{socket.gethostname()}~{os.getpid()}~{uuid.uuid4().hex}"
+
+
+def _dead_scratch(name: str) -> bool:
+    """Whether a `_scratch_name` belongs to a process of this host that no longer runs."""
+    parts = name[1:].split("~")
+    if len(parts) != 4 or parts[1] != socket.gethostname() or not parts[2].isdigit():
+        return False
+    try:
+        os.kill(int(parts[2]), 0)
+    except ProcessLookupError:
+        return True
+    except PermissionError:
+        return False
+    return False
+
+
+def _publish_once(path: Path, data: bytes, scratch: Path) -> bool:
+    """Write `path` atomically unless it exists: a complete file appears by `os.link`, which never
+    replaces, so of two racing writers exactly one wins. Returns whether this call wrote it."""
+    tmp = scratch / _scratch_name("publish")
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        try:
+            os.link(tmp, path)
+        except FileExistsError:
+            return False
+        return True
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def _group_metadata(attrs: dict[str, Any], scratch: Path) -> bytes:
+    """The bytes of a Zarr v3 group's zarr.json with `attrs`, as zarr itself writes them."""
+    folder = scratch / _scratch_name("group")
+    try:
+        group = zarr.open_group(str(folder), mode="w")
+        group.attrs.update(attrs)
+        return (folder / "zarr.json").read_bytes()
+    finally:
+        shutil.rmtree(folder, ignore_errors=True)
 
 
 def _rows_per_chunk(row_shape: tuple[int, ...], itemsize: int, target_bytes: int = 1 << 20) -> int:
@@ -240,15 +325,43 @@ class PartWriter:
         """Flush, write provenance, write the frame table, then rename the part into its scene."""
         for app in self._appenders.values():
             app.flush()
+        commit = uuid.uuid4().hex
         self.group.attrs[ATTR_KEY] = {
             "part": self.part,
+            "commit": commit,
             "schema_version": SCHEMA_VERSION,
             "tool_version": TOOL_VERSION,
             "committed_at": _now(),
             "provenance": provenance,
         }
-        self.store._write_frame_table(self.scene, self.part, self.frame_rows)
+        self.store._write_frame_table(self.scene, self.part, commit, self.frame_rows)
         self.store._install_part(self.scene, self.part, self.staging)
+
+
+@dataclass(frozen=True)
+class SceneLock:
+    """Proof that this process holds a scene's lock (from `Store.lock_scene`); `write_part(lock=...)`
+    writes under it instead of locking again."""
+
+    root: Path
+    scene: str
+
+
+# the entries of a store's root folder (anything else: not a store, or not only a store)
+_STORE_ENTRIES = frozenset({"zarr.json", "scenes", ".staging", ".locks", "manifests"})
+SCENE_TABLE_SCHEMA = pa.schema(
+    [
+        ("scene", pa.string()),
+        ("source_layout", pa.string()),
+        ("source_path", pa.string()),
+        ("has_labels", pa.bool_()),
+        ("has_points", pa.bool_()),
+        ("frames", pa.int64()),
+        ("segments", pa.int64()),
+        ("points", pa.int64()),
+        ("chunks", pa.int64()),
+    ]
+)
 
 
 @dataclass(frozen=True)
@@ -260,26 +373,37 @@ class Store:
     # ---- opening -------------------------------------------------------------------------------
     @classmethod
     def create(cls, path: str | os.PathLike[str]) -> Store:
-        """Open the store at `path`, creating an empty one when the folder is missing or empty."""
+        """Open the store at `path`, creating an empty one when the folder is missing, empty or an
+        unfinished creation (a killed creator's folders without `zarr.json`). Safe against kills at any
+        moment and against other processes creating the same store at the same time."""
         root = Path(path)
-        if (root / "zarr.json").exists():
+        if root.exists() and not root.is_dir():
+            raise StoreError(f"{root}: is a file, expected a store folder")
+        if (root / "zarr.json").exists() and not _unfinished_creation(root):
             return cls.open(root)
-        if root.exists() and any(root.iterdir()):
-            raise StoreError(f"{root}: folder exists, is not empty and is not a liftgs store (no zarr.json)")
+        foreign = (
+            sorted(p.name for p in root.iterdir() if p.name not in _STORE_ENTRIES) if root.exists() else []
+        )
+        if foreign:
+            raise StoreError(
+                f"{root}: folder exists, is not empty and is not a liftgs store (no zarr.json; it holds "
+                f"{', '.join(foreign[:5])}{' ...' if len(foreign) > 5 else ''}); choose a new or empty folder"
+            )
         try:
-            root.mkdir(parents=True, exist_ok=True)
-            group = zarr.open_group(str(root), mode="w")
-            group.attrs[ATTR_KEY] = {
-                "schema_version": SCHEMA_VERSION,
-                "tool_version": TOOL_VERSION,
-                "created_at": _now(),
-            }
-            zarr.open_group(str(root / "scenes"), mode="w")
-            for sub in (".staging", ".locks", "manifests/frames"):
+            for sub in (".staging", ".locks", "manifests/frames", "scenes"):
                 (root / sub).mkdir(parents=True, exist_ok=True)
+            _refuse_symlinks(root)
+            scratch = root / ".staging"
+            _publish_once(root / "scenes" / "zarr.json", _group_metadata({}, scratch), scratch)
+            info = {"schema_version": SCHEMA_VERSION, "tool_version": TOOL_VERSION, "created_at": _now()}
+            metadata = _group_metadata({ATTR_KEY: info}, scratch)
+            if _unfinished_creation(root):  # an earlier liftgs's creator was killed after its zarr.json
+                _atomic_write_bytes(root / "zarr.json", metadata)
+            else:
+                _publish_once(root / "zarr.json", metadata, scratch)  # the loser of a race opens the winner's
         except OSError as exc:
             raise StoreError(f"{root}: cannot create store: {exc}") from exc
-        return cls(root)
+        return cls.open(root)
 
     @classmethod
     def open(cls, path: str | os.PathLike[str]) -> Store:
@@ -288,11 +412,7 @@ class Store:
         meta_path = root / "zarr.json"
         if not meta_path.exists():
             raise StoreError(f"{root}: not a liftgs store (no zarr.json)")
-        try:
-            meta = json.loads(meta_path.read_text())
-        except (OSError, json.JSONDecodeError) as exc:
-            raise StoreError(f"{meta_path}: unreadable store metadata: {exc}") from exc
-        info = meta.get("attributes", {}).get(ATTR_KEY)
+        info = _root_info(meta_path)
         if not isinstance(info, dict) or "schema_version" not in info:
             raise StoreError(f"{root}: a Zarr group, but not a liftgs store (no '{ATTR_KEY}' attributes)")
         if info["schema_version"] != SCHEMA_VERSION:
@@ -302,9 +422,12 @@ class Store:
                 f"{SCHEMA_VERSION}; "
                 "use the liftgs release that wrote it, or rewrite the store"
             )
-        for sub in (".staging", ".locks", "manifests/frames"):
-            (root / sub).mkdir(parents=True, exist_ok=True)
         _refuse_symlinks(root)
+        try:
+            for sub in (".staging", ".locks", "manifests/frames"):
+                (root / sub).mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise StoreError(f"{root}: cannot open store for writing: {exc}") from exc
         return cls(root)
 
     @property
@@ -336,26 +459,70 @@ class Store:
             )
         return SceneReader(self.scene_dir(scene), scene)
 
+    def part_commit(self, scene: str, part: str) -> str | None:
+        """The commit id of a committed part ("" for parts written before commit ids), None if absent."""
+        path = self.scene_dir(scene) / part / "zarr.json"
+        try:
+            info = json.loads(path.read_text()).get("attributes", {}).get(ATTR_KEY, {})
+        except FileNotFoundError:
+            return None
+        except (OSError, json.JSONDecodeError) as exc:
+            raise StoreError(f"{path}: unreadable part metadata: {exc}") from exc
+        return str(info.get("commit", ""))
+
+    def _frame_table_path(self, scene: str, part: str, commit: str) -> Path:
+        name = f"{scene}.{part}.{commit}.parquet" if commit else f"{scene}.{part}.parquet"
+        return self.root / "manifests" / "frames" / name
+
     def frame_table(self) -> pa.Table:
         """All frame-table rows of committed parts (columns: FRAME_TABLE_SCHEMA)."""
         tables = []
-        for path in sorted((self.root / "manifests" / "frames").glob("*.parquet")):
-            scene, _, part = path.stem.rpartition(".")
-            if self.has_part(scene, part):
-                tables.append(pq.read_table(path, schema=FRAME_TABLE_SCHEMA))
+        for scene in self.scenes():
+            for part in PARTS:
+                commit = self.part_commit(scene, part)
+                path = self._frame_table_path(scene, part, commit) if commit is not None else None
+                if path is not None and path.exists():
+                    tables.append(pq.read_table(path, schema=FRAME_TABLE_SCHEMA))
         return pa.concat_tables(tables) if tables else FRAME_TABLE_SCHEMA.empty_table()
 
     def scene_table(self) -> pa.Table:
-        """The scene manifest (one row per scene), as last rebuilt after a commit."""
+        """The scene manifest (one row per scene), as last rebuilt (see `scene_table_problem`)."""
         path = self.root / "manifests" / "scenes.parquet"
         if not path.exists():
             return self._scene_rows_table()
         return pq.read_table(path)
 
+    def scene_table_problem(self) -> str | None:
+        """Why manifests/scenes.parquet does not describe the committed scenes, or None when it does."""
+        path = self.root / "manifests" / "scenes.parquet"
+        current = {row["scene"]: row for row in self._scene_rows_table().to_pylist()}
+        if not path.exists():
+            return f"{path}: missing, {len(current)} scene(s) committed" if current else None
+        try:
+            stored = {row["scene"]: row for row in pq.read_table(path).to_pylist()}
+        except (OSError, pa.ArrowException) as exc:
+            return f"{path}: unreadable: {exc}"
+        missing = sorted(set(current) - set(stored))
+        extra = sorted(set(stored) - set(current))
+        changed = sorted(n for n in set(current) & set(stored) if current[n] != stored[n])
+        if not (missing or extra or changed):
+            return None
+        what = [
+            f"{label} {', '.join(names[:5])}{' ...' if len(names) > 5 else ''}"
+            for label, names in (
+                ("lacks", missing),
+                ("lists removed", extra),
+                ("is out of date for", changed),
+            )
+            if names
+        ]
+        return f"{path}: stale, it {'; '.join(what)}"
+
     # ---- writing ---------------------------------------------------------------------------------
     @contextlib.contextmanager
-    def lock_scene(self, scene: str) -> Iterator[None]:
-        """Exclusive, non-blocking lock on one scene (released when the process dies)."""
+    def lock_scene(self, scene: str) -> Iterator[SceneLock]:
+        """Exclusive, non-blocking lock on one scene (released when the process dies). The holder first
+        finishes or undoes what a killed writer of the scene left (see the module docstring)."""
         _check_name(scene, "scene")
         path = self.root / ".locks" / f"{scene}.lock"
         fd = os.open(path, os.O_CREAT | os.O_RDWR, 0o644)
@@ -366,11 +533,63 @@ class Store:
                 raise SceneLockedError(
                     f"{self.root}: scene {scene!r} is being written by another process"
                 ) from exc
-            for leftover in (self.root / ".staging").glob(f"{scene}~*"):
-                shutil.rmtree(leftover, ignore_errors=True)
-            yield
+            self._recover_scene(scene)
+            yield SceneLock(self.root, scene)
         finally:
             os.close(fd)
+
+    def _recover_scene(self, scene: str) -> None:
+        """Under the scene's lock: put back a part that a killed `--overwrite` moved aside before its
+        replacement arrived, then delete the scene's other leftovers (staging folders, frame tables of
+        parts that were never committed). Only names the store makes are touched."""
+        staging = self.root / ".staging"
+        for old in sorted(staging.glob(f"{scene}~*~old~*")):
+            part = old.name.split("~")[1]
+            target = self.scene_dir(scene) / part
+            if part in PARTS and not target.exists() and (old / "zarr.json").exists():
+                os.rename(old, target)
+        for leftover in staging.glob(f"{scene}~*"):
+            shutil.rmtree(leftover, ignore_errors=True)
+        frames = self.root / "manifests" / "frames"
+        for part in PARTS:
+            keep = self.part_commit(scene, part)
+            for path in frames.glob(f"{glob.escape(scene)}.{part}.*.parquet"):
+                commit = path.name[len(scene) + len(part) + 2 : -len(".parquet")]
+                if _HEX32.fullmatch(commit) and commit != keep:
+                    path.unlink(missing_ok=True)
+        unfinished = re.compile(
+            rf"\.{re.escape(scene)}\.({'|'.join(PARTS)})\.[0-9a-f]{{32}}\.parquet\.[0-9a-f]{{32}}\.tmp"
+        )
+        for path in frames.glob(f".{glob.escape(scene)}.*.tmp"):
+            if unfinished.fullmatch(path.name):
+                path.unlink(missing_ok=True)
+
+    def recover(self) -> list[str]:
+        """Finish or undo what killed writers left behind, for every scene no process is writing now
+        (see `lock_scene`), and delete the creation scratch of dead processes. Every run of a stage starts
+        with this; a store that is only read needs none of it. Returns the scenes it looked after."""
+        staging = self.root / ".staging"
+        scenes = {p.name.split("~")[0] for p in staging.iterdir() if not p.name.startswith(".")}
+        pattern = re.compile(
+            rf"\.?(.+)\.({'|'.join(PARTS)})\.([0-9a-f]{{32}})\.parquet(\.[0-9a-f]{{32}}\.tmp)?"
+        )
+        for path in (self.root / "manifests" / "frames").iterdir():
+            match = pattern.fullmatch(path.name)
+            if match and (match[4] or self.part_commit(match[1], match[2]) != match[3]):
+                scenes.add(match[1])
+        looked_after = []
+        for scene in sorted(scenes):
+            if scene_name_problem(scene):
+                continue
+            try:
+                with self.lock_scene(scene):
+                    looked_after.append(scene)
+            except SceneLockedError:
+                continue
+        for path in staging.glob(".*~*"):
+            if _dead_scratch(path.name):
+                shutil.rmtree(path) if path.is_dir() else path.unlink(missing_ok=True)
+        return looked_after
 
     @contextlib.contextmanager
     def write_part(
@@ -381,15 +600,21 @@ class Store:
         source_layout: str = "",
         source_path: str = "",
         overwrite: bool = False,
+        lock: SceneLock | None = None,
     ) -> Iterator[PartWriter]:
         """Write one part of a scene. Nothing is visible until `writer.commit(provenance)`.
 
         An exception or a kill before commit leaves the store as it was. A committed part is replaced only
-        with overwrite=True; otherwise writing it again is an error (callers skip committed parts).
+        with overwrite=True; otherwise writing it again is an error (callers skip committed parts). `lock`:
+        the scene's lock when the caller holds it already (from `lock_scene`), else it is taken here.
         """
         if part not in PARTS:
             raise StoreError(f"unknown part {part!r}, expected one of {PARTS}")
-        with self.lock_scene(scene):
+        if lock is not None and (lock.root != self.root or lock.scene != scene):
+            raise StoreError(f"writing scene {scene!r} of {self.root} under the lock of {lock.scene!r}")
+        with contextlib.ExitStack() as stack:
+            if lock is None:
+                stack.enter_context(self.lock_scene(scene))
             if self.has_part(scene, part) and not overwrite:
                 raise StoreError(f"{self.root}: scene {scene!r} already has a committed {part!r} part")
             staging = self.root / ".staging" / f"{scene}~{part}~{uuid.uuid4().hex}"
@@ -409,7 +634,7 @@ class Store:
             )
         if (target / "zarr.json").exists():
             return
-        if target.exists() or target.is_symlink():
+        if target.exists():
             # The store makes a scene group with one rename of a complete staging folder, so this is not
             # the store's: never delete what the store did not create.
             raise StoreError(
@@ -422,51 +647,69 @@ class Store:
         os.rename(staging, target)
 
     def _install_part(self, scene: str, part: str, staging: Path) -> None:
+        """Rename a complete staged part into its scene; an existing part is moved aside first and
+        deleted after (a kill in between is undone by the scene's next lock holder)."""
         target = self.scene_dir(scene) / part
-        if target.exists():
-            trash = self.root / ".staging" / f"{scene}~trash~{uuid.uuid4().hex}"
-            os.rename(target, trash)
+        old_commit = self.part_commit(scene, part)
+        if old_commit is not None:
+            aside = self.root / ".staging" / f"{scene}~{part}~old~{uuid.uuid4().hex}"
+            os.rename(target, aside)
             os.rename(staging, target)
-            shutil.rmtree(trash, ignore_errors=True)
+            shutil.rmtree(aside, ignore_errors=True)
+            self._frame_table_path(scene, part, old_commit).unlink(missing_ok=True)
         else:
             os.rename(staging, target)
         self.rebuild_scene_table()
 
-    def _write_frame_table(self, scene: str, part: str, rows: list[dict[str, Any]]) -> None:
+    def _write_frame_table(self, scene: str, part: str, commit: str, rows: list[dict[str, Any]]) -> None:
         table = pa.Table.from_pylist(rows, schema=FRAME_TABLE_SCHEMA)
         sink = pa.BufferOutputStream()
         pq.write_table(table, sink)
-        _atomic_write_bytes(
-            self.root / "manifests" / "frames" / f"{scene}.{part}.parquet", sink.getvalue().to_pybytes()
-        )
+        _atomic_write_bytes(self._frame_table_path(scene, part, commit), sink.getvalue().to_pybytes())
 
     def _scene_rows_table(self) -> pa.Table:
-        rows = []
-        for name in self.scenes():
-            reader = SceneReader(self.scene_dir(name), name)
-            rows.append(reader.summary())
-        schema = pa.schema(
-            [
-                ("scene", pa.string()),
-                ("source_layout", pa.string()),
-                ("source_path", pa.string()),
-                ("has_labels", pa.bool_()),
-                ("has_points", pa.bool_()),
-                ("frames", pa.int64()),
-                ("segments", pa.int64()),
-                ("points", pa.int64()),
-                ("chunks", pa.int64()),
-            ]
-        )
-        return pa.Table.from_pylist(rows, schema=schema)
+        rows = [SceneReader(self.scene_dir(name), name).summary() for name in self.scenes()]
+        return pa.Table.from_pylist(rows, schema=SCENE_TABLE_SCHEMA)
 
     def rebuild_scene_table(self) -> None:
         """Rewrite manifests/scenes.parquet from the committed scenes (under a store-wide lock)."""
         fd = os.open(self.root / ".locks" / "manifest.lock", os.O_CREAT | os.O_RDWR, 0o644)
         try:
             fcntl.flock(fd, fcntl.LOCK_EX)
+            for leftover in (self.root / "manifests").glob(".scenes.parquet.*.tmp"):
+                leftover.unlink(missing_ok=True)  # every writer of scenes.parquet holds this lock
             sink = pa.BufferOutputStream()
             pq.write_table(self._scene_rows_table(), sink)
             _atomic_write_bytes(self.root / "manifests" / "scenes.parquet", sink.getvalue().to_pybytes())
         finally:
             os.close(fd)
+
+    def refresh_scene_table(self) -> bool:
+        """Rebuild manifests/scenes.parquet when it is stale (a writer killed between its commit and the
+        rebuild); every run of a stage starts with this. Returns whether it was rebuilt."""
+        if self.scene_table_problem() is None:
+            return False
+        self.rebuild_scene_table()
+        return True
+
+
+def _root_info(meta_path: Path) -> Any:
+    try:
+        meta = json.loads(meta_path.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise StoreError(f"{meta_path}: unreadable store metadata: {exc}") from exc
+    return meta.get("attributes", {}).get(ATTR_KEY) if isinstance(meta, dict) else None
+
+
+def _unfinished_creation(root: Path) -> bool:
+    """A root `zarr.json` without liftgs attributes in a folder holding nothing but the store's own empty
+    folders: what an earlier liftgs left when killed while creating a store (it wrote zarr.json first)."""
+    try:
+        if _root_info(root / "zarr.json") is not None:
+            return False
+    except StoreError:
+        return False
+    if any(p.name not in _STORE_ENTRIES for p in root.iterdir()):
+        return False
+    scenes = root / "scenes"
+    return not scenes.is_dir() or all(p.name == "zarr.json" for p in scenes.iterdir())

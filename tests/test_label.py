@@ -216,7 +216,8 @@ def test_disk_full_ends_with_a_message_and_a_valid_store(stub_bundles, tmp_path:
 
     monkeypatch.setattr(PartWriter, "commit", commit_then_fill_the_disk)
     result = CliRunner().invoke(label_main, args)
-    assert result.exit_code == 1 and "No space left on device" in result.output and "rerun" in result.output
+    assert result.exit_code == 1 and "No space left on device" in result.output
+    assert "free space and rerun to resume" in result.output
     store = Store.open(out)
     assert store.scenes() == ["synth0000_00"] and validate_store(store) == []
     assert not list((out / ".staging").iterdir())

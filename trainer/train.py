@@ -161,10 +161,13 @@ class _Logs:
 
 
 def _truncate_rows(path: Path, step: int) -> None:
-    """Keep the header and the rows of steps <= `step` of a scalars.csv (rewritten atomically)."""
+    """Keep the header and the complete rows of steps <= `step` of a scalars.csv (rewritten atomically;
+    a row cut by a kill has no line end, and its step may be cut too: '1' of '12,...')."""
     lines = path.read_text().splitlines(keepends=True)
     keep = lines[:1] + [
-        line for line in lines[1:] if line.split(",", 1)[0].isdigit() and int(line.split(",", 1)[0]) <= step
+        line
+        for line in lines[1:]
+        if line.endswith("\n") and line.split(",", 1)[0].isdigit() and int(line.split(",", 1)[0]) <= step
     ]
     if len(keep) != len(lines):
         tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")

@@ -102,7 +102,10 @@ def main(
     except (ValueError, ScanError, StoreError) as exc:
         click.echo(f"liftgs-fuse: {exc}", err=True)
         sys.exit(2)
-    except (SceneFailedError, SceneWriteError) as exc:
+    except SceneFailedError as exc:
+        click.echo(f"liftgs-fuse: {exc} (--on-error fail); committed scenes are intact", err=True)
+        sys.exit(1)
+    except SceneWriteError as exc:
         click.echo(f"liftgs-fuse: {exc}", err=True)
         sys.exit(1)
     click.echo(summary.text())

@@ -9,11 +9,16 @@ import numpy as np
 
 from labeler.fusion.fuse import FusedScene
 from labeler.scans import ScanReader
-from schemas.store import Store
+from schemas.store import SceneLock, Store
 
 
 def write_points_part(
-    store: Store, reader: ScanReader, fused: FusedScene, provenance: dict[str, Any], overwrite: bool = False
+    store: Store,
+    reader: ScanReader,
+    fused: FusedScene,
+    provenance: dict[str, Any],
+    overwrite: bool = False,
+    lock: SceneLock | None = None,
 ) -> None:
     """Commit `fused` as the scene's `points` part (atomic), with one frame-table row per frame. The
     provenance always records the fusion options (the trainer reads the voxel size there), then
@@ -22,7 +27,12 @@ def write_points_part(
     sizes = [len(c.xyz) for c in chunks]
     frame_counts = [len(c.frames) for c in chunks]
     with store.write_part(
-        reader.name, "points", source_layout=reader.layout, source_path=str(reader.root), overwrite=overwrite
+        reader.name,
+        "points",
+        source_layout=reader.layout,
+        source_path=str(reader.root),
+        overwrite=overwrite,
+        lock=lock,
     ) as writer:
         writer.write("xyz", np.concatenate([c.xyz for c in chunks]).astype(np.float32).reshape(-1, 3))
         writer.write("rgb", np.concatenate([c.rgb for c in chunks]).astype(np.uint8).reshape(-1, 3))

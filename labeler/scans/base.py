@@ -8,6 +8,7 @@ the `--on-error` policy: "fail" raises the first FrameError, "skip" records it a
 from __future__ import annotations
 
 import re
+import threading
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -65,8 +66,9 @@ class ScanReader:
         self.name = self.root.name
         self.records: list[FrameRecord] = []
         self.invalid_poses: list[tuple[str, str]] = []
-        self._color_size: tuple[int, int] | None = None
-        self._depth_size: tuple[int, int] | None = None
+        self._sizes: tuple[tuple[int, int], tuple[int, int]] | None = None
+        self._sizes_lock = threading.Lock()
+        self._reference_id = ""
 
     def _add(
         self, frame_id: str, pose: np.ndarray | None, files: dict[str, Path], pose_file: Path | str
@@ -89,21 +91,36 @@ class ScanReader:
                 record.files.get("instance", self.root),
                 f"instance map is {frame.instance.shape}, expected the depth size {frame.depth.shape}",
             )
-        if self._color_size is None:
-            self._color_size, self._depth_size = frame.color_size, frame.depth_size
-        if frame.color_size != self._color_size:
-            raise FrameError(
-                record.files["color"],
-                f"colour image is {frame.color_size[0]}x{frame.color_size[1]}, the scan's other frames "
-                f"are {self._color_size[0]}x{self._color_size[1]}",
-            )
-        if frame.depth_size != self._depth_size:
-            raise FrameError(
-                record.files["depth"],
-                f"depth image is {frame.depth_size[0]}x{frame.depth_size[1]}, the scan's other frames "
-                f"are {self._depth_size[0]}x{self._depth_size[1]}",
-            )
+        color_size, depth_size = self.reference_sizes(frame)
+        for what, key, found, expected in (
+            ("colour", "color", frame.color_size, color_size),
+            ("depth", "depth", frame.depth_size, depth_size),
+        ):
+            if found != expected:
+                raise FrameError(
+                    record.files[key],
+                    f"{what} image is {found[0]}x{found[1]}, the scan's first readable frame "
+                    f"({self._reference_id}) is {expected[0]}x{expected[1]}",
+                )
         return frame
+
+    def reference_sizes(self, fallback: Frame) -> tuple[tuple[int, int], tuple[int, int]]:
+        """(colour (w, h), depth (w, h)) that every frame must have: those of the scan's first readable
+        frame in record order, so the same frame is the odd one out on every run, whichever frame a
+        decoding thread happens to finish first. `fallback`: a decoded frame, used when no record is
+        readable on its own (then the frame checks itself)."""
+        with self._sizes_lock:
+            if self._sizes is None:
+                for record in self.records:
+                    try:
+                        first = self._decode(record)
+                    except FrameError:
+                        continue
+                    self._sizes, self._reference_id = (first.color_size, first.depth_size), record.frame_id
+                    break
+                else:
+                    self._sizes, self._reference_id = (fallback.color_size, fallback.depth_size), "none"
+            return self._sizes
 
     def __len__(self) -> int:
         return len(self.records)
