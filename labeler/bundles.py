@@ -6,7 +6,7 @@ folder). The CLIP text tower lives on the trainer side (`trainer.text_tower`).""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import cv2
@@ -19,15 +19,17 @@ from schemas.bundles import (
     BundleError,
     ClipSpec,
     SamSpec,
-    check_sam_encoder,
     check_signature,
     clip_hashes,
     describe,
     embed_dim_of,
     image_tower_signature,
-    infer_sam_encoder_input,
+    infer_image_tower_names,
+    infer_text_tower_names,
     load_spec,
     no_onnxruntime_telemetry,
+    resolve_sam_encoder,
+    sam_decoder_signature,
     sha256,
 )
 
@@ -72,8 +74,8 @@ def open_session(path: Path, providers: str = "cpu", threads: int = 0) -> ort.In
 def pruned_session(
     path: Path, outputs: list[str], providers: str = "cpu", threads: int = 0
 ) -> ort.InferenceSession:
-    """A session of the subgraph of the model at `path` that computes `outputs` (inputs it no longer needs
-    are dropped: feed it through `feed_for`)."""
+    """A session of the subgraph of the model at `path` that computes `outputs` (it keeps every input of the
+    model, so the same feed serves both)."""
     import onnx
     import onnx.utils
 
@@ -111,24 +113,24 @@ class SamBundle:
         self.decoder_path = self.folder / self.spec.decoder
         self.encoder = open_session(self.encoder_path, providers, threads)
         self.decoder = open_session(self.decoder_path, providers, threads)
-        if self.inferred:
-            first = describe(self.encoder.get_inputs())[0]
-            self.spec.encoder_input = infer_sam_encoder_input(self.encoder_path, first)
-        check_sam_encoder(
+        bundle_json = self.folder / "bundle.json"
+        resolve_sam_encoder(
             self.spec,
             self.encoder_path,
             describe(self.encoder.get_inputs()),
             describe(self.encoder.get_outputs()),
-            self.folder / "bundle.json",
+            bundle_json,
         )
-        check_session(self.decoder, self.decoder_path, SAM_DECODER_INPUTS, SAM_DECODER_OUTPUTS)
-        first_axis = {n.name: n.shape[0] for n in self.decoder.get_inputs()}["point_coords"]
+        check_session(self.decoder, self.decoder_path, *sam_decoder_signature(self.spec, bundle_json))
+        # this export's decoder tensor names, by official name
+        self._in = {s.name: self.spec.decoder_inputs.get(s.name, s.name) for s in SAM_DECODER_INPUTS}
+        self._out = {s.name: self.spec.decoder_outputs.get(s.name, s.name) for s in SAM_DECODER_OUTPUTS}
+        first_axis = {n.name: n.shape[0] for n in self.decoder.get_inputs()}[self._in["point_coords"]]
         self.batched = not isinstance(first_axis, int)
         # The official export also upsamples every mask to the original image size ("masks"); the labeler
         # upsamples only the masks it keeps, so it runs a copy of the graph without that output.
-        self.decoder_low_res = pruned_session(
-            self.decoder_path, ["low_res_masks", "iou_predictions"], providers, threads
-        )
+        self._low_res_outputs = [self._out["low_res_masks"], self._out["iou_predictions"]]
+        self.decoder_low_res = pruned_session(self.decoder_path, self._low_res_outputs, providers, threads)
 
     def hashes(self) -> dict[str, str]:
         return {self.spec.encoder: sha256(self.encoder_path), self.spec.decoder: sha256(self.decoder_path)}
@@ -143,8 +145,8 @@ class SamBundle:
         h, w = rgb.shape[:2]
         nh, nw = self.input_size(h, w)
         resized = cv2.resize(rgb, (nw, nh), interpolation=cv2.INTER_LINEAR).astype(np.float32)
-        if self.spec.encoder_input == "input_image":
-            feed = {"input_image": resized}
+        if self.spec.encoder_convention == "hwc":
+            feed = {self.spec.encoder_input: resized}
         else:
             s = self.spec.image_size
             x = (resized - np.asarray(self.spec.pixel_mean, np.float32)) / np.asarray(
@@ -152,8 +154,8 @@ class SamBundle:
             )
             padded = np.zeros((s, s, 3), np.float32)
             padded[:nh, :nw] = x
-            feed = {"image": padded.transpose(2, 0, 1)[None]}
-        (emb,) = self.encoder.run(["image_embeddings"], feed)
+            feed = {self.spec.encoder_input: padded.transpose(2, 0, 1)[None]}
+        (emb,) = self.encoder.run([self.spec.encoder_output], feed)
         return SamImage(np.ascontiguousarray(emb[:1]), (h, w), (nh, nw))
 
     def decode_points(self, image: SamImage, points_xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -178,8 +180,7 @@ class SamBundle:
                 "mask_input": np.zeros((n, 1, SAM_LOW_RES, SAM_LOW_RES), np.float32),
                 "has_mask_input": np.zeros(n, np.float32),
             }
-            low, iou = self.decoder_low_res.run(["low_res_masks", "iou_predictions"], feed)
-            return low, iou
+            return self._decode_low_res(feed)
         lows, ious = [], []
         for i in range(n):
             feed = {
@@ -189,12 +190,18 @@ class SamBundle:
                 "mask_input": np.zeros((1, 1, SAM_LOW_RES, SAM_LOW_RES), np.float32),
                 "has_mask_input": np.zeros(1, np.float32),
             }
-            low, iou = self.decoder_low_res.run(["low_res_masks", "iou_predictions"], feed)
+            low, iou = self._decode_low_res(feed)
             lows.append(low)
             ious.append(iou)
         if not lows:
             return np.zeros((0, 4, SAM_LOW_RES, SAM_LOW_RES), np.float32), np.zeros((0, 4), np.float32)
         return np.concatenate(lows), np.concatenate(ious)
+
+    def _decode_low_res(self, feed: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        """feed by official input name -> (low_res_masks, iou_predictions) of this export."""
+        named = {self._in[name]: value for name, value in feed.items()}
+        low, iou = self.decoder_low_res.run(self._low_res_outputs, named)
+        return low, iou
 
     def upsample_one(self, image: SamImage, logits: np.ndarray) -> np.ndarray:
         """[256,256] low-res logits of the padded frame -> [H,W] float32 logits at original size.
@@ -238,14 +245,24 @@ class ClipImageTower:
         self.image_path = self.folder / self.spec.image
         self.session = open_session(self.image_path, providers, threads)
         if self.inferred:
-            self.spec.image_input = self.session.get_inputs()[0].name
-            self.spec.image_output = self.session.get_outputs()[0].name
+            infer_image_tower_names(
+                self.spec, describe(self.session.get_inputs()), describe(self.session.get_outputs())
+            )
         check_session(self.session, self.image_path, *image_tower_signature(self.spec))
         pooled = next(o for o in describe(self.session.get_outputs()) if o.name == self.spec.image_output)
         self.spec.embed_dim = embed_dim_of(self.spec, self.image_path, pooled)
 
     def hashes(self) -> dict[str, str]:
         return clip_hashes(self.folder, self.spec)
+
+    def bundle_settings(self) -> dict[str, object]:
+        """The whole bundle's settings as a bundle.json would state them: for a folder without one, the
+        text tower's names are read from its signature too (the trainer's text tower reads them so)."""
+        spec = replace(self.spec)
+        if self.inferred:
+            text = open_session(self.folder / spec.text)
+            infer_text_tower_names(spec, describe(text.get_inputs()), describe(text.get_outputs()))
+        return asdict(spec)
 
     def preprocess(self, crops: list[np.ndarray]) -> np.ndarray:
         """Square uint8 RGB crops [S,S,3] -> [B,3,size,size] float32 normalised (bicubic resize)."""

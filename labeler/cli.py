@@ -3,24 +3,25 @@
 from __future__ import annotations
 
 import functools
+import json
 import sys
 
 import click
 
 from labeler.driver import SceneFailedError, SceneWriteError
-from labeler.jobs import label_scenes
+from labeler.jobs import bundle_settings, label_scenes
 from labeler.scans import LAYOUTS, ScanError
 from schemas.bundles import BundleError
 from schemas.store import StoreError
 
 
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})
-@click.argument("scans", nargs=-1, required=True, type=click.Path(exists=True, file_okay=False))
+@click.argument("scans", nargs=-1, type=click.Path(exists=True, file_okay=False))
 @click.option("--sam", "sam_dir", required=True, type=click.Path(file_okay=False), help="SAM bundle folder.")
 @click.option(
     "--clip", "clip_dir", required=True, type=click.Path(file_okay=False), help="CLIP bundle folder."
 )
-@click.option("--out", "out", required=True, type=click.Path(file_okay=False), help="Store to write into.")
+@click.option("--out", "out", type=click.Path(file_okay=False), help="Store to write into.")
 @click.option(
     "--frame-stride", type=click.IntRange(min=1), default=1, show_default=True, help="Label every k-th frame."
 )
@@ -50,6 +51,12 @@ from schemas.store import StoreError
 )
 @click.option("--layout", type=click.Choice(sorted(LAYOUTS)), default=None, help="Override layout detection.")
 @click.option("--overwrite", is_flag=True, help="Label scenes again even when their labels are committed.")
+@click.option(
+    "--print-bundle",
+    is_flag=True,
+    help="Print the settings the bundles are used with (inferred where a folder has no bundle.json), as "
+    "bundle.json files to save, and exit; SCANS and --out are not needed.",
+)
 def main(
     scans: tuple[str, ...],
     sam_dir: str,
@@ -64,10 +71,20 @@ def main(
     overrides: tuple[str, ...],
     layout: str | None,
     overwrite: bool,
+    print_bundle: bool,
 ) -> None:
     """Label SCANS (scan folders, or folders of them) with the SAM and CLIP bundles into STORE.
 
     Resumable: scenes whose labels are committed are skipped; a killed run leaves no partial scene."""
+    if print_bundle:
+        try:
+            click.echo(json.dumps(bundle_settings(sam_dir, clip_dir, providers, threads), indent=2))
+        except BundleError as exc:
+            click.echo(f"liftgs-label: {exc}", err=True)
+            sys.exit(2)
+        return
+    if not scans or not out:
+        raise click.UsageError("SCANS and --out are required (unless --print-bundle)")
     try:
         summary = label_scenes(
             list(scans),

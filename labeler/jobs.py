@@ -108,6 +108,16 @@ def label_scenes(
     return LabelSummary(scenes, time.perf_counter() - start)
 
 
+def bundle_settings(
+    sam_dir: str | Path, clip_dir: str | Path, providers: str = "cpu", threads: int = 0
+) -> dict[str, dict[str, object]]:
+    """{"sam": ..., "clip": ...}: each bundle's settings as the labeler uses them (names and convention
+    found from the ONNX signatures where a folder has no bundle.json), ready to save as its bundle.json."""
+    sam = SamBundle(sam_dir, providers, threads)
+    clip = ClipImageTower(clip_dir, providers, threads)
+    return {"sam": asdict(sam.spec), "clip": clip.bundle_settings()}
+
+
 @dataclass
 class FuseSummary:
     scenes: DriverSummary[FusedScene]

@@ -11,7 +11,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -136,7 +136,14 @@ def load_spec(folder: Path, spec_type: type[SpecT], what: str) -> tuple[SpecT, b
     if not folder.is_dir():
         raise BundleError(f"{folder}: {what} bundle folder is missing")
     data = read_bundle_json(folder)
-    spec = spec_type(**{k: v for k, v in (data or {}).items() if k in spec_type.__dataclass_fields__})
+    known = spec_type.__dataclass_fields__
+    unknown = sorted(k for k in (data or {}) if k not in known and k != "note")
+    if unknown:
+        raise BundleError(
+            f"{folder / 'bundle.json'}: unknown setting(s) {unknown}; a {what} bundle.json knows "
+            f"{sorted(known)} (and a free-text 'note')"
+        )
+    spec = spec_type(**{k: v for k, v in (data or {}).items() if k in known})
     expected = spec_type.__dataclass_fields__["kind"].default
     if spec.kind != expected:
         raise BundleError(f"{folder / 'bundle.json'}: kind is {spec.kind!r}, expected {expected!r}")
@@ -160,56 +167,136 @@ SAM_DECODER_OUTPUTS = [
     Sig("low_res_masks", 4, "float32"),
 ]
 SAM_ENCODER_CONVENTIONS = {
-    # segment-anything style: normalised, padded NCHW batch
-    "image": ([Sig("image", 4, "float32")], [Sig("image_embeddings", 4, "float32")]),
-    # samexporter --use-preprocess: HWC RGB 0-255 with the long side already 1024; the graph normalises, pads
-    "input_image": ([Sig("input_image", 3, "float32")], [Sig("image_embeddings", 4, "float32")]),
+    # segment-anything's predictor: a normalised, zero-padded [B,3,S,S] batch (torch.onnx.export of
+    # the image encoder; the input is named whatever the exporter chose: image, x, input, pixel_values)
+    "nchw": "[batch, 3, S, S] float32, normalised with pixel_mean/pixel_std and zero-padded",
+    # samexporter --use-preprocess: [H,W,3] RGB 0-255 with the long side S; the graph normalises and pads
+    "hwc": "[H, W, 3] float32 RGB 0-255, long side S (the graph normalises and pads)",
 }
+SAM_EMBED_CHANNELS = 256  # image_embeddings [B,256,S/16,S/16]
 SAM_LOW_RES = 256  # the decoder's low-res mask side ([B,M,256,256] logits)
 
 
 @dataclass
 class SamSpec:
-    """bundle.json of a SAM bundle."""
+    """bundle.json of a SAM bundle. Tensor names are whatever the exporter chose: an empty name is found
+    by shape, an empty convention is read from the image input's shape."""
 
     kind: str = "sam"
     encoder: str = "encoder.onnx"
     decoder: str = "decoder.onnx"
-    encoder_input: str = "image"  # "image" (NCHW normalised) or "input_image" (HWC 0-255)
+    encoder_convention: str = ""  # "nchw" or "hwc" (SAM_ENCODER_CONVENTIONS); "" = from the input's shape
+    encoder_input: str = ""  # the image input's name; "" = the encoder's only input
+    encoder_output: str = ""  # the embeddings output's name; "" = the only [B,256,h,w] output
+    decoder_inputs: dict[str, str] = field(default_factory=dict)  # official name -> this export's name
+    decoder_outputs: dict[str, str] = field(default_factory=dict)
     image_size: int = 1024
     pixel_mean: tuple[float, float, float] = SAM_PIXEL_MEAN
     pixel_std: tuple[float, float, float] = SAM_PIXEL_STD
     mask_threshold: float = 0.0
 
 
-def infer_sam_encoder_input(path: Path, first_input: TensorInfo) -> str:
-    """The encoder convention of a bundle without bundle.json, from its first input."""
-    convention = "input_image" if len(first_input.shape) == 3 else "image"
-    if first_input.name != convention:
-        raise BundleError(
-            f"{path}: cannot infer the encoder convention from input "
-            f"{first_input.name!r} rank {len(first_input.shape)}; write a bundle.json"
-        )
-    return convention
+def _snippet(**settings: Any) -> str:
+    return json.dumps({"kind": "sam", **settings})
 
 
-def check_sam_encoder(
+def _convention_of(image: TensorInfo) -> str | None:
+    """ "nchw" for rank 4 with 3 channels first, "hwc" for rank 3 with 3 channels last, else None."""
+
+    def three(axis: Any) -> bool:
+        return not isinstance(axis, int) or axis in (3, -1, 0)
+
+    if len(image.shape) == 4 and three(image.shape[1]):
+        return "nchw"
+    if len(image.shape) == 3 and three(image.shape[2]):
+        return "hwc"
+    return None
+
+
+def resolve_sam_encoder(
     spec: SamSpec, path: Path, inputs: list[TensorInfo], outputs: list[TensorInfo], bundle_json: Path
 ) -> None:
-    if spec.encoder_input not in SAM_ENCODER_CONVENTIONS:
+    """Fill spec.encoder_input, encoder_output and encoder_convention from the encoder's signature (names
+    as given, else found by shape), or raise BundleError naming the file, what was found and expected, and
+    a bundle.json that would be accepted where one can help."""
+    found = f"found inputs: {', '.join(map(str, inputs))}; outputs: {', '.join(map(str, outputs))}"
+    if spec.encoder_convention and spec.encoder_convention not in SAM_ENCODER_CONVENTIONS:
         raise BundleError(
-            f"{bundle_json}: encoder_input {spec.encoder_input!r}, expected "
-            f"one of {sorted(SAM_ENCODER_CONVENTIONS)}"
+            f"{bundle_json}: encoder_convention {spec.encoder_convention!r}, expected one of "
+            f"{sorted(SAM_ENCODER_CONVENTIONS)} (or leave it out: it is read from the input's shape)"
         )
-    check_signature(path, inputs, outputs, *SAM_ENCODER_CONVENTIONS[spec.encoder_input])
-    check_sam_encoder_size(spec, path, next(t for t in inputs if t.name == spec.encoder_input), bundle_json)
+    if spec.encoder_input:
+        image = next((t for t in inputs if t.name == spec.encoder_input), None)
+        if image is None:
+            raise BundleError(
+                f"{path}: no input named {spec.encoder_input!r} (encoder_input in {bundle_json}); {found}. "
+                f"Name one of the found inputs, e.g. {bundle_json}: "
+                f"{_snippet(encoder_input=inputs[0].name if inputs else '?')}"
+            )
+    elif len(inputs) == 1:
+        image = inputs[0]
+    else:
+        candidates = [t.name for t in inputs if _convention_of(t)] or [t.name for t in inputs]
+        raise BundleError(
+            f"{path}: {len(inputs)} inputs, expected one image input; {found}. Name the image input in "
+            f"{bundle_json}: {_snippet(encoder_input=candidates[0] if candidates else '?')}"
+        )
+    convention = _convention_of(image) if image.dtype == "float32" else None
+    if convention is None:
+        raise BundleError(
+            f"{path}: input {image} is not a SAM image input; expected "
+            f"{SAM_ENCODER_CONVENTIONS['nchw']} (convention nchw) or {SAM_ENCODER_CONVENTIONS['hwc']} "
+            f"(convention hwc). Export the image encoder with one of these inputs; no bundle.json can change "
+            f"what the graph takes"
+        )
+    if spec.encoder_convention and spec.encoder_convention != convention:
+        raise BundleError(
+            f"{bundle_json}: encoder_convention {spec.encoder_convention!r}, but {path}'s input {image} is "
+            f"the {convention!r} convention ({SAM_ENCODER_CONVENTIONS[convention]}); write "
+            f"{_snippet(encoder_input=image.name, encoder_convention=convention)} or leave the convention out"
+        )
+
+    def embeddings_like(t: TensorInfo) -> bool:
+        channels = t.shape[1] if len(t.shape) == 4 else None
+        return (
+            len(t.shape) == 4
+            and t.dtype == "float32"
+            and (not isinstance(channels, int) or channels == SAM_EMBED_CHANNELS)
+        )
+
+    if spec.encoder_output:
+        embeddings = next((t for t in outputs if t.name == spec.encoder_output), None)
+        if embeddings is None:
+            raise BundleError(
+                f"{path}: no output named {spec.encoder_output!r} (encoder_output in {bundle_json}); {found}"
+            )
+    else:
+        matches = [t for t in outputs if embeddings_like(t)]
+        if len(matches) != 1:
+            raise BundleError(
+                f"{path}: {len(matches)} outputs look like image embeddings [batch, 256, h, w] float32, "
+                f"expected one; {found}."
+                + (
+                    f" Name it in {bundle_json}: {_snippet(encoder_output=matches[0].name)}"
+                    if matches
+                    else " Export the image encoder with its [batch, 256, S/16, S/16] embeddings output"
+                )
+            )
+        embeddings = matches[0]
+    if not embeddings_like(embeddings):
+        raise BundleError(
+            f"{path}: output {embeddings} is not SAM image embeddings; "
+            "expected [batch, 256, S/16, S/16] float32"
+        )
+    spec.encoder_input, spec.encoder_output, spec.encoder_convention = image.name, embeddings.name, convention
+    check_sam_encoder_size(spec, path, image, bundle_json)
 
 
 def check_sam_encoder_size(spec: SamSpec, path: Path, image: TensorInfo, bundle_json: Path) -> None:
-    """The encoder's declared (static) image axes against what the labeler feeds: [1,3,S,S] for "image",
-    [H,W,3] with max(H,W) = S for "input_image" (S = image_size). Dynamic axes accept anything."""
+    """The encoder's declared (static) image axes against what the labeler feeds: [1,3,S,S] for "nchw",
+    [H,W,3] with max(H,W) = S for "hwc" (S = image_size). Dynamic axes accept anything."""
     s = spec.image_size
-    if spec.encoder_input == "image":
+    if spec.encoder_convention == "nchw":
         expected: tuple[Any, ...] = (1, 3, s, s)
         where = "[batch, channels, height, width]"
     else:
@@ -224,13 +311,32 @@ def check_sam_encoder_size(spec: SamSpec, path: Path, image: TensorInfo, bundle_
                 f"feeds {list(expected)} (axis {axis} is {found}, expected {want}); "
                 f"set image_size in {bundle_json} to the size the encoder was exported for"
             )
-    if spec.encoder_input == "input_image":
+    if spec.encoder_convention == "hwc":
         static = [d for d in image.shape[:2] if isinstance(d, int) and d > 0]
         if static and max(static) > s:
             raise BundleError(
                 f"{path}: input {image.name!r} {where} is declared {list(image.shape)}, larger than the "
                 f"long side {s} the labeler resizes to; set image_size in {bundle_json}"
             )
+
+
+def sam_decoder_signature(spec: SamSpec, bundle_json: Path) -> tuple[list[Sig], list[Sig]]:
+    """The decoder's expected signature under this export's names (official names unless bundle.json's
+    decoder_inputs / decoder_outputs rename them)."""
+    for key, renames, sigs in (
+        ("decoder_inputs", spec.decoder_inputs, SAM_DECODER_INPUTS),
+        ("decoder_outputs", spec.decoder_outputs, SAM_DECODER_OUTPUTS),
+    ):
+        unknown = sorted(set(renames) - {sig.name for sig in sigs})
+        if unknown:
+            raise BundleError(
+                f"{bundle_json}: {key} renames {unknown}, which the SAM decoder does not have; its "
+                f"{key[8:]} are {[sig.name for sig in sigs]} (map each official name to your export's)"
+            )
+    return (
+        [Sig(spec.decoder_inputs.get(s.name, s.name), s.rank, s.dtype) for s in SAM_DECODER_INPUTS],
+        [Sig(spec.decoder_outputs.get(s.name, s.name), s.rank, s.dtype) for s in SAM_DECODER_OUTPUTS],
+    )
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -274,6 +380,19 @@ def text_tower_signature(spec: ClipSpec) -> tuple[list[Sig], list[Sig]]:
     if spec.token_output:
         outputs.append(Sig(spec.token_output, 3, "float32"))
     return [Sig(spec.text_input, 2, "int64")], outputs
+
+
+def infer_image_tower_names(spec: ClipSpec, inputs: list[TensorInfo], outputs: list[TensorInfo]) -> None:
+    """A bundle without bundle.json: the image tower's first input and first output."""
+    spec.image_input, spec.image_output = inputs[0].name, outputs[0].name
+
+
+def infer_text_tower_names(spec: ClipSpec, inputs: list[TensorInfo], outputs: list[TensorInfo]) -> None:
+    """A bundle without bundle.json: the text tower's first input, its pooled [B,F] output and its
+    per-token [B,context,F] output (when it has one)."""
+    spec.text_input = inputs[0].name
+    spec.text_output = next((o.name for o in outputs if len(o.shape) == 2), outputs[0].name)
+    spec.token_output = next((o.name for o in outputs if len(o.shape) == 3), "")
 
 
 def embed_dim_of(spec: ClipSpec, path: Path, pooled: TensorInfo) -> int:

@@ -161,14 +161,14 @@ def test_stubs_cli(tmp_path: Path):
 
 
 def test_encoder_with_its_own_preprocessing_gives_the_same_embeddings(stub_bundles, tmp_path: Path):
-    from labeler.stubs.sam import export_sam_preprocess_encoder
+    from labeler.stubs.sam import export_sam_encoder
 
     folder = tmp_path / "sam-preprocess"
     shutil.copytree(stub_bundles["sam"], folder)
-    export_sam_preprocess_encoder(folder / "encoder.onnx")
-    (folder / "bundle.json").unlink()  # the convention is told apart by the input's name and rank
+    export_sam_encoder(folder / "encoder.onnx", convention="hwc")
+    (folder / "bundle.json").unlink()  # the convention is read from the input's shape
     other = SamBundle(folder)
-    assert other.spec.encoder_input == "input_image"
+    assert other.spec.encoder_input == "input_image" and other.spec.encoder_convention == "hwc"
     rgb = np.random.default_rng(3).integers(0, 255, (240, 320, 3), dtype=np.uint8)
     ours, theirs = SamBundle(stub_bundles["sam"]).encode(rgb), other.encode(rgb)
     assert theirs.input_size == ours.input_size == (768, 1024)

@@ -14,6 +14,7 @@ from schemas.bundles import (
     check_signature,
     describe,
     embed_dim_of,
+    infer_text_tower_names,
     load_spec,
     no_onnxruntime_telemetry,
     text_tower_signature,
@@ -48,9 +49,7 @@ class ClipTextTower:
             raise BundleError(f"{self.text_path}: not a loadable ONNX model: {exc}") from None
         inputs, outputs = describe(self.session.get_inputs()), describe(self.session.get_outputs())
         if self.inferred:
-            self.spec.text_input = inputs[0].name
-            self.spec.text_output = next((o.name for o in outputs if len(o.shape) == 2), outputs[0].name)
-            self.spec.token_output = next((o.name for o in outputs if len(o.shape) == 3), "")
+            infer_text_tower_names(self.spec, inputs, outputs)
         check_signature(self.text_path, inputs, outputs, *text_tower_signature(self.spec))
         pooled = next(o for o in outputs if o.name == self.spec.text_output)
         self.spec.embed_dim = embed_dim_of(self.spec, self.text_path, pooled)

@@ -46,13 +46,85 @@ class StubSamEncoder(nn.Module):
         return torch.cat([packed, pad], dim=1)
 
 
-class StubSamEncoderWithPreprocess(nn.Module):
-    """samexporter's --use-preprocess convention: input_image [H,W,3] float32 RGB 0-255 with the long side
-    already 1024; the graph normalises and zero-pads to 1024x1024 itself -> image_embeddings [1,256,64,64]."""
+class LayerNorm2d(nn.Module):
+    """segment-anything's LayerNorm2d: layer norm over the channels of [B,C,H,W]."""
 
-    def __init__(self) -> None:
+    def __init__(self, channels: int, eps: float = 1e-6) -> None:
         super().__init__()
-        self.inner = StubSamEncoder()
+        self.weight = nn.Parameter(torch.ones(channels))
+        self.bias = nn.Parameter(torch.zeros(channels))
+        self.eps = eps
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        mean = x.mean(1, keepdim=True)
+        var = (x - mean).pow(2).mean(1, keepdim=True)
+        x = (x - mean) / torch.sqrt(var + self.eps)
+        return self.weight[:, None, None] * x + self.bias[:, None, None]
+
+
+class WindowBlock(nn.Module):
+    """A ViT block with attention inside non-overlapping windows of the [B,64,64,D] token grid (as
+    segment-anything's ImageEncoderViT blocks, without the padding its 14-token windows need)."""
+
+    def __init__(self, dim: int, heads: int, window: int) -> None:
+        super().__init__()
+        self.norm1, self.norm2 = nn.LayerNorm(dim), nn.LayerNorm(dim)
+        self.qkv, self.proj = nn.Linear(dim, 3 * dim), nn.Linear(dim, dim)
+        self.mlp = nn.Sequential(nn.Linear(dim, 4 * dim), nn.GELU(), nn.Linear(4 * dim, dim))
+        self.heads, self.window = heads, window
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        b, h, w, d = x.shape
+        s, n = self.window, self.heads
+        tokens = (
+            self.norm1(x).view(b, h // s, s, w // s, s, d).permute(0, 1, 3, 2, 4, 5).reshape(-1, s * s, d)
+        )
+        q, k, v = self.qkv(tokens).view(-1, s * s, 3, n, d // n).permute(2, 0, 3, 1, 4).unbind(0)
+        attn = torch.softmax(q @ k.transpose(-1, -2) / (d // n) ** 0.5, dim=-1) @ v  # [W,heads,s*s,d/heads]
+        out = self.proj(attn.transpose(1, 2).reshape(-1, s * s, d))
+        out = out.view(b, h // s, w // s, s, s, d).permute(0, 1, 3, 2, 4, 5).reshape(b, h, w, d)
+        x = x + out
+        return x + self.mlp(self.norm2(x))
+
+
+class TinySamImageEncoder(nn.Module):
+    """segment-anything's ImageEncoderViT in miniature, with small random weights: 16x16 patch embedding
+    of the normalised [B,3,1024,1024] input, an absolute position embedding over the 64x64 grid, windowed
+    transformer blocks, and the neck (1x1 conv, LayerNorm2d, 3x3 conv, LayerNorm2d) to image_embeddings
+    [B,256,64,64]. Its exports have the shapes and conventions of real ones, not their masks."""
+
+    def __init__(self, dim: int = 32, depth: int = 2, heads: int = 2, window: int = 8, seed: int = 0):
+        super().__init__()
+        generator = torch.Generator().manual_seed(seed)
+        self.register_buffer("mean", torch.tensor(SAM_PIXEL_MEAN).view(1, 3, 1, 1))
+        self.register_buffer("std", torch.tensor(SAM_PIXEL_STD).view(1, 3, 1, 1))
+        self.patch_embed = nn.Conv2d(3, dim, 16, 16)
+        self.pos_embed = nn.Parameter(torch.zeros(1, 64, 64, dim))
+        self.blocks = nn.ModuleList(WindowBlock(dim, heads, window) for _ in range(depth))
+        self.neck = nn.Sequential(
+            nn.Conv2d(dim, 256, 1, bias=False),
+            LayerNorm2d(256),
+            nn.Conv2d(256, 256, 3, padding=1, bias=False),
+            LayerNorm2d(256),
+        )
+        with torch.no_grad():
+            for param in self.parameters():
+                param.copy_(torch.randn(param.shape, generator=generator) * 0.05 + (param == 1).float())
+
+    def forward(self, image: torch.Tensor) -> torch.Tensor:
+        x = self.patch_embed(image).permute(0, 2, 3, 1) + self.pos_embed  # [B,64,64,D]
+        for block in self.blocks:
+            x = block(x)
+        return self.neck(x.permute(0, 3, 1, 2))
+
+
+class WithPreprocess(nn.Module):
+    """samexporter's --use-preprocess convention around an NCHW encoder: [H,W,3] float32 RGB 0-255 with the
+    long side already 1024; the graph normalises and zero-pads to 1024x1024 itself -> [1,256,64,64]."""
+
+    def __init__(self, inner: nn.Module) -> None:
+        super().__init__()
+        self.inner = inner
 
     def forward(self, input_image: torch.Tensor) -> torch.Tensor:
         x = (input_image.permute(2, 0, 1)[None] - self.inner.mean) / self.inner.std
@@ -61,15 +133,29 @@ class StubSamEncoderWithPreprocess(nn.Module):
         return self.inner(x)
 
 
-def export_sam_preprocess_encoder(path: Path) -> None:
-    """Write an encoder of the `input_image` convention (to swap into a SAM bundle)."""
+def export_sam_encoder(
+    path: Path,
+    *,
+    architecture: str = "stub",
+    convention: str = "nchw",
+    input_name: str | None = None,
+    output_name: str = "image_embeddings",
+) -> None:
+    """Write a SAM image encoder (to swap into a SAM bundle): the colour-packing stub ("stub") or the
+    miniature ImageEncoderViT ("tiny-vit"), as segment-anything's export ("nchw": [B,3,1024,1024]
+    normalised) or samexporter's --use-preprocess export ("hwc": [H,W,3] 0-255), its input named
+    `input_name` (default: "image" / "input_image")."""
+    inner = StubSamEncoder() if architecture == "stub" else TinySamImageEncoder()
+    if convention == "nchw":
+        name = input_name or "image"
+        module, example = inner, torch.zeros(1, 3, 1024, 1024)
+        dynamic = {name: {0: "batch"}, output_name: {0: "batch"}}
+    else:
+        name = input_name or "input_image"
+        module, example = WithPreprocess(inner), torch.zeros(768, 1024, 3)
+        dynamic = {name: {0: "height", 1: "width"}}
     export_onnx(
-        StubSamEncoderWithPreprocess(),
-        (torch.zeros(768, 1024, 3),),
-        path,
-        input_names=["input_image"],
-        output_names=["image_embeddings"],
-        dynamic_axes={"input_image": {0: "height", 1: "width"}},
+        module, (example,), path, input_names=[name], output_names=[output_name], dynamic_axes=dynamic
     )
 
 
@@ -142,14 +228,7 @@ class StubSamDecoder(nn.Module):
 def export_sam_stub(out_dir: Path, *, batched_decoder: bool) -> None:
     """Write encoder.onnx and decoder.onnx (batch-1 official signature, or a dynamic prompt axis)."""
     out_dir.mkdir(parents=True, exist_ok=True)
-    export_onnx(
-        StubSamEncoder(),
-        (torch.zeros(1, 3, 1024, 1024),),
-        out_dir / "encoder.onnx",
-        input_names=["image"],
-        output_names=["image_embeddings"],
-        dynamic_axes={"image": {0: "batch"}, "image_embeddings": {0: "batch"}},
-    )
+    export_sam_encoder(out_dir / "encoder.onnx")
     dummy = (
         torch.zeros(1, 256, 64, 64),
         torch.full((1, 2, 2), 100.0),
