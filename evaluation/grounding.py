@@ -14,11 +14,14 @@ def points_box(xyz: np.ndarray) -> np.ndarray:
     return np.stack([xyz.min(0), xyz.max(0)])
 
 
+IOU_EPS = 1e-8  # ScanRefer's box IoU adds this to the union: an IoU of exactly 0.5 fails Acc@0.5 there
+
+
 def box_iou(a: np.ndarray, b: np.ndarray) -> float:
-    """IoU of two axis-aligned boxes [2,3] (min, max)."""
+    """IoU of two axis-aligned boxes [2,3] (min, max), as ScanRefer computes it: inter / (union + 1e-8)."""
     inter = np.clip(np.minimum(a[1], b[1]) - np.maximum(a[0], b[0]), 0, None).prod()
     union = (a[1] - a[0]).prod() + (b[1] - b[0]).prod() - inter
-    return float(inter / union) if union > 0 else 0.0
+    return float(inter / (union + IOU_EPS))
 
 
 @dataclass(frozen=True)

@@ -95,7 +95,9 @@ def average_precision(
 ) -> np.ndarray:
     """scenes: (gt_instance [P] int (<= 0 = none), gt_label [P] int class ids, predictions) per scene;
     labels: the evaluated class ids (others are void). -> AP [len(labels), len(OVERLAPS)] (NaN where a
-    class has no evaluated ground truth; 0 where it has ground truth but no prediction)."""
+    class has no evaluated ground truth; 0 where it has ground truth but no prediction, and also where it
+    has both but no prediction counts at a threshold, e.g. all lie on void: there the official script
+    raises IndexError at y_true_sorted_cumsum[-1]; 0 is what it would score)."""
     matched = [_match_scene(gi, gl, preds, labels) for gi, gl, preds in scenes]
     ap = np.full((len(labels), len(OVERLAPS)), np.nan)
     for li, label in enumerate(labels):

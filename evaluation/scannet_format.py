@@ -71,7 +71,9 @@ def write_predictions(
 ) -> Path:
     """out_dir/<scene>.txt with one line per instance, "pred_mask/<scene>_<k>.txt <label id> <confidence>",
     and one 0/1 line per point in each mask file: per fused point, or per mesh vertex when vertex_points
-    ([V] int64 from point_for_vertex) is given."""
+    ([V] int64 from point_for_vertex) is given. Confidences are written losslessly (Python's repr of the
+    float): with fewer digits two predictions can tie in the file and the official script then ranks
+    them differently, giving another AP than the one computed in memory."""
     masks = out_dir / "pred_mask"
     masks.mkdir(parents=True, exist_ok=True)
     lines = []
@@ -79,7 +81,46 @@ def write_predictions(
         mask = p.mask if vertex_points is None else np.where(vertex_points >= 0, p.mask[vertex_points], False)
         name = f"{scene}_{k:03d}.txt"
         np.savetxt(masks / name, mask.astype(np.uint8), fmt="%d")
-        lines.append(f"pred_mask/{name} {p.label} {p.score:.6f}")
+        lines.append(f"pred_mask/{name} {p.label} {float(p.score)!r}")  # repr: the float, losslessly
     path = out_dir / f"{scene}.txt"
     path.write_text("\n".join(lines) + ("\n" if lines else ""))
     return path
+
+
+class PredictionFileError(ValueError):
+    """A prediction file of the benchmark's text format that cannot be read; the message names the file."""
+
+
+def read_predictions(path: Path, num_points: int | None = None) -> list[InstancePrediction]:
+    """The predictions of one scene from the benchmark's text format (what `write_predictions` writes,
+    or any method's output in that format): "<mask file> <label id> <confidence>" per line, mask files
+    relative to `path`'s folder, one 0/1 line per point. num_points: the expected mask length."""
+    path = Path(path)
+    predictions = []
+    try:
+        lines = path.read_text().splitlines()
+    except OSError as exc:
+        raise PredictionFileError(f"{path}: cannot read: {exc}") from None
+    for number, line in enumerate(lines, 1):
+        if not line.strip():
+            continue
+        fields = line.split()
+        try:
+            name, label, score = fields[0], int(fields[1]), float(fields[2])
+        except (IndexError, ValueError):
+            raise PredictionFileError(
+                f"{path}:{number}: expected '<mask file> <label id> <confidence>', got {line!r}"
+            ) from None
+        mask_path = (path.parent / name).resolve()
+        if path.parent.resolve() not in mask_path.parents:
+            raise PredictionFileError(f"{path}:{number}: mask file {name!r} lies outside {path.parent}")
+        try:
+            mask = np.loadtxt(mask_path, dtype=np.int64, ndmin=1)
+        except (OSError, ValueError) as exc:
+            raise PredictionFileError(f"{mask_path}: expected one 0/1 value per line: {exc}") from None
+        if num_points is not None and len(mask) != num_points:
+            raise PredictionFileError(
+                f"{mask_path}: {len(mask)} values, expected {num_points} (one per point)"
+            )
+        predictions.append(InstancePrediction(mask != 0, label, score))
+    return predictions

@@ -77,7 +77,7 @@ def test_box_iou_by_hand():
     a = np.array([[0, 0, 0], [2, 2, 2]], float)
     b = np.array([[1, 1, 1], [3, 3, 3]], float)
     assert box_iou(a, b) == pytest.approx(1 / 15)  # 1 / (8 + 8 - 1)
-    assert box_iou(a, a) == 1.0 and box_iou(a, a + 5) == 0.0
+    assert box_iou(a, a) == pytest.approx(1.0, abs=1e-8) and box_iou(a, a + 5) == 0.0
     xyz = np.array([[0, 1, 2], [1, -1, 0.5], [0.5, 0, 3]])
     np.testing.assert_array_equal(points_box(xyz), [[0, -1, 0.5], [1, 1, 3]])
 
@@ -89,3 +89,19 @@ def test_grounding_accuracy_splits():
     assert acc["unique"]["Acc@0.25"] == 1.0 and acc["unique"]["Acc@0.5"] == 0.5
     assert acc["multiple"] == {"Acc@0.25": 0.0, "Acc@0.5": 0.0, "count": 1}
     assert grounding_accuracy([])["overall"]["Acc@0.5"] is None
+
+
+def test_an_iou_of_exactly_one_half_fails_acc_at_one_half_as_in_scanrefer():
+    """ScanRefer divides by union + 1e-8: a box IoU of exactly 0.5 does not count for Acc@0.5."""
+    a = np.array([[0, 0, 0], [2, 1, 1]], float)
+    b = np.array([[0, 0, 0], [1, 1, 1]], float)  # inside a: intersection 1, union 2
+    iou = box_iou(a, b)
+    assert iou < 0.5 and iou == pytest.approx(0.5, abs=1e-8)
+    assert grounding_accuracy([GroundingResult(iou, False)])["overall"]["Acc@0.5"] == 0.0
+
+
+def test_a_class_whose_predictions_all_fall_on_void_scores_zero_where_the_official_script_crashes():
+    """Scoreable ground truth and predictions, none of which counts at a threshold (all on void): the
+    official script raises IndexError at y_true_sorted_cumsum[-1]; liftgs scores 0."""
+    ap = ap_of([InstancePrediction(mask((500, 900)), 4, 0.9)])
+    np.testing.assert_array_equal(ap[0], 0.0)

@@ -10,7 +10,15 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from evaluation.scannet_format import MeshError, point_for_vertex, read_mesh_vertices
+from evaluation.instance_ap import InstancePrediction, average_precision
+from evaluation.scannet_format import (
+    MeshError,
+    PredictionFileError,
+    point_for_vertex,
+    read_mesh_vertices,
+    read_predictions,
+    write_predictions,
+)
 
 
 def write_scannet_ply(path: Path, vertices: np.ndarray) -> None:
@@ -85,3 +93,44 @@ def test_eval_cli_writes_predictions_over_mesh_vertices(run_args, labeled_store,
         np.testing.assert_array_equal(on_vertices, np.where(nearest >= 0, on_points[nearest], 0))
     missing = CliRunner().invoke(eval_main, [*args, "--out", str(tmp_path / "x"), "--meshes", str(tmp_path)])
     assert missing.exit_code == 2 and f"no mesh for scene {scene}" in missing.output
+
+
+def test_prediction_files_round_trip_to_the_in_memory_ap(tmp_path: Path):
+    """Scores that differ in the 7th digit stay apart in the files (they tied with %.6f and the official
+    script then ranked them otherwise): writer -> reader -> AP equals the in-memory AP to 1e-12."""
+    rng = np.random.default_rng(1)
+    gt_instance = np.repeat(np.arange(1, 9), 150)
+    gt_label = np.where(gt_instance % 2, 5, 7)
+    predictions = []
+    for k in range(16):  # overlapping guesses with scores that agree to six digits
+        inst = rng.integers(1, 9)
+        start = (inst - 1) * 150 + rng.integers(-60, 60)
+        m = np.zeros(len(gt_instance), bool)
+        m[max(0, start) : start + 150] = True
+        predictions.append(InstancePrediction(m, int(rng.choice([5, 7])), 0.9 + k * 1e-8))
+    path = write_predictions(tmp_path / "pred", "scene0000_00", predictions)
+    back = read_predictions(path, num_points=len(gt_instance))
+    assert [p.score for p in back] == [p.score for p in predictions]
+    assert all(
+        (a.mask == b.mask).all() and a.label == b.label for a, b in zip(back, predictions, strict=True)
+    )
+    ours = average_precision([(gt_instance, gt_label, predictions)], [5, 7])
+    theirs = average_precision([(gt_instance, gt_label, back)], [5, 7])
+    np.testing.assert_allclose(theirs, ours, atol=1e-12, rtol=0)
+
+
+def test_bad_prediction_files_name_the_file_and_line(tmp_path: Path):
+    (tmp_path / "pred_mask").mkdir()
+    (tmp_path / "pred_mask" / "a.txt").write_text("0\n1\n")
+    path = tmp_path / "scene.txt"
+    for text, message in (
+        ("pred_mask/a.txt chair 0.5\n", "scene.txt:1: expected '<mask file> <label id> <confidence>'"),
+        ("../outside.txt 3 0.5\n", "lies outside"),
+        ("pred_mask/missing.txt 3 0.5\n", "missing.txt: expected one 0/1 value per line"),
+    ):
+        path.write_text(text)
+        with pytest.raises(PredictionFileError, match=message):
+            read_predictions(path)
+    path.write_text("pred_mask/a.txt 3 0.5\n")
+    with pytest.raises(PredictionFileError, match="2 values, expected 5"):
+        read_predictions(path, num_points=5)
