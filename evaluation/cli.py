@@ -15,9 +15,9 @@ from pathlib import Path
 
 import click
 
-from evaluation.evaluate import evaluate
+from evaluation.evaluate import evaluate, score_files
 from evaluation.run import EvalDataError
-from evaluation.scannet_format import MeshError
+from evaluation.scannet_format import MeshError, PredictionFileError
 from inference.cleanup import COMPONENT_RADIUS, COMPONENT_RADIUS_HELP
 from inference.query import RunError
 from schemas.bundles import BundleError
@@ -37,9 +37,22 @@ def _fmt(x: float | None) -> str:
 
 
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})
-@click.option("--ckpt", required=True, type=click.Path(exists=True), help="liftgs-train run folder.")
-@click.option("--clip", "clip_dir", required=True, type=click.Path(file_okay=False, exists=True))
-@click.option("--store", required=True, type=click.Path(file_okay=False, exists=True))
+@click.option("--ckpt", type=click.Path(exists=True), help="liftgs-train run folder.")
+@click.option("--clip", "clip_dir", type=click.Path(file_okay=False, exists=True))
+@click.option("--store", type=click.Path(file_okay=False, exists=True))
+@click.option(
+    "--pred",
+    "pred_dir",
+    type=click.Path(file_okay=False, exists=True),
+    help="Score these prediction files (the benchmark's text format, any method's) instead of a model "
+    "(instseg; with --gt; --ckpt, --clip and --store are then not needed).",
+)
+@click.option(
+    "--gt",
+    "gt_dir",
+    type=click.Path(file_okay=False, exists=True),
+    help="The benchmark's ground-truth files <scene>.txt (label * 1000 + instance per vertex), for --pred.",
+)
 @click.option("--task", required=True, type=click.Choice(["instseg", "refer"]))
 @click.option("--scene", "scenes", multiple=True, help="Scenes to evaluate (default: all with points).")
 @click.option("--categories", default=None, type=click.Path(dir_okay=False, exists=True))
@@ -61,9 +74,11 @@ def _fmt(x: float | None) -> str:
     help=COMPONENT_RADIUS_HELP,
 )
 def main(
-    ckpt: str,
-    clip_dir: str,
-    store: str,
+    ckpt: str | None,
+    clip_dir: str | None,
+    store: str | None,
+    pred_dir: str | None,
+    gt_dir: str | None,
     task: str,
     scenes: tuple[str, ...],
     categories: str | None,
@@ -74,8 +89,23 @@ def main(
     device: str,
     component_radius: float,
 ) -> None:
-    """Evaluate a trained model: open-vocabulary instance AP or referential-grounding accuracy."""
+    """Evaluate a trained model: open-vocabulary instance AP or referential-grounding accuracy; or score
+    any method's prediction files (--pred, --gt) by the ScanNet benchmark's rules."""
     start = time.perf_counter()
+    if pred_dir or gt_dir:
+        if not (pred_dir and gt_dir) or task != "instseg":
+            raise click.UsageError("--pred and --gt go together, with --task instseg")
+        try:
+            result = score_files(pred_dir, gt_dir, out, categories, classes.split(",") if classes else None)
+        except (EvalDataError, CategoryError, PredictionFileError) as exc:
+            click.echo(f"liftgs-eval: {exc}", err=True)
+            sys.exit(2)
+        _print(task, result, start, out)
+        if result["class_set"] != "ScanNet20":
+            click.echo(f"note: classes {result['class_set']}, not the benchmark's ScanNet20 class set")
+        return
+    if not (ckpt and clip_dir and store):
+        raise click.UsageError("--ckpt, --clip and --store are required (unless --pred and --gt)")
     try:
         result = evaluate(
             ckpt,
@@ -94,6 +124,10 @@ def main(
     except (RunError, BundleError, StoreError, EvalDataError, CategoryError, DeviceError, MeshError) as exc:
         click.echo(f"liftgs-eval: {exc}", err=True)
         sys.exit(2)
+    _print(task, result, start, out)
+
+
+def _print(task: str, result: dict, start: float, out: str) -> None:
     if task == "instseg":
         rows = [["class", "AP", "AP50", "AP25"]]
         rows += [[n, _fmt(v["AP"]), _fmt(v["AP50"]), _fmt(v["AP25"])] for n, v in result["classes"].items()]

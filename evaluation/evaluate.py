@@ -14,9 +14,10 @@ from evaluation.grounding import grounding_accuracy
 from evaluation.instance_ap import average_precision, summarize
 from evaluation.run import EvalDataError, ground_expressions, load_expressions, predict_instances, scene_cloud
 from evaluation.scannet_format import find_mesh, point_for_vertex, read_mesh_vertices, write_predictions
+from evaluation.score_files import score_instseg_files
 from inference.cleanup import COMPONENT_RADIUS
 from inference.query import load_model
-from schemas.categories import ROOM_SURFACES, find_categories
+from schemas.categories import ROOM_SURFACES, SCANNET20, find_categories, load_categories
 from schemas.store import Store
 from trainer.devices import resolve_device
 from trainer.text_tower import ClipTextTower
@@ -55,6 +56,16 @@ def evaluate_instseg(
     return result
 
 
+def benchmark_categories(store: Store, scenes: list[str]) -> dict[int, str] | None:
+    """ScanNet20's classes when the scenes' labels were mapped to nyu40 ids (liftgs-fuse --label-map),
+    as the benchmark scores them; None otherwise."""
+    columns = {
+        store.scene(name).part_attrs("points").get("provenance", {}).get("label_map", {}).get("column")
+        for name in scenes
+    }
+    return SCANNET20 if columns == {"nyu40id"} else None
+
+
 def class_ids(table: dict[int, str], classes: list[str] | None) -> list[int]:
     """The label ids to score: the named classes, or every category but the room surfaces."""
     if not classes:
@@ -64,6 +75,29 @@ def class_ids(table: dict[int, str], classes: list[str] | None) -> list[int]:
     if unknown:
         raise EvalDataError(f"unknown classes {unknown}; known: {sorted(by_name)}")
     return [by_name[c] for c in classes]
+
+
+def score_files(
+    pred_dir: str | Path,
+    gt_dir: str | Path,
+    out: str | Path,
+    categories: str | None = None,
+    classes: list[str] | None = None,
+) -> dict[str, Any]:
+    """Any method's prediction files against the benchmark's GT files (evaluation.score_files), by default
+    over the benchmark's ScanNet20 classes; `categories` (a {label id: name} JSON) and `classes` (names)
+    choose another class set, which the result names as not the benchmark's. Writes OUT/instseg.json."""
+    table = load_categories(categories) if categories else SCANNET20
+    if classes:
+        ids = class_ids(table, classes)
+        table = {i: table[i] for i in ids}
+    class_set = "ScanNet20" if table == SCANNET20 else ",".join(table[i] for i in sorted(table))
+    result = {"task": "instseg", "pred": str(pred_dir), "gt": str(gt_dir), "class_set": class_set}
+    result |= score_instseg_files(Path(pred_dir), Path(gt_dir), table)
+    out_dir = Path(out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "instseg.json").write_text(json.dumps(result, indent=2))
+    return result
 
 
 def evaluate(
@@ -91,7 +125,8 @@ def evaluate(
     opened = Store.open(store)
     names = list(scenes or []) or [s for s in opened.scenes() if opened.has_part(s, "points")]
     if task == "instseg":
-        table = find_categories(opened, names, categories)
+        table = benchmark_categories(opened, names) if categories is None else None
+        table = table or find_categories(opened, names, categories)
         ids = class_ids(table, classes)
         mesh_dir = Path(meshes) if meshes else None
         result = evaluate_instseg(model, clip, opened, names, table, ids, out_dir, mesh_dir, component_radius)

@@ -20,6 +20,7 @@ from labeler.fusion.fuse import FusedScene, FuseOptions, fuse_scan
 from labeler.fusion.write import write_points_part
 from labeler.label import SceneLabelStats, label_scan
 from labeler.scans import OnError, open_scan
+from labeler.scans.label_map import LabelMap
 from labeler.sharding import parse_shard, scans_in_shard
 from schemas import TOOL_VERSION
 from schemas.ply import write_ply
@@ -148,17 +149,22 @@ def fuse_scenes(
     layout: str | None = None,
     on_error: OnError = "skip",
     overwrite: bool = False,
+    label_map: LabelMap | None = None,
     log: Callable[[str], None] = _quiet,
 ) -> FuseSummary:
-    """Fuse the depth of the scans into the store's `points` part (and a PLY per scene into `ply_dir`).
+    """Fuse the depth of the scans into the store's `points` part (and a PLY per scene into `ply_dir`);
+    `label_map` maps the scans' raw label ids (ScanNet's label table) before they reach `gt_label`.
     Resumable: scenes whose points are committed are skipped."""
     start = time.perf_counter()
     folders = scans_in_shard(list(scans), layout, shard)
     store = Store.create(out)
-    provenance = {"stage": "fuse", "tool_version": TOOL_VERSION}
+    provenance: dict[str, object] = {"stage": "fuse", "tool_version": TOOL_VERSION}
+    if label_map is not None:
+        provenance["label_map"] = label_map.provenance()
 
     def fuse_one(folder: Path, lock: SceneLock) -> FusedScene:
         reader = open_scan(folder, layout)
+        reader.label_map = label_map
         fused = fuse_scan(reader, options, on_error=on_error, progress=True)
         write_points_part(store, reader, fused, provenance, overwrite=overwrite, lock=lock)
         if ply_dir:

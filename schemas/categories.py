@@ -10,6 +10,28 @@ from schemas.store import Store
 
 GT_TABLE = "liftgs_gt.json"  # written by liftgs-synth
 ROOM_SURFACES = ("wall", "floor", "ceiling")  # not object instances: no instance queries or AP by default
+# The ScanNet benchmark's instance classes (ScanNet20: its 18 instance classes, by nyu40 id); every other
+# label is void in its evaluate_semantic_instance.py.
+SCANNET20: dict[int, str] = {
+    3: "cabinet",
+    4: "bed",
+    5: "chair",
+    6: "sofa",
+    7: "table",
+    8: "door",
+    9: "window",
+    10: "bookshelf",
+    11: "picture",
+    12: "counter",
+    14: "desk",
+    16: "curtain",
+    24: "refrigerator",
+    28: "shower curtain",
+    33: "toilet",
+    34: "sink",
+    36: "bathtub",
+    39: "otherfurniture",
+}
 
 
 class CategoryError(ValueError):

@@ -152,3 +152,51 @@ def test_bad_options_are_refused_before_any_work(synth_scan, tmp_path: Path, opt
     result = CliRunner().invoke(fuse_main, [str(synth_scan), "--out", str(out), *option])
     assert result.exit_code == 2 and message in result.output, result.output
     assert not out.exists()
+
+
+TSV_HEADER = (
+    "id\traw_category\tcategory\tcount\tnyu40id\teigen13id\tnyuClass\tnyu40class\teigen13class\tModelNet40\t"
+    "ModelNet10\tShapeNetCore55\tsynsetoffset\twnsynsetid\twnsynsetkey\tmpcat40\tmpcat40index"
+)
+
+
+def _tsv_row(raw: int, name: str, nyu40: str) -> str:
+    """A row in scannetv2-labels.combined.tsv's real layout (empty cells where ScanNet has them)."""
+    cells = [raw, name, name, 10, nyu40, 13, name, name, "furniture", "", "", "", "", "n0", f"{name}.n.01"]
+    return "\t".join(map(str, [*cells, "furniture", 39]))
+
+
+def test_a_label_map_carries_benchmark_ids_into_gt_label(tmp_path: Path):
+    """liftgs-synth's label-filt ids 4..7 (box, table, cylinder, sphere) mapped like ScanNet's raw ids:
+    box -> 39, table -> 7, cylinder has no nyu40 id (void), sphere is not in the table (void)."""
+    scans = _scans(tmp_path / "scans", 1)
+    table = tmp_path / "scannetv2-labels.combined.tsv"
+    rows = [
+        _tsv_row(1, "wall", "1"),
+        _tsv_row(4, "box", "39"),
+        _tsv_row(5, "table", "7"),
+        _tsv_row(6, "cyl", ""),
+    ]
+    table.write_text("\n".join([TSV_HEADER, *rows]) + "\n")
+    plain, mapped = tmp_path / "plain.zarr", tmp_path / "mapped.zarr"
+    assert CliRunner().invoke(fuse_main, [str(scans), "--out", str(plain)]).exit_code == 0
+    result = CliRunner().invoke(fuse_main, [str(scans), "--out", str(mapped), "--label-map", str(table)])
+    assert result.exit_code == 0, result.output
+    raw = np.asarray(Store.open(plain).scene("synth0000_00").array("points", "gt_label")[:])
+    got = np.asarray(Store.open(mapped).scene("synth0000_00").array("points", "gt_label")[:])
+    lut = {1: 1, 4: 39, 5: 7, 6: 0, 7: 0}
+    expected = np.array([lut.get(int(v), 0) for v in raw])
+    assert set(np.unique(got)) <= {0, 1, 7, 39} and {7, 39} <= set(np.unique(got))
+    assert (got == expected).mean() > 0.99  # voting on mapped ids may settle a mixed voxel otherwise
+    provenance = Store.open(mapped).scene("synth0000_00").part_attrs("points")["provenance"]
+    assert provenance["label_map"]["column"] == "nyu40id" and len(provenance["label_map"]["sha256"]) == 64
+    # a table without the column: named, with what was found
+    result = CliRunner().invoke(
+        fuse_main,
+        [str(scans), "--out", str(tmp_path / "x.zarr"), "--label-map", str(table), "--label-column", "nyu20"],
+    )
+    assert (
+        result.exit_code == 2
+        and f"{table}: expected a tab-separated table whose header names" in result.output
+    )
+    assert "'nyu20'" in result.output and "found columns ['id', 'raw_category'" in result.output

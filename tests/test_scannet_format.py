@@ -134,3 +134,40 @@ def test_bad_prediction_files_name_the_file_and_line(tmp_path: Path):
     path.write_text("pred_mask/a.txt 3 0.5\n")
     with pytest.raises(PredictionFileError, match="2 values, expected 5"):
         read_predictions(path, num_points=5)
+
+
+def _gt_file(path: Path, labels_and_sizes: list[tuple[int, int]], void: int) -> np.ndarray:
+    """A benchmark GT file: label * 1000 + instance per vertex (instances 1.., then `void` zeros)."""
+    values = [np.full(n, label * 1000 + k + 1) for k, (label, n) in enumerate(labels_and_sizes)]
+    values.append(np.zeros(void, np.int64))
+    data = np.concatenate(values)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savetxt(path, data, fmt="%d")
+    return data
+
+
+def test_liftgs_eval_scores_any_methods_files_over_the_benchmark_classes(tmp_path: Path):
+    """A chair predicted on a sofa: over ScanNet20 (the benchmark's class set) it is a false positive;
+    with --classes chair the sofa is void and the same files score AP 1 (and the output says that this is
+    not the benchmark's class set)."""
+    from evaluation.cli import main as eval_main
+
+    gt = _gt_file(tmp_path / "gt" / "scene0000_00.txt", [(5, 200), (6, 200)], void=100)  # chair, sofa
+    on = lambda lo, hi: np.isin(np.arange(len(gt)), np.arange(lo, hi))  # noqa: E731
+    predictions = [InstancePrediction(on(0, 200), 5, 0.5), InstancePrediction(on(200, 400), 5, 0.9)]
+    write_predictions(tmp_path / "pred", "scene0000_00", predictions)
+    args = ["--task", "instseg", "--pred", str(tmp_path / "pred"), "--gt", str(tmp_path / "gt")]
+    result = CliRunner().invoke(eval_main, [*args, "--out", str(tmp_path / "a")])
+    assert result.exit_code == 0, result.output
+    scored = json.loads((tmp_path / "a" / "instseg.json").read_text())
+    assert scored["class_set"] == "ScanNet20" and "not the benchmark" not in result.output
+    in_memory = average_precision([(np.where(gt > 0, gt, 0), gt // 1000, predictions)], [5, 6])
+    assert scored["classes"]["chair"]["AP50"] == pytest.approx(in_memory[0, 0]) and in_memory[0, 0] < 1.0
+    assert scored["classes"]["sofa"]["AP50"] == 0.0 and scored["classes"]["bed"]["AP50"] is None
+    result = CliRunner().invoke(eval_main, [*args, "--classes", "chair", "--out", str(tmp_path / "b")])
+    assert result.exit_code == 0 and "not the benchmark's ScanNet20 class set" in result.output, result.output
+    assert json.loads((tmp_path / "b" / "instseg.json").read_text())["classes"]["chair"]["AP50"] == 1.0
+    # a scene without its prediction file is refused, as the benchmark does
+    _gt_file(tmp_path / "gt" / "scene0001_00.txt", [(5, 150)], void=0)
+    result = CliRunner().invoke(eval_main, [*args, "--out", str(tmp_path / "c")])
+    assert result.exit_code == 2 and "no prediction file for 1 scene(s): ['scene0001_00']" in result.output

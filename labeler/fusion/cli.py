@@ -11,6 +11,7 @@ from labeler.driver import SceneFailedError, SceneWriteError
 from labeler.fusion.fuse import FuseOptions
 from labeler.jobs import fuse_scenes
 from labeler.scans import LAYOUTS, ScanError
+from labeler.scans.label_map import DEFAULT_COLUMN, read_label_map
 from schemas.store import StoreError
 
 
@@ -55,6 +56,19 @@ from schemas.store import StoreError
 @click.option("--layout", type=click.Choice(sorted(LAYOUTS)), default=None, help="Override layout detection.")
 @click.option("--on-error", type=click.Choice(["skip", "fail"]), default="skip", show_default=True)
 @click.option("--overwrite", is_flag=True, help="Fuse scenes again even when their points are committed.")
+@click.option(
+    "--label-map",
+    "label_map_path",
+    default=None,
+    type=click.Path(dir_okay=False, exists=True),
+    help="ScanNet's scannetv2-labels.combined.tsv: map label-filt/'s raw ids to --label-column's ids.",
+)
+@click.option(
+    "--label-column",
+    default=DEFAULT_COLUMN,
+    show_default=True,
+    help="The --label-map column gt_label takes (nyu40id: the ScanNet20 benchmark's ids).",
+)
 def main(
     scans: tuple[str, ...],
     out: str,
@@ -69,6 +83,8 @@ def main(
     layout: str | None,
     on_error: str,
     overwrite: bool,
+    label_map_path: str | None,
+    label_column: str,
 ) -> None:
     """Fuse the depth of SCANS (scan folders, or folders of them) into 5 cm point chunks in STORE.
 
@@ -88,6 +104,7 @@ def main(
         min_visible=min_visible,
     )
     try:
+        label_map = read_label_map(label_map_path, label_column) if label_map_path else None
         summary = fuse_scenes(
             list(scans),
             out,
@@ -97,9 +114,10 @@ def main(
             layout=layout,
             on_error=on_error,  # type: ignore[arg-type]
             overwrite=overwrite,
+            label_map=label_map,
             log=functools.partial(click.echo, err=True),
         )
-    except (ValueError, ScanError, StoreError) as exc:
+    except (ValueError, ScanError, StoreError) as exc:  # LabelMapError is a ValueError
         click.echo(f"liftgs-fuse: {exc}", err=True)
         sys.exit(2)
     except SceneFailedError as exc:

@@ -7,6 +7,7 @@ the `--on-error` policy: "fail" raises the first FrameError, "skip" records it a
 
 from __future__ import annotations
 
+import dataclasses
 import re
 import threading
 from collections.abc import Iterator
@@ -17,6 +18,7 @@ from typing import Literal
 import numpy as np
 
 from labeler.scans.images import FrameError
+from labeler.scans.label_map import LabelMap
 from schemas.frame import Frame, pose_problem
 
 OnError = Literal["fail", "skip"]
@@ -69,6 +71,7 @@ class ScanReader:
         self._sizes: tuple[tuple[int, int], tuple[int, int]] | None = None
         self._sizes_lock = threading.Lock()
         self._reference_id = ""
+        self.label_map: LabelMap | None = None  # applied to every frame's label map when set
 
     def _add(
         self, frame_id: str, pose: np.ndarray | None, files: dict[str, Path], pose_file: Path | str
@@ -86,6 +89,8 @@ class ScanReader:
     def load(self, record: FrameRecord) -> Frame:
         """Decode one frame; raises FrameError naming the file when it is corrupt or inconsistent."""
         frame = self._decode(record)
+        if self.label_map is not None and frame.label is not None:
+            frame = dataclasses.replace(frame, label=self.label_map.apply(frame.label))
         if frame.instance is not None and frame.instance.shape != frame.depth.shape:
             raise FrameError(
                 record.files.get("instance", self.root),
