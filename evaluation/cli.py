@@ -18,10 +18,12 @@ import click
 from evaluation.evaluate import evaluate, score_files
 from evaluation.run import EvalDataError
 from evaluation.scannet_format import MeshError, PredictionFileError
+from evaluation.scannet_gt import ScanNetGtError
 from inference.cleanup import COMPONENT_RADIUS, COMPONENT_RADIUS_HELP
 from inference.query import RunError
 from schemas.bundles import BundleError
 from schemas.categories import CategoryError
+from schemas.scannet_labels import LabelMapError
 from schemas.store import StoreError
 from trainer.devices import DeviceError
 
@@ -51,7 +53,15 @@ def _fmt(x: float | None) -> str:
     "--gt",
     "gt_dir",
     type=click.Path(file_okay=False, exists=True),
-    help="The benchmark's ground-truth files <scene>.txt (label * 1000 + instance per vertex), for --pred.",
+    help="For --pred: the benchmark's ground-truth files <scene>.txt (label * 1000 + instance per vertex), "
+    "or ScanNet's scans/ folder (GT from each scene's segs.json + aggregation.json, with --label-map).",
+)
+@click.option(
+    "--label-map",
+    "label_map",
+    type=click.Path(dir_okay=False, exists=True),
+    help="ScanNet's scannetv2-labels.combined.tsv: raw category names to nyu40 ids (GT from annotation "
+    "files; ScanRefer's unique/multiple classes).",
 )
 @click.option("--task", required=True, type=click.Choice(["instseg", "refer"]))
 @click.option("--scene", "scenes", multiple=True, help="Scenes to evaluate (default: all with points).")
@@ -62,7 +72,8 @@ def _fmt(x: float | None) -> str:
     "--meshes",
     default=None,
     type=click.Path(file_okay=False, exists=True),
-    help="Folder of the scenes' meshes (ScanNet's scans/): instseg predictions over their vertices.",
+    help="ScanNet's scans/ folder: instseg predictions over its meshes' vertices; refer boxes in each "
+    "scene's axis-aligned frame (axisAlignment in <scene>.txt), as ScanRefer scores them.",
 )
 @click.option("--out", default="eval-out", type=click.Path(file_okay=False), show_default=True)
 @click.option("--device", default="auto", show_default=True, help="auto (CUDA if available), cpu, cuda[:N].")
@@ -79,6 +90,7 @@ def main(
     store: str | None,
     pred_dir: str | None,
     gt_dir: str | None,
+    label_map: str | None,
     task: str,
     scenes: tuple[str, ...],
     categories: str | None,
@@ -96,8 +108,9 @@ def main(
         if not (pred_dir and gt_dir) or task != "instseg":
             raise click.UsageError("--pred and --gt go together, with --task instseg")
         try:
-            result = score_files(pred_dir, gt_dir, out, categories, classes.split(",") if classes else None)
-        except (EvalDataError, CategoryError, PredictionFileError) as exc:
+            chosen = classes.split(",") if classes else None
+            result = score_files(pred_dir, gt_dir, out, categories, chosen, label_map)
+        except (EvalDataError, CategoryError, PredictionFileError, ScanNetGtError, LabelMapError) as exc:
             click.echo(f"liftgs-eval: {exc}", err=True)
             sys.exit(2)
         _print(task, result, start, out)
@@ -120,8 +133,19 @@ def main(
             meshes=meshes,
             device=device,
             component_radius=component_radius,
+            label_map=label_map,
         )
-    except (RunError, BundleError, StoreError, EvalDataError, CategoryError, DeviceError, MeshError) as exc:
+    except (
+        RunError,
+        BundleError,
+        StoreError,
+        EvalDataError,
+        CategoryError,
+        DeviceError,
+        MeshError,
+        ScanNetGtError,
+        LabelMapError,
+    ) as exc:
         click.echo(f"liftgs-eval: {exc}", err=True)
         sys.exit(2)
     _print(task, result, start, out)

@@ -12,12 +12,22 @@ from typing import Any
 
 from evaluation.grounding import grounding_accuracy
 from evaluation.instance_ap import average_precision, summarize
-from evaluation.run import EvalDataError, ground_expressions, load_expressions, predict_instances, scene_cloud
+from evaluation.run import (
+    EvalDataError,
+    ground_expressions,
+    load_expressions,
+    predict_instances,
+    scanrefer_class,
+    scanrefer_multiple,
+    scene_cloud,
+)
 from evaluation.scannet_format import find_mesh, point_for_vertex, read_mesh_vertices, write_predictions
+from evaluation.scannet_gt import axis_alignment
 from evaluation.score_files import score_instseg_files
 from inference.cleanup import COMPONENT_RADIUS
 from inference.query import load_model
 from schemas.categories import ROOM_SURFACES, SCANNET20, find_categories, load_categories
+from schemas.scannet_labels import read_label_map
 from schemas.store import Store
 from trainer.devices import resolve_device
 from trainer.text_tower import ClipTextTower
@@ -83,17 +93,21 @@ def score_files(
     out: str | Path,
     categories: str | None = None,
     classes: list[str] | None = None,
+    label_map: str | Path | None = None,
 ) -> dict[str, Any]:
     """Any method's prediction files against the benchmark's GT files (evaluation.score_files), by default
     over the benchmark's ScanNet20 classes; `categories` (a {label id: name} JSON) and `classes` (names)
-    choose another class set, which the result names as not the benchmark's. Writes OUT/instseg.json."""
+    choose another class set, which the result names as not the benchmark's; `label_map` (ScanNet's
+    label table) when `gt_dir` is a ScanNet scans/ folder whose annotation files give the GT. Writes
+    OUT/instseg.json."""
     table = load_categories(categories) if categories else SCANNET20
     if classes:
         ids = class_ids(table, classes)
         table = {i: table[i] for i in ids}
     class_set = "ScanNet20" if table == SCANNET20 else ",".join(table[i] for i in sorted(table))
     result = {"task": "instseg", "pred": str(pred_dir), "gt": str(gt_dir), "class_set": class_set}
-    result |= score_instseg_files(Path(pred_dir), Path(gt_dir), table)
+    labels = read_label_map(label_map) if label_map else None
+    result |= score_instseg_files(Path(pred_dir), Path(gt_dir), table, labels)
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "instseg.json").write_text(json.dumps(result, indent=2))
@@ -114,10 +128,14 @@ def evaluate(
     meshes: str | Path | None = None,
     device: str = "auto",
     component_radius: float = COMPONENT_RADIUS,
+    label_map: str | Path | None = None,
 ) -> dict[str, Any]:
     """Evaluate the run on the store's scenes (default: all with points) for task "instseg" or "refer";
     writes OUT/<task>.json (and OUT/scannet_pred/ for instseg) and returns its contents. Predicted masks
-    keep their largest piece of points linked within `component_radius` metres (0: every fragment)."""
+    keep their largest piece of points linked within `component_radius` metres (0: every fragment).
+    `meshes`: ScanNet's scans/ folder (instseg files over mesh vertices; refer boxes in each scene's
+    axis-aligned frame from <scene>.txt, as ScanRefer scores them). `label_map`: ScanNet's label table,
+    for ScanRefer's classes of the unique/multiple split."""
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
     model, meta = load_model(Path(ckpt), resolve_device(device))
@@ -139,11 +157,25 @@ def evaluate(
                 by_scene[e.scene].append(e)
         if not by_scene:
             raise EvalDataError(f"{refer}: no expressions for the scenes {names}")
-        results = []
+        labels = read_label_map(label_map) if label_map else None
+        results, aligned = [], []
         for name, expressions in sorted(by_scene.items()):
             cloud = scene_cloud(opened.scene(name))
-            results += ground_expressions(model, clip, cloud, expressions, component_radius=component_radius)
+            alignment = axis_alignment(Path(meshes) / name) if meshes else None
+            aligned += [name] if alignment is not None else []
+            class_of = scanrefer_class(cloud, labels, nyu40=benchmark_categories(opened, [name]) is not None)
+            multiple = scanrefer_multiple(expressions, class_of)
+            results += ground_expressions(
+                model,
+                clip,
+                cloud,
+                expressions,
+                multiple,
+                component_radius=component_radius,
+                alignment=alignment,
+            )
         result = grounding_accuracy(results)
+        result["axis_aligned"] = aligned
     else:
         raise ValueError(f"unknown task {task!r}; expected instseg or refer")
     result = {

@@ -11,6 +11,8 @@ gt_label, from the scans' instance and label images).
 from __future__ import annotations
 
 import json
+from collections import defaultdict
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -27,7 +29,9 @@ from inference.query import (
     run_model,
     select_masks,
 )
+from schemas.categories import SCANNET20
 from schemas.reader import Chunk, SceneReader
+from schemas.scannet_labels import LabelMap
 from trainer.model.decoder import Prediction
 from trainer.model.lift_gs import LiftGS
 from trainer.text_tower import ClipTextTower
@@ -91,17 +95,57 @@ class Expression:
     scene: str
     object_id: int
     description: str
+    object_name: str = ""  # ScanRefer's raw category name ("office_chair"), when the file has it
 
 
 def load_expressions(path: Path) -> list[Expression]:
-    """ScanRefer-style JSON: a list of {"scene_id", "object_id", "description", ...}."""
+    """ScanRefer-style JSON: a list of {"scene_id", "object_id", "description", "object_name"?, ...}."""
     try:
         rows = json.loads(Path(path).read_text())
-        return [Expression(str(r["scene_id"]), int(r["object_id"]), str(r["description"])) for r in rows]
+        return [
+            Expression(
+                str(r["scene_id"]), int(r["object_id"]), str(r["description"]), str(r.get("object_name", ""))
+            )
+            for r in rows
+        ]
     except (OSError, ValueError, KeyError, TypeError) as exc:
         raise EvalDataError(
             f"{path}: expected a JSON list of {{scene_id, object_id, description}} (ScanRefer style): {exc}"
         ) from None
+
+
+SCANREFER_OTHERS = "others"
+
+
+def scanrefer_class(cloud: Chunk, labels: LabelMap | None, nyu40: bool) -> Callable[[Expression], str]:
+    """ScanRefer's class of an expression's object: its 17 ScanNet20 classes (otherfurniture counts as
+    "others"), from the expression's object_name through ScanNet's label table when given, else from the
+    object's label in the store (nyu40 ids when the store was fused with --label-map; other label ids are
+    classes of their own)."""
+
+    def benchmark_class(nyu40_id: int) -> str:
+        name = SCANNET20.get(nyu40_id)
+        return name if name and name != "otherfurniture" else SCANREFER_OTHERS
+
+    def class_of(e: Expression) -> str:
+        if labels is not None and e.object_name:
+            return benchmark_class(labels.by_name.get(e.object_name.replace("_", " "), 0))
+        points = cloud.gt_label[cloud.gt_instance == e.object_id]
+        label = int(np.bincount(points).argmax()) if len(points) else 0
+        return benchmark_class(label) if nyu40 else str(label)
+
+    return class_of
+
+
+def scanrefer_multiple(
+    expressions: list[Expression], class_of: Callable[[Expression], str]
+) -> dict[int, bool]:
+    """ScanRefer's unique/multiple split of one scene: an object is "multiple" when another object of its
+    class (`class_of`) is described in the scene too; only described objects count."""
+    objects: dict[str, set[int]] = defaultdict(set)
+    for e in expressions:
+        objects[class_of(e)].add(e.object_id)
+    return {e.object_id: len(objects[class_of(e)]) > 1 for e in expressions}
 
 
 def ground_expressions(
@@ -109,14 +153,18 @@ def ground_expressions(
     clip: ClipTextTower,
     cloud: Chunk,
     expressions: list[Expression],
+    multiple: dict[int, bool] | None = None,
     group: int = 8,
     component_radius: float = COMPONENT_RADIUS,
+    alignment: np.ndarray | None = None,
 ) -> list[GroundingResult]:
-    """Box IoU of each expression's chosen mask with its target, and whether the target's category repeats
-    in the scene."""
+    """Box IoU of each expression's chosen mask with its target, boxes taken in the frame `alignment`
+    ([4,4], ScanRefer's axis-aligned frame; None: the scan's frame), and its unique/multiple split
+    (`multiple`, by object id; default: scanrefer_multiple over the store's labels)."""
+    if multiple is None:
+        multiple = scanrefer_multiple(expressions, scanrefer_class(cloud, None, nyu40=False))
     results = []
-    instances = [i for i in np.unique(cloud.gt_instance) if i > 0]
-    label_of = {int(i): int(np.bincount(cloud.gt_label[cloud.gt_instance == i]).argmax()) for i in instances}
+    xyz = cloud.xyz if alignment is None else cloud.xyz @ alignment[:3, :3].T + alignment[:3, 3]
     encoded = encode_cloud(model, cloud.xyz, cloud.rgb)  # once per scene; each group only decodes
     for start in range(0, len(expressions), group):
         batch = expressions[start : start + group]
@@ -127,11 +175,6 @@ def ground_expressions(
             target = cloud.gt_instance == e.object_id
             if not target.any():
                 raise EvalDataError(f"scene {e.scene}: object_id {e.object_id} has no points in the store")
-            iou = (
-                box_iou(points_box(cloud.xyz[answer.mask]), points_box(cloud.xyz[target]))
-                if answer.mask.any()
-                else 0.0
-            )
-            same = sum(1 for lab in label_of.values() if lab == label_of[e.object_id])
-            results.append(GroundingResult(iou, same > 1))
+            iou = box_iou(points_box(xyz[answer.mask]), points_box(xyz[target])) if answer.mask.any() else 0.0
+            results.append(GroundingResult(iou, multiple[e.object_id]))
     return results

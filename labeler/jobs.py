@@ -20,10 +20,10 @@ from labeler.fusion.fuse import FusedScene, FuseOptions, fuse_scan
 from labeler.fusion.write import write_points_part
 from labeler.label import SceneLabelStats, label_scan
 from labeler.scans import OnError, open_scan
-from labeler.scans.label_map import LabelMap
 from labeler.sharding import parse_shard, scans_in_shard
 from schemas import TOOL_VERSION
 from schemas.ply import write_ply
+from schemas.scannet_labels import LabelMap
 from schemas.store import SceneLock, Store
 
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -105,3 +107,28 @@ def test_a_class_whose_predictions_all_fall_on_void_scores_zero_where_the_offici
     official script raises IndexError at y_true_sorted_cumsum[-1]; liftgs scores 0."""
     ap = ap_of([InstancePrediction(mask((500, 900)), 4, 0.9)])
     np.testing.assert_array_equal(ap[0], 0.0)
+
+
+def test_scanrefers_unique_and_multiple_count_described_objects_by_scanrefer_class():
+    """ScanRefer's split: classes through the label table (otherfurniture and unmapped names are
+    "others"); only objects that have descriptions count."""
+    from evaluation.run import Expression, scanrefer_class, scanrefer_multiple
+    from schemas.scannet_labels import LabelMap
+
+    labels = LabelMap(
+        Path("t.tsv"),
+        "nyu40id",
+        "",
+        np.zeros(1, np.int32),
+        {"office chair": 5, "chair": 5, "couch": 6, "box": 39},
+    )
+    expressions = [
+        Expression("s", 1, "the chair by the door", "office_chair"),
+        Expression("s", 1, "a chair", "office_chair"),
+        Expression("s", 2, "the other chair", "chair"),
+        Expression("s", 3, "the couch", "couch"),
+        Expression("s", 4, "a box", "box"),
+        Expression("s", 5, "a thing", "mystery"),
+    ]
+    multiple = scanrefer_multiple(expressions, scanrefer_class(None, labels, nyu40=True))  # type: ignore[arg-type]
+    assert multiple == {1: True, 2: True, 3: False, 4: True, 5: True}

@@ -138,6 +138,29 @@ def test_eval_cli_instseg_and_refer(run_args, labeled_store, tmp_path: Path):
     acc = json.loads((out / "refer.json").read_text())
     assert acc["overall"]["count"] == len(objects)
     assert acc["unique"]["count"] + acc["multiple"]["count"] == len(objects)
+    assert acc["axis_aligned"] == []
+    # ScanRefer's frame: with the scans folder, boxes are taken after <scene>.txt's axisAlignment
+    c, s_ = np.cos(np.pi / 6), np.sin(np.pi / 6)
+    matrix = [c, -s_, 0, 1.5, s_, c, 0, -2.0, 0, 0, 1, 0, 0, 0, 0, 1]
+    (tmp_path / "scans" / scene).mkdir(parents=True)
+    (tmp_path / "scans" / scene / f"{scene}.txt").write_text("axisAlignment = " + " ".join(map(str, matrix)))
+    result = CliRunner().invoke(
+        eval_main,
+        [
+            *args,
+            "--task",
+            "refer",
+            "--refer",
+            str(refer),
+            "--meshes",
+            str(tmp_path / "scans"),
+            "--out",
+            str(out),
+        ],
+    )
+    assert result.exit_code == 0, result.output
+    aligned = json.loads((out / "refer.json").read_text())
+    assert aligned["axis_aligned"] == [scene] and aligned["overall"]["count"] == len(objects)
     missing = CliRunner().invoke(eval_main, [*args, "--task", "refer", "--out", str(out)])
     assert missing.exit_code == 2 and "needs --refer" in missing.output
     if not torch.cuda.is_available():

@@ -167,7 +167,61 @@ def test_liftgs_eval_scores_any_methods_files_over_the_benchmark_classes(tmp_pat
     result = CliRunner().invoke(eval_main, [*args, "--classes", "chair", "--out", str(tmp_path / "b")])
     assert result.exit_code == 0 and "not the benchmark's ScanNet20 class set" in result.output, result.output
     assert json.loads((tmp_path / "b" / "instseg.json").read_text())["classes"]["chair"]["AP50"] == 1.0
-    # a scene without its prediction file is refused, as the benchmark does
-    _gt_file(tmp_path / "gt" / "scene0001_00.txt", [(5, 150)], void=0)
+    # the scenes are those with predictions (as in the official script); each needs its ground truth
+    write_predictions(tmp_path / "pred", "scene0001_00", predictions)
     result = CliRunner().invoke(eval_main, [*args, "--out", str(tmp_path / "c")])
-    assert result.exit_code == 2 and "no prediction file for 1 scene(s): ['scene0001_00']" in result.output
+    assert result.exit_code == 2 and "no ground truth for scene0001_00" in result.output, result.output
+
+
+TSV = (
+    "id\traw_category\tcategory\tcount\tnyu40id\teigen13id\tnyuClass\tnyu40class\teigen13class\n"
+    "2\toffice chair\tchair\t90\t5\t4\tchair\tchair\tChair\n"
+    "7\tcouch\tsofa\t40\t6\t9\tsofa\tsofa\tSofa\n"
+)
+
+
+def test_ground_truth_from_scannets_annotation_files(tmp_path: Path):
+    """segs.json + aggregation.json + the label table, in their real layouts: each vertex takes its
+    object's instance (objectId + 1) and nyu40 label; an unlisted category and unsegmented vertices are 0."""
+    from evaluation.scannet_gt import axis_alignment, scene_gt
+    from evaluation.score_files import score_instseg_files
+    from schemas.categories import SCANNET20
+    from schemas.scannet_labels import read_label_map
+
+    scan = tmp_path / "scans" / "scene0000_00"
+    scan.mkdir(parents=True)
+    segments = np.repeat([10, 11, 12, 13, 14, 15], 100)  # 600 vertices in 6 over-segments
+    (scan / "scene0000_00_vh_clean_2.0.010000.segs.json").write_text(
+        json.dumps(
+            {"params": {"kThresh": "0.0001"}, "sceneId": "scene0000_00", "segIndices": segments.tolist()}
+        )
+    )
+    groups = [
+        {"id": 0, "objectId": 0, "segments": [10, 11], "label": "office chair"},
+        {"id": 1, "objectId": 1, "segments": [12], "label": "couch"},
+        {"id": 2, "objectId": 2, "segments": [13], "label": "mystery"},
+    ]
+    (scan / "scene0000_00.aggregation.json").write_text(
+        json.dumps({"sceneId": "scannet.scene0000_00", "appId": "Aggregator.v2", "segGroups": groups})
+    )
+    (tmp_path / "labels.tsv").write_text(TSV)
+    labels = read_label_map(tmp_path / "labels.tsv")
+    values = scene_gt(scan, labels)
+    expected = np.concatenate([np.full(200, 5001), np.full(100, 6002), np.zeros(300, int)])
+    np.testing.assert_array_equal(values, expected)
+    # scored from the annotation files = scored from the equivalent GT file
+    chair = InstancePrediction(np.arange(600) < 200, 5, 0.8)
+    write_predictions(tmp_path / "pred", "scene0000_00", [chair])
+    (tmp_path / "gt").mkdir()
+    np.savetxt(tmp_path / "gt" / "scene0000_00.txt", expected, fmt="%d")
+    from_files = score_instseg_files(tmp_path / "pred", tmp_path / "gt", SCANNET20)
+    from_annotations = score_instseg_files(tmp_path / "pred", tmp_path / "scans", SCANNET20, labels)
+    assert from_files == from_annotations and from_files["classes"]["chair"]["AP"] == 1.0
+    with pytest.raises(PredictionFileError, match="needs the label table"):
+        score_instseg_files(tmp_path / "pred", tmp_path / "scans", SCANNET20)
+    # ScanRefer's frame
+    assert axis_alignment(scan) is None
+    (scan / "scene0000_00.txt").write_text(
+        "axisAlignment = 0 1 0 -1 -1 0 0 2 0 0 1 0 0 0 0 1\ncolorHeight = 968\n"
+    )
+    np.testing.assert_array_equal(axis_alignment(scan)[:2], [[0, 1, 0, -1], [-1, 0, 0, 2]])

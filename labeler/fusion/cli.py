@@ -11,7 +11,7 @@ from labeler.driver import SceneFailedError, SceneWriteError
 from labeler.fusion.fuse import FuseOptions
 from labeler.jobs import fuse_scenes
 from labeler.scans import LAYOUTS, ScanError
-from labeler.scans.label_map import DEFAULT_COLUMN, read_label_map
+from schemas.scannet_labels import DEFAULT_COLUMN, read_label_map
 from schemas.store import StoreError
 
 

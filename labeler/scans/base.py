@@ -18,8 +18,8 @@ from typing import Literal
 import numpy as np
 
 from labeler.scans.images import FrameError
-from labeler.scans.label_map import LabelMap
 from schemas.frame import Frame, pose_problem
+from schemas.scannet_labels import LabelMap
 
 OnError = Literal["fail", "skip"]
 

@@ -1,10 +1,12 @@
 """ScanNet's label table (`scannetv2-labels.combined.tsv`, shipped with the dataset): raw category ids, as
-`label-filt/` images hold them, to a benchmark's ids (`nyu40id` for ScanNet20, or another column).
+`label-filt/` images hold them, or raw category names, as `<scene>.aggregation.json` and ScanRefer hold
+them, to a benchmark's ids (`nyu40id` for ScanNet20, or another column).
 
     label_map = read_label_map("scannetv2-labels.combined.tsv")        # column "nyu40id"
     reader.label_map = label_map                                        # frames then carry mapped labels
+    label_map.by_name["office chair"]                                   # 5
 
-A raw id the table does not list, or lists without a value in the column, maps to 0 (void).
+A raw id or name the table does not list, or lists without a value in the column, maps to 0 (void).
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 RAW_COLUMN = "id"
+NAME_COLUMN = "raw_category"
 DEFAULT_COLUMN = "nyu40id"
 
 
@@ -32,6 +35,7 @@ class LabelMap:
     column: str
     sha256: str
     lut: np.ndarray
+    by_name: dict[str, int]  # raw_category -> mapped id
 
     def apply(self, raw: np.ndarray) -> np.ndarray:
         """raw label ids [h, w] (any int) -> mapped ids [h, w] int32; unknown ids -> 0."""
@@ -58,7 +62,9 @@ def read_label_map(path: str | Path, column: str = DEFAULT_COLUMN) -> LabelMap:
             f"(ScanNet's scannetv2-labels.combined.tsv); found columns {found}"
         )
     raw_at, mapped_at = rows[0].index(RAW_COLUMN), rows[0].index(column)
+    name_at = rows[0].index(NAME_COLUMN) if NAME_COLUMN in rows[0] else None
     table: dict[int, int] = {}
+    by_name: dict[str, int] = {}
     for number, row in enumerate(rows[1:], 2):
         if not row or not any(cell.strip() for cell in row):
             continue
@@ -66,6 +72,8 @@ def read_label_map(path: str | Path, column: str = DEFAULT_COLUMN) -> LabelMap:
             raw = int(row[raw_at])
             value = row[mapped_at].strip() if mapped_at < len(row) else ""
             table[raw] = int(value) if value else 0
+            if name_at is not None and name_at < len(row):
+                by_name[row[name_at].strip()] = table[raw]
         except (IndexError, ValueError):
             raise LabelMapError(
                 f"{path}:{number}: expected integers in columns {RAW_COLUMN!r} and {column!r}, got {row[:6]}"
@@ -76,4 +84,4 @@ def read_label_map(path: str | Path, column: str = DEFAULT_COLUMN) -> LabelMap:
     for raw, value in table.items():
         if raw >= 0:
             lut[raw] = value
-    return LabelMap(path, column, hashlib.sha256(data).hexdigest(), lut)
+    return LabelMap(path, column, hashlib.sha256(data).hexdigest(), lut, by_name)
