@@ -15,7 +15,7 @@ from pathlib import Path
 
 import click
 
-from evaluation.evaluate import evaluate, score_files
+from evaluation.evaluate import evaluate, score_files, score_refer
 from evaluation.run import EvalDataError
 from evaluation.scannet_format import MeshError, PredictionFileError
 from evaluation.scannet_gt import ScanNetGtError
@@ -45,9 +45,10 @@ def _fmt(x: float | None) -> str:
 @click.option(
     "--pred",
     "pred_dir",
-    type=click.Path(file_okay=False, exists=True),
-    help="Score these prediction files (the benchmark's text format, any method's) instead of a model "
-    "(instseg; with --gt; --ckpt, --clip and --store are then not needed).",
+    type=click.Path(exists=True),
+    help="Score any method's predictions instead of a model (with --gt; --ckpt, --clip and --store are "
+    "then not needed): instseg, a folder in the benchmark's text format; refer, ScanRefer's JSON of boxes "
+    "(with --refer).",
 )
 @click.option(
     "--gt",
@@ -105,16 +106,19 @@ def main(
     any method's prediction files (--pred, --gt) by the ScanNet benchmark's rules."""
     start = time.perf_counter()
     if pred_dir or gt_dir:
-        if not (pred_dir and gt_dir) or task != "instseg":
-            raise click.UsageError("--pred and --gt go together, with --task instseg")
+        if not (pred_dir and gt_dir) or (task == "refer" and not refer_path):
+            raise click.UsageError("--pred and --gt go together (and with --refer for --task refer)")
         try:
-            chosen = classes.split(",") if classes else None
-            result = score_files(pred_dir, gt_dir, out, categories, chosen, label_map)
+            if task == "refer":
+                result = score_refer(pred_dir, refer_path, gt_dir, out, label_map)  # type: ignore[arg-type]
+            else:
+                chosen = classes.split(",") if classes else None
+                result = score_files(pred_dir, gt_dir, out, categories, chosen, label_map)
         except (EvalDataError, CategoryError, PredictionFileError, ScanNetGtError, LabelMapError) as exc:
             click.echo(f"liftgs-eval: {exc}", err=True)
             sys.exit(2)
         _print(task, result, start, out)
-        if result["class_set"] != "ScanNet20":
+        if task == "instseg" and result["class_set"] != "ScanNet20":
             click.echo(f"note: classes {result['class_set']}, not the benchmark's ScanNet20 class set")
         return
     if not (ckpt and clip_dir and store):

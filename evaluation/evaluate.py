@@ -23,7 +23,7 @@ from evaluation.run import (
 )
 from evaluation.scannet_format import find_mesh, point_for_vertex, read_mesh_vertices, write_predictions
 from evaluation.scannet_gt import axis_alignment
-from evaluation.score_files import score_instseg_files
+from evaluation.score_files import score_instseg_files, score_refer_files
 from inference.cleanup import COMPONENT_RADIUS
 from inference.query import load_model
 from schemas.categories import ROOM_SURFACES, SCANNET20, find_categories, load_categories
@@ -111,6 +111,24 @@ def score_files(
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "instseg.json").write_text(json.dumps(result, indent=2))
+    return result
+
+
+def score_refer(
+    pred: str | Path,
+    refer: str | Path,
+    scans: str | Path,
+    out: str | Path,
+    label_map: str | Path | None = None,
+) -> dict[str, Any]:
+    """Any method's ScanRefer-format boxes for the expressions of `refer`, against the annotated objects of
+    ScanNet's scans/ folder (evaluation.score_files.score_refer_files). Writes OUT/refer.json."""
+    labels = read_label_map(label_map) if label_map else None
+    result = {"task": "refer", "pred": str(pred), "gt": str(scans)}
+    result |= score_refer_files(Path(pred), Path(refer), Path(scans), labels)
+    out_dir = Path(out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "refer.json").write_text(json.dumps(result, indent=2))
     return result
 
 

@@ -96,6 +96,7 @@ class Expression:
     object_id: int
     description: str
     object_name: str = ""  # ScanRefer's raw category name ("office_chair"), when the file has it
+    ann_id: str = ""  # ScanRefer's annotation id of the description, when the file has it
 
 
 def load_expressions(path: Path) -> list[Expression]:
@@ -104,7 +105,11 @@ def load_expressions(path: Path) -> list[Expression]:
         rows = json.loads(Path(path).read_text())
         return [
             Expression(
-                str(r["scene_id"]), int(r["object_id"]), str(r["description"]), str(r.get("object_name", ""))
+                str(r["scene_id"]),
+                int(r["object_id"]),
+                str(r["description"]),
+                str(r.get("object_name", "")),
+                str(r.get("ann_id", "")),
             )
             for r in rows
         ]
@@ -117,22 +122,24 @@ def load_expressions(path: Path) -> list[Expression]:
 SCANREFER_OTHERS = "others"
 
 
+def scanrefer_class_of_nyu40(nyu40_id: int) -> str:
+    """ScanRefer's class of a nyu40 id: a ScanNet20 class name, "others" for otherfurniture and the rest."""
+    name = SCANNET20.get(nyu40_id)
+    return name if name and name != "otherfurniture" else SCANREFER_OTHERS
+
+
 def scanrefer_class(cloud: Chunk, labels: LabelMap | None, nyu40: bool) -> Callable[[Expression], str]:
     """ScanRefer's class of an expression's object: its 17 ScanNet20 classes (otherfurniture counts as
     "others"), from the expression's object_name through ScanNet's label table when given, else from the
     object's label in the store (nyu40 ids when the store was fused with --label-map; other label ids are
     classes of their own)."""
 
-    def benchmark_class(nyu40_id: int) -> str:
-        name = SCANNET20.get(nyu40_id)
-        return name if name and name != "otherfurniture" else SCANREFER_OTHERS
-
     def class_of(e: Expression) -> str:
         if labels is not None and e.object_name:
-            return benchmark_class(labels.by_name.get(e.object_name.replace("_", " "), 0))
+            return scanrefer_class_of_nyu40(labels.by_name.get(e.object_name.replace("_", " "), 0))
         points = cloud.gt_label[cloud.gt_instance == e.object_id]
         label = int(np.bincount(points).argmax()) if len(points) else 0
-        return benchmark_class(label) if nyu40 else str(label)
+        return scanrefer_class_of_nyu40(label) if nyu40 else str(label)
 
     return class_of
 

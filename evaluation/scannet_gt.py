@@ -34,24 +34,36 @@ def _json(path: Path, keys: tuple[str, ...]) -> dict:
     return data
 
 
-def scene_gt(scan_dir: Path, label_map: LabelMap) -> np.ndarray:
-    """[V] int64 label * 1000 + instance per mesh vertex of the scan folder `scan_dir` (<scene>/)."""
+def scene_objects(scan_dir: Path) -> tuple[np.ndarray, dict[int, str]]:
+    """(instance [V] int64 per mesh vertex: objectId + 1, 0 = in no object; {instance: raw category name})
+    from the scan folder `scan_dir` (<scene>/)'s segs.json and aggregation.json."""
     scene = scan_dir.name
     segs = _json(scan_dir / f"{scene}{SEGS_SUFFIX}", ("segIndices",))
     aggregation = _json(scan_dir / f"{scene}{AGGREGATION_SUFFIX}", ("segGroups",))
     seg_of_vertex = np.asarray(segs["segIndices"], np.int64)
-    values = np.zeros(len(seg_of_vertex), np.int64)
+    instance = np.zeros(len(seg_of_vertex), np.int64)
+    names = {}
     for group in aggregation["segGroups"]:
         try:
-            instance, name, segments = int(group["objectId"]) + 1, str(group["label"]), group["segments"]
+            key, name, segments = int(group["objectId"]) + 1, str(group["label"]), group["segments"]
         except (KeyError, TypeError, ValueError):
             raise ScanNetGtError(
                 f"{scan_dir / (scene + AGGREGATION_SUFFIX)}: a segGroup without objectId/label/segments"
             ) from None
-        label = label_map.by_name.get(name, 0)
-        if label:
-            values[np.isin(seg_of_vertex, np.asarray(segments, np.int64))] = label * 1000 + instance
-    return values
+        instance[np.isin(seg_of_vertex, np.asarray(segments, np.int64))] = key
+        names[key] = name
+    return instance, names
+
+
+def scene_gt(scan_dir: Path, label_map: LabelMap) -> np.ndarray:
+    """[V] int64 label * 1000 + instance per mesh vertex of the scan folder `scan_dir` (<scene>/); 0 for
+    vertices in no object or in one whose category the table does not map."""
+    instance, names = scene_objects(scan_dir)
+    labels = np.array(
+        [0, *(label_map.by_name.get(names.get(k, ""), 0) for k in range(1, instance.max() + 1))]
+    )
+    label = labels[instance]
+    return np.where(label > 0, label * 1000 + instance, 0)
 
 
 def write_scene_gt(scan_dir: Path, label_map: LabelMap, out_dir: Path) -> Path:

@@ -225,3 +225,54 @@ def test_ground_truth_from_scannets_annotation_files(tmp_path: Path):
         "axisAlignment = 0 1 0 -1 -1 0 0 2 0 0 1 0 0 0 0 1\ncolorHeight = 968\n"
     )
     np.testing.assert_array_equal(axis_alignment(scan)[:2], [[0, 1, 0, -1], [-1, 0, 0, 2]])
+
+
+def test_liftgs_eval_scores_scanrefer_boxes_in_the_axis_aligned_frame(tmp_path: Path):
+    """ScanRefer-format predicted boxes against the annotated objects' vertices, taken in the frame of
+    <scene>.txt's axisAlignment: a box right in that frame scores IoU ~1, the same box in the scan's frame
+    does not; a missing prediction scores 0 and is counted."""
+    from evaluation.cli import main as eval_main
+
+    scene = "scene0000_00"
+    scan = tmp_path / "scans" / scene
+    rng = np.random.default_rng(2)
+    vertices = np.concatenate([rng.uniform(0, 1, (300, 3)), rng.uniform(2, 3, (300, 3))])  # two objects
+    write_scannet_ply(scan / f"{scene}_vh_clean_2.ply", vertices)
+    segments = np.repeat([0, 1], 300)
+    (scan / f"{scene}_vh_clean_2.0.010000.segs.json").write_text(
+        json.dumps({"segIndices": segments.tolist()})
+    )
+    groups = [
+        {"id": 0, "objectId": 0, "segments": [0], "label": "office chair"},
+        {"id": 1, "objectId": 1, "segments": [1], "label": "couch"},
+    ]
+    (scan / f"{scene}.aggregation.json").write_text(json.dumps({"sceneId": scene, "segGroups": groups}))
+    c, s = np.cos(np.pi / 6), np.sin(np.pi / 6)
+    align = np.array([[c, -s, 0, 1.0], [s, c, 0, 0.5], [0, 0, 1, 0], [0, 0, 0, 1]])
+    (scan / f"{scene}.txt").write_text("axisAlignment = " + " ".join(map(str, align.ravel())) + "\n")
+    aligned = vertices @ align[:3, :3].T + align[:3, 3]
+
+    def corners(points: np.ndarray) -> list:
+        lo, hi = points.min(0), points.max(0)
+        return [[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])]
+
+    refer = [
+        {"scene_id": scene, "object_id": 0, "ann_id": "0", "object_name": "office_chair", "description": "a"},
+        {"scene_id": scene, "object_id": 1, "ann_id": "0", "object_name": "couch", "description": "b"},
+        {"scene_id": scene, "object_id": 1, "ann_id": "1", "object_name": "couch", "description": "c"},
+    ]
+    predictions = [
+        {"scene_id": scene, "object_id": 0, "ann_id": "0", "bbox": corners(aligned[:300])},
+        {"scene_id": scene, "object_id": 1, "ann_id": "0", "bbox": corners(vertices[300:])},  # scan frame
+    ]
+    (tmp_path / "refer.json").write_text(json.dumps(refer))
+    (tmp_path / "pred.json").write_text(json.dumps(predictions))
+    args = ["--task", "refer", "--pred", str(tmp_path / "pred.json"), "--refer", str(tmp_path / "refer.json")]
+    result = CliRunner().invoke(
+        eval_main, [*args, "--gt", str(tmp_path / "scans"), "--out", str(tmp_path / "o")]
+    )
+    assert result.exit_code == 0, result.output
+    scored = json.loads((tmp_path / "o" / "refer.json").read_text())
+    assert scored["missing"] == 1 and scored["overall"]["count"] == 3
+    assert scored["overall"]["Acc@0.5"] == pytest.approx(1 / 3)  # only the box given in the aligned frame
+    assert scored["unique"]["count"] == 3  # each object is the only described one of its class
