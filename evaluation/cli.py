@@ -160,6 +160,8 @@ def _print(task: str, result: dict, start: float, out: str) -> None:
         rows = [["class", "AP", "AP50", "AP25"]]
         rows += [[n, _fmt(v["AP"]), _fmt(v["AP50"]), _fmt(v["AP25"])] for n, v in result["classes"].items()]
         rows.append(["mean", _fmt(result["mAP"]), _fmt(result["AP50"]), _fmt(result["AP25"])])
+        for split, v in result.get("splits", {}).items():
+            rows.append([f"mean {split}", _fmt(v["mAP"]), _fmt(v["AP50"]), _fmt(v["AP25"])])
     else:
         splits = {k: v for k, v in result.items() if isinstance(v, dict) and "Acc@0.25" in v}
         rows = [["split", "Acc@0.25", "Acc@0.5", "count"]]

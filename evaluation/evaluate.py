@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from evaluation.grounding import grounding_accuracy
-from evaluation.instance_ap import average_precision, summarize
+from evaluation.instance_ap import average_precision, summarize, summarize_splits
 from evaluation.run import (
     EvalDataError,
     ground_expressions,
@@ -26,7 +26,7 @@ from evaluation.scannet_gt import axis_alignment
 from evaluation.score_files import score_instseg_files, score_refer_files
 from inference.cleanup import COMPONENT_RADIUS
 from inference.query import load_model
-from schemas.categories import ROOM_SURFACES, SCANNET20, find_categories, load_categories
+from schemas.categories import ROOM_SURFACES, SCANNET20, find_categories, load_categories, load_class_splits
 from schemas.scannet_labels import read_label_map
 from schemas.store import Store
 from trainer.devices import resolve_device
@@ -108,6 +108,9 @@ def score_files(
     result = {"task": "instseg", "pred": str(pred_dir), "gt": str(gt_dir), "class_set": class_set}
     labels = read_label_map(label_map) if label_map else None
     result |= score_instseg_files(Path(pred_dir), Path(gt_dir), table, labels)
+    splits = load_class_splits(categories) if categories else {}
+    if splits:
+        result["splits"] = summarize_splits(result, splits)
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "instseg.json").write_text(json.dumps(result, indent=2))

@@ -166,3 +166,22 @@ def summarize(ap: np.ndarray, names: list[str]) -> dict:
             n: dict(zip(keys, map(value, row), strict=True)) for n, row in zip(names, per_class, strict=True)
         },
     }
+
+
+def summarize_splits(summary: dict, splits: dict[str, list[str]]) -> dict[str, dict[str, float | None]]:
+    """Means over named groups of classes (ScanNet200's head / common / tail, the paper's Table 2):
+    {split: {"mAP", "AP50", "AP25"}} from `summarize`'s per-class values; classes without ground truth
+    are left out, as in the overall means."""
+    out = {}
+    for split, names in splits.items():
+        rows = [summary["classes"][n] for n in names if n in summary["classes"]]
+        out[split] = {
+            key: (
+                round(float(np.mean(vals)), 6)
+                if (vals := [r[key] for r in rows if r[key] is not None])
+                else None
+            )
+            for key in ("AP", "AP50", "AP25")
+        }
+        out[split]["mAP"] = out[split].pop("AP")
+    return out

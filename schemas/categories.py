@@ -48,6 +48,17 @@ def load_categories(path: str | Path) -> dict[int, str]:
         raise CategoryError(f"{path}: expected a JSON object {{label id: category name}}: {exc}") from None
 
 
+def load_class_splits(path: str | Path) -> dict[str, list[str]]:
+    """A categories file's optional "splits" ({"head": [names], "common": [...], ...}), {} without."""
+    try:
+        splits = json.loads(Path(path).read_text()).get("splits", {})
+        return {str(k): [str(n) for n in v] for k, v in splits.items()}
+    except (OSError, ValueError, AttributeError, TypeError) as exc:
+        raise CategoryError(
+            f'{path}: expected "splits" to map split names to lists of class names: {exc}'
+        ) from None
+
+
 def find_categories(store: Store, scenes: list[str], path: str | Path | None = None) -> dict[int, str]:
     """The table at `path`, else the first scene's scan liftgs_gt.json; a clear error when neither exists."""
     if path:

@@ -167,6 +167,21 @@ def test_liftgs_eval_scores_any_methods_files_over_the_benchmark_classes(tmp_pat
     result = CliRunner().invoke(eval_main, [*args, "--classes", "chair", "--out", str(tmp_path / "b")])
     assert result.exit_code == 0 and "not the benchmark's ScanNet20 class set" in result.output, result.output
     assert json.loads((tmp_path / "b" / "instseg.json").read_text())["classes"]["chair"]["AP50"] == 1.0
+    # a class table with splits (ScanNet200's head / common / tail, as the user's file gives them)
+    table = tmp_path / "classes.json"
+    table.write_text(
+        json.dumps(
+            {"categories": {"5": "chair", "6": "sofa"}, "splits": {"head": ["chair"], "tail": ["sofa"]}}
+        )
+    )
+    result = CliRunner().invoke(eval_main, [*args, "--categories", str(table), "--out", str(tmp_path / "d")])
+    assert result.exit_code == 0 and "mean head" in result.output and "mean tail" in result.output, (
+        result.output
+    )
+    splits = json.loads((tmp_path / "d" / "instseg.json").read_text())["splits"]
+    assert splits["tail"]["AP50"] == 0.0 and splits["head"]["AP50"] == pytest.approx(
+        in_memory[0, 0], abs=1e-6
+    )
     # the scenes are those with predictions (as in the official script); each needs its ground truth
     write_predictions(tmp_path / "pred", "scene0001_00", predictions)
     result = CliRunner().invoke(eval_main, [*args, "--out", str(tmp_path / "c")])
