@@ -66,14 +66,6 @@ def scene_gt(scan_dir: Path, label_map: LabelMap) -> np.ndarray:
     return np.where(label > 0, label * 1000 + instance, 0)
 
 
-def write_scene_gt(scan_dir: Path, label_map: LabelMap, out_dir: Path) -> Path:
-    """out_dir/<scene>.txt in the benchmark's GT format (one integer per vertex)."""
-    out_dir.mkdir(parents=True, exist_ok=True)
-    path = out_dir / f"{scan_dir.name}.txt"
-    np.savetxt(path, scene_gt(scan_dir, label_map), fmt="%d")
-    return path
-
-
 def axis_alignment(scan_dir: Path) -> np.ndarray | None:
     """[4,4] float64 from `<scene>.txt`'s "axisAlignment = m00 m01 ... m33" line, None without the file."""
     path = scan_dir / f"{scan_dir.name}.txt"
