@@ -7,11 +7,10 @@ the `--on-error` policy: "fail" raises the first FrameError, "skip" records it a
 
 from __future__ import annotations
 
-import dataclasses
 import re
 import threading
 from collections.abc import Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Literal
 
@@ -90,7 +89,7 @@ class ScanReader:
         """Decode one frame; raises FrameError naming the file when it is corrupt or inconsistent."""
         frame = self._decode(record)
         if self.label_map is not None and frame.label is not None:
-            frame = dataclasses.replace(frame, label=self.label_map.apply(frame.label))
+            frame = replace(frame, label=self.label_map.apply(frame.label))
         if frame.instance is not None and frame.instance.shape != frame.depth.shape:
             raise FrameError(
                 record.files.get("instance", self.root),
