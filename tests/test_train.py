@@ -52,12 +52,19 @@ def test_training_in_pieces_with_until_equals_one_run(labeled_store, tmp_path: P
 def test_resume_after_a_kill_between_checkpoints_writes_each_step_once(labeled_store, tmp_path: Path):
     """A run killed after logging steps its last checkpoint does not hold: the resume drops those rows."""
     config = TrainConfig(steps=4, checkpoint_every=2, warmup=1, lr=1e-3, data=DATA, preview_every=0)
+    train([labeled_store], tmp_path / "straight", config, progress=False)
+    expected = (tmp_path / "straight" / "scalars.csv").read_bytes()
     train([labeled_store], tmp_path / "run", config, progress=False, until=2)
     scalars = tmp_path / "run" / "scalars.csv"
-    scalars.write_text(scalars.read_text() + "3," + ",".join(["0.5"] * 7) + "\n")  # logged, then killed
+    with open(scalars, "ab") as f:  # step 3 logged, then killed; then a row cut mid-write
+        f.write(b"3," + b",".join([b"0.5"] * 7) + b"\r\n" + b"1")
     train([labeled_store], tmp_path / "run", config, resume=True, progress=False)
-    steps = [int(line.split(",")[0]) for line in scalars.read_text().splitlines()[1:]]
-    assert steps == [1, 2, 3, 4]
+    assert scalars.read_bytes() == expected  # each step once, as written (csv's \r\n line ends kept)
+    # killed before the first row (the file exists, without its header) and before any checkpoint
+    (tmp_path / "early").mkdir()
+    (tmp_path / "early" / "scalars.csv").write_bytes(b"")
+    train([labeled_store], tmp_path / "early", config, resume=True, progress=False)
+    assert (tmp_path / "early" / "scalars.csv").read_bytes() == expected
 
 
 def test_a_full_disk_during_a_checkpoint_is_a_message_and_leaves_nothing(

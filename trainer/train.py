@@ -130,7 +130,8 @@ class _Logs:
 
     def __init__(self, out_dir: Path, resume: bool, step: int):
         path = out_dir / "scalars.csv"
-        self.new = not path.exists() or not resume
+        # step 0: no checkpoint yet, so whatever a killed run logged is redone (and it may lack its header)
+        self.new = not path.exists() or not resume or step == 0
         if not self.new:
             _truncate_rows(path, step)
         self.file = open(path, "w" if self.new else "a", newline="")  # noqa: SIM115 - closed in close()
@@ -163,7 +164,8 @@ class _Logs:
 def _truncate_rows(path: Path, step: int) -> None:
     """Keep the header and the complete rows of steps <= `step` of a scalars.csv (rewritten atomically;
     a row cut by a kill has no line end, and its step may be cut too: '1' of '12,...')."""
-    lines = path.read_text().splitlines(keepends=True)
+    with open(path, newline="") as f:  # as written: csv ends rows with \r\n, a text read would not keep it
+        lines = f.read().splitlines(keepends=True)
     keep = lines[:1] + [
         line
         for line in lines[1:]
@@ -171,7 +173,8 @@ def _truncate_rows(path: Path, step: int) -> None:
     ]
     if len(keep) != len(lines):
         tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-        tmp.write_text("".join(keep))
+        with open(tmp, "w", newline="") as f:
+            f.write("".join(keep))
         os.replace(tmp, path)
 
 
