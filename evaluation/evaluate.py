@@ -87,6 +87,14 @@ def class_ids(table: dict[int, str], classes: list[str] | None) -> list[int]:
     return [by_name[c] for c in classes]
 
 
+def _written(result: dict[str, Any], out: str | Path) -> dict[str, Any]:
+    """`result` written to OUT/<result["task"]>.json; returned."""
+    out_dir = Path(out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / f"{result['task']}.json").write_text(json.dumps(result, indent=2))
+    return result
+
+
 def score_files(
     pred_dir: str | Path,
     gt_dir: str | Path,
@@ -111,10 +119,7 @@ def score_files(
     splits = load_class_splits(categories) if categories else {}
     if splits:
         result["splits"] = summarize_splits(result, splits)
-    out_dir = Path(out)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / "instseg.json").write_text(json.dumps(result, indent=2))
-    return result
+    return _written(result, out)
 
 
 def score_refer(
@@ -129,10 +134,7 @@ def score_refer(
     labels = read_label_map(label_map) if label_map else None
     result = {"task": "refer", "pred": str(pred), "gt": str(scans)}
     result |= score_refer_files(Path(pred), Path(refer), Path(scans), labels)
-    out_dir = Path(out)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / "refer.json").write_text(json.dumps(result, indent=2))
-    return result
+    return _written(result, out)
 
 
 def evaluate(
@@ -206,5 +208,4 @@ def evaluate(
         "component_radius": component_radius,
         **result,
     }
-    (out_dir / f"{task}.json").write_text(json.dumps(result, indent=2))
-    return result
+    return _written(result, out_dir)
