@@ -92,14 +92,7 @@ def label_scan(
     stats = SceneLabelStats(reader.name, invalid_poses=len(reader.invalid_poses))
     generator = MaskGenerator(sam, config.amg)
     records = reader.records[:: max(1, frame_stride)]
-    with store.write_part(
-        reader.name,
-        "labels",
-        source_layout=reader.layout,
-        source_path=str(reader.root),
-        overwrite=overwrite,
-        lock=lock,
-    ) as writer:
+    with store.write_part(reader.name, "labels", **reader.source(), overwrite=overwrite, lock=lock) as writer:
         appenders: dict[str, Any] = {}
         offsets = [0]
         seg_rows: dict[str, list[np.ndarray]] = {

@@ -26,14 +26,7 @@ def write_points_part(
     chunks = fused.chunks
     sizes = [len(c.xyz) for c in chunks]
     frame_counts = [len(c.frames) for c in chunks]
-    with store.write_part(
-        reader.name,
-        "points",
-        source_layout=reader.layout,
-        source_path=str(reader.root),
-        overwrite=overwrite,
-        lock=lock,
-    ) as writer:
+    with store.write_part(reader.name, "points", **reader.source(), overwrite=overwrite, lock=lock) as writer:
         writer.write("xyz", np.concatenate([c.xyz for c in chunks]).astype(np.float32).reshape(-1, 3))
         writer.write("rgb", np.concatenate([c.rgb for c in chunks]).astype(np.uint8).reshape(-1, 3))
         writer.write("chunk_offset", np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64))

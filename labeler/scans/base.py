@@ -129,6 +129,10 @@ class ScanReader:
     def __len__(self) -> int:
         return len(self.records)
 
+    def source(self) -> dict[str, str]:
+        """Where a scene came from, as `Store.write_part` records it (source_layout, source_path)."""
+        return {"source_layout": self.layout, "source_path": str(self.root)}
+
 
 def iter_frames(
     reader: ScanReader,
