@@ -16,6 +16,7 @@ import pytest
 from click.testing import CliRunner
 
 from labeler.cli import main as label_main
+from labeler.synth.room import LABEL_IDS
 from labeler.synth.scan import SynthOptions, read_ground_truth, write_synthetic_scan
 from schemas.inspect_cli import main as inspect_main
 from schemas.store import PartWriter, Store
@@ -86,10 +87,11 @@ def test_pseudo_labels_cover_objects_and_match_colour_words(stub_bundles, synth_
     from labeler.scans import open_scan
 
     reader = open_scan(synth_scan)
-    checked = 0
+    checked = surfaces = 0
     for t in range(scene.num_frames):
         frame = scene.frame(t)
-        instance = reader.load(reader.records[frame.frame_index]).instance  # 160x120, labels at 320x240
+        truth = reader.load(reader.records[frame.frame_index])
+        instance = truth.instance  # 160x120, labels at 320x240
         semantics = frame.semantics[::2, ::2]
         segs = scene.segments(t)
         assert segs.features.dtype == np.float16 and len(segs.features) == semantics.max() + 1
@@ -106,7 +108,16 @@ def test_pseudo_labels_cover_objects_and_match_colour_words(stub_bundles, synth_
             assert ious[best] >= 0.8, f"frame {t} instance {iid}: best IoU {ious[best]:.2f}"
             assert words[int(np.argmax(segs.features[best].astype(np.float32) @ text.T))] == color
             checked += 1
-    assert checked >= 6
+        for surface in ("wall", "floor", "ceiling"):  # one segment each, not one for all three
+            target = truth.label == LABEL_IDS[surface]
+            if target.sum() < 400:
+                continue
+            covered = [((semantics == s) & target).sum() for s in range(len(segs.features))]
+            best = int(np.argmax(covered))
+            purity = covered[best] / (semantics == best).sum()
+            assert purity >= 0.95 and covered[best] >= 0.8 * target.sum(), f"frame {t} {surface}: {purity:.2f}"
+            surfaces += 1
+    assert checked >= 6 and surfaces >= 6
 
 
 def test_real_7scenes_sample_labels(stub_bundles, seven_scenes: Path, tmp_path: Path):

@@ -11,6 +11,8 @@ from click.testing import CliRunner
 
 from labeler.scans import iter_frames, open_scan
 from labeler.synth.cli import main as synth_main
+from labeler.synth.palette import ALL_COLORS, OBJECT_COLORS
+from labeler.synth.room import OBJECT_CATEGORIES, make_room
 from labeler.synth.scan import read_ground_truth
 from schemas.frame import unproject_depth
 
@@ -60,7 +62,7 @@ def test_instance_pixels_back_project_inside_their_boxes(synth_scan: Path):
     gt = read_ground_truth(synth_scan)
     boxes = {i["instance_id"]: (np.array(i["box_min"]), np.array(i["box_max"])) for i in gt["instances"]}
     assert len({i["color"] for i in gt["instances"]}) == len(gt["instances"]), "colours are distinct"
-    assert {i["category"] for i in gt["instances"]} >= {"box", "table", "cylinder", "sphere"}
+    assert {i["category"] for i in gt["instances"]} <= set(OBJECT_CATEGORIES)
     reader = open_scan(synth_scan)
     seen: set[int] = set()
     for frame in iter_frames(reader):
@@ -129,8 +131,32 @@ def test_scans_carry_scanrefer_style_expressions(synth_scan: Path):
     assert {"scene_id", "object_id", "object_name", "ann_id", "description", "anchor_ids"} <= set(rows[0])
 
 
-def test_crowded_draws_restart_the_layout():
-    from labeler.synth.room import make_room
+def test_palette_colours_are_apart_in_chromaticity():
+    """The stub SAM and CLIP tell colours apart by chromaticity (3 rgb / sum), which shading keeps."""
+    rgb = np.array(list(ALL_COLORS.values()), dtype=np.float64)
+    chroma = 3.0 * rgb / rgb.sum(1, keepdims=True)
+    d = np.linalg.norm(chroma[:, None] - chroma[None], axis=-1) + np.eye(len(rgb)) * 9
+    assert d.min() >= 0.35
 
-    room = make_room(3, 6)  # seed 3's first layout draw cannot fit 6 objects
+
+def test_rooms_cannot_be_memorised():
+    """Colours, categories, counts and sizes vary per room: no colour -> category or colour -> place table
+    holds across rooms, and every category comes in several colours."""
+    rooms = [make_room(seed, 3 + seed % 8) for seed in range(24)]
+    objects = [o for room in rooms for o in room.objects if o.instance_id > 0]
+    colours_of = {c: {o.color_name for o in objects if o.category == c} for c in OBJECT_CATEGORIES}
+    assert all(len(colours) >= 6 for colours in colours_of.values()), colours_of
+    categories_of = {c: {o.category for o in objects if o.color_name == c} for c in OBJECT_COLORS}
+    assert all(len(cats) >= 3 for cats in categories_of.values()), categories_of
+    assert len({sum(o.instance_id > 0 for o in room.objects) for room in rooms}) == 8
+    heights = [o.box()[1][2] for o in objects if o.category == "box"]
+    assert max(heights) > 2 * min(heights)
+    surfaces = {o.category: o.color_name for o in rooms[0].objects if o.instance_id == 0}
+    assert len(set(surfaces.values())) == 3, "floor, walls and ceiling have their own tints"
+    with pytest.raises(ValueError, match="objects_per_room"):
+        make_room(0, len(OBJECT_COLORS) + 1)
+
+
+def test_crowded_draws_restart_the_layout():
+    room = make_room(30, 6)  # seed 30's first layout draw cannot fit 6 objects
     assert sum(o.instance_id > 0 for o in room.objects) == 6

@@ -20,8 +20,10 @@ CATEGORIES: dict[int, str] = {
     5: "table",
     6: "cylinder",
     7: "sphere",
+    8: "chair",
+    9: "lamp",
 }
-OBJECT_CATEGORIES = ["box", "table", "cylinder", "sphere"]
+OBJECT_CATEGORIES = ["box", "table", "cylinder", "sphere", "chair", "lamp"]
 LABEL_IDS = {name: i for i, name in CATEGORIES.items()}
 ROOM_HEIGHT = 2.6
 WALL_MARGIN = 0.7  # objects keep this far from walls, so the camera path stays free
@@ -64,7 +66,7 @@ def _box(size: tuple[float, float, float], corner: tuple[float, float, float]) -
 def _object_mesh(category: str, rng: np.random.Generator) -> tuple[o3d.geometry.TriangleMesh, float]:
     """A mesh centred on x = y = 0 standing on z = 0, and its footprint radius."""
     if category == "box":
-        w, d, h = rng.uniform(0.3, 0.6, size=3)
+        w, d, h = rng.uniform(0.2, 0.7, size=3)
         mesh = _box((w, d, h), (-w / 2, -d / 2, 0.0))
         return mesh, float(np.hypot(w, d) / 2)
     if category == "table":
@@ -76,13 +78,35 @@ def _object_mesh(category: str, rng: np.random.Generator) -> tuple[o3d.geometry.
                 corner = (-w / 2 if sx < 0 else w / 2 - leg, -d / 2 if sy < 0 else d / 2 - leg, 0.0)
                 mesh += _box((leg, leg, h - top), corner)
         return mesh, float(np.hypot(w, d) / 2)
+    if category == "chair":
+        w, d = rng.uniform(0.4, 0.55), rng.uniform(0.4, 0.55)
+        seat, back, leg, t = rng.uniform(0.4, 0.5), rng.uniform(0.35, 0.55), 0.045, 0.05
+        mesh = _box((w, d, t), (-w / 2, -d / 2, seat - t))
+        mesh += _box((w, t, back), (-w / 2, d / 2 - t, seat))
+        for sx in (-1, 1):
+            for sy in (-1, 1):
+                corner = (-w / 2 if sx < 0 else w / 2 - leg, -d / 2 if sy < 0 else d / 2 - leg, 0.0)
+                mesh += _box((leg, leg, seat - t), corner)
+        return mesh, float(np.hypot(w, d) / 2)
+    if category == "lamp":
+        base, pole, h = rng.uniform(0.12, 0.18), 0.04, rng.uniform(1.1, 1.6)
+        shade_r, shade_h = rng.uniform(0.15, 0.25), rng.uniform(0.2, 0.3)
+        mesh = o3d.geometry.TriangleMesh.create_cylinder(radius=base, height=0.04, resolution=24)
+        mesh.translate((0.0, 0.0, 0.02))
+        stem = o3d.geometry.TriangleMesh.create_cylinder(radius=pole, height=h - shade_h, resolution=12)
+        stem.translate((0.0, 0.0, (h - shade_h) / 2))
+        shade = o3d.geometry.TriangleMesh.create_cone(radius=shade_r, height=shade_h, resolution=24)
+        shade.translate((0.0, 0.0, h - shade_h))
+        mesh += stem
+        mesh += shade
+        return mesh, float(max(base, shade_r))
     if category == "cylinder":
-        r, h = rng.uniform(0.15, 0.25), rng.uniform(0.4, 0.9)
+        r, h = rng.uniform(0.1, 0.3), rng.uniform(0.3, 1.0)
         mesh = o3d.geometry.TriangleMesh.create_cylinder(radius=r, height=h, resolution=32)
         mesh.translate((0.0, 0.0, h / 2))
         return mesh, float(r)
     if category == "sphere":
-        r = rng.uniform(0.15, 0.3)
+        r = rng.uniform(0.1, 0.35)
         mesh = o3d.geometry.TriangleMesh.create_sphere(radius=r, resolution=24)
         mesh.translate((0.0, 0.0, r))
         return mesh, float(r)
@@ -90,23 +114,25 @@ def _object_mesh(category: str, rng: np.random.Generator) -> tuple[o3d.geometry.
 
 
 def make_room(seed: int, objects_per_room: int = 6) -> Room:
-    """A room with `objects_per_room` objects (2..8), categories cycled so each repeats, colours distinct."""
+    """A room with `objects_per_room` objects (1..12) of categories drawn at random (so the same category
+    comes in several colours and sizes), colours drawn from the palette without repeats."""
     if not 1 <= objects_per_room <= len(OBJECT_COLORS):
         raise ValueError(f"objects_per_room must be in 1..{len(OBJECT_COLORS)}, got {objects_per_room}")
     rng = np.random.default_rng(seed)
-    width, depth = float(rng.uniform(4.5, 6.0)), float(rng.uniform(4.0, 5.0))
+    grow = 0.2 * max(0, objects_per_room - 6)  # crowded rooms are larger, so that every count fits
+    width, depth = float(rng.uniform(4.5, 6.0)) + grow, float(rng.uniform(4.0, 5.0)) + grow
     t = 0.05
     surfaces = [
-        ("floor", "gray", _box((width, depth, t), (0.0, 0.0, -t))),
+        ("floor", "brown", _box((width, depth, t), (0.0, 0.0, -t))),
         ("ceiling", "white", _box((width, depth, t), (0.0, 0.0, ROOM_HEIGHT))),
-        ("wall", "white", _box((t, depth, ROOM_HEIGHT), (-t, 0.0, 0.0))),
-        ("wall", "white", _box((t, depth, ROOM_HEIGHT), (width, 0.0, 0.0))),
-        ("wall", "white", _box((width, t, ROOM_HEIGHT), (0.0, -t, 0.0))),
-        ("wall", "white", _box((width, t, ROOM_HEIGHT), (0.0, depth, 0.0))),
+        ("wall", "gray", _box((t, depth, ROOM_HEIGHT), (-t, 0.0, 0.0))),
+        ("wall", "gray", _box((t, depth, ROOM_HEIGHT), (width, 0.0, 0.0))),
+        ("wall", "gray", _box((width, t, ROOM_HEIGHT), (0.0, -t, 0.0))),
+        ("wall", "gray", _box((width, t, ROOM_HEIGHT), (0.0, depth, 0.0))),
     ]
     objects = [SceneObject(mesh, 0, cat, color, SURFACE_COLORS[color]) for cat, color, mesh in surfaces]
     colors = list(rng.permutation(list(OBJECT_COLORS)))
-    categories = [OBJECT_CATEGORIES[i % len(OBJECT_CATEGORIES)] for i in range(objects_per_room)]
+    categories = [str(c) for c in rng.choice(OBJECT_CATEGORIES, size=objects_per_room)]
     for _ in range(20):  # a crowded draw restarts the layout (the same stream continues: seeds that fit stay)
         layout = _place(categories, width, depth, rng)
         if layout is not None:
