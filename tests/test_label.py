@@ -115,7 +115,7 @@ def test_pseudo_labels_cover_objects_and_match_colour_words(stub_bundles, synth_
             covered = [((semantics == s) & target).sum() for s in range(len(segs.features))]
             best = int(np.argmax(covered))
             purity = covered[best] / (semantics == best).sum()
-            assert purity >= 0.95 and covered[best] >= 0.8 * target.sum(), f"frame {t} {surface}: {purity:.2f}"
+            assert purity >= 0.95 and covered[best] >= 0.8 * target.sum(), f"frame {t} {surface}"
             surfaces += 1
     assert checked >= 6 and surfaces >= 6
 
