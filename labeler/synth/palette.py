@@ -35,4 +35,3 @@ COLOR_NAMES: list[str] = list(ALL_COLORS)
 def color_table() -> np.ndarray:
     """[K, 3] float32 albedos in 0-1, rows in COLOR_NAMES order."""
     return np.array([ALL_COLORS[n] for n in COLOR_NAMES], dtype=np.float32) / 255.0
-
