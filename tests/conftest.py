@@ -76,13 +76,14 @@ def labeled_store(stub_bundles, synth_scan, tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def trained_run(labeled_store, tmp_path_factory) -> Path:
-    """A run folder: the small model trained for 3 steps on labeled_store."""
+    """A run folder: the small model trained for 20 steps on labeled_store (fewer leave every mask below
+    0.5 everywhere: no instance predictions to test the writers on)."""
     from trainer.data.dataset import DataConfig
     from trainer.train import TrainConfig, train
 
     run = tmp_path_factory.mktemp("trained") / "run"
     config = TrainConfig(
-        steps=3, warmup=1, lr=1e-3, preview_every=0, data=DataConfig(width=32, height=24, min_pixels=20)
+        steps=20, warmup=1, lr=1e-3, preview_every=0, data=DataConfig(width=32, height=24, min_pixels=20)
     )
     train([labeled_store], run, config, progress=False)
     return run

@@ -68,11 +68,15 @@ def test_real_7scenes_sample_fuses_to_a_plausible_cloud(seven_scenes: Path, tmp_
 
 
 def test_window_frames_match_a_per_point_check(synth_scan: Path):
-    opts = FuseOptions(window=2, window_stride=2, visibility_step=1, min_visible=0.3)
+    """A window's target views: frames that see >= min_visible of its points (projected one by one) and
+    whose depth pixels fall >= min_coverage into its voxels or their face neighbours (a set of cells)."""
+    opts = FuseOptions(window=2, window_stride=2, visibility_step=1, min_visible=0.3, min_coverage=0.8)
     reader = open_scan(synth_scan)
     fused = fuse_scan(reader, opts)
     frames = [reader.load(r) for r in reader.records]
+    seen_only = 0
     for chunk in fused.chunks[1:]:
+        cells = {tuple(c) for c in np.floor(chunk.xyz.astype(np.float64) / opts.voxel).astype(int)}
         expected = []
         for frame in frames:
             world_to_cam = np.linalg.inv(frame.cam_to_world)
@@ -86,7 +90,19 @@ def test_window_frames_match_a_per_point_check(synth_scan: Path):
                 if 0 <= u < depth.shape[1] and 0 <= v < depth.shape[0]:
                     d = depth[v, u]
                     agree += bool(d > 0 and abs(d - z) <= opts.depth_tolerance)
-            if agree >= opts.min_visible * len(chunk.xyz):
+            vs, us = np.nonzero((depth >= opts.depth_min) & (depth <= opts.depth_max))
+            z = depth[vs, us].astype(np.float64)
+            cam = np.stack([(us - K[0, 2]) / K[0, 0] * z, (vs - K[1, 2]) / K[1, 1] * z, z], axis=1)
+            world = cam @ frame.cam_to_world[:3, :3].T + frame.cam_to_world[:3, 3]
+            steps = [(0, 0, 0), (1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0), (0, 0, 1), (0, 0, -1)]
+            explained = sum(
+                any((c[0] + a, c[1] + b, c[2] + e) in cells for a, b, e in steps)
+                for c in np.floor(world / opts.voxel).astype(int).tolist()
+            )
+            sees = agree >= opts.min_visible * len(chunk.xyz)
+            if sees and explained >= opts.min_coverage * len(world):
                 expected.append(frame.index)
+            seen_only += sees and frame.index not in expected
         assert list(chunk.frames) == expected
     assert any(len(c.frames) > 2 for c in fused.chunks[1:]), "some window is seen beyond its own frames"
+    assert seen_only > 0, "some frame sees a window that does not explain it"

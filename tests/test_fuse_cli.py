@@ -167,13 +167,14 @@ def _tsv_row(raw: int, name: str, nyu40: str) -> str:
 
 
 def test_a_label_map_carries_benchmark_ids_into_gt_label(tmp_path: Path):
-    """liftgs-synth's label-filt ids 4..7 (box, table, cylinder, sphere) mapped like ScanNet's raw ids:
-    box -> 39, table -> 7, cylinder has no nyu40 id (void), sphere is not in the table (void)."""
+    """liftgs-synth's label-filt ids mapped like ScanNet's raw ids (the room holds a chair, two tables and
+    a sphere): chair (8) -> 5, table (5) -> 7, cylinder has no nyu40 id (void), sphere is not in the
+    table (void)."""
     scans = _scans(tmp_path / "scans", 1)
     table = tmp_path / "scannetv2-labels.combined.tsv"
     rows = [
         _tsv_row(1, "wall", "1"),
-        _tsv_row(4, "box", "39"),
+        _tsv_row(8, "chair", "5"),
         _tsv_row(5, "table", "7"),
         _tsv_row(6, "cyl", ""),
     ]
@@ -184,9 +185,9 @@ def test_a_label_map_carries_benchmark_ids_into_gt_label(tmp_path: Path):
     assert result.exit_code == 0, result.output
     raw = np.asarray(Store.open(plain).scene("synth0000_00").array("points", "gt_label")[:])
     got = np.asarray(Store.open(mapped).scene("synth0000_00").array("points", "gt_label")[:])
-    lut = {1: 1, 4: 39, 5: 7, 6: 0, 7: 0}
+    lut = {1: 1, 8: 5, 5: 7, 6: 0, 7: 0}
     expected = np.array([lut.get(int(v), 0) for v in raw])
-    assert set(np.unique(got)) <= {0, 1, 7, 39} and {7, 39} <= set(np.unique(got))
+    assert set(np.unique(got)) <= {0, 1, 5, 7} and {5, 7} <= set(np.unique(got))
     assert (got == expected).mean() > 0.99  # voting on mapped ids may settle a mixed voxel otherwise
     provenance = Store.open(mapped).scene("synth0000_00").part_attrs("points")["provenance"]
     assert provenance["label_map"]["column"] == "nyu40id" and len(provenance["label_map"]["sha256"]) == 64

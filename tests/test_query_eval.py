@@ -16,6 +16,7 @@ from evaluation.cli import main as eval_main
 from evaluation.run import instance_predictions
 from inference.cli import main as query_main
 from inference.query import decode_queries, embed_queries, encode_cloud, load_model, select_masks
+from labeler.synth.room import CATEGORIES, OBJECT_CATEGORIES
 from trainer.model.decoder import Prediction
 from trainer.text_tower import ClipTextTower
 
@@ -117,13 +118,13 @@ def test_eval_cli_instseg_and_refer(run_args, labeled_store, tmp_path: Path):
     result = CliRunner().invoke(eval_main, [*args, "--task", "instseg", "--out", str(out)])
     assert result.exit_code == 0, result.output
     report = json.loads((out / "instseg.json").read_text())
-    assert set(report["classes"]) == {"box", "table", "cylinder", "sphere"}  # room surfaces left out
+    assert set(report["classes"]) == set(OBJECT_CATEGORIES)  # room surfaces left out
     assert report["mAP"] is None or 0 <= report["mAP"] <= 1
     scene = labeled_store.scenes()[0]
     points = len(labeled_store.scene(scene).chunk(0).xyz)
     for line in (out / "scannet_pred" / f"{scene}.txt").read_text().splitlines():
         mask_file, label, score = line.split()
-        assert int(label) in {4, 5, 6, 7} and 0 <= float(score) <= 1
+        assert CATEGORIES[int(label)] in OBJECT_CATEGORIES and 0 <= float(score) <= 1
         assert len((out / "scannet_pred" / mask_file).read_text().split()) == points
     cloud = labeled_store.scene(scene).chunk(0)
     objects = [int(i) for i in np.unique(cloud.gt_instance) if i > 0]

@@ -49,6 +49,13 @@ from schemas.store import StoreError
     show_default=True,
     help="Share of a chunk a frame must see.",
 )
+@click.option(
+    "--min-coverage",
+    type=click.FloatRange(min=0, max=1),
+    default=0.8,
+    show_default=True,
+    help="Share of a frame's depth pixels a window chunk must explain for the frame to be its target view.",
+)
 @click.option("--shard", default=None, help="I/N: fuse only this deterministic share of the scenes.")
 @click.option(
     "--ply", "ply_dir", default=None, type=click.Path(file_okay=False), help="Write scene PLYs here."
@@ -78,6 +85,7 @@ def main(
     window: int,
     window_stride: int,
     min_visible: float,
+    min_coverage: float,
     shard: str | None,
     ply_dir: str | None,
     layout: str | None,
@@ -102,6 +110,7 @@ def main(
         window=window,
         window_stride=window_stride,
         min_visible=min_visible,
+        min_coverage=min_coverage,
     )
     try:
         label_map = read_label_map(label_map_path, label_column) if label_map_path else None

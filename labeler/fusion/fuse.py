@@ -1,9 +1,12 @@
 """Depth fusion (paper appendix A.1): unproject frames, voxelise at 5 cm, cut chunks tied to their frames.
 
 Chunk 0 is the whole-scene cloud (evaluation and queries); chunks 1.. are windows of consecutive used
-frames (training). A frame sees a chunk when at least `min_visible` of the chunk's points (a fraction)
-project inside the frame's depth image in front of the camera and agree with its depth within
-`depth_tolerance` metres.
+frames (training). A frame is paired with a window chunk (is one of its target views) when it sees the
+chunk and the chunk explains the frame: at least `min_visible` of the chunk's points (a fraction) project
+inside the frame's depth image in front of the camera and agree with its depth within `depth_tolerance`
+metres, and at least `min_coverage` of the frame's usable depth pixels back-project into a voxel of the
+chunk (or a face neighbour of one). The first alone pairs a window of a room with nearly every frame that
+looks into the room, whose targets are then mostly pixels the chunk has no points for.
 """
 
 from __future__ import annotations
@@ -16,9 +19,9 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from labeler.fusion.voxel import VoxelAccumulator, VoxelCloud
+from labeler.fusion.voxel import VOXEL_NEIGHBOURS, VoxelAccumulator, VoxelCloud, voxel_keys
 from labeler.scans import OnError, ScanReader, ScanReport, iter_frames
-from schemas.frame import Frame
+from schemas.frame import Frame, unproject_depth
 
 LABEL_BASE = 1 << 16  # instance and label ids vote jointly as instance * LABEL_BASE + label
 
@@ -32,6 +35,7 @@ class FuseOptions:
     window: int = 0  # frames per training window; 0 = no windows
     window_stride: int = 0  # 0 = window // 2
     min_visible: float = 0.1
+    min_coverage: float = 0.8
     depth_tolerance: float = 0.1
     visibility_step: int = 4  # the visibility test samples every k-th depth pixel (memory per frame / k^2)
 
@@ -118,8 +122,10 @@ def frame_points(frame: Frame, opts: FuseOptions) -> tuple[torch.Tensor, torch.T
     return xyz, rgb, votes
 
 
-def visible_frames(xyz: np.ndarray, views: list[_ViewGeometry], opts: FuseOptions) -> np.ndarray:
-    """[k] int64 indices of the views that see at least `min_visible` of the points xyz [P,3]."""
+def visible_frames(cloud: VoxelCloud, views: list[_ViewGeometry], opts: FuseOptions) -> np.ndarray:
+    """[k] int64 indices of the views that see at least `min_visible` of the cloud's points and whose
+    usable depth pixels are at least `min_coverage` explained by its voxels (module docstring)."""
+    xyz = cloud.xyz
     if len(xyz) == 0:
         return np.zeros(0, np.int64)
     seen = []
@@ -134,9 +140,26 @@ def visible_frames(xyz: np.ndarray, views: list[_ViewGeometry], opts: FuseOption
         inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
         measured = view.depth[v[inside], u[inside]]
         agree = (measured > 0) & (np.abs(measured - z[front][inside]) <= opts.depth_tolerance)
-        if agree.sum() >= opts.min_visible * len(xyz):
+        sees = agree.sum() >= opts.min_visible * len(xyz)
+        if sees and view_coverage(cloud, view, opts) >= opts.min_coverage:
             seen.append(view.index)
     return np.asarray(seen, np.int64)
+
+
+def view_coverage(cloud: VoxelCloud, view: _ViewGeometry, opts: FuseOptions) -> float:
+    """Share of the view's depth pixels within [depth_min, depth_max] whose back-projected point lies in
+    an occupied voxel of `cloud` (keys [V] int64, sorted) or in one of its 6 face neighbours."""
+    depth = np.where((view.depth >= opts.depth_min) & (view.depth <= opts.depth_max), view.depth, 0.0)
+    points, _ = unproject_depth(depth, view.K, np.linalg.inv(view.world_to_cam))
+    if len(points) == 0 or len(cloud.keys) == 0:
+        return 0.0
+    keys = voxel_keys(points, opts.voxel, np.zeros(3))
+    explained = np.zeros(len(keys), bool)
+    for offset in VOXEL_NEIGHBOURS:
+        probe = keys + offset
+        at = np.minimum(np.searchsorted(cloud.keys, probe), len(cloud.keys) - 1)
+        explained |= cloud.keys[at] == probe
+    return float(explained.mean())
 
 
 def _chunk(cloud: VoxelCloud, frames: np.ndarray, kind: int) -> FusedChunk:
@@ -216,5 +239,5 @@ def fuse_scan(
         stride = opts.window_stride or max(1, opts.window // 2)
         for s in window_starts(len(usable), opts.window, stride):
             cloud, _ = _fuse(reader, usable[s : s + opts.window], opts, "skip", ScanReport())
-            chunks.append(_chunk(cloud, visible_frames(cloud.xyz, views, opts), 1))
+            chunks.append(_chunk(cloud, visible_frames(cloud, views, opts), 1))
     return FusedScene(chunks, report, opts, [v.index for v in views], points_in, time.perf_counter() - start)

@@ -17,6 +17,8 @@ import torch
 
 _BITS = 21  # per axis: +-1M voxels, 52 km at 5 cm
 _OFFSET = 1 << (_BITS - 1)
+# key offsets of a voxel itself and its 6 face neighbours (packed keys add per axis without carries)
+VOXEL_NEIGHBOURS = (0, 1, -1, 1 << _BITS, -(1 << _BITS), 1 << (2 * _BITS), -(1 << (2 * _BITS)))
 
 
 def voxel_keys(points: np.ndarray, size: float, origin: np.ndarray) -> np.ndarray:
