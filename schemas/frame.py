@@ -103,3 +103,24 @@ def unproject_depth(
     cam = np.stack([x, y, z], axis=1)
     world = cam @ cam_to_world[:3, :3].T + cam_to_world[:3, 3]
     return world, idx
+
+
+def points_agreeing_with_depth(
+    xyz: np.ndarray, depth: np.ndarray, K: np.ndarray, world_to_cam: np.ndarray, tolerance: float
+) -> np.ndarray:
+    """[P] bool: points xyz [P,3] (world, metres) that project (nearest pixel) inside depth [h,w] (metres,
+    0 = invalid; K [3,3] maps onto it) in front of the camera and agree with its depth within
+    `tolerance` metres: the points this view sees. world_to_cam [4,4]."""
+    cam = xyz @ world_to_cam[:3, :3].T + world_to_cam[:3, 3]
+    z = cam[:, 2]
+    seen = np.zeros(len(xyz), bool)
+    front = np.flatnonzero(z > 1e-6)
+    uv = cam[front] @ K.T
+    u = np.rint(uv[:, 0] / uv[:, 2]).astype(np.int64)
+    v = np.rint(uv[:, 1] / uv[:, 2]).astype(np.int64)
+    h, w = depth.shape
+    inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    at = front[inside]
+    measured = depth[v[inside], u[inside]]
+    seen[at] = (measured > 0) & (np.abs(measured - z[at]) <= tolerance)
+    return seen

@@ -135,3 +135,34 @@ def test_segment_size_threshold_scales_the_papers_with_resolution():
     assert DataConfig(width=512, height=512).segment_min_pixels == 1024  # appendix A.1
     assert DataConfig(width=64, height=48).segment_min_pixels == 12
     assert DataConfig(width=64, height=48, min_pixels=100).segment_min_pixels == 100
+
+
+def test_samples_leave_out_points_no_labeled_frame_sees(labeled_store):
+    """A sample's points are its chunk's points that some labeled frame listed by the chunk sees (nearest
+    pixel depth within the fusion tolerance), checked point by point; fusion used unlabeled frames too,
+    so some chunk loses points."""
+    dataset = StoreDataset([labeled_store], PLAIN)
+    dropped = 0
+    for ref in {(r.scene, r.chunk): r for r in dataset.refs}.values():
+        scene = labeled_store.scene(ref.scene)
+        chunk = scene.chunk(ref.chunk)
+        lo, hi = scene.chunk_frame_offsets[ref.chunk], scene.chunk_frame_offsets[ref.chunk + 1]
+        listed = set(scene.array("points", "chunk_frames")[int(lo) : int(hi)].tolist())
+        frames = [scene.frame(t) for t in range(scene.num_frames) if scene.frame_indices[t] in listed]
+        expected = np.zeros(len(chunk.xyz), bool)
+        for frame in frames:
+            world_to_cam = np.linalg.inv(frame.cam_to_world)
+            for i, p in enumerate(chunk.xyz.astype(np.float64)):
+                x, y, z = world_to_cam[:3, :3] @ p + world_to_cam[:3, 3]
+                if expected[i] or z <= 1e-6:
+                    continue
+                u = round(frame.K_depth[0, 0] * x / z + frame.K_depth[0, 2])
+                v = round(frame.K_depth[1, 1] * y / z + frame.K_depth[1, 2])
+                if 0 <= v < frame.depth.shape[0] and 0 <= u < frame.depth.shape[1]:
+                    d = frame.depth[v, u]
+                    expected[i] = bool(d > 0 and abs(d - z) <= 0.1)
+        sample = dataset.load(ref, 0, 0)
+        np.testing.assert_array_equal(sample.xyz.numpy(), chunk.xyz[expected])
+        np.testing.assert_array_equal(sample.rgb.numpy(), chunk.rgb[expected])
+        dropped += int((~expected).sum())
+    assert dropped > 0

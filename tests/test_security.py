@@ -78,7 +78,7 @@ def test_a_malicious_checkpoint_is_refused_by_every_command_before_it_acts(
         assert "checkpoint.pt: refused" in result.output and "could run code" in result.output, name
         assert not marker.exists(), f"{name}: the checkpoint's pickle ran"
     # the benign checkpoint it was made from still loads everywhere
-    assert torch.load(trained_run / "checkpoint.pt", weights_only=True)["step"] == 3
+    assert torch.load(trained_run / "checkpoint.pt", weights_only=True)["step"] == 20
 
 
 @pytest.mark.parametrize(

@@ -21,7 +21,7 @@ from tqdm import tqdm
 
 from labeler.fusion.voxel import VOXEL_NEIGHBOURS, VoxelAccumulator, VoxelCloud, voxel_keys
 from labeler.scans import OnError, ScanReader, ScanReport, iter_frames
-from schemas.frame import Frame, unproject_depth
+from schemas.frame import Frame, points_agreeing_with_depth, unproject_depth
 
 LABEL_BASE = 1 << 16  # instance and label ids vote jointly as instance * LABEL_BASE + label
 
@@ -130,16 +130,7 @@ def visible_frames(cloud: VoxelCloud, views: list[_ViewGeometry], opts: FuseOpti
         return np.zeros(0, np.int64)
     seen = []
     for view in views:
-        cam = xyz @ view.world_to_cam[:3, :3].T + view.world_to_cam[:3, 3]
-        z = cam[:, 2]
-        front = z > 1e-6
-        uv = cam[front] @ view.K.T
-        u = np.rint(uv[:, 0] / uv[:, 2]).astype(np.int64)
-        v = np.rint(uv[:, 1] / uv[:, 2]).astype(np.int64)
-        h, w = view.depth.shape
-        inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
-        measured = view.depth[v[inside], u[inside]]
-        agree = (measured > 0) & (np.abs(measured - z[front][inside]) <= opts.depth_tolerance)
+        agree = points_agreeing_with_depth(xyz, view.depth, view.K, view.world_to_cam, opts.depth_tolerance)
         sees = agree.sum() >= opts.min_visible * len(xyz)
         if sees and view_coverage(cloud, view, opts) >= opts.min_coverage:
             seen.append(view.index)

@@ -1,19 +1,24 @@
 """Training samples streamed from one or more stores, never loading a whole store.
 
 A sample is one training chunk's points and 1..V posed target views among the labeled frames that see the
-chunk, with their pseudo-queries (trainer.data.views), augmented consistently (trainer.data.augment). The
+chunk, with their pseudo-queries (trainer.data.views), augmented consistently (trainer.data.augment).
+Points that none of the chunk's labeled frames sees are left out of the sample (`supervised_points`):
+fusion may use frames that were not labeled, and such points would get no supervision at all. The
 sample list is a cheap index (store, scene, chunk, frame) built from offsets only; the order, the rank and
 worker split and the resumable position are trainer.data.stream's.
 """
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
 
+from schemas.frame import points_agreeing_with_depth
 from schemas.layout import CHUNK_WINDOW
+from schemas.reader import SceneReader
 from schemas.store import Store, StoreError
 from trainer.data.augment import AugmentConfig, augment
 from trainer.data.batch import View, to_device
@@ -82,6 +87,23 @@ def index_samples(stores: list[Store]) -> list[SampleRef]:
     return refs
 
 
+def supervised_points(scene: SceneReader, chunk: int, xyz: np.ndarray) -> np.ndarray:
+    """[P] bool over the chunk's points xyz [P,3]: seen by at least one labeled frame that the chunk lists
+    (depth agreement within the fusion's depth tolerance, as fusion tests visibility)."""
+    tolerance = float(scene.part_attrs("points").get("provenance", {}).get("depth_tolerance", 0.1))
+    lo, hi = scene.chunk_frame_offsets[chunk], scene.chunk_frame_offsets[chunk + 1]
+    listed = {int(f) for f in scene.array("points", "chunk_frames")[int(lo) : int(hi)]}
+    depth, K, pose = (scene.array("labels", f"frames/{n}") for n in ("depth", "K_depth", "cam_to_world"))
+    seen = np.zeros(len(xyz), bool)
+    for t, f in enumerate(scene.frame_indices):
+        if int(f) in listed:
+            world_to_cam = np.linalg.inv(np.asarray(pose[t], np.float64))
+            seen |= points_agreeing_with_depth(
+                xyz, np.asarray(depth[t]), np.asarray(K[t]), world_to_cam, tolerance
+            )
+    return seen
+
+
 def voxel_size(stores: list[Store]) -> float:
     """The fusion voxel size (metres) of every scene with points in the stores, read from the points
     part's provenance: the encoder must voxelise at the size the clouds were fused at. A mix of sizes is
@@ -122,6 +144,17 @@ class StoreDataset(SeededStream):
         self.stores, self.config = stores, config
         self.refs = index_samples(stores)
         self.check_split("the stores need scenes with both labels and points parts")
+        self._supervised: OrderedDict[tuple[int, str, int], np.ndarray] = OrderedDict()  # bounded cache
+
+    def supervised(self, ref: SampleRef, xyz: np.ndarray) -> np.ndarray:
+        """supervised_points of the sample's chunk, computed once per chunk (the last 256 kept)."""
+        key = (ref.store, ref.scene, ref.chunk)
+        if key not in self._supervised:
+            self._supervised[key] = supervised_points(self.stores[ref.store].scene(ref.scene), ref.chunk, xyz)
+            if len(self._supervised) > 256:
+                self._supervised.popitem(last=False)
+        self._supervised.move_to_end(key)
+        return self._supervised[key]
 
     def view_rows(self, ref: SampleRef, rng: np.random.Generator) -> list[int]:
         """Label rows of the sample's views: the primary frame, then up to views - 1 other labeled frames
@@ -139,6 +172,9 @@ class StoreDataset(SeededStream):
         config = self.config
         scene = self.stores[ref.store].scene(ref.scene)
         chunk = scene.chunk(ref.chunk)
+        keep = self.supervised(ref, chunk.xyz)
+        keep = keep if keep.any() else np.ones_like(keep)  # depth that agrees nowhere: train on all points
+        xyz, rgb = chunk.xyz[keep], chunk.rgb[keep]
         rng = np.random.default_rng([config.seed, epoch, index])
         rows = self.view_rows(ref, rng)
         views, queries = [], []
@@ -153,11 +189,10 @@ class StoreDataset(SeededStream):
                 min_pixels=config.segment_min_pixels,
                 first_token=sum(len(q) for q in queries),
                 rng=rng,
-                points=chunk.xyz,
+                points=xyz,
             )
             views.append(view)
             queries.append(features)
-        xyz, rgb = chunk.xyz, chunk.rgb
         if config.augment is not None:
             xyz, rgb, views = augment(xyz, rgb, views, config.augment, rng)
         return Sample(
