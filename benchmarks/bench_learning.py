@@ -11,7 +11,9 @@ Every run is trained to a plateau, not a fixed step count: every --eval-every st
 a validation room (zero-shot mask IoU for pretraining, mAP + Acc@0.25 for fine-tuning), the best step is
 kept, and training stops after --patience scores without improvement (or at the step cap). Every cell is
 mean ± std over --seeds seeds (model initialisation, data order, augmentation). Rooms vary per seed of the
-generator: layout, sizes, colours drawn from the palette, 3 to 8 objects.
+generator: layout, sizes, colours drawn from the palette, 3 to 10 objects of 6 categories
+in 12 colours. Rooms are fused into whole-room chunks (`--window W` adds W-frame window chunks, the
+paper's layout for large scans; these rooms are small). learning.json is rewritten after every run.
 
     .venv/bin/python benchmarks/bench_learning.py [--train-rooms 24 --heldout-rooms 4 --seeds 3
         --text-queries --out benchmarks/learning.json]
@@ -70,19 +72,19 @@ SPLIT_SEEDS = {"train": 0, "val": 500, "heldout": 100}  # room generator seeds s
 
 
 def build_split(
-    work: Path, name: str, rooms: int, sam: SamBundle, clip: ClipImageTower
+    work: Path, name: str, rooms: int, sam: SamBundle, clip: ClipImageTower, window: int
 ) -> tuple[Store, list[Path]]:
-    """Synthesize, label (every 2nd frame) and fuse (6-frame windows) the rooms of one split; rooms have
-    3 to 8 objects."""
+    """Synthesize, label (every 2nd frame) and fuse (whole-room chunks, plus `window`-frame windows when
+    window > 0) the rooms of one split; rooms have 3 to 10 objects."""
     store = Store.create(work / f"{name}.zarr")
     config = load_label_config(overrides=["amg.points_per_side=16"])
     scans = []
     for seed in range(SPLIT_SEEDS[name], SPLIT_SEEDS[name] + rooms):
-        opts = SynthOptions(frames=12, width=320, height=240, objects=3 + seed % 6)
+        opts = SynthOptions(frames=12, width=320, height=240, objects=3 + seed % 8)
         scan = write_synthetic_scan(work / "scans" / scene_name(seed), seed, opts)
         label_scan(open_scan(scan), store, sam, clip, config, frame_stride=2)
         reader = open_scan(scan)
-        write_points_part(store, reader, fuse_scan(reader, FuseOptions(window=6)), {"stage": "bench"})
+        write_points_part(store, reader, fuse_scan(reader, FuseOptions(window=window)), {"stage": "bench"})
         scans.append(scan)
     return store, scans
 
@@ -143,6 +145,22 @@ def train_to_plateau(
     return run / "best.pt", history
 
 
+def write_results(args: argparse.Namespace, zero_rows: list, tune_rows: list, seconds: float) -> None:
+    """args.out as JSON: every row so far (rewritten after each run, so a run cut short keeps its
+    numbers)."""
+    args.out.write_text(
+        json.dumps(
+            {
+                "zero_shot": zero_rows,
+                "finetune": tune_rows,
+                "args": {k: str(v) for k, v in vars(args).items()},
+                "seconds": round(seconds),
+            },
+            indent=2,
+        )
+    )
+
+
 def mean_std(rows: list[dict], key: str) -> str:
     values = [r[key] for r in rows if r.get(key) is not None]
     return f"{np.mean(values):.3f} ± {np.std(values):.3f}" if values else "-"
@@ -160,6 +178,9 @@ def main() -> None:
     parser.add_argument("--eval-every", type=int, default=100)
     parser.add_argument("--patience", type=int, default=3)
     parser.add_argument("--ratios", default=",".join(map(str, RATIOS)))
+    parser.add_argument(
+        "--window", type=int, default=0, help="Frames per training window chunk (0: whole-room chunks)."
+    )
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "learning.json")
     args = parser.parse_args()
     ratios = [float(r) for r in args.ratios.split(",") if r]
@@ -169,9 +190,9 @@ def main() -> None:
         bundles = build_stubs(work / "bundles")
         sam, clip = SamBundle(bundles["sam-batched"]), ClipImageTower(bundles["clip"])
         text = ClipTextTower(bundles["clip"])
-        train_store, train_scans = build_split(work, "train", args.train_rooms, sam, clip)
-        val_store, val_scans = build_split(work, "val", 1, sam, clip)
-        held_store, held_scans = build_split(work, "heldout", args.heldout_rooms, sam, clip)
+        train_store, train_scans = build_split(work, "train", args.train_rooms, sam, clip, args.window)
+        val_store, val_scans = build_split(work, "val", 1, sam, clip, args.window)
+        held_store, held_scans = build_split(work, "heldout", args.heldout_rooms, sam, clip, args.window)
         reported = train_scans[: args.report_train_rooms]
         print(
             f"data: {args.train_rooms} training, 1 validation and {args.heldout_rooms} held-out rooms in "
@@ -234,6 +255,7 @@ def main() -> None:
                 f"training-room IoU {zero_rows[-4]['mask_iou']:.3f}",
                 flush=True,
             )
+            write_results(args, zero_rows, tune_rows, time.perf_counter() - start)
         for seed in range(args.seeds):
             for ratio in ratios:
                 for init in ("scratch", "pretrained"):
@@ -275,7 +297,9 @@ def main() -> None:
                         }
                     )
                     print(f"  seed {seed} fine-tune {ratio:.0%} {init}: {metrics}", flush=True)
+                    write_results(args, zero_rows, tune_rows, time.perf_counter() - start)
     total = time.perf_counter() - start
+    write_results(args, zero_rows, tune_rows, total)
     print(f"\n(a) zero-shot, mean ± std over {args.seeds} seeds (text_queries={args.text_queries}):")
     print("| model | rooms | mask IoU | best slot IoU | text sensitivity | Acc@0.25 | Acc@0.5 |")
     print("|---|---|---|---|---|---|---|")
@@ -292,17 +316,6 @@ def main() -> None:
             cells = [mean_std(rows, k) for k in ("mAP", "AP50", "Acc@0.25", "Acc@0.5")]
             print(f"| {ratio:.0%} | {init} | " + " | ".join(cells) + " |")
     print(f"\ntotal {total:.0f} s")
-    args.out.write_text(
-        json.dumps(
-            {
-                "zero_shot": zero_rows,
-                "finetune": tune_rows,
-                "args": {k: str(v) for k, v in vars(args).items()},
-                "seconds": round(total),
-            },
-            indent=2,
-        )
-    )
 
 
 if __name__ == "__main__":
