@@ -13,7 +13,7 @@ from __future__ import annotations
 import json
 from collections import defaultdict
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -55,21 +55,28 @@ def scene_cloud(scene: SceneReader) -> Chunk:
 
 
 def instance_predictions(
-    prediction: Prediction, classes: list[int], threshold: float = 0.5
+    prediction: Prediction,
+    classes: list[int],
+    threshold: float = 0.5,
+    xyz: np.ndarray | None = None,
+    component_radius: float = COMPONENT_RADIUS,
 ) -> list[InstancePrediction]:
     """masks [m,N] logits and correspondence [m, Q+1] over the Q class tokens -> one prediction per mask
     with at least one point: class = the best class token, score = its probability x mean mask
-    probability over the mask's points."""
+    probability over the mask's points. Given the cloud's points xyz [N,3], each mask is first cut to its
+    largest connected piece by probability mass (inference.cleanup)."""
     probs = prediction.correspondence.float().softmax(-1)[:, : len(classes)]
-    point_probs = prediction.masks.float().sigmoid()
+    point_probs = prediction.masks.float().sigmoid().cpu().numpy()
     out = []
     for m in range(len(probs)):
         mask = point_probs[m] > threshold
+        if xyz is not None:
+            mask = largest_component(xyz, mask, component_radius, point_probs[m])
         if not mask.any():
             continue
         c = int(probs[m].argmax())
         score = float(probs[m, c] * point_probs[m][mask].mean())
-        out.append(InstancePrediction(mask.cpu().numpy(), classes[c], score))
+        out.append(InstancePrediction(mask, classes[c], score))
     return out
 
 
@@ -84,10 +91,9 @@ def predict_instances(
     """Instance predictions over the cloud's points, each mask cut to its largest connected piece."""
     text = embed_queries(clip, [names[c] for c in classes])
     output = run_model(model, cloud.xyz, cloud.rgb, text)
-    return [
-        replace(p, mask=largest_component(cloud.xyz, p.mask, component_radius))
-        for p in instance_predictions(output.predictions[-1], classes)
-    ]
+    return instance_predictions(
+        output.predictions[-1], classes, xyz=cloud.xyz, component_radius=component_radius
+    )
 
 
 @dataclass(frozen=True)

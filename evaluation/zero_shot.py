@@ -52,7 +52,8 @@ def zero_shot_queries(
     text = embed_queries(clip, queries)
     prediction = decode_queries(model, encoded, text).predictions[-1]
     answers = clean_answers(select_masks(prediction, text.spans), cloud.xyz, component_radius)
-    all_masks = prediction.masks.sigmoid().cpu().numpy() > 0.5  # [m', N] every slot
+    all_probs = prediction.masks.sigmoid().cpu().numpy()  # [m', N] every slot
+    all_masks = all_probs > 0.5
     rolled = queries[1:] + queries[:1]
     other = decode_queries(model, encoded, embed_queries(clip, rolled)).predictions[-1]
     other_masks = other.masks.sigmoid().cpu().numpy() > 0.5
@@ -63,7 +64,9 @@ def zero_shot_queries(
         touching = np.flatnonzero(all_masks[:, target].any(axis=1))  # other slots have IoU 0 with it
         for slot in touching:
             if slot not in cleaned:
-                cleaned[slot] = largest_component(cloud.xyz, all_masks[slot], component_radius)
+                cleaned[slot] = largest_component(
+                    cloud.xyz, all_masks[slot], component_radius, all_probs[slot]
+                )
         raw = all_masks[answer.mask_index]
         box = (
             box_iou(points_box(cloud.xyz[answer.mask]), points_box(cloud.xyz[target]))

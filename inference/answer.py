@@ -1,9 +1,10 @@
 """Answer text queries on a scene of a store and write what `liftgs-query` promises: DIR/answers.json (per
 query: score, mask row, point count, axis-aligned box), DIR/masks.npz ("masks": [queries, points] bool over
-the scene's fused points, in store order), DIR/<k>_<query>.ply (the scene's points, the mask highlighted)
-and DIR/<k>_<query>.png (input points | 3D mask | rendered RGB | rendered mask, from a labeled frame's
-pose), with the latency split into load (checkpoint, bundle, store), the text tower, encode (sparse-conv
-encoder + Gaussian head, once per scene) and decode (grounding decoder)."""
+the scene's fused points, in store order; "probabilities": the chosen slots' point probabilities, float32),
+DIR/<k>_<query>.ply (the scene's points, the mask highlighted) and DIR/<k>_<query>.png (input points |
+3D mask | rendered RGB | rendered mask, from a labeled frame's pose), with the latency split into load
+(checkpoint, bundle, store), the text tower, encode (sparse-conv encoder + Gaussian head, once per
+scene) and decode (grounding decoder)."""
 
 from __future__ import annotations
 
@@ -111,7 +112,11 @@ def answer_queries(
                 cloud.xyz, cloud.rgb, output.gaussians, answer.probabilities, pose, K, width, height
             )
             cv2.imwrite(str(out_dir / f"{name}.png"), cv2.cvtColor(panel, cv2.COLOR_RGB2BGR))
-    np.savez_compressed(out_dir / "masks.npz", masks=np.stack([a.mask for a in answers]))
+    np.savez_compressed(
+        out_dir / "masks.npz",
+        masks=np.stack([a.mask for a in answers]),
+        probabilities=np.stack([a.probabilities for a in answers]).astype(np.float32),
+    )
     latency = {
         "load_s": round(t1 - t0, 4),
         "text_s": round(t2 - t1, 4),

@@ -1,7 +1,9 @@
 """Clean answers: a predicted 3D mask keeps its largest connected piece. Points that no labeled frame saw
 get no supervision and scatter into masks (on walls, across the room); one stray point far away ruins an
 axis-aligned box. Points are linked when closer than `radius` metres (about three 5 cm voxels), and the
-largest linked piece is kept; radius 0 keeps every fragment."""
+largest linked piece is kept; radius 0 keeps every fragment. "Largest" counts points, or, given the
+mask's per-point probabilities, sums them: a mask that spills onto a second object keeps the piece the
+model is surer of, not merely the one with more points."""
 
 from __future__ import annotations
 
@@ -16,9 +18,13 @@ COMPONENT_RADIUS_HELP = (
 )
 
 
-def largest_component(xyz: np.ndarray, mask: np.ndarray, radius: float = COMPONENT_RADIUS) -> np.ndarray:
+def largest_component(
+    xyz: np.ndarray, mask: np.ndarray, radius: float = COMPONENT_RADIUS, weights: np.ndarray | None = None
+) -> np.ndarray:
     """xyz [P,3] float32 metres, mask [P] bool -> [P] bool: the mask's largest piece of points linked
-    within `radius` (ties: the piece with the lowest point index). radius <= 0 returns the mask."""
+    within `radius` (ties: the piece with the lowest point index). weights [P] float (the mask's point
+    probabilities): the piece with the largest sum of weights instead of the most points. radius <= 0
+    returns the mask."""
     mask = np.asarray(mask, bool)
     members = np.flatnonzero(mask)
     if radius <= 0 or len(members) < 2:
@@ -27,6 +33,7 @@ def largest_component(xyz: np.ndarray, mask: np.ndarray, radius: float = COMPONE
     n = len(members)
     graph = coo_matrix((np.ones(len(pairs), np.int8), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
     _, labels = connected_components(graph, directed=False)
+    size = np.bincount(labels, weights=None if weights is None else np.asarray(weights, np.float64)[members])
     out = np.zeros_like(mask)
-    out[members[labels == np.bincount(labels).argmax()]] = True
+    out[members[labels == size.argmax()]] = True
     return out

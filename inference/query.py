@@ -97,9 +97,9 @@ def select_masks(
 def clean_answers(
     answers: list[QueryAnswer], xyz: np.ndarray, radius: float = COMPONENT_RADIUS
 ) -> list[QueryAnswer]:
-    """Each answer's mask cut to its largest connected piece (inference.cleanup); xyz [N,3] the cloud's
-    points. The probabilities stay as the model gave them."""
-    return [replace(a, mask=largest_component(xyz, a.mask, radius)) for a in answers]
+    """Each answer's mask cut to its largest connected piece by probability mass (inference.cleanup);
+    xyz [N,3] the cloud's points. The probabilities stay as the model gave them."""
+    return [replace(a, mask=largest_component(xyz, a.mask, radius, a.probabilities)) for a in answers]
 
 
 @dataclass(frozen=True)

@@ -16,12 +16,18 @@ from inference.cleanup import largest_component
 from inference.cli import main as query_main
 
 
-def _open3d_largest(xyz: np.ndarray, mask: np.ndarray, radius: float) -> np.ndarray:
+def _open3d_largest(
+    xyz: np.ndarray, mask: np.ndarray, radius: float, weights: np.ndarray | None = None
+) -> np.ndarray:
     members = np.flatnonzero(mask)
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz[members].astype(np.float64)))
     labels = np.asarray(cloud.cluster_dbscan(eps=radius, min_points=1))
+    mass = [
+        (weights[members][labels == k].sum() if weights is not None else (labels == k).sum(), -k)
+        for k in range(labels.max() + 1)
+    ]
     out = np.zeros_like(mask)
-    out[members[labels == np.bincount(labels).argmax()]] = True
+    out[members[labels == -max(mass)[1]]] = True
     return out
 
 
@@ -39,6 +45,22 @@ def test_largest_component_matches_open3d(seed: int):
     assert ours.sum() < mask.sum() and not (ours & ~mask).any()
     assert ours[:800].sum() > 0.9 * mask[:800].sum()  # the blob is kept, strays are not
     np.testing.assert_array_equal(largest_component(xyz, mask, 0.0), mask)  # radius 0: every fragment
+
+
+def test_the_piece_with_the_most_probability_wins_over_the_one_with_more_points():
+    """A mask that spills onto a second object: 300 points the model doubts (p 0.55) and 200 it is sure
+    of (p 0.98); by count the first piece wins, by probability mass the second."""
+    rng = np.random.default_rng(0)
+    doubted = rng.normal([1.0, 1.0, 0.5], 0.1, (300, 3))
+    sure = rng.normal([3.0, 1.0, 0.5], 0.08, (200, 3))
+    xyz = np.concatenate([doubted, sure]).astype(np.float32)
+    weights = np.concatenate([np.full(300, 0.55), np.full(200, 0.98)]) + rng.uniform(-0.02, 0.02, 500)
+    mask = np.ones(500, bool)
+    by_mass = largest_component(xyz, mask, 0.16, weights)
+    np.testing.assert_array_equal(by_mass, _open3d_largest(xyz, mask, 0.16, weights))
+    assert by_mass[300:].sum() > 190 and not by_mass[:300].any()
+    by_count = largest_component(xyz, mask, 0.16)
+    assert by_count[:300].sum() > 280 and not by_count[300:].any()
 
 
 def test_largest_component_edge_cases():
@@ -62,7 +84,7 @@ def test_query_keeps_the_largest_piece_unless_told_not_to(run_args, labeled_stor
         assert [a["points"] for a in answers["answers"]] == masks.sum(1).tolist()
     assert np.all(counts["0.16"] <= counts["0"])
     xyz = labeled_store.scene(scene).chunk(0).xyz
-    raw = np.load(tmp_path / "0" / "masks.npz")["masks"]
+    raw = np.load(tmp_path / "0" / "masks.npz")
     clean = np.load(tmp_path / "0.16" / "masks.npz")["masks"]
-    for r, c in zip(raw, clean, strict=True):
-        np.testing.assert_array_equal(c, largest_component(xyz, r, 0.16))
+    for r, p, c in zip(raw["masks"], raw["probabilities"], clean, strict=True):
+        np.testing.assert_array_equal(c, _open3d_largest(xyz, r, 0.16, p) if r.any() else r)
