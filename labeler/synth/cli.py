@@ -9,6 +9,7 @@ from pathlib import Path
 import click
 from tqdm import tqdm
 
+from labeler.synth.palette import OBJECT_COLORS
 from labeler.synth.scan import SynthOptions, scene_name, write_synthetic_scan
 
 
@@ -23,7 +24,13 @@ from labeler.synth.scan import SynthOptions, scene_name, write_synthetic_scan
 @click.option("--height", default=SynthOptions.height, show_default=True, help="Colour height.")
 @click.option("--depth-width", default=SynthOptions.depth_width, show_default=True)
 @click.option("--depth-height", default=SynthOptions.depth_height, show_default=True)
-@click.option("--objects", default=SynthOptions.objects, show_default=True, help="Objects per room (1-8).")
+@click.option(
+    "--objects",
+    type=click.IntRange(1, len(OBJECT_COLORS)),
+    default=SynthOptions.objects,
+    show_default=True,
+    help="Objects per room (colours do not repeat in a room).",
+)
 @click.option(
     "--depth-noise", default=0.0, show_default=True, help="Depth noise sigma (m) at 1 m, grows with z^2."
 )
