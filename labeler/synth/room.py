@@ -63,6 +63,15 @@ def _box(size: tuple[float, float, float], corner: tuple[float, float, float]) -
     return mesh
 
 
+def _legs(w: float, d: float, leg: float, height: float) -> o3d.geometry.TriangleMesh:
+    """Four square legs of side `leg` and `height` at the corners of a w x d footprint centred on 0."""
+    mesh = o3d.geometry.TriangleMesh()
+    for x in (-w / 2, w / 2 - leg):
+        for y in (-d / 2, d / 2 - leg):
+            mesh += _box((leg, leg, height), (x, y, 0.0))
+    return mesh
+
+
 def _object_mesh(category: str, rng: np.random.Generator) -> tuple[o3d.geometry.TriangleMesh, float]:
     """A mesh centred on x = y = 0 standing on z = 0, and its footprint radius."""
     if category == "box":
@@ -72,21 +81,14 @@ def _object_mesh(category: str, rng: np.random.Generator) -> tuple[o3d.geometry.
     if category == "table":
         w, d = rng.uniform(0.8, 1.2), rng.uniform(0.5, 0.8)
         h, top, leg = rng.uniform(0.68, 0.8), 0.05, 0.06
-        mesh = _box((w, d, top), (-w / 2, -d / 2, h - top))
-        for sx in (-1, 1):
-            for sy in (-1, 1):
-                corner = (-w / 2 if sx < 0 else w / 2 - leg, -d / 2 if sy < 0 else d / 2 - leg, 0.0)
-                mesh += _box((leg, leg, h - top), corner)
+        mesh = _box((w, d, top), (-w / 2, -d / 2, h - top)) + _legs(w, d, leg, h - top)
         return mesh, float(np.hypot(w, d) / 2)
     if category == "chair":
         w, d = rng.uniform(0.4, 0.55), rng.uniform(0.4, 0.55)
         seat, back, leg, t = rng.uniform(0.4, 0.5), rng.uniform(0.35, 0.55), 0.045, 0.05
         mesh = _box((w, d, t), (-w / 2, -d / 2, seat - t))
         mesh += _box((w, t, back), (-w / 2, d / 2 - t, seat))
-        for sx in (-1, 1):
-            for sy in (-1, 1):
-                corner = (-w / 2 if sx < 0 else w / 2 - leg, -d / 2 if sy < 0 else d / 2 - leg, 0.0)
-                mesh += _box((leg, leg, seat - t), corner)
+        mesh += _legs(w, d, leg, seat - t)
         return mesh, float(np.hypot(w, d) / 2)
     if category == "lamp":
         base, pole, h = rng.uniform(0.12, 0.18), 0.04, rng.uniform(1.1, 1.6)
