@@ -1,0 +1,80 @@
+"""Learning, measured (`make test-slow`): render-supervised pretraining on pseudo-labels alone makes
+"the <colour> <category>" masks find their objects in a room the model never saw, and the masks follow
+the text. Three training rooms and one held-out room of the synthetic generator, the README's CPU
+settings; the untrained model is the reference each number must beat."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+
+from evaluation.zero_shot import summarize_zero_shot, zero_shot_queries
+from inference.query import load_model
+from labeler.bundles import ClipImageTower, SamBundle
+from labeler.config import load_label_config
+from labeler.fusion.fuse import FuseOptions, fuse_scan
+from labeler.fusion.write import write_points_part
+from labeler.label import label_scan
+from labeler.scans import open_scan
+from labeler.synth.scan import SynthOptions, read_ground_truth, scene_name, write_synthetic_scan
+from schemas.store import Store
+from trainer.checkpoint import build_model
+from trainer.config import cpu_train_config
+from trainer.text_tower import ClipTextTower
+from trainer.train import train
+
+
+def _rooms(root: Path, seeds: list[int], bundles: dict[str, Path]) -> tuple[Store, list[Path]]:
+    """Rooms of 4-6 objects, labeled on every 2nd of 12 frames, fused into whole-room chunks."""
+    store = Store.create(root / "store.zarr")
+    sam, clip = SamBundle(bundles["sam-batched"]), ClipImageTower(bundles["clip"])
+    config = load_label_config(overrides=["amg.points_per_side=16"])
+    scans = []
+    for seed in seeds:
+        opts = SynthOptions(frames=12, width=320, height=240, objects=4 + seed % 3)
+        scan = write_synthetic_scan(root / "scans" / scene_name(seed), seed, opts)
+        label_scan(open_scan(scan), store, sam, clip, config, frame_stride=2)
+        reader = open_scan(scan)
+        write_points_part(store, reader, fuse_scan(reader, FuseOptions()), {"stage": "test"})
+        scans.append(scan)
+    return store, scans
+
+
+def _zero_shot(model, text: ClipTextTower, store: Store, scans: list[Path]) -> dict[str, float]:
+    results = []
+    for scan in scans:
+        objects = read_ground_truth(scan)["instances"]
+        queries = [f"the {o['color']} {o['category']}" for o in objects]
+        cloud = store.scene(scan.name).chunk(0)
+        results += zero_shot_queries(model, text, cloud, queries, [o["instance_id"] for o in objects])
+    return summarize_zero_shot(results)
+
+
+@pytest.mark.slow  # about 6 minutes on 2 cores
+def test_pretraining_grounds_text_in_a_room_it_never_saw(stub_bundles, tmp_path: Path):
+    train_store, train_scans = _rooms(tmp_path / "train", [0, 1, 2], stub_bundles)
+    held_store, held_scans = _rooms(tmp_path / "heldout", [100], stub_bundles)
+    text = ClipTextTower(stub_bundles["clip"])
+    torch.manual_seed(0)
+    config = cpu_train_config(steps=300, checkpoint_every=300, preview_every=0)
+    untrained = build_model("small", text.spec.embed_dim, FuseOptions().voxel, config.text_queries).eval()
+    train([train_store], tmp_path / "run", config, progress=False)
+    model = load_model(tmp_path / "run")[0]
+    before = {
+        "train": _zero_shot(untrained, text, train_store, train_scans),
+        "heldout": _zero_shot(untrained, text, held_store, held_scans),
+    }
+    after = {
+        "train": _zero_shot(model, text, train_store, train_scans),
+        "heldout": _zero_shot(model, text, held_store, held_scans),
+    }
+    print({"untrained": before, "pretrained": after})
+    # measured (torch 2.13 CPU): training rooms 0.01 -> 0.48, sensitivity 0.83; held-out 0.01 -> 0.17,
+    # sensitivity 0.44 (5 queries). The margins say "learned and generalised somewhat", not the targets
+    # of benchmarks/bench_learning.py.
+    margins = {"train": (0.3, 0.6), "heldout": (0.1, 0.3)}
+    for split, (gain, sensitivity) in margins.items():
+        assert after[split]["mask_iou"] >= before[split]["mask_iou"] + gain, (split, before, after)
+        assert after[split]["text_sensitivity"] >= sensitivity, (split, after)
