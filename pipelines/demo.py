@@ -124,7 +124,7 @@ def instance_purity(xyz: np.ndarray, instance: np.ndarray, gt: dict) -> float:
 @click.option("--out", default="demo-out", show_default=True, type=click.Path(file_okay=False))
 @click.option("--scenes", default=2, show_default=True)
 @click.option("--frames", default=12, show_default=True)
-@click.option("--train-steps", default=240, show_default=True)
+@click.option("--train-steps", default=360, show_default=True)
 def main(out: str, scenes: int, frames: int, train_steps: int) -> None:
     """Run the demo into OUT and print a summary."""
     start = time.perf_counter()
