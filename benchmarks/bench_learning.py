@@ -47,15 +47,12 @@ from evaluation.run import Expression, ground_expressions, predict_instances  # 
 from evaluation.zero_shot import summarize_zero_shot, zero_shot_queries  # noqa: E402
 from inference.query import load_model  # noqa: E402
 from labeler.bundles import ClipImageTower, SamBundle  # noqa: E402
-from labeler.config import load_label_config  # noqa: E402
-from labeler.fusion.fuse import FuseOptions, fuse_scan  # noqa: E402
-from labeler.fusion.write import write_points_part  # noqa: E402
-from labeler.label import label_scan  # noqa: E402
-from labeler.scans import open_scan  # noqa: E402
+from labeler.fusion.fuse import FuseOptions  # noqa: E402
 from labeler.stubs.build import build_stubs  # noqa: E402
+from labeler.synth.labeled import labeled_rooms  # noqa: E402
 from labeler.synth.refer import REFER_FILE  # noqa: E402
 from labeler.synth.room import CATEGORIES  # noqa: E402
-from labeler.synth.scan import SynthOptions, read_ground_truth, scene_name, write_synthetic_scan  # noqa: E402
+from labeler.synth.scan import read_ground_truth  # noqa: E402
 from schemas.categories import ROOM_SURFACES  # noqa: E402
 from schemas.store import Store  # noqa: E402
 from trainer.checkpoint import build_model  # noqa: E402
@@ -77,15 +74,17 @@ def build_split(
     """Synthesize, label (every 2nd frame) and fuse (whole-room chunks, plus `window`-frame windows when
     window > 0) the rooms of one split; rooms have 3 to 10 objects."""
     store = Store.create(work / f"{name}.zarr")
-    config = load_label_config(overrides=["amg.points_per_side=16"])
-    scans = []
-    for seed in range(SPLIT_SEEDS[name], SPLIT_SEEDS[name] + rooms):
-        opts = SynthOptions(frames=12, width=320, height=240, objects=3 + seed % 8)
-        scan = write_synthetic_scan(work / "scans" / scene_name(seed), seed, opts)
-        label_scan(open_scan(scan), store, sam, clip, config, frame_stride=2)
-        reader = open_scan(scan)
-        write_points_part(store, reader, fuse_scan(reader, FuseOptions(window=window)), {"stage": "bench"})
-        scans.append(scan)
+    seeds = list(range(SPLIT_SEEDS[name], SPLIT_SEEDS[name] + rooms))
+    scans = labeled_rooms(
+        store,
+        work / "scans",
+        seeds,
+        sam,
+        clip,
+        lambda seed: 3 + seed % 8,
+        FuseOptions(window=window),
+        stage="bench",
+    )
     return store, scans
 
 

@@ -35,6 +35,12 @@ def read_gt_file(path: Path) -> tuple[np.ndarray, np.ndarray]:
         raise PredictionFileError(
             f"{path}: expected one integer (label * 1000 + instance) per line: {exc}"
         ) from None
+    return split_gt(values)
+
+
+def split_gt(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """[V] label * 1000 + instance -> (gt_instance [V], the value itself as the instance key, 0 = none;
+    gt_label [V])."""
     return np.where(values > 0, values, 0), values // 1000
 
 
@@ -47,8 +53,7 @@ def _scene_gt(gt_dir: Path, scene: str, label_map: LabelMap | None) -> tuple[np.
                 f"{gt_dir / scene}: ground truth from ScanNet's annotation files needs the label table "
                 "(--label-map scannetv2-labels.combined.tsv)"
             )
-        values = scene_gt(gt_dir / scene, label_map)
-        return np.where(values > 0, values, 0), values // 1000
+        return split_gt(scene_gt(gt_dir / scene, label_map))
     raise PredictionFileError(
         f"{gt_dir}: no ground truth for {scene} (expected {scene}.txt, or "
         f"{scene}/{scene}{AGGREGATION_SUFFIX} with its segs.json in a ScanNet scans/ folder)"

@@ -13,12 +13,9 @@ import torch
 from evaluation.zero_shot import summarize_zero_shot, zero_shot_queries
 from inference.query import load_model
 from labeler.bundles import ClipImageTower, SamBundle
-from labeler.config import load_label_config
-from labeler.fusion.fuse import FuseOptions, fuse_scan
-from labeler.fusion.write import write_points_part
-from labeler.label import label_scan
-from labeler.scans import open_scan
-from labeler.synth.scan import SynthOptions, read_ground_truth, scene_name, write_synthetic_scan
+from labeler.fusion.fuse import FuseOptions
+from labeler.synth.labeled import labeled_rooms
+from labeler.synth.scan import read_ground_truth
 from schemas.store import Store
 from trainer.checkpoint import build_model
 from trainer.config import cpu_train_config
@@ -30,16 +27,7 @@ def _rooms(root: Path, seeds: list[int], bundles: dict[str, Path]) -> tuple[Stor
     """Rooms of 4-6 objects, labeled on every 2nd of 12 frames, fused into whole-room chunks."""
     store = Store.create(root / "store.zarr")
     sam, clip = SamBundle(bundles["sam-batched"]), ClipImageTower(bundles["clip"])
-    config = load_label_config(overrides=["amg.points_per_side=16"])
-    scans = []
-    for seed in seeds:
-        opts = SynthOptions(frames=12, width=320, height=240, objects=4 + seed % 3)
-        scan = write_synthetic_scan(root / "scans" / scene_name(seed), seed, opts)
-        label_scan(open_scan(scan), store, sam, clip, config, frame_stride=2)
-        reader = open_scan(scan)
-        write_points_part(store, reader, fuse_scan(reader, FuseOptions()), {"stage": "test"})
-        scans.append(scan)
-    return store, scans
+    return store, labeled_rooms(store, root / "scans", seeds, sam, clip, lambda seed: 4 + seed % 3)
 
 
 def _zero_shot(model, text: ClipTextTower, store: Store, scans: list[Path]) -> dict[str, float]:

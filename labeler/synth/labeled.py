@@ -1,0 +1,43 @@
+"""Synthetic rooms straight into a store: synthesize, pseudo-label and fuse each (the benchmarks' and the
+learning tests' data; the demo runs the same stages one by one with its own reporting)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+
+from labeler.bundles import ClipImageTower, SamBundle
+from labeler.config import load_label_config
+from labeler.fusion.fuse import FuseOptions, fuse_scan
+from labeler.fusion.write import write_points_part
+from labeler.label import label_scan
+from labeler.scans import open_scan
+from labeler.synth.scan import SynthOptions, scene_name, write_synthetic_scan
+from schemas.store import Store
+
+
+def labeled_rooms(
+    store: Store,
+    scans_dir: Path,
+    seeds: list[int],
+    sam: SamBundle,
+    clip: ClipImageTower,
+    objects: Callable[[int], int],
+    fuse: FuseOptions | None = None,
+    frame_stride: int = 2,
+    stage: str = "synthetic",
+) -> list[Path]:
+    """For each room seed: a scan of 12 frames at 320x240 with `objects(seed)` objects under `scans_dir`,
+    labeled on every `frame_stride`-th frame (16x16 prompt grid) and fused with `fuse` (default:
+    whole-room chunks) into `store`.
+    Returns the scan folders, in seed order."""
+    config = load_label_config(overrides=["amg.points_per_side=16"])
+    scans = []
+    for seed in seeds:
+        opts = SynthOptions(frames=12, width=320, height=240, objects=objects(seed))
+        scan = write_synthetic_scan(scans_dir / scene_name(seed), seed, opts)
+        label_scan(open_scan(scan), store, sam, clip, config, frame_stride=frame_stride)
+        reader = open_scan(scan)
+        write_points_part(store, reader, fuse_scan(reader, fuse or FuseOptions()), {"stage": stage})
+        scans.append(scan)
+    return scans
