@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.liftgs-setup
 TORCH  ?= torch==2.13.0
 PYTEST_ARGS ?=
 
-.PHONY: setup demo test test-slow test-faults test-gpu gpu-pack gpu-check bench-gpu lint bench bench-learning labels fuse clean
+.PHONY: setup demo test test-slow test-viewer test-faults test-gpu gpu-pack gpu-check bench-gpu lint bench bench-learning labels fuse clean
 
 setup: $(STAMP)
 
@@ -28,6 +28,13 @@ test: setup
 
 test-slow: setup
 	$(PY) -m pytest -q -m slow $(PYTEST_ARGS) || [ $$? -eq 5 ]  # 5: no test marked slow yet
+
+# liftgs-view in a real browser: Debian's chromium + chromium-driver (installed when missing), headless;
+# saves the page's screenshot to docs/viewer.png (the README's picture; of demo-out after `make demo`)
+test-viewer: setup
+	bash scripts/setup_browser.sh
+	LIFTGS_VIEWER_SCREENSHOT=docs/viewer.png \
+	LIFTGS_VIEWER_DEMO=$(if $(wildcard demo-out/run/checkpoint.pt),demo-out,) $(PY) -m pytest -q -m slow tests/test_viewer.py $(PYTEST_ARGS)
 
 # every fault-injection test: kills at each store mutation of fusion, --overwrite and labeling, racing
 # writers; then real kill -9 of liftgs-label / liftgs-fuse / liftgs-train at random moments, rerun, compare

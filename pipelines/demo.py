@@ -329,3 +329,7 @@ def main(out: str, scenes: int, frames: int, train_steps: int) -> None:
     lines += ["", f"Total time: {time.perf_counter() - start:.1f} s", ""]
     (root / "REPORT.md").write_text("\n".join(lines))
     click.echo(f"done in {time.perf_counter() - start:.1f} s: {root / 'REPORT.md'}")
+    click.echo(
+        f"look at it in a browser: .venv/bin/liftgs-view {root / 'store.zarr'} --ckpt {root / 'run'} "
+        f"--clip {root / 'bundles' / 'clip'} --run {root / 'run'}   (then open http://127.0.0.1:8080)"
+    )

@@ -406,8 +406,10 @@ class Store:
         return cls.open(root)
 
     @classmethod
-    def open(cls, path: str | os.PathLike[str]) -> Store:
-        """Open an existing store; a store of another schema version is a StoreVersionError."""
+    def open(cls, path: str | os.PathLike[str], read_only: bool = False) -> Store:
+        """Open an existing store; a store of another schema version is a StoreVersionError. read_only:
+        create nothing in it (the folders writers need are made by a writable open), for readers such
+        as liftgs-view."""
         root = Path(path)
         meta_path = root / "zarr.json"
         if not meta_path.exists():
@@ -423,6 +425,8 @@ class Store:
                 "use the liftgs release that wrote it, or rewrite the store"
             )
         _refuse_symlinks(root)
+        if read_only:
+            return cls(root)
         try:
             for sub in (".staging", ".locks", "manifests/frames"):
                 (root / sub).mkdir(parents=True, exist_ok=True)

@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("schemas", "labeler", "trainer", "inference", "evaluation", "pipelines")
+PACKAGES = ("schemas", "labeler", "trainer", "inference", "evaluation", "viewer", "pipelines")
 # package -> the project packages it may import (besides itself)
 ALLOWED = {
     "schemas": set(),
@@ -21,6 +21,7 @@ ALLOWED = {
     "trainer": {"schemas"},
     "inference": {"schemas", "trainer"},
     "evaluation": {"schemas", "trainer", "inference"},
+    "viewer": {"schemas", "trainer", "inference"},
     "pipelines": {"schemas", "labeler", "trainer", "inference", "evaluation"},
     "benchmarks": {"schemas", "labeler", "trainer", "inference", "evaluation"},
 }

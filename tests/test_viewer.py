@@ -1,0 +1,368 @@
+"""liftgs-view: the lifted pseudo-labels against a per-point reference, cameras against scipy, the page's
+state driven as the GUI drives it (read-only on the store, answers equal to liftgs-query's), the CLI, and
+(slow, `make test-viewer`) the page in headless Chromium: rendered, and a typed query that changes the
+highlighted points."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+from scipy.spatial.transform import Rotation
+
+from schemas.store import Store
+from viewer.colours import UNLABELED, id_colours, semantics_overlay
+from viewer.lift import DEPTH_TOLERANCE, feature_basis, lift_labels, nearest_words
+from viewer.scene import display_sample, rotation_to_wxyz
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def lift_reference(reader, xyz: np.ndarray, words: np.ndarray):
+    """Point by point, frame by frame, float64: which frames see the point (depth within tolerance),
+    the segment at its colour pixel, and the votes (features projected, nearest words)."""
+    mean, basis = feature_basis(reader)
+    votes = np.zeros(len(xyz), int)
+    comps = np.zeros((len(xyz), 3))
+    word_votes = np.zeros((len(xyz), len(words)), int)
+    for t in range(reader.num_frames):
+        f = reader.frame(t)
+        feats = reader.segments(t).features.astype(np.float64)
+        seg_words = [int(np.argmax([np.dot(w, g / np.linalg.norm(g)) for w in words])) for g in feats]
+        w2c = np.linalg.inv(f.cam_to_world.astype(np.float64))
+        for p, x in enumerate(xyz.astype(np.float64)):
+            c = w2c[:3, :3] @ x + w2c[:3, 3]
+            if c[2] <= 1e-6:
+                continue
+            ud, vd = (f.K_depth @ c)[:2] / c[2]
+            ud, vd = int(np.rint(ud)), int(np.rint(vd))
+            if not (0 <= ud < f.depth.shape[1] and 0 <= vd < f.depth.shape[0]):
+                continue
+            d = f.depth[vd, ud]
+            if d <= 0 or abs(d - c[2]) > DEPTH_TOLERANCE:
+                continue
+            uc, vc = (f.K_color @ c)[:2] / c[2]
+            h, w = f.semantics.shape
+            s = f.semantics[min(max(int(np.rint(vc)), 0), h - 1), min(max(int(np.rint(uc)), 0), w - 1)]
+            if s < 0:
+                continue
+            votes[p] += 1
+            comps[p] += (feats[s] - mean) @ basis
+            word_votes[p, seg_words[s]] += 1
+    return votes, comps / np.maximum(votes, 1)[:, None], np.where(votes > 0, word_votes.argmax(1), -1)
+
+
+@pytest.fixture(scope="module")
+def vocabulary(stub_bundles, labeled_store):
+    from trainer.text_tower import ClipTextTower
+    from viewer.vocabulary import build_vocabulary, category_words
+
+    clip = ClipTextTower(stub_bundles["clip"])
+    return build_vocabulary(clip, category_words(labeled_store, labeled_store.scenes()))
+
+
+def test_lifted_pseudo_labels_match_a_point_by_point_reference(labeled_store, vocabulary):
+    reader = labeled_store.scene(labeled_store.scenes()[0])
+    cloud = reader.chunk(0)
+    pick = np.random.default_rng(0).choice(len(cloud.xyz), 300, replace=False)
+    xyz = cloud.xyz[pick]
+    lifted = lift_labels(reader, xyz, vocabulary.embeddings)
+    votes, comps, words = lift_reference(reader, xyz, vocabulary.embeddings)
+    assert (votes > 0).mean() > 0.5  # most fused points are seen by some labeled frame
+    np.testing.assert_array_equal(lifted.votes, votes)
+    np.testing.assert_allclose(lifted.components, comps, atol=1e-5)
+    np.testing.assert_array_equal(lifted.word, words)
+    # the stub CLIP sees colour only: over the whole cloud, an object's points carry its colour's name
+    gt = json.loads((Path(reader.attrs["source_path"]) / "liftgs_gt.json").read_text())
+    colour = {i["instance_id"]: i["color"] for i in gt["instances"]}
+    words, inst = lift_labels(reader, cloud.xyz, vocabulary.embeddings).word, cloud.gt_instance
+    on_object = (words >= 0) & np.isin(inst, list(colour))
+    agree = [
+        vocabulary.words[w] == colour[int(i)] for w, i in zip(words[on_object], inst[on_object], strict=True)
+    ]
+    assert on_object.sum() > 500 and np.mean(agree) > 0.8
+
+
+def test_nearest_words_is_cosine_argmax():
+    rng = np.random.default_rng(1)
+    emb = rng.normal(size=(5, 8))
+    emb /= np.linalg.norm(emb, axis=1, keepdims=True)
+    feats = rng.normal(size=(7, 8)) * rng.uniform(0.1, 10, size=(7, 1))
+    best, cos = nearest_words(feats, emb)
+    ref = (feats / np.linalg.norm(feats, axis=1, keepdims=True)) @ emb.T
+    np.testing.assert_array_equal(best, ref.argmax(1))
+    np.testing.assert_allclose(cos, ref.max(1), rtol=1e-5)
+
+
+def test_camera_quaternions_match_scipy():
+    for R in Rotation.random(50, random_state=2).as_matrix():
+        x, y, z, w = Rotation.from_matrix(R).as_quat()
+        ref = np.array([w, x, y, z]) * (1 if w >= 0 else -1)
+        np.testing.assert_allclose(rotation_to_wxyz(R), ref, atol=1e-9)
+
+
+def test_display_sample_is_bounded_seeded_and_complete_below_the_cap():
+    np.testing.assert_array_equal(display_sample(10, 100), np.arange(10))
+    a, b = display_sample(100_000, 5000), display_sample(100_000, 5000)
+    assert len(a) == 5000 and len(np.unique(a)) == 5000 and np.all(np.diff(a) > 0)
+    np.testing.assert_array_equal(a, b)
+
+
+def test_semantics_overlay_tints_segments_outlines_them_and_leaves_the_rest():
+    color = np.full((6, 8, 3), 100, np.uint8)
+    sem = -np.ones((6, 8), np.int32)
+    sem[1:5, 1:4] = 0
+    sem[1:5, 4:7] = 1
+    out = semantics_overlay(color, sem, alpha=0.5)
+    assert np.all(out[0, 0] == 100)  # no segment, not on an edge
+    inner = (0.5 * 100 + 0.5 * id_colours(np.array([0]))[0].astype(float)).round()
+    np.testing.assert_array_equal(out[2, 2], inner)
+    assert np.all(out[2, 4] == 255)  # the boundary between the two segments
+    assert np.all(id_colours(np.array([-1]))[0] == UNLABELED)
+    assert len({tuple(c) for c in id_colours(np.arange(40))}) == 40
+
+
+def store_snapshot(root: Path) -> dict[str, tuple[int, int]]:
+    return {str(p.relative_to(root)): (p.stat().st_size, p.stat().st_mtime_ns) for p in root.rglob("*")}
+
+
+@pytest.fixture(scope="module")
+def viewer(labeled_store, trained_run, stub_bundles, vocabulary):
+    """The page over labeled_store with the trained run's model, opened read-only, on a free port."""
+    from trainer.text_tower import ClipTextTower
+    from viewer.app import Viewer, ViewerOptions
+    from viewer.queries import QueryEngine
+
+    before = store_snapshot(labeled_store.root)
+    engine = QueryEngine(trained_run, ClipTextTower(stub_bundles["clip"]), "cpu")
+    store = Store.open(labeled_store.root, read_only=True)
+    app = Viewer(store, None, engine, vocabulary, trained_run, ViewerOptions(port=0, max_points=5000))
+    yield app
+    app.close()
+    assert store_snapshot(labeled_store.root) == before, "the viewer changed the store"
+
+
+def test_viewer_panels_follow_the_store(viewer, labeled_store):
+    reader = labeled_store.scene(viewer.scene)
+    assert viewer.url.startswith("http://127.0.0.1:")
+    assert len(viewer.point_colours) == min(5000, len(reader.chunk(0).xyz))
+    assert set(viewer.data.available()) >= {
+        "rgb",
+        "chunk",
+        "gt instance",
+        "gt category",
+        "pseudo-label words",
+    }
+    seen = {}
+    for colouring in viewer.data.available():
+        viewer.set_colouring(colouring)
+        seen[colouring] = viewer.point_colours.copy()
+        assert seen[colouring].shape == (len(viewer.data.shown), 3)
+    assert not np.array_equal(seen["rgb"], seen["gt instance"])
+    with pytest.raises(ValueError, match="no 'sparkles' colouring"):
+        viewer.set_colouring("sparkles")
+    viewer.set_colouring("rgb")
+    viewer.show_frame(reader.num_frames - 1)
+    assert viewer.frame_row == reader.num_frames - 1
+    table = viewer.segment_table.content
+    segments = reader.segments(reader.num_frames - 1)
+    assert f"{len(segments.area)} segments" in table
+    assert str(int(segments.area.max())) in table
+    assert any(name in table for name in ("wall", "floor", "box", "table", "sphere"))
+    assert len(viewer.data.cameras) == reader.num_frames
+
+
+def test_viewer_answers_equal_liftgs_query_and_highlight_the_mask(
+    viewer, labeled_store, trained_run, stub_bundles, tmp_path
+):
+    from inference.answer import answer_queries
+
+    query = "the red box"
+    before = viewer.point_colours.copy()
+    answer = viewer.ask(query)
+    answer_queries(trained_run, stub_bundles["clip"], labeled_store.root, viewer.scene, [query], tmp_path)
+    expected = np.load(tmp_path / "masks.npz")["masks"][0]
+    np.testing.assert_array_equal(answer.mask, expected)
+    hit = answer.mask[viewer.data.shown]
+    assert np.all(viewer.point_colours[hit] == [255, 63, 25]) or np.all(
+        viewer.point_colours[hit] == (np.array([1.0, 0.25, 0.1]) * 255).astype(np.uint8)
+    )
+    assert not np.array_equal(before, viewer.point_colours)
+    assert query in viewer.answer_info.content and "score" in viewer.answer_info.content
+    viewer.ask("the blue sphere")
+    assert len(viewer.answers) == 2 and viewer.answer_picker.value.startswith("1:")
+    viewer.show_answer(0)
+    assert viewer.answer.query == query
+
+
+def test_liftgs_view_cli_errors_and_serves_on_loopback(labeled_store, tmp_path):
+    from viewer.cli import main
+
+    result = CliRunner().invoke(main, [str(tmp_path)])
+    assert result.exit_code == 2 and "not a liftgs store" in result.output
+    result = CliRunner().invoke(main, [str(labeled_store.root), "--ckpt", str(tmp_path)])
+    assert result.exit_code == 2 and "--ckpt needs --clip" in result.output
+    result = CliRunner().invoke(main, [str(labeled_store.root), "--scene", "nope"])
+    assert result.exit_code == 2 and "no scene 'nope'" in result.output
+    cli = Path(sys.executable).parent / "liftgs-view"
+    proc = subprocess.Popen(
+        [str(cli), str(labeled_store.root), "--port", "0"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    try:
+        lines = []
+        deadline = time.time() + 60
+        while time.time() < deadline and not any("serving" in line for line in lines):
+            lines.append(proc.stdout.readline())
+        line = next(line for line in lines if "serving" in line)
+        assert "http://127.0.0.1:" in line and "this machine only" in line
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
+
+
+# ---- in a real browser (make test-viewer) ----------------------------------------------------------------
+CHROMIUM = os.environ.get("LIFTGS_CHROMIUM", "/usr/bin/chromium")
+CHROMEDRIVER = os.environ.get("LIFTGS_CHROMEDRIVER", "/usr/bin/chromedriver")
+
+
+def headless_chromium(width: int = 1280, height: int = 800):
+    pytest.importorskip("selenium")
+    if not (shutil.which(CHROMIUM) and shutil.which(CHROMEDRIVER)):
+        pytest.skip(f"no {CHROMIUM} / {CHROMEDRIVER}: run `make test-viewer` (installs Debian's chromium)")
+    from selenium import webdriver
+
+    options = webdriver.ChromeOptions()
+    options.binary_location = CHROMIUM
+    for arg in (
+        "--headless=new",
+        "--no-sandbox",
+        "--disable-dev-shm-usage",
+        f"--window-size={width},{height}",
+        "--use-angle=swiftshader",
+        "--enable-unsafe-swiftshader",
+    ):  # WebGL on the CPU
+        options.add_argument(arg)
+    return webdriver.Chrome(options=options, service=webdriver.ChromeService(CHROMEDRIVER))
+
+
+def highlighted_pixels(png: np.ndarray) -> int:
+    """Pixels of the answer's highlight colour (inference.figure.HIGHLIGHT, drawn flat)."""
+    diff = np.abs(png[..., :3].astype(int) - np.array([255, 63, 25])).max(-1)
+    return int((diff <= 12).sum())
+
+
+def screenshot(driver) -> np.ndarray:
+    import cv2
+
+    data = np.frombuffer(driver.get_screenshot_as_png(), np.uint8)
+    return cv2.cvtColor(cv2.imdecode(data, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+
+
+def wait_for(condition, timeout: float = 60.0, step: float = 0.25) -> bool:
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        if condition():
+            return True
+        time.sleep(step)
+    return False
+
+
+@pytest.fixture()
+def page_viewer(request, stub_bundles):
+    """The viewer the browser test opens: the module's (labeled_store, 20-step run), or with
+    LIFTGS_VIEWER_DEMO=DIR the store and run of `make demo --out DIR` (for the README's picture)."""
+    demo = os.environ.get("LIFTGS_VIEWER_DEMO")
+    if not demo:
+        yield request.getfixturevalue("viewer")
+        return
+    from trainer.text_tower import ClipTextTower
+    from viewer.app import Viewer, ViewerOptions
+    from viewer.queries import QueryEngine
+    from viewer.vocabulary import build_vocabulary, category_words
+
+    demo = Path(demo) if Path(demo).is_absolute() else ROOT / demo
+    store = Store.open(demo / "store.zarr", read_only=True)
+    clip = ClipTextTower(demo / "bundles" / "clip")
+    vocabulary = build_vocabulary(clip, category_words(store, store.scenes()))
+    app = Viewer(
+        store, None, QueryEngine(demo / "run", clip, "cpu"), vocabulary, demo / "run", ViewerOptions(port=0)
+    )
+    yield app
+    app.close()
+
+
+@pytest.mark.slow
+def test_viewer_page_renders_and_a_typed_query_highlights_points(page_viewer):
+    from selenium.webdriver.common.by import By
+
+    viewer = page_viewer
+    # the demo room's lamp (docs/demo-query.jpg); on the fixture, a query whose answer is not empty
+    # (its model is trained for 20 steps only)
+    queries = ["the yellow lamp"]
+    if not os.environ.get("LIFTGS_VIEWER_DEMO"):
+        queries = ["the red box", "the blue sphere", "the green table", "the yellow cylinder"]
+    data = viewer.data
+    query = max(
+        queries, key=lambda q: int(viewer.engine.answer(viewer.scene, data.xyz, data.rgb, q).mask.sum())
+    )
+    viewer.answers.clear()
+    viewer.answer = None
+    viewer.set_colouring("rgb")
+    driver = headless_chromium()
+    try:
+        driver.get(viewer.url)
+        assert wait_for(lambda: len(viewer.server.get_clients()) > 0), "the page never connected"
+        time.sleep(3.0)  # the cloud and cameras arrive and render
+        before = screenshot(driver)
+        canvas = before[:, : int(before.shape[1] * 0.7)]  # the 3D view, left of the control panel
+        assert canvas.std() > 20 and len(np.unique(canvas.reshape(-1, 3), axis=0)) > 200, "blank canvas"
+        assert highlighted_pixels(before) < 50
+        driver.find_element(By.XPATH, "//*[@role='tab' and normalize-space()='Query']").click()
+        box = driver.find_element(By.XPATH, "//label[normalize-space()='Query']/following::input[1]")
+        box.clear()
+        box.send_keys(query)
+        wait_for(lambda: viewer.query_text.value == query, timeout=10)
+        driver.find_element(By.XPATH, "//button[normalize-space()='Ask']").click()
+        assert wait_for(lambda: len(viewer.answers) == 1), "the query never reached the server"
+        assert viewer.answers[0].query == query
+        assert wait_for(lambda: highlighted_pixels(screenshot(driver)) > 100, timeout=30), (
+            "no highlight drawn"
+        )
+        after = screenshot(driver)
+        assert np.abs(after.astype(int) - before.astype(int)).max(-1).astype(bool).mean() > 0.01
+        out = os.environ.get("LIFTGS_VIEWER_SCREENSHOT")
+        if out:
+            driver.save_screenshot(str(ROOT / out if not Path(out).is_absolute() else out))
+    finally:
+        driver.quit()
+
+
+def test_run_curves_and_previews_are_read_from_the_run_folder(trained_run, tmp_path):
+    import csv
+
+    from viewer.runs import RunFolderError, preview_images, read_scalars
+
+    curves = read_scalars(trained_run)
+    with (trained_run / "scalars.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    np.testing.assert_array_equal(curves.steps, [float(r["step"]) for r in rows])
+    assert "total" in curves.columns
+    np.testing.assert_allclose(curves.columns["total"], [float(r["total"]) for r in rows])
+    assert preview_images(tmp_path) == []
+    (tmp_path / "previews").mkdir()
+    for name in ("step_000020.png", "step_000001.png"):
+        (tmp_path / "previews" / name).write_bytes(b"")
+    assert [p.name for p in preview_images(tmp_path)] == ["step_000001.png", "step_000020.png"]
+    with pytest.raises(RunFolderError, match=r"scalars\.csv"):
+        read_scalars(tmp_path)
