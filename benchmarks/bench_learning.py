@@ -8,11 +8,11 @@ ground truth labeled by the stub SAM/CLIP bundles:
     pretrained model: instance mAP / AP50 and referential-grounding Acc@0.25 / 0.5 on the held-out rooms.
 
 Every run is trained to a plateau, not a fixed step count: every --eval-every steps the model is scored on
-a validation room (zero-shot mask IoU for pretraining, mAP + Acc@0.25 for fine-tuning), the best step is
-kept, and training stops after --patience scores without improvement (or at the step cap). Every cell is
-mean ± std over --seeds seeds (model initialisation, data order, augmentation). Rooms vary per seed of the
-generator: layout, sizes, colours drawn from the palette, 3 to 10 objects of 6 categories
-in 12 colours. Rooms are fused into whole-room chunks (`--window W` adds W-frame window chunks, the
+--val-rooms validation rooms (zero-shot mask IoU for pretraining, mAP + Acc@0.25 for fine-tuning), the
+best step is kept, and training stops after --patience scores without improvement (or at the step cap).
+Every cell is mean ± std over --seeds seeds (model initialisation, data order, augmentation). Rooms
+vary per seed of the generator: layout, sizes, colours drawn from the palette, 3 to 10 objects of 6
+categories in 12 colours. Rooms are fused into whole-room chunks (`--window W` adds W-frame window chunks, the
 paper's layout for large scans; these rooms are small). learning.json is rewritten after every run.
 
     .venv/bin/python benchmarks/bench_learning.py [--train-rooms 24 --heldout-rooms 4 --seeds 3
@@ -175,6 +175,13 @@ def main() -> None:
     parser.add_argument("--max-steps", type=int, default=2000, help="Pretraining step cap.")
     parser.add_argument("--finetune-max-steps", type=int, default=800)
     parser.add_argument("--eval-every", type=int, default=100)
+    parser.add_argument(
+        "--finetune-eval-every",
+        type=int,
+        default=None,
+        help="Fine-tuning's scoring interval (default: --eval-every).",
+    )
+    parser.add_argument("--val-rooms", type=int, default=3, help="Validation rooms that judge the plateau.")
     parser.add_argument("--patience", type=int, default=3)
     parser.add_argument("--ratios", default=",".join(map(str, RATIOS)))
     parser.add_argument(
@@ -190,12 +197,12 @@ def main() -> None:
         sam, clip = SamBundle(bundles["sam-batched"]), ClipImageTower(bundles["clip"])
         text = ClipTextTower(bundles["clip"])
         train_store, train_scans = build_split(work, "train", args.train_rooms, sam, clip, args.window)
-        val_store, val_scans = build_split(work, "val", 1, sam, clip, args.window)
+        val_store, val_scans = build_split(work, "val", args.val_rooms, sam, clip, args.window)
         held_store, held_scans = build_split(work, "heldout", args.heldout_rooms, sam, clip, args.window)
         reported = train_scans[: args.report_train_rooms]
         print(
-            f"data: {args.train_rooms} training, 1 validation and {args.heldout_rooms} held-out rooms in "
-            f"{time.perf_counter() - start:.0f} s",
+            f"data: {args.train_rooms} training, {args.val_rooms} validation and {args.heldout_rooms} "
+            f"held-out rooms in {time.perf_counter() - start:.0f} s",
             flush=True,
         )
         base = TrainConfig(
@@ -282,7 +289,7 @@ def main() -> None:
                         work / f"ft-{seed}-{ratio}-{init}",
                         config,
                         score,
-                        args.eval_every,
+                        args.finetune_eval_every or args.eval_every,
                         args.patience,
                     )
                     metrics = finetune_metrics(load_model(best)[0], text, held_store, held_scans)
