@@ -19,14 +19,7 @@ import numpy as np
 
 from inference.cleanup import COMPONENT_RADIUS
 from inference.figure import HIGHLIGHT, query_panels
-from inference.query import (
-    clean_answers,
-    decode_queries,
-    embed_queries,
-    encode_cloud,
-    load_model,
-    select_masks,
-)
+from inference.query import answer_encoded, embed_queries, encode_cloud, load_model
 from schemas.bundles import BundleError
 from schemas.frame import scale_intrinsics
 from schemas.ply import write_ply
@@ -76,9 +69,7 @@ def answer_queries(
     encoded = encode_cloud(model, cloud.xyz, cloud.rgb)
     synchronize(dev)
     t3 = time.perf_counter()
-    output = decode_queries(model, encoded, text)
-    answers = select_masks(output.predictions[-1], text.spans)  # on the CPU: waits for the GPU
-    answers = clean_answers(answers, cloud.xyz, component_radius)
+    output, answers = answer_encoded(model, encoded, text, cloud.xyz, component_radius)  # waits for the GPU
     t4 = time.perf_counter()
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)

@@ -127,6 +127,15 @@ def decode_queries(model: LiftGS, cloud: EncodedCloud, text: TextTokens) -> Samp
     return SampleOutput(cloud.gaussians, model.decoder(cloud.features, text.tokens.to(device))).float()
 
 
+def answer_encoded(
+    model: LiftGS, cloud: EncodedCloud, text: TextTokens, xyz: np.ndarray, radius: float = COMPONENT_RADIUS
+) -> tuple[SampleOutput, list[QueryAnswer]]:
+    """Decode `text` against an encoded cloud (xyz [P,3] its points) and answer each query: the mask of
+    highest correspondence, cut to its largest piece within `radius` metres (0: every fragment)."""
+    output = decode_queries(model, cloud, text)
+    return output, clean_answers(select_masks(output.predictions[-1], text.spans), xyz, radius)
+
+
 def run_model(model: LiftGS, xyz: np.ndarray, rgb: np.ndarray, text: TextTokens) -> SampleOutput:
     """xyz [P,3] float32, rgb [P,3] uint8 -> the model's output on that one cloud (encode + decode)."""
     return decode_queries(model, encode_cloud(model, xyz, rgb), text)

@@ -11,15 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from inference.cleanup import COMPONENT_RADIUS
-from inference.query import (
-    EncodedCloud,
-    clean_answers,
-    decode_queries,
-    embed_queries,
-    encode_cloud,
-    load_model,
-    select_masks,
-)
+from inference.query import EncodedCloud, answer_encoded, embed_queries, encode_cloud, load_model
 from schemas.bundles import BundleError
 from trainer.devices import resolve_device, synchronize
 from trainer.text_tower import ClipTextTower
@@ -65,9 +57,9 @@ class QueryEngine:
             self._encoded[scene] = encode_cloud(self.model, xyz, rgb)
             synchronize(self.device)
         t1 = time.perf_counter()
-        text = embed_queries(self.clip, [query])
-        output = decode_queries(self.model, self._encoded[scene], text)
-        answer = clean_answers(select_masks(output.predictions[-1], text.spans), xyz, radius)[0]
+        _, (answer,) = answer_encoded(
+            self.model, self._encoded[scene], embed_queries(self.clip, [query]), xyz, radius
+        )
         picked = xyz[answer.mask]
         box = (picked.min(0), picked.max(0)) if len(picked) else (None, None)
         return ViewerAnswer(scene, query, answer.mask, answer.score, *box, time.perf_counter() - t1, t1 - t0)
