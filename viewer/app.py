@@ -72,6 +72,7 @@ class Viewer:
         self.frame_row = 0
         self.point_colours = np.zeros((0, 3), np.uint8)
         self._box: viser.LineSegmentsHandle | None = None
+        self._cameras: list[viser.CameraFrustumHandle] = []
         self.server = viser.ViserServer(host=options.host, port=options.port, verbose=False)
         self.url = f"http://{options.host}:{self.server.get_port()}"
         self._build_gui(run)
@@ -119,7 +120,7 @@ class Viewer:
         self.scene_picker.on_update(lambda _: self.show_scene(self.scene_picker.value))
         self.colour_picker.on_update(lambda _: self.set_colouring(self.colour_picker.value))
         self.size_slider.on_update(lambda _: self._draw_cloud())
-        self.camera_toggle.on_update(lambda _: self._draw_cameras())
+        self.camera_toggle.on_update(lambda _: (self._draw_cameras(), self.show_frame(self.frame_row)))
         self.frame_slider.on_update(lambda _: self.show_frame(int(self.frame_slider.value)))
 
     def _build_run_panel(self, run: Path) -> None:
@@ -210,10 +211,14 @@ class Viewer:
         )
 
     def _draw_cameras(self) -> None:
-        scene = self.server.scene
-        scene.add_frame("/cameras", show_axes=False, visible=bool(self.camera_toggle.value))
+        """The shown scene's labeled frames as wireframe cameras (none when the Cameras box is off);
+        the previous scene's are removed."""
+        for handle in self._cameras:
+            handle.remove()
+        self._cameras = []
         if not self.camera_toggle.value:
             return
+        scene = self.server.scene
         size = FRUSTUM_SCALE * self.data.scale()
         for cam in self.data.cameras:
             handle = scene.add_camera_frustum(
@@ -226,6 +231,7 @@ class Viewer:
                 position=cam.cam_to_world[:3, 3],
             )
             handle.on_click(lambda _, row=cam.row: self.show_frame(row))
+            self._cameras.append(handle)
 
     def _draw_selected_camera(self, row: int, thumbnail: np.ndarray) -> None:
         """The shown frame's camera, drawn orange with its image (the others are wireframes only, so
