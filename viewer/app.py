@@ -20,7 +20,7 @@ from schemas.store import Store
 from viewer.colours import semantics_overlay
 from viewer.queries import QueryEngine, ViewerAnswer
 from viewer.runs import preview_images, read_scalars
-from viewer.scene import SceneData, rotation_to_wxyz, thumbnail
+from viewer.scene import SceneData, rotation_to_wxyz, thumbnail, vertical_fov
 from viewer.vocabulary import Vocabulary, describe_segments
 
 MAX_SEGMENT_ROWS = 40  # rows of the frame panel's segment table (largest segments first)
@@ -241,7 +241,7 @@ class Viewer:
         size = FRUSTUM_SCALE * self.data.scale()
         self.server.scene.add_camera_frustum(
             "/selected",
-            float(2.0 * np.arctan2(h / 2.0, frame.K_color[1, 1])),
+            vertical_fov(frame.K_color, h),
             w / h,
             scale=size,
             thickness=size / 30,

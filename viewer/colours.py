@@ -35,19 +35,15 @@ def semantics_overlay(color: np.ndarray, semantics: np.ndarray, alpha: float = 0
     return out.round().astype(np.uint8)
 
 
-def feature_colours(features: np.ndarray, valid: np.ndarray) -> np.ndarray:
-    """features [N,F] float, valid [N] bool -> [N,3] uint8: the first three principal components of the
-    valid rows scaled to 0-255 (the usual picture of a feature field), gray where not valid."""
-    out = np.tile(UNLABELED, (len(features), 1))
-    rows = np.asarray(features, np.float64)[valid]
-    if len(rows) < 2:
+def component_colours(components: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """components [N,3] float (features already projected on their principal directions, viewer.lift),
+    valid [N] bool -> [N,3] uint8: each component scaled to 0-255 between its 2nd and 98th percentile over
+    the valid rows (the usual picture of a feature field), gray where not valid."""
+    out = np.tile(UNLABELED, (len(components), 1))
+    rows = np.asarray(components, np.float64)[valid]
+    if not len(rows):
         return out
-    centred = rows - rows.mean(0)
-    _, _, vt = np.linalg.svd(centred, full_matrices=False)
-    comps = centred @ vt[:3].T
-    if comps.shape[1] < 3:
-        comps = np.pad(comps, ((0, 0), (0, 3 - comps.shape[1])))
-    lo, hi = np.percentile(comps, 2, axis=0), np.percentile(comps, 98, axis=0)
-    scaled = np.clip((comps - lo) / np.maximum(hi - lo, 1e-9), 0.0, 1.0)
+    lo, hi = np.percentile(rows, 2, axis=0), np.percentile(rows, 98, axis=0)
+    scaled = np.clip((rows - lo) / np.maximum(hi - lo, 1e-9), 0.0, 1.0)
     out[valid] = (scaled * 255).round().astype(np.uint8)
     return out

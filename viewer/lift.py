@@ -6,6 +6,7 @@ vocabulary, each segment's nearest word, the point taking the word most frames g
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Iterator
 from dataclasses import dataclass
 
@@ -23,20 +24,22 @@ def frame_hits(
     """Per labeled frame row t: (t, points [k] int64 the frame sees, segment [k] int32 at their pixels,
     -1 = no segment). xyz [P,3] float32 world metres. Visibility from the stored depth (K_depth), the
     segment from the Semantics map (K_color, nearest pixel)."""
+    labels = functools.partial(reader.array, "labels")  # only what visibility needs: no colour images
+    depths, semantics = labels("frames/depth"), labels("semantics")
+    poses = np.asarray(labels("frames/cam_to_world")[:], np.float64)
+    K_depth = np.asarray(labels("frames/K_depth")[:], np.float64)
+    K_color = np.asarray(labels("frames/K_color")[:], np.float64)
+    xyz64 = np.asarray(xyz, np.float64)
     for t in range(reader.num_frames):
-        frame = reader.frame(t)
-        world_to_cam = np.linalg.inv(frame.cam_to_world.astype(np.float64))
-        seen = np.flatnonzero(
-            points_agreeing_with_depth(
-                xyz.astype(np.float64), frame.depth, frame.K_depth, world_to_cam, tolerance
-            )
-        )
-        cam = xyz[seen].astype(np.float64) @ world_to_cam[:3, :3].T + world_to_cam[:3, 3]
-        h, w = frame.semantics.shape
-        uv = cam @ frame.K_color.astype(np.float64).T
+        world_to_cam = np.linalg.inv(poses[t])
+        depth, seg_map = np.asarray(depths[t]), np.asarray(semantics[t])
+        seen = np.flatnonzero(points_agreeing_with_depth(xyz64, depth, K_depth[t], world_to_cam, tolerance))
+        cam = xyz64[seen] @ world_to_cam[:3, :3].T + world_to_cam[:3, 3]
+        h, w = seg_map.shape
+        uv = cam @ K_color[t].T
         u = np.clip(np.rint(uv[:, 0] / uv[:, 2]).astype(np.int64), 0, w - 1)
         v = np.clip(np.rint(uv[:, 1] / uv[:, 2]).astype(np.int64), 0, h - 1)
-        yield t, seen, frame.semantics[v, u].astype(np.int32)
+        yield t, seen, seg_map[v, u].astype(np.int32)
 
 
 def feature_basis(reader: SceneReader, max_rows: int = 20000, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:

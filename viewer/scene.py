@@ -11,7 +11,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from schemas.reader import SceneReader
-from viewer.colours import feature_colours, id_colours
+from viewer.colours import component_colours, id_colours
 from viewer.lift import LiftedLabels, lift_labels
 
 MAX_POINTS = 200_000  # displayed points per scene (a uniform sample of the fused cloud beyond that)
@@ -48,6 +48,11 @@ def thumbnail(image: np.ndarray, width: int = THUMB_WIDTH) -> np.ndarray:
     """image [H,W,3] uint8 -> [round(width*H/W), width, 3] uint8 (area-averaged)."""
     h, w = image.shape[:2]
     return cv2.resize(image, (width, max(1, round(width * h / w))), interpolation=cv2.INTER_AREA)
+
+
+def vertical_fov(K: np.ndarray, height: int) -> float:
+    """K [3,3] of an image `height` pixels tall -> its vertical field of view in radians."""
+    return float(2.0 * np.arctan2(height / 2.0, K[1, 1]))
 
 
 @dataclass(frozen=True)
@@ -123,7 +128,7 @@ class SceneData:
             return id_colours(np.where(self.gt_label[s] >= 0, self.gt_label[s], -1))
         if colouring == "pseudo-label features":
             lifted = self.lifted
-            return feature_colours(lifted.components, lifted.votes > 0)
+            return component_colours(lifted.components, lifted.votes > 0)
         if colouring == "pseudo-label words":
             return id_colours(self.lifted.word)
         raise ValueError(f"scene {self.name!r} has no {colouring!r} colouring (has: {self.available()})")
@@ -140,12 +145,7 @@ class SceneData:
         poses = np.asarray(r.array("labels", "frames/cam_to_world")[:], np.float64)
         Ks = np.asarray(r.array("labels", "frames/K_color")[:], np.float64)
         h, w = r.array("labels", "frames/color").shape[1:3]
-        return [
-            FrameCamera(
-                int(t), r.frame_ids[t], poses[t], float(2.0 * np.arctan2(h / 2.0, Ks[t, 1, 1])), w / h
-            )
-            for t in rows
-        ]
+        return [FrameCamera(int(t), r.frame_ids[t], poses[t], vertical_fov(Ks[t], h), w / h) for t in rows]
 
     def scale(self) -> float:
         """A size for cameras and points: the cloud's bounding-box diagonal in metres (1 when empty)."""

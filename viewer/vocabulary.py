@@ -12,6 +12,7 @@ import numpy as np
 from schemas.categories import ROOM_SURFACES, SCANNET20, CategoryError, find_categories
 from schemas.store import Store
 from trainer.text_tower import ClipTextTower
+from viewer.lift import nearest_words
 
 COLOUR_WORDS = (
     "red", "orange", "yellow", "lime", "green", "teal", "cyan", "azure", "blue", "purple", "magenta",
@@ -51,16 +52,10 @@ def build_vocabulary(clip: ClipTextTower, categories: list[str]) -> Vocabulary:
 
 def describe_segments(features: np.ndarray, vocabulary: Vocabulary) -> list[dict[str, tuple[str, float]]]:
     """features [S,F] -> per segment its nearest category word and nearest colour word with cosines."""
-    f = np.asarray(features, np.float32)
-    f = f / np.maximum(np.linalg.norm(f, axis=1, keepdims=True), 1e-12)
-    sims = f @ vocabulary.embeddings.T
-    kinds = np.array(vocabulary.kinds)
-    out = []
-    for row in sims:
-        best = {}
-        for kind in ("category", "colour"):
-            cols = np.flatnonzero(kinds == kind)
-            j = cols[int(row[cols].argmax())]
-            best[kind] = (vocabulary.words[j], float(row[j]))
-        out.append(best)
+    out: list[dict[str, tuple[str, float]]] = [{} for _ in range(len(features))]
+    for kind in ("category", "colour"):
+        rows = [i for i, k in enumerate(vocabulary.kinds) if k == kind]
+        best, cosine = nearest_words(features, vocabulary.embeddings[rows])
+        for s, (j, c) in enumerate(zip(best, cosine, strict=True)):
+            out[s][kind] = (vocabulary.words[rows[j]], float(c))
     return out
