@@ -54,13 +54,13 @@ def build_store(work: Path) -> Store:
 
 
 def grow(store: Store, target: Path, copies: int) -> Store:
-    """A store with `copies` copies of every scene of `store` (directory copies, manifest rebuilt)."""
+    """A store with `copies` copies of every scene of `store` (directory copies, manifest rows written)."""
     shutil.copytree(store.root, target)
     grown = Store.open(target)
     for name in store.scenes():
         for k in range(1, copies):
             shutil.copytree(grown.scene_dir(name), grown.scene_dir(f"{name}_copy{k}"))
-    grown.rebuild_scene_table()
+    grown.recover()  # writes the copies' manifest rows
     return grown
 
 

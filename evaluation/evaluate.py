@@ -163,7 +163,7 @@ def evaluate(
     out_dir.mkdir(parents=True, exist_ok=True)
     model, meta = load_model(Path(ckpt), resolve_device(device))
     clip = ClipTextTower(clip_dir)
-    opened = Store.open(store)
+    opened = Store.open(store, read_only=True)
     names = list(scenes or []) or [s for s in opened.scenes() if opened.has_part(s, "points")]
     if task == "instseg":
         table = benchmark_categories(opened, names) if categories is None else None

@@ -54,7 +54,7 @@ def answer_queries(
     dev = resolve_device(device)
     model, meta = load_model(Path(ckpt), dev)
     clip = ClipTextTower(clip_dir)
-    reader = Store.open(store).scene(scene)
+    reader = Store.open(store, read_only=True).scene(scene)
     if not reader.has("points"):
         raise StoreError(f"{store}: scene {scene!r} has no points part; run liftgs-fuse first")
     cloud = reader.chunk(0)

@@ -8,6 +8,7 @@ import sys
 
 import click
 
+from labeler.cli_options import ray_options, ray_options_from
 from labeler.driver import SceneFailedError, SceneWriteError
 from labeler.jobs import bundle_settings, label_scenes
 from labeler.scans import LAYOUTS, ScanError
@@ -51,6 +52,7 @@ from schemas.store import StoreError
 )
 @click.option("--layout", type=click.Choice(sorted(LAYOUTS)), default=None, help="Override layout detection.")
 @click.option("--overwrite", is_flag=True, help="Label scenes again even when their labels are committed.")
+@ray_options(gpus=True)
 @click.option(
     "--print-bundle",
     is_flag=True,
@@ -71,6 +73,11 @@ def main(
     overrides: tuple[str, ...],
     layout: str | None,
     overwrite: bool,
+    ray_address: str | None,
+    ray_actors: int,
+    ray_cpus: float,
+    ray_retries: int,
+    ray_gpus: float,
     print_bundle: bool,
 ) -> None:
     """Label SCANS (scan folders, or folders of them) with the SAM and CLIP bundles into STORE.
@@ -86,6 +93,7 @@ def main(
     if not scans or not out:
         raise click.UsageError("SCANS and --out are required (unless --print-bundle)")
     try:
+        ray = ray_options_from(ray_address, ray_actors, ray_cpus, ray_retries, ray_gpus)
         summary = label_scenes(
             list(scans),
             out,
@@ -100,6 +108,7 @@ def main(
             overrides=overrides,
             layout=layout,
             overwrite=overwrite,
+            ray=ray,
             log=functools.partial(click.echo, err=True),
         )
     except (ValueError, BundleError, ScanError, StoreError) as exc:

@@ -39,14 +39,26 @@ class DriverSummary(Generic[T]):
     already: int = 0
     locked: int = 0
     unreadable: list[tuple[str, str]] = field(default_factory=list)
+    failed: list[tuple[str, str]] = field(default_factory=list)  # (scene, reason): gave up after retries
+
+    def add(self, outcome: SceneOutcome[T], log: Callable[[str], None]) -> None:
+        if outcome.status == "done":
+            self.done.append(outcome.result)  # type: ignore[arg-type]
+        elif outcome.status == "already":
+            self.already += 1
+        elif outcome.status == "locked":
+            log(f"  {outcome.scene}: skipped, {outcome.reason}")
+            self.locked += 1
+        else:
+            log(f"  {outcome.scene}: skipped, {outcome.reason}")
+            self.unreadable.append((outcome.scene, outcome.reason))
 
     def skipped_text(self) -> str:
-        """The summary's words for the skipped scenes."""
+        """The summary's words for the skipped and failed scenes."""
         text = f"{self.already} already done, {self.locked} locked elsewhere"
-        if self.unreadable:
-            text += f", {len(self.unreadable)} unreadable: " + "; ".join(
-                f"{n}: {r}" for n, r in self.unreadable
-            )
+        for label, scenes in (("unreadable", self.unreadable), ("failed", self.failed)):
+            if scenes:
+                text += f", {len(scenes)} {label}: " + "; ".join(f"{n}: {r}" for n, r in scenes)
         return text
 
 
@@ -60,6 +72,60 @@ _WRITE_ADVICE = {
 }
 
 
+@dataclass(frozen=True)
+class SceneOutcome(Generic[T]):
+    """What happened to one scene: "done" (with the stage's result), "already" (its part was committed),
+    "locked" (another process is writing it) or "unreadable" (a ScanError under on_error="skip");
+    `reason` says why for the last two."""
+
+    scene: str
+    status: str
+    result: T | None = None
+    reason: str = ""
+
+
+def run_scene(
+    folder: Path,
+    store: Store,
+    part: str,
+    stage: Callable[[Path, SceneLock], T],
+    *,
+    overwrite: bool = False,
+    on_error: OnError = "skip",
+) -> SceneOutcome[T]:
+    """Run `stage(folder, lock)` under the scene's lock unless its `part` is committed (checked before and
+    again under the lock). A ScanError is an "unreadable" outcome (on_error="skip") or SceneFailedError
+    ("fail"), as is a FrameError (which stages raise only under "fail"); an OSError is SceneWriteError."""
+    name = folder.name
+    if store.has_part(name, part) and not overwrite:
+        return SceneOutcome(name, "already")
+    try:
+        with store.lock_scene(name) as lock:
+            if store.has_part(name, part) and not overwrite:  # committed while we waited
+                return SceneOutcome(name, "already")
+            return SceneOutcome(name, "done", stage(folder, lock))
+    except SceneLockedError as exc:
+        return SceneOutcome(name, "locked", reason=str(exc))
+    except ScanError as exc:
+        if on_error == "fail":
+            raise SceneFailedError(str(exc)) from exc
+        return SceneOutcome(name, "unreadable", reason=str(exc))
+    except FrameError as exc:
+        raise SceneFailedError(str(exc)) from exc
+    except OSError as exc:
+        raise SceneWriteError(
+            f"writing {name} into {store.root} failed: {exc}. Committed scenes are intact; "
+            f"{_WRITE_ADVICE.get(exc.errno or 0, 'fix the cause')} and rerun to resume."
+        ) from exc
+
+
+def prepare_store(store: Store, log: Callable[[str], None]) -> None:
+    """What every run of a stage starts with: finish or undo what killed writers left (Store.recover)."""
+    recovered = store.recover()
+    if recovered:
+        log(f"{store.root}: finished or undid what killed runs left in {len(recovered)} scene(s)")
+
+
 def run_scenes(
     folders: list[Path],
     store: Store,
@@ -70,38 +136,10 @@ def run_scenes(
     on_error: OnError = "skip",
     log: Callable[[str], None] = lambda _: None,
 ) -> DriverSummary[T]:
-    """Run `stage(folder, lock)` under the scene's lock for every scan folder whose `part` is not yet
-    committed. A ScanError skips the scene (on_error="skip") or becomes SceneFailedError ("fail"), as does a
-    FrameError (which stages raise only under "fail"); an OSError becomes SceneWriteError."""
+    """`run_scene` for every scan folder, one after the other in this process, into one summary."""
     summary: DriverSummary[T] = DriverSummary()
-    recovered = store.recover()
-    if recovered:
-        log(f"{store.root}: finished or undid what killed runs left in {len(recovered)} scene(s)")
-    if store.refresh_scene_table():
-        log(f"{store.root}: manifests/scenes.parquet was stale (a killed run); rebuilt it")
+    prepare_store(store, log)
     for folder in tqdm(folders, desc="scenes", unit="scene", disable=len(folders) < 2):
-        if store.has_part(folder.name, part) and not overwrite:
-            summary.already += 1
-            continue
-        try:
-            with store.lock_scene(folder.name) as lock:
-                if store.has_part(folder.name, part) and not overwrite:  # committed while we waited
-                    summary.already += 1
-                    continue
-                summary.done.append(stage(folder, lock))
-        except SceneLockedError as exc:
-            log(f"  {folder.name}: skipped, {exc}")
-            summary.locked += 1
-        except ScanError as exc:
-            if on_error == "fail":
-                raise SceneFailedError(str(exc)) from exc
-            log(f"  {folder.name}: skipped, {exc}")
-            summary.unreadable.append((folder.name, str(exc)))
-        except FrameError as exc:
-            raise SceneFailedError(str(exc)) from exc
-        except OSError as exc:
-            raise SceneWriteError(
-                f"writing {folder.name} into {store.root} failed: {exc}. Committed scenes are intact; "
-                f"{_WRITE_ADVICE.get(exc.errno or 0, 'fix the cause')} and rerun to resume."
-            ) from exc
+        outcome = run_scene(folder, store, part, stage, overwrite=overwrite, on_error=on_error)
+        summary.add(outcome, log)
     return summary

@@ -14,11 +14,12 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from labeler.bundles import ClipImageTower, SamBundle
-from labeler.config import load_label_config
+from labeler.config import LabelConfig, load_label_config
 from labeler.driver import DriverSummary, run_scenes
 from labeler.fusion.fuse import FusedScene, FuseOptions, fuse_scan
 from labeler.fusion.write import write_points_part
 from labeler.label import SceneLabelStats, label_scan
+from labeler.ray_runner import RayOptions, require_ray, run_scenes_on_ray
 from labeler.scans import OnError, open_scan
 from labeler.sharding import parse_shard, scans_in_shard
 from schemas import TOOL_VERSION
@@ -52,6 +53,55 @@ class LabelSummary:
         )
 
 
+@dataclass
+class LabelStage:
+    """Labels one scene per call (`stage(folder, lock)`, see labeler.driver.run_scene). Picklable: a Ray
+    actor gets its own copy and opens the bundles' ONNX sessions on its first scene, once per actor."""
+
+    store_root: Path
+    sam_dir: Path
+    clip_dir: Path
+    config: LabelConfig
+    provenance: dict[str, object]
+    providers: str = "cpu"
+    threads: int = 0
+    frame_stride: int = 1
+    on_error: OnError = "skip"
+    layout: str | None = None
+    overwrite: bool = False
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        self._models: tuple[SamBundle, ClipImageTower] | None = None
+
+    def __getstate__(self) -> dict[str, object]:
+        return {**self.__dict__, "_models": None}  # sessions do not travel; each process opens its own
+
+    def models(self) -> tuple[SamBundle, ClipImageTower]:
+        if self._models is None:
+            self._models = (
+                SamBundle(self.sam_dir, self.providers, self.threads),
+                ClipImageTower(self.clip_dir, self.providers, self.threads),
+            )
+        return self._models
+
+    def __call__(self, folder: Path, lock: SceneLock) -> SceneLabelStats:
+        sam, clip = self.models()
+        return label_scan(
+            open_scan(folder, self.layout),
+            Store.open(self.store_root),
+            sam,
+            clip,
+            self.config,
+            frame_stride=self.frame_stride,
+            on_error=self.on_error,
+            provenance=self.provenance,
+            progress=self.progress,
+            overwrite=self.overwrite,
+            lock=lock,
+        )
+
+
 def label_scenes(
     scans: list[str],
     out: str | Path,
@@ -67,15 +117,21 @@ def label_scenes(
     overrides: tuple[str, ...] = (),
     layout: str | None = None,
     overwrite: bool = False,
+    ray: RayOptions | None = None,
     log: Callable[[str], None] = _quiet,
 ) -> LabelSummary:
     """Label the scans (scan folders, or folders of them) with the SAM and CLIP bundles into the store at
-    `out` (created when missing). Resumable: scenes whose labels are committed are skipped."""
+    `out` (created when missing), in this process or, with `ray`, on Ray actors (labeler.ray_runner).
+    Resumable: scenes whose labels are committed are skipped."""
     start = time.perf_counter()
     config = load_label_config(config_path, overrides)
     parse_shard(shard)  # a malformed --shard fails before the bundles load
-    sam = SamBundle(sam_dir, providers, threads)  # bundles are validated before any frame is read
-    clip = ClipImageTower(clip_dir, providers, threads)
+    if ray is not None:
+        require_ray()  # before anything loads
+        providers = ray.providers(providers)
+    # bundles are validated here, before any frame is read (a Ray run's actors open their own sessions)
+    sam = SamBundle(sam_dir, "cpu" if ray else providers, 1 if ray else threads)
+    clip = ClipImageTower(clip_dir, "cpu" if ray else providers, 1 if ray else threads)
     for bundle in (sam, clip):
         if bundle.inferred:
             log(
@@ -84,28 +140,43 @@ def label_scenes(
             )
     folders = scans_in_shard(list(scans), layout, shard)
     store = Store.create(out)
-    provenance = {
+    provenance: dict[str, object] = {
         "models": {"sam": sam.hashes(), "clip": clip.hashes()},
         "providers": providers,
         "bundles": {"sam": asdict(sam.spec), "clip": asdict(clip.spec)},
     }
-
-    def label_one(folder: Path, lock: SceneLock) -> SceneLabelStats:
-        return label_scan(
-            open_scan(folder, layout),
+    stage = LabelStage(
+        store.root,
+        Path(sam_dir),
+        Path(clip_dir),
+        config,
+        provenance,
+        providers=providers,
+        threads=threads,
+        frame_stride=frame_stride,
+        on_error=on_error,
+        layout=layout,
+        overwrite=overwrite,
+    )
+    if ray is None:
+        stage._models = (sam, clip)
+        scenes = run_scenes(folders, store, "labels", stage, overwrite=overwrite, on_error=on_error, log=log)
+    else:
+        del sam, clip
+        stage.threads = threads or ray.threads_per_actor()
+        stage.progress = False
+        scenes = run_scenes_on_ray(
+            folders,
             store,
-            sam,
-            clip,
-            config,
-            frame_stride=frame_stride,
-            on_error=on_error,
-            provenance=provenance,
-            progress=True,
+            "labels",
+            stage,
+            ray,
             overwrite=overwrite,
-            lock=lock,
+            on_error=on_error,
+            layout=layout,
+            frame_stride=frame_stride,
+            log=log,
         )
-
-    scenes = run_scenes(folders, store, "labels", label_one, overwrite=overwrite, on_error=on_error, log=log)
     return LabelSummary(scenes, time.perf_counter() - start)
 
 
@@ -139,6 +210,31 @@ class FuseSummary:
         )
 
 
+@dataclass
+class FuseStage:
+    """Fuses one scene per call (`stage(folder, lock)`, see labeler.driver.run_scene); picklable."""
+
+    store_root: Path
+    options: FuseOptions
+    provenance: dict[str, object]
+    ply_dir: Path | None = None
+    layout: str | None = None
+    on_error: OnError = "skip"
+    overwrite: bool = False
+    label_map: LabelMap | None = None
+    progress: bool = True
+
+    def __call__(self, folder: Path, lock: SceneLock) -> FusedScene:
+        reader = open_scan(folder, self.layout)
+        reader.label_map = self.label_map
+        fused = fuse_scan(reader, self.options, on_error=self.on_error, progress=self.progress)
+        store = Store.open(self.store_root)
+        write_points_part(store, reader, fused, self.provenance, overwrite=self.overwrite, lock=lock)
+        if self.ply_dir:
+            write_ply(self.ply_dir / f"{folder.name}.ply", fused.chunks[0].xyz, fused.chunks[0].rgb)
+        return fused
+
+
 def fuse_scenes(
     scans: list[str],
     out: str | Path,
@@ -150,26 +246,44 @@ def fuse_scenes(
     on_error: OnError = "skip",
     overwrite: bool = False,
     label_map: LabelMap | None = None,
+    ray: RayOptions | None = None,
     log: Callable[[str], None] = _quiet,
 ) -> FuseSummary:
-    """Fuse the depth of the scans into the store's `points` part (and a PLY per scene into `ply_dir`);
-    `label_map` maps the scans' raw label ids (ScanNet's label table) before they reach `gt_label`.
-    Resumable: scenes whose points are committed are skipped."""
+    """Fuse the depth of the scans into the store's `points` part (and a PLY per scene into `ply_dir`), in
+    this process or, with `ray`, on Ray actors; `label_map` maps the scans' raw label ids (ScanNet's label
+    table) before they reach `gt_label`. Resumable: scenes whose points are committed are skipped."""
     start = time.perf_counter()
+    if ray is not None:
+        require_ray()
     folders = scans_in_shard(list(scans), layout, shard)
     store = Store.create(out)
     provenance: dict[str, object] = {"stage": "fuse", "tool_version": TOOL_VERSION}
     if label_map is not None:
         provenance["label_map"] = label_map.provenance()
-
-    def fuse_one(folder: Path, lock: SceneLock) -> FusedScene:
-        reader = open_scan(folder, layout)
-        reader.label_map = label_map
-        fused = fuse_scan(reader, options, on_error=on_error, progress=True)
-        write_points_part(store, reader, fused, provenance, overwrite=overwrite, lock=lock)
-        if ply_dir:
-            write_ply(Path(ply_dir) / f"{folder.name}.ply", fused.chunks[0].xyz, fused.chunks[0].rgb)
-        return fused
-
-    scenes = run_scenes(folders, store, "points", fuse_one, overwrite=overwrite, on_error=on_error, log=log)
+    stage = FuseStage(
+        store.root,
+        options,
+        provenance,
+        ply_dir=Path(ply_dir) if ply_dir else None,
+        layout=layout,
+        on_error=on_error,
+        overwrite=overwrite,
+        label_map=label_map,
+        progress=ray is None,
+    )
+    if ray is None:
+        scenes = run_scenes(folders, store, "points", stage, overwrite=overwrite, on_error=on_error, log=log)
+    else:
+        scenes = run_scenes_on_ray(
+            folders,
+            store,
+            "points",
+            stage,
+            ray,
+            overwrite=overwrite,
+            on_error=on_error,
+            layout=layout,
+            frame_stride=options.frame_stride,
+            log=log,
+        )
     return FuseSummary(scenes, time.perf_counter() - start)

@@ -28,7 +28,7 @@ def main(store_path: str, scenes: tuple[str, ...], as_json: bool) -> None:
         problems = validate_store(store, names)
         stale = store.scene_table_problem()
         if stale:
-            problems.append(f"{stale}; any liftgs-label or liftgs-fuse run on this store rebuilds it")
+            problems.append(f"{stale}; any liftgs-label or liftgs-fuse run on this store rewrites them")
         frame_table = store.frame_table()
     except StoreError as exc:
         click.echo(f"liftgs-inspect: {exc}", err=True)

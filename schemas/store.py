@@ -5,11 +5,13 @@ On disk (`STORE/`):
     scenes/<scene>/zarr.json       scene group; attrs["liftgs"] = {scene, source_layout, source_path}
     scenes/<scene>/labels/...      part written by the labeler  (layout: schemas.layout.LABELS)
     scenes/<scene>/points/...      part written by fusion        (layout: schemas.layout.POINTS)
-    manifests/scenes.parquet       scene table: derived from the scenes, rebuilt after every commit and
-                                   at the start of every run (liftgs-inspect reports a stale one)
+    manifests/scenes/<scene>.json  the scene's manifest row (counts, source) and the commit ids it was
+                                   written for; written with each commit, so a commit costs the same in a
+                                   store of any size; `Store.scene_table()` assembles the rows on read
     manifests/frames/<scene>.<part>.<commit>.parquet   frame table of one committed part (status and reason
                                    per frame); <commit> is the part's attrs["liftgs"]["commit"]
-    .staging/  .locks/             work in progress and per-scene locks; never part of the hierarchy
+    .staging/  .locks/             work in progress and per-scene lock files (schemas.locks); never
+                                   part of the hierarchy
 
 Every change is one rename (or link) of something complete, so a kill at any moment leaves the store as it
 was before or after that step, and the next writer finishes or undoes it:
@@ -26,7 +28,6 @@ the sharding codec (many chunks per file), so a scene is a handful of files rath
 from __future__ import annotations
 
 import contextlib
-import fcntl
 import glob
 import json
 import os
@@ -48,6 +49,7 @@ import zarr
 from schemas import SCHEMA_VERSION, TOOL_VERSION
 from schemas.errors import SceneLockedError, StoreError, StoreVersionError  # re-exported: the store's errors
 from schemas.layout import ATTR_KEY, PART_LAYOUTS, PARTS
+from schemas.locks import LockHeldError, exclusive_lock, file_system_problem
 from schemas.reader import SceneReader
 
 FRAME_TABLE_SCHEMA = pa.schema(
@@ -94,8 +96,12 @@ def _check_name(name: str, what: str) -> None:
         raise StoreError(f"invalid {what} name {name!r}: it {problem}")
 
 
-STORE_FOLDERS = ("scenes", ".staging", ".locks", "manifests", "manifests/frames")
+STORE_FOLDERS = ("scenes", ".staging", ".locks", "manifests", "manifests/frames", "manifests/scenes")
 _HEX32 = re.compile(r"[0-9a-f]{32}")
+# a frame table (scene, part, commit) or the temporary file of one being written (group 4)
+_MANIFEST_LEFTOVER = re.compile(
+    rf"\.?(.+)\.({'|'.join(PARTS)})\.([0-9a-f]{{32}})\.parquet(\.[0-9a-f]{{32}}\.tmp)?"
+)
 
 
 def _refuse_symlinks(root: Path) -> None:
@@ -107,6 +113,12 @@ def _refuse_symlinks(root: Path) -> None:
                 f"{root / sub}: is a symlink; a store's own folders must be real folders inside it "
                 f"(liftgs never writes or deletes through a link). Replace it with the folder it points to."
             )
+
+
+def _refuse_file_system(root: Path) -> None:
+    problem = file_system_problem(root)
+    if problem:
+        raise StoreError(problem)
 
 
 def _atomic_write_bytes(path: Path, data: bytes) -> None:
@@ -389,8 +401,9 @@ class Store:
                 f"{root}: folder exists, is not empty and is not a liftgs store (no zarr.json; it holds "
                 f"{', '.join(foreign[:5])}{' ...' if len(foreign) > 5 else ''}); choose a new or empty folder"
             )
+        _refuse_file_system(root)
         try:
-            for sub in (".staging", ".locks", "manifests/frames", "scenes"):
+            for sub in (".staging", ".locks", "manifests/frames", "manifests/scenes", "scenes"):
                 (root / sub).mkdir(parents=True, exist_ok=True)
             _refuse_symlinks(root)
             scratch = root / ".staging"
@@ -427,8 +440,9 @@ class Store:
         _refuse_symlinks(root)
         if read_only:
             return cls(root)
+        _refuse_file_system(root)
         try:
-            for sub in (".staging", ".locks", "manifests/frames"):
+            for sub in (".staging", ".locks", "manifests/frames", "manifests/scenes"):
                 (root / sub).mkdir(parents=True, exist_ok=True)
         except OSError as exc:
             raise StoreError(f"{root}: cannot open store for writing: {exc}") from exc
@@ -489,104 +503,127 @@ class Store:
                     tables.append(pq.read_table(path, schema=FRAME_TABLE_SCHEMA))
         return pa.concat_tables(tables) if tables else FRAME_TABLE_SCHEMA.empty_table()
 
+    def _scene_row_path(self, scene: str) -> Path:
+        return self.root / "manifests" / "scenes" / f"{scene}.json"
+
+    def _part_commits(self, scene: str) -> dict[str, str | None]:
+        return {part: self.part_commit(scene, part) for part in PARTS}
+
+    def _stored_scene_row(self, scene: str) -> dict[str, Any] | None:
+        """The scene's manifest row as its last commit wrote it, None when missing or written for other
+        commits (a writer killed between its commit and the row, or a store of an older liftgs)."""
+        try:
+            stored = json.loads(self._scene_row_path(scene).read_text())
+        except (OSError, json.JSONDecodeError):
+            return None
+        if not isinstance(stored, dict) or stored.get("commits") != self._part_commits(scene):
+            return None
+        row = stored.get("row")
+        return row if isinstance(row, dict) and set(row) == set(SCENE_TABLE_SCHEMA.names) else None
+
+    def _write_scene_row(self, scene: str) -> None:
+        """Under the scene's lock: write its manifest row (counts from array shapes) for its current
+        commits. One small file per scene, so a commit costs the same in a store of 10 or 10,000 scenes."""
+        stored = {"commits": self._part_commits(scene), "row": self.scene(scene).summary()}
+        _atomic_write_bytes(self._scene_row_path(scene), json.dumps(stored).encode())
+
     def scene_table(self) -> pa.Table:
-        """The scene manifest (one row per scene), as last rebuilt (see `scene_table_problem`)."""
-        path = self.root / "manifests" / "scenes.parquet"
-        if not path.exists():
-            return self._scene_rows_table()
-        return pq.read_table(path)
+        """The scene manifest, one row per committed scene (columns: SCENE_TABLE_SCHEMA), assembled from the
+        per-scene rows under manifests/scenes/; a missing or stale row is computed from the scene itself."""
+        rows = [self._stored_scene_row(name) or self.scene(name).summary() for name in self.scenes()]
+        return pa.Table.from_pylist(rows, schema=SCENE_TABLE_SCHEMA)
 
     def scene_table_problem(self) -> str | None:
-        """Why manifests/scenes.parquet does not describe the committed scenes, or None when it does."""
-        path = self.root / "manifests" / "scenes.parquet"
-        current = {row["scene"]: row for row in self._scene_rows_table().to_pylist()}
-        if not path.exists():
-            return f"{path}: missing, {len(current)} scene(s) committed" if current else None
-        try:
-            stored = {row["scene"]: row for row in pq.read_table(path).to_pylist()}
-        except (OSError, pa.ArrowException) as exc:
-            return f"{path}: unreadable: {exc}"
-        missing = sorted(set(current) - set(stored))
-        extra = sorted(set(stored) - set(current))
-        changed = sorted(n for n in set(current) & set(stored) if current[n] != stored[n])
-        if not (missing or extra or changed):
+        """Which committed scenes have no up-to-date manifest row (the scene table computes those rows on
+        every read until a writer's run rewrites them), or None when every row is current."""
+        stale = [name for name in self.scenes() if self._stored_scene_row(name) is None]
+        if not stale:
             return None
-        what = [
-            f"{label} {', '.join(names[:5])}{' ...' if len(names) > 5 else ''}"
-            for label, names in (
-                ("lacks", missing),
-                ("lists removed", extra),
-                ("is out of date for", changed),
-            )
-            if names
-        ]
-        return f"{path}: stale, it {'; '.join(what)}"
+        names = ", ".join(stale[:5]) + (" ..." if len(stale) > 5 else "")
+        return f"{self.root / 'manifests' / 'scenes'}: {len(stale)} scene row(s) missing or stale: {names}"
 
     # ---- writing ---------------------------------------------------------------------------------
     @contextlib.contextmanager
-    def lock_scene(self, scene: str) -> Iterator[SceneLock]:
-        """Exclusive, non-blocking lock on one scene (released when the process dies). The holder first
-        finishes or undoes what a killed writer of the scene left (see the module docstring)."""
+    def lock_scene(self, scene: str, leftovers: tuple[Path, ...] = ()) -> Iterator[SceneLock]:
+        """Exclusive, non-blocking lock on one scene: a lock file created with O_EXCL (schemas.locks), free
+        at once when its holder on this host dies and after `STALE_AFTER_S` when its host does. The holder
+        first finishes or undoes what a killed writer of the scene left (see the module docstring)."""
         _check_name(scene, "scene")
-        path = self.root / ".locks" / f"{scene}.lock"
-        fd = os.open(path, os.O_CREAT | os.O_RDWR, 0o644)
-        try:
+        with contextlib.ExitStack() as stack:
             try:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except BlockingIOError as exc:
+                stack.enter_context(exclusive_lock(self.root / ".locks" / f"{scene}.lock"))
+            except LockHeldError as exc:
                 raise SceneLockedError(
-                    f"{self.root}: scene {scene!r} is being written by another process"
+                    f"{self.root}: scene {scene!r} is being written by another process ({exc})"
                 ) from exc
-            self._recover_scene(scene)
+            self._recover_scene(scene, leftovers)
             yield SceneLock(self.root, scene)
-        finally:
-            os.close(fd)
 
-    def _recover_scene(self, scene: str) -> None:
+    def _recover_scene(self, scene: str, leftovers: tuple[Path, ...] = ()) -> None:
         """Under the scene's lock: put back a part that a killed `--overwrite` moved aside before its
-        replacement arrived, then delete the scene's other leftovers (staging folders, frame tables of
-        parts that were never committed). Only names the store makes are touched."""
+        replacement arrived, delete the scene's other staging folders with the frame tables written for
+        them (their commit ids are in their attributes), then `leftovers` (what `recover` found of this
+        scene in the manifests: unfinished temporary files, frame tables of commits that never happened),
+        and write the scene's manifest row if it is stale. Only names the store makes are touched, and
+        nothing here lists a folder that grows with the store, so a commit costs the same at any size."""
         staging = self.root / ".staging"
-        for old in sorted(staging.glob(f"{scene}~*~old~*")):
+        for old in sorted(staging.glob(f"{glob.escape(scene)}~*~old~*")):
             part = old.name.split("~")[1]
             target = self.scene_dir(scene) / part
             if part in PARTS and not target.exists() and (old / "zarr.json").exists():
                 os.rename(old, target)
-        for leftover in staging.glob(f"{scene}~*"):
+        for leftover in staging.glob(f"{glob.escape(scene)}~*"):
+            self._drop_frame_table_of(scene, leftover)
             shutil.rmtree(leftover, ignore_errors=True)
-        frames = self.root / "manifests" / "frames"
-        for part in PARTS:
-            keep = self.part_commit(scene, part)
-            for path in frames.glob(f"{glob.escape(scene)}.{part}.*.parquet"):
-                commit = path.name[len(scene) + len(part) + 2 : -len(".parquet")]
-                if _HEX32.fullmatch(commit) and commit != keep:
-                    path.unlink(missing_ok=True)
-        unfinished = re.compile(
-            rf"\.{re.escape(scene)}\.({'|'.join(PARTS)})\.[0-9a-f]{{32}}\.parquet\.[0-9a-f]{{32}}\.tmp"
-        )
-        for path in frames.glob(f".{glob.escape(scene)}.*.tmp"):
-            if unfinished.fullmatch(path.name):
+        for path in leftovers:
+            match = _MANIFEST_LEFTOVER.fullmatch(path.name)
+            table = (
+                match and match[1] == scene and (match[4] or match[3] != self.part_commit(scene, match[2]))
+            )
+            row = path.name.startswith(f".{scene}.json.") and path.name.endswith(".tmp")
+            if table or row:
                 path.unlink(missing_ok=True)
+        if self.scene_dir(scene).joinpath("zarr.json").exists() and self._stored_scene_row(scene) is None:
+            self._write_scene_row(scene)
+
+    def _drop_frame_table_of(self, scene: str, folder: Path) -> None:
+        """Delete the frame table written for a staged (or moved-aside) part that is not the committed one."""
+        try:
+            info = json.loads((folder / "zarr.json").read_text()).get("attributes", {}).get(ATTR_KEY, {})
+        except (OSError, json.JSONDecodeError, AttributeError):
+            return
+        part, commit = info.get("part"), info.get("commit")
+        committed = self.part_commit(scene, part) if part in PARTS else None
+        if isinstance(commit, str) and _HEX32.fullmatch(commit) and part in PARTS and commit != committed:
+            self._frame_table_path(scene, part, commit).unlink(missing_ok=True)
 
     def recover(self) -> list[str]:
         """Finish or undo what killed writers left behind, for every scene no process is writing now
         (see `lock_scene`), and delete the creation scratch of dead processes. Every run of a stage starts
-        with this; a store that is only read needs none of it. Returns the scenes it looked after."""
+        with this (it reads every scene's row, so it is the one step that grows with the store); a store
+        that is only read needs none of it. Returns the scenes it looked after."""
         staging = self.root / ".staging"
-        scenes = {p.name.split("~")[0] for p in staging.iterdir() if not p.name.startswith(".")}
-        pattern = re.compile(
-            rf"\.?(.+)\.({'|'.join(PARTS)})\.([0-9a-f]{{32}})\.parquet(\.[0-9a-f]{{32}}\.tmp)?"
-        )
+        scenes: dict[str, list[Path]] = {
+            p.name.split("~")[0]: [] for p in staging.iterdir() if not p.name.startswith(".")
+        }
         for path in (self.root / "manifests" / "frames").iterdir():
-            match = pattern.fullmatch(path.name)
+            match = _MANIFEST_LEFTOVER.fullmatch(path.name)
             if match and (match[4] or self.part_commit(match[1], match[2]) != match[3]):
-                scenes.add(match[1])
+                scenes.setdefault(match[1], []).append(path)
+        for path in (self.root / "manifests" / "scenes").iterdir():
+            if path.name.startswith(".") and path.name.endswith(".tmp") and ".json." in path.name:
+                scenes.setdefault(path.name[1:].rsplit(".json.", 1)[0], []).append(path)
+        for name in self.scenes():
+            if self._stored_scene_row(name) is None:
+                scenes.setdefault(name, [])
+        (self.root / "manifests" / "scenes.parquet").unlink(missing_ok=True)  # older liftgs's whole table
+        (self.root / ".locks" / "manifest.lock").unlink(missing_ok=True)  # ... and its lock
         looked_after = []
-        for scene in sorted(scenes):
+        for scene, leftovers in sorted(scenes.items()):
             if scene_name_problem(scene):
                 continue
             try:
-                with self.lock_scene(scene):
+                with self.lock_scene(scene, leftovers=tuple(leftovers)):
                     looked_after.append(scene)
             except SceneLockedError:
                 continue
@@ -659,42 +696,17 @@ class Store:
             aside = self.root / ".staging" / f"{scene}~{part}~old~{uuid.uuid4().hex}"
             os.rename(target, aside)
             os.rename(staging, target)
-            shutil.rmtree(aside, ignore_errors=True)
             self._frame_table_path(scene, part, old_commit).unlink(missing_ok=True)
+            shutil.rmtree(aside, ignore_errors=True)
         else:
             os.rename(staging, target)
-        self.rebuild_scene_table()
+        self._write_scene_row(scene)
 
     def _write_frame_table(self, scene: str, part: str, commit: str, rows: list[dict[str, Any]]) -> None:
         table = pa.Table.from_pylist(rows, schema=FRAME_TABLE_SCHEMA)
         sink = pa.BufferOutputStream()
         pq.write_table(table, sink)
         _atomic_write_bytes(self._frame_table_path(scene, part, commit), sink.getvalue().to_pybytes())
-
-    def _scene_rows_table(self) -> pa.Table:
-        rows = [SceneReader(self.scene_dir(name), name).summary() for name in self.scenes()]
-        return pa.Table.from_pylist(rows, schema=SCENE_TABLE_SCHEMA)
-
-    def rebuild_scene_table(self) -> None:
-        """Rewrite manifests/scenes.parquet from the committed scenes (under a store-wide lock)."""
-        fd = os.open(self.root / ".locks" / "manifest.lock", os.O_CREAT | os.O_RDWR, 0o644)
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX)
-            for leftover in (self.root / "manifests").glob(".scenes.parquet.*.tmp"):
-                leftover.unlink(missing_ok=True)  # every writer of scenes.parquet holds this lock
-            sink = pa.BufferOutputStream()
-            pq.write_table(self._scene_rows_table(), sink)
-            _atomic_write_bytes(self.root / "manifests" / "scenes.parquet", sink.getvalue().to_pybytes())
-        finally:
-            os.close(fd)
-
-    def refresh_scene_table(self) -> bool:
-        """Rebuild manifests/scenes.parquet when it is stale (a writer killed between its commit and the
-        rebuild); every run of a stage starts with this. Returns whether it was rebuilt."""
-        if self.scene_table_problem() is None:
-            return False
-        self.rebuild_scene_table()
-        return True
 
 
 def _root_info(meta_path: Path) -> Any:

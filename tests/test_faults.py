@@ -115,21 +115,23 @@ def test_a_kill_at_any_point_of_an_overwrite_loses_nothing(server, scans: Path, 
     assert not failures, "\n".join(failures)
 
 
-def test_a_kill_after_the_last_commit_leaves_a_stale_manifest_that_inspect_reports_and_a_rerun_fixes(
+def test_a_kill_after_the_last_commit_leaves_a_stale_manifest_row_that_inspect_reports_and_a_rerun_fixes(
     server, scans: Path, tmp_path: Path
 ):
     out = tmp_path / "s.zarr"
-    # killed at the second manifest rebuild: the second scene's commit rename is done, its rebuild not
-    job = ["faults", "kill_on_call", "schemas.store:Store.rebuild_scene_table", 2, *_fuse(scans, out)]
+    # killed at the second manifest row: the second scene's commit rename is done, its row not written
+    job = ["faults", "kill_on_call", "schemas.store:Store._write_scene_row", 2, *_fuse(scans, out)]
     assert server.run(job)[0] == KILLED
-    assert Store.open(out).scenes() == ["room0", "room1"]
+    store = Store.open(out)
+    assert store.scenes() == ["room0", "room1"]
+    assert [r["scene"] for r in store.scene_table().to_pylist()] == ["room0", "room1"]  # computed on read
     result = CliRunner().invoke(inspect_main, [str(out)])
     assert result.exit_code == 1, result.output
-    assert "scenes.parquet: stale, it lacks room1" in result.output
-    assert "rebuilds it" in result.output
+    assert "1 scene row(s) missing or stale: room1" in result.output
+    assert "rewrites them" in result.output
     result = CliRunner().invoke(fuse_main, [str(scans), "--out", str(out), "--window", "2"])
     assert result.exit_code == 0 and "2 already done" in result.output, result.output
-    assert "scenes.parquet was stale" in result.output
+    assert "killed runs left in 1 scene(s)" in result.output
     assert [r["scene"] for r in Store.open(out).scene_table().to_pylist()] == ["room0", "room1"]
     assert CliRunner().invoke(inspect_main, [str(out)]).exit_code == 0
 

@@ -70,6 +70,33 @@ def test_round_trip_every_array(tmp_path: Path):
     assert scenes[0]["frames"] == T and scenes[0]["points"] == 100 and scenes[0]["has_points"]
 
 
+def test_each_commit_writes_its_scene_row_and_the_table_is_assembled_on_read(tmp_path: Path):
+    """The scene table is one small file per scene, written with each commit (no store-wide rebuild); a
+    missing or stale row (a killed writer, an older liftgs) is computed on read and rewritten by recover."""
+    store = Store.create(tmp_path / "s.zarr")
+    write_labels(store, "a")
+    write_points(store, "b")
+    rows = store.root / "manifests" / "scenes"
+    assert sorted(p.name for p in rows.iterdir()) == ["a.json", "b.json"]
+    expected = store.scene_table().to_pylist()
+    assert [(r["scene"], r["has_labels"], r["has_points"]) for r in expected] == [
+        ("a", True, False),
+        ("b", False, True),
+    ]
+    assert json.loads((rows / "b.json").read_text())["commits"]["points"] == store.part_commit("b", "points")
+    write_points(store, "a")  # a second part rewrites the row for both commits
+    assert store.scene_table().to_pylist()[0]["has_points"] and store.scene_table_problem() is None
+    expected = store.scene_table().to_pylist()
+    (rows / "a.json").unlink()
+    (rows / "b.json").write_text(json.dumps({"commits": {"labels": None, "points": "0" * 32}, "row": {}}))
+    (store.root / "manifests" / "scenes.parquet").write_bytes(b"an older liftgs's whole table")
+    assert store.scene_table().to_pylist() == expected
+    assert "2 scene row(s) missing or stale: a, b" in (store.scene_table_problem() or "")
+    assert store.recover() == ["a", "b"]
+    assert store.scene_table_problem() is None and store.scene_table().to_pylist() == expected
+    assert not (store.root / "manifests" / "scenes.parquet").exists()
+
+
 def test_sharding_keeps_file_count_small(tmp_path: Path):
     store = Store.create(tmp_path / "s.zarr")
     write_labels(store, "a")
@@ -130,7 +157,7 @@ def test_second_writer_of_a_scene_is_refused(tmp_path: Path):
         out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=Path.cwd())
         assert "LOCKED" in out.stdout and "another process" in out.stdout
         with pytest.raises(SceneLockedError), store.lock_scene("a"):
-            pass  # flock is per open file description: a second lock in the same process is refused too
+            pass  # a second lock in the same process is refused too
 
 
 def _corrupt(store: Store, scene: str, array: str, data: np.ndarray | None) -> None:

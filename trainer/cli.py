@@ -90,7 +90,7 @@ def main(
             raise click.UsageError("--finetune needs --clip BUNDLE (the text tower embeds the queries)")
         config = replace(config, finetune=tune)
     try:
-        opened = [Store.open(s) for s in stores]
+        opened = [Store.open(s, read_only=True) for s in stores]
         losses = train(opened, Path(out), config, resume=resume, overwrite=overwrite)
     except (StoreError, BundleError, ValueError) as exc:
         click.echo(f"liftgs-train: {exc}", err=True)

@@ -7,6 +7,7 @@ import sys
 
 import click
 
+from labeler.cli_options import ray_options, ray_options_from
 from labeler.driver import SceneFailedError, SceneWriteError
 from labeler.fusion.fuse import FuseOptions
 from labeler.jobs import fuse_scenes
@@ -76,6 +77,7 @@ from schemas.store import StoreError
     show_default=True,
     help="The --label-map column gt_label takes (nyu40id: the ScanNet20 benchmark's ids).",
 )
+@ray_options(gpus=False)
 def main(
     scans: tuple[str, ...],
     out: str,
@@ -93,6 +95,10 @@ def main(
     overwrite: bool,
     label_map_path: str | None,
     label_column: str,
+    ray_address: str | None,
+    ray_actors: int,
+    ray_cpus: float,
+    ray_retries: int,
 ) -> None:
     """Fuse the depth of SCANS (scan folders, or folders of them) into 5 cm point chunks in STORE.
 
@@ -114,6 +120,7 @@ def main(
     )
     try:
         label_map = read_label_map(label_map_path, label_column) if label_map_path else None
+        ray = ray_options_from(ray_address, ray_actors, ray_cpus, ray_retries)
         summary = fuse_scenes(
             list(scans),
             out,
@@ -124,6 +131,7 @@ def main(
             on_error=on_error,  # type: ignore[arg-type]
             overwrite=overwrite,
             label_map=label_map,
+            ray=ray,
             log=functools.partial(click.echo, err=True),
         )
     except (ValueError, ScanError, StoreError) as exc:  # LabelMapError is a ValueError

@@ -1,0 +1,82 @@
+"""The `--ray` options that liftgs-label and liftgs-fuse share (click decorators, and their RayOptions)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import click
+
+from labeler.ray_runner import RayOptions
+
+JOIN_OR_LOCAL = "local-or-running"  # `--ray` without an address
+
+
+def ray_options(*, gpus: bool) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
+    """Add --ray [ADDRESS], --ray-actors, --ray-cpus, --ray-retries (and --ray-gpus when `gpus`)."""
+
+    def decorate(command: Callable[..., Any]) -> Callable[..., Any]:
+        options = [
+            click.option(
+                "--ray",
+                "ray_address",
+                is_flag=False,
+                flag_value=JOIN_OR_LOCAL,
+                default=None,
+                metavar="[ADDRESS]",
+                help="Run the scenes as Ray actors: alone, on the cluster this machine runs (`ray start`) or "
+                "else a local one; 'auto' requires a running cluster; or a cluster address (head:6379, "
+                "ray://head:10001). Needs the [ray] extra.",
+            ),
+            click.option(
+                "--ray-actors",
+                type=click.IntRange(min=0),
+                default=0,
+                show_default=True,
+                help="Worker actors (0: as many as the cluster's CPUs/GPUs hold).",
+            ),
+            click.option(
+                "--ray-cpus",
+                type=click.FloatRange(min=0),
+                default=1.0,
+                show_default=True,
+                help="CPUs per actor (fractions allowed).",
+            ),
+            click.option(
+                "--ray-retries",
+                type=click.IntRange(min=0),
+                default=2,
+                show_default=True,
+                help="Further tries of a scene whose worker died or failed.",
+            ),
+        ]
+        if gpus:
+            options.append(
+                click.option(
+                    "--ray-gpus",
+                    type=click.FloatRange(min=0),
+                    default=0.0,
+                    show_default=True,
+                    help="GPUs per actor (0.5: two actors share a GPU); > 0 uses the CUDA provider.",
+                )
+            )
+        for option in reversed(options):
+            command = option(command)
+        return command
+
+    return decorate
+
+
+def ray_options_from(
+    ray_address: str | None, ray_actors: int, ray_cpus: float, ray_retries: int, ray_gpus: float = 0.0
+) -> RayOptions | None:
+    """The RayOptions the --ray options ask for; None without --ray (ValueError for impossible shares)."""
+    if ray_address is None:
+        return None
+    return RayOptions(
+        address=None if ray_address == JOIN_OR_LOCAL else ray_address,
+        actors=ray_actors,
+        num_cpus=ray_cpus,
+        num_gpus=ray_gpus,
+        max_retries=ray_retries,
+    )
