@@ -47,9 +47,9 @@ def test_a_live_holder_in_another_process_keeps_the_lock_and_its_death_frees_it(
     path = tmp_path / "scene.lock"
     proc = _holder_process(path)
     try:
-        with pytest.raises(LockHeldError, match=f"pid {proc.pid} on {socket.gethostname()}"):
-            with exclusive_lock(path):
-                pass
+        held = pytest.raises(LockHeldError, match=f"pid {proc.pid} on {socket.gethostname()}")
+        with held, exclusive_lock(path):
+            pass
         assert stale_reason(path) is None
     finally:
         proc.send_signal(signal.SIGKILL)
@@ -63,17 +63,15 @@ def test_a_live_holder_in_another_process_keeps_the_lock_and_its_death_frees_it(
 
 def test_a_second_lock_in_the_same_process_is_refused(tmp_path: Path):
     path = tmp_path / "scene.lock"
-    with exclusive_lock(path), pytest.raises(LockHeldError):
-        with exclusive_lock(path):
-            pass
+    with exclusive_lock(path), pytest.raises(LockHeldError), exclusive_lock(path):
+        pass
 
 
 def test_a_lock_of_another_host_is_held_until_its_heartbeat_is_older_than_the_limit(tmp_path: Path):
     path = tmp_path / "scene.lock"
     _fake_lock(path, "some-other-node", 1)
-    with pytest.raises(LockHeldError, match="pid 1 on some-other-node"):
-        with exclusive_lock(path):
-            pass
+    with pytest.raises(LockHeldError, match="pid 1 on some-other-node"), exclusive_lock(path):
+        pass
     _fake_lock(path, "some-other-node", 1, age_s=300)
     assert "has not refreshed it for 3" in (stale_reason(path) or "")
     with exclusive_lock(path, stale_after=120):
@@ -144,9 +142,9 @@ def test_store_scene_lock_names_the_holder_and_is_free_after_a_kill(tmp_path: Pa
     store = Store.create(tmp_path / "s.zarr")
     proc = _holder_process(store.root / ".locks" / "a.lock")
     try:
-        with pytest.raises(SceneLockedError, match=f"scene 'a' is being written .*pid {proc.pid}"):
-            with store.lock_scene("a"):
-                pass
+        held = pytest.raises(SceneLockedError, match=f"scene 'a' is being written .*pid {proc.pid}")
+        with held, store.lock_scene("a"):
+            pass
     finally:
         proc.kill()
         proc.wait()
@@ -173,6 +171,6 @@ def test_object_storage_mounts_are_refused_and_posix_ones_accepted(tmp_path: Pat
     problem = file_system_problem(Path("/mnt/bucket/store.zarr"), MOUNTS)
     assert problem and "fuse.s3fs" in problem and "atomic rename" in problem
     monkeypatch.setattr("schemas.store.file_system_problem", lambda path: f"{path}: on fuse.s3fs")
-    with pytest.raises(StoreError, match="fuse.s3fs"):
+    with pytest.raises(StoreError, match=r"fuse\.s3fs"):
         Store.create(tmp_path / "s.zarr")
     assert not (tmp_path / "s.zarr").exists()  # refused before anything is written
