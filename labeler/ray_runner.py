@@ -74,7 +74,13 @@ class RayOptions:
             raise ValueError("--ray-cpus, --ray-gpus, --ray-actors and --ray-retries cannot be negative")
 
     def providers(self, requested: str) -> str:
-        """The onnxruntime providers the labeling actors use: CUDA when they have a GPU share."""
+        """The onnxruntime providers the labeling actors use: CUDA when they have a GPU share. CUDA without
+        one is an error: Ray hides the GPUs from actors that did not ask for a share."""
+        if requested == "cuda" and self.num_gpus <= 0:
+            raise ValueError(
+                "--providers cuda with --ray needs a GPU share per actor (--ray-gpus 1, or 0.5 for two "
+                "actors per GPU): Ray hides the GPUs from actors that did not ask for one"
+            )
         return "cuda" if self.num_gpus > 0 else requested
 
     def threads_per_actor(self) -> int:
@@ -113,11 +119,6 @@ class SceneWorker(Generic[T]):
         return _run_scene(
             Path(folder), self.store, self.part, self.stage, overwrite=self.overwrite, on_error=self.on_error
         )
-
-    def pid(self) -> int:
-        import os
-
-        return os.getpid()
 
 
 @dataclass

@@ -14,7 +14,10 @@ heartbeat thread). A lock file is stale, and is broken by the next process that 
   after `stale_after`.
 
 Breaking renames the stale file to a unique name first (of two breakers, one rename wins) and re-checks
-that what it moved is still stale, so a lock taken in between is put back rather than lost.
+that what it moved is still stale, so a lock taken in between is put back rather than lost. (Should a
+fourth process take the lock in the instant before the put-back, two holders would write the scene; each
+still commits a complete part by one rename, so the store stays valid. One driver handing out scenes
+never makes four processes race for one scene.)
 """
 
 from __future__ import annotations

@@ -197,6 +197,8 @@ def test_ray_options_size_the_actors_to_the_cluster_and_the_flag_takes_an_option
     assert (
         RayOptions(num_cpus=0.5).threads_per_actor() == 1 and RayOptions(num_cpus=3).threads_per_actor() == 3
     )
+    with pytest.raises(ValueError, match="needs a GPU share per actor"):
+        RayOptions().providers("cuda")
     with pytest.raises(ValueError, match="needs some CPU or GPU"):
         RayOptions(num_cpus=0, num_gpus=0)
     assert ray_options_from(None, 0, 1.0, 2) is None
