@@ -32,8 +32,9 @@ class SceneFailedError(Exception):
 @dataclass
 class DriverSummary(Generic[T]):
     """What a stage did over its scenes: the per-scene results of those it ran, the scenes already
-    committed (skipped), those another process was writing (skipped) and the scans that could not be read
-    (skipped under on_error="skip": (scene, reason))."""
+    committed (skipped), those another process was writing (skipped), the scans that could not be read
+    (skipped under on_error="skip": (scene, reason)) and, on Ray, the scenes given up after their retries
+    (scene, reason)."""
 
     done: list[T] = field(default_factory=list)
     already: int = 0

@@ -77,6 +77,10 @@ class LabelStage:
     def __getstate__(self) -> dict[str, object]:
         return {**self.__dict__, "_models": None}  # sessions do not travel; each process opens its own
 
+    def use_models(self, sam: SamBundle, clip: ClipImageTower) -> None:
+        """Label with sessions this process opened already (a plain run validated the bundles with them)."""
+        self._models = (sam, clip)
+
     def models(self) -> tuple[SamBundle, ClipImageTower]:
         if self._models is None:
             self._models = (
@@ -159,7 +163,7 @@ def label_scenes(
         overwrite=overwrite,
     )
     if ray is None:
-        stage._models = (sam, clip)
+        stage.use_models(sam, clip)
         scenes = run_scenes(folders, store, "labels", stage, overwrite=overwrite, on_error=on_error, log=log)
     else:
         del sam, clip
