@@ -118,8 +118,8 @@ def main(
             click.echo(f"liftgs-eval: {exc}", err=True)
             sys.exit(2)
         _print(task, result, start, out)
-        if task == "instseg" and result["class_set"] != "ScanNet20":
-            click.echo(f"note: classes {result['class_set']}, not the benchmark's ScanNet20 class set")
+        if task == "instseg" and result["class_set"] not in ("ScanNet20", "ScanNet200"):
+            click.echo(f"note: classes {result['class_set']}, not a benchmark's class set (ScanNet20/200)")
         return
     if not (ckpt and clip_dir and store):
         raise click.UsageError("--ckpt, --clip and --store are required (unless --pred and --gt)")

@@ -26,8 +26,16 @@ from evaluation.scannet_gt import axis_alignment
 from evaluation.score_files import score_instseg_files, score_refer_files
 from inference.cleanup import COMPONENT_RADIUS
 from inference.query import load_model
-from schemas.categories import ROOM_SURFACES, SCANNET20, find_categories, load_categories, load_class_splits
-from schemas.scannet_labels import read_label_map
+from schemas.categories import (
+    ROOM_SURFACES,
+    SCANNET20,
+    class_set_name,
+    find_categories,
+    label_column_for,
+    load_categories,
+    load_class_splits,
+)
+from schemas.scannet_labels import DEFAULT_COLUMN, read_label_map
 from schemas.store import Store
 from trainer.devices import resolve_device
 from trainer.text_tower import ClipTextTower
@@ -76,6 +84,26 @@ def benchmark_categories(store: Store, scenes: list[str]) -> dict[int, str] | No
     return SCANNET20 if columns == {"nyu40id"} else None
 
 
+def _check_label_column(store: Store, scenes: list[str], categories: str | None) -> None:
+    """A class file whose ids live in one label-table column (ScanNet200's: raw ids) needs points whose
+    gt_label fusion mapped to that column (liftgs-fuse --label-map ... --label-column id)."""
+    wanted = label_column_for(categories)
+    if wanted is None:
+        return
+    wrong = [
+        name
+        for name in scenes
+        if store.scene(name).part_attrs("points").get("provenance", {}).get("label_map", {}).get("column")
+        != wanted
+    ]
+    if wrong:
+        raise EvalDataError(
+            f"{categories}: its class ids are the label table's {wanted!r} column, but the points of "
+            f"{', '.join(wrong[:5])} were not fused with it; fuse again with --label-map "
+            f"scannetv2-labels.combined.tsv --label-column {wanted} --overwrite"
+        )
+
+
 def class_ids(table: dict[int, str], classes: list[str] | None) -> list[int]:
     """The label ids to score: the named classes, or every category but the room surfaces."""
     if not classes:
@@ -112,11 +140,15 @@ def score_files(
     if classes:
         ids = class_ids(table, classes)
         table = {i: table[i] for i in ids}
-    class_set = "ScanNet20" if table == SCANNET20 else ",".join(table[i] for i in sorted(table))
+    benchmark = None if classes else class_set_name(categories)
+    class_set = benchmark or (
+        "ScanNet20" if table == SCANNET20 else ",".join(table[i] for i in sorted(table))
+    )
     result = {"task": "instseg", "pred": str(pred_dir), "gt": str(gt_dir), "class_set": class_set}
-    labels = read_label_map(label_map) if label_map else None
+    column = label_column_for(categories) or DEFAULT_COLUMN  # ScanNet200's ids are the raw category ids
+    labels = read_label_map(label_map, column) if label_map else None
     result |= score_instseg_files(Path(pred_dir), Path(gt_dir), table, labels)
-    splits = load_class_splits(categories) if categories else {}
+    splits = load_class_splits(categories) if categories and not classes else {}
     if splits:
         result["splits"] = summarize_splits(result, splits)
     return _written(result, out)
@@ -168,9 +200,13 @@ def evaluate(
     if task == "instseg":
         table = benchmark_categories(opened, names) if categories is None else None
         table = table or find_categories(opened, names, categories)
+        _check_label_column(opened, names, categories)
         ids = class_ids(table, classes)
         mesh_dir = Path(meshes) if meshes else None
         result = evaluate_instseg(model, clip, opened, names, table, ids, out_dir, mesh_dir, component_radius)
+        splits = load_class_splits(categories) if categories and not classes else {}
+        if splits:
+            result["splits"] = summarize_splits(result, splits)
     elif task == "refer":
         if refer is None:
             raise EvalDataError("--task refer needs --refer FILE (ScanRefer-style JSON)")

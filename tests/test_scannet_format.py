@@ -165,7 +165,7 @@ def test_liftgs_eval_scores_any_methods_files_over_the_benchmark_classes(tmp_pat
     assert scored["classes"]["chair"]["AP50"] == pytest.approx(in_memory[0, 0]) and in_memory[0, 0] < 1.0
     assert scored["classes"]["sofa"]["AP50"] == 0.0 and scored["classes"]["bed"]["AP50"] is None
     result = CliRunner().invoke(eval_main, [*args, "--classes", "chair", "--out", str(tmp_path / "b")])
-    assert result.exit_code == 0 and "not the benchmark's ScanNet20 class set" in result.output, result.output
+    assert result.exit_code == 0 and "not a benchmark's class set" in result.output, result.output
     assert json.loads((tmp_path / "b" / "instseg.json").read_text())["classes"]["chair"]["AP50"] == 1.0
     # a class table with splits (ScanNet200's head / common / tail, as the user's file gives them)
     table = tmp_path / "classes.json"
@@ -186,6 +186,80 @@ def test_liftgs_eval_scores_any_methods_files_over_the_benchmark_classes(tmp_pat
     write_predictions(tmp_path / "pred", "scene0001_00", predictions)
     result = CliRunner().invoke(eval_main, [*args, "--out", str(tmp_path / "c")])
     assert result.exit_code == 2 and "no ground truth for scene0001_00" in result.output, result.output
+
+
+# The ScanNet200 benchmark's constant files in their real layout (BenchmarkScripts/ScanNet200/), with a few
+# made-up classes: ids are raw category ids; VALID_PANOPTIC_IDS are left out of the instance task.
+CONSTANTS = """### constants ###
+VALID_CLASS_IDS_20 = (1, 5)
+VALID_CLASS_IDS_200 = (
+1, 2, 7, 31)
+
+CLASS_LABELS_200 = (
+'wall', 'office chair', 'couch',
+'lamp')
+SCANNET_COLOR_MAP_200 = {0: (0., 0., 0.), 1: (174., 199., 232.)}
+VALID_PANOPTIC_IDS = (1, 3)
+"""
+SPLITS = """HEAD_CATS_SCANNET_200 = ['office chair', 'wall']
+COMMON_CATS_SCANNET_200 = ["couch"]
+TAIL_CATS_SCANNET_200 = ["lamp"]
+"""
+
+
+def test_the_benchmarks_own_scannet200_files_give_its_class_set_and_splits_without_running_them(
+    tmp_path: Path,
+):
+    """`--categories scannet200_constants.py` (the user's copy of the benchmark script) is parsed, never
+    executed: classes by raw category id less wall/floor, the head/common/tail split from
+    scannet200_splits.py beside it, and GT labels mapped with the label table's raw `id` column."""
+    from evaluation.cli import main as eval_main
+    from schemas.categories import CategoryError, load_categories, load_class_splits
+
+    bench = tmp_path / "ScanNet200"
+    bench.mkdir()
+    (bench / "scannet200_constants.py").write_text(CONSTANTS)
+    assert load_categories(bench / "scannet200_constants.py") == {2: "office chair", 7: "couch", 31: "lamp"}
+    assert load_class_splits(bench / "scannet200_constants.py") == {}  # no splits file yet
+    (bench / "scannet200_splits.py").write_text(SPLITS)
+    assert load_class_splits(bench / "scannet200_constants.py") == {
+        "head": ["office chair", "wall"],
+        "common": ["couch"],
+        "tail": ["lamp"],
+    }
+    evil = tmp_path / "evil" / "scannet200_constants.py"
+    evil.parent.mkdir()
+    marker = tmp_path / "ran"
+    evil.write_text(f"import pathlib\npathlib.Path({str(marker)!r}).touch()\nVALID_CLASS_IDS_200 = (1,)\n")
+    with pytest.raises(CategoryError, match="missing CLASS_LABELS_200"):
+        load_categories(evil)
+    evil.write_text("VALID_CLASS_IDS_200 = tuple(range(3))\nCLASS_LABELS_200 = ('a', 'b', 'c')\n")
+    with pytest.raises(CategoryError, match="not a literal"):
+        load_categories(evil)
+    assert not marker.exists()
+    # scored with raw ids: vertices labelled 2 * 1000 + k (an office chair) and 7 * 1000 + k (a couch)
+    gt = _gt_file(tmp_path / "gt" / "scene0000_00.txt", [(2, 200), (7, 200)], void=100)
+    on = lambda lo, hi: np.isin(np.arange(len(gt)), np.arange(lo, hi))  # noqa: E731
+    write_predictions(tmp_path / "pred", "scene0000_00", [InstancePrediction(on(0, 200), 2, 0.9)])
+    args = ["--task", "instseg", "--pred", str(tmp_path / "pred"), "--gt", str(tmp_path / "gt")]
+    result = CliRunner().invoke(
+        eval_main,
+        [*args, "--categories", str(bench / "scannet200_constants.py"), "--out", str(tmp_path / "o")],
+    )
+    assert result.exit_code == 0, result.output
+    assert "not a benchmark's class set" not in result.output and "mean head" in result.output
+    scored = json.loads((tmp_path / "o" / "instseg.json").read_text())
+    assert scored["class_set"] == "ScanNet200"
+    assert scored["classes"]["office chair"]["AP50"] == 1.0 and scored["classes"]["couch"]["AP50"] == 0.0
+    assert scored["classes"]["lamp"]["AP50"] is None and "wall" not in scored["classes"]
+    assert scored["splits"]["head"]["AP50"] == 1.0 and scored["splits"]["common"]["AP50"] == 0.0
+    # GT from annotation files (--label-map) is mapped to the raw ids ScanNet200 counts in, not nyu40 ids
+    from schemas.categories import label_column_for
+    from schemas.scannet_labels import read_label_map
+
+    (tmp_path / "labels.tsv").write_text(TSV)
+    column = label_column_for(bench / "scannet200_constants.py")
+    assert read_label_map(tmp_path / "labels.tsv", column).by_name == {"office chair": 2, "couch": 7}
 
 
 TSV = (
