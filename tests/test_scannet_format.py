@@ -365,3 +365,19 @@ def test_liftgs_eval_scores_scanrefer_boxes_in_the_axis_aligned_frame(tmp_path: 
     assert scored["missing"] == 1 and scored["overall"]["count"] == 3
     assert scored["overall"]["Acc@0.5"] == pytest.approx(1 / 3)  # only the box given in the aligned frame
     assert scored["unique"]["count"] == 3  # each object is the only described one of its class
+
+
+def test_scannet200_classes_over_a_store_need_points_fused_with_raw_ids(tmp_path: Path):
+    from store_fixtures import write_points
+
+    from evaluation.evaluate import _check_label_column
+    from evaluation.run import EvalDataError
+    from schemas.store import Store
+
+    constants = tmp_path / "scannet200_constants.py"
+    constants.write_text(CONSTANTS)
+    store = Store.create(tmp_path / "s.zarr")
+    write_points(store, "scene0000_00")  # fused without --label-map
+    with pytest.raises(EvalDataError, match="--label-column id"):
+        _check_label_column(store, ["scene0000_00"], str(constants))
+    _check_label_column(store, ["scene0000_00"], None)  # other class files: nothing to check
