@@ -207,3 +207,39 @@ def test_ray_options_size_the_actors_to_the_cluster_and_the_flag_takes_an_option
     assert ray_options_from("ray://head:10001", 3, 0.5, 1, 0.25) == RayOptions(
         "ray://head:10001", 3, 0.5, 0.25, 1
     )
+
+
+def test_a_label_stage_opens_its_sessions_once_and_does_not_ship_them(
+    scans, stub_bundles, tmp_path, monkeypatch
+):
+    """What each Ray actor holds: a pickled LabelStage arrives without sessions and opens them on its
+    first scene, then keeps them for every further scene."""
+    import pickle
+
+    import labeler.jobs as jobs
+    from labeler.config import load_label_config
+
+    opened: list[str] = []
+    real = jobs.SamBundle
+
+    def counting(*args, **kwargs):
+        opened.append("sam")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(jobs, "SamBundle", counting)
+    store = Store.create(tmp_path / "s.zarr")
+    stage = jobs.LabelStage(
+        store.root,
+        stub_bundles["sam-batched"],
+        stub_bundles["clip"],
+        load_label_config(None, ("amg.points_per_side=4", "min_segment_pixels=10")),
+        {"providers": "cpu"},
+        progress=False,
+    )
+    stage.models()
+    shipped = pickle.loads(pickle.dumps(stage))
+    assert shipped._models is None and opened == ["sam"]
+    for name in ("room0", "room2"):
+        with store.lock_scene(name) as lock:
+            shipped(scans / name, lock)
+    assert opened == ["sam", "sam"] and store.scenes() == ["room0", "room2"]
