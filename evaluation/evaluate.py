@@ -77,11 +77,13 @@ def evaluate_instseg(
 def benchmark_categories(store: Store, scenes: list[str]) -> dict[int, str] | None:
     """ScanNet20's classes when the scenes' labels were mapped to nyu40 ids (liftgs-fuse --label-map),
     as the benchmark scores them; None otherwise."""
-    columns = {
-        store.scene(name).part_attrs("points").get("provenance", {}).get("label_map", {}).get("column")
-        for name in scenes
-    }
-    return SCANNET20 if columns == {"nyu40id"} else None
+    return SCANNET20 if {_fused_label_column(store, name) for name in scenes} == {"nyu40id"} else None
+
+
+def _fused_label_column(store: Store, scene: str) -> str | None:
+    """The label-table column fusion mapped the scene's gt_label to (liftgs-fuse --label-column), None
+    when its labels were not mapped."""
+    return store.scene(scene).part_attrs("points").get("provenance", {}).get("label_map", {}).get("column")
 
 
 def _check_label_column(store: Store, scenes: list[str], categories: str | None) -> None:
@@ -90,18 +92,22 @@ def _check_label_column(store: Store, scenes: list[str], categories: str | None)
     wanted = label_column_for(categories)
     if wanted is None:
         return
-    wrong = [
-        name
-        for name in scenes
-        if store.scene(name).part_attrs("points").get("provenance", {}).get("label_map", {}).get("column")
-        != wanted
-    ]
+    wrong = [name for name in scenes if _fused_label_column(store, name) != wanted]
     if wrong:
         raise EvalDataError(
             f"{categories}: its class ids are the label table's {wanted!r} column, but the points of "
             f"{', '.join(wrong[:5])} were not fused with it; fuse again with --label-map "
             f"scannetv2-labels.combined.tsv --label-column {wanted} --overwrite"
         )
+
+
+def _with_splits(result: dict[str, Any], categories: str | None, classes: list[str] | None) -> dict[str, Any]:
+    """`result` with the means per split of the categories file (ScanNet200's head / common / tail), when
+    it has splits and the whole class set was scored (not a --classes subset)."""
+    splits = load_class_splits(categories) if categories and not classes else {}
+    if splits:
+        result["splits"] = summarize_splits(result, splits)
+    return result
 
 
 def class_ids(table: dict[int, str], classes: list[str] | None) -> list[int]:
@@ -148,10 +154,7 @@ def score_files(
     column = label_column_for(categories) or DEFAULT_COLUMN  # ScanNet200's ids are the raw category ids
     labels = read_label_map(label_map, column) if label_map else None
     result |= score_instseg_files(Path(pred_dir), Path(gt_dir), table, labels)
-    splits = load_class_splits(categories) if categories and not classes else {}
-    if splits:
-        result["splits"] = summarize_splits(result, splits)
-    return _written(result, out)
+    return _written(_with_splits(result, categories, classes), out)
 
 
 def score_refer(
@@ -204,9 +207,7 @@ def evaluate(
         ids = class_ids(table, classes)
         mesh_dir = Path(meshes) if meshes else None
         result = evaluate_instseg(model, clip, opened, names, table, ids, out_dir, mesh_dir, component_radius)
-        splits = load_class_splits(categories) if categories and not classes else {}
-        if splits:
-            result["splits"] = summarize_splits(result, splits)
+        result = _with_splits(result, categories, classes)
     elif task == "refer":
         if refer is None:
             raise EvalDataError("--task refer needs --refer FILE (ScanRefer-style JSON)")

@@ -12,55 +12,40 @@ from labeler.ray_runner import RayOptions
 JOIN_OR_LOCAL = "local-or-running"  # `--ray` without an address
 
 
+# the settings after --ray: flag, click type, default, help
+RAY_SETTINGS = (
+    ("--ray-actors", click.IntRange(min=0), 0, "Worker actors (0: as many as the cluster's CPUs/GPUs hold)."),
+    ("--ray-cpus", click.FloatRange(min=0), 1.0, "CPUs per actor (fractions allowed)."),
+    ("--ray-retries", click.IntRange(min=0), 2, "Further tries of a scene whose worker died or failed."),
+)
+RAY_GPUS = (
+    "--ray-gpus",
+    click.FloatRange(min=0),
+    0.0,
+    "GPUs per actor (0.5: two actors share a GPU); > 0 uses the CUDA provider.",
+)
+
+
 def ray_options(*, gpus: bool) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
     """Add --ray [ADDRESS], --ray-actors, --ray-cpus, --ray-retries (and --ray-gpus when `gpus`)."""
+    address = click.option(
+        "--ray",
+        "ray_address",
+        is_flag=False,
+        flag_value=JOIN_OR_LOCAL,
+        default=None,
+        metavar="[ADDRESS]",
+        help="Run the scenes as Ray actors: alone, on the cluster this machine runs (`ray start`) or "
+        "else a local one; 'auto' requires a running cluster; or a cluster address (head:6379, "
+        "ray://head:10001). Needs the [ray] extra.",
+    )
+    settings = [
+        click.option(flag, type=kind, default=default, show_default=True, help=text)
+        for flag, kind, default, text in (*RAY_SETTINGS, *([RAY_GPUS] if gpus else []))
+    ]
 
     def decorate(command: Callable[..., Any]) -> Callable[..., Any]:
-        options = [
-            click.option(
-                "--ray",
-                "ray_address",
-                is_flag=False,
-                flag_value=JOIN_OR_LOCAL,
-                default=None,
-                metavar="[ADDRESS]",
-                help="Run the scenes as Ray actors: alone, on the cluster this machine runs (`ray start`) or "
-                "else a local one; 'auto' requires a running cluster; or a cluster address (head:6379, "
-                "ray://head:10001). Needs the [ray] extra.",
-            ),
-            click.option(
-                "--ray-actors",
-                type=click.IntRange(min=0),
-                default=0,
-                show_default=True,
-                help="Worker actors (0: as many as the cluster's CPUs/GPUs hold).",
-            ),
-            click.option(
-                "--ray-cpus",
-                type=click.FloatRange(min=0),
-                default=1.0,
-                show_default=True,
-                help="CPUs per actor (fractions allowed).",
-            ),
-            click.option(
-                "--ray-retries",
-                type=click.IntRange(min=0),
-                default=2,
-                show_default=True,
-                help="Further tries of a scene whose worker died or failed.",
-            ),
-        ]
-        if gpus:
-            options.append(
-                click.option(
-                    "--ray-gpus",
-                    type=click.FloatRange(min=0),
-                    default=0.0,
-                    show_default=True,
-                    help="GPUs per actor (0.5: two actors share a GPU); > 0 uses the CUDA provider.",
-                )
-            )
-        for option in reversed(options):
+        for option in reversed([address, *settings]):
             command = option(command)
         return command
 

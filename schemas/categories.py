@@ -59,27 +59,29 @@ def is_benchmark_constants(path: str | Path) -> bool:
     return Path(path).suffix == ".py"
 
 
-def _python_constants(path: Path, names: tuple[str, ...], required: bool = True) -> dict[str, object]:
-    """The literal values assigned to `names` at the top level of a Python file, parsed with `ast` and
-    `ast.literal_eval` (the file is never imported or executed: it is as untrusted as any other input)."""
+def _python_literals(
+    path: Path, names: tuple[str, ...], expected: str, optional: tuple[str, ...] = ()
+) -> dict[str, object]:
+    """The literal values assigned to `names` (and `optional`, when there) at the top level of a Python
+    file, parsed with `ast` and `ast.literal_eval` (the file is never imported or executed: it is as
+    untrusted as any other input). `expected` says which file it should be, for the error."""
     try:
         tree = ast.parse(path.read_text(), filename=str(path))
     except (OSError, SyntaxError, ValueError) as exc:
-        raise CategoryError(f"{path}: cannot read it as the benchmark's Python constants: {exc}") from None
+        raise CategoryError(f"{path}: cannot read it as {expected}: {exc}") from None
     found: dict[str, object] = {}
     for node in tree.body:
         if isinstance(node, ast.Assign) and len(node.targets) == 1 and isinstance(node.targets[0], ast.Name):
             name = node.targets[0].id
-            if name in names:
+            if name in names or name in optional:
                 try:
                     found[name] = ast.literal_eval(node.value)
                 except ValueError:
                     raise CategoryError(f"{path}: {name} is not a literal (a tuple or list)") from None
     missing = [n for n in names if n not in found]
-    if required and missing:
+    if missing:
         raise CategoryError(
-            f"{path}: expected the ScanNet200 benchmark's constants {', '.join(names)} "
-            f"(BenchmarkScripts/ScanNet200/scannet200_constants.py); missing {', '.join(missing)}"
+            f"{path}: expected {expected} with {', '.join(names)}; missing {', '.join(missing)}"
         )
     return found
 
@@ -87,15 +89,22 @@ def _python_constants(path: Path, names: tuple[str, ...], required: bool = True)
 def _scannet200_categories(path: Path) -> dict[int, str]:
     """{raw category id: name} of the ScanNet200 instance classes: VALID_CLASS_IDS_200 with
     CLASS_LABELS_200, less the non-object ids (VALID_PANOPTIC_IDS: wall, floor) the instance task skips."""
-    values = _python_constants(path, (SCANNET200_IDS, SCANNET200_NAMES))
+    values = _python_literals(
+        path,
+        (SCANNET200_IDS, SCANNET200_NAMES),
+        "the ScanNet200 benchmark's constants (BenchmarkScripts/ScanNet200/scannet200_constants.py)",
+        optional=(SCANNET200_NON_OBJECTS,),
+    )
     ids, names = values[SCANNET200_IDS], values[SCANNET200_NAMES]
-    if not isinstance(ids, tuple | list) or not isinstance(names, tuple | list) or len(ids) != len(names):
+    skip = values.get(SCANNET200_NON_OBJECTS, ())
+    if not all(isinstance(v, tuple | list) for v in (ids, names, skip)) or len(ids) != len(names):  # type: ignore[arg-type]
         raise CategoryError(
-            f"{path}: {SCANNET200_IDS} and {SCANNET200_NAMES} must be sequences of one length"
+            f"{path}: {SCANNET200_IDS} and {SCANNET200_NAMES} must be sequences of one length, "
+            f"{SCANNET200_NON_OBJECTS} a sequence"
         )
-    skip = _python_constants(path, (SCANNET200_NON_OBJECTS,), required=False).get(SCANNET200_NON_OBJECTS, ())
     try:
-        return {int(i): str(n) for i, n in zip(ids, names, strict=True) if int(i) not in set(skip)}  # type: ignore[arg-type]
+        non_objects = {int(i) for i in skip}  # type: ignore[attr-defined]
+        return {int(i): str(n) for i, n in zip(ids, names, strict=True) if int(i) not in non_objects}  # type: ignore[call-overload]
     except (TypeError, ValueError):
         raise CategoryError(f"{path}: {SCANNET200_IDS} must hold integers") from None
 
@@ -121,7 +130,11 @@ def load_class_splits(path: str | Path) -> dict[str, list[str]]:
         splits_file = Path(path).with_name(SCANNET200_SPLITS_FILE)
         if not splits_file.is_file():
             return {}
-        found = _python_constants(splits_file, tuple(SCANNET200_SPLITS.values()))
+        found = _python_literals(
+            splits_file,
+            tuple(SCANNET200_SPLITS.values()),
+            "the ScanNet200 benchmark's split (BenchmarkScripts/ScanNet200/scannet200_splits.py)",
+        )
         return {split: [str(n) for n in found[name]] for split, name in SCANNET200_SPLITS.items()}  # type: ignore[attr-defined]
     try:
         splits = json.loads(Path(path).read_text()).get("splits", {})
