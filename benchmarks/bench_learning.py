@@ -9,7 +9,8 @@ ground truth labeled by the stub SAM/CLIP bundles:
 
 Every run is trained to a plateau, not a fixed step count: every --eval-every steps the model is scored on
 --val-rooms validation rooms (zero-shot mask IoU for pretraining, mAP + Acc@0.25 for fine-tuning), the
-best step is kept, and training stops after --patience scores without improvement (or at the step cap).
+best step is kept, and training stops after --patience scores without improvement, at the step cap, or
+before a piece would end past --pretrain-minutes of wall clock (pretraining only; scoring counts).
 Every cell is mean ± std over --seeds seeds (model initialisation, data order, augmentation). Rooms
 vary per seed of the generator: layout, sizes, colours drawn from the palette, 3 to 10 objects of 6
 categories in 12 colours. Rooms are fused into whole-room chunks (`--window W` adds W-frame window chunks, the
@@ -55,12 +56,12 @@ from labeler.synth.room import CATEGORIES  # noqa: E402
 from labeler.synth.scan import read_ground_truth  # noqa: E402
 from schemas.categories import ROOM_SURFACES  # noqa: E402
 from schemas.store import Store  # noqa: E402
+from schemas.text_tower import ClipTextTower  # noqa: E402
 from trainer.checkpoint import build_model  # noqa: E402
 from trainer.config import TrainConfig  # noqa: E402
 from trainer.data.dataset import DataConfig  # noqa: E402
 from trainer.data.labeled import FinetuneConfig  # noqa: E402
 from trainer.model.lift_gs import LiftGS  # noqa: E402
-from trainer.text_tower import ClipTextTower  # noqa: E402
 from trainer.train import train  # noqa: E402
 
 RATIOS = (0.1, 0.2, 0.5, 1.0)
@@ -124,23 +125,29 @@ def train_to_plateau(
     score: Callable[[LiftGS], float],
     eval_every: int,
     patience: int,
-) -> tuple[Path, list[tuple[int, float]]]:
+    budget_s: float | None = None,
+) -> tuple[Path, list[tuple[int, float, float]]]:
     """Train in pieces of `eval_every` steps on one schedule (config.steps is the cap), scoring the model
-    after each; returns the best step's checkpoint (RUN/best.pt) and the (step, score) history."""
-    history: list[tuple[int, float]] = []
+    after each; returns the best step's checkpoint (RUN/best.pt) and the (step, score, seconds since
+    the start) history. With `budget_s`, no piece starts that the last piece's time says would end past
+    the budget (training and scoring both count)."""
+    history: list[tuple[int, float, float]] = []
     best, bad = -np.inf, 0
+    start = last = time.perf_counter()
     for until in range(eval_every, config.steps + eval_every, eval_every):
         first = until == eval_every
         train(stores, run, config, resume=not first, overwrite=first, progress=False, until=until)
         value = score(load_model(run)[0])
-        history.append((min(until, config.steps), value))
+        now = time.perf_counter()
+        history.append((min(until, config.steps), value, round(now - start)))
         if value > best:
             best, bad = value, 0
             shutil.copy(run / "checkpoint.pt", run / "best.pt")
         else:
             bad += 1
-        if bad >= patience:
+        if bad >= patience or (budget_s is not None and 2 * now - last - start > budget_s):
             break
+        last = now
     return run / "best.pt", history
 
 
@@ -171,6 +178,15 @@ def main() -> None:
     parser.add_argument("--heldout-rooms", type=int, default=4)
     parser.add_argument("--report-train-rooms", type=int, default=4, help="Training rooms scored in (a).")
     parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument(
+        "--first-seed", type=int, default=0, help="Seeds run are first-seed .. first-seed + seeds - 1."
+    )
+    parser.add_argument(
+        "--pretrain-minutes",
+        type=float,
+        default=60.0,
+        help="Wall-clock budget of one seed's pretraining, validation scoring included (0: none).",
+    )
     parser.add_argument("--text-queries", action=argparse.BooleanOptionalAction, default=True)
     parser.add_argument("--max-steps", type=int, default=2000, help="Pretraining step cap.")
     parser.add_argument("--finetune-max-steps", type=int, default=800)
@@ -215,7 +231,8 @@ def main() -> None:
             data=DataConfig(width=64, height=48),
         )
         zero_rows, tune_rows, pretrained = [], [], {}
-        for seed in range(args.seeds):
+        seeds = range(args.first_seed, args.first_seed + args.seeds)
+        for seed in seeds:
             t0 = time.perf_counter()
             config = replace(base, seed=seed, data=replace(base.data, seed=seed))
             torch.manual_seed(seed)
@@ -229,6 +246,7 @@ def main() -> None:
                 lambda m: zero_shot(m, text, val_store, val_scans)["mask_iou"],
                 args.eval_every,
                 args.patience,
+                args.pretrain_minutes * 60 or None,
             )
             model = load_model(best)[0]
             pretrained[seed] = best
@@ -255,6 +273,7 @@ def main() -> None:
             best_step = max(history, key=lambda h: h[1])[0]
             zero_rows[-4]["best_step"] = best_step
             zero_rows[-4]["history"] = history
+            zero_rows[-4]["pretrain_seconds"] = history[-1][2]
             print(
                 f"seed {seed}: pretrained to step {best_step} of {history[-1][0]} in "
                 f"{time.perf_counter() - t0:.0f} s; held-out IoU {zero_rows[-2]['mask_iou']:.3f}, "
@@ -262,7 +281,7 @@ def main() -> None:
                 flush=True,
             )
             write_results(args, zero_rows, tune_rows, time.perf_counter() - start)
-        for seed in range(args.seeds):
+        for seed in seeds:
             for ratio in ratios:
                 for init in ("scratch", "pretrained"):
                     tune = FinetuneConfig(
