@@ -37,8 +37,8 @@ from schemas.categories import (
 )
 from schemas.scannet_labels import DEFAULT_COLUMN, read_label_map
 from schemas.store import Store
+from schemas.text_tower import ClipTextTower
 from trainer.devices import resolve_device
-from trainer.text_tower import ClipTextTower
 
 
 def evaluate_instseg(

@@ -32,9 +32,9 @@ from inference.query import (
 from schemas.categories import SCANNET20
 from schemas.reader import Chunk, SceneReader
 from schemas.scannet_labels import LabelMap
+from schemas.text_tower import ClipTextTower
 from trainer.model.decoder import Prediction
 from trainer.model.lift_gs import LiftGS
-from trainer.text_tower import ClipTextTower
 
 
 class EvalDataError(ValueError):

@@ -19,8 +19,8 @@ from evaluation.grounding import box_iou, points_box
 from inference.cleanup import COMPONENT_RADIUS, largest_component
 from inference.query import clean_answers, decode_queries, embed_queries, encode_cloud, select_masks
 from schemas.reader import Chunk
+from schemas.text_tower import ClipTextTower
 from trainer.model.lift_gs import LiftGS
-from trainer.text_tower import ClipTextTower
 
 
 @dataclass(frozen=True)

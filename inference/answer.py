@@ -24,8 +24,8 @@ from schemas.bundles import BundleError
 from schemas.frame import scale_intrinsics
 from schemas.ply import write_ply
 from schemas.store import Store, StoreError
+from schemas.text_tower import ClipTextTower
 from trainer.devices import resolve_device, synchronize
-from trainer.text_tower import ClipTextTower
 
 
 def slug(text: str) -> str:

@@ -16,11 +16,11 @@ import numpy as np
 import torch
 
 from inference.cleanup import COMPONENT_RADIUS, largest_component
+from schemas.text_tower import ClipTextTower
 from trainer.checkpoint import CheckpointError, checkpoint_path, load_state, model_from_state
 from trainer.model.decoder import Prediction
 from trainer.model.gaussians import Gaussians
 from trainer.model.lift_gs import LiftGS, SampleOutput
-from trainer.text_tower import ClipTextTower
 
 
 class RunError(Exception):

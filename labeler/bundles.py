@@ -2,7 +2,7 @@
 and the CLIP image tower, validated when opened, before any frame is read. A folder without `bundle.json`
 still opens: names and constants are inferred from the ONNX signatures (SAM / OpenAI-CLIP defaults); the
 labeler logs the inferred spec and records it in the store's provenance (it never writes into the model
-folder). The CLIP text tower lives on the trainer side (`trainer.text_tower`)."""
+folder). The CLIP text tower lives on the trainer side (`schemas.text_tower`)."""
 
 from __future__ import annotations
 

@@ -35,9 +35,9 @@ from labeler.synth.refer import REFER_FILE
 from labeler.synth.scan import SynthOptions, read_ground_truth, scene_name, write_synthetic_scan
 from schemas.ply import write_ply
 from schemas.store import Store
+from schemas.text_tower import ClipTextTower
 from schemas.validate import validate_store
 from trainer.config import cpu_train_config
-from trainer.text_tower import ClipTextTower
 from trainer.train import train
 
 

@@ -3,7 +3,7 @@
 
 Everything here is pure: specs, constants, expected signatures and the checks against a model's found
 signature (`TensorInfo` lists). Opening ONNX sessions is each runtime's job (`labeler.bundles`,
-`trainer.text_tower`); schemas never imports onnxruntime.
+`schemas.text_tower`); this module never imports onnxruntime.
 """
 
 from __future__ import annotations

@@ -1,6 +1,7 @@
 """The CLIP text tower of a bundle (tokenizer + text session): what the trainer, queries and evaluation
-need of CLIP. The only module outside the labeler that imports onnxruntime; the bundle contract it
-validates against is `schemas.bundles`."""
+need of CLIP, and what the labeler embeds captions with. The only module outside the labeler that imports
+onnxruntime, inside the constructor (importing schemas loads no runtime); the bundle contract it validates
+against is `schemas.bundles`."""
 
 from __future__ import annotations
 

@@ -25,7 +25,7 @@ ALLOWED = {
     "pipelines": {"schemas", "labeler", "trainer", "inference", "evaluation"},
     "benchmarks": {"schemas", "labeler", "trainer", "inference", "evaluation"},
 }
-ONNXRUNTIME_OUTSIDE_LABELER = {"trainer.text_tower"}
+ONNXRUNTIME_OUTSIDE_LABELER = {"schemas.text_tower"}
 
 
 def module_name(path: Path) -> str:

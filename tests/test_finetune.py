@@ -14,6 +14,7 @@ import torch
 from click.testing import CliRunner
 
 from schemas.categories import ROOM_SURFACES
+from schemas.text_tower import ClipTextTower
 from trainer.checkpoint import build_model
 from trainer.cli import main as train_main
 from trainer.data.labeled import FinetuneConfig, LabeledDataset, select_scenes
@@ -23,7 +24,6 @@ from trainer.model.decoder import Prediction
 from trainer.model.gaussians import Gaussians
 from trainer.model.lift_gs import SampleOutput
 from trainer.objective import LossWeights
-from trainer.text_tower import ClipTextTower
 from trainer.train import init_weights
 
 

@@ -20,8 +20,8 @@ from labeler.synth.room import LABEL_IDS
 from labeler.synth.scan import SynthOptions, read_ground_truth, write_synthetic_scan
 from schemas.inspect_cli import main as inspect_main
 from schemas.store import PartWriter, Store
+from schemas.text_tower import ClipTextTower
 from schemas.validate import validate_store
-from trainer.text_tower import ClipTextTower
 
 SMALL = SynthOptions(frames=3, width=160, height=120, depth_width=160, depth_height=120, objects=4)
 FAST = ["--set", "amg.points_per_side=8", "--set", "min_segment_pixels=30"]

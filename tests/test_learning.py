@@ -17,9 +17,9 @@ from labeler.fusion.fuse import FuseOptions
 from labeler.synth.labeled import labeled_rooms
 from labeler.synth.scan import read_ground_truth
 from schemas.store import Store
+from schemas.text_tower import ClipTextTower
 from trainer.checkpoint import build_model
 from trainer.config import cpu_train_config
-from trainer.text_tower import ClipTextTower
 from trainer.train import train
 
 

@@ -17,8 +17,8 @@ from evaluation.run import instance_predictions
 from inference.cli import main as query_main
 from inference.query import decode_queries, embed_queries, encode_cloud, load_model, select_masks
 from labeler.synth.room import CATEGORIES, OBJECT_CATEGORIES
+from schemas.text_tower import ClipTextTower
 from trainer.model.decoder import Prediction
-from trainer.text_tower import ClipTextTower
 
 
 def test_select_masks_by_correspondence_over_spans():

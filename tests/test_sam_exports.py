@@ -24,7 +24,7 @@ from labeler.stubs.sam import TinySamImageEncoder, export_sam_encoder
 from labeler.synth.scan import SynthOptions, write_synthetic_scan
 from schemas.bundles import SAM_PIXEL_MEAN, SAM_PIXEL_STD, BundleError
 from schemas.store import Store
-from trainer.text_tower import ClipTextTower
+from schemas.text_tower import ClipTextTower
 
 EXPORTS = [
     ("nchw", "x"),

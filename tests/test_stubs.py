@@ -17,7 +17,7 @@ from labeler.stubs.cli import main as stubs_main
 from labeler.synth.scan import read_ground_truth
 from pipelines.demo import interior_point
 from schemas.bundles import BundleError
-from trainer.text_tower import ClipTextTower
+from schemas.text_tower import ClipTextTower
 
 
 def _shapes(session) -> dict[str, list]:

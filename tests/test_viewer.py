@@ -62,7 +62,7 @@ def lift_reference(reader, xyz: np.ndarray, words: np.ndarray):
 
 @pytest.fixture(scope="module")
 def vocabulary(stub_bundles, labeled_store):
-    from trainer.text_tower import ClipTextTower
+    from schemas.text_tower import ClipTextTower
     from viewer.vocabulary import build_vocabulary, category_words
 
     clip = ClipTextTower(stub_bundles["clip"])
@@ -137,7 +137,7 @@ def store_snapshot(root: Path) -> dict[str, tuple[int, int]]:
 @pytest.fixture(scope="module")
 def viewer(labeled_store, trained_run, stub_bundles, vocabulary):
     """The page over labeled_store with the trained run's model, opened read-only, on a free port."""
-    from trainer.text_tower import ClipTextTower
+    from schemas.text_tower import ClipTextTower
     from viewer.app import Viewer, ViewerOptions
     from viewer.queries import QueryEngine
 
@@ -286,7 +286,7 @@ def page_viewer(request, stub_bundles):
     if not demo:
         yield request.getfixturevalue("viewer")
         return
-    from trainer.text_tower import ClipTextTower
+    from schemas.text_tower import ClipTextTower
     from viewer.app import Viewer, ViewerOptions
     from viewer.queries import QueryEngine
     from viewer.vocabulary import build_vocabulary, category_words

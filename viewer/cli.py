@@ -11,7 +11,7 @@ from inference.query import RunError
 from schemas.bundles import BundleError
 from schemas.categories import CategoryError
 from schemas.store import Store, StoreError
-from trainer.text_tower import ClipTextTower
+from schemas.text_tower import ClipTextTower
 from viewer.app import Viewer, ViewerOptions, serve_forever
 from viewer.queries import QueryEngine
 from viewer.runs import RunFolderError

@@ -13,8 +13,8 @@ import numpy as np
 from inference.cleanup import COMPONENT_RADIUS
 from inference.query import EncodedCloud, answer_encoded, embed_queries, encode_cloud, load_model
 from schemas.bundles import BundleError
+from schemas.text_tower import ClipTextTower
 from trainer.devices import resolve_device, synchronize
-from trainer.text_tower import ClipTextTower
 
 
 @dataclass(frozen=True)

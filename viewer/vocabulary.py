@@ -11,7 +11,7 @@ import numpy as np
 
 from schemas.categories import ROOM_SURFACES, SCANNET20, CategoryError, find_categories
 from schemas.store import Store
-from trainer.text_tower import ClipTextTower
+from schemas.text_tower import ClipTextTower
 from viewer.lift import nearest_words
 
 COLOUR_WORDS = (

@@ -25,11 +25,11 @@ import torch
 from schemas.categories import ROOM_SURFACES, find_categories
 from schemas.layout import CHUNK_WINDOW
 from schemas.store import Store
+from schemas.text_tower import ClipTextTower
 from trainer.data.augment import AugmentConfig, similarity
 from trainer.data.batch import to_device
 from trainer.data.dataset import SampleRef
 from trainer.data.stream import SeededStream
-from trainer.text_tower import ClipTextTower
 
 REFER_TABLE = "liftgs_refer.json"  # written by liftgs-synth next to each scan
 
