@@ -1,4 +1,5 @@
-"""`liftgs-label SCANS... --sam BUNDLE --clip BUNDLE --out STORE`: SAM + CLIP pseudo-labels into the store."""
+"""`liftgs-label SCANS... --sam BUNDLE --clip BUNDLE --out STORE [--captioner BUNDLE_OR_URL]`: SAM + CLIP
+pseudo-labels (and segment captions) into the store."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ import sys
 
 import click
 
+from labeler.captioner import CaptionerError, ServerOptions
 from labeler.cli_options import ray_options, ray_options_from
 from labeler.driver import SceneFailedError, SceneWriteError
 from labeler.jobs import bundle_settings, label_scenes
@@ -54,6 +56,27 @@ from schemas.store import StoreError
 @click.option("--overwrite", is_flag=True, help="Label scenes again even when their labels are committed.")
 @ray_options(gpus=True)
 @click.option(
+    "--captioner",
+    default=None,
+    metavar="BUNDLE_OR_URL",
+    help="Caption every segment (paper Sec. 4.6): a Hugging Face image-to-text ONNX export folder, or the "
+    "base URL of an OpenAI-compatible chat-completions server (http://host:8000/v1: vLLM, llama.cpp, "
+    "Ollama, TGI; a bearer token from $LIFTGS_CAPTIONER_API_KEY).",
+)
+@click.option("--captioner-model", default="", help="Server model name (default: the first it lists).")
+@click.option(
+    "--captioner-concurrency", type=click.IntRange(min=1), default=4, show_default=True,
+    help="Server requests in flight.",
+)  # fmt: skip
+@click.option(
+    "--captioner-retries", type=click.IntRange(min=0), default=4, show_default=True,
+    help="Retries of a failed server request (exponential backoff from 1 s).",
+)  # fmt: skip
+@click.option(
+    "--captioner-timeout", type=click.FloatRange(min=0.1), default=120.0, show_default=True,
+    help="Seconds per server request.",
+)  # fmt: skip
+@click.option(
     "--print-bundle",
     is_flag=True,
     help="Print the settings the bundles are used with (inferred where a folder has no bundle.json), as "
@@ -78,6 +101,11 @@ def main(
     ray_cpus: float,
     ray_retries: int,
     ray_gpus: float,
+    captioner: str | None,
+    captioner_model: str,
+    captioner_concurrency: int,
+    captioner_retries: int,
+    captioner_timeout: float,
     print_bundle: bool,
 ) -> None:
     """Label SCANS (scan folders, or folders of them) with the SAM and CLIP bundles into STORE.
@@ -109,9 +137,13 @@ def main(
             layout=layout,
             overwrite=overwrite,
             ray=ray,
+            captioner=captioner,
+            server=ServerOptions(
+                captioner_model, captioner_concurrency, captioner_retries, captioner_timeout
+            ),
             log=functools.partial(click.echo, err=True),
         )
-    except (ValueError, BundleError, ScanError, StoreError) as exc:
+    except (ValueError, BundleError, ScanError, StoreError, CaptionerError) as exc:
         click.echo(f"liftgs-label: {exc}", err=True)
         sys.exit(2)
     except SceneFailedError as exc:

@@ -1,5 +1,5 @@
 """The labeler's thresholds in one place: labeler/configs/label.json, a user's --config file on top,
-then --set key=value overrides (dotted keys reach into "amg")."""
+then --set key=value overrides (dotted keys reach into "amg" and "caption")."""
 
 from __future__ import annotations
 
@@ -10,11 +10,13 @@ from pathlib import Path
 from typing import Any
 
 from labeler.amg import AmgConfig
+from schemas.captions import CaptionConfig
 
 
 @dataclass(frozen=True)
 class LabelConfig:
     amg: AmgConfig = field(default_factory=AmgConfig)
+    caption: CaptionConfig = field(default_factory=CaptionConfig)  # used with --captioner only
     min_segment_pixels: int = 100  # segments left with fewer painted pixels are dropped
     crop_margin: float = 0.1  # CLIP crop = segment box grown by this share of its size
     clip_batch: int = 32
@@ -44,6 +46,12 @@ RANGES: dict[str, tuple[float | None, float | None]] = {
     "clip_batch": (1, None),
     "max_side": (0, None),
     "prefetch": (1, None),
+    "caption.context": (0, None),
+    "caption.side": (16, None),
+    "caption.highlight_alpha": (0, 1),
+    "caption.box_px": (1, None),
+    "caption.max_tokens": (1, None),
+    "caption.max_chars": (1, None),
 }
 
 
@@ -113,4 +121,13 @@ def load_label_config(
         cursor[parts[-1]] = _parse_value(value)
         data = _merge(data, nested, "--set")
     amg_names = {f.name for f in fields(AmgConfig)}
-    return LabelConfig(amg=AmgConfig(**{k: v for k, v in data.pop("amg").items() if k in amg_names}), **data)
+    amg = AmgConfig(**{k: v for k, v in data.pop("amg").items() if k in amg_names})
+    caption = dict(data.pop("caption"))
+    for key in ("highlight_rgb", "box_rgb"):
+        value = caption[key]
+        if not (
+            isinstance(value, list | tuple) and len(value) == 3 and all(0 <= int(v) <= 255 for v in value)
+        ):
+            raise ValueError(f"caption.{key} must be three integers in [0, 255], got {value!r}")
+        caption[key] = tuple(int(v) for v in value)
+    return LabelConfig(amg=amg, caption=CaptionConfig(**caption), **data)

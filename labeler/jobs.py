@@ -14,6 +14,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from labeler.bundles import ClipImageTower, SamBundle
+from labeler.captioner import Captioner, SegmentCaptions, ServerOptions
 from labeler.config import LabelConfig, load_label_config
 from labeler.driver import DriverSummary, run_scenes
 from labeler.fusion.fuse import FusedScene, FuseOptions, fuse_scan
@@ -26,6 +27,7 @@ from schemas import TOOL_VERSION
 from schemas.ply import write_ply
 from schemas.scannet_labels import LabelMap
 from schemas.store import SceneLock, Store
+from schemas.text_tower import ClipTextTower
 
 
 def _quiet(_: str) -> None:
@@ -50,7 +52,27 @@ class LabelSummary:
             f"{sum(s.segments for s in done) / max(labeled, 1):.1f} segments/frame; "
             f"{labeled / busy_s if busy_s else 0:.2f} frames/s; "
             f"{100 * model_s / busy_s if busy_s else 0:.0f}% of the time in model calls"
+            + self.captions_text()
         )
+
+    def captions_text(self) -> str:
+        done = self.scenes.done
+        captions = sum(s.captions.captions for s in done)
+        if not captions:
+            return ""
+        caption_s = sum(s.caption_s for s in done)
+        text = (
+            f"; {captions} captions ({captions / caption_s if caption_s else 0:.1f}/s in the captioner, "
+            f"{sum(s.captions_cached for s in done)} from the cache, "
+            f"{sum(s.captions.empty for s in done)} empty, {sum(s.captions.truncated for s in done)} cut)"
+        )
+        failures = sum(s.caption_failures for s in done)
+        if failures:
+            text += (
+                f"; {failures} frames failed in the captioner: label again with --overwrite to retry them "
+                "(answers so far are cached)"
+            )
+        return text
 
 
 @dataclass
@@ -70,27 +92,34 @@ class LabelStage:
     layout: str | None = None
     overwrite: bool = False
     progress: bool = True
+    captioner: str | None = None  # a captioner bundle folder or server URL (labeler.captioner)
+    server: ServerOptions | None = None
 
     def __post_init__(self) -> None:
-        self._models: tuple[SamBundle, ClipImageTower] | None = None
+        self._models: tuple[SamBundle, ClipImageTower, SegmentCaptions | None] | None = None
 
     def __getstate__(self) -> dict[str, object]:
         return {**self.__dict__, "_models": None}  # sessions do not travel; each process opens its own
 
-    def use_models(self, sam: SamBundle, clip: ClipImageTower) -> None:
+    def use_models(
+        self, sam: SamBundle, clip: ClipImageTower, captions: SegmentCaptions | None = None
+    ) -> None:
         """Label with sessions this process opened already (a plain run validated the bundles with them)."""
-        self._models = (sam, clip)
+        self._models = (sam, clip, captions)
 
-    def models(self) -> tuple[SamBundle, ClipImageTower]:
+    def models(self) -> tuple[SamBundle, ClipImageTower, SegmentCaptions | None]:
         if self._models is None:
             self._models = (
                 SamBundle(self.sam_dir, self.providers, self.threads),
                 ClipImageTower(self.clip_dir, self.providers, self.threads),
+                open_captions(
+                    self.captioner, self.clip_dir, self.config, self.server, self.providers, self.threads
+                ),
             )
         return self._models
 
     def __call__(self, folder: Path, lock: SceneLock) -> SceneLabelStats:
-        sam, clip = self.models()
+        sam, clip, captions = self.models()
         return label_scan(
             open_scan(folder, self.layout),
             Store.open(self.store_root),
@@ -103,7 +132,24 @@ class LabelStage:
             progress=self.progress,
             overwrite=self.overwrite,
             lock=lock,
+            captions=captions,
         )
+
+
+def open_captions(
+    spec: str | None,
+    clip_dir: Path,
+    config: LabelConfig,
+    server: ServerOptions | None,
+    providers: str = "cpu",
+    threads: int = 0,
+) -> SegmentCaptions | None:
+    """The captioner `spec` names (None: no captions) with the CLIP bundle's text tower."""
+    if spec is None:
+        return None
+    return SegmentCaptions(
+        Captioner(spec, config.caption, server, providers, threads), ClipTextTower(clip_dir, threads)
+    )
 
 
 def label_scenes(
@@ -122,11 +168,14 @@ def label_scenes(
     layout: str | None = None,
     overwrite: bool = False,
     ray: RayOptions | None = None,
+    captioner: str | None = None,
+    server: ServerOptions | None = None,
     log: Callable[[str], None] = _quiet,
 ) -> LabelSummary:
     """Label the scans (scan folders, or folders of them) with the SAM and CLIP bundles into the store at
     `out` (created when missing), in this process or, with `ray`, on Ray actors (labeler.ray_runner).
-    Resumable: scenes whose labels are committed are skipped."""
+    With `captioner` (a bundle folder or server URL) every segment also gets a caption and its CLIP text
+    embedding. Resumable: scenes whose labels are committed are skipped."""
     start = time.perf_counter()
     config = load_label_config(config_path, overrides)
     parse_shard(shard)  # a malformed --shard fails before the bundles load
@@ -136,6 +185,9 @@ def label_scenes(
     # bundles are validated here, before any frame is read (a Ray run's actors open their own sessions)
     sam = SamBundle(sam_dir, "cpu" if ray else providers, 1 if ray else threads)
     clip = ClipImageTower(clip_dir, "cpu" if ray else providers, 1 if ray else threads)
+    captions = open_captions(
+        captioner, Path(clip_dir), config, server, "cpu" if ray else providers, 1 if ray else threads
+    )
     for bundle in (sam, clip):
         if bundle.inferred:
             log(
@@ -161,12 +213,14 @@ def label_scenes(
         on_error=on_error,
         layout=layout,
         overwrite=overwrite,
+        captioner=captioner,
+        server=server,
     )
     if ray is None:
-        stage.use_models(sam, clip)
+        stage.use_models(sam, clip, captions)
         scenes = run_scenes(folders, store, "labels", stage, overwrite=overwrite, on_error=on_error, log=log)
     else:
-        del sam, clip
+        del sam, clip, captions
         stage.threads = threads or ray.threads_per_actor()
         stage.progress = False
         scenes = run_scenes_on_ray(

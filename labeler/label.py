@@ -18,10 +18,12 @@ from tqdm import tqdm
 
 from labeler.amg import MaskGenerator
 from labeler.bundles import ClipImageTower, SamBundle
+from labeler.captioner import CaptionCache, CaptionerError, SegmentCaptions
 from labeler.config import LabelConfig
-from labeler.scans import FrameError, FrameRecord, OnError, ScanReader
+from labeler.scans import FrameError, FrameRecord, OnError, ScanError, ScanReader
 from labeler.segments import frame_segments
 from schemas import TOOL_VERSION
+from schemas.captions import CaptionCounts
 from schemas.frame import Frame, scale_intrinsics
 from schemas.layout import LABELS, PER_FRAME_ARRAYS, empty_row_shape
 from schemas.store import SceneLock, Store
@@ -36,6 +38,10 @@ class SceneLabelStats:
     segments: int = 0
     model_s: float = 0.0
     total_s: float = 0.0
+    captions: CaptionCounts = field(default_factory=CaptionCounts)
+    caption_s: float = 0.0
+    captions_cached: int = 0
+    caption_failures: int = 0
 
 
 def _prefetch(
@@ -85,19 +91,26 @@ def label_scan(
     progress: bool = False,
     overwrite: bool = False,
     lock: SceneLock | None = None,
+    captions: SegmentCaptions | None = None,
 ) -> SceneLabelStats:
     """Label every `frame_stride`-th frame of `reader` and commit the scene's labels part (`lock`: the
-    scene's lock when the caller holds it, see Store.write_part)."""
+    scene's lock when the caller holds it, see Store.write_part). With `captions`, every segment also
+    gets a caption and its CLIP text embedding; a frame the captioner cannot answer fails (its reason in
+    the frame table) like an unreadable one, and a scene where it answered no frame at all is not
+    committed (a ScanError: a dead server must not replace good labels with empty ones)."""
     start = time.perf_counter()
     stats = SceneLabelStats(reader.name, invalid_poses=len(reader.invalid_poses))
     generator = MaskGenerator(sam, config.amg)
     records = reader.records[:: max(1, frame_stride)]
+    cache = None
+    if captions is not None and captions.uses_cache:
+        cache = CaptionCache(store.cache_file("captions", reader.name))
     with store.write_part(reader.name, "labels", **reader.source(), overwrite=overwrite, lock=lock) as writer:
         appenders: dict[str, Any] = {}
         offsets = [0]
-        seg_rows: dict[str, list[np.ndarray]] = {
-            k: [] for k in ("features", "area", "box", "pred_iou", "stability")
-        }
+        keys = ["features", "area", "box", "pred_iou", "stability"]
+        keys += ["caption", "caption_features"] if captions is not None else []
+        seg_rows: dict[str, list[np.ndarray]] = {k: [] for k in keys}
         frame_index, frame_ids = [], []
         bar = tqdm(
             total=len(records), desc=f"label {reader.name}", unit="frame", leave=False, disable=not progress
@@ -123,6 +136,22 @@ def label_scan(
                 batch=config.clip_batch,
             )
             stats.model_s += generator.timings.encoder_s + generator.timings.decoder_s - before + clip_s
+            if captions is not None:
+                try:
+                    said, embedded = captions.frame(rgb, segs.semantics, segs.box, cache)
+                except CaptionerError as exc:
+                    if on_error == "fail":
+                        raise FrameError(record.frame_id, f"captioner: {exc}") from None
+                    stats.failed.append((record.frame_id, f"captioner: {exc}"))
+                    stats.caption_failures += 1
+                    writer.record_frame(record.index, record.frame_id, "failed", f"captioner: {exc}")
+                    continue
+                stats.captions.add(said.counts)
+                stats.caption_s += said.model_s
+                stats.model_s += said.model_s
+                stats.captions_cached += said.cached
+                seg_rows["caption"].append(np.asarray(said.captions, dtype=object))
+                seg_rows["caption_features"].append(embedded)
             rows = {
                 "frames/cam_to_world": item.cam_to_world,
                 "frames/K_color": K,
@@ -138,7 +167,7 @@ def label_scan(
                         name, str(value.dtype), value.shape, chunk_rows=1, shard_rows=16
                     )
                 appenders[name].append(rows[name][None])
-            for key in seg_rows:
+            for key in ("features", "area", "box", "pred_iou", "stability"):
                 seg_rows[key].append(getattr(segs, key))
             offsets.append(offsets[-1] + len(segs.features))
             frame_index.append(record.index)
@@ -147,6 +176,11 @@ def label_scan(
             stats.segments += len(segs.features)
             writer.record_frame(record.index, record.frame_id, "ok", seconds=time.perf_counter() - t0)
         bar.close()
+        if stats.caption_failures and not stats.labeled:
+            raise ScanError(
+                f"{reader.name}: the captioner answered none of its frames ({stats.failed[-1][1]}); "
+                "nothing was committed, answers so far are cached"
+            )
         for frame_id, reason in reader.invalid_poses:
             writer.record_frame(-1, frame_id, "skipped", reason)
         if not appenders:  # no frame could be read: keep the layout's ranks with empty arrays
@@ -158,8 +192,24 @@ def label_scan(
         writer.write("segments/frame_offset", np.asarray(offsets, LABELS["segments/frame_offset"].dtype))
         for key, parts in seg_rows.items():
             spec = LABELS[f"segments/{key}"]
-            empty = (0, clip.spec.embed_dim) if key == "features" else (0, *empty_row_shape(spec))
+            if key == "caption":
+                writer.write("segments/caption", [c for p in parts for c in p], dtype="str")
+                continue
+            wide = key in ("features", "caption_features")
+            empty = (0, clip.spec.embed_dim) if wide else (0, *empty_row_shape(spec))
             writer.write(f"segments/{key}", _cat(parts, empty, spec.dtype))
+        if captions is not None:
+            store.raise_schema(2)  # readers of version 1 would ignore the captions
+            provenance = {
+                **(provenance or {}),
+                "captioner": {
+                    **captions.identity(),
+                    "captions": stats.captions.captions,
+                    "empty": stats.captions.empty,
+                    "truncated": stats.captions.truncated,
+                    "cached": stats.captions_cached,
+                },
+            }
         writer.commit(
             {
                 "stage": "label",

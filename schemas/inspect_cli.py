@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import json
 import sys
+from collections import Counter
 
 import click
 
+from schemas.reader import SceneReader
 from schemas.store import Store, StoreError
 from schemas.validate import validate_store
 
@@ -30,6 +32,7 @@ def main(store_path: str, scenes: tuple[str, ...], as_json: bool) -> None:
         if stale:
             problems.append(f"{stale}; any liftgs-label or liftgs-fuse run on this store rewrites them")
         frame_table = store.frame_table()
+        captions = {r.name: caption_summary(r) for r in readers if r.has_captions}
     except StoreError as exc:
         click.echo(f"liftgs-inspect: {exc}", err=True)
         sys.exit(2)
@@ -46,6 +49,7 @@ def main(store_path: str, scenes: tuple[str, ...], as_json: bool) -> None:
                     "scenes": rows,
                     "provenance": provenance,
                     "frame_status": status_counts,
+                    "captions": captions,
                     "problems": problems,
                 },
                 indent=2,
@@ -74,6 +78,12 @@ def main(store_path: str, scenes: tuple[str, ...], as_json: bool) -> None:
             f"{len(rows)} scene(s); frame table: "
             + (", ".join(f"{k} {v}" for k, v in sorted(status_counts.items())) or "empty")
         )
+        for name, summary in captions.items():
+            common = ", ".join(f"{c!r} x{n}" for c, n in summary["most_common"])
+            click.echo(
+                f"  {name}: captions: {summary['segments']} segments, {summary['distinct']} distinct, "
+                f"{summary['empty']} empty; most common {common}"
+            )
         for name, parts in provenance.items():
             for part, info in parts.items():
                 prov = json.dumps(info.get("provenance", {}), sort_keys=True, default=str)
@@ -85,3 +95,14 @@ def main(store_path: str, scenes: tuple[str, ...], as_json: bool) -> None:
         else:
             click.echo("valid")
     sys.exit(1 if problems else 0)
+
+
+def caption_summary(reader: SceneReader, top: int = 5) -> dict[str, object]:
+    """A captioned scene's captions at a glance: counts and the `top` most common."""
+    counts = Counter(str(c) for c in reader.array("labels", "segments/caption")[:])
+    return {
+        "segments": sum(counts.values()),
+        "distinct": len(counts),
+        "empty": counts.get("", 0),
+        "most_common": counts.most_common(top),
+    }

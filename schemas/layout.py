@@ -11,7 +11,10 @@ Part `labels` (written by the labeler), one row per labeled frame (T), one per s
     semantics [T,H,W] int32 (segment index within the frame, -1 = none),
     segments/features [S,F] float16 (L2-normalised CLIP), segments/frame_offset [T+1] int64,
     segments/area [S] int64 pixels, segments/box [S,4] float32 (x0, y0, x1, y1) pixels,
-    segments/pred_iou [S] float32, segments/stability [S] float32.
+    segments/pred_iou [S] float32, segments/stability [S] float32,
+    optional (written with --captioner) segments/caption [S] str (the segment's caption, "" when the
+    captioner said nothing) and segments/caption_features [S,F] float16 (its CLIP text embedding,
+    L2-normalised).
 Part `points` (written by fusion), C chunks (chunk 0 is the whole scene, then training windows):
     xyz [P,3] float32 world metres, rgb [P,3] uint8, chunk_offset [C+1] int64 into P,
     chunk_kind [C] int8 (0 = scene, 1 = window), chunk_frames_offset [C+1] int64 into L,
@@ -51,6 +54,8 @@ LABELS: dict[str, ArraySpec] = {
     "segments/box": ArraySpec("float32", ("S", 4)),
     "segments/pred_iou": ArraySpec("float32", ("S",)),
     "segments/stability": ArraySpec("float32", ("S",)),
+    "segments/caption": ArraySpec("str", ("S",), required=False),
+    "segments/caption_features": ArraySpec("float16", ("S", "F"), required=False),
 }
 
 POINTS: dict[str, ArraySpec] = {

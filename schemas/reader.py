@@ -39,13 +39,16 @@ class StoredFrame:
 @dataclass(frozen=True)
 class Segments:
     """Segments of one frame: features [S,F] float16, area [S] int64, box [S,4] float32, pred_iou [S],
-    stability [S]. Row s is segment index s of the frame's semantics map."""
+    stability [S]; captions [S] str and caption_features [S,F] float16 when the labels were captioned
+    (else None). Row s is segment index s of the frame's semantics map."""
 
     features: np.ndarray
     area: np.ndarray
     box: np.ndarray
     pred_iou: np.ndarray
     stability: np.ndarray
+    captions: list[str] | None = None
+    caption_features: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -136,11 +139,19 @@ class SceneReader:
             semantics=np.asarray(a("semantics")[t]),
         )
 
+    @functools.cached_property
+    def has_captions(self) -> bool:
+        """Whether the labels part carries segment captions and their CLIP text embeddings."""
+        return self.has("labels") and "caption_features" in self._group("labels")["segments"]
+
     def segments(self, t: int) -> Segments:
         """The segments of frame row t (row s = segment index s in that frame's semantics)."""
         lo, hi = int(self.segment_offsets[t]), int(self.segment_offsets[t + 1])
         a = functools.partial(self.array, "labels")
+        captioned = self.has_captions
         return Segments(
+            captions=[str(c) for c in a("segments/caption")[lo:hi]] if captioned else None,
+            caption_features=np.asarray(a("segments/caption_features")[lo:hi]) if captioned else None,
             features=np.asarray(a("segments/features")[lo:hi]),
             area=np.asarray(a("segments/area")[lo:hi]),
             box=np.asarray(a("segments/box")[lo:hi]),

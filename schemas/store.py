@@ -10,6 +10,8 @@ On disk (`STORE/`):
                                    store of any size; `Store.scene_table()` assembles the rows on read
     manifests/frames/<scene>.<part>.<commit>.parquet   frame table of one committed part (status and reason
                                    per frame); <commit> is the part's attrs["liftgs"]["commit"]
+    caches/<kind>/<scene>.jsonl    answers a resumed job must not ask for again (the labeler's captioner
+                                   server replies); appended as they arrive, never part of the hierarchy
     .staging/  .locks/             work in progress and per-scene lock files (schemas.locks); never
                                    part of the hierarchy
 
@@ -46,7 +48,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import zarr
 
-from schemas import SCHEMA_VERSION, TOOL_VERSION
+from schemas import READABLE_SCHEMA_VERSIONS, SCHEMA_VERSION, TOOL_VERSION
 from schemas.errors import SceneLockedError, StoreError, StoreVersionError  # re-exported: the store's errors
 from schemas.layout import ATTR_KEY, PART_LAYOUTS, PARTS
 from schemas.locks import LockHeldError, exclusive_lock, file_system_problem
@@ -96,7 +98,15 @@ def _check_name(name: str, what: str) -> None:
         raise StoreError(f"invalid {what} name {name!r}: it {problem}")
 
 
-STORE_FOLDERS = ("scenes", ".staging", ".locks", "manifests", "manifests/frames", "manifests/scenes")
+STORE_FOLDERS = (
+    "scenes",
+    ".staging",
+    ".locks",
+    "manifests",
+    "manifests/frames",
+    "manifests/scenes",
+    "caches",
+)
 _HEX32 = re.compile(r"[0-9a-f]{32}")
 # a frame table (scene, part, commit) or the temporary file of one being written (group 4)
 _MANIFEST_LEFTOVER = re.compile(
@@ -430,11 +440,11 @@ class Store:
         info = _root_info(meta_path)
         if not isinstance(info, dict) or "schema_version" not in info:
             raise StoreError(f"{root}: a Zarr group, but not a liftgs store (no '{ATTR_KEY}' attributes)")
-        if info["schema_version"] != SCHEMA_VERSION:
+        if info["schema_version"] not in READABLE_SCHEMA_VERSIONS:
             raise StoreVersionError(
                 f"{root}: store schema version {info['schema_version']} (written by liftgs "
-                f"{info.get('tool_version', '?')}), this liftgs {TOOL_VERSION} reads version "
-                f"{SCHEMA_VERSION}; "
+                f"{info.get('tool_version', '?')}), this liftgs {TOOL_VERSION} reads versions "
+                f"{', '.join(map(str, READABLE_SCHEMA_VERSIONS))}; "
                 "use the liftgs release that wrote it, or rewrite the store"
             )
         _refuse_symlinks(root)
@@ -451,6 +461,18 @@ class Store:
     @property
     def attrs(self) -> dict[str, Any]:
         return json.loads((self.root / "zarr.json").read_text())["attributes"][ATTR_KEY]
+
+    def raise_schema(self, version: int) -> None:
+        """Mark the store as needing a reader of at least `version` (one atomic rewrite of the root's
+        zarr.json; concurrent writers write the same bytes): called before committing a part that only
+        such readers understand."""
+        info = self.attrs
+        if info["schema_version"] >= version:
+            return
+        scratch = self.root / ".staging"
+        _atomic_write_bytes(
+            self.root / "zarr.json", _group_metadata({ATTR_KEY: {**info, "schema_version": version}}, scratch)
+        )
 
     # ---- listing and reading -------------------------------------------------------------------
     def scene_dir(self, scene: str) -> Path:
@@ -505,6 +527,17 @@ class Store:
 
     def _scene_row_path(self, scene: str) -> Path:
         return self.root / "manifests" / "scenes" / f"{scene}.json"
+
+    def cache_file(self, kind: str, scene: str) -> Path:
+        """caches/<kind>/<scene>.jsonl (the folder is made here; the file is the caller's): where a job
+        keeps what it must not ask for again when it resumes the scene."""
+        _check_name(scene, "scene")
+        _check_name(kind, "cache kind")
+        folder = self.root / "caches" / kind
+        folder.mkdir(parents=True, exist_ok=True)
+        if folder.is_symlink():
+            raise StoreError(f"{folder}: is a symlink; the store writes inside its own folders only")
+        return folder / f"{scene}.jsonl"
 
     def _part_commits(self, scene: str) -> dict[str, str | None]:
         return {part: self.part_commit(scene, part) for part in PARTS}

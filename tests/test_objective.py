@@ -14,7 +14,7 @@ from trainer.objective import LossWeights, matched_masks, sample_loss
 
 def test_loss_terms_are_finite_and_switchable(labeled_store):
     scene = labeled_store.scene("synth0000_00")
-    view, queries = make_view(
+    view, _, queries = make_view(
         scene.frame(0), scene.segments(0), 40, 30, min_pixels=30, rng=np.random.default_rng(0)
     )
     chunk = scene.chunk(0)
@@ -41,7 +41,7 @@ def test_bf16_autocast_forward_trains(labeled_store):
     casts) with the losses in float32: finite terms near the float32 ones and float32 gradients for every
     parameter. The torch sparse backend used to fail here (bf16 products added into float32 rows)."""
     scene = labeled_store.scene("synth0000_00")
-    view, queries = make_view(
+    view, _, queries = make_view(
         scene.frame(0), scene.segments(0), 40, 30, min_pixels=30, rng=np.random.default_rng(0)
     )
     chunk = scene.chunk(0)
@@ -70,7 +70,7 @@ def test_bf16_autocast_forward_trains(labeled_store):
 @pytest.mark.slow  # about 3 minutes on 2 cores: `make test-slow`
 def test_small_model_overfits_one_sample(labeled_store):
     scene = labeled_store.scene("synth0000_00")
-    view, queries = make_view(
+    view, _, queries = make_view(
         scene.frame(0), scene.segments(0), 48, 36, min_pixels=40, rng=np.random.default_rng(0)
     )
     assert len(queries) >= 3
@@ -116,7 +116,7 @@ def test_pixels_the_chunk_cannot_explain_are_ignored(labeled_store):
 
     scene = labeled_store.scene("synth0000_00")
     chunk = scene.chunk(0)
-    view, queries = make_view(
+    view, _, queries = make_view(
         scene.frame(0),
         scene.segments(0),
         40,

@@ -192,7 +192,7 @@ def test_other_schema_version_is_a_clear_error(tmp_path: Path):
     meta = json.loads((store.root / "zarr.json").read_text())
     meta["attributes"]["liftgs"]["schema_version"] = 99
     (store.root / "zarr.json").write_text(json.dumps(meta))
-    with pytest.raises(StoreVersionError, match=r"schema version 99.*reads version 1"):
+    with pytest.raises(StoreVersionError, match=r"schema version 99.*reads versions 1, 2"):
         Store.open(store.root)
     result = CliRunner().invoke(inspect_main, [str(store.root)])
     assert result.exit_code == 2 and "schema version 99" in result.output
@@ -214,7 +214,7 @@ def test_inspect_cli_prints_counts_and_provenance(tmp_path: Path):
     write_labels(store, "scene0001_00", seed=1)
     result = CliRunner().invoke(inspect_main, [str(store.root)])
     assert result.exit_code == 0, result.output
-    assert "schema v1" in result.output and "2 scene(s)" in result.output and "valid" in result.output
+    assert "schema v2" in result.output and "2 scene(s)" in result.output and "valid" in result.output
     row = next(line for line in result.output.splitlines() if line.startswith("scene0000_00"))
     assert row.split()[2:6] == [str(T), str(int(store.scene("scene0000_00").segment_offsets[-1])), "100", "3"]
     assert '"voxel": 0.05' in result.output

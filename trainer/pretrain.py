@@ -20,6 +20,15 @@ class PretrainTask:
     init = None
 
     def __init__(self, stores: list[Store], config: DataConfig):
+        if config.query_source != "clip_image":
+            for store in stores:
+                bare = [n for n in store.scenes() if not store.scene(n).has_captions]
+                if bare:
+                    raise ValueError(
+                        f"data.query_source {config.query_source!r}: {store.root} has scenes labeled without "
+                        f"captions ({', '.join(bare[:5])}{' ...' if len(bare) > 5 else ''}); label them "
+                        "with liftgs-label --captioner"
+                    )
         self.samples = StoreDataset(stores, config)  # the sample index, built once
         self.text_dim = int(self.samples.load(self.samples.refs[0], 0, 0).queries.shape[1])
 

@@ -1,7 +1,8 @@
 """The stub SAM and CLIP bundles for tests, benchmarks and the demo (what `liftgs-stubs` writes).
 
 DIR/sam (official batch-1 decoder), DIR/sam-batched (decoder with a dynamic prompt axis) and DIR/clip
-(image + text towers, per-token text output, tokenizer.json), each with its bundle.json.
+(image + text towers, per-token text output, tokenizer.json), each with its bundle.json, and
+DIR/captioner (an image-to-text export in Hugging Face's layout, labeler.stubs.captioner).
 """
 
 from __future__ import annotations
@@ -11,6 +12,8 @@ from dataclasses import asdict
 from pathlib import Path
 
 from labeler.bundles import ClipImageTower, SamBundle
+from labeler.captioner.hf_onnx import OnnxCaptioner
+from labeler.stubs.captioner import export_captioner_stub
 from labeler.stubs.clip import CONTEXT, EMBED_DIM, export_clip_stub
 from labeler.stubs.sam import export_sam_stub
 from schemas.bundles import ClipSpec, SamSpec
@@ -25,7 +28,12 @@ def _write_spec(folder: Path, spec: object) -> None:
 def build_stubs(out: Path) -> dict[str, Path]:
     """Export all stub bundles under `out`, check each opens and validates, return {name: folder}."""
     out = Path(out)
-    folders = {"sam": out / "sam", "sam-batched": out / "sam-batched", "clip": out / "clip"}
+    folders = {
+        "sam": out / "sam",
+        "sam-batched": out / "sam-batched",
+        "clip": out / "clip",
+        "captioner": out / "captioner",
+    }
     for name in ("sam", "sam-batched"):
         export_sam_stub(folders[name], batched_decoder=name == "sam-batched")
         _write_spec(folders[name], SamSpec())
@@ -33,7 +41,9 @@ def build_stubs(out: Path) -> dict[str, Path]:
     _write_spec(
         folders["clip"], ClipSpec(embed_dim=EMBED_DIM, context_length=CONTEXT, token_output="token_embeds")
     )
+    export_captioner_stub(folders["captioner"])
     SamBundle(folders["sam"])
     SamBundle(folders["sam-batched"])
     ClipImageTower(folders["clip"])  # the text tower is the trainer side's (its tests open it)
+    OnnxCaptioner(folders["captioner"])
     return folders

@@ -1,4 +1,5 @@
-"""`liftgs-stubs --out DIR`: stub SAM and CLIP bundles for tests and the demo (see labeler.stubs.build)."""
+"""`liftgs-stubs --out DIR`: stub SAM, CLIP and captioner bundles for tests and the demo (see
+labeler.stubs.build)."""
 
 from __future__ import annotations
 
@@ -14,7 +15,8 @@ from labeler.stubs.build import build_stubs
     "--out", required=True, type=click.Path(file_okay=False), help="Folder to write the bundles into."
 )
 def main(out: str) -> None:
-    """Write stub SAM (batch-1 and batched decoder) and CLIP bundles with the signatures of real exports."""
+    """Write stub SAM (batch-1 and batched decoder), CLIP and captioner bundles with the signatures and
+    layouts of real exports."""
     for name, folder in build_stubs(Path(out)).items():
         files = ", ".join(sorted(p.name for p in folder.iterdir()))
         click.echo(f"{name:<12} {folder}  ({files})")

@@ -138,9 +138,14 @@ class StubClipText(nn.Module):
         return pooled, tokens
 
 
-def tokenizer_json(vocab: dict[str, int]) -> dict:
+def tokenizer_json(
+    vocab: dict[str, int],
+    special: list[str] = SPECIAL,
+    wrap: tuple[str, str] = ("<|startoftext|>", "<|endoftext|>"),
+) -> dict:
     """A Hugging Face tokenizers WordLevel tokenizer: lowercase, whitespace/punctuation split, wrapped in
-    start/end tokens like CLIP's, no padding (the bundle pads to the context length itself)."""
+    the `wrap` start/end tokens (CLIP's by default), no padding (the bundle pads to the context length
+    itself); `special` are its special tokens, "<unk>" among them."""
     return {
         "version": "1.0",
         "truncation": None,
@@ -155,19 +160,19 @@ def tokenizer_json(vocab: dict[str, int]) -> dict:
                 "normalized": False,
                 "special": True,
             }
-            for t in SPECIAL
+            for t in special
         ],
         "normalizer": {"type": "Lowercase"},
         "pre_tokenizer": {"type": "Whitespace"},
         "post_processor": {
             "type": "TemplateProcessing",
             "single": [
-                {"SpecialToken": {"id": "<|startoftext|>", "type_id": 0}},
+                {"SpecialToken": {"id": wrap[0], "type_id": 0}},
                 {"Sequence": {"id": "A", "type_id": 0}},
-                {"SpecialToken": {"id": "<|endoftext|>", "type_id": 0}},
+                {"SpecialToken": {"id": wrap[1], "type_id": 0}},
             ],
             "pair": [{"Sequence": {"id": "A", "type_id": 0}}, {"Sequence": {"id": "B", "type_id": 1}}],
-            "special_tokens": {t: {"id": t, "ids": [vocab[t]], "tokens": [t]} for t in SPECIAL[1:3]},
+            "special_tokens": {t: {"id": t, "ids": [vocab[t]], "tokens": [t]} for t in wrap},
         },
         "decoder": None,
         "model": {"type": "WordLevel", "vocab": vocab, "unk_token": "<unk>"},

@@ -23,7 +23,7 @@ from schemas.store import Store, StoreError
 from trainer.data.augment import AugmentConfig, augment
 from trainer.data.batch import View, to_device
 from trainer.data.stream import SeededStream
-from trainer.data.views import make_view
+from trainer.data.views import QUERY_SOURCES, make_view
 
 
 @dataclass(frozen=True)
@@ -37,7 +37,9 @@ class SampleRef:
 @dataclass
 class Sample:
     """xyz [P,3] float32, rgb [P,3] uint8, V views, queries [S,F] float32 (the views' sampled segments,
-    view after view), where it came from and its place in the epoch order (epoch, index)."""
+    view after view), where it came from and its place in the epoch order (epoch, index); features [S,F]
+    float32: the same segments' CLIP image features (the feature loss's targets; equal to queries unless
+    DataConfig.query_source uses captions)."""
 
     xyz: torch.Tensor
     rgb: torch.Tensor
@@ -45,6 +47,7 @@ class Sample:
     queries: torch.Tensor
     ref: SampleRef
     index: tuple[int, int]
+    features: torch.Tensor | None = None
 
 
 PAPER_MIN_PIXELS, PAPER_RENDER_PIXELS = 1024, 512 * 512  # appendix A.1: segments of >= 1024 px at 512x512
@@ -60,6 +63,13 @@ class DataConfig:
     # paper's 1024 px at 512x512 scaled to width x height (12 px at 64x48)
     augment: AugmentConfig | None = field(default_factory=AugmentConfig)  # None = off
     seed: int = 0
+    query_source: str = "clip_image"  # pseudo-queries: "clip_image", "caption" or "both" (trainer.data.views)
+
+    def __post_init__(self) -> None:
+        if self.query_source not in QUERY_SOURCES:
+            raise ValueError(
+                f"data.query_source {self.query_source!r}: expected one of {', '.join(QUERY_SOURCES)}"
+            )
 
     @property
     def segment_min_pixels(self) -> int:
@@ -177,10 +187,10 @@ class StoreDataset(SeededStream):
         xyz, rgb = chunk.xyz[keep], chunk.rgb[keep]
         rng = np.random.default_rng([config.seed, epoch, index])
         rows = self.view_rows(ref, rng)
-        views, queries = [], []
+        views, features, queries = [], [], []
         for v, row in enumerate(rows):
             quota = config.max_segments // len(rows) + (v < config.max_segments % len(rows))
-            view, features = make_view(
+            view, image_features, query = make_view(
                 scene.frame(row),
                 scene.segments(row),
                 config.width,
@@ -190,21 +200,29 @@ class StoreDataset(SeededStream):
                 first_token=sum(len(q) for q in queries),
                 rng=rng,
                 points=xyz,
+                query_source=config.query_source,
             )
             views.append(view)
-            queries.append(features)
+            features.append(image_features)
+            queries.append(query)
         if config.augment is not None:
             xyz, rgb, views = augment(xyz, rgb, views, config.augment, rng)
         return Sample(
-            torch.from_numpy(xyz), torch.from_numpy(rgb), views, torch.cat(queries), ref, (epoch, index)
+            torch.from_numpy(xyz),
+            torch.from_numpy(rgb),
+            views,
+            torch.cat(queries),
+            ref,
+            (epoch, index),
+            torch.cat(features),
         )
 
 
 @dataclass
 class Batch:
     """B samples collated offset-style: xyz [P,3] and rgb [P,3] concatenated, offsets [B+1] cumulative
-    point counts, per-sample queries and views, and the bank [U,F] of every sampled segment feature in the
-    batch (the feature loss's candidates); views' pixel_segment rows index the bank."""
+    point counts, per-sample queries and views, and the bank [U,F] of every sampled segment's CLIP image
+    feature in the batch (the feature loss's candidates); views' pixel_segment rows index the bank."""
 
     xyz: torch.Tensor
     rgb: torch.Tensor
@@ -234,6 +252,6 @@ def collate(samples: list[Sample]) -> Batch:
         torch.cat([torch.zeros(1, dtype=torch.long), counts.cumsum(0)]),
         [s.queries for s in samples],
         views,
-        torch.cat([s.queries for s in samples]),
+        torch.cat([s.queries if s.features is None else s.features for s in samples]),
         [s.ref for s in samples],
     )

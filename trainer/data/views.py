@@ -1,7 +1,9 @@
 """Target views and pseudo-queries from stored frames (paper appendix A.1): the frame's image and
 Semantics resized to the render resolution, up to `max_segments` random segments of at least
-`min_pixels` pixels (at that resolution) as the pseudo-language queries (their CLIP features) and their
-target 2D masks. Sampling a random subset matters: with every segment as a query, the model could just
+`min_pixels` pixels (at that resolution) as the pseudo-language queries and their target 2D masks. A
+query is the segment's CLIP image feature, the CLIP text embedding of its caption (paper Sec. 4.6), or
+either at random per segment (`query_source`); the feature loss's target stays the image feature
+(Index2Semantics). Sampling a random subset matters: with every segment as a query, the model could just
 reconstruct the image."""
 
 from __future__ import annotations
@@ -26,9 +28,11 @@ def make_view(
     first_token: int = 0,
     rng: np.random.Generator,
     points: np.ndarray | None = None,
-) -> tuple[View, torch.Tensor]:
-    """-> (View at width x height, query features [S,F] float32 of its sampled segments). The segments
-    become query tokens first_token .. first_token + S - 1 (several views share one query list).
+    query_source: str = "clip_image",
+) -> tuple[View, torch.Tensor, torch.Tensor]:
+    """-> (View at width x height, CLIP image features [S,F] float32 of its sampled segments, their
+    queries [S,F] float32 from `query_source`). The segments become query tokens first_token ..
+    first_token + S - 1 (several views share one query list).
     points [P,3] world metres: the sample's cloud; pixels none of them reaches are marked invalid (a
     window chunk does not cover every pixel of a frame that sees it); None: every pixel is valid."""
     h0, w0 = frame.color.shape[:2]
@@ -55,7 +59,31 @@ def make_view(
             else coverage(points, frame.cam_to_world, K, width, height)
         ),
     )
-    return view, torch.from_numpy(segments.features[chosen].astype(np.float32))
+    features = segments.features[chosen].astype(np.float32)
+    return (
+        view,
+        torch.from_numpy(features),
+        torch.from_numpy(pick_queries(segments, chosen, features, query_source, rng)),
+    )
+
+
+QUERY_SOURCES = ("clip_image", "caption", "both")
+
+
+def pick_queries(
+    segments: Segments, chosen: np.ndarray, features: np.ndarray, source: str, rng: np.random.Generator
+) -> np.ndarray:
+    """[S,F] float32 queries of the `chosen` segments: their image features ("clip_image"), their
+    captions' text embeddings ("caption"), or one of the two at random per segment ("both")."""
+    if source == "clip_image":
+        return features
+    if segments.caption_features is None:
+        raise ValueError(f"query_source {source!r}: these labels have no captions (label with --captioner)")
+    captions = segments.caption_features[chosen].astype(np.float32)
+    if source == "caption":
+        return captions
+    take = rng.random(len(chosen)) < 0.5
+    return np.where(take[:, None], captions, features)
 
 
 def coverage(

@@ -1,0 +1,296 @@
+"""An image-to-text ONNX export in Hugging Face's layout (schemas.captions: optimum's encoder +
+decoder (+ decoder_with_past or merged) files, config.json, generation_config.json,
+preprocessor_config.json, tokenizer.json), run with onnxruntime: greedy decoding batched over a frame's
+segments, with the export's key/value cache when it has one, stopping at EOS or the token cap."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from labeler.bundles import open_session
+from schemas.bundles import BundleError, Sig, TensorInfo, check_signature, describe, sha256
+from schemas.captions import (
+    HF_DECODER,
+    HF_DECODER_MERGED,
+    HF_DECODER_WITH_PAST,
+    HF_ENCODER,
+    HF_JSON_FILES,
+    PAST_PREFIX,
+    PRESENT_PREFIX,
+)
+
+FLOATS = ("float32", "float16")
+
+
+@dataclass(frozen=True)
+class Preprocess:
+    """preprocessor_config.json as the pixel pipeline needs it: resize to (height, width), rescale, then
+    normalise with mean / std (Hugging Face's image processors)."""
+
+    height: int
+    width: int
+    do_resize: bool
+    rescale: float | None
+    mean: np.ndarray | None
+    std: np.ndarray | None
+
+    @classmethod
+    def read(cls, path: Path, encoder_input: TensorInfo) -> Preprocess:
+        data = _read_json(path)
+        size = data.get("size", data.get("crop_size"))
+        if isinstance(size, int):
+            height = width = size
+        elif isinstance(size, dict) and "height" in size and "width" in size:
+            height, width = int(size["height"]), int(size["width"])
+        elif isinstance(size, dict) and "shortest_edge" in size:
+            height = width = int(size["shortest_edge"])
+        else:  # the encoder's fixed input size, when the export has one
+            dims = encoder_input.shape[2:]
+            if not all(isinstance(d, int) for d in dims):
+                raise BundleError(
+                    f"{path}: no 'size' ({{height, width}} or shortest_edge) and no fixed input"
+                )
+            height, width = int(dims[0]), int(dims[1])
+        rescale = float(data.get("rescale_factor", 1 / 255)) if data.get("do_rescale", True) else None
+        normalize = data.get("do_normalize", True)
+        mean = np.asarray(data.get("image_mean", (0.5, 0.5, 0.5)), np.float32) if normalize else None
+        std = np.asarray(data.get("image_std", (0.5, 0.5, 0.5)), np.float32) if normalize else None
+        return cls(height, width, bool(data.get("do_resize", True)), rescale, mean, std)
+
+    def __call__(self, images: list[np.ndarray]) -> np.ndarray:
+        """[n] uint8 RGB images -> [n,3,height,width] float32 pixel_values."""
+        out = np.empty((len(images), 3, self.height, self.width), np.float32)
+        for i, image in enumerate(images):
+            x = image
+            if self.do_resize and x.shape[:2] != (self.height, self.width):
+                x = cv2.resize(x, (self.width, self.height), interpolation=cv2.INTER_LINEAR)
+            x = x.astype(np.float32)
+            if self.rescale is not None:
+                x = x * self.rescale
+            if self.mean is not None and self.std is not None:
+                x = (x - self.mean) / self.std
+            out[i] = x.transpose(2, 0, 1)
+        return out
+
+
+def _read_json(path: Path) -> dict[str, Any]:
+    if not path.is_file():
+        raise BundleError(
+            f"{path}: missing (a Hugging Face image-to-text export has {', '.join(HF_JSON_FILES)})"
+        )
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise BundleError(f"{path}: not readable JSON: {exc}") from None
+    if not isinstance(data, dict):
+        raise BundleError(f"{path}: expected a JSON object")
+    return data
+
+
+def _token(value: Any) -> list[int]:
+    if value is None:
+        return []
+    return [int(v) for v in value] if isinstance(value, list) else [int(value)]
+
+
+class OnnxCaptioner:
+    """The captioner bundle in `folder` (or its onnx/ subfolder, Transformers.js's place for the ONNX
+    files), validated at open before any frame is read."""
+
+    kind = "onnx"
+
+    def __init__(self, folder: str | Path, providers: str = "cpu", threads: int = 0):
+        from tokenizers import Tokenizer
+
+        self.folder = Path(folder)
+        if not self.folder.is_dir():
+            raise BundleError(f"{self.folder}: captioner bundle folder does not exist")
+        onnx_dir = self.folder if (self.folder / HF_ENCODER).is_file() else self.folder / "onnx"
+        config = _read_json(self.folder / "config.json")
+        generation_path = self.folder / "generation_config.json"
+        generation = _read_json(generation_path) if generation_path.is_file() else {}
+        decoder_config = config.get("decoder", {}) if isinstance(config.get("decoder"), dict) else {}
+
+        def setting(name: str) -> Any:
+            for source in (generation, config, decoder_config):
+                if source.get(name) is not None:
+                    return source[name]
+            return None
+
+        start = _token(setting("decoder_start_token_id")) or _token(setting("bos_token_id"))
+        self.eos = set(_token(setting("eos_token_id")))
+        if not start or not self.eos:
+            raise BundleError(
+                f"{self.folder}: config.json / generation_config.json name no decoder_start_token_id (or "
+                "bos_token_id) and eos_token_id"
+            )
+        self.start = start[0]
+        pad = _token(setting("pad_token_id"))
+        self.pad = pad[0] if pad else min(self.eos)
+        self.heads = int(decoder_config.get("num_attention_heads", decoder_config.get("n_head", 0)) or 0)
+
+        self.files = {HF_ENCODER: onnx_dir / HF_ENCODER}
+        self.encoder = open_session(self.files[HF_ENCODER], providers, threads)
+        enc_in, enc_out = describe(self.encoder.get_inputs()), describe(self.encoder.get_outputs())
+        pixel = next((t for t in enc_in if t.name == "pixel_values"), None)
+        check_signature(
+            self.files[HF_ENCODER],
+            enc_in,
+            enc_out,
+            [Sig("pixel_values", 4, pixel.dtype if pixel and pixel.dtype in FLOATS else "float32")],
+            [Sig("last_hidden_state", 3, _dtype(enc_out, "last_hidden_state"))],
+        )
+        self.pixel_dtype = pixel.dtype if pixel else "float32"
+        self.preprocess = Preprocess.read(self.folder / "preprocessor_config.json", pixel)  # type: ignore[arg-type]
+
+        if (onnx_dir / HF_DECODER).is_file():
+            self.first = self._decoder(onnx_dir / HF_DECODER, providers, threads, past=False)
+            with_past = onnx_dir / HF_DECODER_WITH_PAST
+            self.later = (
+                self._decoder(with_past, providers, threads, past=True) if with_past.is_file() else None
+            )
+            self.merged = False
+        elif (onnx_dir / HF_DECODER_MERGED).is_file():
+            self.first = self.later = self._decoder(
+                onnx_dir / HF_DECODER_MERGED, providers, threads, past=True
+            )
+            self.merged = True
+        else:
+            raise BundleError(
+                f"{onnx_dir}: no {HF_DECODER} (with or without {HF_DECODER_WITH_PAST}) and no "
+                f"{HF_DECODER_MERGED}"
+            )
+        tokenizer_path = self.folder / "tokenizer.json"
+        if not tokenizer_path.is_file():
+            raise BundleError(f"{tokenizer_path}: missing (the captioner's Hugging Face tokenizer)")
+        try:
+            self.tokenizer = Tokenizer.from_file(str(tokenizer_path))
+        except Exception as exc:
+            raise BundleError(f"{tokenizer_path}: not a Hugging Face tokenizer.json: {exc}") from None
+
+    def _decoder(self, path: Path, providers: str, threads: int, past: bool) -> Any:
+        session = open_session(path, providers, threads)
+        self.files[path.name] = path
+        inputs, outputs = describe(session.get_inputs()), describe(session.get_outputs())
+        names = {t.name for t in inputs}
+        expected_in = [Sig("input_ids", 2, "int64")]
+        if "encoder_hidden_states" in names or not past:
+            expected_in.append(Sig("encoder_hidden_states", 3, _dtype(inputs, "encoder_hidden_states")))
+        pasts = [t for t in inputs if t.name.startswith(PAST_PREFIX)]
+        if past and not pasts:
+            expected_in.append(Sig(f"{PAST_PREFIX}0.decoder.key", 4, "float32"))
+        presents = {t.name for t in outputs if t.name.startswith(PRESENT_PREFIX)}
+        expected_out = [Sig("logits", 3, _dtype(outputs, "logits"))]
+        expected_out += [
+            Sig(PRESENT_PREFIX + t.name[len(PAST_PREFIX) :], 4, t.dtype)
+            for t in pasts
+            if ".encoder." not in t.name or PRESENT_PREFIX + t.name[len(PAST_PREFIX) :] in presents
+        ]
+        check_signature(path, inputs, outputs, expected_in, expected_out)
+        known = {"input_ids", "encoder_hidden_states", "encoder_attention_mask", "attention_mask"}
+        known |= {"decoder_attention_mask", "use_cache_branch", "position_ids"}
+        unknown = [t.name for t in inputs if t.name not in known and not t.name.startswith(PAST_PREFIX)]
+        if unknown:
+            raise BundleError(f"{path}: decoder inputs this runtime cannot feed: {', '.join(unknown)}")
+        return session, {t.name: t for t in inputs}
+
+    def identity(self) -> dict[str, Any]:
+        """The provenance of this captioner: kind, folder, every model file's SHA-256."""
+        files = {name: sha256(path) for name, path in self.files.items()}
+        files["tokenizer.json"] = sha256(self.folder / "tokenizer.json")
+        return {"kind": self.kind, "folder": str(self.folder), "sha256": files}
+
+    @property
+    def input_side(self) -> int:
+        return max(self.preprocess.height, self.preprocess.width)
+
+    def caption(self, images: list[np.ndarray], max_tokens: int) -> list[str]:
+        """[n] uint8 RGB prompt images -> n raw captions (greedy decoding, one batch)."""
+        if not images:
+            return []
+        pixels = self.preprocess(images).astype(self.pixel_dtype)
+        (hidden,) = self.encoder.run(["last_hidden_state"], {"pixel_values": pixels})
+        return self.tokenizer.decode_batch(self.generate(hidden, max_tokens), skip_special_tokens=True)
+
+    def generate(self, hidden: np.ndarray, max_tokens: int) -> list[list[int]]:
+        """Greedy token ids [n][<= max_tokens] (EOS and what follows dropped) for encoder states
+        hidden [n,N,D]."""
+        n = len(hidden)
+        ids = np.full((n, 1), self.start, np.int64)
+        done = np.zeros(n, bool)
+        cache: dict[str, np.ndarray] = {}
+        for step in range(max_tokens):
+            use_cache = step > 0 and self.later is not None
+            session, inputs = self.later if use_cache else self.first  # type: ignore[misc]
+            feed = self._feed(inputs, ids, hidden, cache if use_cache else None)
+            names = [o.name for o in session.get_outputs()]
+            outs = dict(zip(names, session.run(names, feed), strict=True))
+            token = outs["logits"][:, -1].astype(np.float32).argmax(-1)
+            token = np.where(done, self.pad, token)
+            ids = np.concatenate([ids, token[:, None]], axis=1)
+            for name, value in outs.items():
+                if not name.startswith(PRESENT_PREFIX):
+                    continue
+                key = name[len(PRESENT_PREFIX) :]
+                if use_cache and ".encoder." in key and key in cache:
+                    continue  # the cross-attention cache is the first step's (merged graphs return dummies)
+                cache[key] = value
+            done |= np.isin(token, list(self.eos))
+            if done.all():
+                break
+        rows = []
+        for row in ids[:, 1:].tolist():
+            cut = next((i for i, t in enumerate(row) if t in self.eos), len(row))
+            rows.append(row[:cut])
+        return rows
+
+    def _feed(
+        self,
+        inputs: dict[str, TensorInfo],
+        ids: np.ndarray,
+        hidden: np.ndarray,
+        cache: dict[str, np.ndarray] | None,
+    ) -> dict[str, np.ndarray]:
+        """The decoder's feed for one step: the last token with a cache, every token without one."""
+        n, length = ids.shape
+        feed: dict[str, np.ndarray] = {"input_ids": ids[:, -1:] if cache is not None else ids}
+        if "encoder_hidden_states" in inputs:
+            feed["encoder_hidden_states"] = hidden.astype(inputs["encoder_hidden_states"].dtype)
+        if "encoder_attention_mask" in inputs:
+            feed["encoder_attention_mask"] = np.ones(hidden.shape[:2], np.int64)
+        for name in ("attention_mask", "decoder_attention_mask"):
+            if name in inputs:
+                feed[name] = np.ones((n, length), np.int64)
+        if "position_ids" in inputs:
+            feed["position_ids"] = np.arange(length, dtype=np.int64)[None].repeat(n, 0)[
+                :, -feed["input_ids"].shape[1] :
+            ]
+        if "use_cache_branch" in inputs:
+            feed["use_cache_branch"] = np.array([cache is not None])
+        for name, info in inputs.items():
+            if not name.startswith(PAST_PREFIX):
+                continue
+            key = name[len(PAST_PREFIX) :]
+            if cache is not None and key in cache:
+                feed[name] = cache[key]
+            else:  # a merged graph's first step: an empty cache of the declared heads and width
+                heads = info.shape[1] if isinstance(info.shape[1], int) else self.heads
+                width = info.shape[3] if isinstance(info.shape[3], int) else None
+                if not heads or width is None:
+                    raise BundleError(
+                        f"{name}: cache shape {list(info.shape)} has no fixed heads / head size"
+                    )
+                feed[name] = np.zeros((n, heads, 0, width), info.dtype)
+        return feed
+
+
+def _dtype(nodes: list[TensorInfo], name: str) -> str:
+    """The dtype `name` has if it is float16, else float32 (what the check then expects)."""
+    found = next((t.dtype for t in nodes if t.name == name), "float32")
+    return found if found in FLOATS else "float32"

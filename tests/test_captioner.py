@@ -1,0 +1,192 @@
+"""Captioners (#16): prompt images as the paper draws them, the Hugging Face ONNX layout decoded with
+its cache and checked against transformers' own generate, the stub bundle, the OpenAI-compatible server
+path (concurrency, retries, garbage, cache), and the errors a user sees."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from labeler.captioner import CaptionCache, Captioner, CaptionerError, ServerOptions
+from labeler.captioner.hf_onnx import OnnxCaptioner
+from labeler.captioner.prompt import context_window, prompt_image
+from labeler.stubs.captioner import export_captioner_stub
+from labeler.stubs.vlm_server import MODEL_NAME, StubVlmServer
+from schemas.bundles import BundleError
+from schemas.captions import CaptionConfig, CaptionCounts, clean_caption
+
+WALL = (140, 165, 220)
+
+
+@pytest.fixture(scope="module")
+def stub_bundle(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("captioner") / "stub"
+    export_captioner_stub(out)
+    return out
+
+
+def frame_with_objects() -> tuple[np.ndarray, np.ndarray, np.ndarray, list[str]]:
+    """A wall-coloured frame with three objects: (image [120,160,3], semantics, boxes [3,4], colours)."""
+    image = np.full((120, 160, 3), WALL, np.uint8)
+    semantics = np.full((120, 160), -1, np.int32)
+    objects = [((40, 80, 50, 90), (205, 35, 35), "red"), ((10, 30, 10, 30), (35, 70, 210), "blue"),
+               ((60, 110, 110, 150), (40, 165, 45), "green")]  # fmt: skip
+    boxes = []
+    for s, ((y0, y1, x0, x1), rgb, _) in enumerate(objects):
+        image[y0:y1, x0:x1] = rgb
+        semantics[y0:y1, x0:x1] = s
+        boxes.append((x0, y0, x1 - 1, y1 - 1))
+    return image, semantics, np.array(boxes, np.float32), [c for *_, c in objects]
+
+
+def test_prompt_image_highlights_the_segment_and_boxes_it_in_red():
+    image, semantics, boxes, _ = frame_with_objects()
+    config = CaptionConfig(context=0.5, highlight_alpha=0.35, box_px=2)
+    out = prompt_image(image, semantics == 0, boxes[0], config, side=80)
+    assert out.shape == (80, 80, 3) and out.dtype == np.uint8
+    # the box is 40 px, the window 80 px centred on it: scale 1, the segment sits at [20, 60)
+    assert context_window(boxes[0], semantics.shape, 0.5) == (30, 20, 110, 100)
+    expected = np.rint(0.65 * np.array([205, 35, 35]) + 0.35 * 255)
+    assert np.array_equal(out[40, 40], expected)  # inside the segment: blended toward white
+    assert np.array_equal(out[5, 5], WALL)  # context, untouched
+    red = (out[..., 0] == 255) & (out[..., 1] == 0) & (out[..., 2] == 0)
+    rows, cols = np.nonzero(red)
+    assert rows.min() < 20 and rows.max() >= 60 and cols.min() < 20 and cols.max() >= 60  # around it
+    assert not red[20:60, 20:60].any()  # the box never covers the segment
+
+
+def test_prompt_window_past_the_image_border_is_black():
+    image, semantics, boxes, _ = frame_with_objects()
+    out = prompt_image(image, semantics == 1, boxes[1], CaptionConfig(context=1.0), side=60)
+    assert np.array_equal(out[0, 0], [0, 0, 0])  # the window starts left of and above the frame
+
+
+def test_clean_caption_counts_empty_and_overlong():
+    counts = CaptionCounts()
+    assert clean_caption('  "a red traffic light,"\n', 40, counts) == "a red traffic light"
+    assert clean_caption("   ", 40, counts) == ""
+    long = "the " + "very " * 30 + "big box"
+    cut = clean_caption(long, 40, counts)
+    assert len(cut) <= 40 and long.startswith(cut) and not cut.endswith(" ")
+    assert (counts.captions, counts.empty, counts.truncated) == (3, 1, 1)
+
+
+def test_stub_captioner_names_the_highlighted_colour(stub_bundle):
+    image, semantics, boxes, colours = frame_with_objects()
+    captioner = Captioner(str(stub_bundle), CaptionConfig())
+    result = captioner.caption_frame(image, semantics, boxes)
+    assert result.captions == [f"a {c} object" for c in colours]
+    identity = captioner.identity()
+    files = {"encoder_model.onnx", "decoder_model.onnx", "decoder_with_past_model.onnx", "tokenizer.json"}
+    assert identity["kind"] == "onnx" and set(identity["sha256"]) >= files
+
+
+@pytest.mark.parametrize("merged", [False, True], ids=["decoder-pair", "merged"])
+def test_real_hugging_face_export_decodes_as_transformers_generate(tmp_path, merged):
+    pytest.importorskip("transformers")
+    import torch
+    from hf_captioner import export_tiny_captioner, tiny_model
+
+    model = tiny_model()
+    folder = export_tiny_captioner(tmp_path / "tiny", model, merged=merged)
+    captioner = OnnxCaptioner(folder)
+    assert captioner.merged == merged and (captioner.later is not None)
+    rng = np.random.default_rng(0)
+    images = [rng.integers(0, 256, (32, 32, 3), dtype=np.uint8) for _ in range(3)]
+    pixels = captioner.preprocess(images)
+    (hidden,) = captioner.encoder.run(["last_hidden_state"], {"pixel_values": pixels})
+    ours = captioner.generate(hidden, max_tokens=10)
+    with torch.no_grad():
+        ref = model.generate(
+            pixel_values=torch.from_numpy(pixels), max_new_tokens=10, do_sample=False, num_beams=1
+        )
+    for row, expected in zip(ours, ref.tolist(), strict=True):
+        expected = expected[1:]  # the start token
+        cut = next((i for i, t in enumerate(expected) if t == 2), len(expected))
+        assert row == expected[:cut]
+    assert sum(len(r) for r in ours) > 10  # the model does decode several tokens (not all EOS)
+    texts = captioner.caption(images, max_tokens=10)
+    assert all(isinstance(t, str) for t in texts) and any(t.startswith("w") for t in texts)
+
+
+def test_bundle_missing_a_file_fails_before_any_frame(stub_bundle, tmp_path):
+    for missing, needle in (
+        ("tokenizer.json", "tokenizer.json"),
+        ("preprocessor_config.json", "preprocessor_config.json"),
+        ("decoder_model.onnx", "decoder_model_merged.onnx"),
+    ):
+        broken = tmp_path / missing
+        shutil.copytree(stub_bundle, broken)
+        (broken / missing).unlink()
+        with pytest.raises(BundleError, match=needle):
+            OnnxCaptioner(broken)
+
+
+def test_bundle_with_the_wrong_signature_names_the_file(stub_bundle, tmp_path):
+    broken = tmp_path / "swapped"
+    shutil.copytree(stub_bundle, broken)
+    shutil.copy(broken / "decoder_model.onnx", broken / "encoder_model.onnx")
+    with pytest.raises(
+        BundleError, match=r"encoder_model\.onnx: ONNX signature does not match.*pixel_values"
+    ):
+        OnnxCaptioner(broken)
+
+
+def test_server_captions_with_bounded_concurrency_and_a_cache(stub_bundle, tmp_path):
+    image, semantics, boxes, colours = frame_with_objects()
+    with StubVlmServer(stub_bundle, delay_s=0.05) as server:
+        captioner = Captioner(server.url, CaptionConfig(side=64), ServerOptions(concurrency=2))
+        assert captioner.identity()["model"] == MODEL_NAME
+        cache = CaptionCache(tmp_path / "cache" / "scene.jsonl")
+        first = captioner.caption_frame(image, semantics, boxes, cache)
+        assert first.captions == [f"a {c} object" for c in colours] and first.cached == 0
+        assert server.chat_requests == 3 and server.max_in_flight <= 2
+        again = Captioner(server.url, CaptionConfig(side=64), ServerOptions(concurrency=2)).caption_frame(
+            image, semantics, boxes, CaptionCache(tmp_path / "cache" / "scene.jsonl")
+        )  # a resumed run reads the cache from disk
+        assert again.captions == first.captions and again.cached == 3 and server.chat_requests == 3
+
+
+def test_server_faults_are_retried_then_reported(stub_bundle):
+    image, semantics, boxes, _ = frame_with_objects()
+    options = ServerOptions(concurrency=1, retries=2, backoff_s=0.01, timeout_s=1.0)
+    with StubVlmServer(stub_bundle, faults=["http-500", "garbage"]) as server:
+        result = Captioner(server.url, CaptionConfig(side=64), options).caption_frame(
+            image, semantics[:, :], boxes[:1]
+        )
+        assert result.captions == ["a red object"] and server.chat_requests == 3
+    with StubVlmServer(stub_bundle, faults=["garbage"] * 3) as server:
+        captioner = Captioner(server.url, CaptionConfig(side=64), options)
+        with pytest.raises(CaptionerError, match=r"not a chat-completions answer.*after 3 tries"):
+            captioner.caption_frame(image, semantics, boxes[:1])
+    with StubVlmServer(stub_bundle, faults=["slow"]) as server:  # a timeout is retried too
+        slow = ServerOptions(concurrency=1, retries=1, backoff_s=0.01, timeout_s=0.5)
+        result = Captioner(server.url, CaptionConfig(side=64), slow).caption_frame(
+            image, semantics, boxes[:1]
+        )
+        assert result.captions == ["a red object"] and server.chat_requests == 2
+    with StubVlmServer(stub_bundle, faults=["empty"]) as server:
+        result = Captioner(server.url, CaptionConfig(side=64), options).caption_frame(
+            image, semantics, boxes[:1]
+        )
+        assert result.captions == [""] and result.counts.empty == 1
+
+
+def test_unreachable_server_and_unknown_model_are_clear_errors(stub_bundle):
+    with StubVlmServer(stub_bundle) as server:
+        url = server.url
+        with pytest.raises(CaptionerError, match="serves liftgs-stub-vlm, not 'llava'"):
+            Captioner(url, CaptionConfig(), ServerOptions(model="llava"))
+    with pytest.raises(CaptionerError, match=r"127\.0\.0\.1.*unreachable"):
+        Captioner(url, CaptionConfig(), ServerOptions(retries=0, backoff_s=0.01, timeout_s=1.0))
+
+
+def test_stub_server_stops_by_itself(stub_bundle):
+    server = StubVlmServer(stub_bundle, idle_s=0.3)
+    with server:
+        thread = server._threads[0]
+        thread.join(timeout=5)
+        assert not thread.is_alive()
