@@ -68,6 +68,7 @@ lint: setup
 bench: setup
 	$(PY) benchmarks/bench_fuse.py
 	$(PY) benchmarks/bench_label.py
+	$(PY) benchmarks/bench_captioner.py
 	$(PY) benchmarks/bench_ray.py
 	$(PY) benchmarks/bench_store.py
 	$(PY) benchmarks/bench_render.py

@@ -19,6 +19,10 @@ paper's layout for large scans; these rooms are small). learning.json is rewritt
     .venv/bin/python benchmarks/bench_learning.py [--train-rooms 24 --heldout-rooms 4 --seeds 3
         --text-queries --out benchmarks/learning.json]
 
+`--query-source caption` (or `both`) pretrains on caption pseudo-queries instead of CLIP image features
+(paper Sec. 4.6): the training rooms are labeled with the stub captioner as well; run it with the same
+seeds and steps as a default run to compare the two.
+
 The defaults take several hours on 2 cores (the script prints its time); smaller settings measure less.
 The stub CLIP knows colour and category words only, not relations, so grounding of "closest to"
 expressions measures the pipeline, not the paper's model.
@@ -48,12 +52,14 @@ from evaluation.run import Expression, ground_expressions, predict_instances  # 
 from evaluation.zero_shot import summarize_zero_shot, zero_shot_queries  # noqa: E402
 from inference.query import load_model  # noqa: E402
 from labeler.bundles import ClipImageTower, SamBundle  # noqa: E402
+from labeler.captioner import Captioner, SegmentCaptions  # noqa: E402
 from labeler.fusion.fuse import FuseOptions  # noqa: E402
 from labeler.stubs.build import build_stubs  # noqa: E402
 from labeler.synth.labeled import labeled_rooms  # noqa: E402
 from labeler.synth.refer import REFER_FILE  # noqa: E402
 from labeler.synth.room import CATEGORIES  # noqa: E402
 from labeler.synth.scan import read_ground_truth  # noqa: E402
+from schemas.captions import CaptionConfig  # noqa: E402
 from schemas.categories import ROOM_SURFACES  # noqa: E402
 from schemas.store import Store  # noqa: E402
 from schemas.text_tower import ClipTextTower  # noqa: E402
@@ -61,6 +67,7 @@ from trainer.checkpoint import build_model  # noqa: E402
 from trainer.config import TrainConfig  # noqa: E402
 from trainer.data.dataset import DataConfig  # noqa: E402
 from trainer.data.labeled import FinetuneConfig  # noqa: E402
+from trainer.data.views import QUERY_SOURCES  # noqa: E402
 from trainer.model.lift_gs import LiftGS  # noqa: E402
 from trainer.train import train  # noqa: E402
 
@@ -70,10 +77,17 @@ SPLIT_SEEDS = {"train": 0, "val": 500, "heldout": 100}  # room generator seeds s
 
 
 def build_split(
-    work: Path, name: str, rooms: int, sam: SamBundle, clip: ClipImageTower, window: int
+    work: Path,
+    name: str,
+    rooms: int,
+    sam: SamBundle,
+    clip: ClipImageTower,
+    window: int,
+    captions: SegmentCaptions | None = None,
 ) -> tuple[Store, list[Path]]:
-    """Synthesize, label (every 2nd frame) and fuse (whole-room chunks, plus `window`-frame windows when
-    window > 0) the rooms of one split; rooms have 3 to 10 objects."""
+    """Synthesize, label (every 2nd frame; captioned with `captions` when given) and fuse (whole-room
+    chunks, plus `window`-frame windows when window > 0) the rooms of one split; rooms have 3 to 10
+    objects."""
     store = Store.create(work / f"{name}.zarr")
     seeds = list(range(SPLIT_SEEDS[name], SPLIT_SEEDS[name] + rooms))
     scans = labeled_rooms(
@@ -85,6 +99,7 @@ def build_split(
         lambda seed: 3 + seed % 8,
         FuseOptions(window=window),
         stage="bench",
+        captions=captions,
     )
     return store, scans
 
@@ -203,6 +218,12 @@ def main() -> None:
     parser.add_argument(
         "--window", type=int, default=0, help="Frames per training window chunk (0: whole-room chunks)."
     )
+    parser.add_argument(
+        "--query-source",
+        choices=QUERY_SOURCES,
+        default="clip_image",
+        help="Pretraining's pseudo-queries (#16: caption or both label the rooms with the stub captioner).",
+    )
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "learning.json")
     args = parser.parse_args()
     ratios = [float(r) for r in args.ratios.split(",") if r]
@@ -212,7 +233,12 @@ def main() -> None:
         bundles = build_stubs(work / "bundles")
         sam, clip = SamBundle(bundles["sam-batched"]), ClipImageTower(bundles["clip"])
         text = ClipTextTower(bundles["clip"])
-        train_store, train_scans = build_split(work, "train", args.train_rooms, sam, clip, args.window)
+        captions = None
+        if args.query_source != "clip_image":
+            captions = SegmentCaptions(Captioner(str(bundles["captioner"]), CaptionConfig()), text)
+        train_store, train_scans = build_split(
+            work, "train", args.train_rooms, sam, clip, args.window, captions
+        )
         val_store, val_scans = build_split(work, "val", args.val_rooms, sam, clip, args.window)
         held_store, held_scans = build_split(work, "heldout", args.heldout_rooms, sam, clip, args.window)
         reported = train_scans[: args.report_train_rooms]
@@ -228,7 +254,7 @@ def main() -> None:
             warmup=20,
             lr=1e-3,
             text_queries=args.text_queries,
-            data=DataConfig(width=64, height=48),
+            data=DataConfig(width=64, height=48, query_source=args.query_source),
         )
         zero_rows, tune_rows, pretrained = [], [], {}
         seeds = range(args.first_seed, args.first_seed + args.seeds)

@@ -23,18 +23,28 @@ LAYERS = 2
 IMAGE = 32
 
 
-def tiny_model(seed: int = 0):
-    """A random ViT + GPT-2 VisionEncoderDecoderModel (eval mode), start token 1, end token 2."""
+def tiny_model(
+    seed: int = 0,
+    image: int = IMAGE,
+    hidden: int = 32,
+    layers: int = LAYERS,
+    vocab: int = VOCAB,
+    patch: int = 8,
+):
+    """A random ViT + GPT-2 VisionEncoderDecoderModel (eval mode), start token 1, end token 2 (the
+    defaults are tiny; benchmarks/bench_captioner.py builds a CPU-realistic one)."""
     from transformers import GPT2Config, VisionEncoderDecoderConfig, VisionEncoderDecoderModel, ViTConfig
 
     torch.manual_seed(seed)
+    heads = max(2, hidden // 64)
     enc = ViTConfig(
-        image_size=IMAGE, patch_size=8, hidden_size=32, num_hidden_layers=2, num_attention_heads=2,
-        intermediate_size=64, initializer_range=0.5,
+        image_size=image, patch_size=patch, hidden_size=hidden, num_hidden_layers=layers,
+        num_attention_heads=heads, intermediate_size=2 * hidden, initializer_range=0.5,
     )  # fmt: skip
     dec = GPT2Config(
-        vocab_size=VOCAB, n_positions=64, n_embd=32, n_layer=LAYERS, n_head=2, add_cross_attention=True,
-        is_decoder=True, bos_token_id=1, eos_token_id=2, pad_token_id=0, initializer_range=0.5,
+        vocab_size=vocab, n_positions=64, n_embd=hidden, n_layer=layers, n_head=heads,
+        add_cross_attention=True, is_decoder=True, bos_token_id=1, eos_token_id=2, pad_token_id=0,
+        initializer_range=0.5,
     )  # fmt: skip
     config = VisionEncoderDecoderConfig.from_encoder_decoder_configs(enc, dec)
     config.decoder_start_token_id, config.pad_token_id, config.eos_token_id = 1, 0, 2
@@ -43,7 +53,7 @@ def tiny_model(seed: int = 0):
 
 def _flat(cache) -> list[torch.Tensor]:
     out = []
-    for i in range(LAYERS):
+    for i in range(len(cache.self_attention_cache.layers)):
         self_, cross = cache.self_attention_cache.layers[i], cache.cross_attention_cache.layers[i]
         out += [self_.keys, self_.values, cross.keys, cross.values]
     return out
@@ -78,8 +88,9 @@ class _DecoderWithPast(nn.Module):
     def forward(self, input_ids, encoder_hidden_states, *past):
         from transformers.cache_utils import DynamicCache, EncoderDecoderCache
 
-        own = DynamicCache(ddp_cache_data=[(past[4 * i], past[4 * i + 1]) for i in range(LAYERS)])
-        cross = DynamicCache(ddp_cache_data=[(past[4 * i + 2], past[4 * i + 3]) for i in range(LAYERS)])
+        layers = len(past) // 4
+        own = DynamicCache(ddp_cache_data=[(past[4 * i], past[4 * i + 1]) for i in range(layers)])
+        cross = DynamicCache(ddp_cache_data=[(past[4 * i + 2], past[4 * i + 3]) for i in range(layers)])
         out = self.model.decoder(
             input_ids=input_ids,
             encoder_hidden_states=encoder_hidden_states,
@@ -87,11 +98,11 @@ class _DecoderWithPast(nn.Module):
             use_cache=True,
         )
         flat = _flat(out.past_key_values)
-        return (out.logits, *[flat[4 * i + j] for i in range(LAYERS) for j in (0, 1)])
+        return (out.logits, *[flat[4 * i + j] for i in range(layers) for j in (0, 1)])
 
 
-def _names() -> list[str]:
-    return [f"{i}.{p}.{kv}" for i in range(LAYERS) for p in ("decoder", "encoder") for kv in ("key", "value")]
+def _names(layers: int) -> list[str]:
+    return [f"{i}.{p}.{kv}" for i in range(layers) for p in ("decoder", "encoder") for kv in ("key", "value")]
 
 
 def _axes(prefix: str, names: list[str]) -> dict[str, dict[int, str]]:
@@ -111,18 +122,20 @@ def export_tiny_captioner(out: Path, model, merged: bool = False) -> Path:
         merge_decoders(onnx_dir / "decoder_model.onnx", onnx_dir / "decoder_with_past_model.onnx", onnx_dir)
     model.config.to_json_file(str(out / "config.json"))
     model.generation_config.to_json_file(str(out / "generation_config.json"))
+    image = model.config.encoder.image_size
     preprocessor = {
-        "do_resize": True, "size": {"height": IMAGE, "width": IMAGE}, "do_rescale": True,
+        "do_resize": True, "size": {"height": image, "width": image}, "do_rescale": True,
         "rescale_factor": 1 / 255, "do_normalize": True, "image_mean": [0.5] * 3, "image_std": [0.5] * 3,
     }  # fmt: skip
     (out / "preprocessor_config.json").write_text(json.dumps(preprocessor))
-    (out / "tokenizer.json").write_text(json.dumps(word_tokenizer()))
+    (out / "tokenizer.json").write_text(json.dumps(word_tokenizer(model.config.decoder.vocab_size)))
     return out
 
 
 def _export(model, onnx_dir: Path) -> None:
-    x = torch.zeros(2, 3, IMAGE, IMAGE)
-    names = _names()
+    image = model.config.encoder.image_size
+    x = torch.zeros(2, 3, image, image)
+    names = _names(model.config.decoder.n_layer)
     own = [n for n in names if ".decoder." in n]
     export_onnx(
         _Encoder(model).eval(), (x,), onnx_dir / "encoder_model.onnx",
@@ -150,12 +163,12 @@ def _export(model, onnx_dir: Path) -> None:
     )  # fmt: skip
 
 
-def word_tokenizer() -> dict:
-    """A WordLevel tokenizer.json over the tiny vocabulary: <pad>, <s>, </s>, <unk>, then w4 .. w47."""
+def word_tokenizer(size: int = VOCAB) -> dict:
+    """A WordLevel tokenizer.json over `size` tokens: <pad>, <s>, </s>, <unk>, then w4, w5, ..."""
     from labeler.stubs.clip import tokenizer_json
 
     special = ["<pad>", "<s>", "</s>", "<unk>"]
-    vocab = {t: i for i, t in enumerate(special + [f"w{i}" for i in range(len(special), VOCAB)])}
+    vocab = {t: i for i, t in enumerate(special + [f"w{i}" for i in range(len(special), size)])}
     return tokenizer_json(vocab, special, ("<s>", "</s>"))
 
 

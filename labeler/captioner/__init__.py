@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -103,16 +104,30 @@ class Captioner:
     def caption_frame(
         self, image: np.ndarray, semantics: np.ndarray, boxes: np.ndarray, cache: CaptionCache | None = None
     ) -> FrameCaptions:
-        """Captions of a frame's segments: image [H,W,3] uint8, semantics [H,W] int32, boxes [S,4]."""
-        images = prompt_images(image, semantics, boxes, self.config, self.side)
+        """Captions of a frame's segments: image [H,W,3] uint8, semantics [H,W] int32, boxes [S,4]. An
+        ONNX captioner gets `batch` segments per call, the next batch's prompt images prepared in a
+        thread meanwhile; `model_s` counts the time inside onnxruntime (or waiting for the server)."""
         out = FrameCaptions([])
         raw: list[str] = []
+        n = len(boxes)
         if isinstance(self.backend, OnnxCaptioner):
-            for lo in range(0, len(images), self.batch):
-                t = time.perf_counter()
-                raw += self.backend.caption(images[lo : lo + self.batch], self.config.max_tokens)
-                out.model_s += time.perf_counter() - t
+            backend = self.backend
+
+            def prepare(lo: int) -> list[np.ndarray]:
+                chosen = range(lo, min(n, lo + self.batch))
+                return prompt_images(image, semantics, boxes, self.config, self.side, chosen)
+
+            before = backend.model_s
+            with ThreadPoolExecutor(max_workers=1) as pool:
+                pending = pool.submit(prepare, 0)
+                for lo in range(0, n, self.batch):
+                    images = pending.result()
+                    if lo + self.batch < n:
+                        pending = pool.submit(prepare, lo + self.batch)
+                    raw += backend.caption(images, self.config.max_tokens)
+            out.model_s = backend.model_s - before
         else:
+            images = prompt_images(image, semantics, boxes, self.config, self.side)
             urls = [jpeg_data_url(im) for im in images]
             keys = [self.backend.cache_key(u, self.config.max_tokens) for u in urls]
             known = cache.answers if cache is not None else {}

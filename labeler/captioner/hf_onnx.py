@@ -6,6 +6,7 @@ segments, with the export's key/value cache when it has one, stopping at EOS or 
 from __future__ import annotations
 
 import json
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -166,6 +167,7 @@ class OnnxCaptioner:
                 f"{onnx_dir}: no {HF_DECODER} (with or without {HF_DECODER_WITH_PAST}) and no "
                 f"{HF_DECODER_MERGED}"
             )
+        self.model_s = 0.0  # seconds inside onnxruntime calls, summed over this captioner's life
         tokenizer_path = self.folder / "tokenizer.json"
         if not tokenizer_path.is_file():
             raise BundleError(f"{tokenizer_path}: missing (the captioner's Hugging Face tokenizer)")
@@ -215,7 +217,9 @@ class OnnxCaptioner:
         if not images:
             return []
         pixels = self.preprocess(images).astype(self.pixel_dtype)
+        t = time.perf_counter()
         (hidden,) = self.encoder.run(["last_hidden_state"], {"pixel_values": pixels})
+        self.model_s += time.perf_counter() - t
         return self.tokenizer.decode_batch(self.generate(hidden, max_tokens), skip_special_tokens=True)
 
     def generate(self, hidden: np.ndarray, max_tokens: int) -> list[list[int]]:
@@ -230,7 +234,9 @@ class OnnxCaptioner:
             session, inputs = self.later if use_cache else self.first  # type: ignore[misc]
             feed = self._feed(inputs, ids, hidden, cache if use_cache else None)
             names = [o.name for o in session.get_outputs()]
+            t = time.perf_counter()
             outs = dict(zip(names, session.run(names, feed), strict=True))
+            self.model_s += time.perf_counter() - t
             token = outs["logits"][:, -1].astype(np.float32).argmax(-1)
             token = np.where(done, self.pad, token)
             ids = np.concatenate([ids, token[:, None]], axis=1)

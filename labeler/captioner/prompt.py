@@ -51,7 +51,14 @@ def prompt_image(
 
 
 def prompt_images(
-    image: np.ndarray, semantics: np.ndarray, boxes: np.ndarray, config: CaptionConfig, side: int
+    image: np.ndarray,
+    semantics: np.ndarray,
+    boxes: np.ndarray,
+    config: CaptionConfig,
+    side: int,
+    segments: range | None = None,
 ) -> list[np.ndarray]:
-    """One prompt image per segment of a frame: semantics [H,W] int32 (-1 = none), boxes [S,4]."""
-    return [prompt_image(image, semantics == s, boxes[s], config, side) for s in range(len(boxes))]
+    """One prompt image per segment of a frame (or of `segments`): semantics [H,W] int32 (-1 = none),
+    boxes [S,4]."""
+    chosen = range(len(boxes)) if segments is None else segments
+    return [prompt_image(image, semantics == s, boxes[s], config, side) for s in chosen]

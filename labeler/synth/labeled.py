@@ -7,6 +7,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from labeler.bundles import ClipImageTower, SamBundle
+from labeler.captioner import SegmentCaptions
 from labeler.config import load_label_config
 from labeler.fusion.fuse import FuseOptions, fuse_scan
 from labeler.fusion.write import write_points_part
@@ -26,17 +27,18 @@ def labeled_rooms(
     fuse: FuseOptions | None = None,
     frame_stride: int = 2,
     stage: str = "synthetic",
+    captions: SegmentCaptions | None = None,
 ) -> list[Path]:
     """For each room seed: a scan of 12 frames at 320x240 with `objects(seed)` objects under `scans_dir`,
-    labeled on every `frame_stride`-th frame (16x16 prompt grid) and fused with `fuse` (default:
-    whole-room chunks) into `store`.
+    labeled on every `frame_stride`-th frame (16x16 prompt grid; segments captioned with `captions` when
+    given) and fused with `fuse` (default: whole-room chunks) into `store`.
     Returns the scan folders, in seed order."""
     config = load_label_config(overrides=["amg.points_per_side=16"])
     scans = []
     for seed in seeds:
         opts = SynthOptions(frames=12, width=320, height=240, objects=objects(seed))
         scan = write_synthetic_scan(scans_dir / scene_name(seed), seed, opts)
-        label_scan(open_scan(scan), store, sam, clip, config, frame_stride=frame_stride)
+        label_scan(open_scan(scan), store, sam, clip, config, frame_stride=frame_stride, captions=captions)
         reader = open_scan(scan)
         write_points_part(store, reader, fuse_scan(reader, fuse or FuseOptions()), {"stage": stage})
         scans.append(scan)
