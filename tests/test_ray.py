@@ -235,6 +235,7 @@ def test_a_label_stage_opens_its_sessions_once_and_does_not_ship_them(
         load_label_config(None, ("amg.points_per_side=4", "min_segment_pixels=10")),
         {"providers": "cpu"},
         progress=False,
+        captioner=str(stub_bundles["captioner"]),  # an ONNX captioner travels as its folder too
     )
     stage.models()
     shipped = pickle.loads(pickle.dumps(stage))
@@ -243,3 +244,4 @@ def test_a_label_stage_opens_its_sessions_once_and_does_not_ship_them(
         with store.lock_scene(name) as lock:
             shipped(scans / name, lock)
     assert opened == ["sam", "sam"] and store.scenes() == ["room0", "room2"]
+    assert all(store.scene(name).has_captions for name in ("room0", "room2"))
