@@ -175,6 +175,20 @@ def test_server_faults_are_retried_then_reported(stub_bundle):
         assert result.captions == [""] and result.counts.empty == 1
 
 
+def test_a_failed_frame_keeps_its_answered_segments_in_the_cache(stub_bundle, tmp_path):
+    image, semantics, boxes, colours = frame_with_objects()
+    options = ServerOptions(concurrency=1, retries=1, backoff_s=0.01)
+    path = tmp_path / "scene.jsonl"
+    with StubVlmServer(stub_bundle, faults=["garbage", "garbage"]) as server:  # the first segment's tries
+        captioner = Captioner(server.url, CaptionConfig(side=64), options)
+        with pytest.raises(CaptionerError, match="1 of 3 segments unanswered"):
+            captioner.caption_frame(image, semantics, boxes, CaptionCache(path))
+        asked = server.chat_requests
+        result = captioner.caption_frame(image, semantics, boxes, CaptionCache(path))
+        assert result.captions == [f"a {c} object" for c in colours]
+        assert result.cached == 2 and server.chat_requests == asked + 1
+
+
 def test_unreachable_server_and_unknown_model_are_clear_errors(stub_bundle):
     with StubVlmServer(stub_bundle) as server:
         url = server.url

@@ -135,9 +135,12 @@ class Captioner:
             t = time.perf_counter()
             answers = self.backend.caption_urls([urls[i] for i in ask], self.config.max_tokens)
             out.model_s += time.perf_counter() - t
-            fresh = {keys[i]: a for i, a in zip(ask, answers, strict=True)}
+            fresh = {keys[i]: a for i, a in zip(ask, answers, strict=True) if isinstance(a, str)}
             if cache is not None:
-                cache.add(fresh)
+                cache.add(fresh)  # what was answered is kept even when the frame fails
+            failed = [a for a in answers if not isinstance(a, str)]
+            if failed:
+                raise CaptionerError(f"{len(failed)} of {len(ask)} segments unanswered: {failed[0]}")
             out.cached = len(keys) - len(ask)
             raw = [fresh.get(k, known.get(k, "")) for k in keys]
         out.captions = [clean_caption(r, self.config.max_chars, out.counts) for r in raw]

@@ -84,12 +84,19 @@ class ServerCaptioner:
             h.update(b"\0")
         return h.hexdigest()
 
-    def caption_urls(self, data_urls: list[str], max_tokens: int) -> list[str]:
-        """Raw captions of JPEG data URLs, `options.concurrency` requests at a time, in order."""
-        if not data_urls:
-            return []
+    def caption_urls(self, data_urls: list[str], max_tokens: int) -> list[str | CaptionerError]:
+        """Raw captions of JPEG data URLs, `options.concurrency` requests at a time, in order; a request
+        that failed after its retries gives its CaptionerError in its place (the others' answers are
+        still worth keeping)."""
+
+        def ask(url: str) -> str | CaptionerError:
+            try:
+                return self._ask(url, max_tokens)
+            except CaptionerError as exc:
+                return exc
+
         with ThreadPoolExecutor(max_workers=max(1, self.options.concurrency)) as pool:
-            return list(pool.map(lambda u: self._ask(u, max_tokens), data_urls))
+            return list(pool.map(ask, data_urls))
 
     def _ask(self, data_url: str, max_tokens: int) -> str:
         body = {
