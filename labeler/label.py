@@ -28,6 +28,8 @@ from schemas.frame import Frame, scale_intrinsics
 from schemas.layout import LABELS, PER_FRAME_ARRAYS, empty_row_shape
 from schemas.store import SceneLock, Store
 
+SEGMENT_FIELDS = ("features", "area", "box", "pred_iou", "stability")  # FrameSegments -> segments/<name>
+
 
 @dataclass
 class SceneLabelStats:
@@ -108,9 +110,8 @@ def label_scan(
     with store.write_part(reader.name, "labels", **reader.source(), overwrite=overwrite, lock=lock) as writer:
         appenders: dict[str, Any] = {}
         offsets = [0]
-        keys = ["features", "area", "box", "pred_iou", "stability"]
-        keys += ["caption", "caption_features"] if captions is not None else []
-        seg_rows: dict[str, list[np.ndarray]] = {k: [] for k in keys}
+        keys = [*SEGMENT_FIELDS, *(("caption", "caption_features") if captions is not None else ())]
+        seg_rows: dict[str, list[Any]] = {k: [] for k in keys}
         frame_index, frame_ids = [], []
         bar = tqdm(
             total=len(records), desc=f"label {reader.name}", unit="frame", leave=False, disable=not progress
@@ -150,7 +151,7 @@ def label_scan(
                 stats.caption_s += said.model_s
                 stats.model_s += said.model_s
                 stats.captions_cached += said.cached
-                seg_rows["caption"].append(np.asarray(said.captions, dtype=object))
+                seg_rows["caption"].append(said.captions)
                 seg_rows["caption_features"].append(embedded)
             rows = {
                 "frames/cam_to_world": item.cam_to_world,
@@ -167,7 +168,7 @@ def label_scan(
                         name, str(value.dtype), value.shape, chunk_rows=1, shard_rows=16
                     )
                 appenders[name].append(rows[name][None])
-            for key in ("features", "area", "box", "pred_iou", "stability"):
+            for key in SEGMENT_FIELDS:
                 seg_rows[key].append(getattr(segs, key))
             offsets.append(offsets[-1] + len(segs.features))
             frame_index.append(record.index)

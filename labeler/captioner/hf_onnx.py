@@ -200,7 +200,7 @@ class OnnxCaptioner:
         unknown = [t.name for t in inputs if t.name not in known and not t.name.startswith(PAST_PREFIX)]
         if unknown:
             raise BundleError(f"{path}: decoder inputs this runtime cannot feed: {', '.join(unknown)}")
-        return session, {t.name: t for t in inputs}
+        return session, {t.name: t for t in inputs}, [t.name for t in outputs]
 
     def identity(self) -> dict[str, Any]:
         """The provenance of this captioner: kind, folder, every model file's SHA-256."""
@@ -231,9 +231,8 @@ class OnnxCaptioner:
         cache: dict[str, np.ndarray] = {}
         for step in range(max_tokens):
             use_cache = step > 0 and self.later is not None
-            session, inputs = self.later if use_cache else self.first  # type: ignore[misc]
+            session, inputs, names = self.later if use_cache else self.first  # type: ignore[misc]
             feed = self._feed(inputs, ids, hidden, cache if use_cache else None)
-            names = [o.name for o in session.get_outputs()]
             t = time.perf_counter()
             outs = dict(zip(names, session.run(names, feed), strict=True))
             self.model_s += time.perf_counter() - t

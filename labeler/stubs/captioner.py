@@ -20,7 +20,7 @@ import torch
 from torch import nn
 
 from labeler.stubs import export_onnx
-from labeler.stubs.clip import _chroma_bright, tokenizer_json
+from labeler.stubs.clip import chroma_bright, tokenizer_json
 from labeler.synth.palette import COLOR_NAMES, color_table
 from schemas.captions import HF_DECODER, HF_DECODER_WITH_PAST, HF_ENCODER, CaptionConfig
 
@@ -36,7 +36,7 @@ class StubCaptionEncoder(nn.Module):
 
     def __init__(self, alpha: float) -> None:
         super().__init__()
-        chroma, bright = _chroma_bright(torch.from_numpy(color_table()))
+        chroma, bright = chroma_bright(torch.from_numpy(color_table()))
         self.register_buffer("palette_chroma", chroma)
         self.register_buffer("palette_bright", bright[:, 0] * 0.8)
         self.alpha = alpha
@@ -48,7 +48,7 @@ class StubCaptionEncoder(nn.Module):
         lit = (inner.min(1, keepdim=True).values >= self.alpha - 0.02).float()  # [B,1,P]
         original = ((inner - self.alpha) / (1 - self.alpha)).clamp(0.0, 1.0)
         mean_rgb = (original * lit).sum(-1) / (lit.sum(-1) + 1e-6)  # [B,3]
-        chroma, bright = _chroma_bright(mean_rgb)
+        chroma, bright = chroma_bright(mean_rgb)
         d2 = ((chroma[:, None, :] - self.palette_chroma[None]) ** 2).sum(-1)
         d2 = d2 + 0.5 * (bright - self.palette_bright[None]) ** 2
         return torch.softmax(-d2 / 0.01, dim=-1)[:, None, :]

@@ -77,7 +77,8 @@ def palette_directions(seed: int = 0) -> np.ndarray:
     return q.T.astype(np.float32)
 
 
-def _chroma_bright(rgb: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def chroma_bright(rgb: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """rgb [...,3] in 0-1 -> (chromaticity 3 rgb / sum [...,3], brightness [...,1]): the stubs' colour cue."""
     total = rgb.sum(-1, keepdim=True)
     return 3.0 * rgb / (total + 0.01), total / 3.0
 
@@ -90,7 +91,7 @@ class StubClipImage(nn.Module):
         dirs = torch.from_numpy(palette_directions())
         self.register_buffer("directions", dirs[:-1])
         albedo = torch.from_numpy(color_table())
-        chroma, bright = _chroma_bright(albedo)
+        chroma, bright = chroma_bright(albedo)
         self.register_buffer("palette_chroma", chroma)
         self.register_buffer("palette_bright", bright[:, 0] * 0.8)  # typical shading
         self.register_buffer("mean", torch.tensor(CLIP_MEAN).view(1, 3, 1, 1))
@@ -100,7 +101,7 @@ class StubClipImage(nn.Module):
         rgb = (image * self.std + self.mean).clamp(0.0, 1.0).flatten(2)  # [B,3,P]
         valid = (rgb.sum(1, keepdim=True) > 0.08).float()  # [B,1,P]
         mean_rgb = (rgb * valid).sum(-1) / (valid.sum(-1) + 1e-6)  # [B,3]
-        chroma, bright = _chroma_bright(mean_rgb)
+        chroma, bright = chroma_bright(mean_rgb)
         d2 = ((chroma[:, None, :] - self.palette_chroma[None]) ** 2).sum(-1)
         d2 = d2 + 0.5 * (bright - self.palette_bright[None]) ** 2
         weights = torch.softmax(-d2 / 0.01, dim=-1)  # [B,K]

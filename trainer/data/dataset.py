@@ -47,7 +47,7 @@ class Sample:
     queries: torch.Tensor
     ref: SampleRef
     index: tuple[int, int]
-    features: torch.Tensor | None = None
+    features: torch.Tensor
 
 
 PAPER_MIN_PIXELS, PAPER_RENDER_PIXELS = 1024, 512 * 512  # appendix A.1: segments of >= 1024 px at 512x512
@@ -252,6 +252,6 @@ def collate(samples: list[Sample]) -> Batch:
         torch.cat([torch.zeros(1, dtype=torch.long), counts.cumsum(0)]),
         [s.queries for s in samples],
         views,
-        torch.cat([s.queries if s.features is None else s.features for s in samples]),
+        torch.cat([s.features for s in samples]),
         [s.ref for s in samples],
     )
