@@ -31,6 +31,7 @@ expressions measures the pipeline, not the paper's model.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import shutil
 import sys
@@ -87,12 +88,23 @@ def build_split(
 ) -> tuple[Store, list[Path]]:
     """Synthesize, label (every 2nd frame; captioned with `captions` when given) and fuse (whole-room
     chunks, plus `window`-frame windows when window > 0) the rooms of one split; rooms have 3 to 10
-    objects."""
+    objects. A split finished in `work` before (WORK/NAME.done lists its scans) is reused."""
+    done = work / f"{name}.done"
+    settings = {"rooms": rooms, "window": window, "captioned": captions is not None}
+    if done.exists():
+        kept = json.loads(done.read_text())
+        if kept["settings"] != settings:
+            raise SystemExit(
+                f"{done}: {name} rooms kept with other settings {kept['settings']}; use another --keep"
+            )
+        return Store.open(work / f"{name}.zarr"), [Path(p) for p in kept["scans"]]
+    for leftover in (work / f"{name}.zarr", work / "scans" / name):  # a split cut short: ours to redo
+        shutil.rmtree(leftover, ignore_errors=True)
     store = Store.create(work / f"{name}.zarr")
     seeds = list(range(SPLIT_SEEDS[name], SPLIT_SEEDS[name] + rooms))
     scans = labeled_rooms(
         store,
-        work / "scans",
+        work / "scans" / name,
         seeds,
         sam,
         clip,
@@ -101,6 +113,7 @@ def build_split(
         stage="bench",
         captions=captions,
     )
+    done.write_text(json.dumps({"settings": settings, "scans": [str(p) for p in scans]}))
     return store, scans
 
 
@@ -145,7 +158,16 @@ def train_to_plateau(
     """Train in pieces of `eval_every` steps on one schedule (config.steps is the cap), scoring the model
     after each; returns the best step's checkpoint (RUN/best.pt) and the (step, score, seconds since
     the start) history. With `budget_s`, no piece starts that the last piece's time says would end past
-    the budget (training and scoring both count)."""
+    the budget (training and scoring both count). A run finished before with the same settings
+    (RUN/history.json) is reused; one with other settings is an error, not silently mixed."""
+    settings = {"config": repr(config), "eval_every": eval_every, "patience": patience, "budget_s": budget_s}
+    record = run / "history.json"
+    if record.exists():
+        kept = json.loads(record.read_text())
+        if kept["settings"] != settings:
+            raise SystemExit(f"{record}: kept from a run with other settings; remove {run} or change --keep")
+        print(f"reused {run} (finished before)", flush=True)
+        return run / "best.pt", [tuple(h) for h in kept["history"]]
     history: list[tuple[int, float, float]] = []
     best, bad = -np.inf, 0
     start = last = time.perf_counter()
@@ -163,6 +185,7 @@ def train_to_plateau(
         if bad >= patience or (budget_s is not None and 2 * now - last - start > budget_s):
             break
         last = now
+    record.write_text(json.dumps({"settings": settings, "history": history}))
     return run / "best.pt", history
 
 
@@ -225,11 +248,19 @@ def main() -> None:
         help="Pretraining's pseudo-queries (#16: caption or both label the rooms with the stub captioner).",
     )
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "learning.json")
+    parser.add_argument(
+        "--keep",
+        type=Path,
+        default=None,
+        help="Work folder kept after the run (rooms, stores, checkpoints); a later run with the same "
+        "folder reuses the rooms and every run that finished (e.g. fine-tuning cells after pretraining).",
+    )
     args = parser.parse_args()
     ratios = [float(r) for r in args.ratios.split(",") if r]
     start = time.perf_counter()
-    with tempfile.TemporaryDirectory() as tmp:
+    with contextlib.nullcontext(args.keep) if args.keep else tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
+        work.mkdir(parents=True, exist_ok=True)
         bundles = build_stubs(work / "bundles")
         sam, clip = SamBundle(bundles["sam-batched"]), ClipImageTower(bundles["clip"])
         text = ClipTextTower(bundles["clip"])
