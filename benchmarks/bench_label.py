@@ -1,5 +1,6 @@
 """Labeler benchmark: frames/s, share of wall time inside model calls, and the batched decoder against the
-official batch-1 decoder, with models whose cost is realistic on a CPU (not the near-free stubs).
+official batch-1 decoder, with models whose cost is realistic on a CPU (not the near-free stubs); then one
+row per downloaded SAM layout (hf-sam, hf-sam2, sam2) with random-weight transformers models.
 
     .venv/bin/python benchmarks/bench_label.py [--frames 3] [--points-per-side 32]
 
@@ -26,6 +27,7 @@ from torch import nn
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "tests"))
 
 from labeler.amg import AmgConfig  # noqa: E402
 from labeler.bundles import ClipImageTower, SamBundle  # noqa: E402
@@ -135,10 +137,18 @@ def export_realistic_sam(folder: Path, batched: bool) -> Path:
     return folder
 
 
-def run(scan: Path, sam_dir: Path, clip_dir: Path, frames: int, points: int) -> dict[str, float]:
-
+def run(
+    scan: Path, sam_dir: Path, clip_dir: Path, frames: int, points: int, open_filters: bool = False
+) -> dict[str, float]:
+    """Label `frames` frames; `open_filters` keeps every mask (random weights score low), so the
+    post-processing of kept masks is timed too."""
     sam, clip = SamBundle(sam_dir), ClipImageTower(clip_dir)
-    config = LabelConfig(amg=AmgConfig(points_per_side=points), max_side=640)
+    amg = AmgConfig(points_per_side=points)
+    if open_filters:
+        amg = AmgConfig(
+            points_per_side=points, pred_iou_thresh=0, sam2_pred_iou_thresh=0, stability_score_thresh=0
+        )
+    config = LabelConfig(amg=amg, max_side=640)
     reader = open_scan(scan)
     reader.records = reader.records[:frames]
     with tempfile.TemporaryDirectory() as tmp:
@@ -154,6 +164,9 @@ def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--frames", type=int, default=3)
     parser.add_argument("--points-per-side", type=int, default=32)
+    parser.add_argument(
+        "--layouts", action=argparse.BooleanOptionalAction, default=True, help="Rows per SAM layout (#18)."
+    )
     args = parser.parse_args()
     work = Path(tempfile.mkdtemp(prefix="liftgs-bench-"))
     scan = write_synthetic_scan(work / "synth0000_00", 0, SynthOptions(frames=args.frames))
@@ -180,6 +193,35 @@ def main() -> None:
         f"  batched / batch-1 speed per frame: {single['per_frame'] / batched['per_frame']:.1f}x "
         "(target >= 5x)"
     )
+    if args.layouts:
+        print("  per layout (random-weight transformers models of CPU-realistic width, batched decoders):")
+        for layout, folder in layout_bundles(work / "layouts").items():
+            r = run(scan, folder, clip_dir, args.frames, args.points_per_side)
+            print(
+                f"    {layout:<8} {1 / r['per_frame']:.3f} frames/s ({r['per_frame']:.2f} s/frame, "
+                f"{r['per_frame'] / batched['per_frame']:.2f}x the batched row's time), "
+                f"{100 * r['model_share']:.1f}% of wall time in model calls (target >= 90%), "
+                f"{r['segments']:.1f} segments/frame"
+            )
+
+
+def layout_bundles(work: Path) -> dict[str, Path]:
+    """The #18 layouts from random-weight transformers models: SamModel (256-wide 4-layer ViT) through
+    liftgs-export (hf-sam), Sam2Model (a 64..512-wide Hiera) through liftgs-export (hf-sam2) and through
+    samexporter's names (sam2)."""
+    import warnings
+
+    from hf_models import export_sam2_like_samexporter, tiny_sam, tiny_sam2
+
+    from labeler.export.hf_sam import export_hf_sam
+
+    warnings.simplefilter("ignore")
+    sam = tiny_sam(work / "sam-checkpoint", width=256, layers=4)
+    sam2 = tiny_sam2(work / "sam2-checkpoint", width=64)
+    export_hf_sam(sam, work / "hf-sam")
+    export_hf_sam(sam2, work / "hf-sam2")
+    export_sam2_like_samexporter(sam2, work / "sam2")
+    return {name: work / name for name in ("hf-sam", "hf-sam2", "sam2")}
 
 
 if __name__ == "__main__":

@@ -210,6 +210,26 @@ def mean_std(rows: list[dict], key: str) -> str:
     return f"{np.mean(values):.3f} ± {np.std(values):.3f}" if values else "-"
 
 
+def print_tables(zero_rows: list[dict], tune_rows: list[dict], ratios: list[float]) -> None:
+    """The zero-shot and fine-tuning tables, mean ± std over the seeds the rows hold."""
+    seeds = sorted({r["seed"] for r in zero_rows})
+    print(f"\n(a) zero-shot, mean ± std over seeds {seeds}:")
+    print("| model | rooms | mask IoU | best slot IoU | text sensitivity | Acc@0.25 | Acc@0.5 |")
+    print("|---|---|---|---|---|---|---|")
+    for model in ("untrained", "pretrained"):
+        for split in ("train", "heldout"):
+            rows = [r for r in zero_rows if r["model"] == model and r["split"] == split]
+            keys = ("mask_iou", "oracle_iou", "text_sensitivity", "Acc@0.25", "Acc@0.5")
+            print(f"| {model} | {split} | " + " | ".join(mean_std(rows, k) for k in keys) + " |")
+    print("\n(b) fine-tuning, held-out rooms, mean ± std over seeds:")
+    print("| data | init | seeds | mAP | AP50 | Acc@0.25 | Acc@0.5 |\n|---|---|---|---|---|---|---|")
+    for ratio in ratios:
+        for init in ("scratch", "pretrained"):
+            rows = [r for r in tune_rows if r["ratio"] == ratio and r["init"] == init]
+            cells = [mean_std(rows, k) for k in ("mAP", "AP50", "Acc@0.25", "Acc@0.5")]
+            print(f"| {ratio:.0%} | {init} | {len(rows)} | " + " | ".join(cells) + " |")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--train-rooms", type=int, default=24)
@@ -382,21 +402,7 @@ def main() -> None:
                     write_results(args, zero_rows, tune_rows, time.perf_counter() - start)
     total = time.perf_counter() - start
     write_results(args, zero_rows, tune_rows, total)
-    print(f"\n(a) zero-shot, mean ± std over {args.seeds} seeds (text_queries={args.text_queries}):")
-    print("| model | rooms | mask IoU | best slot IoU | text sensitivity | Acc@0.25 | Acc@0.5 |")
-    print("|---|---|---|---|---|---|---|")
-    for model in ("untrained", "pretrained"):
-        for split in ("train", "heldout"):
-            rows = [r for r in zero_rows if r["model"] == model and r["split"] == split]
-            keys = ("mask_iou", "oracle_iou", "text_sensitivity", "Acc@0.25", "Acc@0.5")
-            print(f"| {model} | {split} | " + " | ".join(mean_std(rows, k) for k in keys) + " |")
-    print("\n(b) fine-tuning, held-out rooms, mean ± std over seeds:")
-    print("| data | init | mAP | AP50 | Acc@0.25 | Acc@0.5 |\n|---|---|---|---|---|---|")
-    for ratio in ratios:
-        for init in ("scratch", "pretrained"):
-            rows = [r for r in tune_rows if r["ratio"] == ratio and r["init"] == init]
-            cells = [mean_std(rows, k) for k in ("mAP", "AP50", "Acc@0.25", "Acc@0.5")]
-            print(f"| {ratio:.0%} | {init} | " + " | ".join(cells) + " |")
+    print_tables(zero_rows, tune_rows, ratios)
     print(f"\ntotal {total:.0f} s")
 
 

@@ -57,10 +57,10 @@ def embed_queries(clip: ClipTextTower, texts: list[str], per_token: bool = False
         return TextTokens(torch.from_numpy(pooled), [(q, q + 1) for q in range(len(texts))])
     if tokens is None:
         raise ValueError(f"{clip.folder}: this CLIP export has no per-token output; query without --tokens")
-    ids = clip.tokenize(texts)
+    lengths = clip.tokenize(texts)[1]
     rows, spans = [], []
     for q in range(len(texts)):
-        keep = tokens[q][ids[q] != clip.spec.pad_id]
+        keep = tokens[q][: lengths[q]]
         keep = keep / np.maximum(np.linalg.norm(keep, axis=-1, keepdims=True), 1e-12)
         spans.append((sum(len(r) for r in rows), sum(len(r) for r in rows) + len(keep)))
         rows.append(keep.astype(np.float32))

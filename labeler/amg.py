@@ -7,6 +7,10 @@ cleanup of small holes and islands. Two differences, both for speed: the IoU and
 the decoder's 256x256 low-resolution logits (inside the crop's unpadded area), so only kept masks are
 upsampled; and the upsampling/cropping is done here from `low_res_masks`, not taken from the decoder's
 `masks` output (exports from segment-anything 1.0 freeze that crop to one aspect ratio).
+
+SAM 2 bundles (layouts sam2, hf-sam2) run with SAM2AutomaticMaskGenerator's defaults, which differ from
+SAM 1's in one value: the predicted-IoU filter is `sam2_pred_iou_thresh` (0.8) instead of 0.88. SAM 2's
+decoders return the 3 multimask outputs only; SAM 2's `use_m2m` refinement (off by default) is not done.
 """
 
 from __future__ import annotations
@@ -20,6 +24,7 @@ import cv2
 import numpy as np
 
 from labeler.bundles import SamBundle, SamImage
+from schemas.bundles import SAM2_AMG_PRED_IOU_THRESH, SAM2_FAMILY
 
 
 @dataclass(frozen=True)
@@ -27,6 +32,7 @@ class AmgConfig:
     points_per_side: int = 32
     points_per_batch: int = 64
     pred_iou_thresh: float = 0.88
+    sam2_pred_iou_thresh: float = SAM2_AMG_PRED_IOU_THRESH  # used instead with SAM 2 bundles
     stability_score_thresh: float = 0.95
     stability_score_offset: float = 1.0
     box_nms_thresh: float = 0.7
@@ -281,7 +287,8 @@ class MaskGenerator:
         c = self.config
         first = 1 if low.shape[1] == 4 else 0  # multimask export: outputs 1..3 (0 = single-mask token)
         scores = iou[:, first:]
-        rows, cols = np.nonzero(scores > c.pred_iou_thresh)
+        sam2 = self.sam.spec.layout in SAM2_FAMILY
+        rows, cols = np.nonzero(scores > (c.sam2_pred_iou_thresh if sam2 else c.pred_iou_thresh))
         stab = stability_score(
             low[rows, cols + first, :low_h, :low_w], c.mask_threshold, c.stability_score_offset
         )

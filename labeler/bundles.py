@@ -1,12 +1,13 @@
 """ONNX runtimes of the labeler's bundles (the contract is `schemas.bundles`): the SAM encoder + decoder
-and the CLIP image tower, validated when opened, before any frame is read. A folder without `bundle.json`
-still opens: names and constants are inferred from the ONNX signatures (SAM / OpenAI-CLIP defaults); the
-labeler logs the inferred spec and records it in the store's provenance (it never writes into the model
-folder). The CLIP text tower lives on the trainer side (`schemas.text_tower`)."""
+(segment-anything, samexporter's SAM 2, Hugging Face SamModel / Sam2Model layouts) and the CLIP image
+tower (open_clip or Hugging Face layouts), validated when opened, before any frame is read. A folder without
+`bundle.json` still opens: layout, names and constants are found from its files and ONNX signatures (and a
+Hugging Face folder's configs); the labeler logs the inferred spec and records it in the store's
+provenance (it never writes into the model folder). The CLIP text tower lives in `schemas.text_tower`."""
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import cv2
@@ -19,18 +20,23 @@ from schemas.bundles import (
     BundleError,
     ClipSpec,
     SamSpec,
+    apply_hf_preprocessor,
     check_signature,
     clip_hashes,
     describe,
     embed_dim_of,
+    find_sam_files,
     image_tower_signature,
     infer_image_tower_names,
     infer_text_tower_names,
+    infer_unstated_names,
     load_spec,
     no_onnxruntime_telemetry,
-    resolve_sam_encoder,
-    sam_decoder_signature,
+    read_bundle_json,
+    resolve_clip_spec,
+    resolve_sam_layout,
     sha256,
+    subgraph,
 )
 
 no_onnxruntime_telemetry()  # before onnxruntime loads
@@ -72,22 +78,19 @@ def open_session(path: Path, providers: str = "cpu", threads: int = 0) -> ort.In
 
 
 def pruned_session(
-    path: Path, outputs: list[str], providers: str = "cpu", threads: int = 0
+    path: Path,
+    outputs: list[str],
+    providers: str = "cpu",
+    threads: int = 0,
+    inputs: list[str] | None = None,
 ) -> ort.InferenceSession:
-    """A session of the subgraph of the model at `path` that computes `outputs` (it keeps every input of the
-    model, so the same feed serves both)."""
-    import onnx
-    import onnx.utils
-
-    model = onnx.load(str(path))
-    inputs = [i.name for i in model.graph.input]
-    model = onnx.utils.Extractor(model).extract_model(inputs, outputs)
+    """A session of the subgraph of the model at `path` that computes `outputs` from `inputs` (default:
+    every input of the model, so the same feed serves both)."""
+    model = subgraph(path, outputs, inputs)
     options = ort.SessionOptions()
     options.intra_op_num_threads = threads
     options.log_severity_level = 3
-    return ort.InferenceSession(
-        model.SerializeToString(), sess_options=options, providers=providers_for(providers)
-    )
+    return ort.InferenceSession(model, sess_options=options, providers=providers_for(providers))
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -95,112 +98,160 @@ def pruned_session(
 # ---------------------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class SamImage:
-    """An image encoded for the decoder: embeddings [1,256,64,64], original (h, w), resized (h, w)."""
+    """An image encoded for the decoder: embeddings [1,256,S/16,S/16], original (h, w), resized (h, w) (the
+    part of the SxS input frame the image fills), and the other encoder outputs a layout's decoder takes
+    (SAM 2's high-resolution features, Hugging Face SAM's positional embeddings) by name."""
 
     embeddings: np.ndarray
     original_size: tuple[int, int]
     input_size: tuple[int, int]
+    extra: dict[str, np.ndarray] = field(default_factory=dict)
 
 
 class SamBundle:
-    """SAM encoder + decoder sessions, validated at open. `batched` is True when the decoder's prompt axis
-    (first axis of point_coords) is dynamic, so many prompts go in one call."""
+    """SAM encoder + decoder sessions of any layout in `schemas.bundles.SAM_LAYOUTS`, validated at open.
+    `batched` is True when the decoder's prompt axis is dynamic, so many prompts go in one call."""
 
     def __init__(self, folder: str | Path, providers: str = "cpu", threads: int = 0):
         self.folder = Path(folder)
         self.spec, self.inferred = load_spec(self.folder, SamSpec, "SAM")
-        self.encoder_path = self.folder / self.spec.encoder
-        self.decoder_path = self.folder / self.spec.decoder
+        bundle_json = self.folder / "bundle.json"
+        self.encoder_path, self.decoder_path = find_sam_files(self.folder, self.spec)
         self.encoder = open_session(self.encoder_path, providers, threads)
         self.decoder = open_session(self.decoder_path, providers, threads)
-        bundle_json = self.folder / "bundle.json"
-        resolve_sam_encoder(
+        resolve_sam_layout(
             self.spec,
-            self.encoder_path,
-            describe(self.encoder.get_inputs()),
-            describe(self.encoder.get_outputs()),
+            (self.encoder_path, describe(self.encoder.get_inputs()), describe(self.encoder.get_outputs())),
+            (self.decoder_path, describe(self.decoder.get_inputs()), describe(self.decoder.get_outputs())),
             bundle_json,
         )
-        check_session(self.decoder, self.decoder_path, *sam_decoder_signature(self.spec, bundle_json))
-        # this export's decoder tensor names, by official name
-        self._in = {s.name: self.spec.decoder_inputs.get(s.name, s.name) for s in SAM_DECODER_INPUTS}
-        self._out = {s.name: self.spec.decoder_outputs.get(s.name, s.name) for s in SAM_DECODER_OUTPUTS}
-        first_axis = {n.name: n.shape[0] for n in self.decoder.get_inputs()}[self._in["point_coords"]]
-        self.batched = not isinstance(first_axis, int)
-        # The official export also upsamples every mask to the original image size ("masks"); the labeler
-        # upsamples only the masks it keeps, so it runs a copy of the graph without that output.
-        self._low_res_outputs = [self._out["low_res_masks"], self._out["iou_predictions"]]
-        self.decoder_low_res = pruned_session(self.decoder_path, self._low_res_outputs, providers, threads)
+        if self.spec.layout.startswith("hf-"):
+            apply_hf_preprocessor(self.spec, self.folder, set(read_bundle_json(self.folder) or {}))
+        # paths relative to the folder, as a bundle.json would state them
+        self.spec.encoder = self.encoder_path.relative_to(self.folder).as_posix()
+        self.spec.decoder = self.decoder_path.relative_to(self.folder).as_posix()
+        decoder_inputs = {n.name: n for n in self.decoder.get_inputs()}
+        layout = self.spec.layout
+        if layout == "segment-anything":
+            # this export's decoder tensor names, by official name
+            self._in = {s.name: self.spec.decoder_inputs.get(s.name, s.name) for s in SAM_DECODER_INPUTS}
+            self._out = {s.name: self.spec.decoder_outputs.get(s.name, s.name) for s in SAM_DECODER_OUTPUTS}
+            prompt_axis = decoder_inputs[self._in["point_coords"]].shape[0]
+            # The official export also upsamples every mask to the original image size ("masks"); the
+            # labeler upsamples only the masks it keeps, so it runs a copy of the graph without that output.
+            self._outputs = [self._out["low_res_masks"], self._out["iou_predictions"]]
+            self._decoder = pruned_session(self.decoder_path, self._outputs, providers, threads)
+        elif layout == "sam2":
+            prompt_axis = decoder_inputs["point_coords"].shape[0]
+            self._outputs, self._decoder = ["masks", "iou_predictions"], self.decoder
+        else:
+            prompt_axis = decoder_inputs["input_points"].shape[1]  # the point-batch axis
+            self._outputs, self._decoder = ["pred_masks", "iou_scores"], self.decoder
+            self._boxes = "input_boxes" in decoder_inputs  # Sam2Model exports take (no) boxes too
+        self.batched = not isinstance(prompt_axis, int)
+        self._encoder_outputs = [t.name for t in describe(self.encoder.get_outputs())]
 
     def hashes(self) -> dict[str, str]:
         return {self.spec.encoder: sha256(self.encoder_path), self.spec.decoder: sha256(self.decoder_path)}
 
     def input_size(self, h: int, w: int) -> tuple[int, int]:
-        """(h, w) after resizing the longest side to image_size (segment-anything ResizeLongestSide)."""
-        scale = self.spec.image_size / max(h, w)
+        """(h, w) of the image inside the SxS input frame: the longest side resized to image_size
+        (segment-anything's ResizeLongestSide), or SxS for the "square" resize of SAM 2."""
+        s = self.spec.image_size
+        if self.spec.resize == "square":
+            return s, s
+        scale = s / max(h, w)
         return int(h * scale + 0.5), int(w * scale + 0.5)
+
+    def pixels(self, rgb: np.ndarray) -> tuple[np.ndarray, tuple[int, int]]:
+        """rgb [H,W,3] uint8 -> (the encoder's image input, the resized (h, w)): [1,3,S,S] float32
+        normalised with pixel_mean/std and zero-padded (convention nchw), or [h,w,3] 0-255 (hwc)."""
+        nh, nw = self.input_size(*rgb.shape[:2])
+        resized = cv2.resize(rgb, (nw, nh), interpolation=cv2.INTER_LINEAR).astype(np.float32)
+        if self.spec.encoder_convention == "hwc":
+            return resized, (nh, nw)
+        s = self.spec.image_size
+        x = (resized - np.asarray(self.spec.pixel_mean, np.float32)) / np.asarray(
+            self.spec.pixel_std, np.float32
+        )
+        padded = np.zeros((s, s, 3), np.float32)
+        padded[:nh, :nw] = x
+        return padded.transpose(2, 0, 1)[None], (nh, nw)
 
     def encode(self, rgb: np.ndarray) -> SamImage:
         """rgb: [H,W,3] uint8 -> SamImage (one encoder call)."""
         h, w = rgb.shape[:2]
-        nh, nw = self.input_size(h, w)
-        resized = cv2.resize(rgb, (nw, nh), interpolation=cv2.INTER_LINEAR).astype(np.float32)
-        if self.spec.encoder_convention == "hwc":
-            feed = {self.spec.encoder_input: resized}
-        else:
-            s = self.spec.image_size
-            x = (resized - np.asarray(self.spec.pixel_mean, np.float32)) / np.asarray(
-                self.spec.pixel_std, np.float32
-            )
-            padded = np.zeros((s, s, 3), np.float32)
-            padded[:nh, :nw] = x
-            feed = {self.spec.encoder_input: padded.transpose(2, 0, 1)[None]}
-        (emb,) = self.encoder.run([self.spec.encoder_output], feed)
-        return SamImage(np.ascontiguousarray(emb[:1]), (h, w), (nh, nw))
+        pixels, (nh, nw) = self.pixels(rgb)
+        feed = {self.spec.encoder_input: pixels}
+        if self.spec.layout == "segment-anything":
+            (emb,) = self.encoder.run([self.spec.encoder_output], feed)
+            return SamImage(np.ascontiguousarray(emb[:1]), (h, w), (nh, nw))
+        outs = dict(zip(self._encoder_outputs, self.encoder.run(self._encoder_outputs, feed), strict=True))
+        main = "image_embed" if self.spec.layout == "sam2" else "image_embeddings"
+        if self.spec.layout == "hf-sam2":
+            main = "image_embeddings.2"
+        extra = {k: np.ascontiguousarray(v[:1]) for k, v in outs.items() if k != main}
+        return SamImage(np.ascontiguousarray(outs[main][:1]), (h, w), (nh, nw), extra)
 
     def decode_points(self, image: SamImage, points_xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """One positive point per prompt. points_xy: [B,2] in original pixels.
 
-        Returns (low_res_logits [B,M,256,256] float32, iou [B,M] float32); M = 4 for multimask exports
-        (index 0 is the single-mask token, 1..3 the multimask outputs) or 1.
+        Returns (low_res_logits [B,M,256,256] float32, iou [B,M] float32) over the SxS input frame;
+        M = 4 for segment-anything's multimask exports (index 0 is the single-mask token, 1..3 the
+        multimask outputs), 3 for SAM 2 and Hugging Face exports (the multimask outputs), or 1.
         """
         h, w = image.original_size
         nh, nw = image.input_size
-        coords = points_xy.astype(np.float32) * np.array([nw / w, nh / h], np.float32)
+        coords = points_xy.astype(np.float32).reshape(-1, 2) * np.array([nw / w, nh / h], np.float32)
         n = len(coords)
-        # a padding point (label -1), as segment-anything's predictor adds when no box is given
-        pc = np.concatenate([coords[:, None, :], np.zeros((n, 1, 2), np.float32)], axis=1)
-        pl = np.tile(np.array([[1.0, -1.0]], np.float32), (n, 1))
-        common = {"image_embeddings": image.embeddings, "orig_im_size": np.array([h, w], np.float32)}
-        if self.batched and n > 0:
+        if n == 0:
+            m = 4 if self.spec.layout == "segment-anything" else 3
+            return np.zeros((0, m, SAM_LOW_RES, SAM_LOW_RES), np.float32), np.zeros((0, m), np.float32)
+        if self.batched:
+            return self._decode(image, coords)
+        lows, ious = zip(*(self._decode(image, coords[i : i + 1]) for i in range(n)), strict=True)
+        return np.concatenate(lows), np.concatenate(ious)
+
+    def _decode(self, image: SamImage, coords: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """[P,2] prompt points in the input frame -> (low_res [P,M,256,256], iou [P,M]): one decoder call."""
+        n = len(coords)
+        layout = self.spec.layout
+        if layout == "segment-anything":
+            h, w = image.original_size
+            # a padding point (label -1), as segment-anything's predictor adds when no box is given
+            pc = np.concatenate([coords[:, None, :], np.zeros((n, 1, 2), np.float32)], axis=1)
             feed = {
-                **common,
+                "image_embeddings": image.embeddings,
+                "orig_im_size": np.array([h, w], np.float32),
                 "point_coords": pc,
-                "point_labels": pl,
+                "point_labels": np.tile(np.array([[1.0, -1.0]], np.float32), (n, 1)),
                 "mask_input": np.zeros((n, 1, SAM_LOW_RES, SAM_LOW_RES), np.float32),
                 "has_mask_input": np.zeros(n, np.float32),
             }
-            return self._decode_low_res(feed)
-        lows, ious = [], []
-        for i in range(n):
+            feed = {self._in[name]: value for name, value in feed.items()}
+        elif layout == "sam2":  # the graph adds the padding point itself
+            low_res = self.spec.image_size // 4
             feed = {
-                **common,
-                "point_coords": pc[i : i + 1],
-                "point_labels": pl[i : i + 1],
-                "mask_input": np.zeros((1, 1, SAM_LOW_RES, SAM_LOW_RES), np.float32),
-                "has_mask_input": np.zeros(1, np.float32),
+                "image_embed": image.embeddings,
+                **image.extra,
+                "point_coords": coords[:, None, :],
+                "point_labels": np.ones((n, 1), np.float32),
+                "mask_input": np.zeros((n, 1, low_res, low_res), np.float32),
+                "has_mask_input": np.zeros(n, np.float32),
             }
-            low, iou = self._decode_low_res(feed)
-            lows.append(low)
-            ious.append(iou)
-        if not lows:
-            return np.zeros((0, 4, SAM_LOW_RES, SAM_LOW_RES), np.float32), np.zeros((0, 4), np.float32)
-        return np.concatenate(lows), np.concatenate(ious)
-
-    def _decode_low_res(self, feed: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-        """feed by official input name -> (low_res_masks, iou_predictions) of this export."""
-        named = {self._in[name]: value for name, value in feed.items()}
-        low, iou = self.decoder_low_res.run(self._low_res_outputs, named)
+        else:  # Hugging Face: prompts on the point-batch axis; the model pads point-only prompts
+            main = "image_embeddings" if layout == "hf-sam" else "image_embeddings.2"
+            feed = {
+                main: image.embeddings,
+                **image.extra,
+                "input_points": coords[None, :, None, :],
+                "input_labels": np.ones((1, n, 1), np.int64),
+            }
+            if self._boxes:
+                feed["input_boxes"] = np.zeros((1, 0, 4), np.float32)
+        low, iou = self._decoder.run(self._outputs, feed)
+        if layout.startswith("hf-"):
+            low, iou = low[0], iou[0]
         return low, iou
 
     def upsample_one(self, image: SamImage, logits: np.ndarray) -> np.ndarray:
@@ -236,32 +287,46 @@ class SamBundle:
 # CLIP image tower
 # ---------------------------------------------------------------------------------------------------------
 class ClipImageTower:
-    """The CLIP image tower of a bundle (preprocessing + image session), validated at open. Embeddings are
-    L2-normalised here."""
+    """The CLIP image tower of a bundle (preprocessing + image session) in any layout of
+    `schemas.bundles.CLIP_LAYOUTS`, validated at open. Embeddings are L2-normalised here."""
 
     def __init__(self, folder: str | Path, providers: str = "cpu", threads: int = 0):
         self.folder = Path(folder)
         self.spec, self.inferred = load_spec(self.folder, ClipSpec, "CLIP")
+        self.stated = set(read_bundle_json(self.folder) or {})
+        resolve_clip_spec(self.folder, self.spec, self.stated)
         self.image_path = self.folder / self.spec.image
-        self.session = open_session(self.image_path, providers, threads)
-        if self.inferred:
-            infer_image_tower_names(
-                self.spec, describe(self.session.get_inputs()), describe(self.session.get_outputs())
+        session = open_session(self.image_path, providers, threads)
+        if self.inferred or self.spec.layout == "hf-clip":
+            infer_unstated_names(
+                self.spec,
+                infer_image_tower_names,
+                describe(session.get_inputs()),
+                describe(session.get_outputs()),
+                self.stated,
             )
-        check_session(self.session, self.image_path, *image_tower_signature(self.spec))
-        pooled = next(o for o in describe(self.session.get_outputs()) if o.name == self.spec.image_output)
+        check_session(session, self.image_path, *image_tower_signature(self.spec))
+        pooled = next(o for o in describe(session.get_outputs()) if o.name == self.spec.image_output)
         self.spec.embed_dim = embed_dim_of(self.spec, self.image_path, pooled)
+        if len(session.get_inputs()) > 1:  # one model.onnx with both towers: the image tower's subgraph
+            spec = self.spec
+            session = pruned_session(
+                self.image_path, [spec.image_output], providers, threads, [spec.image_input]
+            )
+        self.session = session
 
     def hashes(self) -> dict[str, str]:
         return clip_hashes(self.folder, self.spec)
 
     def bundle_settings(self) -> dict[str, object]:
-        """The whole bundle's settings as a bundle.json would state them: for a folder without one, the
-        text tower's names are read from its signature too (the trainer's text tower reads them so)."""
+        """The whole bundle's settings as a bundle.json would state them: the text tower's names are read
+        from its signature too where bundle.json does not state them (the trainer's text tower reads
+        them so)."""
         spec = replace(self.spec)
-        if self.inferred:
+        if self.inferred or spec.layout == "hf-clip":
             text = open_session(self.folder / spec.text)
-            infer_text_tower_names(spec, describe(text.get_inputs()), describe(text.get_outputs()))
+            inputs, outputs = describe(text.get_inputs()), describe(text.get_outputs())
+            infer_unstated_names(spec, infer_text_tower_names, inputs, outputs, self.stated)
         return asdict(spec)
 
     def preprocess(self, crops: list[np.ndarray]) -> np.ndarray:

@@ -32,6 +32,7 @@ RANGES: dict[str, tuple[float | None, float | None]] = {
     "amg.points_per_side": (1, None),
     "amg.points_per_batch": (1, None),
     "amg.pred_iou_thresh": (0, 1),
+    "amg.sam2_pred_iou_thresh": (0, 1),
     "amg.stability_score_thresh": (0, 1),
     "amg.stability_score_offset": (0, None),
     "amg.box_nms_thresh": (0, 1),

@@ -11,9 +11,11 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, TypeVar
+
+import numpy as np
 
 SAM_PIXEL_MEAN = (123.675, 116.28, 103.53)
 SAM_PIXEL_STD = (58.395, 57.12, 57.375)
@@ -105,6 +107,18 @@ def check_signature(
         )
 
 
+def subgraph(path: Path, outputs: list[str], inputs: list[str] | None = None) -> bytes:
+    """The serialized subgraph of the ONNX model at `path` that computes `outputs` from `inputs` (default:
+    every input of the model, so the same feed serves both). For one file holding several models (both
+    CLIP towers) and for dropping outputs the labeler does not use. onnx is imported here only."""
+    import onnx
+    import onnx.utils
+
+    model = onnx.load(str(path))
+    inputs = inputs or [i.name for i in model.graph.input]
+    return onnx.utils.Extractor(model).extract_model(inputs, outputs).SerializeToString()
+
+
 def sha256(path: Path) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:
@@ -177,14 +191,150 @@ SAM_EMBED_CHANNELS = 256  # image_embeddings [B,256,S/16,S/16]
 SAM_LOW_RES = 256  # the decoder's low-res mask side ([B,M,256,256] logits)
 
 
+# ---------------------------------------------------------------------------------------------------------
+# SAM layouts: which files, which signatures, which preprocessing (README "Model bundles" has the table)
+# ---------------------------------------------------------------------------------------------------------
+SAM_LAYOUTS = {
+    # segment-anything's scripts/export_onnx_model.py decoder + an image-encoder export (nchw or hwc)
+    "segment-anything": ("encoder.onnx", "decoder.onnx"),
+    # samexporter's export_sam2.py (SAM 2 / 2.1): encoder image -> high_res_feats_0/1 + image_embed
+    "sam2": ("encoder.onnx", "decoder.onnx"),
+    # optimum / Transformers.js export of transformers' SamModel (Xenova/sam-vit-*, slimsam)
+    "hf-sam": ("vision_encoder.onnx", "prompt_encoder_mask_decoder.onnx"),
+    # the same export of Sam2Model (onnx-community/sam2.1-hiera-*-ONNX)
+    "hf-sam2": ("vision_encoder.onnx", "prompt_encoder_mask_decoder.onnx"),
+}
+SAM2_FAMILY = ("sam2", "hf-sam2")  # SAM 2's preprocessing (square resize) and AMG defaults
+# SAM 2's automatic mask generator differs from SAM 1's in one default (sam2/automatic_mask_generator.py)
+SAM2_AMG_PRED_IOU_THRESH = 0.8
+SAM2_ENCODER_OUTPUTS = [
+    Sig("high_res_feats_0", 4, "float32"),  # [1,32,S/4,S/4]
+    Sig("high_res_feats_1", 4, "float32"),  # [1,64,S/8,S/8]
+    Sig("image_embed", 4, "float32"),  # [1,256,S/16,S/16]
+]
+SAM2_DECODER_INPUTS = [
+    Sig("image_embed", 4, "float32"),
+    Sig("high_res_feats_0", 4, "float32"),
+    Sig("high_res_feats_1", 4, "float32"),
+    Sig("point_coords", 3, "float32"),  # [P,N,2] in the SxS input frame; the graph adds the padding point
+    Sig("point_labels", 2, "float32"),  # [P,N]
+    Sig("mask_input", 4, "float32"),  # [P,1,S/4,S/4]
+    Sig("has_mask_input", 1, "float32"),  # [P]
+]
+SAM2_DECODER_OUTPUTS = [
+    Sig("masks", 4, "float32"),  # [P,3,S/4,S/4] low-res logits (the 3 multimask outputs)
+    Sig("iou_predictions", 2, "float32"),  # [P,3]
+]
+HF_SAM_ENCODER_INPUTS = [Sig("pixel_values", 4, "float32")]  # [1,3,S,S] normalised (and padded)
+HF_SAM_ENCODER_OUTPUTS = [
+    Sig("image_embeddings", 4, "float32"),  # [1,256,S/16,S/16]
+    Sig("image_positional_embeddings", 4, "float32"),  # [1,256,S/16,S/16]
+]
+HF_SAM2_ENCODER_OUTPUTS = [
+    Sig("image_embeddings.0", 4, "float32"),  # [1,32,S/4,S/4]
+    Sig("image_embeddings.1", 4, "float32"),  # [1,64,S/8,S/8]
+    Sig("image_embeddings.2", 4, "float32"),  # [1,256,S/16,S/16]
+]
+HF_SAM_PROMPT_INPUTS = [
+    Sig("input_points", 4, "float32"),  # [1,P,N,2] in the resized frame; P is the point-batch axis
+    Sig("input_labels", 3, "int64"),  # [1,P,N]
+]
+HF_SAM_DECODER_OUTPUTS = [
+    Sig("iou_scores", 3, "float32"),  # [1,P,3]
+    Sig("pred_masks", 5, "float32"),  # [1,P,3,S/4,S/4] low-res logits
+]
+
+
+def sam_layout_signature(layout: str) -> tuple[list[Sig], list[Sig], list[Sig], list[Sig]]:
+    """(encoder inputs, encoder outputs, decoder inputs, decoder outputs) a layout's files must have;
+    segment-anything's encoder is matched by shape instead (resolve_sam_encoder), so its lists are
+    empty there."""
+    if layout == "sam2":
+        return [], SAM2_ENCODER_OUTPUTS, SAM2_DECODER_INPUTS, SAM2_DECODER_OUTPUTS
+    if layout == "hf-sam":
+        decoder = [*HF_SAM_PROMPT_INPUTS, *HF_SAM_ENCODER_OUTPUTS]
+        return HF_SAM_ENCODER_INPUTS, HF_SAM_ENCODER_OUTPUTS, decoder, HF_SAM_DECODER_OUTPUTS
+    if layout == "hf-sam2":
+        decoder = [*HF_SAM_PROMPT_INPUTS, *HF_SAM2_ENCODER_OUTPUTS]
+        return HF_SAM_ENCODER_INPUTS, HF_SAM2_ENCODER_OUTPUTS, decoder, HF_SAM_DECODER_OUTPUTS
+    return [], [], SAM_DECODER_INPUTS, SAM_DECODER_OUTPUTS
+
+
+def sam_layout_of(encoder_outputs: list[TensorInfo]) -> str:
+    """The layout an encoder's output names say (the decoder is then checked against it)."""
+    names = {t.name for t in encoder_outputs}
+    if {s.name for s in SAM2_ENCODER_OUTPUTS} <= names:
+        return "sam2"
+    if {s.name for s in HF_SAM2_ENCODER_OUTPUTS} <= names:
+        return "hf-sam2"
+    if {s.name for s in HF_SAM_ENCODER_OUTPUTS} <= names:
+        return "hf-sam"
+    return "segment-anything"
+
+
+def find_sam_files(folder: Path, spec: SamSpec) -> tuple[Path, Path]:
+    """(encoder, decoder) of the bundle: the files bundle.json names, else the first pair found of
+    encoder.onnx + decoder.onnx, vision_encoder.onnx + prompt_encoder_mask_decoder.onnx (in the folder or
+    its onnx/ subfolder, as Transformers.js lays them out), or one *encoder*.onnx + one *decoder*.onnx
+    (samexporter's names, e.g. sam2.1_hiera_tiny.encoder.onnx)."""
+    if spec.encoder and spec.decoder:
+        return folder / spec.encoder, folder / spec.decoder
+    pairs = [SAM_LAYOUTS["segment-anything"], SAM_LAYOUTS["hf-sam"]]
+    for sub in (folder, folder / "onnx"):
+        for encoder, decoder in pairs:
+            if (sub / encoder).is_file() and (sub / decoder).is_file():
+                return sub / encoder, sub / decoder
+    encoders = sorted(p for p in folder.glob("*encoder*.onnx") if "decoder" not in p.name)
+    decoders = sorted(folder.glob("*decoder*.onnx"))
+    if len(encoders) == 1 and len(decoders) == 1:
+        return encoders[0], decoders[0]
+    found = sorted(p.relative_to(folder).as_posix() for p in folder.rglob("*.onnx"))
+    raise BundleError(
+        f"{folder}: no SAM encoder + decoder pair found; expected one of "
+        + "; ".join(f"{layout}: {e} + {d}" for layout, (e, d) in SAM_LAYOUTS.items())
+        + " (in the folder or onnx/), or one *encoder*.onnx and one *decoder*.onnx; "
+        f"found {found or 'no .onnx files'}. Name them in {folder / 'bundle.json'}: "
+        + json.dumps({"kind": "sam", "encoder": "ENCODER.onnx", "decoder": "DECODER.onnx"})
+    )
+
+
+def apply_hf_preprocessor(spec: SamSpec, folder: Path, stated: set[str]) -> None:
+    """A Hugging Face folder's preprocessor_config.json (SamImageProcessor / Sam2ImageProcessor) sets
+    image_size, resize and pixel_mean/std (converted to 0-255 units) unless bundle.json `stated` them."""
+    path = folder / "preprocessor_config.json"
+    if not path.is_file():
+        return
+    try:
+        config = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise BundleError(f"{path}: invalid JSON: {exc}") from None
+    scale = 1.0 / float(config.get("rescale_factor", 1 / 255)) if config.get("do_rescale", True) else 1.0
+    size = config.get("size") or {}
+    if "image_size" not in stated:
+        side = size.get("longest_edge") or size.get("height")
+        if side:
+            spec.image_size = int(side)
+    if "resize" not in stated and size:
+        spec.resize = "longest" if "longest_edge" in size else "square"
+    for key, source in (("pixel_mean", "image_mean"), ("pixel_std", "image_std")):
+        if key not in stated and source in config:
+            values = config[source]
+            if not (isinstance(values, list) and len(values) == 3):
+                raise BundleError(f"{path}: {source} must be a list of 3 numbers, found {values!r}")
+            setattr(spec, key, tuple(float(v) * scale for v in values))
+
+
 @dataclass
 class SamSpec:
-    """bundle.json of a SAM bundle. Tensor names are whatever the exporter chose: an empty name is found
-    by shape, an empty convention is read from the image input's shape."""
+    """bundle.json of a SAM bundle. Every setting may be left out: files and layout are found from the
+    folder's contents, tensor names of segment-anything encoders by shape, the convention from the
+    image input's shape, Hugging Face preprocessing from preprocessor_config.json."""
 
     kind: str = "sam"
-    encoder: str = "encoder.onnx"
-    decoder: str = "decoder.onnx"
+    layout: str = ""  # SAM_LAYOUTS; "" = from the encoder's outputs
+    encoder: str = ""  # "" = found in the folder (find_sam_files)
+    decoder: str = ""
+    resize: str = ""  # "longest" (long side to S, zero-padded) or "square" (SxS); "" = the layout's
     encoder_convention: str = ""  # "nchw" or "hwc" (SAM_ENCODER_CONVENTIONS); "" = from the input's shape
     encoder_input: str = ""  # the image input's name; "" = the encoder's only input
     encoder_output: str = ""  # the embeddings output's name; "" = the only [B,256,h,w] output
@@ -342,31 +492,142 @@ def sam_decoder_signature(spec: SamSpec, bundle_json: Path) -> tuple[list[Sig], 
 # ---------------------------------------------------------------------------------------------------------
 # CLIP (open_clip / OpenAI-style image and text towers, Hugging Face tokenizer.json)
 # ---------------------------------------------------------------------------------------------------------
+CLIP_LAYOUTS = {
+    # open_clip / OpenAI-style exports of the two towers (names in bundle.json, or the first input/output)
+    "open-clip": ("image.onnx", "text.onnx"),
+    # optimum / Transformers.js (Xenova/clip-vit-*, siglip): CLIPVisionModelWithProjection and
+    # CLIPTextModelWithProjection (or SigLIP's towers), or one model.onnx holding both
+    "hf-clip": ("vision_model.onnx", "text_model.onnx"),
+}
+HF_JOINT_CLIP = "model.onnx"
+SIMILARITIES = {
+    "softmax": "CLIP: softmax over texts of logit_scale * cosine",
+    "sigmoid": "SigLIP: sigmoid(logit_scale * cosine + logit_bias), each pair on its own",
+}
+SIGMOID_MODEL_TYPES = ("siglip", "siglip2")  # config.json model_type of SigLIP-style checkpoints
+
+
 @dataclass
 class ClipSpec:
-    """bundle.json of a CLIP bundle."""
+    """bundle.json of a CLIP bundle. Left out, files and layout are found from the folder's contents,
+    names from the signatures, and a Hugging Face folder's preprocessor_config.json, config.json and
+    tokenizer_config.json give size, mean/std, context length, padding and the similarity."""
 
     kind: str = "clip"
-    image: str = "image.onnx"
-    text: str = "text.onnx"
+    layout: str = ""  # CLIP_LAYOUTS; "" = from the folder's files
+    image: str = ""  # "" = found in the folder (find_clip_files)
+    text: str = ""
     tokenizer: str = "tokenizer.json"
     embed_dim: int = 0  # 0 = read from the tower's output
     image_size: int = 224
     mean: tuple[float, float, float] = CLIP_MEAN
     std: tuple[float, float, float] = CLIP_STD
-    context_length: int = 77
+    context_length: int = 77  # every text is padded (and truncated) to this length
     pad_id: int = 0
     image_input: str = "image"
     image_output: str = "image_embeds"
     text_input: str = "text"
     text_output: str = "text_embeds"
-    token_output: str = ""  # per-token [B,77,F] output name, "" when the export has none
+    text_mask_input: str = ""  # the text tower's attention-mask input, "" when it has none
+    token_output: str = ""  # per-token [B,context,F] output name, "" when the export has none
+    similarity: str = ""  # SIMILARITIES; "" = sigmoid for SigLIP checkpoints, else softmax
+    logit_scale: float = 100.0  # CLIP's learned temperature (exp of logit_scale), SigLIP's scale
+    logit_bias: float = 0.0  # SigLIP's learned bias
 
 
 def clip_hashes(folder: Path, spec: ClipSpec) -> dict[str, str]:
-    """SHA-256 of the bundle's three files (the labels' provenance)."""
-    paths = (folder / spec.image, folder / spec.text, folder / spec.tokenizer)
-    return {p.name: sha256(p) for p in paths}
+    """SHA-256 of the bundle's files (the labels' provenance), by path inside the bundle."""
+    names = dict.fromkeys((spec.image, spec.text, spec.tokenizer))
+    return {name: sha256(folder / name) for name in names}
+
+
+def find_clip_files(folder: Path, spec: ClipSpec) -> None:
+    """Fill spec.image, spec.text and spec.layout: the files bundle.json names, else the first found of
+    image.onnx + text.onnx, vision_model.onnx + text_model.onnx, model.onnx (both towers in one), in the
+    folder or its onnx/ subfolder."""
+    if spec.layout and spec.layout not in CLIP_LAYOUTS:
+        raise BundleError(
+            f"{folder / 'bundle.json'}: layout {spec.layout!r}, expected one of {sorted(CLIP_LAYOUTS)}"
+        )
+    if spec.image and spec.text:
+        hf = {*CLIP_LAYOUTS["hf-clip"], HF_JOINT_CLIP}
+        spec.layout = spec.layout or ("hf-clip" if Path(spec.image).name in hf else "open-clip")
+        return
+    for sub in (folder, folder / "onnx"):
+        prefix = "" if sub == folder else "onnx/"
+        for layout, (image, text) in CLIP_LAYOUTS.items():
+            if (sub / image).is_file() and (sub / text).is_file():
+                spec.image, spec.text, spec.layout = prefix + image, prefix + text, spec.layout or layout
+                return
+        if (sub / HF_JOINT_CLIP).is_file():
+            spec.image = spec.text = prefix + HF_JOINT_CLIP
+            spec.layout = spec.layout or "hf-clip"
+            return
+    found = (
+        sorted(p.relative_to(folder).as_posix() for p in folder.rglob("*.onnx")) if folder.is_dir() else []
+    )
+    raise BundleError(
+        f"{folder}: no CLIP towers found; expected "
+        + "; ".join(f"{layout}: {i} + {t}" for layout, (i, t) in CLIP_LAYOUTS.items())
+        + f"; or one {HF_JOINT_CLIP} with both (in the folder or onnx/); found {found or 'no .onnx files'}. "
+        f"Name them in {folder / 'bundle.json'}: "
+        + json.dumps({"kind": "clip", "image": "IMAGE.onnx", "text": "TEXT.onnx"})
+    )
+
+
+def _json_file(path: Path) -> dict[str, Any]:
+    if not path.is_file():
+        return {}
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise BundleError(f"{path}: invalid JSON: {exc}") from None
+    return data if isinstance(data, dict) else {}
+
+
+def apply_hf_clip_configs(spec: ClipSpec, folder: Path, stated: set[str]) -> None:
+    """What a Hugging Face folder's own files say, for the settings bundle.json did not state:
+    preprocessor_config.json (image_size from crop_size / size, mean/std, given in 0-1 units as liftgs
+    uses them), config.json (context_length = text_config.max_position_embeddings; similarity from
+    model_type) and tokenizer_config.json (pad_id = the id of its pad_token in tokenizer.json)."""
+    pre = _json_file(folder / "preprocessor_config.json")
+    size = pre.get("crop_size") or pre.get("size") or {}
+    side = size.get("height") or size.get("shortest_edge") if isinstance(size, dict) else size
+    updates: dict[str, Any] = {}
+    if side:
+        updates["image_size"] = int(side)
+    for key, source in (("mean", "image_mean"), ("std", "image_std")):
+        if source in pre:
+            updates[key] = tuple(float(v) for v in pre[source])
+    config = _json_file(folder / "config.json")
+    model_type = config.get("model_type", "")
+    text_config = config.get("text_config") or {}
+    if text_config.get("max_position_embeddings"):
+        updates["context_length"] = int(text_config["max_position_embeddings"])
+    if model_type:
+        updates["similarity"] = "sigmoid" if model_type in SIGMOID_MODEL_TYPES else "softmax"
+    pad = _json_file(folder / "tokenizer_config.json").get("pad_token")
+    pad = pad.get("content") if isinstance(pad, dict) else pad
+    vocab = (_json_file(folder / spec.tokenizer).get("model") or {}).get("vocab")
+    if isinstance(pad, str) and isinstance(vocab, dict) and pad in vocab:
+        updates["pad_id"] = int(vocab[pad])
+    for key, value in updates.items():
+        if key not in stated:
+            setattr(spec, key, value)
+
+
+def resolve_clip_spec(folder: Path, spec: ClipSpec, stated: set[str]) -> None:
+    """Files, layout and (for Hugging Face folders) the settings their configs give; the similarity
+    checked and defaulted. `stated`: the keys bundle.json set."""
+    find_clip_files(folder, spec)
+    if spec.layout == "hf-clip":
+        apply_hf_clip_configs(spec, folder, stated)
+    if spec.similarity and spec.similarity not in SIMILARITIES:
+        raise BundleError(
+            f"{folder / 'bundle.json'}: similarity {spec.similarity!r}, "
+            f"expected one of {sorted(SIMILARITIES)}"
+        )
+    spec.similarity = spec.similarity or "softmax"
 
 
 def image_tower_signature(spec: ClipSpec) -> tuple[list[Sig], list[Sig]]:
@@ -383,16 +644,81 @@ def text_tower_signature(spec: ClipSpec) -> tuple[list[Sig], list[Sig]]:
 
 
 def infer_image_tower_names(spec: ClipSpec, inputs: list[TensorInfo], outputs: list[TensorInfo]) -> None:
-    """A bundle without bundle.json: the image tower's first input and first output."""
-    spec.image_input, spec.image_output = inputs[0].name, outputs[0].name
+    """Names the bundle did not state: a Hugging Face tower's pixel_values -> image_embeds (or SigLIP's
+    pooler_output); otherwise the first input and the first output."""
+    names = {t.name for t in inputs}
+    out = {t.name for t in outputs}
+    spec.image_input = "pixel_values" if "pixel_values" in names else inputs[0].name
+    spec.image_output = next((n for n in ("image_embeds", "pooler_output") if n in out), outputs[0].name)
 
 
 def infer_text_tower_names(spec: ClipSpec, inputs: list[TensorInfo], outputs: list[TensorInfo]) -> None:
-    """A bundle without bundle.json: the text tower's first input, its pooled [B,F] output and its
-    per-token [B,context,F] output (when it has one)."""
-    spec.text_input = inputs[0].name
-    spec.text_output = next((o.name for o in outputs if len(o.shape) == 2), outputs[0].name)
-    spec.token_output = next((o.name for o in outputs if len(o.shape) == 3), "")
+    """Names the bundle did not state: input_ids (+ attention_mask) -> text_embeds (or pooler_output) and
+    the per-token last_hidden_state of a Hugging Face tower; otherwise the first input, the pooled [B,F]
+    output and the per-token [B,context,F] output (when there is one)."""
+    names = {t.name for t in inputs}
+    out = {t.name: t for t in outputs}
+    spec.text_input = "input_ids" if "input_ids" in names else inputs[0].name
+    spec.text_mask_input = "attention_mask" if "attention_mask" in names else ""
+    pooled = [n for n in ("text_embeds", "pooler_output") if n in out and len(out[n].shape) == 2]
+    spec.text_output = (
+        pooled[0] if pooled else next((o.name for o in outputs if len(o.shape) == 2), outputs[0].name)
+    )
+    tokens = [o.name for o in outputs if len(o.shape) == 3]
+    spec.token_output = (
+        "last_hidden_state" if "last_hidden_state" in tokens else (tokens[0] if tokens else "")
+    )
+
+
+def infer_unstated_names(
+    spec: ClipSpec,
+    infer: Any,
+    inputs: list[TensorInfo],
+    outputs: list[TensorInfo],
+    stated: set[str],
+) -> None:
+    """Apply `infer` (infer_image_tower_names / infer_text_tower_names) for the names bundle.json did not
+    state: all of them without a bundle.json, and a Hugging Face folder's names either way."""
+    guess = replace(spec)
+    infer(guess, inputs, outputs)
+    for key in (
+        "image_input",
+        "image_output",
+        "text_input",
+        "text_output",
+        "text_mask_input",
+        "token_output",
+    ):
+        if key not in stated:
+            setattr(spec, key, getattr(guess, key))
+
+
+def text_tower_inputs(spec: ClipSpec, ids: np.ndarray, lengths: np.ndarray) -> dict[str, np.ndarray]:
+    """The text session's feed for [B,context] int64 ids of `lengths` real tokens: the attention mask is 1
+    on real tokens for CLIP (its pooled token is the end token, padding after it), all ones for SigLIP
+    (trained on fixed-length padded text, pooled on the last position)."""
+    feed = {spec.text_input: ids}
+    if spec.text_mask_input:
+        if spec.similarity == "sigmoid":
+            mask = np.ones_like(ids)
+        else:
+            mask = (np.arange(ids.shape[1])[None, :] < lengths[:, None]).astype(ids.dtype)
+        feed[spec.text_mask_input] = mask
+    return feed
+
+
+def text_similarity(spec: ClipSpec, image: np.ndarray, text: np.ndarray) -> np.ndarray:
+    """[N,F] and [T,F] L2-normalised embeddings -> [N,T] float32 match probabilities the way the model was
+    trained: softmax over the T texts of logit_scale * cosine (CLIP), or sigmoid(logit_scale * cosine +
+    logit_bias) per pair (SigLIP)."""
+    logits = spec.logit_scale * (image.astype(np.float64) @ text.astype(np.float64).T)
+    if spec.similarity == "sigmoid":
+        out = 1.0 / (1.0 + np.exp(-(logits + spec.logit_bias)))
+    else:
+        logits -= logits.max(axis=1, keepdims=True)
+        out = np.exp(logits)
+        out /= out.sum(axis=1, keepdims=True)
+    return out.astype(np.float32)
 
 
 def embed_dim_of(spec: ClipSpec, path: Path, pooled: TensorInfo) -> int:
@@ -403,3 +729,41 @@ def embed_dim_of(spec: ClipSpec, path: Path, pooled: TensorInfo) -> int:
     if not isinstance(dim, int):
         raise BundleError(f"{path}: embedding size is dynamic; set embed_dim in bundle.json")
     return dim
+
+
+def resolve_sam_layout(
+    spec: SamSpec,
+    encoder: tuple[Path, list[TensorInfo], list[TensorInfo]],
+    decoder: tuple[Path, list[TensorInfo], list[TensorInfo]],
+    bundle_json: Path,
+) -> None:
+    """Fill spec.layout, resize and the encoder's names from the two models' signatures ((path, inputs,
+    outputs) each), or raise BundleError naming the file with the expected and found signatures."""
+    enc_path, enc_in, enc_out = encoder
+    dec_path, dec_in, dec_out = decoder
+    found = sam_layout_of(enc_out)
+    if spec.layout and spec.layout not in SAM_LAYOUTS:
+        raise BundleError(f"{bundle_json}: layout {spec.layout!r}, expected one of {sorted(SAM_LAYOUTS)}")
+    if spec.layout and found != spec.layout and spec.layout != "segment-anything":
+        enc_inputs, enc_outputs = sam_layout_signature(spec.layout)[:2]
+        check_signature(enc_path, enc_in, enc_out, enc_inputs, enc_outputs)  # raises: says what is missing
+    layout = spec.layout or found
+    if spec.resize and spec.resize not in ("longest", "square"):
+        raise BundleError(f"{bundle_json}: resize {spec.resize!r}, expected 'longest' or 'square'")
+    if layout == "segment-anything":
+        resolve_sam_encoder(spec, enc_path, enc_in, enc_out, bundle_json)
+        check_signature(dec_path, dec_in, dec_out, *sam_decoder_signature(spec, bundle_json))
+    else:
+        enc_inputs, enc_outputs, dec_inputs, dec_outputs = sam_layout_signature(layout)
+        if len(enc_in) != 1:
+            raise BundleError(
+                f"{enc_path}: {len(enc_in)} inputs, expected one image input "
+                f"[1, 3, S, S] float32; found {', '.join(map(str, enc_in))}"
+            )
+        image = enc_in[0]
+        check_signature(enc_path, enc_in, enc_out, enc_inputs or [Sig(image.name, 4, "float32")], enc_outputs)
+        check_signature(dec_path, dec_in, dec_out, dec_inputs, dec_outputs)
+        spec.encoder_input, spec.encoder_convention = image.name, "nchw"
+        check_sam_encoder_size(spec, enc_path, image, bundle_json)
+    spec.layout = layout
+    spec.resize = spec.resize or ("square" if layout in SAM2_FAMILY else "longest")

@@ -16,8 +16,14 @@ from schemas.bundles import (
     describe,
     embed_dim_of,
     infer_text_tower_names,
+    infer_unstated_names,
     load_spec,
     no_onnxruntime_telemetry,
+    read_bundle_json,
+    resolve_clip_spec,
+    subgraph,
+    text_similarity,
+    text_tower_inputs,
     text_tower_signature,
 )
 
@@ -35,6 +41,8 @@ class ClipTextTower:
 
         self.folder = Path(folder)
         self.spec, self.inferred = load_spec(self.folder, ClipSpec, "CLIP")
+        stated = set(read_bundle_json(self.folder) or {})
+        resolve_clip_spec(self.folder, self.spec, stated)
         self.text_path = self.folder / self.spec.text
         self.tokenizer_path = self.folder / self.spec.tokenizer
         if not self.text_path.is_file():
@@ -49,11 +57,25 @@ class ClipTextTower:
         except Exception as exc:
             raise BundleError(f"{self.text_path}: not a loadable ONNX model: {exc}") from None
         inputs, outputs = describe(self.session.get_inputs()), describe(self.session.get_outputs())
-        if self.inferred:
-            infer_text_tower_names(self.spec, inputs, outputs)
+        if self.inferred or self.spec.layout == "hf-clip":
+            infer_unstated_names(self.spec, infer_text_tower_names, inputs, outputs, stated)
         check_signature(self.text_path, inputs, outputs, *text_tower_signature(self.spec))
         pooled = next(o for o in outputs if o.name == self.spec.text_output)
         self.spec.embed_dim = embed_dim_of(self.spec, self.text_path, pooled)
+        tokens = next((o for o in outputs if o.name == self.spec.token_output), None)
+        if tokens is not None and tokens.shape[-1] != self.spec.embed_dim and "token_output" not in stated:
+            # a Hugging Face tower's last_hidden_state is narrower or wider than its projection: no tokens
+            self.spec.token_output = ""
+        text_inputs = [self.spec.text_input] + (
+            [self.spec.text_mask_input] if self.spec.text_mask_input else []
+        )
+        if len(inputs) > len(text_inputs):  # one model.onnx with both towers: the text tower's subgraph
+            names = [self.spec.text_output] + ([self.spec.token_output] if self.spec.token_output else [])
+            self.session = ort.InferenceSession(
+                subgraph(self.text_path, names, text_inputs),
+                sess_options=options,
+                providers=["CPUExecutionProvider"],
+            )
         if not self.tokenizer_path.is_file():
             raise BundleError(f"{self.tokenizer_path}: tokenizer.json is missing")
         try:
@@ -67,22 +89,35 @@ class ClipTextTower:
     def has_tokens(self) -> bool:
         return bool(self.spec.token_output)
 
-    def tokenize(self, texts: list[str]) -> np.ndarray:
-        """[B, context_length] int64 ids, truncated (keeping the end token) and padded with pad_id."""
+    def tokenize(self, texts: list[str]) -> tuple[np.ndarray, np.ndarray]:
+        """(ids [B, context_length] int64, truncated keeping the end token and padded with pad_id; real
+        tokens per text [B] int64: CLIP pads with its end token, so padding is not told apart by id)."""
         n = self.spec.context_length
         ids = np.full((len(texts), n), self.spec.pad_id, dtype=np.int64)
+        lengths = np.zeros(len(texts), np.int64)
         for i, enc in enumerate(self.tokenizer.encode_batch(texts)):
             row = enc.ids
             if len(row) > n:
                 row = [*row[: n - 1], row[-1]]
             ids[i, : len(row)] = row
-        return ids
+            lengths[i] = len(row)
+        return ids, lengths
+
+    def feed(self, texts: list[str]) -> dict[str, np.ndarray]:
+        """The text session's inputs for `texts`: ids [B,context] int64 (+ the attention mask [B,context]
+        when the tower takes one, schemas.bundles.text_tower_inputs)."""
+        return text_tower_inputs(self.spec, *self.tokenize(texts))
 
     def encode_texts(self, texts: list[str]) -> tuple[np.ndarray, np.ndarray | None]:
         """(pooled [B,F] float32 L2-normalised, per-token [B,context,F] float32 or None when the export has
         none)."""
         names = [self.spec.text_output] + ([self.spec.token_output] if self.spec.token_output else [])
-        outs = self.session.run(names, {self.spec.text_input: self.tokenize(texts)})
+        outs = self.session.run(names, self.feed(texts))
         pooled = outs[0].astype(np.float32)
         pooled = pooled / np.maximum(np.linalg.norm(pooled, axis=-1, keepdims=True), 1e-12)
         return pooled, (outs[1] if len(outs) > 1 else None)
+
+    def similarity(self, image: np.ndarray, text: np.ndarray) -> np.ndarray:
+        """[N,F], [T,F] L2-normalised -> [N,T] probabilities as the model was trained (schemas.bundles.
+        text_similarity: softmax over texts for CLIP, a sigmoid per pair for SigLIP)."""
+        return text_similarity(self.spec, image, text)

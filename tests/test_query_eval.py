@@ -46,8 +46,8 @@ def test_embed_queries_pooled_and_per_token(stub_bundles):
     pooled = embed_queries(clip, ["red box", "the blue ball near the wall"])
     assert pooled.tokens.shape[0] == 2 and pooled.spans == [(0, 1), (1, 2)]
     per_token = embed_queries(clip, ["red box", "the blue ball near the wall"], per_token=True)
-    ids = clip.tokenize(["red box", "the blue ball near the wall"])
-    lengths = (ids != clip.spec.pad_id).sum(1).tolist()
+    ids, lengths = clip.tokenize(["red box", "the blue ball near the wall"])
+    assert lengths.tolist() == (ids != clip.spec.pad_id).sum(1).tolist()  # the stub pads with 0
     assert per_token.spans == [(0, lengths[0]), (lengths[0], lengths[0] + lengths[1])]
     norms = per_token.tokens.norm(dim=1)  # unit length; the stub maps other words to zero vectors
     assert torch.allclose(norms[norms > 0], torch.ones(int((norms > 0).sum())), atol=1e-5)

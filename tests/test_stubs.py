@@ -107,8 +107,8 @@ def test_colour_word_is_nearest_to_its_object_crop(stub_bundles, synth_scan_full
 
 def test_tokenizer_pads_and_truncates(stub_bundles):
     clip = ClipTextTower(stub_bundles["clip"])
-    ids = clip.tokenize(["Red box", " ".join(["red"] * 100)])
-    assert ids.shape == (2, 77) and ids.dtype == np.int64
+    ids, lengths = clip.tokenize(["Red box", " ".join(["red"] * 100)])
+    assert ids.shape == (2, 77) and ids.dtype == np.int64 and lengths.tolist() == [4, 77]
     assert ids[0, 0] == 1 and ids[0, 3] == 2 and np.all(ids[0, 4:] == 0)  # start, red, box, end, padding
     assert ids[1, 76] == 2  # truncated, the end token kept
 

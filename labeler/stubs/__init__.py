@@ -16,4 +16,5 @@ def export_onnx(module: torch.nn.Module, args: tuple[torch.Tensor, ...], path: P
     silenced here, where the choice is deliberate."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DeprecationWarning)
+        warnings.simplefilter("ignore", torch.jit.TracerWarning)  # model code's Python-side shape checks
         torch.onnx.export(module, args, str(path), dynamo=False, opset_version=17, **kwargs)

@@ -36,10 +36,21 @@ def build_stubs(out: Path) -> dict[str, Path]:
     }
     for name in ("sam", "sam-batched"):
         export_sam_stub(folders[name], batched_decoder=name == "sam-batched")
-        _write_spec(folders[name], SamSpec())
+        _write_spec(
+            folders[name], SamSpec(layout="segment-anything", encoder="encoder.onnx", decoder="decoder.onnx")
+        )
     export_clip_stub(folders["clip"])
     _write_spec(
-        folders["clip"], ClipSpec(embed_dim=EMBED_DIM, context_length=CONTEXT, token_output="token_embeds")
+        folders["clip"],
+        ClipSpec(
+            layout="open-clip",
+            image="image.onnx",
+            text="text.onnx",
+            embed_dim=EMBED_DIM,
+            context_length=CONTEXT,
+            token_output="token_embeds",
+            similarity="softmax",
+        ),
     )
     export_captioner_stub(folders["captioner"])
     SamBundle(folders["sam"])

@@ -1,0 +1,73 @@
+"""`liftgs-export`: bundles from local checkpoints (labeler.export). Thin click layer."""
+
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+
+import click
+
+from labeler.export.common import ExportError, Parity
+
+
+def _report(out: Path, parity: Parity, notes: list[str]) -> None:
+    for note in notes:
+        click.echo(f"  {note}")
+    click.echo(f"parity on a test image (tolerance {parity.tolerance:g}):")
+    for line in parity.lines():
+        click.echo(line)
+    files = ", ".join(sorted(p.relative_to(out).as_posix() for p in out.rglob("*") if p.is_file()))
+    click.echo(f"wrote {out}: {files}")
+    if not parity.ok:
+        raise click.ClickException(f"{out}: the ONNX export differs from the torch model beyond tolerance")
+
+
+def _run(export, source: Path, out: Path) -> None:  # type: ignore[no-untyped-def]
+    if out.exists() and any(out.iterdir()):
+        raise click.ClickException(f"{out}: exists and is not empty; name a new folder")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the tracer's notes on transformers' shape checks
+        try:
+            parity, notes = export(source, out)
+        except ExportError as exc:
+            raise click.ClickException(str(exc)) from None
+    _report(out, parity, notes)
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+def main() -> None:
+    """Turn local checkpoints into bundles liftgs-label accepts (no download)."""
+
+
+@main.command()
+@click.option(
+    "--hf",
+    "hf",
+    type=click.Path(exists=True, file_okay=False, path_type=Path),
+    help="A Hugging Face SamModel or Sam2Model folder (config.json + weights).",
+)
+@click.option("--out", required=True, type=click.Path(file_okay=False, path_type=Path))
+def sam(hf: Path | None, out: Path) -> None:
+    """SAM: vision_encoder.onnx + prompt_encoder_mask_decoder.onnx (the hubs' Transformers.js layout)."""
+    from labeler.export.hf_sam import export_hf_sam
+
+    if hf is None:
+        raise click.UsageError("name the checkpoint: --hf DIR")
+    _run(export_hf_sam, hf, out)
+
+
+@main.command()
+@click.option(
+    "--hf",
+    "hf",
+    type=click.Path(exists=True, file_okay=False, path_type=Path),
+    help="A Hugging Face CLIPModel or SiglipModel folder (config.json, weights, tokenizer.json).",
+)
+@click.option("--out", required=True, type=click.Path(file_okay=False, path_type=Path))
+def clip(hf: Path | None, out: Path) -> None:
+    """CLIP / SigLIP: vision_model.onnx + text_model.onnx + tokenizer (the hubs' Transformers.js layout)."""
+    from labeler.export.hf_clip import export_hf_clip
+
+    if hf is None:
+        raise click.UsageError("name the checkpoint: --hf DIR")
+    _run(export_hf_clip, hf, out)

@@ -1,0 +1,157 @@
+"""`liftgs-export clip --hf DIR`: a Hugging Face `CLIPModel` or `SiglipModel` folder to a CLIP bundle in the
+hubs' layout (schemas.bundles.CLIP_LAYOUTS "hf-clip"): vision_model.onnx (pixel_values -> image_embeds),
+text_model.onnx (input_ids, attention_mask -> text_embeds, last_hidden_state), the folder's tokenizer and
+configs, and a bundle.json with the similarity and its learned scale (and SigLIP's bias)."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from labeler.export.common import ExportError, Parity, copy_if_present, load_hf, max_abs, probe_image
+from labeler.stubs import export_onnx
+from schemas.bundles import CLIP_LAYOUTS, SIGMOID_MODEL_TYPES
+
+CLIP_CLASSES = {"clip": "CLIPModel", "siglip": "SiglipModel", "siglip2": "Siglip2Model"}
+CONFIG_FILES = ("tokenizer.json", "tokenizer_config.json", "special_tokens_map.json", "config.json")
+
+
+class VisionTower(nn.Module):
+    """pixel_values [B,3,S,S] -> image_embeds [B,F] (the model's get_image_features, not normalised)."""
+
+    def __init__(self, model: nn.Module):
+        super().__init__()
+        self.model = model
+
+    def forward(self, pixel_values: torch.Tensor) -> torch.Tensor:
+        return self.model.get_image_features(pixel_values=pixel_values).pooler_output
+
+
+class TextTower(nn.Module):
+    """input_ids, attention_mask [B,T] int64 -> text_embeds [B,F] (get_text_features), last_hidden_state
+    [B,T,H] (the text transformer's per-token output)."""
+
+    def __init__(self, model: nn.Module):
+        super().__init__()
+        self.model = model
+
+    def forward(self, input_ids: torch.Tensor, attention_mask: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        out = self.model.get_text_features(input_ids=input_ids, attention_mask=attention_mask)
+        return out.pooler_output, out.last_hidden_state
+
+
+def _preprocessor(source: Path, out: Path, sigmoid: bool, size: int) -> str:
+    """Copy the folder's preprocessor_config.json, or write the image processor's defaults."""
+    if copy_if_present(source, out, ("preprocessor_config.json",)):
+        return "copied preprocessor_config.json"
+    if sigmoid:  # SiglipImageProcessor: SxS, mean = std = 0.5
+        config = {
+            "image_processor_type": "SiglipImageProcessor",
+            "size": {"height": size, "width": size},
+            "image_mean": [0.5, 0.5, 0.5],
+            "image_std": [0.5, 0.5, 0.5],
+        }
+    else:  # CLIPImageProcessor: shortest edge to S, centre crop SxS, OpenAI's mean/std
+        config = {
+            "image_processor_type": "CLIPImageProcessor",
+            "size": {"shortest_edge": size},
+            "crop_size": {"height": size, "width": size},
+            "image_mean": [0.48145466, 0.4578275, 0.40821073],
+            "image_std": [0.26862954, 0.26130258, 0.27577711],
+        }
+    config.update({"do_rescale": True, "rescale_factor": 1 / 255, "do_normalize": True})
+    (out / "preprocessor_config.json").write_text(json.dumps(config, indent=2) + "\n")
+    return f"{source} has no preprocessor_config.json: wrote {config['image_processor_type']}'s defaults"
+
+
+def export_hf_clip(source: Path, out: Path) -> tuple[Parity, list[str]]:
+    """Export the CLIPModel / SiglipModel in `source` to `out`; returns (the parity check, notes)."""
+    from labeler.bundles import ClipImageTower
+    from schemas.text_tower import ClipTextTower
+
+    if not (source / "tokenizer.json").is_file():
+        raise ExportError(
+            f"{source}: no tokenizer.json; the bundle's text tower needs the Hugging Face fast tokenizer "
+            "file (save it with the checkpoint: AutoTokenizer.from_pretrained(...).save_pretrained(DIR))"
+        )
+    model, model_type = load_hf(source, CLIP_CLASSES)
+    sigmoid = model_type in SIGMOID_MODEL_TYPES
+    size = int(model.config.vision_config.image_size)
+    context = int(model.config.text_config.max_position_embeddings)
+    out.mkdir(parents=True, exist_ok=True)
+    image_name, text_name = CLIP_LAYOUTS["hf-clip"]
+    vision, text = VisionTower(model).eval(), TextTower(model).eval()
+    with torch.no_grad():
+        batch = {0: "batch_size"}
+        export_onnx(
+            vision,
+            (torch.zeros(1, 3, size, size),),
+            out / image_name,
+            input_names=["pixel_values"],
+            output_names=["image_embeds"],
+            dynamic_axes={"pixel_values": batch, "image_embeds": batch},
+        )
+        ids = torch.ones(2, context, dtype=torch.int64)
+        axes = {0: "batch_size", 1: "sequence_length"}
+        export_onnx(
+            text,
+            (ids, torch.ones_like(ids)),
+            out / text_name,
+            input_names=["input_ids", "attention_mask"],
+            output_names=["text_embeds", "last_hidden_state"],
+            dynamic_axes={
+                "input_ids": axes,
+                "attention_mask": axes,
+                "text_embeds": batch,
+                "last_hidden_state": axes,
+            },
+        )
+        scale = float(model.logit_scale.exp())
+        bias = float(model.logit_bias) if sigmoid else 0.0
+    notes = [_preprocessor(source, out, sigmoid, size)]
+    notes += [f"copied {n}" for n in copy_if_present(source, out, CONFIG_FILES)]
+    spec = {
+        "kind": "clip",
+        "layout": "hf-clip",
+        "similarity": "sigmoid" if sigmoid else "softmax",
+        "logit_scale": scale,
+        "logit_bias": bias,
+        "note": f"liftgs-export clip --hf {source} ({CLIP_CLASSES[model_type]})",
+    }
+    (out / "bundle.json").write_text(json.dumps(spec, indent=2) + "\n")
+    notes.append(
+        f"similarity {spec['similarity']}, logit_scale {scale:.4g}"
+        + (f", bias {bias:.4g}" if sigmoid else "")
+    )
+
+    # parity: the labeler's image tower and the trainer's text tower against the torch model
+    image_tower, text_tower = ClipImageTower(out), ClipTextTower(out)
+    crops = [probe_image(size // 2, seed) for seed in range(3)]
+    crops = [c[:, : c.shape[0]] for c in crops]  # square crops, as the labeler sends
+    pixels = image_tower.preprocess(crops)
+    texts = ["a red chair", "the lamp next to the bed", "a very long description " * 12]
+    ours_image = image_tower.encode_images(pixels)
+    ours_text, tokens = text_tower.encode_texts(texts)
+    feed = {k: torch.from_numpy(v) for k, v in text_tower.feed(texts).items()}
+    with torch.no_grad():
+        ref_image = nn.functional.normalize(vision(torch.from_numpy(pixels)), dim=-1)
+        ref_text, ref_tokens = text(feed["input_ids"], feed["attention_mask"])
+        ref_text = nn.functional.normalize(ref_text, dim=-1)
+        logits = ref_image @ ref_text.T * scale + bias
+        ref_prob = torch.sigmoid(logits) if sigmoid else logits.softmax(-1)
+    diffs = {
+        f"{image_name}: image_embeds": max_abs(ours_image, ref_image),
+        f"{text_name}: text_embeds": max_abs(ours_text, ref_text),
+        "similarity": max_abs(text_tower.similarity(ours_image, ours_text), ref_prob),
+    }
+    if tokens is not None:
+        diffs[f"{text_name}: last_hidden_state"] = max_abs(tokens, ref_tokens)
+    else:
+        notes.append("last_hidden_state is not as wide as the embeddings: the bundle has no per-token output")
+    if not math.isfinite(max(diffs.values())):
+        raise ExportError(f"{out}: the export produced non-finite values")
+    return Parity(diffs, tolerance=1e-3), notes

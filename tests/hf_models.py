@@ -1,0 +1,240 @@
+"""Tiny randomly initialised Hugging Face models of the real architectures (transformers' SamModel,
+Sam2Model, CLIPModel, SiglipModel), saved with save_pretrained as a user's checkpoint folder would be:
+what `liftgs-export` turns into bundles in the tests. Real signatures (SAM: 1024 input, 256-channel 64x64
+embeddings), few and narrow layers."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+
+
+def tiny_sam(out: Path, seed: int = 0, width: int = 32, layers: int = 2) -> Path:
+    """A SamModel with a `layers`-layer, `width`-wide ViT (windowed blocks, the last one global) at
+    1024x1024 input (benchmarks/bench_label.py makes a wider one of CPU-realistic cost)."""
+    from transformers import SamConfig, SamModel
+
+    torch.manual_seed(seed)
+    config = SamConfig(
+        vision_config={
+            "hidden_size": width,
+            "num_hidden_layers": layers,
+            "num_attention_heads": 2,
+            "window_size": 8,
+            "global_attn_indexes": [layers - 1],
+            "mlp_dim": 2 * width,
+            "num_pos_feats": 128,
+            "initializer_range": 0.02,
+        },
+        mask_decoder_config={"mlp_dim": 256, "iou_head_hidden_dim": 64},
+    )
+    model = SamModel(config).eval()
+    model.save_pretrained(str(out))
+    return out
+
+
+def tiny_sam2(out: Path, seed: int = 0, width: int = 16) -> Path:
+    """A Sam2Model with a 5-block Hiera (16..128 wide, one global-attention block) at 1024x1024 input: the
+    real feature pyramid [1,32,256,256], [1,64,128,128], [1,256,64,64]."""
+    from transformers import Sam2Config, Sam2Model
+
+    torch.manual_seed(seed)
+    config = Sam2Config(
+        vision_config={
+            "backbone_config": {
+                "model_type": "sam2_hiera_det_model",
+                "blocks_per_stage": [1, 1, 2, 1],
+                "embed_dim_per_stage": [width, 2 * width, 4 * width, 8 * width],
+                "num_attention_heads_per_stage": [1, 1, 1, 1],
+                "global_attention_blocks": [3],
+                "hidden_size": width,
+            },
+            "backbone_channel_list": [8 * width, 4 * width, 2 * width, width],
+        },
+        mask_decoder_config={"mlp_dim": 256, "iou_head_hidden_dim": 64},
+    )
+    model = Sam2Model(config).eval()
+    model.save_pretrained(str(out))
+    return out
+
+
+class _Sam2ExporterEncoder(torch.nn.Module):
+    """samexporter's SAM2ImageEncoder signature over a transformers Sam2Model: image [1,3,S,S] ->
+    high_res_feats_0, high_res_feats_1, image_embed."""
+
+    def __init__(self, model: torch.nn.Module):
+        super().__init__()
+        self.model = model
+
+    def forward(self, image: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        return tuple(self.model.get_image_embeddings(image))
+
+
+class _Sam2ExporterDecoder(torch.nn.Module):
+    """samexporter's SAM2ImageDecoder signature (multimask_output=True): the graph adds the padding point;
+    masks [P,3,S/4,S/4] clamped to +-32 and iou_predictions [P,3]. A mask prompt (has_mask_input 1) is
+    honoured for the first prompt's mask only: the labeler never sends one, the inputs must exist."""
+
+    def __init__(self, model: torch.nn.Module):
+        super().__init__()
+        self.model = model
+
+    def forward(
+        self,
+        image_embed,
+        high_res_feats_0,
+        high_res_feats_1,
+        point_coords,
+        point_labels,
+        mask_input,
+        has_mask_input,
+    ):
+        m = self.model
+        sparse, dense = m.prompt_encoder(
+            input_points=point_coords[None],
+            input_labels=point_labels[None].long(),
+            input_boxes=None,
+            input_masks=None,
+        )
+        has = has_mask_input[:1].view(1, 1, 1, 1)
+        dense = dense * (1 - has) + has * m.prompt_encoder.mask_embed(mask_input[:1])
+        positional = m.get_image_wide_positional_embeddings()
+        masks, iou = m.mask_decoder(
+            image_embeddings=image_embed,
+            image_positional_embeddings=positional,
+            sparse_prompt_embeddings=sparse,
+            dense_prompt_embeddings=dense,
+            multimask_output=True,
+            high_resolution_features=[high_res_feats_0, high_res_feats_1],
+        )[:2]
+        return torch.clamp(masks[0], -32.0, 32.0), iou[0]
+
+
+def export_sam2_like_samexporter(source: Path, out: Path) -> Path:
+    """The Sam2Model saved in `source` exported with samexporter's export_sam2.py names, axes and file
+    naming (<model>.encoder.onnx, <model>.decoder.onnx, no bundle.json, no preprocessor_config.json)."""
+    from transformers import Sam2Model
+
+    from labeler.stubs import export_onnx
+
+    model = Sam2Model.from_pretrained(str(source), local_files_only=True).eval()
+    out.mkdir(parents=True, exist_ok=True)
+    image = torch.zeros(1, 3, 1024, 1024)
+    encoder, decoder = _Sam2ExporterEncoder(model).eval(), _Sam2ExporterDecoder(model).eval()
+    with torch.no_grad():
+        feats = encoder(image)
+        export_onnx(
+            encoder,
+            (image,),
+            out / "sam2.1_hiera_tiny.encoder.onnx",
+            input_names=["image"],
+            output_names=["high_res_feats_0", "high_res_feats_1", "image_embed"],
+        )
+        prompt = (torch.full((1, 5, 2), 300.0), torch.ones(1, 5), torch.zeros(1, 1, 256, 256), torch.zeros(1))
+        axes = {0: "num_labels", 1: "num_points"}
+        export_onnx(
+            decoder,
+            (feats[2], feats[0], feats[1], *prompt),
+            out / "sam2.1_hiera_tiny.decoder.onnx",
+            input_names=[
+                "image_embed",
+                "high_res_feats_0",
+                "high_res_feats_1",
+                "point_coords",
+                "point_labels",
+                "mask_input",
+                "has_mask_input",
+            ],
+            output_names=["masks", "iou_predictions"],
+            dynamic_axes={
+                "point_coords": axes,
+                "point_labels": axes,
+                "mask_input": {0: "num_labels"},
+                "has_mask_input": {0: "num_labels"},
+            },
+        )
+    return out
+
+
+WORDS = [
+    "a",
+    "the",
+    "red",
+    "green",
+    "blue",
+    "chair",
+    "lamp",
+    "bed",
+    "table",
+    "next",
+    "to",
+    "very",
+    "long",
+    "description",
+    "of",
+]
+
+
+def _tokenizer(out: Path, bos: str, eos: str, pad: str) -> None:
+    """A word-level tokenizer.json (lower-cased, whitespace-split, `bos` text `eos` as CLIP's post-processor
+    adds them; `bos` "" for SigLIP, which adds only the end token) and tokenizer_config.json naming `pad`."""
+    import json
+
+    from tokenizers import Tokenizer, models, normalizers, pre_tokenizers, processors
+
+    specials = [t for t in ("<unk>", bos, eos, pad) if t]
+    vocab = {t: i for i, t in enumerate(dict.fromkeys([*WORDS, *specials]))}  # words 0..14, specials after
+    tok = Tokenizer(models.WordLevel(vocab, unk_token="<unk>"))
+    tok.normalizer = normalizers.Lowercase()
+    tok.pre_tokenizer = pre_tokenizers.Whitespace()
+    single = f"{bos} $A {eos}" if bos else f"$A {eos}"
+    tok.post_processor = processors.TemplateProcessing(
+        single=single, special_tokens=[(t, vocab[t]) for t in (bos, eos) if t]
+    )
+    tok.save(str(out / "tokenizer.json"))
+    (out / "tokenizer_config.json").write_text(json.dumps({"pad_token": pad, "eos_token": eos}))
+
+
+def tiny_clip(out: Path, seed: int = 0) -> Path:
+    """A CLIPModel (2-layer 32-wide towers, 32x32 images in 8x8 patches, projection 24, 16 positions) with a
+    CLIP-style tokenizer: padded with the end token, pooled at the first end token."""
+    from transformers import CLIPConfig, CLIPModel
+
+    torch.manual_seed(seed)
+    out.mkdir(parents=True, exist_ok=True)
+    _tokenizer(out, "<|startoftext|>", "<|endoftext|>", "<|endoftext|>")
+    common = {"hidden_size": 32, "intermediate_size": 64, "num_hidden_layers": 2, "num_attention_heads": 2}
+    config = CLIPConfig(
+        text_config={
+            **common,
+            "vocab_size": 32,
+            "max_position_embeddings": 16,
+            "eos_token_id": 17,  # the vocabulary's <|endoftext|> (see _tokenizer)
+            "bos_token_id": 16,
+            "pad_token_id": 17,
+        },
+        vision_config={**common, "image_size": 32, "patch_size": 8},
+        projection_dim=24,
+    )
+    model = CLIPModel(config).eval()
+    model.save_pretrained(str(out))
+    return out
+
+
+def tiny_siglip(out: Path, seed: int = 0) -> Path:
+    """A SiglipModel (2-layer 32-wide towers, 32x32 images in 8x8 patches, 16 positions) with a SigLIP-style
+    tokenizer: the end token only, every text padded to the full length."""
+    from transformers import SiglipConfig, SiglipModel
+
+    torch.manual_seed(seed)
+    out.mkdir(parents=True, exist_ok=True)
+    _tokenizer(out, "", "</s>", "<pad>")
+    common = {"hidden_size": 32, "intermediate_size": 64, "num_hidden_layers": 2, "num_attention_heads": 2}
+    config = SiglipConfig(
+        text_config={**common, "vocab_size": 32, "max_position_embeddings": 16, "projection_size": 32},
+        vision_config={**common, "image_size": 32, "patch_size": 8},
+    )
+    model = SiglipModel(config).eval()
+    model.save_pretrained(str(out))
+    return out

@@ -1,0 +1,232 @@
+"""CLIP bundles in the layouts users download (#18): `liftgs-export clip --hf` on tiny random CLIPModel and
+SiglipModel folders (tests/hf_models.py), the hubs' Transformers.js layout (onnx/ subfolder, configs at
+the top, no bundle.json), one model.onnx with both towers, SigLIP's fixed-length padding and sigmoid
+similarity. References: transformers' own models and tokenizer on the same inputs."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from click.testing import CliRunner
+from hf_models import tiny_clip, tiny_siglip
+
+from labeler.bundles import ClipImageTower
+from labeler.cli import main as label_main
+from labeler.export.cli import main as export_main
+from labeler.export.common import probe_image
+from labeler.stubs import export_onnx
+from labeler.synth.scan import SynthOptions, write_synthetic_scan
+from schemas.bundles import BundleError
+from schemas.store import Store
+from schemas.text_tower import ClipTextTower
+
+TEXTS = ["a red chair", "The lamp next to the bed", "a very long description of " * 6]
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory) -> dict[str, Path]:
+    """{"clip": bundle, "siglip": bundle, "clip-src"/"siglip-src": checkpoints, "<name>-output": printed}."""
+    root = tmp_path_factory.mktemp("clip-layouts")
+    out: dict = {}
+    for name, make in (("clip", tiny_clip), ("siglip", tiny_siglip)):
+        source = make(root / f"{name}-checkpoint")
+        result = CliRunner().invoke(export_main, ["clip", "--hf", str(source), "--out", str(root / name)])
+        assert result.exit_code == 0, result.output
+        out[name], out[f"{name}-src"], out[f"{name}-output"] = root / name, source, result.output
+    return out
+
+
+def _hub_layout(bundle: Path, folder: Path) -> Path:
+    (folder / "onnx").mkdir(parents=True)
+    for f in bundle.iterdir():
+        if f.suffix == ".onnx":
+            shutil.copy(f, folder / "onnx" / f.name)
+        elif f.name != "bundle.json":
+            shutil.copy(f, folder / f.name)
+    return folder
+
+
+def _hf_model(source: Path):
+    from transformers import AutoModel
+
+    return AutoModel.from_pretrained(str(source), local_files_only=True).eval()
+
+
+@pytest.mark.parametrize("name", ["clip", "siglip"])
+def test_liftgs_export_clip_prints_parity_and_the_towers_match_the_model(exported, name):
+    output = exported[f"{name}-output"]
+    assert "parity on a test image" in output and "OVER" not in output
+    assert "text_embeds" in output and "similarity" in output
+    image, text = ClipImageTower(exported[name]), ClipTextTower(exported[name])
+    assert image.spec.layout == text.spec.layout == "hf-clip"
+    assert text.spec.similarity == ("sigmoid" if name == "siglip" else "softmax")
+    assert text.spec.context_length == 16 and text.spec.text_mask_input == "attention_mask"
+    assert image.spec.image_size == 32
+    # independently of the exporter: the torch model on the same texts and crops
+    model = _hf_model(exported[f"{name}-src"])
+    ours, _ = text.encode_texts(TEXTS)
+    feed = {k: torch.from_numpy(v) for k, v in text.feed(TEXTS).items()}
+    with torch.no_grad():
+        ref = model.get_text_features(**feed).pooler_output
+    np.testing.assert_allclose(ours, torch.nn.functional.normalize(ref, dim=-1).numpy(), atol=1e-5)
+    crops = [probe_image(40, s)[:, :40] for s in range(2)]
+    with torch.no_grad():
+        ref_img = model.get_image_features(
+            pixel_values=torch.from_numpy(image.preprocess(crops))
+        ).pooler_output
+    np.testing.assert_allclose(
+        image.encode_images(image.preprocess(crops)),
+        torch.nn.functional.normalize(ref_img, dim=-1).numpy(),
+        atol=1e-5,
+    )
+
+
+def test_tokenization_matches_transformers_tokenizer_for_clip_and_siglip(exported):
+    """CLIP: start + words + end, padded with the end token (its pad_token) to context_length, the mask 1
+    on real tokens; SigLIP: words + </s>, padded with <pad> to the full length, the mask all ones (the
+    model was trained on fixed-length text, pooled at the last position)."""
+    from transformers import PreTrainedTokenizerFast
+
+    for name in ("clip", "siglip"):
+        folder = exported[name]
+        tower = ClipTextTower(folder)
+        reference = PreTrainedTokenizerFast(tokenizer_file=str(folder / "tokenizer.json"))
+        reference.pad_token = json.loads((folder / "tokenizer_config.json").read_text())["pad_token"]
+        expected = reference(TEXTS[:2], padding="max_length", max_length=16, return_tensors="np")
+        feed = tower.feed(TEXTS[:2])
+        np.testing.assert_array_equal(feed["input_ids"], expected["input_ids"])
+        if name == "clip":
+            np.testing.assert_array_equal(feed["attention_mask"], expected["attention_mask"])
+            assert (
+                tower.spec.pad_id
+                == reference.pad_token_id
+                == reference.convert_tokens_to_ids("<|endoftext|>")
+            )
+        else:
+            assert (feed["attention_mask"] == 1).all() and tower.spec.pad_id == reference.pad_token_id
+        # truncation keeps the end token
+        eos = json.loads((folder / "tokenizer_config.json").read_text())["eos_token"]
+        long = tower.feed([TEXTS[2]])["input_ids"][0]
+        assert len(long) == 16 and long[-1] == reference.convert_tokens_to_ids(eos)
+
+
+def test_similarity_is_softmax_for_clip_and_a_sigmoid_per_pair_for_siglip(exported):
+    for name in ("clip", "siglip"):
+        tower = ClipTextTower(exported[name])
+        model = _hf_model(exported[f"{name}-src"])
+        image = ClipImageTower(exported[name])
+        pixels = image.preprocess([probe_image(32, s)[:, :32] for s in range(3)])
+        feed = {k: torch.from_numpy(v) for k, v in tower.feed(TEXTS).items()}
+        with torch.no_grad():
+            logits = model(pixel_values=torch.from_numpy(pixels), **feed).logits_per_image
+        expected = torch.sigmoid(logits) if name == "siglip" else logits.softmax(-1)
+        got = tower.similarity(image.encode_images(pixels), tower.encode_texts(TEXTS)[0])
+        np.testing.assert_allclose(got, expected.numpy(), atol=1e-5)
+        rows = got.sum(axis=1)
+        if name == "clip":
+            np.testing.assert_allclose(rows, 1.0, atol=1e-5)
+
+
+@pytest.mark.parametrize("name", ["clip", "siglip"])
+def test_a_hub_folder_without_bundle_json_is_read_from_its_own_configs(exported, tmp_path, name):
+    hub = _hub_layout(exported[name], tmp_path / "hub")
+    text, image = ClipTextTower(hub), ClipImageTower(hub)
+    assert text.inferred and text.spec.text == "onnx/text_model.onnx"
+    assert text.spec.similarity == ("sigmoid" if name == "siglip" else "softmax")  # config.json's model_type
+    assert text.spec.context_length == 16 and image.spec.image_size == 32
+    expected = json.loads((hub / "preprocessor_config.json").read_text())["image_mean"]
+    np.testing.assert_allclose(image.spec.mean, expected)
+    np.testing.assert_allclose(
+        text.encode_texts(TEXTS)[0], ClipTextTower(exported[name]).encode_texts(TEXTS)[0]
+    )
+    settings = image.bundle_settings()
+    assert settings["text_input"] == "input_ids" and settings["text_mask_input"] == "attention_mask"
+
+
+class _Joint(torch.nn.Module):
+    """optimum's one-file CLIP export: input_ids, pixel_values, attention_mask -> logits_per_image,
+    logits_per_text, text_embeds, image_embeds (normalised, as CLIPModel.forward returns them)."""
+
+    def __init__(self, model: torch.nn.Module):
+        super().__init__()
+        self.model = model
+
+    def forward(self, input_ids, pixel_values, attention_mask):
+        out = self.model(input_ids=input_ids, pixel_values=pixel_values, attention_mask=attention_mask)
+        return out.logits_per_image, out.logits_per_text, out.text_embeds, out.image_embeds
+
+
+def test_one_model_onnx_with_both_towers_is_split_into_its_two_towers(exported, tmp_path):
+    hub = _hub_layout(exported["clip"], tmp_path / "hub")
+    for f in (hub / "onnx").iterdir():
+        f.unlink()
+    model = _hf_model(exported["clip-src"])
+    ids = torch.ones(2, 16, dtype=torch.int64)
+    export_onnx(
+        _Joint(model).eval(),
+        (ids, torch.zeros(1, 3, 32, 32), torch.ones_like(ids)),
+        hub / "onnx" / "model.onnx",
+        input_names=["input_ids", "pixel_values", "attention_mask"],
+        output_names=["logits_per_image", "logits_per_text", "text_embeds", "image_embeds"],
+        dynamic_axes={"input_ids": {0: "t"}, "attention_mask": {0: "t"}, "pixel_values": {0: "b"}},
+    )
+    text, image = ClipTextTower(hub), ClipImageTower(hub)
+    assert text.spec.text == image.spec.image == "onnx/model.onnx" and not text.has_tokens
+    separate_text, separate_image = ClipTextTower(exported["clip"]), ClipImageTower(exported["clip"])
+    np.testing.assert_allclose(text.encode_texts(TEXTS)[0], separate_text.encode_texts(TEXTS)[0], atol=1e-5)
+    pixels = image.preprocess([probe_image(32)[:, :32]])
+    np.testing.assert_allclose(image.encode_images(pixels), separate_image.encode_images(pixels), atol=1e-5)
+
+
+def test_liftgs_label_labels_a_scan_with_an_exported_clip(exported, tmp_path, stub_bundles):
+    scan = write_synthetic_scan(
+        tmp_path / "scans" / "room",
+        2,
+        SynthOptions(frames=1, width=96, height=72, depth_width=96, depth_height=72, objects=3),
+    )
+    out = tmp_path / "s.zarr"
+    args = [str(scan), "--sam", str(stub_bundles["sam-batched"]), "--clip", str(exported["siglip"])]
+    result = CliRunner().invoke(label_main, [*args, "--out", str(out), "--set", "amg.points_per_side=8"])
+    assert result.exit_code == 0, result.output
+    scene = Store.open(out).scene("room")
+    features = scene.array("labels", "segments/features")
+    assert features.shape[0] > 0 and features.shape[1] == 32
+    recorded = scene.part_attrs("labels")["provenance"]["bundles"]["clip"]
+    assert recorded["similarity"] == "sigmoid" and recorded["layout"] == "hf-clip"
+
+
+def test_clip_folders_that_cannot_be_used_get_errors_naming_what_was_expected(exported, tmp_path):
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(BundleError, match=r"hf-clip: vision_model.onnx \+ text_model.onnx"):
+        ClipTextTower(empty)
+    folder = tmp_path / "odd"
+    shutil.copytree(exported["clip"], folder)
+    (folder / "bundle.json").write_text(json.dumps({"kind": "clip", "similarity": "cosine"}))
+    with pytest.raises(BundleError, match=r"similarity 'cosine', expected one of \['sigmoid', 'softmax'\]"):
+        ClipImageTower(folder)
+    source = tmp_path / "no-tokenizer"
+    shutil.copytree(exported["clip-src"], source)
+    (source / "tokenizer.json").unlink()
+    result = CliRunner().invoke(export_main, ["clip", "--hf", str(source), "--out", str(tmp_path / "o")])
+    assert result.exit_code != 0 and "no tokenizer.json" in result.output
+
+
+def test_per_token_queries_keep_every_real_token_whatever_the_pad_id(exported):
+    """CLIP pads with its end token: padding is told apart by length, not by id, so the end token (the one
+    CLIP pools) stays among a query's tokens."""
+    from inference.query import embed_queries
+
+    tower = ClipTextTower(exported["siglip"])  # as wide as its embeddings: has per-token output
+    assert tower.has_tokens
+    lengths = tower.tokenize(TEXTS[:2])[1]
+    queries = embed_queries(tower, TEXTS[:2], per_token=True)
+    assert queries.spans == [(0, lengths[0]), (lengths[0], lengths[0] + lengths[1])]
+    clip = ClipTextTower(exported["clip"])
+    clip_ids, clip_lengths = clip.tokenize(TEXTS[:1])
+    assert clip_ids[0, clip_lengths[0] - 1] == clip.spec.pad_id  # the end token is the pad token
