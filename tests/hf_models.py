@@ -5,9 +5,22 @@ embeddings), few and narrow layers."""
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import torch
+
+
+def hub_layout(bundle: Path, folder: Path) -> Path:
+    """A bundle laid out as a Transformers.js hub folder: the ONNX files in onnx/, the configs at the top,
+    no bundle.json (what a user downloads)."""
+    (folder / "onnx").mkdir(parents=True)
+    for f in bundle.iterdir():
+        if f.suffix == ".onnx":
+            shutil.copy(f, folder / "onnx" / f.name)
+        elif f.name != "bundle.json":
+            shutil.copy(f, folder / f.name)
+    return folder
 
 
 def tiny_sam(out: Path, seed: int = 0, width: int = 32, layers: int = 2) -> Path:

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import torch
 from click.testing import CliRunner
-from hf_models import tiny_clip, tiny_siglip
+from hf_models import hub_layout, tiny_clip, tiny_siglip
 
 from labeler.bundles import ClipImageTower
 from labeler.cli import main as label_main
@@ -39,16 +39,6 @@ def exported(tmp_path_factory) -> dict[str, Path]:
         assert result.exit_code == 0, result.output
         out[name], out[f"{name}-src"], out[f"{name}-output"] = root / name, source, result.output
     return out
-
-
-def _hub_layout(bundle: Path, folder: Path) -> Path:
-    (folder / "onnx").mkdir(parents=True)
-    for f in bundle.iterdir():
-        if f.suffix == ".onnx":
-            shutil.copy(f, folder / "onnx" / f.name)
-        elif f.name != "bundle.json":
-            shutil.copy(f, folder / f.name)
-    return folder
 
 
 def _hf_model(source: Path):
@@ -134,7 +124,7 @@ def test_similarity_is_softmax_for_clip_and_a_sigmoid_per_pair_for_siglip(export
 
 @pytest.mark.parametrize("name", ["clip", "siglip"])
 def test_a_hub_folder_without_bundle_json_is_read_from_its_own_configs(exported, tmp_path, name):
-    hub = _hub_layout(exported[name], tmp_path / "hub")
+    hub = hub_layout(exported[name], tmp_path / "hub")
     text, image = ClipTextTower(hub), ClipImageTower(hub)
     assert text.inferred and text.spec.text == "onnx/text_model.onnx"
     assert text.spec.similarity == ("sigmoid" if name == "siglip" else "softmax")  # config.json's model_type
@@ -162,7 +152,7 @@ class _Joint(torch.nn.Module):
 
 
 def test_one_model_onnx_with_both_towers_is_split_into_its_two_towers(exported, tmp_path):
-    hub = _hub_layout(exported["clip"], tmp_path / "hub")
+    hub = hub_layout(exported["clip"], tmp_path / "hub")
     for f in (hub / "onnx").iterdir():
         f.unlink()
     model = _hf_model(exported["clip-src"])

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from click.testing import CliRunner
-from hf_models import export_sam2_like_samexporter, tiny_sam, tiny_sam2
+from hf_models import export_sam2_like_samexporter, hub_layout, tiny_sam, tiny_sam2
 
 from labeler.amg import AmgConfig, MaskGenerator
 from labeler.bundles import SamBundle
@@ -40,17 +40,6 @@ def exported(tmp_path_factory) -> dict[str, Path]:
     return out
 
 
-def _hub_layout(bundle: Path, folder: Path) -> Path:
-    """The bundle as a Transformers.js hub folder: ONNX files in onnx/, configs at the top, no bundle.json."""
-    (folder / "onnx").mkdir(parents=True)
-    for f in bundle.iterdir():
-        if f.suffix == ".onnx":
-            shutil.copy(f, folder / "onnx" / f.name)
-        elif f.name != "bundle.json":
-            shutil.copy(f, folder / f.name)
-    return folder
-
-
 @pytest.mark.parametrize("layout", ["hf-sam", "hf-sam2"])
 def test_liftgs_export_sam_prints_a_parity_check_and_writes_a_bundle_the_labeler_opens(exported, layout):
     output = exported[f"{layout}-output"]
@@ -68,7 +57,7 @@ def test_liftgs_export_sam_prints_a_parity_check_and_writes_a_bundle_the_labeler
 
 @pytest.mark.parametrize("layout", ["hf-sam", "hf-sam2"])
 def test_a_hub_folder_without_bundle_json_is_detected_and_gives_the_same_masks(exported, tmp_path, layout):
-    hub = _hub_layout(exported[layout], tmp_path / "hub")
+    hub = hub_layout(exported[layout], tmp_path / "hub")
     ours, theirs = SamBundle(exported[layout]), SamBundle(hub)
     assert theirs.inferred and theirs.spec.layout == layout
     assert theirs.spec.encoder == "onnx/vision_encoder.onnx"
@@ -125,7 +114,7 @@ def test_liftgs_label_labels_a_scan_with_a_downloaded_layout(exported, tmp_path,
     )
     sam = exported[layout]
     if layout == "hf-sam":
-        sam = _hub_layout(sam, tmp_path / "hub")
+        sam = hub_layout(sam, tmp_path / "hub")
     out = tmp_path / "s.zarr"
     # random weights: every filter open, so that segments exist
     settings = ["amg.points_per_side=6", "amg.pred_iou_thresh=0", "amg.sam2_pred_iou_thresh=0"]

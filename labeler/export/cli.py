@@ -39,35 +39,37 @@ def main() -> None:
     """Turn local checkpoints into bundles liftgs-label accepts (no download)."""
 
 
+def _options(what: str):  # type: ignore[no-untyped-def]
+    """--hf (a Hugging Face folder holding `what`) and --out, shared by the commands."""
+
+    def decorate(command):  # type: ignore[no-untyped-def]
+        command = click.option("--out", required=True, type=click.Path(file_okay=False, path_type=Path))(
+            command
+        )
+        return click.option(
+            "--hf",
+            "hf",
+            required=True,
+            type=click.Path(exists=True, file_okay=False, path_type=Path),
+            help=f"A Hugging Face {what} folder (config.json, weights; save_pretrained's layout).",
+        )(command)
+
+    return decorate
+
+
 @main.command()
-@click.option(
-    "--hf",
-    "hf",
-    type=click.Path(exists=True, file_okay=False, path_type=Path),
-    help="A Hugging Face SamModel or Sam2Model folder (config.json + weights).",
-)
-@click.option("--out", required=True, type=click.Path(file_okay=False, path_type=Path))
-def sam(hf: Path | None, out: Path) -> None:
+@_options("SamModel or Sam2Model")
+def sam(hf: Path, out: Path) -> None:
     """SAM: vision_encoder.onnx + prompt_encoder_mask_decoder.onnx (the hubs' Transformers.js layout)."""
     from labeler.export.hf_sam import export_hf_sam
 
-    if hf is None:
-        raise click.UsageError("name the checkpoint: --hf DIR")
     _run(export_hf_sam, hf, out)
 
 
 @main.command()
-@click.option(
-    "--hf",
-    "hf",
-    type=click.Path(exists=True, file_okay=False, path_type=Path),
-    help="A Hugging Face CLIPModel or SiglipModel folder (config.json, weights, tokenizer.json).",
-)
-@click.option("--out", required=True, type=click.Path(file_okay=False, path_type=Path))
-def clip(hf: Path | None, out: Path) -> None:
+@_options("CLIPModel or SiglipModel (with its tokenizer.json)")
+def clip(hf: Path, out: Path) -> None:
     """CLIP / SigLIP: vision_model.onnx + text_model.onnx + tokenizer (the hubs' Transformers.js layout)."""
     from labeler.export.hf_clip import export_hf_clip
 
-    if hf is None:
-        raise click.UsageError("name the checkpoint: --hf DIR")
     _run(export_hf_clip, hf, out)
