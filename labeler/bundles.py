@@ -167,7 +167,11 @@ class SamBundle:
         """rgb [H,W,3] uint8 -> (the encoder's image input, the resized (h, w)): [1,3,S,S] float32
         normalised with pixel_mean/std and zero-padded (convention nchw), or [h,w,3] 0-255 (hwc)."""
         nh, nw = self.input_size(*rgb.shape[:2])
-        resized = cv2.resize(rgb, (nw, nh), interpolation=cv2.INTER_LINEAR).astype(np.float32)
+        # area averaging when shrinking: close to the antialiased PIL resize of segment-anything's and
+        # transformers' processors (tests/test_sam_layouts.py), where plain bilinear would alias
+        shrink = nh < rgb.shape[0] or nw < rgb.shape[1]
+        interpolation = cv2.INTER_AREA if shrink else cv2.INTER_LINEAR
+        resized = cv2.resize(rgb, (nw, nh), interpolation=interpolation).astype(np.float32)
         if self.spec.encoder_convention == "hwc":
             return resized, (nh, nw)
         s = self.spec.image_size
@@ -330,12 +334,16 @@ class ClipImageTower:
         return asdict(spec)
 
     def preprocess(self, crops: list[np.ndarray]) -> np.ndarray:
-        """Square uint8 RGB crops [S,S,3] -> [B,3,size,size] float32 normalised (bicubic resize)."""
+        """Square uint8 RGB crops [S,S,3] -> [B,3,size,size] float32 normalised (area-averaged when
+        shrinking, bicubic when enlarging)."""
         s = self.spec.image_size
         out = np.empty((len(crops), 3, s, s), np.float32)
         mean, std = np.asarray(self.spec.mean, np.float32), np.asarray(self.spec.std, np.float32)
         for i, crop in enumerate(crops):
-            x = cv2.resize(crop, (s, s), interpolation=cv2.INTER_CUBIC).astype(np.float32) / 255.0
+            # area averaging when shrinking, bicubic when enlarging: close to the antialiased PIL resize
+            # of CLIP's and SigLIP's processors (tests/test_clip_layouts.py)
+            interpolation = cv2.INTER_AREA if crop.shape[0] > s else cv2.INTER_CUBIC
+            x = cv2.resize(crop, (s, s), interpolation=interpolation).astype(np.float32) / 255.0
             out[i] = ((x - mean) / std).transpose(2, 0, 1)
         return out
 

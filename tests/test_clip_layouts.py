@@ -220,3 +220,20 @@ def test_per_token_queries_keep_every_real_token_whatever_the_pad_id(exported):
     clip = ClipTextTower(exported["clip"])
     clip_ids, clip_lengths = clip.tokenize(TEXTS[:1])
     assert clip_ids[0, clip_lengths[0] - 1] == clip.spec.pad_id  # the end token is the pad token
+
+
+def test_crops_are_preprocessed_as_transformers_image_processors_do(exported):
+    """CLIPImageProcessor (bicubic) and SiglipImageProcessor (bilinear) resize with PIL's antialiased
+    filters; liftgs' area averaging (shrinking) and bicubic (enlarging) stay within a few intensity levels
+    on average, and within 0.3 normalised units (~20 levels) at the worst edge pixel."""
+    from transformers.models.clip.image_processing_pil_clip import CLIPImageProcessorPil
+    from transformers.models.siglip.image_processing_pil_siglip import SiglipImageProcessorPil
+
+    for name, processor in (("clip", CLIPImageProcessorPil), ("siglip", SiglipImageProcessorPil)):
+        tower = ClipImageTower(exported[name])
+        reference = processor.from_pretrained(str(exported[name]))
+        for side in (90, 20):  # shrunk to 32, enlarged to 32
+            crop = probe_image(side)[:, :side]
+            theirs = reference(images=crop, return_tensors="np")["pixel_values"]
+            diff = np.abs(tower.preprocess([crop]) - theirs)
+            assert diff.mean() < 0.02 and diff.max() < 0.3, (name, side, diff.mean(), diff.max())

@@ -166,3 +166,16 @@ def test_liftgs_export_refuses_a_folder_that_is_not_a_sam_checkpoint(tmp_path):
     (folder / "config.json").write_text(json.dumps({"model_type": "clip"}))
     result = CliRunner().invoke(export_main, ["sam", "--hf", str(folder), "--out", str(tmp_path / "o")])
     assert result.exit_code != 0 and "model_type 'clip', expected one of ['sam', 'sam2']" in result.output
+
+
+def test_frames_are_preprocessed_as_transformers_sam_image_processor_does(exported):
+    """SamImageProcessor: long side to 1024 (PIL bilinear, antialiased), rescale, ImageNet mean/std,
+    zero padding bottom-right; liftgs' input for a frame smaller and one larger than 1024."""
+    from transformers.models.sam.image_processing_pil_sam import SamImageProcessorPil
+
+    bundle = SamBundle(exported["hf-sam"])
+    for side in (300, 1200):
+        rgb = probe_image(side)
+        theirs = SamImageProcessorPil()(images=rgb, return_tensors="np")["pixel_values"]
+        diff = np.abs(bundle.pixels(rgb)[0] - theirs)
+        assert diff.mean() < 0.002 and diff.max() < 0.4, (side, diff.mean(), diff.max())
