@@ -763,6 +763,13 @@ def resolve_sam_layout(
         image = enc_in[0]
         check_signature(enc_path, enc_in, enc_out, enc_inputs or [Sig(image.name, 4, "float32")], enc_outputs)
         check_signature(dec_path, dec_in, dec_out, dec_inputs, dec_outputs)
+        feedable = {s.name for s in dec_inputs} | ({"input_boxes"} if layout.startswith("hf-") else set())
+        unknown = [t for t in dec_in if t.name not in feedable]
+        if unknown:  # e.g. a SAM 2 decoder exported with orig_im_size (not samexporter's)
+            raise BundleError(
+                f"{dec_path}: input(s) {', '.join(map(str, unknown))} that the {layout} layout does not have "
+                f"and liftgs cannot feed; expected inputs: {', '.join(map(str, dec_inputs))}"
+            )
         spec.encoder_input, spec.encoder_convention = image.name, "nchw"
         check_sam_encoder_size(spec, enc_path, image, bundle_json)
     spec.layout = layout

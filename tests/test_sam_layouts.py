@@ -149,6 +149,21 @@ def test_a_decoder_of_another_layout_is_refused_with_expected_and_found(exported
         SamBundle(folder)
 
 
+def test_a_sam2_decoder_with_an_input_liftgs_cannot_feed_is_refused_at_open(exported, tmp_path):
+    """Some SAM 2 exports (not samexporter's) take orig_im_size too; refused when opened, not at the first
+    frame."""
+    import onnx
+
+    folder = tmp_path / "sam2-odd"
+    shutil.copytree(exported["sam2"], folder)
+    decoder = folder / "sam2.1_hiera_tiny.decoder.onnx"
+    model = onnx.load(str(decoder))
+    model.graph.input.append(onnx.helper.make_tensor_value_info("orig_im_size", onnx.TensorProto.INT32, [2]))
+    onnx.save(model, str(decoder))
+    with pytest.raises(BundleError, match=r"input\(s\) orig_im_size rank 1 int32 .* cannot feed"):
+        SamBundle(folder)
+
+
 def test_a_folder_without_a_sam_pair_names_every_layout_it_looked_for(tmp_path):
     folder = tmp_path / "empty"
     folder.mkdir()
