@@ -16,6 +16,7 @@ import numpy as np
 from schemas.bundles import (
     SAM_DECODER_INPUTS,
     SAM_DECODER_OUTPUTS,
+    SAM_EMBEDDINGS,
     SAM_LOW_RES,
     BundleError,
     ClipSpec,
@@ -191,9 +192,7 @@ class SamBundle:
             (emb,) = self.encoder.run([self.spec.encoder_output], feed)
             return SamImage(np.ascontiguousarray(emb[:1]), (h, w), (nh, nw))
         outs = dict(zip(self._encoder_outputs, self.encoder.run(self._encoder_outputs, feed), strict=True))
-        main = "image_embed" if self.spec.layout == "sam2" else "image_embeddings"
-        if self.spec.layout == "hf-sam2":
-            main = "image_embeddings.2"
+        main = SAM_EMBEDDINGS[self.spec.layout]
         extra = {k: np.ascontiguousarray(v[:1]) for k, v in outs.items() if k != main}
         return SamImage(np.ascontiguousarray(outs[main][:1]), (h, w), (nh, nw), extra)
 
@@ -244,9 +243,8 @@ class SamBundle:
                 "has_mask_input": np.zeros(n, np.float32),
             }
         else:  # Hugging Face: prompts on the point-batch axis; the model pads point-only prompts
-            main = "image_embeddings" if layout == "hf-sam" else "image_embeddings.2"
             feed = {
-                main: image.embeddings,
+                SAM_EMBEDDINGS[layout]: image.embeddings,
                 **image.extra,
                 "input_points": coords[None, :, None, :],
                 "input_labels": np.ones((1, n, 1), np.int64),

@@ -204,6 +204,8 @@ SAM_LAYOUTS = {
     # the same export of Sam2Model (onnx-community/sam2.1-hiera-*-ONNX)
     "hf-sam2": ("vision_encoder.onnx", "prompt_encoder_mask_decoder.onnx"),
 }
+# the [1,256,S/16,S/16] image embeddings' output name per layout (SamImage.embeddings; the others: .extra)
+SAM_EMBEDDINGS = {"sam2": "image_embed", "hf-sam": "image_embeddings", "hf-sam2": "image_embeddings.2"}
 SAM2_FAMILY = ("sam2", "hf-sam2")  # SAM 2's preprocessing (square resize) and AMG defaults
 # SAM 2's automatic mask generator differs from SAM 1's in one default (sam2/automatic_mask_generator.py)
 SAM2_AMG_PRED_IOU_THRESH = 0.8

@@ -16,6 +16,7 @@ from labeler.stubs import export_onnx
 from schemas.bundles import (
     HF_SAM2_ENCODER_OUTPUTS,
     HF_SAM_ENCODER_OUTPUTS,
+    SAM_EMBEDDINGS,
     SAM_LAYOUTS,
     SAM_PIXEL_MEAN,
     SAM_PIXEL_STD,
@@ -102,7 +103,8 @@ def export_hf_sam(source: Path, out: Path) -> tuple[Parity, list[str]]:
     sam2 = model_type == "sam2"
     size = int(model.config.prompt_encoder_config.image_size)  # the input side S both models are built for
     out.mkdir(parents=True, exist_ok=True)
-    encoder_name, decoder_name = SAM_LAYOUTS["hf-sam2" if sam2 else "hf-sam"]
+    layout = "hf-sam2" if sam2 else "hf-sam"
+    encoder_name, decoder_name = SAM_LAYOUTS[layout]
     vision_names = [s.name for s in (HF_SAM2_ENCODER_OUTPUTS if sam2 else HF_SAM_ENCODER_OUTPUTS)]
     pixels = torch.zeros(1, 3, size, size)
     vision, decoder = SamVision(model, sam2).eval(), SamPromptDecoder(model, sam2).eval()
@@ -134,7 +136,6 @@ def export_hf_sam(source: Path, out: Path) -> tuple[Parity, list[str]]:
         )
     notes = [_preprocessor(source, out, sam2, size)]
     notes += [f"copied {n}" for n in copy_if_present(source, out, ("config.json",))]
-    layout = "hf-sam2" if sam2 else "hf-sam"
     note = f"liftgs-export sam --hf {source} ({SAM_CLASSES[model_type]})"
     (out / "bundle.json").write_text(json.dumps({"kind": "sam", "layout": layout, "note": note}, indent=2))
 
@@ -153,8 +154,7 @@ def export_hf_sam(source: Path, out: Path) -> tuple[Parity, list[str]]:
         else:
             truth = model(image_embeddings=reference[0], input_points=coords, multimask_output=True)
     low, iou = bundle.decode_points(encoded, prompts)
-    main = vision_names[-1] if sam2 else vision_names[0]
-    ours = {main: encoded.embeddings, **encoded.extra}
+    ours = {SAM_EMBEDDINGS[layout]: encoded.embeddings, **encoded.extra}
     pairs = zip(vision_names, reference, strict=True)
     diffs = {f"{encoder_name}: {n}": max_abs(ours[n], r) for n, r in pairs}
     diffs[f"{decoder_name}: pred_masks"] = max_abs(low, truth.pred_masks[0])
