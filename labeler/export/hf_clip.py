@@ -16,7 +16,7 @@ from labeler.export.common import ExportError, Parity, copy_if_present, load_hf,
 from labeler.stubs import export_onnx
 from schemas.bundles import CLIP_LAYOUTS, SIGMOID_MODEL_TYPES
 
-CLIP_CLASSES = {"clip": "CLIPModel", "siglip": "SiglipModel", "siglip2": "Siglip2Model"}
+CLIP_CLASSES = {"clip": "CLIPModel", "siglip": "SiglipModel"}  # Siglip2Model (NaFlex inputs): not yet
 CONFIG_FILES = ("tokenizer.json", "tokenizer_config.json", "special_tokens_map.json", "config.json")
 
 
