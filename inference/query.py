@@ -82,13 +82,21 @@ def select_masks(
     prediction: Prediction, spans: list[tuple[int, int]], threshold: float = 0.5
 ) -> list[QueryAnswer]:
     """prediction: masks [m,N] logits, correspondence [m,T+1] logits (last column = no match) -> per query
-    span the mask with the highest correspondence probability summed over the span."""
+    span the mask with the highest correspondence probability summed over the span. With text-seeded
+    slots (prediction.text_slots, the last rows, row m - T + t seeded by token t) a query is answered by
+    one of the slots its own tokens seeded, as training matches them (trainer.objective.matched_terms)."""
     probs = prediction.correspondence.float().softmax(-1)  # [m, T+1]
     masks = prediction.masks.float().sigmoid()
+    first_slot = len(probs) - prediction.text_slots
     answers = []
     for lo, hi in spans:
         score = probs[:, lo:hi].sum(-1)
-        best = int(score.argmax())
+        rows = (
+            torch.arange(first_slot + lo, first_slot + hi)
+            if prediction.text_slots
+            else torch.arange(len(probs))
+        )
+        best = int(rows[score[rows].argmax()])
         p = masks[best].detach().cpu().numpy()
         answers.append(QueryAnswer(best, float(score[best]), p, p > threshold))
     return answers

@@ -131,3 +131,39 @@ def test_text_seeded_slots_take_their_own_tokens_targets():
     )
     hungarian, _, _ = matched_terms(logits, targets, corr, torch.tensor([0, 0]), LossWeights(), text_slots=2)
     assert hungarian < 0.01  # repeated tokens: the perfect learnable slots are matched
+
+
+def test_text_seeded_targets_are_also_matched_among_the_learnable_queries():
+    """match_learnable: each target keeps its token's slot and is also Hungarian-matched among the learnable
+    rows (checked against every assignment by brute force); the token loss then covers both sets of rows."""
+    import itertools
+
+    from trainer.losses.grounding import dice_loss, mask_bce, soft_token_loss
+    from trainer.losses.matching import match_cost
+    from trainer.objective import LossWeights, matched_terms
+
+    gen = torch.Generator().manual_seed(3)
+    targets = (torch.rand(2, 12, generator=gen) > 0.5).float()
+    logits = torch.randn(3 + 2, 12, generator=gen)  # 3 learnable rows, the slots of tokens 0 and 1
+    corr = torch.randn(5, 3, generator=gen)
+    tokens = torch.tensor([1, 0])
+    w = LossWeights()
+    bce, dice, token = matched_terms(logits, targets, corr, tokens, w, text_slots=2, match_learnable=True)
+    cost = match_cost(logits[:3], targets, corr[:3], tokens, w.match)
+    best = min(
+        itertools.permutations(range(3), 2), key=lambda rows: sum(cost[r, c] for c, r in enumerate(rows))
+    )
+    rows = torch.tensor(best)
+    seeded = logits[[4, 3]]
+    assert float(bce) == pytest.approx(
+        (float(mask_bce(seeded, targets)) + float(mask_bce(logits[rows], targets))) / 2
+    )
+    assert float(dice) == pytest.approx(
+        (float(dice_loss(seeded, targets)) + float(dice_loss(logits[rows], targets))) / 2
+    )
+    expected = soft_token_loss(
+        corr, torch.cat([torch.tensor([4, 3]), rows]), torch.cat([tokens, tokens]), w.no_match
+    )
+    assert float(token) == pytest.approx(float(expected))
+    alone = matched_terms(logits, targets, corr, tokens, w, text_slots=2)
+    assert float(alone[0]) == pytest.approx(float(mask_bce(seeded, targets)))  # off: the slots only

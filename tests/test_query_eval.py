@@ -32,6 +32,20 @@ def test_select_masks_by_correspondence_over_spans():
     np.testing.assert_array_equal(answers[0].mask, [True, True, False])
 
 
+def test_select_masks_answers_a_query_with_its_own_text_seeded_slots():
+    """With text-seeded slots a query is answered by a slot its own tokens seeded, even where a learnable
+    query's correspondence to the query is higher; without them every row competes."""
+    masks = torch.tensor([[5.0, 5, 5], [5.0, -5, -5], [-5.0, 5, -5], [-5.0, -5, 5]])  # 1 learnable + 3 slots
+    corr = torch.tensor([[0.0, 9, 9, 0], [1.0, 0, 0, 0], [0.0, 1, 0, 0], [0.0, 0.5, 0, 0]])
+    seeded = select_masks(Prediction(masks, corr, text_slots=3), [(0, 1), (1, 3)])
+    assert [a.mask_index for a in seeded] == [
+        1,
+        2,
+    ]  # query B: slots 2-3 seeded by tokens 1-2, 2 scores higher
+    assert seeded[1].score == float(corr.softmax(-1)[2, 1:3].sum())
+    assert [a.mask_index for a in select_masks(Prediction(masks, corr), [(0, 1), (1, 3)])] == [1, 0]
+
+
 def test_instance_predictions_take_the_best_class():
     masks = torch.tensor([[5.0, 5, -5, -5], [-5.0, -5, -5, -5], [-5.0, 5, 5, 5]])
     corr = torch.tensor([[0.0, 3, 0], [5.0, 0, 0], [2.0, 0, 0]])  # 2 classes + no match

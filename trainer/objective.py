@@ -38,17 +38,27 @@ def matched_terms(
     tokens: torch.Tensor,
     weights: LossWeights,
     text_slots: int = 0,
+    match_learnable: bool = False,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """One decoder layer against its targets: Hungarian matching, then (mask BCE, dice, soft-token CE),
     unweighted. logits [m,P] mask logits at the P sampled pixels or points, targets [S,P] float,
     correspondence [m,T+1] logits, tokens [S] int64 token of each target. With text-seeded slots (the
     last `text_slots` rows, one per token) and one target per token, each target takes its token's slot
-    instead of a Hungarian match: a mask then has to come from its text (trainer.model.decoder)."""
+    instead of a Hungarian match: a mask then has to come from its text (trainer.model.decoder). With
+    `match_learnable` the targets are also Hungarian-matched among the learnable rows (the paper's queries),
+    which otherwise would only ever be pushed to no-match; mask terms are then the mean of both matchings'
+    and the token loss covers both sets of matched rows."""
     if len(targets) and text_slots and len(torch.unique(tokens)) == len(tokens):
-        cols_t = torch.arange(len(targets), device=logits.device)
         rows_t = (len(logits) - text_slots + tokens).to(logits.device)
         bce, dice = mask_bce(logits[rows_t], targets), dice_loss(logits[rows_t], targets)
         matched_tokens = tokens
+        learnable = len(logits) - text_slots
+        if match_learnable and learnable:
+            cost = match_cost(logits[:learnable], targets, correspondence[:learnable], tokens, weights.match)
+            rows, cols = (torch.from_numpy(i).to(logits.device) for i in hungarian_match(cost))
+            bce = (bce + mask_bce(logits[rows], targets[cols])) / 2
+            dice = (dice + dice_loss(logits[rows], targets[cols])) / 2
+            rows_t, matched_tokens = torch.cat([rows_t, rows]), torch.cat([tokens, tokens[cols]])
     elif len(targets):
         rows, cols = hungarian_match(match_cost(logits, targets, correspondence, tokens, weights.match))
         rows_t, cols_t = torch.from_numpy(rows).to(logits.device), torch.from_numpy(cols).to(logits.device)
@@ -104,7 +114,13 @@ def sample_loss(
         for layer, pred in enumerate(layers):
             prob = flat[pix, layer * m : (layer + 1) * m].T.clamp(1e-6, 1 - 1e-6)  # [m,P]
             bce, dice, token = matched_terms(
-                torch.logit(prob), targets, pred.correspondence, view.tokens, weights, pred.text_slots
+                torch.logit(prob),
+                targets,
+                pred.correspondence,
+                view.tokens,
+                weights,
+                pred.text_slots,
+                match_learnable=True,
             )
             bce_sum, dice_sum, token_sum = bce_sum + bce, dice_sum + dice, token_sum + token
     n = len(views) * len(layers)
