@@ -15,7 +15,9 @@ segment that ignores the text (measured: a slot's mask with and without the text
 A query seeded from a text token's projection starts from what the text asks for, so its mask is a
 function of the text by construction; with T text tokens the decoder has m + T mask queries. Training
 matches each target to the slot its own token seeded (trainer.objective.matched_terms), so slot identity
-carries nothing: a mask must come from its text.
+carries nothing: a mask must come from its text. Pretraining also matches each target among the
+learnable queries (the paper's matching), so they learn segments too: fine-tuning's instance masks, where
+several targets share one category token, come from them.
 """
 
 from __future__ import annotations
