@@ -266,7 +266,7 @@ class OnnxCaptioner:
         n, length = ids.shape
         feed: dict[str, np.ndarray] = {"input_ids": ids[:, -1:] if cache is not None else ids}
         if "encoder_hidden_states" in inputs:
-            feed["encoder_hidden_states"] = hidden.astype(inputs["encoder_hidden_states"].dtype)
+            feed["encoder_hidden_states"] = hidden.astype(inputs["encoder_hidden_states"].dtype, copy=False)
         if "encoder_attention_mask" in inputs:
             feed["encoder_attention_mask"] = np.ones(hidden.shape[:2], np.int64)
         for name in ("attention_mask", "decoder_attention_mask"):

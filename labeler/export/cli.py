@@ -39,35 +39,43 @@ def main() -> None:
     """Turn local checkpoints into bundles liftgs-label accepts (no download)."""
 
 
-def _options(what: str):  # type: ignore[no-untyped-def]
-    """--hf (a Hugging Face folder holding `what`) and --out, shared by the commands."""
+@main.command()
+@click.option(
+    "--hf",
+    "hf",
+    type=click.Path(exists=True, file_okay=False, path_type=Path),
+    help="A Hugging Face SamModel or Sam2Model folder (config.json, weights; save_pretrained's layout).",
+)
+@click.option(
+    "--checkpoint",
+    type=click.Path(exists=True, dir_okay=False, path_type=Path),
+    help="A segment-anything checkpoint (sam_vit_b/l/h_*.pth; read weights-only).",
+)
+@click.option("--out", required=True, type=click.Path(file_okay=False, path_type=Path))
+def sam(hf: Path | None, checkpoint: Path | None, out: Path) -> None:
+    """SAM: from --hf, vision_encoder.onnx + prompt_encoder_mask_decoder.onnx (the hubs' Transformers.js
+    layout); from --checkpoint, encoder.onnx + decoder.onnx (segment-anything's own export)."""
+    if (hf is None) == (checkpoint is None):
+        raise click.UsageError("give one of --hf DIR or --checkpoint FILE")
+    if hf is not None:
+        from labeler.export.hf_sam import export_hf_sam
 
-    def decorate(command):  # type: ignore[no-untyped-def]
-        command = click.option("--out", required=True, type=click.Path(file_okay=False, path_type=Path))(
-            command
-        )
-        return click.option(
-            "--hf",
-            "hf",
-            required=True,
-            type=click.Path(exists=True, file_okay=False, path_type=Path),
-            help=f"A Hugging Face {what} folder (config.json, weights; save_pretrained's layout).",
-        )(command)
+        _run(export_hf_sam, hf, out)
+    else:
+        from labeler.export.sam_checkpoint import export_sam_checkpoint
 
-    return decorate
+        _run(export_sam_checkpoint, checkpoint, out)
 
 
 @main.command()
-@_options("SamModel or Sam2Model")
-def sam(hf: Path, out: Path) -> None:
-    """SAM: vision_encoder.onnx + prompt_encoder_mask_decoder.onnx (the hubs' Transformers.js layout)."""
-    from labeler.export.hf_sam import export_hf_sam
-
-    _run(export_hf_sam, hf, out)
-
-
-@main.command()
-@_options("CLIPModel or SiglipModel (with its tokenizer.json)")
+@click.option(
+    "--hf",
+    "hf",
+    required=True,
+    type=click.Path(exists=True, file_okay=False, path_type=Path),
+    help="A Hugging Face CLIPModel or SiglipModel folder (config.json, weights, tokenizer.json).",
+)
+@click.option("--out", required=True, type=click.Path(file_okay=False, path_type=Path))
 def clip(hf: Path, out: Path) -> None:
     """CLIP / SigLIP: vision_model.onnx + text_model.onnx + tokenizer (the hubs' Transformers.js layout)."""
     from labeler.export.hf_clip import export_hf_clip

@@ -24,8 +24,8 @@ def need(package: str, extra: str = "export") -> Any:
     except ImportError as exc:
         raise ExportError(
             f"this export needs the Python package {package!r}, which does not import here ({exc}); "
-            f"install it (pip install 'liftgs[{extra}]' installs transformers; segment-anything and "
-            "open_clip are installed on their own)"
+            f"install it (pip install 'liftgs[{extra}]' installs transformers and segment-anything; "
+            "segment_anything imports torchvision, the build matching your torch)"
         ) from None
 
 

@@ -1,0 +1,271 @@
+"""`liftgs-export sam --checkpoint FILE.pth`: a segment-anything checkpoint (SAM ViT-B / L / H, or any ViT of
+that architecture) to a bundle in segment-anything's own layout (schemas.bundles.SAM_LAYOUTS
+"segment-anything"): encoder.onnx is the image encoder on the normalised, zero-padded [B,3,S,S] batch
+SamPredictor feeds it; decoder.onnx is segment_anything.utils.onnx.SamOnnxModel (what the package's
+scripts/export_onnx_model.py exports, all four masks) with its prompt axis dynamic, so the labeler decodes a
+frame's prompts in one call.
+
+The checkpoint is read with torch.load(weights_only=True) (a file that needs code to load is refused;
+segment-anything's own builders load without that guard, so they are not used to load it), and the
+architecture is read from the weights' shapes, not from a model-type name.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from functools import partial
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from labeler.export.common import ExportError, Parity, max_abs, need, probe_image
+from labeler.stubs import export_onnx
+from schemas.bundles import (
+    SAM_DECODER_INPUTS,
+    SAM_DECODER_OUTPUTS,
+    SAM_LAYOUTS,
+    SAM_PIXEL_MEAN,
+    SAM_PIXEL_STD,
+)
+
+PROMPT_DIM = 256  # segment-anything's prompt / mask-decoder width (every released model)
+
+
+@dataclass(frozen=True)
+class SamArchitecture:
+    """What segment_anything's _build_sam is parameterised by, read from a checkpoint's weights."""
+
+    embed_dim: int
+    depth: int
+    num_heads: int
+    global_attn_indexes: tuple[int, ...]
+    window_size: int
+    image_size: int
+    patch_size: int
+    mlp_ratio: float
+    decoder_mlp_dim: int
+
+
+def read_state(path: Path) -> dict[str, torch.Tensor]:
+    """A checkpoint's state dict (a bare one, or under "model" / "state_dict"), loaded weights-only."""
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:
+        raise ExportError(
+            f"{path}: not loadable as weights (torch.load with weights_only=True; a checkpoint that needs "
+            f"code to load is refused): {exc}"
+        ) from None
+    for key in ("model", "state_dict"):
+        if isinstance(state, dict) and isinstance(state.get(key), dict):
+            state = state[key]
+    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
+        raise ExportError(f"{path}: expected a state dict of tensors (segment-anything's sam_vit_*.pth)")
+    return state
+
+
+def sam_architecture(state: dict[str, torch.Tensor], path: Path) -> SamArchitecture:
+    """The ViT image encoder's size from its weights: width from the patch embedding, heads from the
+    relative-position tables' head dim, global-attention blocks from their longer tables (2*64-1 rows at
+    1024 px, against 2*14-1 for windowed blocks), window size and input size from those lengths."""
+    patch = state.get("image_encoder.patch_embed.proj.weight")
+    if patch is None:
+        if any(k.startswith("image_encoder.layers.") for k in state):
+            raise ExportError(
+                f"{path}: a TinyViT image encoder (MobileSAM): liftgs-export reads segment-anything's ViT "
+                "checkpoints only; export MobileSAM with its own repository's scripts (an image-encoder "
+                "export plus scripts/export_onnx_model.py's decoder) and point --sam at that folder"
+            )
+        raise ExportError(
+            f"{path}: no image_encoder.patch_embed.proj.weight; expected a segment-anything checkpoint"
+        )
+    depth = 1 + max(int(k.split(".")[2]) for k in state if k.startswith("image_encoder.blocks."))
+    tables = [state[f"image_encoder.blocks.{b}.attn.rel_pos_h"] for b in range(depth)]
+    lengths = [int(t.shape[0]) for t in tables]
+    longest = max(lengths)
+    windowed = [n for n in lengths if n < longest]
+    grid = (longest + 1) // 2
+    patch_size = int(patch.shape[-1])
+    embed_dim = int(patch.shape[0])
+    mlp = state["image_encoder.blocks.0.mlp.lin1.weight"].shape[0]
+    return SamArchitecture(
+        embed_dim=embed_dim,
+        depth=depth,
+        num_heads=embed_dim // int(tables[0].shape[1]),
+        global_attn_indexes=tuple(b for b, n in enumerate(lengths) if n == longest) if windowed else tuple(),
+        window_size=(windowed[0] + 1) // 2 if windowed else 0,
+        image_size=grid * patch_size,
+        patch_size=patch_size,
+        mlp_ratio=mlp / embed_dim,
+        decoder_mlp_dim=int(state["mask_decoder.transformer.layers.0.mlp.lin1.weight"].shape[0]),
+    )
+
+
+def build_sam(arch: SamArchitecture) -> nn.Module:
+    """segment_anything's Sam with this image encoder and the released prompt encoder / mask decoder."""
+    need("segment_anything")
+    from segment_anything.modeling import ImageEncoderViT, MaskDecoder, PromptEncoder, Sam, TwoWayTransformer
+
+    grid = arch.image_size // arch.patch_size
+    return Sam(
+        image_encoder=ImageEncoderViT(
+            img_size=arch.image_size,
+            patch_size=arch.patch_size,
+            embed_dim=arch.embed_dim,
+            depth=arch.depth,
+            num_heads=arch.num_heads,
+            mlp_ratio=arch.mlp_ratio,
+            out_chans=PROMPT_DIM,
+            qkv_bias=True,
+            norm_layer=partial(nn.LayerNorm, eps=1e-6),
+            use_rel_pos=True,
+            window_size=arch.window_size,
+            global_attn_indexes=arch.global_attn_indexes,
+        ),
+        prompt_encoder=PromptEncoder(
+            embed_dim=PROMPT_DIM,
+            image_embedding_size=(grid, grid),
+            input_image_size=(arch.image_size, arch.image_size),
+            mask_in_chans=16,
+        ),
+        mask_decoder=MaskDecoder(
+            num_multimask_outputs=3,
+            transformer=TwoWayTransformer(
+                depth=2, embedding_dim=PROMPT_DIM, mlp_dim=arch.decoder_mlp_dim, num_heads=8
+            ),
+            transformer_dim=PROMPT_DIM,
+            iou_head_depth=3,
+            iou_head_hidden_dim=256,
+        ),
+        pixel_mean=list(SAM_PIXEL_MEAN),
+        pixel_std=list(SAM_PIXEL_STD),
+    ).eval()
+
+
+class ImageEncoder(nn.Module):
+    """image [B,3,S,S] normalised and zero-padded -> image_embeddings [B,256,S/16,S/16]."""
+
+    def __init__(self, sam: nn.Module):
+        super().__init__()
+        self.encoder = sam.image_encoder
+
+    def forward(self, image: torch.Tensor) -> torch.Tensor:
+        return self.encoder(image)
+
+
+def batched_decoder(sam: nn.Module) -> nn.Module:
+    """SamOnnxModel(return_single_mask=False) whose has_mask_input [P] multiplies prompt p's mask embedding
+    (the package's version broadcasts it over the last axis, so it takes one prompt per call)."""
+    need("segment_anything")
+    from segment_anything.utils.onnx import SamOnnxModel
+
+    class BatchedSamOnnxModel(SamOnnxModel):
+        def _embed_masks(self, input_mask: torch.Tensor, has_mask_input: torch.Tensor) -> torch.Tensor:
+            return super()._embed_masks(input_mask, has_mask_input.reshape(-1, 1, 1, 1))
+
+    return BatchedSamOnnxModel(sam, return_single_mask=False).eval()
+
+
+def export_sam_checkpoint(checkpoint: Path, out: Path) -> tuple[Parity, list[str]]:
+    """Export the segment-anything checkpoint to `out`; returns (the parity check, notes)."""
+    from labeler.bundles import SamBundle
+
+    state = read_state(checkpoint)
+    arch = sam_architecture(state, checkpoint)
+    sam = build_sam(arch)
+    try:
+        sam.load_state_dict(state)
+    except RuntimeError as exc:
+        raise ExportError(f"{checkpoint}: does not match segment-anything's SAM ({arch}): {exc}") from None
+    out.mkdir(parents=True, exist_ok=True)
+    encoder_name, decoder_name = SAM_LAYOUTS["segment-anything"]
+    size, grid = arch.image_size, arch.image_size // arch.patch_size
+    encoder, decoder = ImageEncoder(sam).eval(), batched_decoder(sam)
+    with torch.no_grad():
+        export_onnx(
+            encoder,
+            (torch.zeros(1, 3, size, size),),
+            out / encoder_name,
+            input_names=["image"],
+            output_names=["image_embeddings"],
+            dynamic_axes={"image": {0: "batch"}, "image_embeddings": {0: "batch"}},
+        )
+        example = (
+            torch.zeros(1, PROMPT_DIM, grid, grid),
+            torch.full((2, 2, 2), size / 2.0),
+            torch.tensor([[1.0, -1.0], [1.0, -1.0]]),
+            torch.zeros(2, 1, 4 * grid, 4 * grid),
+            torch.zeros(2),
+            torch.tensor([size * 0.75, float(size)]),
+        )
+        prompt = {0: "prompts"}
+        export_onnx(
+            decoder,
+            example,
+            out / decoder_name,
+            input_names=[s.name for s in SAM_DECODER_INPUTS],
+            output_names=[s.name for s in SAM_DECODER_OUTPUTS],
+            dynamic_axes={
+                "point_coords": {0: "prompts", 1: "num_points"},
+                "point_labels": {0: "prompts", 1: "num_points"},
+                "mask_input": prompt,
+                "has_mask_input": prompt,
+                "masks": {0: "prompts", 2: "height", 3: "width"},
+                "iou_predictions": prompt,
+                "low_res_masks": prompt,
+            },
+        )
+    note = f"liftgs-export sam --checkpoint {checkpoint}"
+    bundle: dict[str, Any] = {
+        "kind": "sam",
+        "layout": "segment-anything",
+        "encoder": encoder_name,
+        "decoder": decoder_name,
+        "image_size": size,
+        "pixel_mean": list(SAM_PIXEL_MEAN),
+        "pixel_std": list(SAM_PIXEL_STD),
+        "note": note,
+    }
+    (out / "bundle.json").write_text(json.dumps(bundle, indent=2) + "\n")
+    notes = [
+        f"{checkpoint.name}: ViT width {arch.embed_dim}, {arch.depth} blocks, {arch.num_heads} heads, global "
+        f"attention in blocks {list(arch.global_attn_indexes)}, {size} px input"
+    ]
+    return _parity(SamBundle(out), sam, encoder_name, decoder_name), notes
+
+
+def _parity(bundle: Any, sam: nn.Module, encoder_name: str, decoder_name: str) -> Parity:
+    """The labeler's own path (preprocessing, both sessions, batched prompts) against segment_anything's
+    predictor path: image_encoder on the same pixels, prompt_encoder (a padding point, as SamPredictor adds
+    without a box) and mask_decoder's three multimask outputs (ours: masks 1..3 of 4)."""
+    rgb = probe_image(96)
+    encoded = bundle.encode(rgb)
+    h, w = rgb.shape[:2]
+    pixels, (nh, nw) = bundle.pixels(rgb)
+    prompts = np.array([[w * 0.25, h * 0.3], [w * 0.6, h * 0.5], [w * 0.8, h * 0.8]], np.float32)
+    with torch.no_grad():
+        embeddings = sam.image_encoder(torch.from_numpy(pixels))
+        coords = torch.from_numpy(prompts * np.array([nw / w, nh / h], np.float32))[:, None, :]
+        sparse, dense = sam.prompt_encoder(
+            points=(coords, torch.ones(len(prompts), 1)), boxes=None, masks=None
+        )
+        masks, iou = sam.mask_decoder(
+            image_embeddings=embeddings,
+            image_pe=sam.prompt_encoder.get_dense_pe(),
+            sparse_prompt_embeddings=sparse,
+            dense_prompt_embeddings=dense,
+            multimask_output=True,
+        )
+    low, scores = bundle.decode_points(encoded, prompts)
+    diffs = {
+        f"{encoder_name}: image_embeddings": max_abs(encoded.embeddings, embeddings),
+        f"{decoder_name}: low_res_masks": max_abs(low[:, 1:], masks),
+        f"{decoder_name}: iou_predictions": max_abs(scores[:, 1:], iou),
+    }
+    return Parity(diffs, tolerance=1e-3)
+
+
+__all__ = ["ExportError", "SamArchitecture", "export_sam_checkpoint", "sam_architecture"]
