@@ -98,3 +98,8 @@ def probe_image(side: int, seed: int = 0) -> np.ndarray:
         x0, y0 = rng.integers(0, w // 2), rng.integers(0, h // 2)
         image[y0 : y0 + h // 3, x0 : x0 + w // 3] = rng.integers(0, 255, 3)
     return image
+
+
+def probe_prompts(h: int, w: int) -> np.ndarray:
+    """[3,2] float32 point prompts (x, y) spread over an h x w probe image, for the SAM parity checks."""
+    return np.array([[w * 0.25, h * 0.3], [w * 0.6, h * 0.5], [w * 0.8, h * 0.8]], np.float32)

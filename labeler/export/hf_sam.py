@@ -11,7 +11,15 @@ import numpy as np
 import torch
 from torch import nn
 
-from labeler.export.common import ExportError, Parity, copy_if_present, load_hf, max_abs, probe_image
+from labeler.export.common import (
+    ExportError,
+    Parity,
+    copy_if_present,
+    load_hf,
+    max_abs,
+    probe_image,
+    probe_prompts,
+)
 from labeler.stubs import export_onnx
 from schemas.bundles import (
     HF_SAM2_ENCODER_OUTPUTS,
@@ -145,7 +153,7 @@ def export_hf_sam(source: Path, out: Path) -> tuple[Parity, list[str]]:
     encoded = bundle.encode(rgb)
     h, w = rgb.shape[:2]
     pixels, (nh, nw) = bundle.pixels(rgb)
-    prompts = np.array([[w * 0.25, h * 0.3], [w * 0.6, h * 0.5], [w * 0.8, h * 0.8]], np.float32)
+    prompts = probe_prompts(h, w)
     with torch.no_grad():
         reference = vision(torch.from_numpy(pixels))
         coords = torch.from_numpy(prompts * np.array([nw / w, nh / h], np.float32))[None, :, None, :]

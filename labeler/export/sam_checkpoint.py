@@ -22,7 +22,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from labeler.export.common import ExportError, Parity, max_abs, need, probe_image
+from labeler.export.common import ExportError, Parity, max_abs, need, probe_image, probe_prompts
 from labeler.stubs import export_onnx
 from schemas.bundles import (
     SAM_DECODER_INPUTS,
@@ -145,17 +145,6 @@ def build_sam(arch: SamArchitecture) -> nn.Module:
     ).eval()
 
 
-class ImageEncoder(nn.Module):
-    """image [B,3,S,S] normalised and zero-padded -> image_embeddings [B,256,S/16,S/16]."""
-
-    def __init__(self, sam: nn.Module):
-        super().__init__()
-        self.encoder = sam.image_encoder
-
-    def forward(self, image: torch.Tensor) -> torch.Tensor:
-        return self.encoder(image)
-
-
 def batched_decoder(sam: nn.Module) -> nn.Module:
     """SamOnnxModel(return_single_mask=False) whose has_mask_input [P] multiplies prompt p's mask embedding
     (the package's version broadcasts it over the last axis, so it takes one prompt per call)."""
@@ -183,7 +172,7 @@ def export_sam_checkpoint(checkpoint: Path, out: Path) -> tuple[Parity, list[str
     out.mkdir(parents=True, exist_ok=True)
     encoder_name, decoder_name = SAM_LAYOUTS["segment-anything"]
     size, grid = arch.image_size, arch.image_size // arch.patch_size
-    encoder, decoder = ImageEncoder(sam).eval(), batched_decoder(sam)
+    encoder, decoder = sam.image_encoder, batched_decoder(sam)
     with torch.no_grad():
         export_onnx(
             encoder,
@@ -245,7 +234,7 @@ def _parity(bundle: Any, sam: nn.Module, encoder_name: str, decoder_name: str) -
     encoded = bundle.encode(rgb)
     h, w = rgb.shape[:2]
     pixels, (nh, nw) = bundle.pixels(rgb)
-    prompts = np.array([[w * 0.25, h * 0.3], [w * 0.6, h * 0.5], [w * 0.8, h * 0.8]], np.float32)
+    prompts = probe_prompts(h, w)
     with torch.no_grad():
         embeddings = sam.image_encoder(torch.from_numpy(pixels))
         coords = torch.from_numpy(prompts * np.array([nw / w, nh / h], np.float32))[:, None, :]
