@@ -76,9 +76,11 @@ bench: setup
 	$(PY) benchmarks/bench_train.py
 
 # the paper's claims in miniature (zero-shot on training vs held-out rooms; fine-tuning data scaling), 3 seeds,
-# trained to a plateau: several hours on 2 cores; LEARNING_ARGS="--train-rooms 8 --seeds 1" for less
+# trained to a plateau: several hours on 2 cores; LEARNING_ARGS="--train-rooms 8 --seeds 1" for less.
+# Rooms and runs are kept in LEARNING_KEEP: run it again after a stop and it goes on where it stopped
+LEARNING_KEEP ?= bench-learning-work
 bench-learning: setup
-	$(PY) benchmarks/bench_learning.py --out benchmarks/learning.json $(LEARNING_ARGS)
+	$(PY) benchmarks/bench_learning.py --out benchmarks/learning.json --keep $(LEARNING_KEEP) $(LEARNING_ARGS)
 
 # pseudo-labels then fusion: make labels SCENES="scans/a scans/b" SAM=bundles/sam CLIP=bundles/clip STORE=store.zarr
 labels: setup

@@ -14,7 +14,8 @@ before a piece would end past --pretrain-minutes of wall clock (pretraining only
 Every cell is mean ± std over --seeds seeds (model initialisation, data order, augmentation). Rooms
 vary per seed of the generator: layout, sizes, colours drawn from the palette, 3 to 10 objects of 6
 categories in 12 colours. Rooms are fused into whole-room chunks (`--window W` adds W-frame window chunks, the
-paper's layout for large scans; these rooms are small). learning.json is rewritten after every run.
+paper's layout for large scans; these rooms are small). learning.json is rewritten after every run;
+with --keep, a stopped benchmark started again goes on where it stopped (see train_to_plateau).
 
     .venv/bin/python benchmarks/bench_learning.py [--train-rooms 24 --heldout-rooms 4 --seeds 3
         --text-queries --out benchmarks/learning.json]
@@ -88,8 +89,12 @@ def build_split(
 ) -> tuple[Store, list[Path]]:
     """Synthesize, label (every 2nd frame; captioned with `captions` when given) and fuse (whole-room
     chunks, plus `window`-frame windows when window > 0) the rooms of one split; rooms have 3 to 10
-    objects. A split finished in `work` before (WORK/NAME.done lists its scans) is reused."""
-    done = work / f"{name}.done"
+    objects. A split finished in `work` before (WORK/NAME.done lists its scans) is reused. The held-out
+    split is kept per room count (WORK/heldout-N): it trains nothing, so more held-out rooms can be
+    added to a kept benchmark without pretraining again; the training and validation rooms decide what
+    the kept runs are, so they are one per folder."""
+    folder = f"{name}-{rooms}" if name == "heldout" else name
+    done = work / f"{folder}.done"
     settings = {"rooms": rooms, "window": window, "captioned": captions is not None}
     if done.exists():
         kept = json.loads(done.read_text())
@@ -97,14 +102,14 @@ def build_split(
             raise SystemExit(
                 f"{done}: {name} rooms kept with other settings {kept['settings']}; use another --keep"
             )
-        return Store.open(work / f"{name}.zarr"), [Path(p) for p in kept["scans"]]
-    for leftover in (work / f"{name}.zarr", work / "scans" / name):  # a split cut short: ours to redo
+        return Store.open(work / f"{folder}.zarr"), [Path(p) for p in kept["scans"]]
+    for leftover in (work / f"{folder}.zarr", work / "scans" / folder):  # a split cut short: ours to redo
         shutil.rmtree(leftover, ignore_errors=True)
-    store = Store.create(work / f"{name}.zarr")
+    store = Store.create(work / f"{folder}.zarr")
     seeds = list(range(SPLIT_SEEDS[name], SPLIT_SEEDS[name] + rooms))
     scans = labeled_rooms(
         store,
-        work / "scans" / name,
+        work / "scans" / folder,
         seeds,
         sam,
         clip,
@@ -159,20 +164,33 @@ def train_to_plateau(
     after each; returns the best step's checkpoint (RUN/best.pt) and the (step, score, seconds since
     the start) history. With `budget_s`, no piece starts that the last piece's time says would end past
     the budget (training and scoring both count). A run finished before with the same settings
-    (RUN/history.json) is reused; one with other settings is an error, not silently mixed."""
+    (RUN/history.json) is reused; one cut short (RUN/progress.json, rewritten after every piece) goes on
+    from its last scored piece, with the time it had spent counted against the budget, and ends as an
+    uninterrupted run would; other settings are an error, not silently mixed."""
     settings = {"config": repr(config), "eval_every": eval_every, "patience": patience, "budget_s": budget_s}
-    record = run / "history.json"
+    record, progress = run / "history.json", run / "progress.json"
+    for kept in (record, progress):
+        if kept.exists() and json.loads(kept.read_text())["settings"] != settings:
+            raise SystemExit(f"{kept}: kept from a run with other settings; remove {run} or change --keep")
     if record.exists():
-        kept = json.loads(record.read_text())
-        if kept["settings"] != settings:
-            raise SystemExit(f"{record}: kept from a run with other settings; remove {run} or change --keep")
         print(f"reused {run} (finished before)", flush=True)
-        return run / "best.pt", [tuple(h) for h in kept["history"]]
+        return run / "best.pt", [tuple(h) for h in json.loads(record.read_text())["history"]]
     history: list[tuple[int, float, float]] = []
+    stopped = False
+    if progress.exists() and (run / "checkpoint.pt").exists():
+        state = json.loads(progress.read_text())
+        history, stopped = [tuple(h) for h in state["history"]], state["stopped"]
+        print(f"resuming {run} after step {history[-1][0]}", flush=True)
     best, bad = -np.inf, 0
-    start = last = time.perf_counter()
-    for until in range(eval_every, config.steps + eval_every, eval_every):
+    for _, value, _ in history:
+        best, bad = (value, 0) if value > best else (best, bad + 1)
+    start = last = time.perf_counter() - (history[-1][2] if history else 0)
+    done = history[-1][0] if history else 0
+    for until in range(done + eval_every, config.steps + eval_every, eval_every):
+        if stopped:
+            break
         first = until == eval_every
+        # a run killed while scoring holds the piece's checkpoint already: this trains no step again
         train(stores, run, config, resume=not first, overwrite=first, progress=False, until=until)
         value = score(load_model(run)[0])
         now = time.perf_counter()
@@ -182,11 +200,19 @@ def train_to_plateau(
             shutil.copy(run / "checkpoint.pt", run / "best.pt")
         else:
             bad += 1
-        if bad >= patience or (budget_s is not None and 2 * now - last - start > budget_s):
-            break
+        stopped = bad >= patience or (budget_s is not None and 2 * now - last - start > budget_s)
+        write_json(progress, {"settings": settings, "history": history, "stopped": stopped})
         last = now
-    record.write_text(json.dumps({"settings": settings, "history": history}))
+    write_json(record, {"settings": settings, "history": history})
+    progress.unlink(missing_ok=True)
     return run / "best.pt", history
+
+
+def write_json(path: Path, value: object) -> None:
+    """path holds value as JSON, whole or not at all (written beside it, then renamed over it)."""
+    part = path.with_name(path.name + ".part")
+    part.write_text(json.dumps(value))
+    part.replace(path)
 
 
 def write_results(args: argparse.Namespace, zero_rows: list, tune_rows: list, seconds: float) -> None:
@@ -257,6 +283,9 @@ def main() -> None:
     )
     parser.add_argument("--val-rooms", type=int, default=3, help="Validation rooms that judge the plateau.")
     parser.add_argument("--patience", type=int, default=3)
+    parser.add_argument(
+        "--finetune-patience", type=int, default=None, help="Fine-tuning's patience (default: --patience)."
+    )
     parser.add_argument("--ratios", default=",".join(map(str, RATIOS)))
     parser.add_argument(
         "--window", type=int, default=0, help="Frames per training window chunk (0: whole-room chunks)."
@@ -267,13 +296,20 @@ def main() -> None:
         default="clip_image",
         help="Pretraining's pseudo-queries (#16: caption or both label the rooms with the stub captioner).",
     )
+    parser.add_argument(
+        "--absent-queries",
+        type=int,
+        default=0,
+        help="Pseudo-queries per sample of other rooms' segments, answered no-match (data.absent_queries).",
+    )
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "learning.json")
     parser.add_argument(
         "--keep",
         type=Path,
         default=None,
         help="Work folder kept after the run (rooms, stores, checkpoints); a later run with the same "
-        "folder reuses the rooms and every run that finished (e.g. fine-tuning cells after pretraining).",
+        "folder reuses the rooms and every run that finished (e.g. fine-tuning cells after pretraining) "
+        "and goes on with a run that was cut short from its last scored piece.",
     )
     args = parser.parse_args()
     ratios = [float(r) for r in args.ratios.split(",") if r]
@@ -305,8 +341,12 @@ def main() -> None:
             warmup=20,
             lr=1e-3,
             text_queries=args.text_queries,
-            data=DataConfig(width=64, height=48, query_source=args.query_source),
+            data=DataConfig(
+                width=64, height=48, query_source=args.query_source, absent_queries=args.absent_queries
+            ),
         )
+        # runs of a pretraining variant are kept beside the default's; fine-tuning from scratch is shared
+        variant = f"-absent{args.absent_queries}" if args.absent_queries else ""
         zero_rows, tune_rows, pretrained = [], [], {}
         seeds = range(args.first_seed, args.first_seed + args.seeds)
         for seed in seeds:
@@ -318,7 +358,7 @@ def main() -> None:
             ).eval()
             best, history = train_to_plateau(
                 [train_store],
-                work / f"pretrain-{seed}",
+                work / f"pretrain-{seed}{variant}",
                 config,
                 lambda m: zero_shot(m, text, val_store, val_scans)["mask_iou"],
                 args.eval_every,
@@ -372,7 +412,7 @@ def main() -> None:
                         steps=args.finetune_max_steps,
                         checkpoint_every=args.finetune_max_steps,
                         seed=seed,
-                        data=replace(base.data, seed=seed),
+                        data=replace(base.data, seed=seed, absent_queries=0),  # a pretraining setting
                         finetune=tune,
                     )
 
@@ -382,11 +422,11 @@ def main() -> None:
 
                     best, history = train_to_plateau(
                         [train_store],
-                        work / f"ft-{seed}-{ratio}-{init}",
+                        work / f"ft-{seed}-{ratio}-{init}{variant if init == 'pretrained' else ''}",
                         config,
                         score,
                         args.finetune_eval_every or args.eval_every,
-                        args.patience,
+                        args.finetune_patience or args.patience,
                     )
                     metrics = finetune_metrics(load_model(best)[0], text, held_store, held_scans)
                     tune_rows.append(

@@ -166,3 +166,93 @@ def test_samples_leave_out_points_no_labeled_frame_sees(labeled_store):
         np.testing.assert_array_equal(sample.rgb.numpy(), chunk.rgb[expected])
         dropped += int((~expected).sum())
     assert dropped > 0
+
+
+@pytest.fixture(scope="module")
+def three_rooms(stub_bundles, tmp_path_factory):
+    """Three synthetic rooms of 4 objects in one store, labeled with the stub bundles."""
+    from labeler.bundles import ClipImageTower, SamBundle
+    from labeler.synth.labeled import labeled_rooms
+    from schemas.store import Store
+
+    root = tmp_path_factory.mktemp("rooms")
+    store = Store.create(root / "store.zarr")
+    sam, clip = SamBundle(stub_bundles["sam-batched"]), ClipImageTower(stub_bundles["clip"])
+    labeled_rooms(store, root / "scans", [0, 1, 2], sam, clip, lambda seed: 4)
+    return store
+
+
+def _unit(x: np.ndarray) -> np.ndarray:
+    x = np.asarray(x, np.float64)
+    return x / np.linalg.norm(x, axis=-1, keepdims=True)
+
+
+def test_absent_queries_are_other_rooms_segments_unlike_any_here(three_rooms):
+    config = replace(PLAIN, absent_queries=3)
+    dataset = StoreDataset([three_rooms], config)
+    features = {
+        name: _unit(three_rooms.scene(name).array("labels", "segments/features")[:])
+        for name in three_rooms.scenes()
+    }
+    total = 0
+    for _, sample in islice(iter(dataset), 12):
+        n = len(sample.features)
+        absent = sample.queries[n:].numpy()
+        assert torch.equal(sample.queries[:n], sample.features)  # the views' queries come first
+        assert len(absent) <= 3
+        total += len(absent)
+        for q in _unit(absent):
+            assert (features[sample.ref.scene] @ q).max() < config.absent_max_cosine
+            others = [f for name, f in features.items() if name != sample.ref.scene]
+            assert max((f @ q).max() for f in others) > 1 - 1e-3  # a segment of another room
+        again = dataset.load(sample.ref, *sample.index)
+        assert torch.equal(again.queries, sample.queries)  # seeded like the rest of the sample
+    assert total >= 12  # most draws find a segment unlike this room's
+
+
+def test_a_store_of_one_scene_has_no_absent_queries(labeled_store):
+    dataset = StoreDataset([labeled_store], replace(PLAIN, absent_queries=3))
+    _, sample = next(iter(dataset))
+    assert len(sample.queries) == len(sample.features)
+    with pytest.raises(ValueError, match="absent_queries"):
+        replace(PLAIN, absent_queries=-1)
+
+
+def test_collated_absent_queries_leave_the_feature_bank_aligned(three_rooms):
+    dataset = StoreDataset([three_rooms], replace(PLAIN, absent_queries=2))
+    samples = [s for _, s in islice(iter(dataset), 3)]
+    assert any(len(s.queries) > len(s.features) for s in samples)
+    batch = collate(samples)
+    assert torch.equal(batch.bank, torch.cat([s.features for s in samples]))
+    for b, s in enumerate(samples):
+        assert torch.equal(batch.queries[b], s.queries)
+        for v, orig in zip(batch.views[b], s.views, strict=True):
+            rows = v.pixel_segment[v.pixel_segment >= 0]
+            assert torch.equal(batch.bank[rows], s.features[orig.pixel_segment[orig.pixel_segment >= 0]])
+
+
+def test_pretraining_with_absent_queries_answers_them_no_match(three_rooms, tmp_path):
+    """The absent queries' text-seeded slots are matched to nothing, so the token loss pushes them to the
+    no-match column: after the same steps their no-match probability is higher than a model's trained
+    without absent queries."""
+    from inference.query import load_model
+    from trainer.train import TrainConfig, train
+
+    data = replace(PLAIN, absent_queries=3)
+    _, sample = next(iter(StoreDataset([three_rooms], data)))
+    n = len(sample.features)
+    assert len(sample.queries) > n
+
+    def absent_no_match(run) -> float:
+        model = load_model(run)[0]
+        with torch.no_grad():
+            out = model(sample.xyz, sample.rgb, torch.tensor([0, len(sample.xyz)]), [sample.queries])[0]
+        pred = out.predictions[-1]
+        first_slot = len(pred.masks) - pred.text_slots
+        return float(pred.correspondence[first_slot + n :].softmax(-1)[:, -1].mean())
+
+    config = TrainConfig(steps=10, warmup=1, lr=3e-3, preview_every=0, text_queries=True, data=data)
+    train([three_rooms], tmp_path / "with", config, progress=False)
+    train([three_rooms], tmp_path / "without", replace(config, data=PLAIN), progress=False)
+    with_absent, without = absent_no_match(tmp_path / "with"), absent_no_match(tmp_path / "without")
+    assert with_absent > without + 0.05, (with_absent, without)

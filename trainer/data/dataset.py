@@ -23,7 +23,7 @@ from schemas.store import Store, StoreError
 from trainer.data.augment import AugmentConfig, augment
 from trainer.data.batch import View, to_device
 from trainer.data.stream import SeededStream
-from trainer.data.views import QUERY_SOURCES, make_view
+from trainer.data.views import QUERY_SOURCES, make_view, pick_queries
 
 
 @dataclass(frozen=True)
@@ -36,10 +36,10 @@ class SampleRef:
 
 @dataclass
 class Sample:
-    """xyz [P,3] float32, rgb [P,3] uint8, V views, queries [S,F] float32 (the views' sampled segments,
-    view after view), where it came from and its place in the epoch order (epoch, index); features [S,F]
-    float32: the same segments' CLIP image features (the feature loss's targets; equal to queries unless
-    DataConfig.query_source uses captions)."""
+    """xyz [P,3] float32, rgb [P,3] uint8, V views, queries [S+A,F] float32 (the views' sampled segments,
+    view after view, then A absent queries: DataConfig.absent_queries), where it came from and its place
+    in the epoch order (epoch, index); features [S,F] float32: the S segments' CLIP image features (the
+    feature loss's targets; equal to the first S queries unless DataConfig.query_source uses captions)."""
 
     xyz: torch.Tensor
     rgb: torch.Tensor
@@ -64,12 +64,18 @@ class DataConfig:
     augment: AugmentConfig | None = field(default_factory=AugmentConfig)  # None = off
     seed: int = 0
     query_source: str = "clip_image"  # pseudo-queries: "clip_image", "caption" or "both" (trainer.data.views)
+    absent_queries: int = 0  # per sample, pseudo-queries of segments from other scenes that match nothing
+    # here: they teach the model to answer no-match, which fine-tuning's and evaluation's absent category
+    # names need (every pretraining query otherwise has its segment in view)
+    absent_max_cosine: float = 0.9  # a segment this close to one of the scene's (image features): not absent
 
     def __post_init__(self) -> None:
         if self.query_source not in QUERY_SOURCES:
             raise ValueError(
                 f"data.query_source {self.query_source!r}: expected one of {', '.join(QUERY_SOURCES)}"
             )
+        if self.absent_queries < 0:
+            raise ValueError(f"data.absent_queries must be >= 0, got {self.absent_queries}")
 
     @property
     def segment_min_pixels(self) -> int:
@@ -155,6 +161,7 @@ class StoreDataset(SeededStream):
         self.refs = index_samples(stores)
         self.check_split("the stores need scenes with both labels and points parts")
         self._supervised: OrderedDict[tuple[int, str, int], np.ndarray] = OrderedDict()  # bounded cache
+        self._scene_features: OrderedDict[tuple[int, str], np.ndarray] = OrderedDict()  # bounded cache
 
     def supervised(self, ref: SampleRef, xyz: np.ndarray) -> np.ndarray:
         """supervised_points of the sample's chunk, computed once per chunk (the last 256 kept)."""
@@ -165,6 +172,44 @@ class StoreDataset(SeededStream):
                 self._supervised.popitem(last=False)
         self._supervised.move_to_end(key)
         return self._supervised[key]
+
+    def scene_features(self, ref: SampleRef) -> np.ndarray:
+        """[U,F] float32: the L2-normalised CLIP image features of every segment of the sample's scene
+        (the last 256 scenes kept)."""
+        key = (ref.store, ref.scene)
+        if key not in self._scene_features:
+            scene = self.stores[ref.store].scene(ref.scene)
+            f = np.asarray(scene.array("labels", "segments/features")[:], np.float32)
+            self._scene_features[key] = f / np.maximum(np.linalg.norm(f, axis=1, keepdims=True), 1e-12)
+            if len(self._scene_features) > 256:
+                self._scene_features.popitem(last=False)
+        self._scene_features.move_to_end(key)
+        return self._scene_features[key]
+
+    def absent_queries(self, ref: SampleRef, rng: np.random.Generator) -> np.ndarray:
+        """[A,F] float32, A <= config.absent_queries: queries (of config.query_source) of segments drawn
+        from other scenes' labeled frames, each below config.absent_max_cosine (image features) to every
+        segment of this scene. At most 4 draws per query, so fewer when few are unlike this scene (none
+        in a store of one scene)."""
+        config = self.config
+        own = self.scene_features(ref)
+        found: list[np.ndarray] = []
+        for _ in range(4 * config.absent_queries):
+            if len(found) == config.absent_queries:
+                break
+            other = self.refs[int(rng.integers(len(self.refs)))]
+            if (other.store, other.scene) == (ref.store, ref.scene):
+                continue
+            segments = self.stores[other.store].scene(other.scene).segments(other.frame_row)
+            if not len(segments.features):
+                continue
+            chosen = rng.integers(len(segments.features), size=1)
+            feature = segments.features[chosen].astype(np.float32)
+            direction = feature[0] / max(float(np.linalg.norm(feature[0])), 1e-12)
+            if len(own) and float((own @ direction).max()) >= config.absent_max_cosine:
+                continue
+            found.append(pick_queries(segments, chosen, feature, config.query_source, rng))
+        return np.concatenate(found) if found else np.zeros((0, own.shape[1]), np.float32)
 
     def view_rows(self, ref: SampleRef, rng: np.random.Generator) -> list[int]:
         """Label rows of the sample's views: the primary frame, then up to views - 1 other labeled frames
@@ -205,6 +250,8 @@ class StoreDataset(SeededStream):
             views.append(view)
             features.append(image_features)
             queries.append(query)
+        if config.absent_queries:  # after the views' queries: no view's target refers to them
+            queries.append(torch.from_numpy(self.absent_queries(ref, rng)))
         if config.augment is not None:
             xyz, rgb, views = augment(xyz, rgb, views, config.augment, rng)
         return Sample(
@@ -238,7 +285,7 @@ class Batch:
 
 def collate(samples: list[Sample]) -> Batch:
     counts = torch.tensor([len(s.xyz) for s in samples])
-    first = np.cumsum([0] + [len(s.queries) for s in samples])
+    first = np.cumsum([0] + [len(s.features) for s in samples])  # each sample's rows of the bank
     views = [
         [
             replace(v, pixel_segment=torch.where(v.pixel_segment >= 0, v.pixel_segment + int(f), -1))

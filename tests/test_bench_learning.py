@@ -1,0 +1,85 @@
+"""The learning benchmark's early stopping (benchmarks/bench_learning.py `train_to_plateau`): a run stopped
+mid-way and started again ends as the uninterrupted run does, and kept runs with other settings are
+refused. Its runs take an hour each on 2 cores, so a stop must not throw one away."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from trainer.data.dataset import DataConfig
+from trainer.train import TrainConfig
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIG = TrainConfig(
+    steps=6, checkpoint_every=6, warmup=1, lr=1e-3, preview_every=0, data=DataConfig(width=32, height=24)
+)
+
+
+@pytest.fixture(scope="module")
+def bench():
+    spec = importlib.util.spec_from_file_location("bench_learning", ROOT / "benchmarks" / "bench_learning.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def weight_sum(model: torch.nn.Module) -> float:
+    """A score that moves with every step and repeats exactly for the same weights."""
+    return float(sum(p.double().abs().sum() for p in model.parameters()))
+
+
+class StoppedError(Exception):
+    """Stands in for the benchmark being killed."""
+
+
+def test_a_stopped_run_goes_on_and_ends_as_an_uninterrupted_one(bench, labeled_store, tmp_path: Path):
+    straight_best, straight = bench.train_to_plateau(
+        [labeled_store], tmp_path / "straight", CONFIG, weight_sum, eval_every=2, patience=5
+    )
+    assert [h[0] for h in straight] == [2, 4, 6]
+
+    calls = []
+
+    def killed_while_scoring_step_4(model: torch.nn.Module) -> float:
+        calls.append(1)
+        if len(calls) == 2:  # piece 2's checkpoint is written, its score is not
+            raise StoppedError
+        return weight_sum(model)
+
+    run = tmp_path / "run"
+    with pytest.raises(StoppedError):
+        bench.train_to_plateau([labeled_store], run, CONFIG, killed_while_scoring_step_4, 2, 5)
+    assert not (run / "history.json").exists()
+    assert [h[0] for h in json.loads((run / "progress.json").read_text())["history"]] == [2]
+    assert torch.load(run / "checkpoint.pt", weights_only=True)["step"] == 4
+
+    best, history = bench.train_to_plateau([labeled_store], run, CONFIG, weight_sum, 2, 5)
+    assert [(s, v) for s, v, _ in history] == [(s, v) for s, v, _ in straight]
+    assert not (run / "progress.json").exists()
+    kept = torch.load(best, weights_only=True)
+    for name, value in torch.load(straight_best, weights_only=True)["model"].items():
+        assert torch.equal(kept["model"][name], value), name
+
+    # finished: reused as it is; other settings: refused, never mixed into it
+    assert bench.train_to_plateau([labeled_store], run, CONFIG, weight_sum, 2, 5)[1] == history
+    with pytest.raises(SystemExit, match="other settings"):
+        bench.train_to_plateau([labeled_store], run, CONFIG, weight_sum, 2, patience=1)
+
+
+def test_a_run_stopped_after_its_last_piece_trains_no_further(bench, labeled_store, tmp_path: Path):
+    """Patience ran out (recorded), then the stop came before the run was marked finished."""
+    run = tmp_path / "run"
+    falling = iter([3.0, 2.0, 1.0])
+    _, history = bench.train_to_plateau([labeled_store], run, CONFIG, lambda m: next(falling), 2, 1)
+    assert [h[0] for h in history] == [2, 4]  # one score without improvement: stopped
+    record = json.loads((run / "history.json").read_text())
+    (run / "history.json").unlink()
+    (run / "progress.json").write_text(json.dumps({**record, "stopped": True}))
+    _, again = bench.train_to_plateau([labeled_store], run, CONFIG, lambda m: pytest.fail("scored"), 2, 1)
+    assert again == history
+    assert torch.load(run / "checkpoint.pt", weights_only=True)["step"] == 4
