@@ -50,9 +50,9 @@ sys.path.insert(0, str(ROOT))
 
 from evaluation.grounding import grounding_accuracy  # noqa: E402
 from evaluation.instance_ap import average_precision, summarize  # noqa: E402
-from evaluation.run import Expression, ground_expressions, predict_instances  # noqa: E402
+from evaluation.run import Expression, ground_expressions, instance_predictions  # noqa: E402
 from evaluation.zero_shot import summarize_zero_shot, zero_shot_queries  # noqa: E402
-from inference.query import load_model  # noqa: E402
+from inference.query import embed_queries, load_model, run_model  # noqa: E402
 from labeler.bundles import ClipImageTower, SamBundle  # noqa: E402
 from labeler.captioner import Captioner, SegmentCaptions  # noqa: E402
 from labeler.fusion.fuse import FuseOptions  # noqa: E402
@@ -70,7 +70,9 @@ from trainer.config import TrainConfig  # noqa: E402
 from trainer.data.dataset import DataConfig  # noqa: E402
 from trainer.data.labeled import FinetuneConfig  # noqa: E402
 from trainer.data.views import QUERY_SOURCES  # noqa: E402
+from trainer.model.decoder import Prediction  # noqa: E402
 from trainer.model.lift_gs import LiftGS  # noqa: E402
+from trainer.objective import LossWeights  # noqa: E402
 from trainer.train import train  # noqa: E402
 
 RATIOS = (0.1, 0.2, 0.5, 1.0)
@@ -133,22 +135,46 @@ def zero_shot(model: LiftGS, clip: ClipTextTower, store: Store, scans: list[Path
     return summarize_zero_shot(results)
 
 
+def name_answers(prediction: Prediction, present: set[int]) -> tuple[list[float], list[float]]:
+    """The text-seeded slot of each category name (the last len(CLASSES) rows, in CLASSES order): its
+    probability of answering its own name, for the names the room has and for those it lacks."""
+    if prediction.text_slots != len(CLASSES):
+        return [], []
+    own = prediction.correspondence.float().softmax(-1)[-len(CLASSES) :, : len(CLASSES)].diagonal()
+    rows = list(zip(CLASSES, own.tolist(), strict=True))
+    return [p for c, p in rows if c in present], [p for c, p in rows if c not in present]
+
+
 def finetune_metrics(model: LiftGS, clip: ClipTextTower, store: Store, scans: list[Path]) -> dict:
-    """Instance mAP / AP50 over the category names, Acc@0.25 / 0.5 of the rooms' referring expressions."""
+    """Instance mAP / AP50 over the category names, Acc@0.25 / 0.5 of the rooms' referring expressions,
+    and how the category names' text slots answer (mean p of their own name, present / absent names)."""
     names = dict(CATEGORIES)
-    per_scene, results = [], []
+    text = embed_queries(clip, [names[c] for c in CLASSES])
+    per_scene, results, present_p, absent_p = [], [], [], []
     for scan in scans:
         cloud = store.scene(scan.name).chunk(0)
-        per_scene.append(
-            (cloud.gt_instance, cloud.gt_label, predict_instances(model, clip, cloud, CLASSES, names))
-        )
+        prediction = run_model(model, cloud.xyz, cloud.rgb, text).predictions[-1]
+        here = set(np.unique(cloud.gt_label[cloud.gt_instance > 0]).tolist())
+        answers = name_answers(prediction, here)
+        present_p, absent_p = present_p + answers[0], absent_p + answers[1]
+        predictions = instance_predictions(prediction, CLASSES, xyz=cloud.xyz)
+        per_scene.append((cloud.gt_instance, cloud.gt_label, predictions))
         rows = json.loads((scan / REFER_FILE).read_text())
         expressions = [Expression(r["scene_id"], r["object_id"], r["description"]) for r in rows]
         present = set(np.unique(cloud.gt_instance).tolist())
         results += ground_expressions(model, clip, cloud, [e for e in expressions if e.object_id in present])
     inst = summarize(average_precision(per_scene, CLASSES), [names[c] for c in CLASSES])
     acc = grounding_accuracy(results)["overall"]
-    return {"mAP": inst["mAP"], "AP50": inst["AP50"], "Acc@0.25": acc["Acc@0.25"], "Acc@0.5": acc["Acc@0.5"]}
+    mean = {
+        k: float(np.mean(v)) if v else None for k, v in (("present_p", present_p), ("absent_p", absent_p))
+    }
+    return {
+        "mAP": inst["mAP"],
+        "AP50": inst["AP50"],
+        "Acc@0.25": acc["Acc@0.25"],
+        "Acc@0.5": acc["Acc@0.5"],
+        **mean,
+    }
 
 
 def train_to_plateau(
@@ -248,11 +274,13 @@ def print_tables(zero_rows: list[dict], tune_rows: list[dict], ratios: list[floa
             keys = ("mask_iou", "oracle_iou", "text_sensitivity", "Acc@0.25", "Acc@0.5")
             print(f"| {model} | {split} | " + " | ".join(mean_std(rows, k) for k in keys) + " |")
     print("\n(b) fine-tuning, held-out rooms, mean ± std over seeds:")
-    print("| data | init | seeds | mAP | AP50 | Acc@0.25 | Acc@0.5 |\n|---|---|---|---|---|---|---|")
+    print("| data | init | seeds | mAP | AP50 | Acc@0.25 | Acc@0.5 | p(own name): absent / present names |")
+    print("|---|---|---|---|---|---|---|---|")
     for ratio in ratios:
         for init in ("scratch", "pretrained"):
             rows = [r for r in tune_rows if r["ratio"] == ratio and r["init"] == init]
             cells = [mean_std(rows, k) for k in ("mAP", "AP50", "Acc@0.25", "Acc@0.5")]
+            cells.append(f"{mean_std(rows, 'absent_p')} / {mean_std(rows, 'present_p')}")
             print(f"| {ratio:.0%} | {init} | {len(rows)} | " + " | ".join(cells) + " |")
 
 
@@ -302,6 +330,13 @@ def main() -> None:
         default=0,
         help="Pseudo-queries per sample of other rooms' segments, answered no-match (data.absent_queries).",
     )
+    parser.add_argument(
+        "--text-no-match",
+        type=float,
+        default=LossWeights().text_no_match,
+        help="Fine-tuning's no-match weight of absent category names' slots (losses.text_no_match; "
+        "DETR's 0.1 is what every other unmatched query gets).",
+    )
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "learning.json")
     parser.add_argument(
         "--keep",
@@ -347,6 +382,9 @@ def main() -> None:
         )
         # runs of a pretraining variant are kept beside the default's; fine-tuning from scratch is shared
         variant = f"-absent{args.absent_queries}" if args.absent_queries else ""
+        tune_variant = (
+            "" if args.text_no_match == LossWeights().text_no_match else f"-tnm{args.text_no_match}"
+        )
         zero_rows, tune_rows, pretrained = [], [], {}
         seeds = range(args.first_seed, args.first_seed + args.seeds)
         for seed in seeds:
@@ -414,6 +452,7 @@ def main() -> None:
                         seed=seed,
                         data=replace(base.data, seed=seed, absent_queries=0),  # a pretraining setting
                         finetune=tune,
+                        losses=replace(base.losses, text_no_match=args.text_no_match),
                     )
 
                     def score(m: LiftGS) -> float:
@@ -422,7 +461,8 @@ def main() -> None:
 
                     best, history = train_to_plateau(
                         [train_store],
-                        work / f"ft-{seed}-{ratio}-{init}{variant if init == 'pretrained' else ''}",
+                        work
+                        / f"ft-{seed}-{ratio}-{init}{variant if init == 'pretrained' else ''}{tune_variant}",
                         config,
                         score,
                         args.finetune_eval_every or args.eval_every,
@@ -434,6 +474,7 @@ def main() -> None:
                             "seed": seed,
                             "ratio": ratio,
                             "init": init,
+                            "text_no_match": args.text_no_match,
                             "best_step": max(history, key=lambda h: h[1])[0],
                             **metrics,
                         }

@@ -83,3 +83,19 @@ def test_a_run_stopped_after_its_last_piece_trains_no_further(bench, labeled_sto
     _, again = bench.train_to_plateau([labeled_store], run, CONFIG, lambda m: pytest.fail("scored"), 2, 1)
     assert again == history
     assert torch.load(run / "checkpoint.pt", weights_only=True)["step"] == 4
+
+
+def test_name_answers_reads_each_category_names_own_slot(bench):
+    """The text slot of category CLASSES[k] is row m - len(CLASSES) + k; its answer is p(own name) under
+    the softmax over names + no-match, split by whether the room has the category."""
+    from trainer.model.decoder import Prediction
+
+    k = len(bench.CLASSES)
+    corr = torch.randn(3 + k, k + 1, generator=torch.Generator().manual_seed(0))
+    pred = Prediction(torch.zeros(3 + k, 5), corr, text_slots=k)
+    present = {bench.CLASSES[0], bench.CLASSES[2]}
+    have, lack = bench.name_answers(pred, present)
+    own = [float(corr[3 + i].softmax(-1)[i]) for i in range(k)]
+    assert have == pytest.approx([own[0], own[2]])
+    assert lack == pytest.approx([p for i, p in enumerate(own) if i not in (0, 2)])
+    assert bench.name_answers(Prediction(torch.zeros(3, 5), corr[:3]), present) == ([], [])

@@ -42,6 +42,7 @@ def test_instseg_samples_query_categories_of_gt_instances(labeled_store, stub_bu
     dataset = LabeledDataset([labeled_store], config)
     clip = ClipTextTower(stub_bundles["clip"])
     scene = labeled_store.scene(labeled_store.scenes()[0])
+    left_out = 0
     for _, sample in islice(iter(dataset), 3):
         chunk = scene.chunk(sample.ref.chunk)
         assert len(sample.targets) and sample.targets.shape[1] == len(chunk.xyz)
@@ -53,8 +54,26 @@ def test_instseg_samples_query_categories_of_gt_instances(labeled_store, stub_bu
             assert name not in ROOM_SURFACES
             expected = torch.from_numpy(clip.encode_texts([name])[0][0])
             assert torch.allclose(sample.tokens[token], expected)
-        # every category name is a query, as at evaluation; those without a target are distractors
-        assert len(sample.tokens) == len(set(dataset.names.values())) > len(sample.targets)
+        # every category name the chunk lacks is a query, as at evaluation (a distractor answered
+        # no-match); a category in the chunk is queried only if it has a target (max_targets=2 leaves
+        # some out), never taught as absent
+        in_chunk = {
+            dataset.names[int(np.bincount(chunk.gt_label[chunk.gt_instance == i]).argmax())]
+            for i in np.unique(chunk.gt_instance)
+            if i > 0
+        } & set(dataset.names.values())
+        targeted = {
+            dataset.names[int(np.bincount(chunk.gt_label[t]).argmax())] for t in sample.targets.numpy()
+        }
+        queried = {
+            n
+            for n in dataset.names.values()
+            if any(torch.equal(q, dataset.embedding[n]) for q in sample.tokens)
+        }
+        assert queried == (set(dataset.names.values()) - in_chunk) | targeted
+        assert len(sample.tokens) == len(queried) > len(sample.targets)
+        left_out += len(in_chunk - targeted)
+    assert left_out, "max_targets=2 should leave some present category without a target"
 
 
 def test_instseg_samples_can_query_only_the_chunks_categories(labeled_store, stub_bundles):
@@ -144,3 +163,36 @@ def test_finetune_loss_falls_from_scratch(labeled_store, stub_bundles, tmp_path:
     config = replace(config, data=replace(config.data, augment=None))
     losses = train([labeled_store], tmp_path / "run", config, progress=False)
     assert np.mean(losses[-3:]) < 0.8 * np.mean(losses[:3])
+
+
+def test_finetuning_teaches_absent_category_names_no_match(labeled_store, stub_bundles, tmp_path: Path):
+    """The text-seeded slots of category names the chunk lacks answer no-match with weight
+    losses.text_no_match: after the same steps, their no-match probability is higher at 1.0 than at
+    DETR's 0.1 (the weight every other unmatched query keeps)."""
+    from inference.query import load_model
+    from trainer.train import TrainConfig, train
+
+    tune = FinetuneConfig(clip=str(stub_bundles["clip"]), task="instseg", min_points=5)
+    samples = [s for _, s in islice(iter(LabeledDataset([labeled_store], tune)), 4)]
+    config = TrainConfig(steps=5, warmup=1, lr=3e-3, preview_every=0, text_queries=True, finetune=tune)
+    config = replace(config, data=replace(config.data, augment=None))
+
+    def absent_no_match(run: Path) -> float:
+        model = load_model(run)[0]
+        probs = []
+        for s in samples:
+            with torch.no_grad():
+                out = model(s.xyz, s.rgb, torch.tensor([0, len(s.xyz)]), [s.tokens])[0]
+            pred = out.predictions[-1]
+            absent = sorted(set(range(len(s.tokens))) - set(s.target_tokens.tolist()))
+            rows = len(pred.masks) - pred.text_slots + torch.tensor(absent)
+            probs += pred.correspondence[rows].softmax(-1)[:, -1].tolist()
+        assert probs, "every sample queries some absent category"
+        return float(np.mean(probs))
+
+    strong = replace(config, losses=replace(config.losses, text_no_match=1.0))
+    weak = replace(config, losses=replace(config.losses, text_no_match=0.1))
+    train([labeled_store], tmp_path / "strong", strong, progress=False)
+    train([labeled_store], tmp_path / "weak", weak, progress=False)
+    strong_p, weak_p = absent_no_match(tmp_path / "strong"), absent_no_match(tmp_path / "weak")
+    assert strong_p > weak_p + 0.05, (strong_p, weak_p)

@@ -66,6 +66,9 @@ def test_soft_token_loss_hand_value():
     lsm = torch.log_softmax(corr, -1)
     expected = -(0.1 * lsm[0, 2] + 0.1 * lsm[1, 2] + 1.0 * lsm[2, 1]) / 1.2
     assert loss.item() == pytest.approx(expected.item())
+    per_row = soft_token_loss(corr, torch.tensor([2]), torch.tensor([1]), torch.tensor([0.1, 1.0, 0.5]))
+    expected = -(0.1 * lsm[0, 2] + 1.0 * lsm[1, 2] + 1.0 * lsm[2, 1]) / 2.1  # a matched row weighs 1
+    assert per_row.item() == pytest.approx(expected.item())
 
 
 def _ssim_scipy(a: np.ndarray, b: np.ndarray) -> float:
@@ -167,3 +170,24 @@ def test_text_seeded_targets_are_also_matched_among_the_learnable_queries():
     assert float(token) == pytest.approx(float(expected))
     alone = matched_terms(logits, targets, corr, tokens, w, text_slots=2)
     assert float(alone[0]) == pytest.approx(float(mask_bce(seeded, targets)))  # off: the slots only
+
+
+def test_unmatched_text_slots_take_their_own_no_match_weight():
+    """Fine-tuning's absent category names: an unmatched text-seeded slot weighs text_no_match in the
+    token loss, the learnable rows keep no_match; the hand-computed cross-entropy."""
+    from trainer.objective import LossWeights, matched_terms
+
+    gen = torch.Generator().manual_seed(5)
+    targets = (torch.rand(1, 10, generator=gen) > 0.5).float()
+    logits = torch.randn(2 + 3, 10, generator=gen)  # 2 learnable rows, slots of tokens 0, 1, 2
+    corr = torch.randn(5, 4, generator=gen)
+    tokens = torch.tensor([1])  # tokens 0 and 2 are absent: their slots (rows 2 and 4) are unmatched
+    _, _, token = matched_terms(logits, targets, corr, tokens, LossWeights(), text_slots=3, text_no_match=0.7)
+    lsm = torch.log_softmax(corr, -1)
+    weights = {0: 0.1, 1: 0.1, 2: 0.7, 3: 1.0, 4: 0.7}
+    nll = {r: -lsm[r, 1 if r == 3 else 3] for r in weights}
+    expected = sum(w * nll[r] for r, w in weights.items()) / sum(weights.values())
+    assert float(token) == pytest.approx(float(expected))
+    _, _, default = matched_terms(logits, targets, corr, tokens, LossWeights(), text_slots=3)
+    plain = sum((1.0 if r == 3 else 0.1) * nll[r] for r in weights) / 1.4  # pretraining: no_match for all
+    assert float(default) == pytest.approx(float(plain))

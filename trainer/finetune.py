@@ -1,7 +1,8 @@
 """Fine-tuning with 3D labels (paper sections 4.2-4.3): the same model, supervised directly on the Gaussian
 centres (the points) instead of through rendering. The samples are `trainer.data.labeled`'s; the loss is
 Hungarian matching on sampled points (class + BCE + dice costs), then mask BCE x15, dice x6, soft-token
-CE x2 per decoder layer.
+CE x2 per decoder layer; a category name the chunk lacks has its text-seeded slot answer no-match with
+weight `losses.text_no_match` (1.0), not DETR's 0.1.
 """
 
 from __future__ import annotations
@@ -36,7 +37,13 @@ def point_loss(
     bce_sum = dice_sum = token_sum = out.predictions[0].masks.sum() * 0.0
     for pred in out.predictions:
         bce, dice, token = matched_terms(
-            pred.masks[:, pts], t, pred.correspondence, target_tokens, weights, pred.text_slots
+            pred.masks[:, pts],
+            t,
+            pred.correspondence,
+            target_tokens,
+            weights,
+            pred.text_slots,
+            text_no_match=weights.text_no_match,
         )
         bce_sum, dice_sum, token_sum = bce_sum + bce, dice_sum + dice, token_sum + token
     layers = len(out.predictions)

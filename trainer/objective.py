@@ -27,6 +27,10 @@ class LossWeights:
     rgb: float = 1.0
     feature: float = 0.1
     no_match: float = 0.1  # weight of unmatched queries' no-match target in the token loss
+    # fine-tuning: the no-match weight of an unmatched text-seeded slot, i.e. a category name absent from
+    # the chunk. Not DETR's many spare queries but one yes/no answer per name: at 0.1 a fine-tuned model
+    # still claims absent names (p 0.78-0.81 on held-out rooms), each a confident false positive in mAP
+    text_no_match: float = 1.0
     match: MatchWeights = field(default_factory=MatchWeights)
     pixels: int = 4096  # pixels sampled per view for matching and the mask losses
 
@@ -39,6 +43,7 @@ def matched_terms(
     weights: LossWeights,
     text_slots: int = 0,
     match_learnable: bool = False,
+    text_no_match: float | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """One decoder layer against its targets: Hungarian matching, then (mask BCE, dice, soft-token CE),
     unweighted. logits [m,P] mask logits at the P sampled pixels or points, targets [S,P] float,
@@ -47,7 +52,8 @@ def matched_terms(
     instead of a Hungarian match: a mask then has to come from its text (trainer.model.decoder). With
     `match_learnable` the targets are also Hungarian-matched among the learnable rows (the paper's queries),
     which otherwise would only ever be pushed to no-match; mask terms are then the mean of both matchings'
-    and the token loss covers both sets of matched rows."""
+    and the token loss covers both sets of matched rows. `text_no_match`: the no-match weight of unmatched
+    text-seeded slots (default: `weights.no_match`, as for every other unmatched row)."""
     if len(targets) and text_slots and len(torch.unique(tokens)) == len(tokens):
         rows_t = (len(logits) - text_slots + tokens).to(logits.device)
         bce, dice = mask_bce(logits[rows_t], targets), dice_loss(logits[rows_t], targets)
@@ -67,7 +73,11 @@ def matched_terms(
     else:
         rows_t = matched_tokens = torch.zeros(0, dtype=torch.long, device=logits.device)
         bce = dice = logits.sum() * 0.0
-    return bce, dice, soft_token_loss(correspondence, rows_t, matched_tokens, weights.no_match)
+    no_match: float | torch.Tensor = weights.no_match
+    if text_slots and text_no_match is not None:
+        no_match = torch.full((len(logits),), weights.no_match, device=logits.device)
+        no_match[len(logits) - text_slots :] = text_no_match
+    return bce, dice, soft_token_loss(correspondence, rows_t, matched_tokens, no_match)
 
 
 def sample_loss(

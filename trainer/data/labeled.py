@@ -4,7 +4,9 @@ ground truth, as text queries and per-point targets.
 - Instance segmentation: every category name (room surfaces excluded) is a text query (its CLIP text
   embedding), as at evaluation, so the names absent from the chunk teach the model to leave them
   unmatched (`all_categories=False`: only the chunk's categories); every ground-truth instance with at
-  least `min_points` points in the chunk is a target whose token is its category's.
+  least `min_points` points in the chunk is a target whose token is its category's, up to `max_targets`.
+  A category present in the chunk without a target (all its instances left out) is not queried, so it is
+  never taught as absent.
 - Referential grounding: ScanRefer-style expressions whose target lies in the chunk, each its own query
   and target.
 Per sample one of the two is drawn (task "both"), up to `max_targets` targets. `data_ratio` keeps a seeded
@@ -140,19 +142,22 @@ class LabeledDataset(SeededStream):
         s, name, c = ref
         chunk = self.stores[s].scene(name).chunk(c)
         rng = np.random.default_rng([self.seed, epoch, index, 1])
-        instances = [int(i) for i in np.unique(chunk.gt_instance) if i > 0]
-        counts = {i: int((chunk.gt_instance == i).sum()) for i in instances}
-        instances = [i for i in instances if counts[i] >= self.config.min_points]
+        in_chunk = [int(i) for i in np.unique(chunk.gt_instance) if i > 0]
+        counts = {i: int((chunk.gt_instance == i).sum()) for i in in_chunk}
+        instances = [i for i in in_chunk if counts[i] >= self.config.min_points]
         task = self.config.task if self.config.task != "both" else ("instseg", "refer")[int(rng.integers(2))]
         expressions = [e for e in self.expressions.get(name, []) if e["object_id"] in instances]
         if task == "refer" and not expressions and self.config.task == "both":
             task = "instseg"
         if task == "instseg":
-            label = {i: int(np.bincount(chunk.gt_label[chunk.gt_instance == i]).argmax()) for i in instances}
+            label = {i: int(np.bincount(chunk.gt_label[chunk.gt_instance == i]).argmax()) for i in in_chunk}
             chosen = [i for i in instances if label[i] in self.names]
             chosen = [chosen[k] for k in rng.permutation(len(chosen))[: self.config.max_targets]]
-            present = {self.names[label[i]] for i in chosen}
-            texts = sorted(set(self.names.values()) if self.config.all_categories else present)
+            targeted = {self.names[label[i]] for i in chosen}
+            # a name is only queried as absent when the chunk truly lacks it: a category here whose
+            # instances were all left out (beyond max_targets, under min_points) is not queried at all
+            untargeted = {self.names[label[i]] for i in in_chunk if label[i] in self.names} - targeted
+            texts = sorted(set(self.names.values()) - untargeted if self.config.all_categories else targeted)
             target_tokens = [texts.index(self.names[label[i]]) for i in chosen]
         else:
             picked = [expressions[k] for k in rng.permutation(len(expressions))[: self.config.max_targets]]

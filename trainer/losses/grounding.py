@@ -26,16 +26,17 @@ def soft_token_loss(
     corr_logits: torch.Tensor,
     matched_pred: torch.Tensor,
     matched_token: torch.Tensor,
-    no_match_weight: float = 0.1,
+    no_match_weight: float | torch.Tensor = 0.1,
 ) -> torch.Tensor:
     """Cross-entropy of every prediction's token distribution: matched prediction i targets its segment's
     token, every other prediction targets the no-match token (the last column) with weight
-    `no_match_weight` (DETR's eos_coef). corr_logits [m, T+1]; matched_pred, matched_token [n] int64.
-    Normalised by the total weight."""
+    `no_match_weight` (DETR's eos_coef; a float, or [m] per prediction). corr_logits [m, T+1];
+    matched_pred, matched_token [n] int64. Normalised by the total weight."""
     m, t1 = corr_logits.shape
     target = torch.full((m,), t1 - 1, dtype=torch.long, device=corr_logits.device)
     target[matched_pred] = matched_token
-    weight = torch.full((m,), no_match_weight, dtype=corr_logits.dtype, device=corr_logits.device)
+    weight = torch.empty(m, dtype=corr_logits.dtype, device=corr_logits.device)
+    weight[:] = no_match_weight
     weight[matched_pred] = 1.0
     nll = -F.log_softmax(corr_logits, dim=-1).gather(1, target[:, None])[:, 0]
     return (weight * nll).sum() / weight.sum()
