@@ -22,7 +22,10 @@ with --keep, a stopped benchmark started again goes on where it stopped (see tra
 
 `--query-source caption` (or `both`) pretrains on caption pseudo-queries instead of CLIP image features
 (paper Sec. 4.6): the training rooms are labeled with the stub captioner as well; run it with the same
-seeds and steps as a default run to compare the two.
+seeds and steps as a default run to compare the two. `--absent-queries N` (pretraining) and
+`--text-no-match W` (fine-tuning) are the variants measured for absent category names; their runs are
+kept beside the default's. The fine-tuning rows also report how the category names' text slots answer:
+mean p(own name) for the names a held-out room has and for those it lacks.
 
 The defaults take several hours on 2 cores (the script prints its time); smaller settings measure less.
 The stub CLIP knows colour and category words only, not relations, so grounding of "closest to"
@@ -334,8 +337,7 @@ def main() -> None:
         "--text-no-match",
         type=float,
         default=LossWeights().text_no_match,
-        help="Fine-tuning's no-match weight of absent category names' slots (losses.text_no_match; "
-        "DETR's 0.1 is what every other unmatched query gets).",
+        help="Fine-tuning's no-match weight of absent category names' slots (losses.text_no_match).",
     )
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "learning.json")
     parser.add_argument(

@@ -2,7 +2,7 @@
 centres (the points) instead of through rendering. The samples are `trainer.data.labeled`'s; the loss is
 Hungarian matching on sampled points (class + BCE + dice costs), then mask BCE x15, dice x6, soft-token
 CE x2 per decoder layer; a category name the chunk lacks has its text-seeded slot answer no-match with
-weight `losses.text_no_match` (1.0), not DETR's 0.1.
+weight `losses.text_no_match` (default DETR's 0.1, as every unmatched query).
 """
 
 from __future__ import annotations

@@ -28,9 +28,10 @@ class LossWeights:
     feature: float = 0.1
     no_match: float = 0.1  # weight of unmatched queries' no-match target in the token loss
     # fine-tuning: the no-match weight of an unmatched text-seeded slot, i.e. a category name absent from
-    # the chunk. Not DETR's many spare queries but one yes/no answer per name: at 0.1 a fine-tuned model
-    # still claims absent names (p 0.78-0.81 on held-out rooms), each a confident false positive in mAP
-    text_no_match: float = 1.0
+    # the chunk (one yes/no answer per name, not one of DETR's many spare queries). 1.0 was measured
+    # against 0.1 (README, "Benchmarks"): it did not make held-out rooms' absent names answer no-match
+    # more than present ones and did not raise mAP, so the default stays DETR's weight
+    text_no_match: float = 0.1
     match: MatchWeights = field(default_factory=MatchWeights)
     pixels: int = 4096  # pixels sampled per view for matching and the mask losses
 
