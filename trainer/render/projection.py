@@ -47,11 +47,21 @@ def quat_to_rotmat(quats: torch.Tensor) -> torch.Tensor:
     ).reshape(-1, 3, 3)
 
 
+def small_matmul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """[..., i, j] x [..., j, k] -> [..., i, k] (broadcast) as a sum of products, not BLAS: the products
+    of these tiny matrices are then the same bits whatever the thread count (a batched BLAS call picks
+    its kernels by thread count on some CPUs, and renders differed in the 6th digit)."""
+    out = a[..., :, :1] * b[..., :1, :]
+    for j in range(1, a.shape[-1]):
+        out = out + a[..., :, j : j + 1] * b[..., j : j + 1, :]
+    return out
+
+
 def covariance3d(quats: torch.Tensor, scales: torch.Tensor) -> torch.Tensor:
     """[N,4], [N,3] -> [N,3,3] R diag(s^2) R^T."""
     R = quat_to_rotmat(quats)
     M = R * scales[:, None, :]
-    return M @ M.transpose(1, 2)
+    return small_matmul(M, M.transpose(1, 2))
 
 
 def project(
@@ -70,7 +80,7 @@ def project(
     Gaussians with camera z <= near_plane (metres) are culled; eps2d px^2 is added to the 2D covariance."""
     world_to_cam = torch.linalg.inv(cam_to_world)
     R, t = world_to_cam[:, :3, :3], world_to_cam[:, :3, 3]
-    cam = torch.einsum("vij,nj->vni", R, means) + t[:, None, :]  # [V,N,3]
+    cam = (R[:, None] * means[None, :, None, :]).sum(-1) + t[:, None, :]  # [V,N,3]
     x, y, z = cam.unbind(-1)
     valid = z > near_plane
     zs = torch.where(valid, z, torch.ones_like(z))
@@ -86,8 +96,9 @@ def project(
     J = torch.stack([fx / zs, zeros, -fx * tx / zs**2, zeros, fy / zs, -fy * ty / zs**2], dim=-1).reshape(
         *zs.shape, 2, 3
     )
-    cov_cam = R[:, None] @ covariance3d(quats, scales)[None] @ R[:, None].transpose(-1, -2)  # [V,N,3,3]
-    cov2d = J @ cov_cam @ J.transpose(-1, -2)
+    cov3d = covariance3d(quats, scales)[None]
+    cov_cam = small_matmul(small_matmul(R[:, None], cov3d), R[:, None].transpose(-1, -2))  # [V,N,3,3]
+    cov2d = small_matmul(small_matmul(J, cov_cam), J.transpose(-1, -2))  # [V,N,2,2]
     a = cov2d[..., 0, 0] + eps2d
     b = cov2d[..., 0, 1]
     c = cov2d[..., 1, 1] + eps2d
