@@ -188,15 +188,19 @@ def train_to_plateau(
     eval_every: int,
     patience: int,
     budget_s: float | None = None,
+    stop_step: int | None = None,
 ) -> tuple[Path, list[tuple[int, float, float]]]:
     """Train in pieces of `eval_every` steps on one schedule (config.steps is the cap), scoring the model
     after each; returns the best step's checkpoint (RUN/best.pt) and the (step, score, seconds since
     the start) history. With `budget_s`, no piece starts that the last piece's time says would end past
-    the budget (training and scoring both count). A run finished before with the same settings
-    (RUN/history.json) is reused; one cut short (RUN/progress.json, rewritten after every piece) goes on
-    from its last scored piece, with the time it had spent counted against the budget, and ends as an
-    uninterrupted run would; other settings are an error, not silently mixed."""
+    the budget (training and scoring both count); with `stop_step`, none starts after that step (a step
+    budget on the config.steps schedule, the same on any machine). A run finished before with the same
+    settings (RUN/history.json) is reused; one cut short (RUN/progress.json, rewritten after every piece)
+    goes on from its last scored piece, with the time it had spent counted against the budget, and ends
+    as an uninterrupted run would; other settings are an error, not silently mixed."""
     settings = {"config": repr(config), "eval_every": eval_every, "patience": patience, "budget_s": budget_s}
+    if stop_step is not None:
+        settings["stop_step"] = stop_step
     record, progress = run / "history.json", run / "progress.json"
     for kept in (record, progress):
         if kept.exists() and json.loads(kept.read_text())["settings"] != settings:
@@ -229,7 +233,11 @@ def train_to_plateau(
             shutil.copy(run / "checkpoint.pt", run / "best.pt")
         else:
             bad += 1
-        stopped = bad >= patience or (budget_s is not None and 2 * now - last - start > budget_s)
+        stopped = (
+            bad >= patience
+            or (budget_s is not None and 2 * now - last - start > budget_s)
+            or (stop_step is not None and until >= stop_step)
+        )
         write_json(progress, {"settings": settings, "history": history, "stopped": stopped})
         last = now
     write_json(record, {"settings": settings, "history": history})
@@ -304,6 +312,13 @@ def main() -> None:
     )
     parser.add_argument("--text-queries", action=argparse.BooleanOptionalAction, default=True)
     parser.add_argument("--max-steps", type=int, default=2000, help="Pretraining step cap.")
+    parser.add_argument(
+        "--pretrain-stop-step",
+        type=int,
+        default=None,
+        help="Pretraining stops after this step of the --max-steps schedule: a step budget that is the "
+        "same on every machine (e.g. to compare with a run that a wall-clock budget ended there).",
+    )
     parser.add_argument("--finetune-max-steps", type=int, default=800)
     parser.add_argument("--eval-every", type=int, default=100)
     parser.add_argument(
@@ -404,6 +419,7 @@ def main() -> None:
                 args.eval_every,
                 args.patience,
                 args.pretrain_minutes * 60 or None,
+                args.pretrain_stop_step,
             )
             model = load_model(best)[0]
             pretrained[seed] = best

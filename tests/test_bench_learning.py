@@ -85,6 +85,18 @@ def test_a_run_stopped_after_its_last_piece_trains_no_further(bench, labeled_sto
     assert torch.load(run / "checkpoint.pt", weights_only=True)["step"] == 4
 
 
+def test_a_step_budget_stops_on_the_full_schedule(bench, labeled_store, tmp_path: Path):
+    """stop_step ends the run after that step of the config.steps schedule: the steps it trained are the
+    uncapped run's (same learning rates, same weights), not a shorter schedule's."""
+    _, straight = bench.train_to_plateau([labeled_store], tmp_path / "straight", CONFIG, weight_sum, 2, 5)
+    run = tmp_path / "capped"
+    _, capped = bench.train_to_plateau([labeled_store], run, CONFIG, weight_sum, 2, 5, stop_step=4)
+    assert [(s, v) for s, v, _ in capped] == [(s, v) for s, v, _ in straight[:2]]
+    assert torch.load(run / "checkpoint.pt", weights_only=True)["step"] == 4
+    with pytest.raises(SystemExit, match="other settings"):  # a capped run is not reused as an uncapped one
+        bench.train_to_plateau([labeled_store], run, CONFIG, weight_sum, 2, 5)
+
+
 def test_name_answers_reads_each_category_names_own_slot(bench):
     """The text slot of category CLASSES[k] is row m - len(CLASSES) + k; its answer is p(own name) under
     the softmax over names + no-match, split by whether the room has the category."""
