@@ -27,7 +27,7 @@ sys.path.insert(0, str(ROOT / "tests"))
 
 from labeler.amg import AmgConfig, MaskGenerator  # noqa: E402
 from labeler.bundles import ClipImageTower, SamBundle  # noqa: E402
-from labeler.captioner import Captioner, ServerOptions  # noqa: E402
+from labeler.captioner import ENCODE_CHUNK, Captioner, ServerOptions  # noqa: E402
 from labeler.scans import open_scan  # noqa: E402
 from labeler.segments import frame_segments  # noqa: E402
 from labeler.stubs.build import build_stubs  # noqa: E402
@@ -82,18 +82,22 @@ def main() -> None:
             )
         except ImportError:
             print("(transformers is not installed: the ViT+GPT-2 rows are left out)\n")
-        print("| captioner | segments per call | captions/s | vs 1 per call | time in model calls |")
-        print("|---|---|---|---|---|")
+        print(
+            "| captioner | segments per decoder call | encoded (and prepared) per chunk | captions/s | "
+            "vs 1 per call | time in model calls |"
+        )
+        print("|---|---|---|---|---|---|")
         config = CaptionConfig(max_tokens=12)
         for name, folder in bundles_to_time.items():
             base = None
-            for batch in (1, 16):
-                captioner = Captioner(str(folder), config, batch=batch)
+            # one chunk per batch: a frame's prompt images are all prepared before its first model call
+            for batch, chunk in ((1, 1), (16, 16), (16, ENCODE_CHUNK)):
+                captioner = Captioner(str(folder), config, batch=batch, encode_chunk=chunk)
                 run(captioner, frames[:1])  # warm-up
                 row = run(captioner, frames)
                 base = base or row["per_s"]
                 print(
-                    f"| {name} | {batch} | {row['per_s']:.1f} | {row['per_s'] / base:.2f}x | "
+                    f"| {name} | {batch} | {chunk} | {row['per_s']:.1f} | {row['per_s'] / base:.2f}x | "
                     f"{100 * row['model_share']:.0f}% |"
                 )
         print(f"\nserver with {args.latency * 1000:.0f} ms per request (stub answers):")

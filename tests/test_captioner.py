@@ -84,6 +84,16 @@ def test_stub_captioner_names_the_highlighted_colour(stub_bundle):
     assert identity["kind"] == "onnx" and set(identity["sha256"]) >= files
 
 
+@pytest.mark.parametrize(("batch", "chunk"), [(1, 1), (2, 1), (2, 3), (3, 2), (16, 2), (16, 16)])
+def test_captions_keep_segment_order_at_any_batch_and_chunk(stub_bundle, batch, chunk):
+    """Segments are decoded `batch` at a time from chunks prepared and encoded `chunk` at a time (a
+    chunk never spans two decoder batches): every split gives each segment its own caption."""
+    image, semantics, boxes, colours = frame_with_objects()
+    captioner = Captioner(str(stub_bundle), CaptionConfig(), batch=batch, encode_chunk=chunk)
+    assert captioner.caption_frame(image, semantics, boxes).captions == [f"a {c} object" for c in colours]
+    assert captioner.caption_frame(image, semantics, boxes[:0]).captions == []
+
+
 @pytest.mark.parametrize("merged", [False, True], ids=["decoder-pair", "merged"])
 def test_real_hugging_face_export_decodes_as_transformers_generate(tmp_path, merged):
     pytest.importorskip("transformers")

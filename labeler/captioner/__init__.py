@@ -20,7 +20,20 @@ from labeler.captioner.server import CaptionerError, ServerCaptioner, ServerOpti
 from schemas.captions import CaptionConfig, CaptionCounts, clean_caption
 from schemas.text_tower import ClipTextTower
 
-__all__ = ["CaptionCache", "Captioner", "CaptionerError", "SegmentCaptions", "ServerOptions", "is_server"]
+__all__ = [
+    "ENCODE_CHUNK",
+    "CaptionCache",
+    "Captioner",
+    "CaptionerError",
+    "SegmentCaptions",
+    "ServerOptions",
+    "is_server",
+]
+
+
+# segments whose prompt images are prepared (in a thread) and encoded together: small, so that the
+# preparation not overlapped with a model call is one chunk's; the decoder still batches `batch` segments
+ENCODE_CHUNK = 2
 
 
 def is_server(spec: str) -> bool:
@@ -77,9 +90,11 @@ class Captioner:
         providers: str = "cpu",
         threads: int = 0,
         batch: int = 16,
+        encode_chunk: int = ENCODE_CHUNK,
     ):
         self.config = config
         self.batch = batch
+        self.encode_chunk = encode_chunk
         self.backend: OnnxCaptioner | ServerCaptioner
         if is_server(spec):
             self.backend = ServerCaptioner(spec, server or ServerOptions(), config.prompt)
@@ -105,26 +120,32 @@ class Captioner:
         self, image: np.ndarray, semantics: np.ndarray, boxes: np.ndarray, cache: CaptionCache | None = None
     ) -> FrameCaptions:
         """Captions of a frame's segments: image [H,W,3] uint8, semantics [H,W] int32, boxes [S,4]. An
-        ONNX captioner gets `batch` segments per call, the next batch's prompt images prepared in a
-        thread meanwhile; `model_s` counts the time inside onnxruntime (or waiting for the server)."""
+        ONNX captioner decodes `batch` segments per call; their prompt images and pixel values are
+        prepared in a thread, `encode_chunk` segments at a time, each chunk encoded as it is ready, so
+        only the first chunk's preparation is not overlapped with a model call. `model_s` counts the time
+        inside onnxruntime (or waiting for the server)."""
         out = FrameCaptions([])
         raw: list[str] = []
         n = len(boxes)
         if isinstance(self.backend, OnnxCaptioner):
             backend = self.backend
 
-            def prepare(lo: int) -> list[np.ndarray]:
-                chosen = range(lo, min(n, lo + self.batch))
-                return prompt_images(image, semantics, boxes, self.config, self.side, chosen)
+            def prepare(chunk: range) -> np.ndarray:
+                return backend.pixels(prompt_images(image, semantics, boxes, self.config, self.side, chunk))
 
+            batches = [range(lo, min(n, lo + self.batch)) for lo in range(0, n, self.batch)]
             before = backend.model_s
-            with ThreadPoolExecutor(max_workers=1) as pool:
-                pending = pool.submit(prepare, 0)
-                for lo in range(0, n, self.batch):
-                    images = pending.result()
-                    if lo + self.batch < n:
-                        pending = pool.submit(prepare, lo + self.batch)
-                    raw += backend.caption(images, self.config.max_tokens)
+            with ThreadPoolExecutor(max_workers=1) as pool:  # one worker: chunks are prepared in order
+                pending = [
+                    [
+                        pool.submit(prepare, b[i : i + self.encode_chunk])
+                        for i in range(0, len(b), self.encode_chunk)
+                    ]
+                    for b in batches
+                ]
+                for chunks in pending:
+                    hidden = np.concatenate([backend.encode(chunk.result()) for chunk in chunks])
+                    raw += backend.decode(hidden, self.config.max_tokens)
             out.model_s = backend.model_s - before
         else:
             images = prompt_images(image, semantics, boxes, self.config, self.side)

@@ -214,12 +214,21 @@ class OnnxCaptioner:
 
     def caption(self, images: list[np.ndarray], max_tokens: int) -> list[str]:
         """[n] uint8 RGB prompt images -> n raw captions (greedy decoding, one batch)."""
-        if not images:
-            return []
-        pixels = self.preprocess(images).astype(self.pixel_dtype)
+        return self.decode(self.encode(self.pixels(images)), max_tokens) if images else []
+
+    def pixels(self, images: list[np.ndarray]) -> np.ndarray:
+        """[n] uint8 RGB prompt images -> the encoder's pixel_values [n,3,height,width] (its dtype)."""
+        return self.preprocess(images).astype(self.pixel_dtype, copy=False)
+
+    def encode(self, pixels: np.ndarray) -> np.ndarray:
+        """pixel_values [n,3,height,width] -> the encoder's last_hidden_state [n,N,D]."""
         t = time.perf_counter()
         (hidden,) = self.encoder.run(["last_hidden_state"], {"pixel_values": pixels})
         self.model_s += time.perf_counter() - t
+        return hidden
+
+    def decode(self, hidden: np.ndarray, max_tokens: int) -> list[str]:
+        """Encoder states [n,N,D] -> n raw captions (greedy decoding, one batch)."""
         return self.tokenizer.decode_batch(self.generate(hidden, max_tokens), skip_special_tokens=True)
 
     def generate(self, hidden: np.ndarray, max_tokens: int) -> list[list[int]]:
