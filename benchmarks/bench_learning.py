@@ -180,6 +180,21 @@ def finetune_metrics(model: LiftGS, clip: ClipTextTower, store: Store, scans: li
     }
 
 
+def stub_bundles(work: Path) -> dict[str, Path]:
+    """The work folder's stub bundles {name: folder}: built once (in a folder of their own, then renamed
+    into place) and reused after, so benchmarks sharing a --keep folder never rewrite files another is
+    reading, and kept rooms are queried with the bundles that labeled them."""
+    final = work / "bundles"
+    if not final.exists():
+        part = Path(tempfile.mkdtemp(dir=work, prefix="bundles."))
+        build_stubs(part)
+        try:
+            part.rename(final)
+        except OSError:  # another benchmark put its own there first
+            shutil.rmtree(part)
+    return {folder.name: folder for folder in final.iterdir() if folder.is_dir()}
+
+
 def train_to_plateau(
     stores: list[Store],
     run: Path,
@@ -369,7 +384,7 @@ def main() -> None:
     with contextlib.nullcontext(args.keep) if args.keep else tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
         work.mkdir(parents=True, exist_ok=True)
-        bundles = build_stubs(work / "bundles")
+        bundles = stub_bundles(work)
         sam, clip = SamBundle(bundles["sam-batched"]), ClipImageTower(bundles["clip"])
         text = ClipTextTower(bundles["clip"])
         captions = None

@@ -97,6 +97,16 @@ def test_a_step_budget_stops_on_the_full_schedule(bench, labeled_store, tmp_path
         bench.train_to_plateau([labeled_store], run, CONFIG, weight_sum, 2, 5)
 
 
+def test_stub_bundles_are_built_once_per_work_folder(bench, tmp_path: Path):
+    """A kept work folder's bundles are never rewritten by a later (or a concurrent) start."""
+    first = bench.stub_bundles(tmp_path)
+    assert set(first) == {"sam", "sam-batched", "clip", "captioner"}
+    files = {f: f.stat().st_mtime_ns for f in (tmp_path / "bundles").rglob("*") if f.is_file()}
+    assert bench.stub_bundles(tmp_path) == first
+    assert {f: f.stat().st_mtime_ns for f in files} == files
+    assert [p.name for p in tmp_path.iterdir()] == ["bundles"]  # no half-built folder left beside it
+
+
 def test_name_answers_reads_each_category_names_own_slot(bench):
     """The text slot of category CLASSES[k] is row m - len(CLASSES) + k; its answer is p(own name) under
     the softmax over names + no-match, split by whether the room has the category."""
