@@ -369,6 +369,11 @@ def main() -> None:
         default=LossWeights().text_no_match,
         help="Fine-tuning's no-match weight of absent category names' slots (losses.text_no_match).",
     )
+    parser.add_argument(
+        "--finetune-match-learnable",
+        action="store_true",
+        help="Fine-tuning also matches targets among the learnable queries (finetune.match_learnable).",
+    )
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "learning.json")
     parser.add_argument(
         "--keep",
@@ -416,7 +421,7 @@ def main() -> None:
         variant = f"-absent{args.absent_queries}" if args.absent_queries else ""
         tune_variant = (
             "" if args.text_no_match == LossWeights().text_no_match else f"-tnm{args.text_no_match}"
-        )
+        ) + ("-ml" if args.finetune_match_learnable else "")
         zero_rows, tune_rows, pretrained = [], [], {}
         seeds = range(args.first_seed, args.first_seed + args.seeds)
         for seed in seeds:
@@ -477,6 +482,7 @@ def main() -> None:
                         init=str(pretrained[seed]) if init == "pretrained" else None,
                         data_ratio=ratio,
                         min_points=20,
+                        match_learnable=args.finetune_match_learnable,
                     )
                     config = replace(
                         base,
@@ -508,6 +514,7 @@ def main() -> None:
                             "ratio": ratio,
                             "init": init,
                             "text_no_match": args.text_no_match,
+                            "match_learnable": args.finetune_match_learnable,
                             "best_step": max(history, key=lambda h: h[1])[0],
                             **metrics,
                         }

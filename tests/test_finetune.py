@@ -126,6 +126,40 @@ def test_point_loss_matches_the_terms_on_a_known_assignment():
     assert float(terms["total"]) < 1.0
 
 
+@pytest.mark.parametrize("match_learnable", [False, True])
+def test_point_loss_trains_the_learnable_queries_masks_only_when_asked(match_learnable):
+    """Two targets of distinct names go to their names' text-seeded slots; with match_learnable they
+    are also Hungarian-matched among the learnable queries (pretraining's objective): learnable query 1
+    is target 0 and query 0 is target 1, so the mask BCE is the mean of both matchings' and those two
+    queries' masks get its gradient. Without it the learnable masks get none."""
+    n, learnable = 40, 3
+    targets = torch.zeros(2, n, dtype=torch.bool)
+    targets[0, :15], targets[1, 25:] = True, True
+    init = torch.randn(learnable + 2, n)
+    init[1], init[0] = torch.where(targets[0], 5.0, -5.0), torch.where(targets[1], 5.0, -5.0)
+    masks = init.clone().requires_grad_(True)
+    corr = torch.full((learnable + 2, 3), -3.0)
+    corr[1, 0] = corr[0, 1] = corr[2, 2] = 3.0  # query 2: no match
+    g = Gaussians(
+        *(torch.zeros(n, k) for k in (3, 4, 3)), torch.zeros(n), torch.zeros(n, 3), torch.zeros(n, 2)
+    )
+    out = SampleOutput(g, [Prediction(masks, corr, text_slots=2)])
+    weights = LossWeights(pixels=n)
+    terms = point_loss(out, targets, torch.tensor([0, 1]), weights, match_learnable=match_learnable)
+    (terms["mask_bce"] + terms["dice"]).backward()
+    text_bce = float(mask_bce(init[learnable:], targets.float()))
+    learnable_bce = float(mask_bce(init[[1, 0]], targets.float()))
+    grad = masks.grad.abs().sum(1)
+    if match_learnable:
+        expected = 15 * (text_bce + learnable_bce) / 2
+        assert float(terms["mask_bce"]) == pytest.approx(expected, rel=1e-5)
+        assert grad[0] > 0 and grad[1] > 0 and grad[2] == 0
+    else:
+        assert float(terms["mask_bce"]) == pytest.approx(15 * text_bce, rel=1e-5)
+        assert float(grad[:learnable].sum()) == 0.0
+    assert float(grad[learnable:].min()) > 0
+
+
 def test_init_weights_loads_the_pretrained_model(trained_run):
     state = torch.load(trained_run / "checkpoint.pt", weights_only=True)
     model = build_model("small", state["text_dim"])

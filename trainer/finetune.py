@@ -27,9 +27,11 @@ def point_loss(
     target_tokens: torch.Tensor,
     weights: LossWeights,
     generator: torch.Generator | None = None,
+    match_learnable: bool = False,
 ) -> dict[str, torch.Tensor]:
     """3D mask BCE + dice + soft-token CE on the Gaussian centres, every decoder layer (deep supervision).
-    targets [S,N] bool over the sample's points; target_tokens [S] int64."""
+    targets [S,N] bool over the sample's points; target_tokens [S] int64. `match_learnable`: see
+    objective.matched_terms (FinetuneConfig.match_learnable)."""
     out = out.float()
     n = out.predictions[0].masks.shape[1]
     pts = torch.randperm(n, generator=generator)[: weights.pixels].to(targets.device)
@@ -43,6 +45,7 @@ def point_loss(
             target_tokens,
             weights,
             pred.text_slots,
+            match_learnable=match_learnable,
             text_no_match=weights.text_no_match,
         )
         bce_sum, dice_sum, token_sum = bce_sum + bce, dice_sum + dice, token_sum + token
@@ -68,6 +71,7 @@ class FinetuneTask:
         self.samples = LabeledDataset(stores, config, seed, augment)  # texts embedded once, here
         self.text_dim = self.samples.text_dim
         self.init = Path(config.init) if config.init else None
+        self.match_learnable = config.match_learnable
 
     def dataset(self, rank: int, world: int, start: tuple[int, int]) -> LabeledDataset:
         return self.samples.split(rank, world, start)  # type: ignore[return-value]
@@ -83,7 +87,9 @@ class FinetuneTask:
         weights: LossWeights,
         generator: torch.Generator,
     ) -> dict[str, torch.Tensor]:
-        return point_loss(out, batch.targets[index], batch.target_tokens[index], weights, generator)
+        return point_loss(
+            out, batch.targets[index], batch.target_tokens[index], weights, generator, self.match_learnable
+        )
 
     def preview(self, outs: list[SampleOutput], batch: LabeledBatch) -> np.ndarray | None:
         return None

@@ -47,6 +47,9 @@ class FinetuneConfig:
     max_targets: int = 8
     min_points: int = 20  # an instance's points in the chunk to be a target
     all_categories: bool = True  # instseg queries every category name, not only the chunk's
+    # targets also Hungarian-matched among the learnable queries (as in pretraining), not only given to
+    # their names' text-seeded slots; off: the learnable queries are only pushed to no-match then
+    match_learnable: bool = False
 
 
 @dataclass
