@@ -24,8 +24,10 @@ with --keep, a stopped benchmark started again goes on where it stopped (see tra
 (paper Sec. 4.6): the training rooms are labeled with the stub captioner as well; run it with the same
 seeds and steps as a default run to compare the two. `--absent-queries N` (pretraining) and
 `--text-no-match W` (fine-tuning) are the variants measured for absent category names; their runs are
-kept beside the default's. The fine-tuning rows also report how the category names' text slots answer:
-mean p(own name) for the names a held-out room has and for those it lacks.
+kept beside the default's, as are `--finetune-match-learnable`'s; `--pretrain-stop-step N` is a step
+budget (the same on every machine) instead of --pretrain-minutes. The fine-tuning rows also report the
+mAP of the learnable queries' and of the text slots' predictions alone, and how the category names' text
+slots answer: mean p(own name) for the names a held-out room has and for those it lacks.
 
 The defaults take several hours on 2 cores (the script prints its time); smaller settings measure less.
 The stub CLIP knows colour and category words only, not relations, so grounding of "closest to"
@@ -149,24 +151,41 @@ def name_answers(prediction: Prediction, present: set[int]) -> tuple[list[float]
 
 
 def finetune_metrics(model: LiftGS, clip: ClipTextTower, store: Store, scans: list[Path]) -> dict:
-    """Instance mAP / AP50 over the category names, Acc@0.25 / 0.5 of the rooms' referring expressions,
-    and how the category names' text slots answer (mean p of their own name, present / absent names)."""
+    """Instance mAP / AP50 over the category names (and the mAP of the learnable queries' and of the text
+    slots' predictions alone), Acc@0.25 / 0.5 of the rooms' referring expressions, and how the category
+    names' text slots answer (mean p of their own name, present / absent names)."""
     names = dict(CATEGORIES)
     text = embed_queries(clip, [names[c] for c in CLASSES])
     per_scene, results, present_p, absent_p = [], [], [], []
+    by_family: tuple[list, list] = ([], [])  # the learnable queries' predictions alone, the text slots'
     for scan in scans:
         cloud = store.scene(scan.name).chunk(0)
         prediction = run_model(model, cloud.xyz, cloud.rgb, text).predictions[-1]
         here = set(np.unique(cloud.gt_label[cloud.gt_instance > 0]).tolist())
         answers = name_answers(prediction, here)
         present_p, absent_p = present_p + answers[0], absent_p + answers[1]
-        predictions = instance_predictions(prediction, CLASSES, xyz=cloud.xyz)
-        per_scene.append((cloud.gt_instance, cloud.gt_label, predictions))
+        split = len(prediction.masks) - prediction.text_slots  # rows are scored one by one: no work twice
+        families = [
+            instance_predictions(
+                replace(
+                    prediction, masks=prediction.masks[rows], correspondence=prediction.correspondence[rows]
+                ),
+                CLASSES,
+                xyz=cloud.xyz,
+            )
+            for rows in (slice(0, split), slice(split, None))
+        ]
+        for kept, predictions in zip(by_family, families, strict=True):
+            kept.append((cloud.gt_instance, cloud.gt_label, predictions))
+        per_scene.append((cloud.gt_instance, cloud.gt_label, families[0] + families[1]))
         rows = json.loads((scan / REFER_FILE).read_text())
         expressions = [Expression(r["scene_id"], r["object_id"], r["description"]) for r in rows]
         present = set(np.unique(cloud.gt_instance).tolist())
         results += ground_expressions(model, clip, cloud, [e for e in expressions if e.object_id in present])
-    inst = summarize(average_precision(per_scene, CLASSES), [names[c] for c in CLASSES])
+    inst, learnable, text_slots = (
+        summarize(average_precision(scenes, CLASSES), [names[c] for c in CLASSES])
+        for scenes in (per_scene, *by_family)
+    )
     acc = grounding_accuracy(results)["overall"]
     mean = {
         k: float(np.mean(v)) if v else None for k, v in (("present_p", present_p), ("absent_p", absent_p))
@@ -176,6 +195,8 @@ def finetune_metrics(model: LiftGS, clip: ClipTextTower, store: Store, scans: li
         "AP50": inst["AP50"],
         "Acc@0.25": acc["Acc@0.25"],
         "Acc@0.5": acc["Acc@0.5"],
+        "mAP_learnable": learnable["mAP"],
+        "mAP_text_slots": text_slots["mAP"],
         **mean,
     }
 
