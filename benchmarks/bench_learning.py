@@ -24,7 +24,9 @@ with --keep, a stopped benchmark started again goes on where it stopped (see tra
 (paper Sec. 4.6): the training rooms are labeled with the stub captioner as well; run it with the same
 seeds and steps as a default run to compare the two. `--absent-queries N` (pretraining) and
 `--text-no-match W` (fine-tuning) are the variants measured for absent category names; their runs are
-kept beside the default's, as are `--finetune-match-learnable`'s; `--pretrain-stop-step N` is a step
+kept beside the default's, as are `--finetune-match-learnable`'s and `--finetune-lr`'s (a fine-tuning
+peak learning rate other than pretraining's 1e-3); `--inits pretrained` runs one start of each cell
+only; `--pretrain-stop-step N` is a step
 budget (the same on every machine) instead of --pretrain-minutes. The fine-tuning rows also report the
 mAP of the learnable queries' and of the text slots' predictions alone, and how the category names' text
 slots answer: mean p(own name) for the names a held-out room has and for those it lacks.
@@ -83,6 +85,7 @@ from trainer.train import train  # noqa: E402
 RATIOS = (0.1, 0.2, 0.5, 1.0)
 CLASSES = [c for c, n in CATEGORIES.items() if n not in ROOM_SURFACES]
 SPLIT_SEEDS = {"train": 0, "val": 500, "heldout": 100}  # room generator seeds start here per split
+PRETRAIN_LR = FINETUNE_LR = 1e-3  # CPU-sized (trainer/configs/cpu.json); fine-tuning's: --finetune-lr
 
 
 def build_split(
@@ -281,6 +284,16 @@ def train_to_plateau(
     return run / "best.pt", history
 
 
+def finetune_run_name(args: argparse.Namespace, seed: int, ratio: float, init: str, variant: str) -> str:
+    """The kept folder of one fine-tuning run: seed, ratio and start, then the pretraining variant (for
+    pretrained starts) and each fine-tuning setting that differs from its default, so that runs of other
+    settings sit beside the default's and the default's names stay those of the runs kept before."""
+    tune = "" if args.text_no_match == LossWeights().text_no_match else f"-tnm{args.text_no_match}"
+    tune += "-ml" if args.finetune_match_learnable else ""
+    tune += "" if args.finetune_lr == FINETUNE_LR else f"-lr{args.finetune_lr:g}"
+    return f"ft-{seed}-{ratio}-{init}{variant if init == 'pretrained' else ''}{tune}"
+
+
 def write_json(path: Path, value: object) -> None:
     """path holds value as JSON, whole or not at all (written beside it, then renamed over it)."""
     part = path.with_name(path.name + ".part")
@@ -395,6 +408,15 @@ def main() -> None:
         action="store_true",
         help="Fine-tuning also matches targets among the learnable queries (finetune.match_learnable).",
     )
+    parser.add_argument(
+        "--finetune-lr",
+        type=float,
+        default=FINETUNE_LR,
+        help="Fine-tuning's peak learning rate (pretraining's 1e-3 by default), same warmup and decay.",
+    )
+    parser.add_argument(
+        "--inits", default="scratch,pretrained", help="Fine-tuning starts run in each cell (comma list)."
+    )
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "learning.json")
     parser.add_argument(
         "--keep",
@@ -406,6 +428,9 @@ def main() -> None:
     )
     args = parser.parse_args()
     ratios = [float(r) for r in args.ratios.split(",") if r]
+    inits = [i for i in args.inits.split(",") if i]
+    if set(inits) - {"scratch", "pretrained"}:
+        parser.error(f"--inits takes scratch and/or pretrained, got {args.inits!r}")
     start = time.perf_counter()
     with contextlib.nullcontext(args.keep) if args.keep else tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
@@ -432,7 +457,7 @@ def main() -> None:
             checkpoint_every=args.max_steps,
             preview_every=0,
             warmup=20,
-            lr=1e-3,
+            lr=PRETRAIN_LR,
             text_queries=args.text_queries,
             data=DataConfig(
                 width=64, height=48, query_source=args.query_source, absent_queries=args.absent_queries
@@ -440,9 +465,6 @@ def main() -> None:
         )
         # runs of a pretraining variant are kept beside the default's; fine-tuning from scratch is shared
         variant = f"-absent{args.absent_queries}" if args.absent_queries else ""
-        tune_variant = (
-            "" if args.text_no_match == LossWeights().text_no_match else f"-tnm{args.text_no_match}"
-        ) + ("-ml" if args.finetune_match_learnable else "")
         zero_rows, tune_rows, pretrained = [], [], {}
         seeds = range(args.first_seed, args.first_seed + args.seeds)
         for seed in seeds:
@@ -497,7 +519,7 @@ def main() -> None:
             write_results(args, zero_rows, tune_rows, time.perf_counter() - start)
         for seed in seeds:
             for ratio in ratios:
-                for init in ("scratch", "pretrained"):
+                for init in inits:
                     tune = FinetuneConfig(
                         clip=str(bundles["clip"]),
                         init=str(pretrained[seed]) if init == "pretrained" else None,
@@ -507,6 +529,7 @@ def main() -> None:
                     )
                     config = replace(
                         base,
+                        lr=args.finetune_lr,
                         steps=args.finetune_max_steps,
                         checkpoint_every=args.finetune_max_steps,
                         seed=seed,
@@ -521,8 +544,7 @@ def main() -> None:
 
                     best, history = train_to_plateau(
                         [train_store],
-                        work
-                        / f"ft-{seed}-{ratio}-{init}{variant if init == 'pretrained' else ''}{tune_variant}",
+                        work / finetune_run_name(args, seed, ratio, init, variant),
                         config,
                         score,
                         args.finetune_eval_every or args.eval_every,
@@ -536,6 +558,7 @@ def main() -> None:
                             "init": init,
                             "text_no_match": args.text_no_match,
                             "match_learnable": args.finetune_match_learnable,
+                            "lr": args.finetune_lr,
                             "best_step": max(history, key=lambda h: h[1])[0],
                             **metrics,
                         }

@@ -4,6 +4,7 @@ refused. Its runs take an hour each on 2 cores, so a stop must not throw one awa
 
 from __future__ import annotations
 
+import argparse
 import importlib.util
 import json
 from pathlib import Path
@@ -121,3 +122,13 @@ def test_name_answers_reads_each_category_names_own_slot(bench):
     assert have == pytest.approx([own[0], own[2]])
     assert lack == pytest.approx([p for i, p in enumerate(own) if i not in (0, 2)])
     assert bench.name_answers(Prediction(torch.zeros(3, 5), corr[:3]), present) == ([], [])
+
+
+def test_finetune_runs_of_other_settings_are_kept_beside_the_defaults(bench):
+    """Default settings keep the names of the runs kept before; every setting that differs names its run."""
+    args = argparse.Namespace(text_no_match=0.1, finetune_match_learnable=False, finetune_lr=1e-3)
+    assert bench.finetune_run_name(args, 2, 0.2, "scratch", "-absent4") == "ft-2-0.2-scratch"
+    assert bench.finetune_run_name(args, 2, 0.2, "pretrained", "-absent4") == "ft-2-0.2-pretrained-absent4"
+    other = argparse.Namespace(text_no_match=1.0, finetune_match_learnable=True, finetune_lr=3e-4)
+    name = bench.finetune_run_name(other, 0, 1.0, "pretrained", "")
+    assert name == "ft-0-1.0-pretrained-tnm1.0-ml-lr0.0003"
