@@ -53,6 +53,7 @@ RANGES: dict[str, tuple[float | None, float | None]] = {
     "caption.box_px": (1, None),
     "caption.max_tokens": (1, None),
     "caption.max_chars": (1, None),
+    "caption.beams": (1, None),
 }
 
 

@@ -41,8 +41,11 @@ class CaptionConfig:
     side: the prompt image's side in pixels for a server (an ONNX bundle uses its preprocessor's size);
     highlight_alpha / highlight_rgb: the segment's pixels are blended toward this colour by this much;
     box_rgb / box_px: the box drawn around the segment (line width at the prompt image's size);
-    max_tokens: the decoding cap (ONNX) or `max_tokens` of the request (server); max_chars: longer
-    captions are cut at a word boundary and counted; prompt: the instruction sent to a server."""
+    max_tokens: the decoding cap (ONNX) or `max_tokens` of the request (server); beams: an ONNX
+    captioner's beam width (1: greedy decoding; a server decodes as it is configured), length_penalty:
+    finished beams are ranked by sum of log-probabilities / generated tokens ** length_penalty, as
+    transformers' `generate` does; max_chars: longer captions are cut at a word boundary and counted;
+    prompt: the instruction sent to a server."""
 
     context: float = 0.5
     side: int = 448
@@ -51,6 +54,8 @@ class CaptionConfig:
     box_rgb: tuple[int, int, int] = (255, 0, 0)
     box_px: int = 3
     max_tokens: int = 20
+    beams: int = 1
+    length_penalty: float = 1.0
     max_chars: int = 120
     prompt: str = PAPER_PROMPT
 

@@ -122,6 +122,60 @@ def test_real_hugging_face_export_decodes_as_transformers_generate(tmp_path, mer
     assert all(isinstance(t, str) for t in texts) and any(t.startswith("w") for t in texts)
 
 
+@pytest.mark.parametrize(
+    ("merged", "beams", "length_penalty"),
+    [(False, 3, 1.0), (True, 3, 1.0), (False, 3, 0.0), (False, 3, 2.0), (False, 5, 1.0)],
+    ids=["pair-3", "merged-3", "pair-3-no-penalty", "pair-3-long", "pair-5"],
+)
+def test_beam_search_decodes_as_transformers_beam_search(tmp_path, merged, beams, length_penalty):
+    """Beam search over the export (with its cache) gives transformers' `generate(num_beams=...)` tokens
+    for every segment of the batch, with and without a length penalty; the model's end token is made
+    likely, so hypotheses end at different lengths and the ranking of finished beams is exercised."""
+    pytest.importorskip("transformers")
+    import torch
+    from hf_captioner import export_tiny_captioner, tiny_model
+
+    model = tiny_model(seed=1)
+    with torch.no_grad():
+        model.decoder.transformer.wte.weight[2] *= 3.0  # the end token (tied output row): often chosen
+    captioner = OnnxCaptioner(export_tiny_captioner(tmp_path / "tiny", model, merged=merged))
+    rng = np.random.default_rng(1)
+    images = [rng.integers(0, 256, (32, 32, 3), dtype=np.uint8) for _ in range(6)]
+    pixels = captioner.preprocess(images)
+    (hidden,) = captioner.encoder.run(["last_hidden_state"], {"pixel_values": pixels})
+    ours = captioner.beam_search(hidden, max_tokens=10, beams=beams, length_penalty=length_penalty)
+    with torch.no_grad():
+        ref = model.generate(
+            pixel_values=torch.from_numpy(pixels),
+            max_new_tokens=10,
+            do_sample=False,
+            num_beams=beams,
+            length_penalty=length_penalty,
+        )
+    expected = [row[1:][: next((i for i, t in enumerate(row[1:]) if t == 2), 10)] for row in ref.tolist()]
+    assert ours == expected
+    assert any(len(r) < 10 for r in ours)  # some hypotheses end before the cap
+    assert ours != captioner.generate(hidden, max_tokens=10)  # the search changes captions here
+    assert captioner.decode(hidden, 10, beams=1) == captioner.decode(hidden, 10)
+
+
+def test_beam_search_is_a_label_setting_named_in_the_provenance(stub_bundle):
+    """`--set caption.beams=3` reaches the decoder; the provenance says how captions were decoded; a width
+    below 1 is refused with the setting's name."""
+    from labeler.config import load_label_config
+
+    config = load_label_config(overrides=["caption.beams=3", "caption.length_penalty=0.5"]).caption
+    assert (config.beams, config.length_penalty) == (3, 0.5)
+    image, semantics, boxes, colours = frame_with_objects()
+    captioner = Captioner(str(stub_bundle), config)
+    assert captioner.caption_frame(image, semantics, boxes).captions == [f"a {c} object" for c in colours]
+    settings = captioner.identity()["settings"]
+    assert (settings["decoding"], settings["beams"], settings["length_penalty"]) == ("beam search", 3, 0.5)
+    assert Captioner(str(stub_bundle), CaptionConfig()).identity()["settings"]["decoding"] == "greedy"
+    with pytest.raises(ValueError, match=r"caption\.beams must be >= 1"):
+        load_label_config(overrides=["caption.beams=0"])
+
+
 def test_bundle_missing_a_file_fails_before_any_frame(stub_bundle, tmp_path):
     for missing, needle in (
         ("tokenizer.json", "tokenizer.json"),

@@ -111,8 +111,9 @@ class Captioner:
         settings = self.config.to_dict()
         if isinstance(self.backend, OnnxCaptioner):
             settings.pop("prompt")  # an image-to-text export takes no instruction
-            settings["decoding"] = "greedy"
-        else:
+            settings["decoding"] = "greedy" if self.config.beams == 1 else "beam search"
+        else:  # a server decodes as it is configured
+            settings.pop("beams"), settings.pop("length_penalty")
             settings["server"] = {k: v for k, v in vars(self.backend.options).items() if k != "model"}
         return {**self.backend.identity(), "settings": settings}
 
@@ -145,7 +146,9 @@ class Captioner:
                 ]
                 for chunks in pending:
                     hidden = np.concatenate([backend.encode(chunk.result()) for chunk in chunks])
-                    raw += backend.decode(hidden, self.config.max_tokens)
+                    raw += backend.decode(
+                        hidden, self.config.max_tokens, self.config.beams, self.config.length_penalty
+                    )
             out.model_s = backend.model_s - before
         else:
             images = prompt_images(image, semantics, boxes, self.config, self.side)

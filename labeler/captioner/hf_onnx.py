@@ -1,7 +1,8 @@
 """An image-to-text ONNX export in Hugging Face's layout (schemas.captions: optimum's encoder +
 decoder (+ decoder_with_past or merged) files, config.json, generation_config.json,
-preprocessor_config.json, tokenizer.json), run with onnxruntime: greedy decoding batched over a frame's
-segments, with the export's key/value cache when it has one, stopping at EOS or the token cap."""
+preprocessor_config.json, tokenizer.json), run with onnxruntime: greedy decoding or beam search batched
+over a frame's segments, with the export's key/value cache when it has one, stopping at EOS or the token
+cap."""
 
 from __future__ import annotations
 
@@ -227,9 +228,41 @@ class OnnxCaptioner:
         self.model_s += time.perf_counter() - t
         return hidden
 
-    def decode(self, hidden: np.ndarray, max_tokens: int) -> list[str]:
-        """Encoder states [n,N,D] -> n raw captions (greedy decoding, one batch)."""
-        return self.tokenizer.decode_batch(self.generate(hidden, max_tokens), skip_special_tokens=True)
+    def decode(
+        self, hidden: np.ndarray, max_tokens: int, beams: int = 1, length_penalty: float = 1.0
+    ) -> list[str]:
+        """Encoder states [n,N,D] -> n raw captions (one batch; greedy with beams=1, else beam search)."""
+        tokens = (
+            self.generate(hidden, max_tokens)
+            if beams == 1
+            else self.beam_search(hidden, max_tokens, beams, length_penalty)
+        )
+        return self.tokenizer.decode_batch(tokens, skip_special_tokens=True)
+
+    def _step(
+        self, step: int, ids: np.ndarray, hidden: np.ndarray, cache: dict[str, np.ndarray]
+    ) -> np.ndarray:
+        """One decoder call: ids [b,t] int64 (the whole prefix; only its last token is fed when the export
+        has a cache), hidden [b,N,D]; updates `cache` in place, returns the last position's logits [b,V]
+        float32."""
+        use_cache = step > 0 and self.later is not None
+        session, inputs, names = self.later if use_cache else self.first  # type: ignore[misc]
+        feed = self._feed(inputs, ids, hidden, cache if use_cache else None)
+        t = time.perf_counter()
+        outs = dict(zip(names, session.run(names, feed), strict=True))
+        self.model_s += time.perf_counter() - t
+        for name, value in outs.items():
+            if not name.startswith(PRESENT_PREFIX):
+                continue
+            key = name[len(PRESENT_PREFIX) :]
+            if use_cache and ".encoder." in key and key in cache:
+                continue  # the cross-attention cache is the first step's (merged graphs return dummies)
+            cache[key] = value
+        return outs["logits"][:, -1].astype(np.float32)
+
+    def _strip(self, rows: list[list[int]]) -> list[list[int]]:
+        """Each row up to its first EOS token (excluded)."""
+        return [row[: next((i for i, t in enumerate(row) if t in self.eos), len(row))] for row in rows]
 
     def generate(self, hidden: np.ndarray, max_tokens: int) -> list[list[int]]:
         """Greedy token ids [n][<= max_tokens] (EOS and what follows dropped) for encoder states
@@ -239,30 +272,71 @@ class OnnxCaptioner:
         done = np.zeros(n, bool)
         cache: dict[str, np.ndarray] = {}
         for step in range(max_tokens):
-            use_cache = step > 0 and self.later is not None
-            session, inputs, names = self.later if use_cache else self.first  # type: ignore[misc]
-            feed = self._feed(inputs, ids, hidden, cache if use_cache else None)
-            t = time.perf_counter()
-            outs = dict(zip(names, session.run(names, feed), strict=True))
-            self.model_s += time.perf_counter() - t
-            token = outs["logits"][:, -1].astype(np.float32).argmax(-1)
+            token = self._step(step, ids, hidden, cache).argmax(-1)
             token = np.where(done, self.pad, token)
             ids = np.concatenate([ids, token[:, None]], axis=1)
-            for name, value in outs.items():
-                if not name.startswith(PRESENT_PREFIX):
-                    continue
-                key = name[len(PRESENT_PREFIX) :]
-                if use_cache and ".encoder." in key and key in cache:
-                    continue  # the cross-attention cache is the first step's (merged graphs return dummies)
-                cache[key] = value
             done |= np.isin(token, list(self.eos))
             if done.all():
                 break
-        rows = []
-        for row in ids[:, 1:].tolist():
-            cut = next((i for i, t in enumerate(row) if t in self.eos), len(row))
-            rows.append(row[:cut])
-        return rows
+        return self._strip(ids[:, 1:].tolist())
+
+    def beam_search(
+        self, hidden: np.ndarray, max_tokens: int, beams: int, length_penalty: float = 1.0
+    ) -> list[list[int]]:
+        """Beam-search token ids [n][<= max_tokens] (EOS dropped) for encoder states hidden [n,N,D]: the
+        n segments' `beams` hypotheses decoded as one batch of n*beams rows (the cache reordered as beams
+        are chosen). transformers' beam search with its defaults (early_stopping=False): each step keeps
+        the best 2*beams (more with several EOS ids) continuations per segment; those among the best
+        `beams` that end (EOS, or the token cap) join the segment's finished hypotheses, scored by sum of
+        log-probabilities / generated tokens ** length_penalty (the best `beams` kept); the best others
+        go on. A segment stops once it holds `beams` finished hypotheses and its best running beam,
+        scored at its current length, cannot beat the worst of them."""
+        n, width = len(hidden), beams
+        keep = max(2, 1 + len(self.eos)) * width
+        eos = np.array(sorted(self.eos))
+        hidden = np.repeat(hidden, width, axis=0)  # [n*beams,N,D]
+        seqs = np.full((n, width, 1), self.start, np.int64)
+        scores = np.full((n, width), -1e9, np.float32)
+        scores[:, 0] = 0.0  # the beams start identical: only one of them is expanded
+        finished: list[list[tuple[float, list[int]]]] = [[] for _ in range(n)]
+        open_ = np.ones(n, bool)  # whether a segment's finished hypotheses can still improve
+        cache: dict[str, np.ndarray] = {}
+        segment = np.arange(n)[:, None]
+        for step in range(max_tokens):
+            logits = self._step(step, seqs.reshape(n * width, -1), hidden, cache)  # [n*beams,V]
+            vocab = logits.shape[1]
+            logp = logits - logits.max(-1, keepdims=True)
+            logp -= np.log(np.exp(logp).sum(-1, keepdims=True))
+            total = (logp.reshape(n, width, vocab) + scores[:, :, None]).reshape(n, width * vocab)
+            top = np.argsort(-total, axis=1, kind="stable")[:, :keep]  # [n,keep] best first
+            top_scores = np.take_along_axis(total, top, axis=1)
+            beam, token = top // vocab, top % vocab
+            ends = np.isin(token, eos) | (step == max_tokens - 1)
+            generated = step + 1
+            for i in np.flatnonzero(open_):
+                for k in np.flatnonzero(ends[i, :width]):  # only the best `beams` can be final
+                    tokens = [*seqs[i, beam[i, k], 1:].tolist(), int(token[i, k])]
+                    finished[i].append((float(top_scores[i, k]) / generated**length_penalty, tokens))
+                finished[i] = sorted(finished[i], key=lambda f: -f[0])[:width]
+            running = np.where(ends, -1e9, top_scores)
+            order = np.argsort(-running, axis=1, kind="stable")[:, :width]
+            chosen = np.take_along_axis(beam, order, axis=1)  # [n,beams] the beam each row continues
+            seqs = np.concatenate(
+                [seqs[segment, chosen], np.take_along_axis(token, order, axis=1)[..., None]], axis=2
+            )
+            scores = np.take_along_axis(running, order, axis=1).astype(np.float32)
+            rows = (segment * width + chosen).reshape(-1)
+            for key, value in cache.items():
+                if ".encoder." not in key:  # cross-attention rows are the same for a segment's beams
+                    cache[key] = value[rows]
+            for i in np.flatnonzero(open_):
+                if len(finished[i]) == width and not scores[i, 0] / generated**length_penalty > min(
+                    f[0] for f in finished[i]
+                ):
+                    open_[i] = False
+            if not open_.any() or ends.all():
+                break
+        return self._strip([f[0][1] for f in finished])
 
     def _feed(
         self,
