@@ -1,5 +1,7 @@
 """Sparse-conv benchmark: forward + backward of the torch backend on 50k voxels x 32 channels, against
-spconv's CPU forward with one thread (the only spconv CPU path that works), in the same run.
+spconv's CPU forward with one thread (the only spconv CPU path that works), in the same run; and the
+voxel de-duplication the encoder and the strided maps run every step (one int64 key per site, then a 1-D
+unique) against torch.unique over rows, which it replaced.
 
     .venv/bin/python benchmarks/bench_sparse.py
 """
@@ -15,6 +17,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from trainer.sparse import SubMConv3d, collate
+from trainer.sparse.tensor import unique_coords
 
 
 def sites(n: int, c: int, seed: int = 0):
@@ -36,6 +39,20 @@ def best(f, repeats: int = 3) -> float:
     return out
 
 
+def dedup_rows() -> None:
+    """Voxel cells of 200k points of a 6 x 5 x 3 m room at 5 cm, two clouds of a batch."""
+    g = torch.Generator().manual_seed(1)
+    xyz = torch.rand(200_000, 3, generator=g) * torch.tensor([6.0, 5.0, 3.0])
+    batch = (torch.arange(len(xyz)) >= len(xyz) // 2).long()
+    cells = torch.cat([batch[:, None], torch.floor(xyz / 0.05).long()], 1)
+    t_rows = best(lambda: torch.unique(cells, dim=0, return_inverse=True))
+    t_keys = best(lambda: unique_coords(cells))
+    print(
+        f"  voxel de-duplication, 200k points: torch.unique(dim=0) {t_rows:.3f} s, keyed {t_keys:.4f} s: "
+        f"{t_rows / t_keys:.0f}x faster"
+    )
+
+
 def main() -> None:
     x = sites(50_000, 32)
     conv = SubMConv3d(32, 32, 3)
@@ -52,6 +69,7 @@ def main() -> None:
             conv(x)
 
     threads = torch.get_num_threads()
+    dedup_rows()
     t_ours = best(ours_fwd_bwd)
     torch.set_num_threads(1)
     t_ours_fwd_1 = best(ours_fwd)

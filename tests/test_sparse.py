@@ -212,3 +212,21 @@ def test_spconv_backend_runs_the_same_network_with_the_same_weights():
         )
     finally:
         torch.set_num_threads(before)
+
+
+def test_unique_coords_is_torch_unique_over_rows():
+    """The keyed unique gives torch.unique(dim=0)'s rows, order and inverse, negative coordinates and
+    several batches included (the encoder's voxelisation and the strided maps rely on its order)."""
+    from trainer.sparse.tensor import unique_coords
+
+    g = torch.Generator().manual_seed(0)
+    coords = torch.cat(
+        [torch.randint(0, 3, (5000, 1), generator=g), torch.randint(-40, 40, (5000, 3), generator=g)], 1
+    )
+    coords = torch.cat([coords, torch.tensor([[0, -32767, 32767, 0], [2, 32767, -32767, -1]])])
+    rows, inverse = unique_coords(coords)
+    ref_rows, ref_inverse = torch.unique(coords, dim=0, return_inverse=True)
+    assert torch.equal(rows, ref_rows) and torch.equal(inverse, ref_inverse)
+    assert len(rows) < len(coords)  # duplicates were merged
+    empty = unique_coords(torch.zeros(0, 4, dtype=torch.int64))
+    assert empty[0].shape == (0, 4) and empty[1].shape == (0,)

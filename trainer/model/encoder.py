@@ -9,6 +9,7 @@ import torch
 from torch import nn
 
 from trainer.sparse import BatchNormReLU, SparseConv3d, SparseInverseConv3d, SparseTensor, SubMConv3d
+from trainer.sparse.tensor import unique_coords
 
 
 @dataclass(frozen=True)
@@ -100,7 +101,7 @@ def voxelize_points(
     centres = centres / counts
     feats = torch.cat([rgb - 0.5, (xyz - centres[batch]).float()], dim=1)
     cells = torch.cat([batch[:, None], torch.floor(xyz / voxel).long()], dim=1).cpu()
-    sites, point_to_site = torch.unique(cells, dim=0, return_inverse=True)
+    sites, point_to_site = unique_coords(cells)
     pooled = torch.zeros(len(sites), feats.shape[1], dtype=feats.dtype, device=feats.device)
     pooled.index_add_(0, point_to_site.to(feats.device), feats)
     per_site = torch.bincount(point_to_site, minlength=len(sites)).clamp(min=1)[:, None].to(feats.device)

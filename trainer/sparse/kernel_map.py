@@ -12,7 +12,7 @@ import itertools
 
 import torch
 
-from trainer.sparse.tensor import CoordinateSet, neighbour_rows
+from trainer.sparse.tensor import CoordinateSet, neighbour_rows, unique_coords
 
 Pairs = list[tuple[torch.Tensor, torch.Tensor]]  # per offset: (input rows [P], output rows [P]) int64
 
@@ -56,7 +56,7 @@ def downsample_map(sites: CoordinateSet, device: torch.device | None = None) -> 
         fine = sites.coords
         coarse_xyz = torch.div(fine[:, 1:], 2, rounding_mode="floor")
         coarse_all = torch.cat([fine[:, :1], coarse_xyz], 1)
-        coarse = CoordinateSet(torch.unique(coarse_all, dim=0))
+        coarse = CoordinateSet(unique_coords(coarse_all)[0])
         out_rows = coarse.lookup(coarse_all)
         d = fine[:, 1:] - 2 * coarse_xyz  # {0,1}^3
         index = d[:, 0] * 4 + d[:, 1] * 2 + d[:, 2]

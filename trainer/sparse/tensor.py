@@ -30,6 +30,25 @@ def hash_coords(coords: torch.Tensor) -> torch.Tensor:
     )
 
 
+def unique_coords(coords: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """[N,4] int64 (batch, x, y, z), in hash_coords' range -> (the distinct rows [U,4] int64, sorted
+    lexicographically, and the row of each input among them [N] int64): torch.unique(coords, dim=0,
+    return_inverse=True), through one int64 key per row (the keys sort as the rows do), which is several
+    times faster on the CPU than unique over rows."""
+    keys, inverse = torch.unique(hash_coords(coords), return_inverse=True)
+    mask = (1 << _AXIS_BITS) - 1
+    rows = torch.stack(
+        [
+            keys >> (3 * _AXIS_BITS),
+            ((keys >> (2 * _AXIS_BITS)) & mask) - _AXIS_OFFSET,
+            ((keys >> _AXIS_BITS) & mask) - _AXIS_OFFSET,
+            (keys & mask) - _AXIS_OFFSET,
+        ],
+        dim=1,
+    )
+    return rows, inverse
+
+
 @dataclass
 class CoordinateSet:
     """One set of active sites: coords [N,4] int64, their sorted keys and the permutation that sorts them,
