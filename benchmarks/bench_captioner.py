@@ -1,6 +1,6 @@
 """Captioner benchmark (#16): captions/s and the share of time inside model calls for an ONNX captioner
-in Hugging Face's layout, batched over a frame's segments against one segment per call; and a chat
-server's throughput against its concurrency.
+in Hugging Face's layout, batched over a frame's segments against one segment per call (greedy, and
+beam search with 3 beams); and a chat server's throughput against its concurrency.
 
     .venv/bin/python benchmarks/bench_captioner.py [--frames 4] [--latency 0.1]
 
@@ -19,6 +19,7 @@ import argparse
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -83,22 +84,24 @@ def main() -> None:
         except ImportError:
             print("(transformers is not installed: the ViT+GPT-2 rows are left out)\n")
         print(
-            "| captioner | segments per decoder call | encoded (and prepared) per chunk | captions/s | "
-            "vs 1 per call | time in model calls |"
+            "| captioner | segments per decoder call | encoded (and prepared) per chunk | beams | "
+            "captions/s | vs 1 per call | time in model calls |"
         )
-        print("|---|---|---|---|---|---|")
+        print("|---|---|---|---|---|---|---|")
         config = CaptionConfig(max_tokens=12)
         for name, folder in bundles_to_time.items():
             base = None
-            # one chunk per batch: a frame's prompt images are all prepared before its first model call
-            for batch, chunk in ((1, 1), (16, 16), (16, ENCODE_CHUNK)):
-                captioner = Captioner(str(folder), config, batch=batch, encode_chunk=chunk)
+            # one chunk per batch: a frame's prompt images are all prepared before its first model call;
+            # the last row is beam search (caption.beams 3) at the default batching
+            for batch, chunk, beams in ((1, 1, 1), (16, 16, 1), (16, ENCODE_CHUNK, 1), (16, ENCODE_CHUNK, 3)):
+                settings = replace(config, beams=beams)
+                captioner = Captioner(str(folder), settings, batch=batch, encode_chunk=chunk)
                 run(captioner, frames[:1])  # warm-up
                 row = run(captioner, frames)
                 base = base or row["per_s"]
                 print(
-                    f"| {name} | {batch} | {chunk} | {row['per_s']:.1f} | {row['per_s'] / base:.2f}x | "
-                    f"{100 * row['model_share']:.0f}% |"
+                    f"| {name} | {batch} | {chunk} | {beams} | {row['per_s']:.1f} | "
+                    f"{row['per_s'] / base:.2f}x | {100 * row['model_share']:.0f}% |"
                 )
         print(f"\nserver with {args.latency * 1000:.0f} ms per request (stub answers):")
         print("| concurrency | captions/s | vs concurrency 1 |\n|---|---|---|")

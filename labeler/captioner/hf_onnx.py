@@ -305,11 +305,14 @@ class OnnxCaptioner:
         for step in range(max_tokens):
             logits = self._step(step, seqs.reshape(n * width, -1), hidden, cache)  # [n*beams,V]
             vocab = logits.shape[1]
+            keep = min(keep, width * vocab)
             logp = logits - logits.max(-1, keepdims=True)
             logp -= np.log(np.exp(logp).sum(-1, keepdims=True))
             total = (logp.reshape(n, width, vocab) + scores[:, :, None]).reshape(n, width * vocab)
-            top = np.argsort(-total, axis=1, kind="stable")[:, :keep]  # [n,keep] best first
+            top = np.argpartition(-total, keep - 1, axis=1)[:, :keep]  # the best `keep`, any order
             top_scores = np.take_along_axis(total, top, axis=1)
+            best_first = np.argsort(-top_scores, axis=1, kind="stable")
+            top, top_scores = (np.take_along_axis(a, best_first, axis=1) for a in (top, top_scores))
             beam, token = top // vocab, top % vocab
             ends = np.isin(token, eos) | (step == max_tokens - 1)
             generated = step + 1
