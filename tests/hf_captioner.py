@@ -144,10 +144,13 @@ def _export(model, onnx_dir: Path) -> None:
     )  # fmt: skip
     with torch.no_grad():
         hidden = model.encoder(pixel_values=x).last_hidden_state
+        # the first decoder is traced on a 3-token prefix: traced on one token, transformers' causal mask
+        # is skipped and the graph would be wrong for the longer prefixes an export without a cache gets
+        prefix = torch.ones(2, 3, dtype=torch.int64)
         ids = torch.ones(2, 1, dtype=torch.int64)
-        past = _Decoder(model).eval()(ids, hidden)[1:]
+        past = _Decoder(model).eval()(prefix, hidden)[1:]
     export_onnx(
-        _Decoder(model).eval(), (ids, hidden), onnx_dir / "decoder_model.onnx",
+        _Decoder(model).eval(), (prefix, hidden), onnx_dir / "decoder_model.onnx",
         input_names=["input_ids", "encoder_hidden_states"],
         output_names=["logits"] + ["present." + n for n in names],
         dynamic_axes={"input_ids": {0: "batch", 1: "sequence"}, "encoder_hidden_states": {0: "batch"},

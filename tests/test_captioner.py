@@ -94,16 +94,20 @@ def test_captions_keep_segment_order_at_any_batch_and_chunk(stub_bundle, batch, 
     assert captioner.caption_frame(image, semantics, boxes[:0]).captions == []
 
 
-@pytest.mark.parametrize("merged", [False, True], ids=["decoder-pair", "merged"])
+@pytest.mark.parametrize("merged", [False, True, None], ids=["decoder-pair", "merged", "no-cache"])
 def test_real_hugging_face_export_decodes_as_transformers_generate(tmp_path, merged):
+    """Greedy decoding of the export gives transformers' greedy `generate` (merged=None: an export of
+    decoder_model.onnx alone, no cache, every step fed the whole prefix)."""
     pytest.importorskip("transformers")
     import torch
     from hf_captioner import export_tiny_captioner, tiny_model
 
     model = tiny_model()
-    folder = export_tiny_captioner(tmp_path / "tiny", model, merged=merged)
+    folder = export_tiny_captioner(tmp_path / "tiny", model, merged=bool(merged))
+    if merged is None:
+        (folder / "decoder_with_past_model.onnx").unlink()
     captioner = OnnxCaptioner(folder)
-    assert captioner.merged == merged and (captioner.later is not None)
+    assert captioner.merged == bool(merged) and (captioner.later is None) == (merged is None)
     rng = np.random.default_rng(0)
     images = [rng.integers(0, 256, (32, 32, 3), dtype=np.uint8) for _ in range(3)]
     pixels = captioner.preprocess(images)
@@ -124,13 +128,14 @@ def test_real_hugging_face_export_decodes_as_transformers_generate(tmp_path, mer
 
 @pytest.mark.parametrize(
     ("merged", "beams", "length_penalty"),
-    [(False, 3, 1.0), (True, 3, 1.0), (False, 3, 0.0), (False, 3, 2.0), (False, 5, 1.0)],
-    ids=["pair-3", "merged-3", "pair-3-no-penalty", "pair-3-long", "pair-5"],
+    [(False, 3, 1.0), (True, 3, 1.0), (None, 3, 1.0), (False, 3, 0.0), (False, 3, 2.0), (False, 5, 1.0)],
+    ids=["pair-3", "merged-3", "no-cache-3", "pair-3-no-penalty", "pair-3-long", "pair-5"],
 )
 def test_beam_search_decodes_as_transformers_beam_search(tmp_path, merged, beams, length_penalty):
-    """Beam search over the export (with its cache) gives transformers' `generate(num_beams=...)` tokens
-    for every segment of the batch, with and without a length penalty; the model's end token is made
-    likely, so hypotheses end at different lengths and the ranking of finished beams is exercised."""
+    """Beam search over the export (with its cache; merged=None: decoder_model.onnx alone, every step
+    fed the whole prefix) gives transformers' `generate(num_beams=...)` tokens for every segment of the
+    batch, with and without a length penalty; the model's end token is made likely, so hypotheses end at
+    different lengths and the ranking of finished beams is exercised."""
     pytest.importorskip("transformers")
     import torch
     from hf_captioner import export_tiny_captioner, tiny_model
@@ -138,7 +143,11 @@ def test_beam_search_decodes_as_transformers_beam_search(tmp_path, merged, beams
     model = tiny_model(seed=1)
     with torch.no_grad():
         model.decoder.transformer.wte.weight[2] *= 3.0  # the end token (tied output row): often chosen
-    captioner = OnnxCaptioner(export_tiny_captioner(tmp_path / "tiny", model, merged=merged))
+    folder = export_tiny_captioner(tmp_path / "tiny", model, merged=bool(merged))
+    if merged is None:
+        (folder / "decoder_with_past_model.onnx").unlink()
+    captioner = OnnxCaptioner(folder)
+    assert (captioner.later is None) == (merged is None)
     rng = np.random.default_rng(1)
     images = [rng.integers(0, 256, (32, 32, 3), dtype=np.uint8) for _ in range(6)]
     pixels = captioner.preprocess(images)
