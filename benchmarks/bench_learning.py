@@ -26,8 +26,10 @@ seeds and steps as a default run to compare the two. `--absent-queries N` (pretr
 `--text-no-match W` (fine-tuning) are the variants measured for absent category names; their runs are
 kept beside the default's, as are `--finetune-match-learnable`'s and `--finetune-lr`'s (a fine-tuning
 peak learning rate other than pretraining's 1e-3); `--inits pretrained` runs one start of each cell
-only; `--pretrain-stop-step N` is a step
-budget (the same on every machine) instead of --pretrain-minutes. The fine-tuning rows also report the
+only (two benchmarks on one --keep folder can then run the two starts side by side);
+`--pretrain-stop-step N` is a step budget (the same on every machine) instead of --pretrain-minutes.
+`--heldout-rooms 16` on a kept folder scores every finished run on more rooms without training again.
+The fine-tuning rows also report the
 mAP of the learnable queries' and of the text slots' predictions alone, and how the category names' text
 slots answer: mean p(own name) for the names a held-out room has and for those it lacks.
 

@@ -33,8 +33,8 @@ def hash_coords(coords: torch.Tensor) -> torch.Tensor:
 def unique_coords(coords: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """[N,4] int64 (batch, x, y, z), in hash_coords' range -> (the distinct rows [U,4] int64, sorted
     lexicographically, and the row of each input among them [N] int64): torch.unique(coords, dim=0,
-    return_inverse=True), through one int64 key per row (the keys sort as the rows do), which is several
-    times faster on the CPU than unique over rows."""
+    return_inverse=True), through one int64 key per row (the keys sort as the rows do): a 1-D unique,
+    79x faster on the CPU than unique over rows at 200k points (benchmarks/bench_sparse.py)."""
     keys, inverse = torch.unique(hash_coords(coords), return_inverse=True)
     mask = (1 << _AXIS_BITS) - 1
     rows = torch.stack(
