@@ -29,9 +29,9 @@ peak learning rate other than pretraining's 1e-3); `--inits pretrained` runs one
 only (two benchmarks on one --keep folder can then run the two starts side by side);
 `--pretrain-stop-step N` is a step budget (the same on every machine) instead of --pretrain-minutes.
 `--heldout-rooms 16` on a kept folder scores every finished run on more rooms without training again.
-The fine-tuning rows also report the
-mAP of the learnable queries' and of the text slots' predictions alone, and how the category names' text
-slots answer: mean p(own name) for the names a held-out room has and for those it lacks.
+The fine-tuning rows also report the mAP of the learnable queries' and of the text slots' predictions
+alone, and how the category names' text slots answer: mean p(own name) for the names a held-out room has
+and for those it lacks.
 
 The defaults take several hours on 2 cores (the script prints its time); smaller settings measure less.
 The stub CLIP knows colour and category words only, not relations, so grounding of "closest to"

@@ -113,7 +113,7 @@ class Captioner:
             settings.pop("prompt")  # an image-to-text export takes no instruction
             settings["decoding"] = "greedy" if self.config.beams == 1 else "beam search"
         else:  # a server decodes as it is configured
-            settings.pop("beams"), settings.pop("length_penalty")
+            del settings["beams"], settings["length_penalty"]
             settings["server"] = {k: v for k, v in vars(self.backend.options).items() if k != "model"}
         return {**self.backend.identity(), "settings": settings}
 

@@ -243,7 +243,8 @@ class OnnxCaptioner:
         self, step: int, ids: np.ndarray, hidden: np.ndarray, cache: dict[str, np.ndarray]
     ) -> np.ndarray:
         """One decoder call: ids [b,t] int64 (the whole prefix; only its last token is fed when the export
-        has a cache), hidden [b,N,D]; updates `cache` in place, returns the last position's logits [b,V]
+        has a cache), hidden [b,N,D]; updates `cache` in place (left empty for an export without one, so
+        nothing is kept or reordered that no step reads), returns the last position's logits [b,V]
         float32."""
         use_cache = step > 0 and self.later is not None
         session, inputs, names = self.later if use_cache else self.first  # type: ignore[misc]
@@ -252,7 +253,7 @@ class OnnxCaptioner:
         outs = dict(zip(names, session.run(names, feed), strict=True))
         self.model_s += time.perf_counter() - t
         for name, value in outs.items():
-            if not name.startswith(PRESENT_PREFIX):
+            if self.later is None or not name.startswith(PRESENT_PREFIX):
                 continue
             key = name[len(PRESENT_PREFIX) :]
             if use_cache and ".encoder." in key and key in cache:
@@ -292,7 +293,6 @@ class OnnxCaptioner:
         go on. A segment stops once it holds `beams` finished hypotheses and its best running beam,
         scored at its current length, cannot beat the worst of them."""
         n, width = len(hidden), beams
-        keep = max(2, 1 + len(self.eos)) * width
         eos = np.array(sorted(self.eos))
         hidden = np.repeat(hidden, width, axis=0)  # [n*beams,N,D]
         seqs = np.full((n, width, 1), self.start, np.int64)
@@ -305,7 +305,7 @@ class OnnxCaptioner:
         for step in range(max_tokens):
             logits = self._step(step, seqs.reshape(n * width, -1), hidden, cache)  # [n*beams,V]
             vocab = logits.shape[1]
-            keep = min(keep, width * vocab)
+            keep = min(max(2, 1 + len(eos)) * width, width * vocab)
             logp = logits - logits.max(-1, keepdims=True)
             logp -= np.log(np.exp(logp).sum(-1, keepdims=True))
             total = (logp.reshape(n, width, vocab) + scores[:, :, None]).reshape(n, width * vocab)
@@ -316,8 +316,8 @@ class OnnxCaptioner:
             beam, token = top // vocab, top % vocab
             ends = np.isin(token, eos) | (step == max_tokens - 1)
             generated = step + 1
-            for i in np.flatnonzero(open_):
-                for k in np.flatnonzero(ends[i, :width]):  # only the best `beams` can be final
+            for i in np.flatnonzero(open_ & ends[:, :width].any(1)):  # only the best `beams` can be final
+                for k in np.flatnonzero(ends[i, :width]):
                     tokens = [*seqs[i, beam[i, k], 1:].tolist(), int(token[i, k])]
                     finished[i].append((float(top_scores[i, k]) / generated**length_penalty, tokens))
                 finished[i] = sorted(finished[i], key=lambda f: -f[0])[:width]
