@@ -54,15 +54,17 @@ def check_stubs_on_frame(
     text_tower: ClipTextTower,
     color: np.ndarray,
     instance: np.ndarray,
-    colors: dict[int, str],
+    names: dict[int, tuple[str, str]],
     min_pixels: int = 3000,
-) -> tuple[list[float], int, int]:
-    """(mask IoU per object, objects whose crop is nearest its colour word, objects checked).
+) -> tuple[list[float], int, int, int]:
+    """(mask IoU per object, objects whose crop is nearest its colour word, objects whose crop is nearest
+    its category word, objects checked).
 
-    color [H,W,3] uint8; instance [H,W] int32 at the same resolution."""
+    color [H,W,3] uint8; instance [H,W] int32 at the same resolution; names: instance id -> (colour,
+    category)."""
     ids = [int(i) for i in np.unique(instance) if i > 0 and (instance == i).sum() >= min_pixels]
     if not ids:
-        return [], 0, 0
+        return [], 0, 0, 0
     image = sam.encode(color)
     low, iou = sam.decode_points(image, np.array([interior_point(instance == i) for i in ids]))
     best = np.argmax(iou[:, 1:], axis=1) + 1
@@ -71,8 +73,6 @@ def check_stubs_on_frame(
         float((m & (instance == i)).sum() / (m | (instance == i)).sum())
         for m, i in zip(masks, ids, strict=True)
     ]
-    words = sorted(set(colors.values()))
-    text, _ = text_tower.encode_texts(words)
     crops = []
     for i in ids:
         ys, xs = np.nonzero(instance == i)
@@ -83,9 +83,14 @@ def check_stubs_on_frame(
         square = np.zeros((side, side, 3), np.uint8)
         square[: crop.shape[0], : crop.shape[1]] = crop
         crops.append(square)
-    nearest = (clip.encode_images(clip.preprocess(crops)) @ text.T).argmax(axis=1)
-    hits = sum(words[k] == colors[i] for k, i in zip(nearest, ids, strict=True))
-    return ious, hits, len(ids)
+    embeddings = clip.encode_images(clip.preprocess(crops))
+    hits = []
+    for part in (0, 1):  # colour words, then category words
+        words = sorted({n[part] for n in names.values()})
+        text, _ = text_tower.encode_texts(words)
+        nearest = (embeddings @ text.T).argmax(axis=1)
+        hits.append(sum(words[k] == names[i][part] for k, i in zip(nearest, ids, strict=True)))
+    return ious, hits[0], hits[1], len(ids)
 
 
 def coverage(store: Store, scan: Path, min_pixels: int = 400) -> tuple[int, int]:
@@ -143,34 +148,35 @@ def main(out: str, scenes: int, frames: int, train_steps: int) -> None:
         "Stub bundles stand in for real SAM/CLIP exports (see README).",
         "",
         "| scan | layout | frames | invalid poses | depth range (m) | objects "
-        "| stub SAM mask IoU (min / mean) | crops nearest their colour word |",
-        "|---|---|---|---|---|---|---|---|",
+        "| stub SAM mask IoU (min / mean) | crops nearest their colour word | ... their category word |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for scan in scans:
         reader = open_scan(scan)
         report = ScanReport()
         gt = read_ground_truth(scan)
-        colors = {i["instance_id"]: i["color"] for i in gt["instances"]}
-        depths, ious, hits, checked = [], [], 0, 0
+        names = {i["instance_id"]: (i["color"], i["category"]) for i in gt["instances"]}
+        depths, ious, colour_hits, category_hits, checked = [], [], 0, 0, 0
         for k, frame in enumerate(iter_frames(reader, on_error="skip", report=report)):
             depths.append(frame.depth[frame.depth > 0])
             if k % 4 == 0:
-                f_ious, f_hits, f_checked = check_stubs_on_frame(
-                    sam, clip, text_tower, frame.color, frame.instance, colors
+                f_ious, f_colour, f_category, f_checked = check_stubs_on_frame(
+                    sam, clip, text_tower, frame.color, frame.instance, names
                 )
                 ious += f_ious
-                hits += f_hits
+                colour_hits += f_colour
+                category_hits += f_category
                 checked += f_checked
         d = np.concatenate(depths)
         row = (
             f"| {scan.name} | {reader.layout} | {report.frames_read} | {len(report.invalid_poses)} | "
-            f"{d.min():.2f}-{d.max():.2f} | {len(colors)} | {min(ious):.3f} / {np.mean(ious):.3f} | "
-            f"{hits}/{checked} |"
+            f"{d.min():.2f}-{d.max():.2f} | {len(names)} | {min(ious):.3f} / {np.mean(ious):.3f} | "
+            f"{colour_hits}/{checked} | {category_hits}/{checked} |"
         )
         lines.append(row)
         click.echo(
             f"  {scan.name}: {report.summary()}; stub SAM IoU min {min(ious):.3f} mean {np.mean(ious):.3f}; "
-            f"CLIP colour match {hits}/{checked}"
+            f"CLIP colour match {colour_hits}/{checked}, category match {category_hits}/{checked}"
         )
     click.echo(f"[4/9] labeling every 3rd frame with the stub SAM + CLIP into {root / 'store.zarr'}")
     store = Store.create(root / "store.zarr")

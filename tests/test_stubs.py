@@ -1,4 +1,5 @@
-"""Stub bundles: signatures of real exports, masks of objects, colour words meet colour crops."""
+"""Stub bundles: signatures of real exports, masks of objects, colour words meet colour crops, category
+words crops of that shape."""
 
 from __future__ import annotations
 
@@ -100,9 +101,74 @@ def test_colour_word_is_nearest_to_its_object_crop(stub_bundles, synth_scan_full
     assert [words[k] for k in sims.argmax(axis=1)] == names
     others = sims.copy()
     others[np.arange(len(names)), sims.argmax(axis=1)] = -1
-    assert np.all(sims.max(axis=1) > 0.9) and np.all(others.max(axis=1) < 0.5), (
+    # the crop's embedding is its colour plus its shape's category mixture: "the <colour> object" names half
+    assert np.all(sims.max(axis=1) > 0.65) and np.all(others.max(axis=1) < 0.3), (
         "unrelated colours are far apart"
     )
+
+
+def silhouette_stats_reference(valid: np.ndarray) -> np.ndarray:
+    """The five statistics of labeler.stubs.clip.silhouette_stats, one silhouette [S,S] bool at a time."""
+    rows, cols = np.nonzero(valid.any(1))[0], np.nonzero(valid.any(0))[0]
+    if len(rows) == 0:
+        return np.array([0.0, 0.0, 0.0, 0.0, 0.0])
+    height, width = rows[-1] - rows[0] + 1, cols[-1] - cols[0] + 1
+    per_row = valid[rows[0] : rows[-1] + 1].sum(1)
+    k = np.arange(height)
+    bands = [k < max(1.0, height / 4), (k >= height / 4) & (k < 3 * height / 4), k >= 3 * height / 4]
+    widths = [per_row[b].mean() / width if b.any() else 0.0 for b in bands]
+    return np.array([np.log(height / width), valid.sum() / (height * width), *widths])
+
+
+def test_silhouette_statistics_match_a_per_row_reference():
+    from labeler.stubs.clip import silhouette_stats
+
+    rng = np.random.default_rng(0)
+    shapes = np.zeros((6, 40, 40), bool)
+    shapes[0, 5:35, 10:20] = True  # tall rectangle: fill 1, every band full width
+    shapes[1, 10:12, 3:39] = True  # two rows: the top band is one row, the middle one
+    for i in range(2, 5):  # random blobs
+        shapes[i] = rng.random((40, 40)) < 0.3 + 0.2 * i * (np.arange(40)[:, None] / 40)
+    # shapes[5] empty
+    ours = silhouette_stats(torch.from_numpy(shapes)).numpy()
+    reference = np.stack([silhouette_stats_reference(v) for v in shapes[:5]])
+    np.testing.assert_allclose(ours[:5], reference, atol=1e-5)
+    np.testing.assert_allclose(ours[0], [np.log(3.0), 1.0, 1.0, 1.0, 1.0], atol=1e-6)
+    assert np.all(np.isfinite(ours[5]))
+
+
+def test_stub_clip_tells_categories_apart_by_shape_most_of_the_time(stub_bundles, tmp_path: Path):
+    """Ground-truth crops of rooms that calibrated nothing (seeds 300-302): the category word nearest each
+    crop's embedding is its own category for most crops, as with real CLIP on object crops, but not all
+    (box, cylinder and sphere silhouettes overlap)."""
+    from labeler.segments import segment_crop
+    from labeler.synth.room import OBJECT_CATEGORIES
+    from labeler.synth.scan import SynthOptions, write_synthetic_scan
+
+    clip, text_tower = ClipImageTower(stub_bundles["clip"]), ClipTextTower(stub_bundles["clip"])
+    words, _ = text_tower.encode_texts(OBJECT_CATEGORIES)
+    hits, total = 0, 0
+    for seed in (300, 301, 302):
+        opts = SynthOptions(frames=6, width=320, height=240, depth_width=320, depth_height=240, objects=8)
+        scan = write_synthetic_scan(tmp_path / f"synth{seed}_00", seed, opts)
+        category = {i["instance_id"]: i["category"] for i in read_ground_truth(scan)["instances"]}
+        reader = open_scan(scan)
+        for record in reader.records:
+            frame = reader.load(record)
+            ids = [
+                i for i in np.unique(frame.instance) if i in category and (frame.instance == i).sum() >= 100
+            ]
+            crops = []
+            for i in ids:
+                ys, xs = np.nonzero(frame.instance == i)
+                box = np.array([xs.min(), ys.min(), xs.max(), ys.max()])
+                crops.append(segment_crop(frame.color, frame.instance == i, box, 0.1))
+            if crops:
+                nearest = (clip.encode_images(clip.preprocess(crops)) @ words.T).argmax(axis=1)
+                hits += sum(OBJECT_CATEGORIES[k] == category[i] for k, i in zip(nearest, ids, strict=True))
+                total += len(ids)
+    assert total > 60
+    assert 0.55 < hits / total < 0.95, f"{hits}/{total} crops nearest their category word"
 
 
 def test_tokenizer_pads_and_truncates(stub_bundles):

@@ -1,13 +1,20 @@
-"""Stub CLIP: image and text towers that meet in one embedding per named colour, plus a tokenizer.json.
+"""Stub CLIP: image and text towers that meet in one embedding per named colour and object category, plus a
+tokenizer.json.
 
-Image tower: un-normalises the crop, averages the colour of its non-black pixels (the labeler blanks the
-background and pads with black), and soft-assigns it to the palette by chromaticity and brightness; the
-embedding is that mixture of the palette's orthonormal directions. Text tower: each colour word's token maps
-to its palette direction, each category word ("box", "table", ...) to a direction of its own orthogonal to
-every colour, other tokens to nothing; the pooled output is the normalised sum (a fixed "no colour"
-direction when a text names nothing), the per-token output is every token's vector. So colour words match
-crops of that colour, while category words match no image at all: the stub image tower sees colour, not
-shape, and only 3D labels can teach a model what a "box" is.
+Image tower: un-normalises the crop and finds its non-black pixels (the labeler blanks the background and
+pads with black). Colour: their mean colour, soft-assigned to the palette by chromaticity and brightness,
+gives a mixture of the palette's orthonormal directions. Shape: five statistics of the silhouette (log
+aspect ratio, fill of its box, mean width of its top, middle and bottom rows), scored against each object
+category's Gaussian (SILHOUETTES), give a posterior over the six object categories and a mixture of their
+directions. The embedding is the sum of the two. Like real CLIP on object crops, the shape cue is right
+most of the time and confuses what looks alike: about 70% top-1 on ground-truth crops of liftgs-synth rooms
+(box, cylinder and sphere mix up; truncated and occluded crops are wrong more often). Room surfaces have no
+silhouette of their own and get whatever category they look most like.
+
+Text tower: each colour word's token maps to its palette direction, each category word ("box", "table",
+...) to a direction of its own orthogonal to every colour, other tokens to nothing; the pooled output is the
+normalised sum (a fixed "no colour" direction when a text names nothing), the per-token output is every
+token's vector. So "the red box" is nearest crops that are red and look like a box.
 """
 
 from __future__ import annotations
@@ -70,6 +77,47 @@ WORDS = [
 ]
 
 
+# Object category -> (mean, std) of the silhouette statistics silhouette_stats returns: measured on the
+# ground-truth instance crops (segment_crop, 10% margin, resized to 224) of 12 liftgs-synth rooms, 737 crops;
+# stds floored at 0.1. A diagonal Gaussian per category with these classifies 70% of those crops right.
+SILHOUETTES: dict[str, tuple[tuple[float, ...], tuple[float, ...]]] = {
+    "box": ((0.13, 0.73, 0.61, 0.84, 0.64), (0.51, 0.12, 0.21, 0.13, 0.21)),
+    "table": ((-0.06, 0.41, 0.69, 0.39, 0.15), (0.30, 0.12, 0.13, 0.19, 0.15)),
+    "cylinder": ((0.28, 0.75, 0.71, 0.81, 0.66), (0.43, 0.15, 0.18, 0.18, 0.19)),
+    "sphere": ((-0.05, 0.76, 0.59, 0.91, 0.62), (0.25, 0.10, 0.10, 0.13, 0.16)),
+    "chair": ((0.35, 0.46, 0.40, 0.58, 0.29), (0.39, 0.12, 0.20, 0.15, 0.22)),
+    "lamp": ((0.94, 0.33, 0.43, 0.28, 0.34), (0.34, 0.11, 0.14, 0.18, 0.14)),
+}
+
+
+def silhouette_stats(valid: torch.Tensor) -> torch.Tensor:
+    """valid [B,S,S] bool silhouette -> [B,5]: log(height / width) of its box, its area / box area, and
+    the mean row width of its top quarter, middle half and bottom quarter, each / box width. An empty
+    silhouette gives finite values."""
+    s = valid.shape[-1]
+    idx = torch.arange(s, device=valid.device)
+    rows, cols = valid.any(2), valid.any(1)  # [B,S]
+    r0 = torch.where(rows, idx, s).amin(1)
+    r1 = torch.where(rows, idx, -1).amax(1)
+    c0 = torch.where(cols, idx, s).amin(1)
+    c1 = torch.where(cols, idx, -1).amax(1)
+    height = (r1 - r0 + 1).clamp(min=1).float()
+    width = (c1 - c0 + 1).clamp(min=1).float()
+    widths = valid.float().sum(2)  # [B,S] pixels per row
+    area = widths.sum(1)
+    offset = idx[None].float() - r0[:, None].float()  # row index within the box
+    quarter = height[:, None] / 4
+
+    def band(lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
+        inside = ((offset >= lo) & (offset < hi)).float()
+        return (widths * inside).sum(1) / inside.sum(1).clamp(min=1) / width
+
+    top = band(torch.zeros_like(quarter), quarter.clamp(min=1))
+    middle = band(quarter, 3 * quarter)
+    bottom = band(3 * quarter, height[:, None])
+    return torch.stack([torch.log(height / width), area / (height * width), top, middle, bottom], 1)
+
+
 def palette_directions(seed: int = 0) -> np.ndarray:
     """[K+1, F] orthonormal rows: one per palette colour, the last one for "no colour"."""
     rng = np.random.default_rng(seed)
@@ -96,16 +144,25 @@ class StubClipImage(nn.Module):
         self.register_buffer("palette_bright", bright[:, 0] * 0.8)  # typical shading
         self.register_buffer("mean", torch.tensor(CLIP_MEAN).view(1, 3, 1, 1))
         self.register_buffer("std", torch.tensor(CLIP_STD).view(1, 3, 1, 1))
+        names = list(CATEGORIES.values())
+        self.register_buffer(
+            "categories", torch.from_numpy(category_directions()[[names.index(c) for c in SILHOUETTES]])
+        )
+        self.register_buffer("shape_mean", torch.tensor([m for m, _ in SILHOUETTES.values()]))
+        self.register_buffer("shape_std", torch.tensor([sd for _, sd in SILHOUETTES.values()]))
 
     def forward(self, image: torch.Tensor) -> torch.Tensor:
-        rgb = (image * self.std + self.mean).clamp(0.0, 1.0).flatten(2)  # [B,3,P]
-        valid = (rgb.sum(1, keepdim=True) > 0.08).float()  # [B,1,P]
-        mean_rgb = (rgb * valid).sum(-1) / (valid.sum(-1) + 1e-6)  # [B,3]
+        rgb = (image * self.std + self.mean).clamp(0.0, 1.0)  # [B,3,S,S]
+        silhouette = rgb.sum(1) > 0.08  # [B,S,S]
+        valid = silhouette.flatten(1)[:, None].float()  # [B,1,P]
+        mean_rgb = (rgb.flatten(2) * valid).sum(-1) / (valid.sum(-1) + 1e-6)  # [B,3]
         chroma, bright = chroma_bright(mean_rgb)
         d2 = ((chroma[:, None, :] - self.palette_chroma[None]) ** 2).sum(-1)
         d2 = d2 + 0.5 * (bright - self.palette_bright[None]) ** 2
-        weights = torch.softmax(-d2 / 0.01, dim=-1)  # [B,K]
-        return weights @ self.directions
+        colour = torch.softmax(-d2 / 0.01, dim=-1)  # [B,K]
+        z = (silhouette_stats(silhouette)[:, None] - self.shape_mean[None]) / self.shape_std[None]
+        shape = torch.softmax(-0.5 * (z**2).sum(-1), dim=-1)  # [B,C] posterior, equal priors
+        return colour @ self.directions + shape @ self.categories
 
 
 def category_directions(seed: int = 1) -> np.ndarray:
