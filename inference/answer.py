@@ -1,5 +1,6 @@
 """Answer text queries on a scene of a store and write what `liftgs-query` promises: DIR/answers.json (per
-query: score, mask row, point count, axis-aligned box), DIR/masks.npz ("masks": [queries, points] bool over
+query: score, mask row, point count, the highest point probability, axis-aligned box; a mask with no point
+above 0.5 is an empty answer, printed as one), DIR/masks.npz ("masks": [queries, points] bool over
 the scene's fused points, in store order; "probabilities": the chosen slots' point probabilities, float32),
 DIR/<k>_<query>.ply (the scene's points, the mask highlighted) and DIR/<k>_<query>.png (input points |
 3D mask | rendered RGB | rendered mask, from a labeled frame's pose), with the latency split into load
@@ -89,6 +90,7 @@ def answer_queries(
                 "score": round(answer.score, 6),
                 "mask_index": answer.mask_index,
                 "points": int(answer.mask.sum()),
+                "max_probability": round(float(answer.probabilities.max(initial=0.0)), 6),
                 "box_min": picked.min(0).astype(np.float64).round(3).tolist() if len(picked) else None,
                 "box_max": picked.max(0).astype(np.float64).round(3).tolist() if len(picked) else None,
                 "ply": f"{name}.ply",
@@ -130,6 +132,9 @@ def answer_lines(report: dict[str, Any], out: str | Path) -> list[str]:
     """What liftgs-query prints of a report: one line per answer, then the latency."""
     lines = [
         f"{r['query']!r}: score {r['score']:.3f}, {r['points']} points, box {r['box_min']} - {r['box_max']}"
+        if r["points"]
+        else f"{r['query']!r}: score {r['score']:.3f}, empty mask: no point above probability 0.5 (highest "
+        f"{r['max_probability']:.3f}), the model found nothing for it"
         for r in report["answers"]
     ]
     latency = report["latency"]

@@ -1,7 +1,8 @@
 """`liftgs-query --ckpt RUN --clip BUNDLE --store STORE --scene SCENE [--out DIR] "red chair" ...`
 (inference.answer does the work).
 
-Writes DIR/answers.json (per query: score, mask row, point count, axis-aligned box), DIR/masks.npz
+Writes DIR/answers.json (per query: score, mask row, point count, highest point probability, axis-aligned
+box; an empty mask is printed as an empty answer), DIR/masks.npz
 ("masks": [queries, points] bool over the scene's fused points, in store order), DIR/<k>_<query>.ply
 (the scene's points, the mask highlighted) and DIR/<k>_<query>.png (input points | 3D mask | rendered RGB |
 rendered mask, from a labeled frame's pose), and prints the latency split into load (checkpoint, bundle,

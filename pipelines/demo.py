@@ -268,8 +268,9 @@ def main(out: str, scenes: int, frames: int, train_steps: int) -> None:
         "|---|---|---|---|---|---|",
     ]
     for answer, result in zip(answers["answers"], zero_shot, strict=True):
+        points = answer["points"] or f"none (empty mask: highest p {answer['max_probability']:.2f})"
         lines.append(
-            f"| {answer['query']} | {answer['score']:.3f} | {answer['points']} | {result.iou:.3f} | "
+            f"| {answer['query']} | {answer['score']:.3f} | {points} | {result.iou:.3f} | "
             f"{result.oracle_iou:.3f} | {result.sensitivity:.3f} |"
         )
     latency = answers["latency"]

@@ -9,11 +9,13 @@ from pathlib import Path
 import cv2
 import numpy as np
 import open3d as o3d
+import pytest
 import torch
 from click.testing import CliRunner
 
 from evaluation.cli import main as eval_main
 from evaluation.run import instance_predictions
+from inference.answer import answer_lines
 from inference.cli import main as query_main
 from inference.query import decode_queries, embed_queries, encode_cloud, load_model, select_masks
 from labeler.synth.room import CATEGORIES, OBJECT_CATEGORIES
@@ -44,6 +46,33 @@ def test_select_masks_answers_a_query_with_its_own_text_seeded_slots():
     ]  # query B: slots 2-3 seeded by tokens 1-2, 2 scores higher
     assert seeded[1].score == float(corr.softmax(-1)[2, 1:3].sum())
     assert [a.mask_index for a in select_masks(Prediction(masks, corr), [(0, 1), (1, 3)])] == [1, 0]
+
+
+def test_an_empty_answer_is_printed_as_one():
+    report = {
+        "answers": [
+            {
+                "query": "red box",
+                "score": 0.9,
+                "points": 3,
+                "max_probability": 0.8,
+                "box_min": [0, 0, 0],
+                "box_max": [1, 1, 1],
+            },
+            {
+                "query": "the yellow lamp",
+                "score": 1.0,
+                "points": 0,
+                "max_probability": 0.49,
+                "box_min": None,
+                "box_max": None,
+            },
+        ],
+        "latency": {"load_s": 0.1, "text_s": 0.0, "encode_s": 0.3, "decode_s": 0.05},
+    }
+    found, empty, _ = answer_lines(report, "q")
+    assert found.startswith("'red box': score 0.900, 3 points, box [0, 0, 0]")
+    assert "empty mask: no point above probability 0.5 (highest 0.490)" in empty and "box" not in empty
 
 
 def test_instance_predictions_take_the_best_class():
@@ -102,8 +131,11 @@ def test_query_cli_writes_answers_ply_and_png(run_args, labeled_store, tmp_path:
     assert masks.shape == (2, len(cloud.xyz)) and masks.sum(1).tolist() == [
         a["points"] for a in answers["answers"]
     ]
-    for a in answers["answers"]:
+    probabilities = np.load(out / "masks.npz")["probabilities"]
+    for a, p in zip(answers["answers"], probabilities, strict=True):
         assert 0 <= a["score"] <= 1
+        assert a["max_probability"] == pytest.approx(float(p.max()), abs=1e-6)
+        assert (a["points"] == 0) == (a["max_probability"] <= 0.5)
         ply = o3d.io.read_point_cloud(str(out / a["ply"]))
         assert len(ply.points) == len(cloud.xyz)
         highlighted = (np.asarray(ply.colors)[:, 0] > 0.99) & (np.asarray(ply.colors)[:, 2] < 0.5)
