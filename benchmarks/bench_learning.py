@@ -5,7 +5,8 @@ ground truth labeled by the stub SAM/CLIP bundles:
     every object, on training rooms and on held-out rooms side by side: mask IoU, the best slot's IoU
     (oracle), text sensitivity, box Acc@0.25 / 0.5 (evaluation.zero_shot), and the untrained model;
 (b) fine-tuning with 3D labels on 10/20/50/100% of the training rooms, from scratch and from the
-    pretrained model: instance mAP / AP50 and referential-grounding Acc@0.25 / 0.5 on the held-out rooms.
+    pretrained model: instance mAP / AP50 and referential-grounding Acc@0.25 / 0.5 on the held-out rooms;
+    the "0%" row scores the pretrained model the same way before any 3D label.
 
 Every run is trained to a plateau, not a fixed step count: every --eval-every steps the model is scored on
 --val-rooms validation rooms (zero-shot mask IoU for pretraining, mAP + Acc@0.25 for fine-tuning), the
@@ -338,8 +339,8 @@ def print_tables(zero_rows: list[dict], tune_rows: list[dict], ratios: list[floa
     print("\n(b) fine-tuning, held-out rooms, mean ± std over seeds:")
     print("| data | init | seeds | mAP | AP50 | Acc@0.25 | Acc@0.5 | p(own name): absent / present names |")
     print("|---|---|---|---|---|---|---|---|")
-    for ratio in ratios:
-        for init in ("scratch", "pretrained"):
+    for ratio in [0.0, *ratios]:  # 0%: the pretrained model before fine-tuning
+        for init in ("scratch", "pretrained") if ratio else ("pretrained",):
             rows = [r for r in tune_rows if r["ratio"] == ratio and r["init"] == init]
             cells = [mean_std(rows, k) for k in ("mAP", "AP50", "Acc@0.25", "Acc@0.5")]
             cells.append(f"{mean_std(rows, 'absent_p')} / {mean_std(rows, 'present_p')}")
@@ -508,6 +509,10 @@ def main() -> None:
                         **zero_shot(untrained, text, store, scans),
                     }
                 )
+            # the fine-tuning rows' metrics before any 3D label: what pretraining alone gives the category
+            # names (instance mAP) and the referring expressions, the start the pretrained cells build on
+            before = finetune_metrics(model, text, held_store, held_scans)
+            tune_rows.append({"seed": seed, "ratio": 0.0, "init": "pretrained", "best_step": 0, **before})
             best_step = max(history, key=lambda h: h[1])[0]
             zero_rows[-4]["best_step"] = best_step
             zero_rows[-4]["history"] = history

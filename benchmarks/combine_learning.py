@@ -21,7 +21,7 @@ def main() -> None:
             zero[(row["seed"], row["model"], row["split"])] = row
         for row in data["finetune"]:
             tune[(row["seed"], row["ratio"], row["init"])] = row
-    ratios = sorted({key[1] for key in tune})
+    ratios = sorted({key[1] for key in tune} - {0.0})  # 0.0: the pretrained model before fine-tuning
     print("files: " + ", ".join(sys.argv[1:]))
     print_tables(list(zero.values()), list(tune.values()), ratios)
 

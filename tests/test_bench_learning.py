@@ -132,3 +132,19 @@ def test_finetune_runs_of_other_settings_are_kept_beside_the_defaults(bench):
     other = argparse.Namespace(text_no_match=1.0, finetune_match_learnable=True, finetune_lr=3e-4)
     name = bench.finetune_run_name(other, 0, 1.0, "pretrained", "")
     assert name == "ft-0-1.0-pretrained-tnm1.0-ml-lr0.0003"
+
+
+def test_tables_show_the_pretrained_model_before_fine_tuning(bench, capsys):
+    """The 0% row (the pretrained model scored by the fine-tuning metrics before any 3D label) comes first,
+    pretrained only, mean ± std over its seeds."""
+    metrics = {"AP50": 0.1, "Acc@0.25": 0.2, "Acc@0.5": 0.1, "absent_p": 0.3, "present_p": 0.6}
+    tune = [
+        {"seed": s, "ratio": 0.0, "init": "pretrained", "best_step": 0, "mAP": m, **metrics}
+        for s, m in ((0, 0.1), (1, 0.3))
+    ] + [{"seed": 0, "ratio": 0.1, "init": i, "mAP": 0.5, **metrics} for i in ("scratch", "pretrained")]
+    bench.print_tables([], tune, [0.1])
+    rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| 0% ")]
+    assert rows == [
+        "| 0% | pretrained | 2 | 0.200 ± 0.100 | 0.100 ± 0.000 | 0.200 ± 0.000 | 0.100 ± 0.000 | "
+        "0.300 ± 0.000 / 0.600 ± 0.000 |"
+    ]
