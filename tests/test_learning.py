@@ -1,6 +1,6 @@
 """Learning, measured (`make test-slow`): render-supervised pretraining on pseudo-labels alone makes
-"the <colour> <category>" masks find their objects in a room the model never saw, and the masks follow
-the text. Three training rooms and one held-out room of the synthetic generator, the README's CPU
+"the <colour> <category>" masks find their objects in rooms the model never saw, and the masks follow
+the text. Three training rooms and three held-out rooms of the synthetic generator, the README's CPU
 settings; the untrained model is the reference each number must beat."""
 
 from __future__ import annotations
@@ -43,7 +43,7 @@ def _zero_shot(model, text: ClipTextTower, store: Store, scans: list[Path]) -> d
 @pytest.mark.slow  # about 6 minutes on 2 cores
 def test_pretraining_grounds_text_in_a_room_it_never_saw(stub_bundles, tmp_path: Path):
     train_store, train_scans = _rooms(tmp_path / "train", [0, 1, 2], stub_bundles)
-    held_store, held_scans = _rooms(tmp_path / "heldout", [100], stub_bundles)
+    held_store, held_scans = _rooms(tmp_path / "heldout", [100, 101, 102], stub_bundles)
     text = ClipTextTower(stub_bundles["clip"])
     torch.manual_seed(0)
     config = cpu_train_config(steps=300, checkpoint_every=300, preview_every=0)
@@ -59,9 +59,11 @@ def test_pretraining_grounds_text_in_a_room_it_never_saw(stub_bundles, tmp_path:
         "heldout": _zero_shot(model, text, held_store, held_scans),
     }
     print({"untrained": before, "pretrained": after})
-    # measured (torch 2.13 CPU, same data): training rooms 0.01 -> 0.45-0.48, sensitivity 0.83-0.84;
-    # held-out 0.01 -> 0.17 with one torch thread, 0.05 with two: one held-out room of 5 queries after
-    # 300 steps on 3 rooms is a weak, noisy signal, so the held-out check only asks for a gain
+    # measured (torch 2.13 CPU, same data, the colour-only stub CLIP): training rooms 0.01 -> 0.45-0.48,
+    # sensitivity 0.83-0.84; held-out room 100 0.01 -> 0.17 with one torch thread, 0.05 with two; with the
+    # stub that also sees shape, room 100 alone gave 0.0 with one thread (best slot 0.44). One room of 5
+    # queries after 300 steps on 3 rooms is a weak, noisy signal: three held-out rooms (15 queries) now,
+    # 0.01 -> 0.15 with one thread (best slot 0.35), and the held-out check only asks for a gain
     # (benchmarks/bench_learning.py measures generalisation; issue #12's targets are its).
     assert after["train"]["mask_iou"] >= before["train"]["mask_iou"] + 0.3, (before, after)
     assert after["train"]["text_sensitivity"] >= 0.6, after
