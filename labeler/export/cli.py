@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import warnings
+from functools import partial
 from pathlib import Path
 
 import click
@@ -71,13 +72,43 @@ def sam(hf: Path | None, checkpoint: Path | None, out: Path) -> None:
 @click.option(
     "--hf",
     "hf",
-    required=True,
     type=click.Path(exists=True, file_okay=False, path_type=Path),
     help="A Hugging Face CLIPModel or SiglipModel folder (config.json, weights, tokenizer.json).",
 )
+@click.option(
+    "--open-clip",
+    "open_clip",
+    type=click.Path(exists=True, path_type=Path),
+    help="An open_clip ViT checkpoint: a hub folder (open_clip_config.json + weights), or a .bin / .pt / "
+    ".safetensors file (read weights-only) with --arch.",
+)
+@click.option(
+    "--arch",
+    help="With --open-clip: open_clip's model name (ViT-B-32, ViT-L-14-quickgelu, ...; read from an "
+    "installed open_clip) or its model-config JSON file. Default: the folder's open_clip_config.json.",
+)
+@click.option(
+    "--tokenizer",
+    type=click.Path(exists=True, path_type=Path),
+    help="With --open-clip: a tokenizer.json (or a folder with one). Default: OpenAI's BPE vocabulary "
+    "from an installed open_clip.",
+)
 @click.option("--out", required=True, type=click.Path(file_okay=False, path_type=Path))
-def clip(hf: Path, out: Path) -> None:
-    """CLIP / SigLIP: vision_model.onnx + text_model.onnx + tokenizer (the hubs' Transformers.js layout)."""
-    from labeler.export.hf_clip import export_hf_clip
+def clip(
+    hf: Path | None, open_clip: Path | None, arch: str | None, tokenizer: Path | None, out: Path
+) -> None:
+    """CLIP / SigLIP: vision_model.onnx + text_model.onnx + tokenizer (the hubs' Transformers.js layout),
+    from a Hugging Face folder (--hf) or an open_clip checkpoint (--open-clip, through transformers'
+    CLIPModel, which is the same network)."""
+    if (hf is None) == (open_clip is None):
+        raise click.UsageError("give one of --hf DIR or --open-clip CHECKPOINT")
+    if hf is not None:
+        if arch or tokenizer:
+            raise click.UsageError("--arch and --tokenizer go with --open-clip")
+        from labeler.export.hf_clip import export_hf_clip
 
-    _run(export_hf_clip, hf, out)
+        _run(export_hf_clip, hf, out)
+    else:
+        from labeler.export.open_clip_checkpoint import export_open_clip
+
+        _run(partial(export_open_clip, arch=arch, tokenizer=tokenizer), open_clip, out)

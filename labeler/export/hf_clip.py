@@ -18,6 +18,8 @@ from schemas.bundles import CLIP_LAYOUTS, SIGMOID_MODEL_TYPES
 
 CLIP_CLASSES = {"clip": "CLIPModel", "siglip": "SiglipModel"}  # Siglip2Model (NaFlex inputs): not yet
 CONFIG_FILES = ("tokenizer.json", "tokenizer_config.json", "special_tokens_map.json", "config.json")
+OPENAI_MEAN = (0.48145466, 0.4578275, 0.40821073)  # CLIPImageProcessor's and open_clip's defaults
+OPENAI_STD = (0.26862954, 0.26130258, 0.27577711)
 
 
 class VisionTower(nn.Module):
@@ -44,35 +46,39 @@ class TextTower(nn.Module):
         return out.pooler_output, out.last_hidden_state
 
 
-def _preprocessor(source: Path, out: Path, sigmoid: bool, size: int) -> str:
-    """Copy the folder's preprocessor_config.json, or write the image processor's defaults."""
-    if copy_if_present(source, out, ("preprocessor_config.json",)):
-        return "copied preprocessor_config.json"
-    if sigmoid:  # SiglipImageProcessor: SxS, mean = std = 0.5
+def image_processor_config(sigmoid: bool, size: int, mean=None, std=None) -> dict:  # type: ignore[no-untyped-def]
+    """The preprocessor_config.json of transformers' image processor for these towers: SigLIP's SxS resize
+    (mean = std = 0.5), or CLIP's shortest edge to S + centre crop (OpenAI's mean/std unless given)."""
+    if sigmoid:
         config = {
             "image_processor_type": "SiglipImageProcessor",
             "size": {"height": size, "width": size},
-            "image_mean": [0.5, 0.5, 0.5],
-            "image_std": [0.5, 0.5, 0.5],
+            "image_mean": list(mean or [0.5, 0.5, 0.5]),
+            "image_std": list(std or [0.5, 0.5, 0.5]),
         }
-    else:  # CLIPImageProcessor: shortest edge to S, centre crop SxS, OpenAI's mean/std
+    else:
         config = {
             "image_processor_type": "CLIPImageProcessor",
             "size": {"shortest_edge": size},
             "crop_size": {"height": size, "width": size},
-            "image_mean": [0.48145466, 0.4578275, 0.40821073],
-            "image_std": [0.26862954, 0.26130258, 0.27577711],
+            "image_mean": list(mean or OPENAI_MEAN),
+            "image_std": list(std or OPENAI_STD),
         }
     config.update({"do_rescale": True, "rescale_factor": 1 / 255, "do_normalize": True})
+    return config
+
+
+def _preprocessor(source: Path, out: Path, sigmoid: bool, size: int) -> str:
+    """Copy the folder's preprocessor_config.json, or write the image processor's defaults."""
+    if copy_if_present(source, out, ("preprocessor_config.json",)):
+        return "copied preprocessor_config.json"
+    config = image_processor_config(sigmoid, size)
     (out / "preprocessor_config.json").write_text(json.dumps(config, indent=2) + "\n")
     return f"{source} has no preprocessor_config.json: wrote {config['image_processor_type']}'s defaults"
 
 
 def export_hf_clip(source: Path, out: Path) -> tuple[Parity, list[str]]:
     """Export the CLIPModel / SiglipModel in `source` to `out`; returns (the parity check, notes)."""
-    from labeler.bundles import ClipImageTower
-    from schemas.text_tower import ClipTextTower
-
     if not (source / "tokenizer.json").is_file():
         raise ExportError(
             f"{source}: no tokenizer.json; the bundle's text tower needs the Hugging Face fast tokenizer "
@@ -80,9 +86,24 @@ def export_hf_clip(source: Path, out: Path) -> tuple[Parity, list[str]]:
         )
     model, model_type = load_hf(source, CLIP_CLASSES)
     sigmoid = model_type in SIGMOID_MODEL_TYPES
+    out.mkdir(parents=True, exist_ok=True)
+    notes = [_preprocessor(source, out, sigmoid, int(model.config.vision_config.image_size))]
+    notes += [f"copied {n}" for n in copy_if_present(source, out, CONFIG_FILES)]
+    note = f"liftgs-export clip --hf {source} ({CLIP_CLASSES[model_type]})"
+    return export_clip_towers(model, sigmoid, out, note, notes)
+
+
+def export_clip_towers(
+    model: nn.Module, sigmoid: bool, out: Path, note: str, notes: list[str]
+) -> tuple[Parity, list[str]]:
+    """Write a transformers CLIPModel / SiglipModel's two towers into `out` (which already holds the
+    tokenizer and configs), then the bundle.json; returns (the parity check of liftgs' own runtimes on the
+    written bundle against the torch model, notes)."""
+    from labeler.bundles import ClipImageTower
+    from schemas.text_tower import ClipTextTower
+
     size = int(model.config.vision_config.image_size)
     context = int(model.config.text_config.max_position_embeddings)
-    out.mkdir(parents=True, exist_ok=True)
     image_name, text_name = CLIP_LAYOUTS["hf-clip"]
     vision, text = VisionTower(model).eval(), TextTower(model).eval()
     with torch.no_grad():
@@ -112,15 +133,13 @@ def export_hf_clip(source: Path, out: Path) -> tuple[Parity, list[str]]:
         )
         scale = float(model.logit_scale.exp())
         bias = float(model.logit_bias) if sigmoid else 0.0
-    notes = [_preprocessor(source, out, sigmoid, size)]
-    notes += [f"copied {n}" for n in copy_if_present(source, out, CONFIG_FILES)]
     spec = {
         "kind": "clip",
         "layout": "hf-clip",
         "similarity": "sigmoid" if sigmoid else "softmax",
         "logit_scale": scale,
         "logit_bias": bias,
-        "note": f"liftgs-export clip --hf {source} ({CLIP_CLASSES[model_type]})",
+        "note": note,
     }
     (out / "bundle.json").write_text(json.dumps(spec, indent=2) + "\n")
     notes.append(
