@@ -27,7 +27,8 @@ seeds and steps as a default run to compare the two. `--absent-queries N` (pretr
 `--text-no-match W` (fine-tuning) are the variants measured for absent category names; their runs are
 kept beside the default's, as are `--finetune-match-learnable`'s and `--finetune-lr`'s (a fine-tuning
 peak learning rate other than pretraining's 1e-3); `--inits pretrained` runs one start of each cell
-only (two benchmarks on one --keep folder can then run the two starts side by side);
+only (two benchmarks on one --keep folder can then run the two starts side by side; `--inits scratch`
+does not pretrain);
 `--pretrain-stop-step N` is a step budget (the same on every machine) instead of --pretrain-minutes.
 `--heldout-rooms 16` on a kept folder scores every finished run on more rooms without training again.
 The fine-tuning rows also report the mAP of the learnable queries' and of the text slots' predictions
@@ -328,7 +329,7 @@ def mean_std(rows: list[dict], key: str) -> str:
 def print_tables(zero_rows: list[dict], tune_rows: list[dict], ratios: list[float]) -> None:
     """The zero-shot and fine-tuning tables, mean ± std over the seeds the rows hold."""
     seeds = sorted({r["seed"] for r in zero_rows})
-    print(f"\n(a) zero-shot, mean ± std over seeds {seeds}:")
+    print(f"\n(a) zero-shot, mean ± std over seeds {seeds}" + ("" if seeds else " (not pretrained)") + ":")
     print("| model | rooms | mask IoU | best slot IoU | text sensitivity | Acc@0.25 | Acc@0.5 |")
     print("|---|---|---|---|---|---|---|")
     for model in ("untrained", "pretrained"):
@@ -470,7 +471,8 @@ def main() -> None:
         variant = f"-absent{args.absent_queries}" if args.absent_queries else ""
         zero_rows, tune_rows, pretrained = [], [], {}
         seeds = range(args.first_seed, args.first_seed + args.seeds)
-        for seed in seeds:
+        # fine-tuning from scratch alone (--inits scratch) needs no pretraining, nor its zero-shot rows
+        for seed in seeds if "pretrained" in inits else ():
             t0 = time.perf_counter()
             config = replace(base, seed=seed, data=replace(base.data, seed=seed))
             torch.manual_seed(seed)

@@ -143,7 +143,9 @@ def test_tables_show_the_pretrained_model_before_fine_tuning(bench, capsys):
         for s, m in ((0, 0.1), (1, 0.3))
     ] + [{"seed": 0, "ratio": 0.1, "init": i, "mAP": 0.5, **metrics} for i in ("scratch", "pretrained")]
     bench.print_tables([], tune, [0.1])
-    rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| 0% ")]
+    out = capsys.readouterr().out
+    assert "(a) zero-shot, mean ± std over seeds [] (not pretrained):" in out  # no zero-shot rows given
+    rows = [line for line in out.splitlines() if line.startswith("| 0% ")]
     assert rows == [
         "| 0% | pretrained | 2 | 0.200 ± 0.100 | 0.100 ± 0.000 | 0.200 ± 0.000 | 0.100 ± 0.000 | "
         "0.300 ± 0.000 / 0.600 ± 0.000 |"
