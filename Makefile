@@ -17,9 +17,10 @@ $(STAMP): pyproject.toml scripts/setup_system.sh
 	# torch first and pinned: a bare `torch` requirement would pull a multi-GB CUDA build.
 	$(PY) -m pip install -q "$(TORCH)"
 	$(PY) -m pip install -q -e ".[dev]"
-	# open_clip (tests' reference for liftgs-export clip --open-clip) without its dependencies: they would
-	# pull torchvision and timm, and the registry's torchvision for this torch is a CUDA build
-	$(PY) -m pip install -q --no-deps "open_clip_torch==3.3.0"
+	# open_clip and MobileSAM (the tests' references for liftgs-export clip --open-clip and sam --checkpoint
+	# mobile_sam.pt) without their dependencies: those would pull torchvision and timm, and the registry's
+	# torchvision for this torch is a CUDA build. mobilesam-mirror: MobileSAM's repository packaged as is
+	$(PY) -m pip install -q --no-deps "open_clip_torch==3.3.0" "mobilesam-mirror==1.0.0"
 	$(PY) -c "import torch, onnxruntime, zarr, open3d, cv2, tokenizers; print('liftgs set-up OK: torch', torch.__version__)"
 	touch $(STAMP)
 

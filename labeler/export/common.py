@@ -15,7 +15,13 @@ class ExportError(Exception):
     """An export that cannot be made; the message names the file or package and what was expected."""
 
 
-def need(package: str, extra: str = "export") -> Any:
+EXTRA_INSTALL = (
+    "pip install 'liftgs[export]' installs transformers and segment-anything; segment_anything imports "
+    "torchvision, the build matching your torch"
+)
+
+
+def need(package: str, install: str = EXTRA_INSTALL) -> Any:
     """import `package`, or ExportError naming it and how to install it."""
     import importlib
 
@@ -24,8 +30,7 @@ def need(package: str, extra: str = "export") -> Any:
     except ImportError as exc:
         raise ExportError(
             f"this export needs the Python package {package!r}, which does not import here ({exc}); "
-            f"install it (pip install 'liftgs[{extra}]' installs transformers and segment-anything; "
-            "segment_anything imports torchvision, the build matching your torch)"
+            f"install it ({install})"
         ) from None
 
 

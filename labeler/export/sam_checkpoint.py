@@ -5,13 +5,17 @@ SamPredictor feeds it; decoder.onnx is segment_anything.utils.onnx.SamOnnxModel 
 scripts/export_onnx_model.py exports, all four masks) with its prompt axis dynamic, so the labeler decodes a
 frame's prompts in one call.
 
+MobileSAM checkpoints (mobile_sam.pt: a TinyViT image encoder with SAM's prompt encoder and mask decoder)
+are exported the same way through MobileSAM's own package (mobile_sam: its TinyViT, Sam and SamOnnxModel).
+
 The checkpoint is read with torch.load(weights_only=True) (a file that needs code to load is refused;
-segment-anything's own builders load without that guard, so they are not used to load it), and the
+the packages' own builders load without that guard, so they are not used to load it), and the
 architecture is read from the weights' shapes, not from a model-type name.
 """
 
 from __future__ import annotations
 
+import importlib
 import json
 from dataclasses import dataclass
 from functools import partial
@@ -50,6 +54,24 @@ class SamArchitecture:
     decoder_mlp_dim: int
 
 
+@dataclass(frozen=True)
+class TinyVitArchitecture:
+    """What MobileSAM's TinyViT image encoder is parameterised by, read from a checkpoint's weights. Stage 0
+    is convolutional (MBConv): its entries of num_heads and window_sizes are not used."""
+
+    embed_dims: tuple[int, ...]
+    depths: tuple[int, ...]
+    num_heads: tuple[int, ...]
+    window_sizes: tuple[int, ...]
+    mlp_ratio: float
+    mbconv_expand_ratio: float
+    local_conv_size: int
+    num_classes: int
+    decoder_mlp_dim: int
+    image_size: int = 1024  # TinyViT's forward reshapes its output to a 64 x 64 grid: 1024 px only
+    patch_size: int = 16  # the image-embedding grid is image_size / 16, as SAM's
+
+
 def read_state(path: Path) -> dict[str, torch.Tensor]:
     """A checkpoint's state dict (a bare one, or under "model" / "state_dict"), loaded weights-only."""
     try:
@@ -73,14 +95,9 @@ def sam_architecture(state: dict[str, torch.Tensor], path: Path) -> SamArchitect
     1024 px, against 2*14-1 for windowed blocks), window size and input size from those lengths."""
     patch = state.get("image_encoder.patch_embed.proj.weight")
     if patch is None:
-        if any(k.startswith("image_encoder.layers.") for k in state):
-            raise ExportError(
-                f"{path}: a TinyViT image encoder (MobileSAM): liftgs-export reads segment-anything's ViT "
-                "checkpoints only; export MobileSAM with its own repository's scripts (an image-encoder "
-                "export plus scripts/export_onnx_model.py's decoder) and point --sam at that folder"
-            )
         raise ExportError(
-            f"{path}: no image_encoder.patch_embed.proj.weight; expected a segment-anything checkpoint"
+            f"{path}: no image_encoder.patch_embed.proj.weight (segment-anything's ViT) nor "
+            "image_encoder.layers.* (MobileSAM's TinyViT); expected a SAM checkpoint"
         )
     depth = 1 + max(int(k.split(".")[2]) for k in state if k.startswith("image_encoder.blocks."))
     tables = [state[f"image_encoder.blocks.{b}.attn.rel_pos_h"] for b in range(depth)]
@@ -101,6 +118,99 @@ def sam_architecture(state: dict[str, torch.Tensor], path: Path) -> SamArchitect
         patch_size=patch_size,
         mlp_ratio=mlp / embed_dim,
         decoder_mlp_dim=int(state["mask_decoder.transformer.layers.0.mlp.lin1.weight"].shape[0]),
+    )
+
+
+def is_tinyvit(state: dict[str, torch.Tensor]) -> bool:
+    """MobileSAM's layout: TinyViT stages under image_encoder.layers (SAM's ViT has image_encoder.blocks)."""
+    return any(k.startswith("image_encoder.layers.") for k in state)
+
+
+def tinyvit_architecture(state: dict[str, torch.Tensor], path: Path) -> TinyVitArchitecture:
+    """TinyViT's stages from its weights: widths from stage 0's first MBConv and the later stages' attention
+    norms, blocks per stage, heads from the attention-bias tables [heads, offsets] (a w x w window has w*w
+    distinct offsets), the MLP ratio, the local convolution's kernel and MBConv's expansion."""
+    enc = "image_encoder.layers."
+
+    def index(key: str, part: int) -> int:
+        return int(key.split(".")[part])
+
+    try:
+        stages = 1 + max(index(k, 2) for k in state if k.startswith(enc))
+        depths = tuple(
+            1 + max(index(k, 4) for k in state if k.startswith(f"{enc}{i}.blocks.")) for i in range(stages)
+        )
+        expand = state[f"{enc}0.blocks.0.conv1.c.weight"]  # [dim * ratio, dim, 1, 1]
+        later = [int(state[f"{enc}{i}.blocks.0.attn.norm.weight"].shape[0]) for i in range(1, stages)]
+        dims = (int(expand.shape[1]), *later)
+        biases = [state[f"{enc}{i}.blocks.0.attn.attention_biases"] for i in range(1, stages)]
+        windows = [round(float(b.shape[1]) ** 0.5) for b in biases]
+        if any(w * w != b.shape[1] for w, b in zip(windows, biases, strict=True)):
+            raise KeyError("attention_biases of a square window")
+        hidden = state[f"{enc}1.blocks.0.mlp.fc1.weight"].shape[0]
+        head = state.get("image_encoder.head.weight")
+        arch = TinyVitArchitecture(
+            embed_dims=dims,
+            depths=depths,
+            num_heads=(1, *(int(b.shape[0]) for b in biases)),
+            window_sizes=(7, *windows),
+            mlp_ratio=hidden / dims[1],
+            mbconv_expand_ratio=expand.shape[0] / dims[0],
+            local_conv_size=int(state[f"{enc}1.blocks.0.local_conv.c.weight"].shape[-1]),
+            num_classes=int(head.shape[0]) if head is not None else 0,
+            decoder_mlp_dim=int(state["mask_decoder.transformer.layers.0.mlp.lin1.weight"].shape[0]),
+        )
+    except (KeyError, ValueError, IndexError) as exc:
+        raise ExportError(
+            f"{path}: image_encoder.layers.* but not MobileSAM's TinyViT weights ({exc}); expected "
+            "mobile_sam.pt's layout"
+        ) from None
+    return arch
+
+
+def build_mobile_sam(arch: TinyVitArchitecture) -> nn.Module:
+    """MobileSAM's Sam (mobile_sam's own classes): this TinyViT, SAM's prompt encoder and mask decoder."""
+    need(
+        "mobile_sam",
+        "MobileSAM's package: pip install git+https://github.com/ChaoningZhang/MobileSAM; it imports timm "
+        "and torchvision, the build matching your torch",
+    )
+    from mobile_sam.modeling import MaskDecoder, PromptEncoder, Sam, TinyViT, TwoWayTransformer
+
+    grid = arch.image_size // arch.patch_size
+    return Sam(
+        image_encoder=TinyViT(
+            img_size=arch.image_size,
+            in_chans=3,
+            num_classes=arch.num_classes,
+            embed_dims=list(arch.embed_dims),
+            depths=list(arch.depths),
+            num_heads=list(arch.num_heads),
+            window_sizes=list(arch.window_sizes),
+            mlp_ratio=arch.mlp_ratio,
+            drop_rate=0.0,
+            drop_path_rate=0.0,
+            use_checkpoint=False,
+            mbconv_expand_ratio=arch.mbconv_expand_ratio,
+            local_conv_size=arch.local_conv_size,
+        ),
+        prompt_encoder=PromptEncoder(
+            embed_dim=PROMPT_DIM,
+            image_embedding_size=(grid, grid),
+            input_image_size=(arch.image_size, arch.image_size),
+            mask_in_chans=16,
+        ),
+        mask_decoder=MaskDecoder(
+            num_multimask_outputs=3,
+            transformer=TwoWayTransformer(
+                depth=2, embedding_dim=PROMPT_DIM, mlp_dim=arch.decoder_mlp_dim, num_heads=8
+            ),
+            transformer_dim=PROMPT_DIM,
+            iou_head_depth=3,
+            iou_head_hidden_dim=256,
+        ),
+        pixel_mean=list(SAM_PIXEL_MEAN),
+        pixel_std=list(SAM_PIXEL_STD),
     )
 
 
@@ -145,11 +255,10 @@ def build_sam(arch: SamArchitecture) -> nn.Module:
     ).eval()
 
 
-def batched_decoder(sam: nn.Module) -> nn.Module:
-    """SamOnnxModel(return_single_mask=False) whose has_mask_input [P] multiplies prompt p's mask embedding
-    (the package's version broadcasts it over the last axis, so it takes one prompt per call)."""
-    need("segment_anything")
-    from segment_anything.utils.onnx import SamOnnxModel
+def batched_decoder(sam: nn.Module, package: str = "segment_anything") -> nn.Module:
+    """`package`'s SamOnnxModel(return_single_mask=False) whose has_mask_input [P] multiplies prompt p's mask
+    embedding (the package's version broadcasts it over the last axis, so it takes one prompt per call)."""
+    SamOnnxModel = importlib.import_module(f"{package}.utils.onnx").SamOnnxModel
 
     class BatchedSamOnnxModel(SamOnnxModel):
         def _embed_masks(self, input_mask: torch.Tensor, has_mask_input: torch.Tensor) -> torch.Tensor:
@@ -163,16 +272,35 @@ def export_sam_checkpoint(checkpoint: Path, out: Path) -> tuple[Parity, list[str
     from labeler.bundles import SamBundle
 
     state = read_state(checkpoint)
-    arch = sam_architecture(state, checkpoint)
-    sam = build_sam(arch)
+    arch: SamArchitecture | TinyVitArchitecture
+    if is_tinyvit(state):
+        arch, package, model = tinyvit_architecture(state, checkpoint), "mobile_sam", "MobileSAM"
+        sam = build_mobile_sam(arch)
+        note = (
+            f"{checkpoint.name}: MobileSAM's TinyViT, stage widths {list(arch.embed_dims)}, blocks "
+            f"{list(arch.depths)}, heads {list(arch.num_heads[1:])}, windows {list(arch.window_sizes[1:])}, "
+            f"{arch.image_size} px input"
+        )
+    else:
+        arch, package, model = (
+            sam_architecture(state, checkpoint),
+            "segment_anything",
+            "segment-anything's SAM",
+        )
+        sam = build_sam(arch)
+        note = (
+            f"{checkpoint.name}: ViT width {arch.embed_dim}, {arch.depth} blocks, {arch.num_heads} heads, "
+            f"global attention in blocks {list(arch.global_attn_indexes)}, {arch.image_size} px input"
+        )
     try:
         sam.load_state_dict(state)
     except RuntimeError as exc:
-        raise ExportError(f"{checkpoint}: does not match segment-anything's SAM ({arch}): {exc}") from None
+        raise ExportError(f"{checkpoint}: does not match {model} ({arch}): {exc}") from None
+    sam.eval()  # after loading: TinyViT's attention caches its position biases when put in eval mode
     out.mkdir(parents=True, exist_ok=True)
     encoder_name, decoder_name = SAM_LAYOUTS["segment-anything"]
     size, grid = arch.image_size, arch.image_size // arch.patch_size
-    encoder, decoder = sam.image_encoder, batched_decoder(sam)
+    encoder, decoder = sam.image_encoder, batched_decoder(sam, package)
     with torch.no_grad():
         export_onnx(
             encoder,
@@ -207,7 +335,6 @@ def export_sam_checkpoint(checkpoint: Path, out: Path) -> tuple[Parity, list[str
                 "low_res_masks": prompt,
             },
         )
-    note = f"liftgs-export sam --checkpoint {checkpoint}"
     bundle: dict[str, Any] = {
         "kind": "sam",
         "layout": "segment-anything",
@@ -216,14 +343,10 @@ def export_sam_checkpoint(checkpoint: Path, out: Path) -> tuple[Parity, list[str
         "image_size": size,
         "pixel_mean": list(SAM_PIXEL_MEAN),
         "pixel_std": list(SAM_PIXEL_STD),
-        "note": note,
+        "note": f"liftgs-export sam --checkpoint {checkpoint} ({model})",
     }
     (out / "bundle.json").write_text(json.dumps(bundle, indent=2) + "\n")
-    notes = [
-        f"{checkpoint.name}: ViT width {arch.embed_dim}, {arch.depth} blocks, {arch.num_heads} heads, global "
-        f"attention in blocks {list(arch.global_attn_indexes)}, {size} px input"
-    ]
-    return _parity(SamBundle(out), sam, encoder_name, decoder_name), notes
+    return _parity(SamBundle(out), sam, encoder_name, decoder_name), [note]
 
 
 def _parity(bundle: Any, sam: nn.Module, encoder_name: str, decoder_name: str) -> Parity:
@@ -257,4 +380,11 @@ def _parity(bundle: Any, sam: nn.Module, encoder_name: str, decoder_name: str) -
     return Parity(diffs, tolerance=1e-3)
 
 
-__all__ = ["ExportError", "SamArchitecture", "export_sam_checkpoint", "sam_architecture"]
+__all__ = [
+    "ExportError",
+    "SamArchitecture",
+    "TinyVitArchitecture",
+    "export_sam_checkpoint",
+    "sam_architecture",
+    "tinyvit_architecture",
+]
