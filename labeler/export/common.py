@@ -34,6 +34,20 @@ def need(package: str, install: str = EXTRA_INSTALL) -> Any:
         ) from None
 
 
+def load_weights_only(path: Path) -> Any:
+    """torch.load(path, weights_only=True) on the CPU: tensors and plain values only; ExportError naming the
+    file for anything else (a pickle that needs code to load, a truncated or foreign file)."""
+    import torch
+
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:
+        raise ExportError(
+            f"{path}: not loadable as weights (torch.load with weights_only=True; a checkpoint that needs "
+            f"code to load is refused): {exc}"
+        ) from None
+
+
 def load_hf(folder: Path, classes: dict[str, str]) -> tuple[Any, str]:
     """(model in eval mode, its config's model_type) from a local Hugging Face folder (config.json + weights),
     never downloading. `classes`: accepted model_type -> transformers class name."""

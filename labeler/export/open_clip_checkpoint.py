@@ -23,7 +23,7 @@ from typing import Any
 
 import torch
 
-from labeler.export.common import ExportError, Parity, copy_if_present, need
+from labeler.export.common import ExportError, Parity, copy_if_present, load_weights_only, need
 from labeler.export.hf_clip import export_clip_towers, image_processor_config
 
 # the files open_clip's hub folders hold (open_clip.constants), safetensors first as open_clip reads them
@@ -45,6 +45,16 @@ TRAINING_KEYS = {
     "text": {"output_tokens", "hf_model_pretrained"},
     "model": {"cast_dtype", "init_logit_scale", "custom_text", "nonscalar_logit_scale"},
 }
+# open_clip's custom attention-block switches (vision_cfg and text_cfg alike): all off in a standard CLIP
+BLOCK_DEFAULTS: dict[str, Any] = {
+    "block_type": None,
+    "qk_norm": False,
+    "scaled_cosine_attn": False,
+    "scale_heads": False,
+    "scale_attn_inner": False,
+    "scale_attn": False,
+    "scale_fc": False,
+}
 DEFAULTS: dict[str, dict[str, Any]] = {
     "vision": {
         "ls_init_value": None,
@@ -55,13 +65,7 @@ DEFAULTS: dict[str, dict[str, Any]] = {
         "pool_type": "tok",
         "act_kwargs": None,
         "norm_kwargs": None,
-        "block_type": None,
-        "qk_norm": False,
-        "scaled_cosine_attn": False,
-        "scale_heads": False,
-        "scale_attn_inner": False,
-        "scale_attn": False,
-        "scale_fc": False,
+        **BLOCK_DEFAULTS,
         "timm_model_name": None,
         "image_seq_len": None,
     },
@@ -85,13 +89,7 @@ DEFAULTS: dict[str, dict[str, Any]] = {
         "proj_type": "linear",
         "act_kwargs": None,
         "norm_kwargs": None,
-        "block_type": None,
-        "qk_norm": False,
-        "scaled_cosine_attn": False,
-        "scale_heads": False,
-        "scale_attn_inner": False,
-        "scale_attn": False,
-        "scale_fc": False,
+        **BLOCK_DEFAULTS,
     },
     "model": {"init_logit_bias": None},
 }
@@ -248,13 +246,7 @@ def read_weights(source: Path) -> tuple[dict[str, torch.Tensor], Path]:
                 "not load; convert it once where open_clip is installed: open_clip.create_model(NAME, "
                 "pretrained='openai') then torch.save(model.state_dict(), FILE)"
             )
-        try:
-            state = torch.load(path, map_location="cpu", weights_only=True)
-        except Exception as exc:
-            raise ExportError(
-                f"{path}: not loadable as weights (torch.load with weights_only=True; a checkpoint that "
-                f"needs code to load is refused): {exc}"
-            ) from None
+        state = load_weights_only(path)
     if isinstance(state, dict) and isinstance(state.get("state_dict"), dict):
         state = state["state_dict"]
     if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):

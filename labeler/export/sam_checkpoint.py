@@ -26,7 +26,15 @@ import numpy as np
 import torch
 from torch import nn
 
-from labeler.export.common import ExportError, Parity, max_abs, need, probe_image, probe_prompts
+from labeler.export.common import (
+    ExportError,
+    Parity,
+    load_weights_only,
+    max_abs,
+    need,
+    probe_image,
+    probe_prompts,
+)
 from labeler.stubs import export_onnx
 from schemas.bundles import (
     SAM_DECODER_INPUTS,
@@ -74,13 +82,7 @@ class TinyVitArchitecture:
 
 def read_state(path: Path) -> dict[str, torch.Tensor]:
     """A checkpoint's state dict (a bare one, or under "model" / "state_dict"), loaded weights-only."""
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:
-        raise ExportError(
-            f"{path}: not loadable as weights (torch.load with weights_only=True; a checkpoint that needs "
-            f"code to load is refused): {exc}"
-        ) from None
+    state = load_weights_only(path)
     for key in ("model", "state_dict"):
         if isinstance(state, dict) and isinstance(state.get(key), dict):
             state = state[key]
@@ -168,82 +170,21 @@ def tinyvit_architecture(state: dict[str, torch.Tensor], path: Path) -> TinyVitA
     return arch
 
 
-def build_mobile_sam(arch: TinyVitArchitecture) -> nn.Module:
-    """MobileSAM's Sam (mobile_sam's own classes): this TinyViT, SAM's prompt encoder and mask decoder."""
-    need(
-        "mobile_sam",
-        "MobileSAM's package: pip install git+https://github.com/ChaoningZhang/MobileSAM; it imports timm "
-        "and torchvision, the build matching your torch",
-    )
-    from mobile_sam.modeling import MaskDecoder, PromptEncoder, Sam, TinyViT, TwoWayTransformer
-
+def assemble_sam(modeling: Any, image_encoder: nn.Module, arch: SamArchitecture | TinyVitArchitecture) -> Any:
+    """`modeling`'s Sam (segment_anything.modeling or mobile_sam.modeling, the same classes) with this image
+    encoder and the released prompt encoder / mask decoder, in eval mode."""
     grid = arch.image_size // arch.patch_size
-    return Sam(
-        image_encoder=TinyViT(
-            img_size=arch.image_size,
-            in_chans=3,
-            num_classes=arch.num_classes,
-            embed_dims=list(arch.embed_dims),
-            depths=list(arch.depths),
-            num_heads=list(arch.num_heads),
-            window_sizes=list(arch.window_sizes),
-            mlp_ratio=arch.mlp_ratio,
-            drop_rate=0.0,
-            drop_path_rate=0.0,
-            use_checkpoint=False,
-            mbconv_expand_ratio=arch.mbconv_expand_ratio,
-            local_conv_size=arch.local_conv_size,
-        ),
-        prompt_encoder=PromptEncoder(
+    return modeling.Sam(
+        image_encoder=image_encoder,
+        prompt_encoder=modeling.PromptEncoder(
             embed_dim=PROMPT_DIM,
             image_embedding_size=(grid, grid),
             input_image_size=(arch.image_size, arch.image_size),
             mask_in_chans=16,
         ),
-        mask_decoder=MaskDecoder(
+        mask_decoder=modeling.MaskDecoder(
             num_multimask_outputs=3,
-            transformer=TwoWayTransformer(
-                depth=2, embedding_dim=PROMPT_DIM, mlp_dim=arch.decoder_mlp_dim, num_heads=8
-            ),
-            transformer_dim=PROMPT_DIM,
-            iou_head_depth=3,
-            iou_head_hidden_dim=256,
-        ),
-        pixel_mean=list(SAM_PIXEL_MEAN),
-        pixel_std=list(SAM_PIXEL_STD),
-    )
-
-
-def build_sam(arch: SamArchitecture) -> nn.Module:
-    """segment_anything's Sam with this image encoder and the released prompt encoder / mask decoder."""
-    need("segment_anything")
-    from segment_anything.modeling import ImageEncoderViT, MaskDecoder, PromptEncoder, Sam, TwoWayTransformer
-
-    grid = arch.image_size // arch.patch_size
-    return Sam(
-        image_encoder=ImageEncoderViT(
-            img_size=arch.image_size,
-            patch_size=arch.patch_size,
-            embed_dim=arch.embed_dim,
-            depth=arch.depth,
-            num_heads=arch.num_heads,
-            mlp_ratio=arch.mlp_ratio,
-            out_chans=PROMPT_DIM,
-            qkv_bias=True,
-            norm_layer=partial(nn.LayerNorm, eps=1e-6),
-            use_rel_pos=True,
-            window_size=arch.window_size,
-            global_attn_indexes=arch.global_attn_indexes,
-        ),
-        prompt_encoder=PromptEncoder(
-            embed_dim=PROMPT_DIM,
-            image_embedding_size=(grid, grid),
-            input_image_size=(arch.image_size, arch.image_size),
-            mask_in_chans=16,
-        ),
-        mask_decoder=MaskDecoder(
-            num_multimask_outputs=3,
-            transformer=TwoWayTransformer(
+            transformer=modeling.TwoWayTransformer(
                 depth=2, embedding_dim=PROMPT_DIM, mlp_dim=arch.decoder_mlp_dim, num_heads=8
             ),
             transformer_dim=PROMPT_DIM,
@@ -253,6 +194,53 @@ def build_sam(arch: SamArchitecture) -> nn.Module:
         pixel_mean=list(SAM_PIXEL_MEAN),
         pixel_std=list(SAM_PIXEL_STD),
     ).eval()
+
+
+def build_mobile_sam(arch: TinyVitArchitecture) -> nn.Module:
+    """MobileSAM's Sam (mobile_sam's own classes): this TinyViT, SAM's prompt encoder and mask decoder."""
+    need(
+        "mobile_sam",
+        "MobileSAM's package: pip install git+https://github.com/ChaoningZhang/MobileSAM; it imports timm "
+        "and torchvision, the build matching your torch",
+    )
+    modeling = importlib.import_module("mobile_sam.modeling")
+    encoder = modeling.TinyViT(
+        img_size=arch.image_size,
+        in_chans=3,
+        num_classes=arch.num_classes,
+        embed_dims=list(arch.embed_dims),
+        depths=list(arch.depths),
+        num_heads=list(arch.num_heads),
+        window_sizes=list(arch.window_sizes),
+        mlp_ratio=arch.mlp_ratio,
+        drop_rate=0.0,
+        drop_path_rate=0.0,
+        use_checkpoint=False,
+        mbconv_expand_ratio=arch.mbconv_expand_ratio,
+        local_conv_size=arch.local_conv_size,
+    )
+    return assemble_sam(modeling, encoder, arch)
+
+
+def build_sam(arch: SamArchitecture) -> nn.Module:
+    """segment_anything's Sam with this image encoder and the released prompt encoder / mask decoder."""
+    need("segment_anything")
+    modeling = importlib.import_module("segment_anything.modeling")
+    encoder = modeling.ImageEncoderViT(
+        img_size=arch.image_size,
+        patch_size=arch.patch_size,
+        embed_dim=arch.embed_dim,
+        depth=arch.depth,
+        num_heads=arch.num_heads,
+        mlp_ratio=arch.mlp_ratio,
+        out_chans=PROMPT_DIM,
+        qkv_bias=True,
+        norm_layer=partial(nn.LayerNorm, eps=1e-6),
+        use_rel_pos=True,
+        window_size=arch.window_size,
+        global_attn_indexes=arch.global_attn_indexes,
+    )
+    return assemble_sam(modeling, encoder, arch)
 
 
 def batched_decoder(sam: nn.Module, package: str = "segment_anything") -> nn.Module:
