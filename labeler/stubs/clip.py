@@ -80,6 +80,8 @@ WORDS = [
 # Object category -> (mean, std) of the silhouette statistics silhouette_stats returns: measured on the
 # ground-truth instance crops (segment_crop, 10% margin, resized to 224) of 12 liftgs-synth rooms, 737 crops;
 # stds floored at 0.1. A diagonal Gaussian per category with these classifies 70% of those crops right.
+# scripts/measure_stub_silhouettes.py measures them again (the sphere's top and bottom widths land on the
+# other side of a rounding half there: 0.60 / 0.61).
 SILHOUETTES: dict[str, tuple[tuple[float, ...], tuple[float, ...]]] = {
     "box": ((0.13, 0.73, 0.61, 0.84, 0.64), (0.51, 0.12, 0.21, 0.13, 0.21)),
     "table": ((-0.06, 0.41, 0.69, 0.39, 0.15), (0.30, 0.12, 0.13, 0.19, 0.15)),
