@@ -116,8 +116,9 @@ def mobile_sam():
 
 def tiny_mobile_sam(mobile_sam, seed: int = 0) -> torch.nn.Module:
     """A random MobileSAM of mobile_sam's classes: TinyViT stages 8/16/24/320 wide (the last must be one of
-    TinyViT's stride-1 widths to reach the 64 x 64 grid), one block each, 1024 px; position biases and batch
-    norm statistics randomised (zero / identity at init)."""
+    TinyViT's stride-1 widths to reach the 64 x 64 grid), 1-2 blocks each, 1024 px, a mask decoder with a
+    64-wide MLP (released: 2048; read from the weights); position biases and batch norm statistics
+    randomised (zero / identity at init)."""
     from mobile_sam.modeling import MaskDecoder, PromptEncoder, Sam, TinyViT, TwoWayTransformer
 
     torch.manual_seed(seed)
@@ -139,7 +140,7 @@ def tiny_mobile_sam(mobile_sam, seed: int = 0) -> torch.nn.Module:
         ),
         mask_decoder=MaskDecoder(
             num_multimask_outputs=3,
-            transformer=TwoWayTransformer(depth=2, embedding_dim=256, mlp_dim=2048, num_heads=8),
+            transformer=TwoWayTransformer(depth=2, embedding_dim=256, mlp_dim=64, num_heads=8),
             transformer_dim=256,
             iou_head_depth=3,
             iou_head_hidden_dim=256,
