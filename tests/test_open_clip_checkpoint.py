@@ -191,6 +191,33 @@ def test_arch_names_resolve_from_the_installed_open_clip(open_clip, tmp_path):
         find_config(tmp_path, "ViT-Q-99")
 
 
+def test_the_standard_vit_configs_convert_and_the_others_are_refused_by_setting(open_clip):
+    """Over open_clip's own model configs: the CLIP ViTs users hold (OpenAI's and LAION's B/L/H/g/bigG) are
+    read with their shapes; SigLIP, CLIPA, the multilingual text towers, layer-scale and timm towers are
+    refused naming the setting that differs."""
+    folder = Path(importlib.util.find_spec("open_clip").submodule_search_locations[0]) / "model_configs"
+
+    def arch(name: str):
+        return read_arch(json.loads((folder / f"{name}.json").read_text()), name)
+
+    big = arch("ViT-bigG-14")
+    assert (big.vision_width, big.vision_heads, big.vision_mlp, big.text_heads) == (1664, 16, 8192, 20)
+    assert arch("ViT-L-14-336-quickgelu").quick_gelu and arch("ViT-L-14-336").image_size == 336
+    for name in ("ViT-B-32", "ViT-B-16", "ViT-H-14", "ViT-g-14", "ViT-B-16-plus-240"):
+        assert arch(name).embed_dim > 0
+    for name, setting in (
+        ("ViT-B-16-SigLIP", "init_logit_bias"),
+        ("ViT-L-14-CLIPA", "no_ln_pre"),
+        ("ViT-H-14-worldwide", "hf_tokenizer_name"),
+        ("ViT-M-16-alt", "ls_init_value"),
+        ("ViTamin-S", "timm_model_name"),
+        ("coca_ViT-B-32", "multimodal_cfg"),
+        ("RN50", "ModifiedResNet"),
+    ):
+        with pytest.raises(ExportError, match=setting):
+            arch(name)
+
+
 class _Payload:
     def __reduce__(self):
         return (print, ("this ran",))
