@@ -114,16 +114,35 @@ def mobile_sam():
             del sys.modules[name]
 
 
+def released_prompt_parts(modeling, decoder_mlp: int) -> dict:
+    """SAM's prompt encoder and mask decoder as the released models build them (segment_anything's and
+    mobile_sam's modeling modules have the same classes), with a mask-decoder MLP `decoder_mlp` wide."""
+    return {
+        "prompt_encoder": modeling.PromptEncoder(
+            embed_dim=256, image_embedding_size=(64, 64), input_image_size=(1024, 1024), mask_in_chans=16
+        ),
+        "mask_decoder": modeling.MaskDecoder(
+            num_multimask_outputs=3,
+            transformer=modeling.TwoWayTransformer(
+                depth=2, embedding_dim=256, mlp_dim=decoder_mlp, num_heads=8
+            ),
+            transformer_dim=256,
+            iou_head_depth=3,
+            iou_head_hidden_dim=256,
+        ),
+    }
+
+
 def tiny_mobile_sam(mobile_sam, seed: int = 0) -> torch.nn.Module:
     """A random MobileSAM of mobile_sam's classes: TinyViT stages 8/16/24/320 wide (the last must be one of
     TinyViT's stride-1 widths to reach the 64 x 64 grid), 1-2 blocks each, 1024 px, a mask decoder with a
     64-wide MLP (released: 2048; read from the weights); position biases and batch norm statistics
     randomised (zero / identity at init)."""
-    from mobile_sam.modeling import MaskDecoder, PromptEncoder, Sam, TinyViT, TwoWayTransformer
+    from mobile_sam import modeling
 
     torch.manual_seed(seed)
-    sam = Sam(
-        image_encoder=TinyViT(
+    sam = modeling.Sam(
+        image_encoder=modeling.TinyViT(
             img_size=1024,
             num_classes=10,
             embed_dims=[8, 16, 24, 320],
@@ -135,16 +154,7 @@ def tiny_mobile_sam(mobile_sam, seed: int = 0) -> torch.nn.Module:
             mbconv_expand_ratio=2.0,
             local_conv_size=3,
         ),
-        prompt_encoder=PromptEncoder(
-            embed_dim=256, image_embedding_size=(64, 64), input_image_size=(1024, 1024), mask_in_chans=16
-        ),
-        mask_decoder=MaskDecoder(
-            num_multimask_outputs=3,
-            transformer=TwoWayTransformer(depth=2, embedding_dim=256, mlp_dim=64, num_heads=8),
-            transformer_dim=256,
-            iou_head_depth=3,
-            iou_head_hidden_dim=256,
-        ),
+        **released_prompt_parts(modeling, decoder_mlp=64),
     )
     with torch.no_grad():
         for name, p in sam.named_parameters():
@@ -167,11 +177,11 @@ def tiny_sam_checkpoint(segment_anything, path: Path, seed: int = 0) -> Path:
     """A random ViT SAM of segment_anything's classes: width 32, 2 blocks (block 1 global), 1024 px."""
     from functools import partial
 
-    from segment_anything.modeling import ImageEncoderViT, MaskDecoder, PromptEncoder, Sam, TwoWayTransformer
+    from segment_anything import modeling
 
     torch.manual_seed(seed)
-    sam = Sam(
-        image_encoder=ImageEncoderViT(
+    sam = modeling.Sam(
+        image_encoder=modeling.ImageEncoderViT(
             img_size=1024,
             patch_size=16,
             embed_dim=32,
@@ -185,16 +195,7 @@ def tiny_sam_checkpoint(segment_anything, path: Path, seed: int = 0) -> Path:
             window_size=14,
             global_attn_indexes=(1,),
         ),
-        prompt_encoder=PromptEncoder(
-            embed_dim=256, image_embedding_size=(64, 64), input_image_size=(1024, 1024), mask_in_chans=16
-        ),
-        mask_decoder=MaskDecoder(
-            num_multimask_outputs=3,
-            transformer=TwoWayTransformer(depth=2, embedding_dim=256, mlp_dim=2048, num_heads=8),
-            transformer_dim=256,
-            iou_head_depth=3,
-            iou_head_hidden_dim=256,
-        ),
+        **released_prompt_parts(modeling, decoder_mlp=2048),
     )
     with torch.no_grad():
         for name, p in sam.named_parameters():
