@@ -45,6 +45,25 @@ def _stand_in(*_args, **_kwargs):
     raise NotImplementedError("torchvision stand-in (tests/test_sam_checkpoint.py): not for use")
 
 
+# the torchvision functions segment_anything and mobile_sam import (their predictor's resize, their AMG's NMS)
+TORCHVISION_STAND_INS = {
+    "torchvision": {},
+    "torchvision.ops": {},
+    "torchvision.ops.boxes": {"batched_nms": _stand_in, "box_area": _stand_in},
+    "torchvision.transforms": {},
+    "torchvision.transforms.functional": {"resize": _stand_in, "to_pil_image": _stand_in},
+}
+
+
+def stand_in_modules(patch: pytest.MonkeyPatch, modules: dict[str, dict]) -> None:
+    """Put a module with these attributes in sys.modules under each name, for as long as `patch` lasts."""
+    for name, attrs in modules.items():
+        module = types.ModuleType(name)
+        for attr, value in attrs.items():
+            setattr(module, attr, value)
+        patch.setitem(sys.modules, name, module)
+
+
 @pytest.fixture(scope="module")
 def segment_anything():
     """The segment_anything package, importable (see the module docstring)."""
@@ -54,17 +73,7 @@ def segment_anything():
         try:
             importlib.import_module("torchvision")
         except ImportError:
-            for name, attrs in {
-                "torchvision": {},
-                "torchvision.ops": {},
-                "torchvision.ops.boxes": {"batched_nms": _stand_in, "box_area": _stand_in},
-                "torchvision.transforms": {},
-                "torchvision.transforms.functional": {"resize": _stand_in, "to_pil_image": _stand_in},
-            }.items():
-                module = types.ModuleType(name)
-                for attr, value in attrs.items():
-                    setattr(module, attr, value)
-                patch.setitem(sys.modules, name, module)
+            stand_in_modules(patch, TORCHVISION_STAND_INS)
             for name in [m for m in sys.modules if m.startswith("segment_anything")]:
                 patch.delitem(sys.modules, name)  # imported half-way before: import again
         yield importlib.import_module("segment_anything")
@@ -87,25 +96,20 @@ def mobile_sam():
             importlib.import_module("torchvision")
         except ImportError:
             stand_in = True
-            for name, attrs in {
-                "torchvision": {},
-                "torchvision.ops": {},
-                "torchvision.ops.boxes": {"batched_nms": _stand_in, "box_area": _stand_in},
-                "torchvision.transforms": {},
-                "torchvision.transforms.functional": {"resize": _stand_in, "to_pil_image": _stand_in},
-                "timm": {},
-                "timm.models": {},
-                "timm.models.layers": {
-                    "DropPath": _DropPath,
-                    "to_2tuple": lambda x: tuple(x) if isinstance(x, tuple | list) else (x, x),
-                    "trunc_normal_": torch.nn.init.trunc_normal_,
+            stand_in_modules(patch, TORCHVISION_STAND_INS)
+            stand_in_modules(
+                patch,
+                {
+                    "timm": {},
+                    "timm.models": {},
+                    "timm.models.layers": {
+                        "DropPath": _DropPath,
+                        "to_2tuple": lambda x: tuple(x) if isinstance(x, tuple | list) else (x, x),
+                        "trunc_normal_": torch.nn.init.trunc_normal_,
+                    },
+                    "timm.models.registry": {"register_model": lambda fn: fn},
                 },
-                "timm.models.registry": {"register_model": lambda fn: fn},
-            }.items():
-                module = types.ModuleType(name)
-                for attr, value in attrs.items():
-                    setattr(module, attr, value)
-                patch.setitem(sys.modules, name, module)
+            )
         package = importlib.import_module("mobile_sam")
         importlib.import_module("mobile_sam.utils.onnx")  # the decoder export's, imported here too
     yield package
