@@ -29,7 +29,8 @@ kept beside the default's, as are `--finetune-match-learnable`'s and `--finetune
 peak learning rate other than pretraining's 1e-3); `--inits pretrained` runs one start of each cell
 only (two benchmarks on one --keep folder can then run the two starts side by side; `--inits scratch`
 does not pretrain);
-`--pretrain-stop-step N` is a step budget (the same on every machine) instead of --pretrain-minutes.
+`--pretrain-stop-step N` is a step budget (the same on every machine) instead of --pretrain-minutes; on a
+kept folder, a higher N (or none) goes on from the kept runs' last step instead of training again.
 `--heldout-rooms 16` on a kept folder scores every finished run on more rooms without training again.
 The fine-tuning rows also report the mAP of the learnable queries' and of the text slots' predictions
 alone, and how the category names' text slots answer: mean p(own name) for the names a held-out room has
@@ -240,11 +241,19 @@ def train_to_plateau(
     budget on the config.steps schedule, the same on any machine). A run finished before with the same
     settings (RUN/history.json) is reused; one cut short (RUN/progress.json, rewritten after every piece)
     goes on from its last scored piece, with the time it had spent counted against the budget, and ends
-    as an uninterrupted run would; other settings are an error, not silently mixed."""
+    as an uninterrupted run would. A run finished under a lower stop_step goes on the same way when the
+    step budget is raised (or dropped): its steps are those of the longer run, which only stops later.
+    Other settings are an error, not silently mixed."""
     settings = {"config": repr(config), "eval_every": eval_every, "patience": patience, "budget_s": budget_s}
     if stop_step is not None:
         settings["stop_step"] = stop_step
     record, progress = run / "history.json", run / "progress.json"
+    if record.exists() and raised_step_budget(json.loads(record.read_text())["settings"], settings):
+        history = json.loads(record.read_text())["history"]
+        stopped = stops_after(history, patience, budget_s, stop_step)
+        print(f"{run}: step budget raised, going on after step {history[-1][0]}", flush=True)
+        write_json(progress, {"settings": settings, "history": history, "stopped": stopped})
+        record.unlink()
     for kept in (record, progress):
         if kept.exists() and json.loads(kept.read_text())["settings"] != settings:
             raise SystemExit(f"{kept}: kept from a run with other settings; remove {run} or change --keep")
@@ -257,10 +266,8 @@ def train_to_plateau(
         state = json.loads(progress.read_text())
         history, stopped = [tuple(h) for h in state["history"]], state["stopped"]
         print(f"resuming {run} after step {history[-1][0]}", flush=True)
-    best, bad = -np.inf, 0
-    for _, value, _ in history:
-        best, bad = (value, 0) if value > best else (best, bad + 1)
-    start = last = time.perf_counter() - (history[-1][2] if history else 0)
+    best = max((value for _, value, _ in history), default=-np.inf)
+    start = time.perf_counter() - (history[-1][2] if history else 0)
     done = history[-1][0] if history else 0
     for until in range(done + eval_every, config.steps + eval_every, eval_every):
         if stopped:
@@ -269,23 +276,37 @@ def train_to_plateau(
         # a run killed while scoring holds the piece's checkpoint already: this trains no step again
         train(stores, run, config, resume=not first, overwrite=first, progress=False, until=until)
         value = score(load_model(run)[0])
-        now = time.perf_counter()
-        history.append((min(until, config.steps), value, round(now - start)))
+        history.append((min(until, config.steps), value, round(time.perf_counter() - start)))
         if value > best:
-            best, bad = value, 0
+            best = value
             shutil.copy(run / "checkpoint.pt", run / "best.pt")
-        else:
-            bad += 1
-        stopped = (
-            bad >= patience
-            or (budget_s is not None and 2 * now - last - start > budget_s)
-            or (stop_step is not None and until >= stop_step)
-        )
+        stopped = stops_after(history, patience, budget_s, stop_step)
         write_json(progress, {"settings": settings, "history": history, "stopped": stopped})
-        last = now
     write_json(record, {"settings": settings, "history": history})
     progress.unlink(missing_ok=True)
     return run / "best.pt", history
+
+
+def raised_step_budget(kept: dict, settings: dict) -> bool:
+    """Whether `kept` (a finished run's settings) are `settings` but for a lower stop_step."""
+    kept, settings = dict(kept), dict(settings)
+    kept_stop, new_stop = kept.pop("stop_step", None), settings.pop("stop_step", None)
+    return kept == settings and kept_stop is not None and (new_stop is None or new_stop > kept_stop)
+
+
+def stops_after(history: list, patience: int, budget_s: float | None, stop_step: int | None) -> bool:
+    """Whether a run whose (step, score, seconds) history this is stops here: `patience` scores without
+    improvement on the best, a next piece (as long as the last one) that would end past `budget_s`, or
+    `stop_step` reached."""
+    values = [value for _, value, _ in history]
+    bad = len(values) - 1 - int(np.argmax(values))  # scores since the best (the first best on ties)
+    step, now = history[-1][0], history[-1][2]
+    last = history[-2][2] if len(history) > 1 else 0
+    return (
+        bad >= patience
+        or (budget_s is not None and 2 * now - last > budget_s)
+        or (stop_step is not None and step >= stop_step)
+    )
 
 
 def finetune_run_name(args: argparse.Namespace, seed: int, ratio: float, init: str, variant: str) -> str:

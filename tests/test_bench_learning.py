@@ -94,8 +94,45 @@ def test_a_step_budget_stops_on_the_full_schedule(bench, labeled_store, tmp_path
     _, capped = bench.train_to_plateau([labeled_store], run, CONFIG, weight_sum, 2, 5, stop_step=4)
     assert [(s, v) for s, v, _ in capped] == [(s, v) for s, v, _ in straight[:2]]
     assert torch.load(run / "checkpoint.pt", weights_only=True)["step"] == 4
-    with pytest.raises(SystemExit, match="other settings"):  # a capped run is not reused as an uncapped one
-        bench.train_to_plateau([labeled_store], run, CONFIG, weight_sum, 2, 5)
+    with pytest.raises(SystemExit, match="other settings"):  # a lower cap cannot undo the steps it trained
+        bench.train_to_plateau([labeled_store], run, CONFIG, weight_sum, 2, 5, stop_step=2)
+
+
+def test_a_raised_step_budget_goes_on_as_the_uncapped_run(bench, labeled_store, tmp_path: Path):
+    """A finished run under a step budget, asked for again with the budget dropped, trains the remaining
+    pieces only and ends as the run that never had the budget: same scores, same best weights."""
+    straight_best, straight = bench.train_to_plateau(
+        [labeled_store], tmp_path / "straight", CONFIG, weight_sum, 2, 5
+    )
+    run = tmp_path / "capped"
+    bench.train_to_plateau([labeled_store], run, CONFIG, weight_sum, 2, 5, stop_step=2)
+    scored = []
+
+    def counted(model: torch.nn.Module) -> float:
+        scored.append(1)
+        return weight_sum(model)
+
+    best, raised = bench.train_to_plateau([labeled_store], run, CONFIG, counted, 2, 5)
+    assert len(scored) == 2  # pieces 2 and 3 only: piece 1 was not trained again
+    assert [(s, v) for s, v, _ in raised] == [(s, v) for s, v, _ in straight]
+    kept = torch.load(best, weights_only=True)
+    for name, value in torch.load(straight_best, weights_only=True)["model"].items():
+        assert torch.equal(kept["model"][name], value), name
+    assert bench.train_to_plateau([labeled_store], run, CONFIG, counted, 2, 5)[1] == raised  # now finished
+    assert len(scored) == 2
+
+
+def test_stops_after_patience_budget_and_step_cap(bench):
+    """The stopping rule on (step, score, seconds) histories: patience counts scores since the first
+    best; the time budget refuses a piece as long as the last that would end past it."""
+    rising = [(2, 0.1, 10), (4, 0.2, 20)]
+    assert not bench.stops_after(rising, patience=1, budget_s=None, stop_step=None)
+    assert bench.stops_after([*rising, (6, 0.2, 30)], 1, None, None)  # a tie is no improvement
+    assert not bench.stops_after([*rising, (6, 0.2, 30)], 2, None, None)
+    assert not bench.stops_after(rising, 5, budget_s=30, stop_step=None)  # next piece ends at 30
+    assert bench.stops_after(rising, 5, budget_s=29, stop_step=None)
+    assert bench.stops_after(rising, 5, None, stop_step=4)
+    assert not bench.stops_after(rising, 5, None, stop_step=6)
 
 
 def test_stub_bundles_are_built_once_per_work_folder(bench, tmp_path: Path):
