@@ -37,6 +37,17 @@ def synth_scan(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 @pytest.fixture(scope="session")
+def unseen_rooms(tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
+    """Three synthetic rooms no stub was calibrated on (seeds 300-302): 6 frames, colour, depth and
+    ground truth at 320x240, 8 objects each."""
+    from labeler.synth.scan import SynthOptions, write_synthetic_scan
+
+    opts = SynthOptions(frames=6, width=320, height=240, depth_width=320, depth_height=240, objects=8)
+    folder = tmp_path_factory.mktemp("unseen")
+    return [write_synthetic_scan(folder / f"synth{seed}_00", seed, opts) for seed in (300, 301, 302)]
+
+
+@pytest.fixture(scope="session")
 def synth_scan_full_res(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """Colour and 2D ground truth at the same 640x480 resolution (for mask IoU checks)."""
     from labeler.synth.scan import SynthOptions, write_synthetic_scan

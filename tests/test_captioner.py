@@ -13,8 +13,11 @@ import pytest
 from labeler.captioner import CaptionCache, Captioner, CaptionerError, ServerOptions
 from labeler.captioner.hf_onnx import OnnxCaptioner
 from labeler.captioner.prompt import context_window, prompt_image
+from labeler.scans import open_scan
 from labeler.stubs.captioner import export_captioner_stub
 from labeler.stubs.vlm_server import MODEL_NAME, StubVlmServer
+from labeler.synth.room import OBJECT_CATEGORIES
+from labeler.synth.scan import read_ground_truth
 from schemas.bundles import BundleError
 from schemas.captions import CaptionConfig, CaptionCounts, clean_caption
 
@@ -26,6 +29,14 @@ def stub_bundle(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("captioner") / "stub"
     export_captioner_stub(out)
     return out
+
+
+@pytest.fixture(scope="module")
+def bundle_captions(stub_bundle) -> list[str]:
+    """What the stub bundle itself (greedy, onnxruntime) answers for frame_with_objects' three segments:
+    what every other path (beam search, the server, the cache) must give back."""
+    image, semantics, boxes, _ = frame_with_objects()
+    return Captioner(str(stub_bundle), CaptionConfig()).caption_frame(image, semantics, boxes).captions
 
 
 def frame_with_objects() -> tuple[np.ndarray, np.ndarray, np.ndarray, list[str]]:
@@ -74,14 +85,44 @@ def test_clean_caption_counts_empty_and_overlong():
     assert (counts.captions, counts.empty, counts.truncated) == (3, 1, 1)
 
 
-def test_stub_captioner_names_the_highlighted_colour(stub_bundle):
-    image, semantics, boxes, colours = frame_with_objects()
+def test_stub_captioner_names_the_highlighted_colour_and_a_category(stub_bundle, bundle_captions):
+    _, _, _, colours = frame_with_objects()
+    words = [caption.split() for caption in bundle_captions]
+    assert [w[:2] for w in words] == [["a", c] for c in colours]
+    assert all(len(w) == 3 and w[2] in OBJECT_CATEGORIES for w in words), bundle_captions
     captioner = Captioner(str(stub_bundle), CaptionConfig())
-    result = captioner.caption_frame(image, semantics, boxes)
-    assert result.captions == [f"a {c} object" for c in colours]
     identity = captioner.identity()
     files = {"encoder_model.onnx", "decoder_model.onnx", "decoder_with_past_model.onnx", "tokenizer.json"}
     assert identity["kind"] == "onnx" and set(identity["sha256"]) >= files
+
+
+def test_stub_captioner_names_colour_and_category_of_unseen_objects(stub_bundle, unseen_rooms):
+    """Ground-truth instances of rooms that calibrated nothing (seeds 300-302), shown to the captioner
+    as the labeler shows segments: the colour word is the instance's own for most (104 of 123 when
+    written), the category word for about half (61; the 32-pixel silhouettes of box, cylinder and sphere
+    overlap), but neither always, as a real captioner is right about most objects, not all."""
+    captioner = Captioner(str(stub_bundle), CaptionConfig())
+    colour_hits = category_hits = total = 0
+    for scan in unseen_rooms:
+        truth = {i["instance_id"]: (i["color"], i["category"]) for i in read_ground_truth(scan)["instances"]}
+        reader = open_scan(scan)
+        for record in reader.records:
+            frame = reader.load(record)
+            ids = [i for i in np.unique(frame.instance) if i in truth and (frame.instance == i).sum() >= 100]
+            semantics = np.full(frame.instance.shape, -1, np.int32)
+            boxes = []
+            for s, i in enumerate(ids):
+                semantics[frame.instance == i] = s
+                ys, xs = np.nonzero(frame.instance == i)
+                boxes.append([xs.min(), ys.min(), xs.max(), ys.max()])
+            captions = captioner.caption_frame(frame.color, semantics, np.array(boxes, np.float32)).captions
+            for caption, i in zip(captions, ids, strict=True):
+                _, colour, category = caption.split()
+                colour_hits += colour == truth[i][0]
+                category_hits += category == truth[i][1]
+                total += 1
+    named = f"{colour_hits} colours and {category_hits} categories of {total} named"
+    assert total > 60 and colour_hits / total > 0.75 and 0.4 < category_hits / total < 0.8, named
 
 
 @pytest.mark.parametrize(("batch", "chunk"), [(1, 1), (2, 1), (2, 3), (3, 2), (16, 2), (16, 16)])
@@ -89,8 +130,16 @@ def test_captions_keep_segment_order_at_any_batch_and_chunk(stub_bundle, batch, 
     """Segments are decoded `batch` at a time from chunks prepared and encoded `chunk` at a time (a
     chunk never spans two decoder batches): every split gives each segment its own caption."""
     image, semantics, boxes, colours = frame_with_objects()
+    image, semantics = np.tile(image, (1, 2, 1)), np.tile(semantics, (1, 2))  # the three objects twice
+    semantics[:, 160:] += np.where(semantics[:, 160:] >= 0, 3, 0)
+    boxes = np.concatenate([boxes, boxes + np.array([160, 0, 160, 0], np.float32)])
     captioner = Captioner(str(stub_bundle), CaptionConfig(), batch=batch, encode_chunk=chunk)
-    assert captioner.caption_frame(image, semantics, boxes).captions == [f"a {c} object" for c in colours]
+    captions = captioner.caption_frame(image, semantics, boxes).captions
+    one_at_a_time = [
+        captioner.caption_frame(image, np.where(semantics == s, 0, -1), boxes[s : s + 1]).captions[0]
+        for s in range(6)
+    ]
+    assert captions == one_at_a_time and [c.split()[1] for c in captions] == colours * 2
     assert captioner.caption_frame(image, semantics, boxes[:0]).captions == []
 
 
@@ -168,16 +217,16 @@ def test_beam_search_decodes_as_transformers_beam_search(tmp_path, merged, beams
     assert captioner.decode(hidden, 10, beams=1) == captioner.decode(hidden, 10)
 
 
-def test_beam_search_is_a_label_setting_named_in_the_provenance(stub_bundle):
+def test_beam_search_is_a_label_setting_named_in_the_provenance(stub_bundle, bundle_captions):
     """`--set caption.beams=3` reaches the decoder; the provenance says how captions were decoded; a width
     below 1 is refused with the setting's name."""
     from labeler.config import load_label_config
 
     config = load_label_config(overrides=["caption.beams=3", "caption.length_penalty=0.5"]).caption
     assert (config.beams, config.length_penalty) == (3, 0.5)
-    image, semantics, boxes, colours = frame_with_objects()
+    image, semantics, boxes, _ = frame_with_objects()
     captioner = Captioner(str(stub_bundle), config)
-    assert captioner.caption_frame(image, semantics, boxes).captions == [f"a {c} object" for c in colours]
+    assert captioner.caption_frame(image, semantics, boxes).captions == bundle_captions
     settings = captioner.identity()["settings"]
     assert (settings["decoding"], settings["beams"], settings["length_penalty"]) == ("beam search", 3, 0.5)
     assert Captioner(str(stub_bundle), CaptionConfig()).identity()["settings"]["decoding"] == "greedy"
@@ -208,14 +257,14 @@ def test_bundle_with_the_wrong_signature_names_the_file(stub_bundle, tmp_path):
         OnnxCaptioner(broken)
 
 
-def test_server_captions_with_bounded_concurrency_and_a_cache(stub_bundle, tmp_path):
-    image, semantics, boxes, colours = frame_with_objects()
+def test_server_captions_with_bounded_concurrency_and_a_cache(stub_bundle, bundle_captions, tmp_path):
+    image, semantics, boxes, _ = frame_with_objects()
     with StubVlmServer(stub_bundle, delay_s=0.05) as server:
         captioner = Captioner(server.url, CaptionConfig(side=64), ServerOptions(concurrency=2))
         assert captioner.identity()["model"] == MODEL_NAME
         cache = CaptionCache(tmp_path / "cache" / "scene.jsonl")
         first = captioner.caption_frame(image, semantics, boxes, cache)
-        assert first.captions == [f"a {c} object" for c in colours] and first.cached == 0
+        assert first.captions == bundle_captions and first.cached == 0
         assert server.chat_requests == 3 and server.max_in_flight <= 2
         again = Captioner(server.url, CaptionConfig(side=64), ServerOptions(concurrency=2)).caption_frame(
             image, semantics, boxes, CaptionCache(tmp_path / "cache" / "scene.jsonl")
@@ -223,14 +272,14 @@ def test_server_captions_with_bounded_concurrency_and_a_cache(stub_bundle, tmp_p
         assert again.captions == first.captions and again.cached == 3 and server.chat_requests == 3
 
 
-def test_server_faults_are_retried_then_reported(stub_bundle):
+def test_server_faults_are_retried_then_reported(stub_bundle, bundle_captions):
     image, semantics, boxes, _ = frame_with_objects()
     options = ServerOptions(concurrency=1, retries=2, backoff_s=0.01, timeout_s=1.0)
     with StubVlmServer(stub_bundle, faults=["http-500", "garbage"]) as server:
         result = Captioner(server.url, CaptionConfig(side=64), options).caption_frame(
             image, semantics[:, :], boxes[:1]
         )
-        assert result.captions == ["a red object"] and server.chat_requests == 3
+        assert result.captions == bundle_captions[:1] and server.chat_requests == 3
     with StubVlmServer(stub_bundle, faults=["garbage"] * 3) as server:
         captioner = Captioner(server.url, CaptionConfig(side=64), options)
         with pytest.raises(CaptionerError, match=r"not a chat-completions answer.*after 3 tries"):
@@ -240,7 +289,7 @@ def test_server_faults_are_retried_then_reported(stub_bundle):
         result = Captioner(server.url, CaptionConfig(side=64), slow).caption_frame(
             image, semantics, boxes[:1]
         )
-        assert result.captions == ["a red object"] and server.chat_requests == 2
+        assert result.captions == bundle_captions[:1] and server.chat_requests == 2
     with StubVlmServer(stub_bundle, faults=["empty"]) as server:
         result = Captioner(server.url, CaptionConfig(side=64), options).caption_frame(
             image, semantics, boxes[:1]
@@ -248,8 +297,8 @@ def test_server_faults_are_retried_then_reported(stub_bundle):
         assert result.captions == [""] and result.counts.empty == 1
 
 
-def test_a_failed_frame_keeps_its_answered_segments_in_the_cache(stub_bundle, tmp_path):
-    image, semantics, boxes, colours = frame_with_objects()
+def test_a_failed_frame_keeps_its_answered_segments_in_the_cache(stub_bundle, bundle_captions, tmp_path):
+    image, semantics, boxes, _ = frame_with_objects()
     options = ServerOptions(concurrency=1, retries=1, backoff_s=0.01)
     path = tmp_path / "scene.jsonl"
     with StubVlmServer(stub_bundle, faults=["garbage", "garbage"]) as server:  # the first segment's tries
@@ -258,7 +307,7 @@ def test_a_failed_frame_keeps_its_answered_segments_in_the_cache(stub_bundle, tm
             captioner.caption_frame(image, semantics, boxes, CaptionCache(path))
         asked = server.chat_requests
         result = captioner.caption_frame(image, semantics, boxes, CaptionCache(path))
-        assert result.captions == [f"a {c} object" for c in colours]
+        assert result.captions == bundle_captions
         assert result.cached == 2 and server.chat_requests == asked + 1
 
 

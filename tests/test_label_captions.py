@@ -15,6 +15,7 @@ from labeler.cli import main as label_main
 from labeler.fusion.cli import main as fuse_main
 from labeler.scans import open_scan
 from labeler.stubs.vlm_server import StubVlmServer
+from labeler.synth.room import OBJECT_CATEGORIES
 from labeler.synth.scan import read_ground_truth
 from schemas.inspect_cli import main as inspect_main
 from schemas.store import Store
@@ -73,7 +74,7 @@ def test_every_segment_has_a_caption_that_names_its_colour(captioned_store, stub
             owner = int(ids[np.argmax(counts)])
             if owner in colours and counts.max() >= 0.9 * counts.sum() and segs.area[s] >= 400:
                 checked += 1
-                named += caption == f"a {colours[owner]} object"
+                named += caption.split()[:2] == ["a", colours[owner]]
     assert checked >= 4 and named >= 0.75 * checked, (named, checked)
 
 
@@ -84,7 +85,7 @@ def test_provenance_names_the_captioner_and_inspect_shows_captions(captioned_sto
     assert captioner["settings"]["decoding"] == "greedy" and captioner["captions"] > 0
     result = CliRunner().invoke(inspect_main, [str(captioned_store), synth_scan.name])
     assert result.exit_code == 0 and "valid" in result.output, result.output
-    assert "captions:" in result.output and "object" in result.output
+    assert "captions:" in result.output and any(f" {c}" in result.output for c in OBJECT_CATEGORIES)
 
 
 def test_pretraining_on_caption_queries_keeps_image_features_as_the_feature_target(captioned_store, tmp_path):
@@ -146,7 +147,8 @@ def test_server_labels_resume_from_the_cache(stub_bundles, synth_scan, tmp_path)
     assert (
         provenance["kind"] == "server" and provenance["url"] == server.url and provenance["cached"] == asked
     )
-    assert all(c.endswith("object") for t in range(scene.num_frames) for c in scene.segments(t).captions)
+    captions = [c for t in range(scene.num_frames) for c in scene.segments(t).captions]
+    assert captions and all(c.split()[-1] in OBJECT_CATEGORIES for c in captions)  # the stub's words
 
 
 def test_a_failing_server_fails_frames_and_keeps_what_was_committed(stub_bundles, synth_scan, tmp_path):

@@ -137,20 +137,17 @@ def test_silhouette_statistics_match_a_per_row_reference():
     assert np.all(np.isfinite(ours[5]))
 
 
-def test_stub_clip_tells_categories_apart_by_shape_most_of_the_time(stub_bundles, tmp_path: Path):
+def test_stub_clip_tells_categories_apart_by_shape_most_of_the_time(stub_bundles, unseen_rooms):
     """Ground-truth crops of rooms that calibrated nothing (seeds 300-302): the category word nearest each
     crop's embedding is its own category for most crops, as with real CLIP on object crops, but not all
     (box, cylinder and sphere silhouettes overlap)."""
     from labeler.segments import segment_crop
     from labeler.synth.room import OBJECT_CATEGORIES
-    from labeler.synth.scan import SynthOptions, write_synthetic_scan
 
     clip, text_tower = ClipImageTower(stub_bundles["clip"]), ClipTextTower(stub_bundles["clip"])
     words, _ = text_tower.encode_texts(OBJECT_CATEGORIES)
     hits, total = 0, 0
-    for seed in (300, 301, 302):
-        opts = SynthOptions(frames=6, width=320, height=240, depth_width=320, depth_height=240, objects=8)
-        scan = write_synthetic_scan(tmp_path / f"synth{seed}_00", seed, opts)
+    for scan in unseen_rooms:
         category = {i["instance_id"]: i["category"] for i in read_ground_truth(scan)["instances"]}
         reader = open_scan(scan)
         for record in reader.records:

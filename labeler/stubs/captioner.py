@@ -1,15 +1,19 @@
 """Stub captioner in Hugging Face's image-to-text ONNX layout (encoder_model.onnx, decoder_model.onnx,
 decoder_with_past_model.onnx with past_key_values.* / present.*, config.json, generation_config.json,
-preprocessor_config.json, tokenizer.json), answering "a <colour> object" for the highlighted segment.
+preprocessor_config.json, tokenizer.json), answering "a <colour> <category>" for the highlighted segment.
 
-Encoder: [B,3,64,64] pixel_values (mean 0.5, std 0.5) -> [B,1,K] palette scores. It reads the inner half
-of the prompt image (the segment's box, see labeler.captioner.prompt), keeps the pixels every channel of
-which is at least the highlight's share of white (what blending toward white leaves), undoes the blend,
-and soft-assigns their mean chromaticity to the palette, as the stub CLIP image tower does with a crop.
-Decoder: a real step-by-step decoder over its own vocabulary: after the start token "a", then the
-best-scoring colour, then "object", then the end token; its cache is one entry per decoded token
-(`past_key_values.0.decoder.*`) and the encoder scores (`past_key_values.0.encoder.*`), so the
-with-past graph knows its position from the cache alone, as real exports do."""
+Encoder: [B,3,64,64] pixel_values (mean 0.5, std 0.5) -> [B,1,K+C] palette scores, then category scores.
+It reads the inner half of the prompt image (the segment's box, see labeler.captioner.prompt) and keeps
+the pixels every channel of which is at least the highlight's share of white (what blending toward white
+leaves). Colour: it undoes the blend and soft-assigns their mean chromaticity to the palette, as the stub
+CLIP image tower does with a crop. Category: the same five silhouette statistics as the stub CLIP's
+(labeler.stubs.clip.silhouette_stats) of those pixels, scored against per-category Gaussians measured on
+this encoder's own 32-pixel silhouettes (CAPTION_SILHOUETTES); like the stub CLIP, right most of the
+time, not always. Decoder: a real step-by-step decoder over its own vocabulary: after the start token
+"a", then the best-scoring colour, then the best-scoring category, then the end token; its cache is one
+entry per decoded token (`past_key_values.0.decoder.*`) and the encoder scores
+(`past_key_values.0.encoder.*`), so the with-past graph knows its position from the cache alone, as real
+exports do."""
 
 from __future__ import annotations
 
@@ -20,62 +24,97 @@ import torch
 from torch import nn
 
 from labeler.stubs import export_onnx
-from labeler.stubs.clip import chroma_bright, tokenizer_json
+from labeler.stubs.clip import chroma_bright, silhouette_stats, tokenizer_json
 from labeler.synth.palette import COLOR_NAMES, color_table
+from labeler.synth.room import OBJECT_CATEGORIES
 from schemas.captions import HF_DECODER, HF_DECODER_WITH_PAST, HF_ENCODER, CaptionConfig
 
 SIDE = 64
 SPECIAL = ["<pad>", "<s>", "</s>", "<unk>"]
-WORDS = ["a", "object", *COLOR_NAMES]
+WORDS = ["a", *COLOR_NAMES, *OBJECT_CATEGORIES]
 VOCAB = {t: i for i, t in enumerate(SPECIAL + WORDS)}
 PAD, START, END = VOCAB["<pad>"], VOCAB["<s>"], VOCAB["</s>"]
 
 
+# Object category -> (mean, std) of silhouette_stats of the highlighted pixels in the encoder's inner half
+# (32 px), on ground-truth instances of 12 liftgs-synth rooms (prompt_image with the default CaptionConfig),
+# stds floored at 0.1: 737 instances, 57% top-1 on them and 56% on 238 of rooms 300-302 (the stub CLIP's
+# 224-pixel crops give 70%);
+# `scripts/measure_stub_silhouettes.py --captioner` measures them again.
+CAPTION_SILHOUETTES: dict[str, tuple[tuple[float, ...], tuple[float, ...]]] = {
+    "box": ((0.12, 0.74, 0.65, 0.83, 0.64), (0.49, 0.14, 0.22, 0.15, 0.22)),
+    "table": ((-0.06, 0.42, 0.72, 0.38, 0.15), (0.25, 0.12, 0.19, 0.2, 0.15)),
+    "cylinder": ((0.18, 0.72, 0.69, 0.77, 0.63), (0.38, 0.17, 0.19, 0.21, 0.21)),
+    "sphere": ((-0.04, 0.77, 0.64, 0.91, 0.63), (0.23, 0.11, 0.1, 0.15, 0.17)),
+    "chair": ((0.22, 0.48, 0.53, 0.56, 0.27), (0.36, 0.15, 0.25, 0.17, 0.24)),
+    "lamp": ((0.48, 0.34, 0.48, 0.32, 0.24), (0.41, 0.14, 0.18, 0.2, 0.16)),
+}
+
+
+def highlighted(pixel_values: torch.Tensor, alpha: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """[B,3,SIDE,SIDE] pixel_values -> (the inner half's pixels with the highlight undone [B,3,P], which of
+    them are highlighted [B,SIDE/2,SIDE/2] bool)."""
+    rgb = (pixel_values * 0.5 + 0.5).clamp(0.0, 1.0)
+    lo, hi = SIDE // 4, SIDE - SIDE // 4
+    inner = rgb[:, :, lo:hi, lo:hi]
+    lit = inner.min(1).values >= alpha - 0.02
+    return ((inner.flatten(2) - alpha) / (1 - alpha)).clamp(0.0, 1.0), lit
+
+
 class StubCaptionEncoder(nn.Module):
-    """[B,3,SIDE,SIDE] pixel_values -> last_hidden_state [B,1,K] palette probabilities."""
+    """[B,3,SIDE,SIDE] pixel_values -> last_hidden_state [B,1,K+C]: palette probabilities, then category
+    probabilities."""
 
     def __init__(self, alpha: float) -> None:
         super().__init__()
         chroma, bright = chroma_bright(torch.from_numpy(color_table()))
         self.register_buffer("palette_chroma", chroma)
         self.register_buffer("palette_bright", bright[:, 0] * 0.8)
+        self.register_buffer(
+            "shape_mean", torch.tensor([CAPTION_SILHOUETTES[c][0] for c in OBJECT_CATEGORIES])
+        )
+        self.register_buffer(
+            "shape_std", torch.tensor([CAPTION_SILHOUETTES[c][1] for c in OBJECT_CATEGORIES])
+        )
         self.alpha = alpha
 
     def forward(self, pixel_values: torch.Tensor) -> torch.Tensor:
-        rgb = (pixel_values * 0.5 + 0.5).clamp(0.0, 1.0)
-        lo, hi = SIDE // 4, SIDE - SIDE // 4
-        inner = rgb[:, :, lo:hi, lo:hi].flatten(2)  # [B,3,P]
-        lit = (inner.min(1, keepdim=True).values >= self.alpha - 0.02).float()  # [B,1,P]
-        original = ((inner - self.alpha) / (1 - self.alpha)).clamp(0.0, 1.0)
-        mean_rgb = (original * lit).sum(-1) / (lit.sum(-1) + 1e-6)  # [B,3]
+        original, lit = highlighted(pixel_values, self.alpha)
+        weight = lit.flatten(1)[:, None].float()  # [B,1,P]
+        mean_rgb = (original * weight).sum(-1) / (weight.sum(-1) + 1e-6)  # [B,3]
         chroma, bright = chroma_bright(mean_rgb)
         d2 = ((chroma[:, None, :] - self.palette_chroma[None]) ** 2).sum(-1)
         d2 = d2 + 0.5 * (bright - self.palette_bright[None]) ** 2
-        return torch.softmax(-d2 / 0.01, dim=-1)[:, None, :]
+        colour = torch.softmax(-d2 / 0.01, dim=-1)  # [B,K]
+        z = (silhouette_stats(lit)[:, None] - self.shape_mean[None]) / self.shape_std[None]
+        shape = torch.softmax(-0.5 * (z**2).sum(-1), dim=-1)  # [B,C] posterior, equal priors
+        return torch.cat([colour, shape], -1)[:, None, :]
 
 
 class StubCaptionDecoder(nn.Module):
-    """(input_ids [B,S], encoder scores [B,1,K], past length [B]) -> (logits [B,S,V], this step's cache
+    """(input_ids [B,S], encoder scores [B,1,K+C], past length [B]) -> (logits [B,S,V], this step's cache
     entries [B,1,S,1])."""
 
     def __init__(self) -> None:
         super().__init__()
         steps = torch.full((4, len(VOCAB)), -10.0)
         steps[0, VOCAB["a"]] = 10.0
-        steps[2, VOCAB["object"]] = 10.0
         steps[3, END] = 10.0
         self.register_buffer("steps", steps)
-        colour = torch.zeros(len(COLOR_NAMES), len(VOCAB))
+        words = torch.zeros(2, len(COLOR_NAMES) + len(OBJECT_CATEGORIES), len(VOCAB))  # step 1, step 2
         for k, name in enumerate(COLOR_NAMES):
-            colour[k, VOCAB[name]] = 20.0
-        self.register_buffer("colour", colour)
+            words[0, k, VOCAB[name]] = 20.0
+        for c, name in enumerate(OBJECT_CATEGORIES):
+            words[1, len(COLOR_NAMES) + c, VOCAB[name]] = 20.0
+        self.register_buffer("words", words)
 
     def forward(self, input_ids: torch.Tensor, scores: torch.Tensor, past: torch.Tensor):
         ones = torch.ones_like(input_ids, dtype=torch.float32)
         position = torch.cumsum(ones, 1) - 1 + past[:, None]  # [B,S]
         index = position.clamp(0, 3).long()
-        logits = self.steps[index] + (position == 1).float()[..., None] * (scores @ self.colour)
-        return logits, ones[:, None, :, None]
+        colour = (position == 1).float()[..., None] * (scores @ self.words[0])
+        category = (position == 2).float()[..., None] * (scores @ self.words[1])
+        return self.steps[index] + colour + category, ones[:, None, :, None]
 
 
 class FirstStep(nn.Module):
@@ -105,7 +144,7 @@ def export_captioner_stub(out_dir: Path, config: CaptionConfig | None = None) ->
     config = config or CaptionConfig()
     out_dir.mkdir(parents=True, exist_ok=True)
     decoder = StubCaptionDecoder()
-    b, k = 2, len(COLOR_NAMES)
+    b, k = 2, len(COLOR_NAMES) + len(OBJECT_CATEGORIES)
     export_onnx(
         StubCaptionEncoder(config.highlight_alpha),
         (torch.zeros(b, 3, SIDE, SIDE),),
