@@ -13,6 +13,7 @@ from __future__ import annotations
 import importlib
 import importlib.util
 import json
+import shutil
 import sys
 import types
 from pathlib import Path
@@ -178,6 +179,20 @@ def test_the_preprocessing_is_the_hub_folders_mean_and_std(exported):
     hub = json.loads((exported[1] / "preprocessor_config.json").read_text())
     assert hub["image_mean"] == [0.5, 0.4, 0.3] and hub["image_std"] == [0.2, 0.25, 0.3]
     assert hub["size"] == {"shortest_edge": 32} and hub["crop_size"] == {"height": 32, "width": 32}
+
+
+def test_a_hub_folders_own_tokenizer_is_used(open_clip, exported, tmp_path):
+    """LAION's hub folders hold a tokenizer.json beside the weights: without --tokenizer, that one."""
+    model, bundle, output = exported
+    assert "OpenAI's BPE" in output  # the fixture's folder has none
+    source, _ = _save(model, _config(quick_gelu=True), "hub", tmp_path / "hub")
+    shutil.copy(bundle / "tokenizer.json", source / "tokenizer.json")
+    result = CliRunner().invoke(
+        export_main, ["clip", "--open-clip", str(source), "--out", str(tmp_path / "b")]
+    )
+    assert result.exit_code == 0, result.output
+    assert f"tokenizer from {source}: copied tokenizer.json" in result.output and "BPE" not in result.output
+    assert (tmp_path / "b" / "tokenizer.json").read_bytes() == (source / "tokenizer.json").read_bytes()
 
 
 def test_arch_names_resolve_from_the_installed_open_clip(open_clip, tmp_path):

@@ -8,7 +8,8 @@ read with torch.load(weights_only=True) or safetensors, the architecture comes f
 folder's open_clip_config.json, as open_clip's hub folders have), and every weight's shape is checked
 against it. Anything beyond the standard CLIP ViT (timm or Hugging Face towers, layer scale, attentional
 pooling, custom blocks, CoCa) is refused by name. The tokenizer is `--tokenizer` (a tokenizer.json or a
-folder with one) or built from open_clip's own BPE vocabulary file when open_clip is installed.
+folder with one), else the hub folder's own tokenizer.json, else built from open_clip's own BPE vocabulary
+file when open_clip is installed.
 """
 
 from __future__ import annotations
@@ -414,7 +415,11 @@ def _bytes_to_unicode() -> dict[int, str]:
     return dict(zip(printable, map(chr, chars), strict=True))
 
 
-def _tokenizer(tokenizer: Path | None, arch: OpenClipArch, out: Path) -> str:
+def _tokenizer(tokenizer: Path | None, source: Path, arch: OpenClipArch, out: Path) -> str:
+    """The bundle's tokenizer files in `out`: --tokenizer's, else the hub folder's own tokenizer.json (LAION's
+    folders hold one), else OpenAI's BPE from an installed open_clip; returns a note saying which."""
+    if tokenizer is None and source.is_dir() and (source / "tokenizer.json").is_file():
+        tokenizer = source
     if tokenizer is not None:
         folder = tokenizer if tokenizer.is_dir() else tokenizer.parent
         if not (folder / "tokenizer.json").is_file():
@@ -452,7 +457,7 @@ def export_open_clip(
         f"at {spec.image_size} px, text {spec.text_layers}x{spec.text_width}, "
         f"{'QuickGELU' if spec.quick_gelu else 'GELU'}"
     ]
-    notes.append(_tokenizer(tokenizer, spec, out))
+    notes.append(_tokenizer(tokenizer, source, spec, out))
     model.config.to_json_file(str(out / "config.json"))
     processor = image_processor_config(False, spec.image_size, preprocess.get("mean"), preprocess.get("std"))
     (out / "preprocessor_config.json").write_text(json.dumps(processor, indent=2) + "\n")
