@@ -39,8 +39,7 @@ PAD, START, END = VOCAB["<pad>"], VOCAB["<s>"], VOCAB["</s>"]
 # Object category -> (mean, std) of silhouette_stats of the highlighted pixels in the encoder's inner half
 # (32 px), on ground-truth instances of 12 liftgs-synth rooms (prompt_image with the default CaptionConfig),
 # stds floored at 0.1: 737 instances, 57% top-1 on them and 56% on 238 of rooms 300-302 (the stub CLIP's
-# 224-pixel crops give 70%);
-# `scripts/measure_stub_silhouettes.py --captioner` measures them again.
+# 224-pixel crops give 70%); `scripts/measure_stub_silhouettes.py --captioner` measures them again.
 CAPTION_SILHOUETTES: dict[str, tuple[tuple[float, ...], tuple[float, ...]]] = {
     "box": ((0.12, 0.74, 0.65, 0.83, 0.64), (0.49, 0.14, 0.22, 0.15, 0.22)),
     "table": ((-0.06, 0.42, 0.72, 0.38, 0.15), (0.25, 0.12, 0.19, 0.2, 0.15)),
