@@ -248,8 +248,9 @@ def train_to_plateau(
     if stop_step is not None:
         settings["stop_step"] = stop_step
     record, progress = run / "history.json", run / "progress.json"
-    if record.exists() and raised_step_budget(json.loads(record.read_text())["settings"], settings):
-        history = json.loads(record.read_text())["history"]
+    finished = json.loads(record.read_text()) if record.exists() else None
+    if finished is not None and raised_step_budget(finished["settings"], settings):
+        history = finished["history"]
         stopped = stops_after(history, patience, budget_s, stop_step)
         print(f"{run}: step budget raised, going on after step {history[-1][0]}", flush=True)
         write_json(progress, {"settings": settings, "history": history, "stopped": stopped})

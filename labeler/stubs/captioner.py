@@ -24,8 +24,8 @@ import torch
 from torch import nn
 
 from labeler.stubs import export_onnx
-from labeler.stubs.clip import chroma_bright, silhouette_stats, tokenizer_json
-from labeler.synth.palette import COLOR_NAMES, color_table
+from labeler.stubs.clip import ColourShapeCues, tokenizer_json
+from labeler.synth.palette import COLOR_NAMES
 from labeler.synth.room import OBJECT_CATEGORIES
 from schemas.captions import HF_DECODER, HF_DECODER_WITH_PAST, HF_ENCODER, CaptionConfig
 
@@ -66,27 +66,12 @@ class StubCaptionEncoder(nn.Module):
 
     def __init__(self, alpha: float) -> None:
         super().__init__()
-        chroma, bright = chroma_bright(torch.from_numpy(color_table()))
-        self.register_buffer("palette_chroma", chroma)
-        self.register_buffer("palette_bright", bright[:, 0] * 0.8)
-        self.register_buffer(
-            "shape_mean", torch.tensor([CAPTION_SILHOUETTES[c][0] for c in OBJECT_CATEGORIES])
-        )
-        self.register_buffer(
-            "shape_std", torch.tensor([CAPTION_SILHOUETTES[c][1] for c in OBJECT_CATEGORIES])
-        )
+        self.cues = ColourShapeCues({c: CAPTION_SILHOUETTES[c] for c in OBJECT_CATEGORIES})
         self.alpha = alpha
 
     def forward(self, pixel_values: torch.Tensor) -> torch.Tensor:
         original, lit = highlighted(pixel_values, self.alpha)
-        weight = lit.flatten(1)[:, None].float()  # [B,1,P]
-        mean_rgb = (original * weight).sum(-1) / (weight.sum(-1) + 1e-6)  # [B,3]
-        chroma, bright = chroma_bright(mean_rgb)
-        d2 = ((chroma[:, None, :] - self.palette_chroma[None]) ** 2).sum(-1)
-        d2 = d2 + 0.5 * (bright - self.palette_bright[None]) ** 2
-        colour = torch.softmax(-d2 / 0.01, dim=-1)  # [B,K]
-        z = (silhouette_stats(lit)[:, None] - self.shape_mean[None]) / self.shape_std[None]
-        shape = torch.softmax(-0.5 * (z**2).sum(-1), dim=-1)  # [B,C] posterior, equal priors
+        colour, shape = self.cues(original, lit)
         return torch.cat([colour, shape], -1)[:, None, :]
 
 

@@ -133,6 +133,30 @@ def chroma_bright(rgb: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return 3.0 * rgb / (total + 0.01), total / 3.0
 
 
+class ColourShapeCues(nn.Module):
+    """What both image stubs (this CLIP image tower, the stub captioner's encoder) see of a silhouette:
+    (rgb [B,3,P] in 0-1, silhouette [B,S,S] bool, P = S*S) -> (palette probabilities [B,K], from the
+    silhouette pixels' mean colour by chromaticity and brightness; category probabilities [B,C], the
+    posterior of silhouette_stats under `table`'s diagonal Gaussians, in its order, equal priors)."""
+
+    def __init__(self, table: dict[str, tuple[tuple[float, ...], tuple[float, ...]]]) -> None:
+        super().__init__()
+        chroma, bright = chroma_bright(torch.from_numpy(color_table()))
+        self.register_buffer("palette_chroma", chroma)
+        self.register_buffer("palette_bright", bright[:, 0] * 0.8)  # typical shading
+        self.register_buffer("shape_mean", torch.tensor([m for m, _ in table.values()]))
+        self.register_buffer("shape_std", torch.tensor([sd for _, sd in table.values()]))
+
+    def forward(self, rgb: torch.Tensor, silhouette: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        valid = silhouette.flatten(1)[:, None].float()  # [B,1,P]
+        mean_rgb = (rgb * valid).sum(-1) / (valid.sum(-1) + 1e-6)  # [B,3]
+        chroma, bright = chroma_bright(mean_rgb)
+        d2 = ((chroma[:, None, :] - self.palette_chroma[None]) ** 2).sum(-1)
+        d2 = d2 + 0.5 * (bright - self.palette_bright[None]) ** 2
+        z = (silhouette_stats(silhouette)[:, None] - self.shape_mean[None]) / self.shape_std[None]
+        return torch.softmax(-d2 / 0.01, dim=-1), torch.softmax(-0.5 * (z**2).sum(-1), dim=-1)
+
+
 class StubClipImage(nn.Module):
     """[B,3,224,224] CLIP-normalised -> [B,F] embedding."""
 
@@ -140,30 +164,17 @@ class StubClipImage(nn.Module):
         super().__init__()
         dirs = torch.from_numpy(palette_directions())
         self.register_buffer("directions", dirs[:-1])
-        albedo = torch.from_numpy(color_table())
-        chroma, bright = chroma_bright(albedo)
-        self.register_buffer("palette_chroma", chroma)
-        self.register_buffer("palette_bright", bright[:, 0] * 0.8)  # typical shading
         self.register_buffer("mean", torch.tensor(CLIP_MEAN).view(1, 3, 1, 1))
         self.register_buffer("std", torch.tensor(CLIP_STD).view(1, 3, 1, 1))
         names = list(CATEGORIES.values())
         self.register_buffer(
             "categories", torch.from_numpy(category_directions()[[names.index(c) for c in SILHOUETTES]])
         )
-        self.register_buffer("shape_mean", torch.tensor([m for m, _ in SILHOUETTES.values()]))
-        self.register_buffer("shape_std", torch.tensor([sd for _, sd in SILHOUETTES.values()]))
+        self.cues = ColourShapeCues(SILHOUETTES)
 
     def forward(self, image: torch.Tensor) -> torch.Tensor:
         rgb = (image * self.std + self.mean).clamp(0.0, 1.0)  # [B,3,S,S]
-        silhouette = rgb.sum(1) > 0.08  # [B,S,S]
-        valid = silhouette.flatten(1)[:, None].float()  # [B,1,P]
-        mean_rgb = (rgb.flatten(2) * valid).sum(-1) / (valid.sum(-1) + 1e-6)  # [B,3]
-        chroma, bright = chroma_bright(mean_rgb)
-        d2 = ((chroma[:, None, :] - self.palette_chroma[None]) ** 2).sum(-1)
-        d2 = d2 + 0.5 * (bright - self.palette_bright[None]) ** 2
-        colour = torch.softmax(-d2 / 0.01, dim=-1)  # [B,K]
-        z = (silhouette_stats(silhouette)[:, None] - self.shape_mean[None]) / self.shape_std[None]
-        shape = torch.softmax(-0.5 * (z**2).sum(-1), dim=-1)  # [B,C] posterior, equal priors
+        colour, shape = self.cues(rgb.flatten(2), rgb.sum(1) > 0.08)  # the silhouette: not black
         return colour @ self.directions + shape @ self.categories
 
 
