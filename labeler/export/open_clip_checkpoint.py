@@ -367,7 +367,8 @@ def to_clip_model(state: dict[str, torch.Tensor], arch: OpenClipArch, path: Path
             "pad_token_id": arch.vocab_size - 1,
         },
     )
-    model = transformers.CLIPModel(config).eval()
+    with torch.device("meta"):  # no random init of what the checkpoint replaces (ViT-L-14: 108 s, 1 core)
+        model = transformers.CLIPModel(config).eval()
     renamed, sources = _rename(state, arch, path)
     target = model.state_dict()
     missing = [sources.get(dst, dst) for dst in target if dst not in renamed and "position_ids" not in dst]
@@ -380,8 +381,14 @@ def to_clip_model(state: dict[str, torch.Tensor], arch: OpenClipArch, path: Path
             f"{path}: does not fit {arch.name} ({len(problems)} weights): {'; '.join(problems[:6])}"
             f"{' ...' if len(problems) > 6 else ''}"
         )
-    result = model.load_state_dict({dst: t.float() for dst, (_, t) in renamed.items()}, strict=False)
+    weights = {dst: t.float().contiguous() for dst, (_, t) in renamed.items()}
+    result = model.load_state_dict(weights, strict=False, assign=True)  # adopts the tensors: no second copy
     assert not result.unexpected_keys, result.unexpected_keys  # every renamed key is one of target's
+    for module in model.modules():  # the embeddings' position_ids, a non-persistent buffer: built here
+        if isinstance(getattr(module, "position_ids", None), torch.Tensor):
+            module.position_ids = torch.arange(module.position_ids.shape[-1]).expand((1, -1))
+    left = [name for name, t in [*model.named_parameters(), *model.named_buffers()] if t.is_meta]
+    assert not left, left  # every weight came from the checkpoint (checked above) or was built here
     return model
 
 
