@@ -40,13 +40,14 @@ test-viewer: setup
 	LIFTGS_VIEWER_SCREENSHOT=docs/viewer.png \
 	LIFTGS_VIEWER_DEMO=$(if $(wildcard demo-out/run/checkpoint.pt),demo-out,) $(PY) -m pytest -q -m slow tests/test_viewer.py $(PYTEST_ARGS)
 
-# every fault-injection test: kills at each store mutation of fusion, --overwrite and labeling, racing
+# every fault-injection test: kills just before and just after each store mutation of fusion, --overwrite
+# and labeling (the default run: after each, before the first), racing
 # writers; then real kill -9 of liftgs-label / liftgs-fuse / liftgs-train at random moments, rerun, compare
 # with an uninterrupted run, printing "<stage>: N/N identical". FAULT_KILLS kills per stage, FAULT_SEED.
 FAULT_KILLS ?= 10
 FAULT_SEED ?= 0
 test-faults: setup
-	LIFTGS_KILLS=$(FAULT_KILLS) LIFTGS_KILL_SEED=$(FAULT_SEED) $(PY) -m pytest -q -s -m "slow or not slow" \
+	LIFTGS_KILLS=$(FAULT_KILLS) LIFTGS_KILL_SEED=$(FAULT_SEED) LIFTGS_FAULTS_BOTH_SIDES=1 $(PY) -m pytest -q -s -m "slow or not slow" \
 		tests/test_faults.py tests/test_kill_campaign.py $(PYTEST_ARGS)
 
 # CUDA checks (gsplat, spconv on GPU); skipped without CUDA. Needs: pip install -e '.[gpu]'

@@ -6,6 +6,7 @@ or that the run ended with a clear error, and that nothing committed was lost or
 
 from __future__ import annotations
 
+import os
 import shutil
 from pathlib import Path
 
@@ -42,27 +43,35 @@ def _fuse(scans: Path, out: Path, *extra: str) -> list:
     return ["faults", "cli", "labeler.fusion.cli", [str(scans), "--out", str(out), "--window", "2", *extra]]
 
 
-def _campaign(server, job, fresh, expected: dict, check=None, modes=("before", "after")) -> list[str]:
-    """Kill `job(out)` at each of its visible mutations, `check(out)` what the kill left, run the job
-    again, compare with `expected`; the failures."""
+# `make test-faults`: every mutation killed on both sides. By default just after each one and just before
+# the first: the store states a kill can leave (tests/faults.py: the points between two visible mutations
+# are equivalent to the one just after the first of them), at half the runs.
+BOTH_SIDES = os.environ.get("LIFTGS_FAULTS_BOTH_SIDES") == "1"
+
+
+def _campaign(server, job, fresh, expected: dict, check=None, both_sides: bool = BOTH_SIDES) -> list[str]:
+    """Kill `job(out)` at its visible mutations (after each, and before the first; before each too
+    when `both_sides`), `check(out)` what the kill left, run the job again, compare with `expected`;
+    the failures."""
     code, total = server.run(job(fresh()))
     assert code == 0 and total > 0, (code, total)
+    points = [("before", k) for k in range(1, total + 1 if both_sides else 2)]
+    points += [("after", k) for k in range(1, total + 1)]
     failures = []
-    for when in modes:
-        for k in range(1, total + 1):
-            out = fresh()
-            code, _ = server.run(job(out), kill_at=k, when=when)
-            if code != KILLED:
-                failures.append(f"kill {when} mutation {k}/{total}: exited {code} instead of being killed")
-                continue
-            if check is not None and (problem := check(out)):
-                failures.append(f"kill {when} mutation {k}/{total}: {problem}")
-            code, _ = server.run(job(out))
-            if code != 0:
-                failures.append(f"kill {when} mutation {k}/{total}: the rerun exited {code}")
-            elif (found := store_digest(out)) != expected:
-                diff = sorted(key for key in expected if expected[key] != found[key])
-                failures.append(f"kill {when} mutation {k}/{total}: store differs in {diff}")
+    for when, k in points:
+        out = fresh()
+        code, _ = server.run(job(out), kill_at=k, when=when)
+        if code != KILLED:
+            failures.append(f"kill {when} mutation {k}/{total}: exited {code} instead of being killed")
+            continue
+        if check is not None and (problem := check(out)):
+            failures.append(f"kill {when} mutation {k}/{total}: {problem}")
+        code, _ = server.run(job(out))
+        if code != 0:
+            failures.append(f"kill {when} mutation {k}/{total}: the rerun exited {code}")
+        elif (found := store_digest(out)) != expected:
+            diff = sorted(key for key in expected if expected[key] != found[key])
+            failures.append(f"kill {when} mutation {k}/{total}: store differs in {diff}")
     return failures
 
 
@@ -157,7 +166,7 @@ def test_a_kill_at_any_point_of_labeling_resumes_to_the_uninterrupted_store(
     def fresh() -> Path:
         return tmp_path / f"t{next(trials)}" / "store.zarr"
 
-    failures = _campaign(server, label, fresh, expected, modes=("after",))
+    failures = _campaign(server, label, fresh, expected)
     assert not failures, "\n".join(failures)
 
 
