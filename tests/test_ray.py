@@ -147,6 +147,7 @@ def test_a_scene_that_fails_on_every_try_is_recorded_and_the_others_go_on(cluste
     assert "1 failed: room1: RuntimeError: cannot do room1" in summary.skipped_text()
 
 
+@pytest.mark.slow  # 25-29 s (two Ray clusters of its own); the resume protocol: tests/test_faults.py
 def test_a_killed_driver_is_resumed_by_a_rerun(scans, stub_bundles, plain_store, tmp_path):
     """The driver (with the local cluster it started) is killed after its first commit; the rerun skips
     what was committed, labels the rest, and the store equals the plain run's."""
