@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.liftgs-setup
 TORCH  ?= torch==2.13.0
 PYTEST_ARGS ?=
 
-.PHONY: setup demo test test-slow test-viewer test-faults test-gpu gpu-pack gpu-check bench-gpu lint bench bench-learning labels fuse clean
+.PHONY: setup demo test test-slow test-viewer test-faults test-nfs test-gpu gpu-pack gpu-check bench-gpu lint bench bench-learning labels fuse clean
 
 setup: $(STAMP)
 
@@ -43,12 +43,19 @@ test-viewer: setup
 # every fault-injection test: kills just before and just after each store mutation of fusion, --overwrite
 # and labeling (the default run: after each, before the first), racing
 # writers; then real kill -9 of liftgs-label / liftgs-fuse / liftgs-train at random moments, rerun, compare
-# with an uninterrupted run, printing "<stage>: N/N identical". FAULT_KILLS kills per stage, FAULT_SEED.
+# with an uninterrupted run, printing "<stage>: N/N identical, N/N killed mid-run"; then training, labeling,
+# captions and fusion filling a real small tmpfs (root needed, else skipped). FAULT_KILLS kills per stage,
+# FAULT_SEED.
 FAULT_KILLS ?= 10
 FAULT_SEED ?= 0
 test-faults: setup
 	LIFTGS_KILLS=$(FAULT_KILLS) LIFTGS_KILL_SEED=$(FAULT_SEED) LIFTGS_FAULTS_BOTH_SIDES=1 $(PY) -m pytest -q -s -m "slow or not slow" \
-		tests/test_faults.py tests/test_kill_campaign.py $(PYTEST_ARGS)
+		tests/test_faults.py tests/test_kill_campaign.py tests/test_full_disk.py $(PYTEST_ARGS)
+
+# the lock, fencing, fault and store tests on an NFS mount served on loopback (scripts/test_nfs.sh sets it
+# up and tears it down; skips, saying why, where the machine cannot mount NFS)
+test-nfs: setup
+	PY=$(PY) bash scripts/test_nfs.sh
 
 # CUDA checks (gsplat, spconv on GPU); skipped without CUDA. Needs: pip install -e '.[gpu]'
 test-gpu: setup

@@ -100,6 +100,7 @@ def main(
     ray_actors: int,
     ray_cpus: float,
     ray_retries: int,
+    ray_scene_timeout: float,
     ray_gpus: float,
     captioner: str | None,
     captioner_model: str,
@@ -110,7 +111,16 @@ def main(
 ) -> None:
     """Label SCANS (scan folders, or folders of them) with the SAM and CLIP bundles into STORE.
 
-    Resumable: scenes whose labels are committed are skipped; a killed run leaves no partial scene."""
+    Resumable: scenes whose labels are committed are skipped; a killed run leaves no partial scene.
+
+    \b
+    Exit status:
+      0  every scene asked for was labeled, already done or being labeled by another process,
+         or some were and the rest failed (the summary names each failed scene and why)
+      1  every scene that needed labeling failed (unreadable scans, a captioner that answered
+         nothing, a lock lost to another writer, given up on Ray); a write failed (disk full,
+         permissions); or a scan could not be read under --on-error fail
+      2  bad arguments, config, bundles or store: nothing was labeled"""
     if print_bundle:
         try:
             click.echo(json.dumps(bundle_settings(sam_dir, clip_dir, providers, threads), indent=2))
@@ -121,7 +131,7 @@ def main(
     if not scans or not out:
         raise click.UsageError("SCANS and --out are required (unless --print-bundle)")
     try:
-        ray = ray_options_from(ray_address, ray_actors, ray_cpus, ray_retries, ray_gpus)
+        ray = ray_options_from(ray_address, ray_actors, ray_cpus, ray_retries, ray_scene_timeout, ray_gpus)
         summary = label_scenes(
             list(scans),
             out,
@@ -153,6 +163,7 @@ def main(
         click.echo(f"liftgs-label: {exc}", err=True)
         sys.exit(1)
     click.echo(summary.text())
+    sys.exit(summary.scenes.exit_code())
 
 
 if __name__ == "__main__":

@@ -7,7 +7,7 @@ from typing import Any
 
 import click
 
-from labeler.ray_runner import RayOptions
+from labeler.ray_runner import SCENE_TIMEOUT_S, RayOptions
 
 JOIN_OR_LOCAL = "local-or-running"  # `--ray` without an address
 
@@ -17,6 +17,13 @@ RAY_SETTINGS = (
     ("--ray-actors", click.IntRange(min=0), 0, "Worker actors (0: as many as the cluster's CPUs/GPUs hold)."),
     ("--ray-cpus", click.FloatRange(min=0), 1.0, "CPUs per actor (fractions allowed)."),
     ("--ray-retries", click.IntRange(min=0), 2, "Further tries of a scene whose worker died or failed."),
+    (
+        "--ray-scene-timeout",
+        click.FloatRange(min=0),
+        SCENE_TIMEOUT_S,
+        "Seconds one try of a scene may take; then its actor is killed and the scene retried (counts as a "
+        "try; 0: no limit).",
+    ),
 )
 RAY_GPUS = (
     "--ray-gpus",
@@ -53,7 +60,12 @@ def ray_options(*, gpus: bool) -> Callable[[Callable[..., Any]], Callable[..., A
 
 
 def ray_options_from(
-    ray_address: str | None, ray_actors: int, ray_cpus: float, ray_retries: int, ray_gpus: float = 0.0
+    ray_address: str | None,
+    ray_actors: int,
+    ray_cpus: float,
+    ray_retries: int,
+    ray_scene_timeout: float = SCENE_TIMEOUT_S,
+    ray_gpus: float = 0.0,
 ) -> RayOptions | None:
     """The RayOptions the --ray options ask for; None without --ray (ValueError for impossible shares)."""
     if ray_address is None:
@@ -64,4 +76,5 @@ def ray_options_from(
         num_cpus=ray_cpus,
         num_gpus=ray_gpus,
         max_retries=ray_retries,
+        scene_timeout=ray_scene_timeout,
     )

@@ -16,7 +16,7 @@ from pathlib import Path
 from labeler.bundles import ClipImageTower, SamBundle
 from labeler.captioner import Captioner, SegmentCaptions, ServerOptions
 from labeler.config import LabelConfig, load_label_config
-from labeler.driver import DriverSummary, run_scenes
+from labeler.driver import DriverSummary, FrameProgress, run_scenes
 from labeler.fusion.fuse import FusedScene, FuseOptions, fuse_scan
 from labeler.fusion.write import write_points_part
 from labeler.label import SceneLabelStats, label_scan
@@ -94,6 +94,7 @@ class LabelStage:
     progress: bool = True
     captioner: str | None = None  # a captioner bundle folder or server URL (labeler.captioner)
     server: ServerOptions | None = None
+    frames: FrameProgress | None = None  # told of each frame (a Ray actor's counter)
 
     def __post_init__(self) -> None:
         self._models: tuple[SamBundle, ClipImageTower, SegmentCaptions | None] | None = None
@@ -133,6 +134,7 @@ class LabelStage:
             overwrite=self.overwrite,
             lock=lock,
             captions=captions,
+            frames=self.frames,
         )
 
 
@@ -281,11 +283,14 @@ class FuseStage:
     overwrite: bool = False
     label_map: LabelMap | None = None
     progress: bool = True
+    frames: FrameProgress | None = None  # told of each frame (a Ray actor's counter)
 
     def __call__(self, folder: Path, lock: SceneLock) -> FusedScene:
         reader = open_scan(folder, self.layout)
         reader.label_map = self.label_map
-        fused = fuse_scan(reader, self.options, on_error=self.on_error, progress=self.progress)
+        fused = fuse_scan(
+            reader, self.options, on_error=self.on_error, progress=self.progress, frames=self.frames
+        )
         store = Store.open(self.store_root)
         write_points_part(store, reader, fused, self.provenance, overwrite=self.overwrite, lock=lock)
         if self.ply_dir:

@@ -20,7 +20,8 @@ from labeler.amg import MaskGenerator
 from labeler.bundles import ClipImageTower, SamBundle
 from labeler.captioner import CaptionCache, CaptionerError, SegmentCaptions
 from labeler.config import LabelConfig
-from labeler.scans import FrameError, FrameRecord, OnError, ScanError, ScanReader
+from labeler.driver import FrameProgress, SceneGaveUpError
+from labeler.scans import FrameError, FrameRecord, OnError, ScanReader
 from labeler.segments import frame_segments
 from schemas import TOOL_VERSION
 from schemas.captions import CaptionCounts
@@ -94,12 +95,13 @@ def label_scan(
     overwrite: bool = False,
     lock: SceneLock | None = None,
     captions: SegmentCaptions | None = None,
+    frames: FrameProgress | None = None,
 ) -> SceneLabelStats:
     """Label every `frame_stride`-th frame of `reader` and commit the scene's labels part (`lock`: the
     scene's lock when the caller holds it, see Store.write_part). With `captions`, every segment also
     gets a caption and its CLIP text embedding; a frame the captioner cannot answer fails (its reason in
     the frame table) like an unreadable one, and a scene where it answered no frame at all is not
-    committed (a ScanError: a dead server must not replace good labels with empty ones)."""
+    committed (SceneGaveUpError: a dead server must not replace good labels with empty ones)."""
     start = time.perf_counter()
     stats = SceneLabelStats(reader.name, invalid_poses=len(reader.invalid_poses))
     generator = MaskGenerator(sam, config.amg)
@@ -118,6 +120,8 @@ def label_scan(
         )
         for record, item in _prefetch(reader, records, workers=2, ahead=config.prefetch):
             bar.update(1)
+            if frames is not None:
+                frames.update(1)
             if isinstance(item, FrameError):
                 if on_error == "fail":
                     raise item
@@ -178,9 +182,9 @@ def label_scan(
             writer.record_frame(record.index, record.frame_id, "ok", seconds=time.perf_counter() - t0)
         bar.close()
         if stats.caption_failures and not stats.labeled:
-            raise ScanError(
-                f"{reader.name}: the captioner answered none of its frames ({stats.failed[-1][1]}); "
-                "nothing was committed, answers so far are cached"
+            raise SceneGaveUpError(
+                f"the captioner answered none of its frames ({stats.failed[-1][1]}); nothing was "
+                "committed, answers so far are cached"
             )
         for frame_id, reason in reader.invalid_poses:
             writer.record_frame(-1, frame_id, "skipped", reason)

@@ -13,3 +13,8 @@ class StoreVersionError(StoreError):
 
 class SceneLockedError(StoreError):
     """Another process is writing this scene."""
+
+
+class SceneLockLostError(StoreError):
+    """This writer's lock on a scene was broken and taken by another process (it was paused or stalled
+    longer than the stale limit); nothing it staged was committed."""

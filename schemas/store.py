@@ -19,17 +19,21 @@ Every change is one rename (or link) of something complete, so a kill at any mom
 was before or after that step, and the next writer finishes or undoes it:
 - creation: the folders first, then `scenes/zarr.json`, then the root `zarr.json` by `os.link` (which never
   replaces), so a half-created store has no `zarr.json` and two creators cannot wipe each other;
-- a part is built under `.staging/` and committed by one `os.rename` into its scene; its frame table is
+- a part is built under `.staging/<scene>~<part>~<hex>/<part>` and committed by one `os.rename` into its
+  scene, onto no existing part unless overwriting; its frame table is
   written first under the part's commit id, so table and part always match;
 - replacing a part (`overwrite=True`) moves the old part aside under `.staging/<scene>~<part>~old~...` and
   the new one in; the scene's next lock holder puts the old part back if the new one is not there.
-Writers take the scene's lock before anything else and clear the scene's leftovers under it. Arrays use
+Writers take the scene's lock before anything else and clear the scene's leftovers under it: the scene's
+staging folders are revoked (renamed away in one step, then deleted), which fences a writer that lost the
+lock while paused (see `PartWriter` and docs/DESIGN.md, "Data contracts: the store", on fencing). Arrays use
 the sharding codec (many chunks per file), so a scene is a handful of files rather than one per frame.
 """
 
 from __future__ import annotations
 
 import contextlib
+import errno
 import glob
 import json
 import os
@@ -38,7 +42,7 @@ import shutil
 import socket
 import time
 import uuid
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -49,9 +53,22 @@ import pyarrow.parquet as pq
 import zarr
 
 from schemas import READABLE_SCHEMA_VERSIONS, SCHEMA_VERSION, TOOL_VERSION
-from schemas.errors import SceneLockedError, StoreError, StoreVersionError  # re-exported: the store's errors
+from schemas.errors import (  # re-exported: the store's errors
+    SceneLockedError,
+    SceneLockLostError,
+    StoreError,
+    StoreVersionError,
+)
 from schemas.layout import ATTR_KEY, PART_LAYOUTS, PARTS
-from schemas.locks import LockHeldError, exclusive_lock, file_system_problem
+from schemas.locks import (
+    Lease,
+    LockHeldError,
+    LockLostError,
+    exclusive_lock,
+    file_system_problem,
+    namespace_id,
+    pid_alive,
+)
 from schemas.reader import SceneReader
 
 FRAME_TABLE_SCHEMA = pa.schema(
@@ -143,22 +160,24 @@ def _atomic_write_bytes(path: Path, data: bytes) -> None:
 
 def _scratch_name(what: str) -> str:
     """A `.staging/` name for scratch that belongs to no scene: '.'-prefixed (no scene name is), with the
-    host and pid so that `Store.recover` deletes only the leftovers of dead processes of this host."""
-    return f".{what}~{socket.gethostname()}~{os.getpid()}~{uuid.uuid4().hex}"
+    host, PID namespace (schemas.locks.namespace_id) and pid so that `Store.recover` deletes only the
+    leftovers of dead processes it can see."""
+    return f".{what}~{socket.gethostname()}~{namespace_id()}~{os.getpid()}~{uuid.uuid4().hex}"
 
 
 def _dead_scratch(name: str) -> bool:
-    """Whether a `_scratch_name` belongs to a process of this host that no longer runs."""
+    """Whether a `_scratch_name` belongs to a process that this one can see (same host and PID namespace)
+    and that no longer runs. Scratch of other hosts or namespaces, or of older liftgs releases (which named
+    no namespace), is left alone."""
     parts = name[1:].split("~")
-    if len(parts) != 4 or parts[1] != socket.gethostname() or not parts[2].isdigit():
+    if len(parts) != 5 or not parts[3].isdigit() or not parts[2]:
         return False
-    try:
-        os.kill(int(parts[2]), 0)
-    except ProcessLookupError:
-        return True
-    except PermissionError:
+    if (parts[1], parts[2]) != (socket.gethostname(), namespace_id()):
         return False
-    return False
+    return not pid_alive(int(parts[3]))
+
+
+WRITER_MARK = ".liftgs-writer"  # in a part writer's staging folder: the token of the lock it writes under
 
 
 def _publish_once(path: Path, data: bytes, scratch: Path) -> bool:
@@ -269,17 +288,50 @@ class RowAppender:
 class PartWriter:
     """Builds one part of a scene under `.staging/`; `commit()` makes it visible in one rename.
 
-    Use through `Store.write_part`, which holds the scene's lock for the writer's lifetime.
+    Use through `Store.write_part`, which holds the scene's lock for the writer's lifetime. The part is
+    staged at `.staging/<scene>~<part>~<hex>/<part>`; the writer folder around it holds WRITER_MARK with
+    the lease's token, written once when the folder is made. A new lock holder revokes the folder by
+    renaming it away before deleting it; zarr may then re-create the path on this writer's next write
+    (it makes missing parents), but never the mark, so `commit` refuses such a folder (see `_fence`).
     """
 
-    def __init__(self, store: Store, scene: str, part: str, staging: Path):
+    def __init__(self, store: Store, scene: str, part: str, folder: Path, lease: Lease, overwrite: bool):
         self.store = store
         self.scene = scene
         self.part = part
-        self.staging = staging
-        self.group = zarr.open_group(str(staging), mode="w")
+        self.folder = folder
+        self.staging = folder / part
+        self.lease = lease
+        self.overwrite = overwrite
+        os.mkdir(folder)
+        with open(folder / WRITER_MARK, "x") as f:  # plain open: never re-creates a revoked folder
+            f.write(lease.token)
+        self.group = zarr.open_group(str(self.staging), mode="w")
         self._appenders: dict[str, RowAppender] = {}
         self.frame_rows: list[dict[str, Any]] = []
+
+    def ensure_held(self) -> None:
+        """Raise SceneLockLostError once the heartbeat found the scene's lock taken (no I/O): writers call
+        it per frame, so a writer that lost its lock stops staging within one frame of finding out."""
+        reason = self.lease.lost()
+        if reason:
+            raise self.store.lock_lost_error(self.scene, reason)
+
+    def _fence(self) -> None:
+        """Right before the commit's rename: the lock file still carries our token, and the staging folder
+        is the one this writer made (its mark), not one re-created after a new holder revoked ours. Nothing
+        is written between this check and the rename, so a revocation after it makes the rename fail."""
+        try:
+            self.lease.check()
+            mark = (self.folder / WRITER_MARK).read_text()
+        except LockLostError as exc:
+            raise self.store.lock_lost_error(self.scene, str(exc)) from None
+        except FileNotFoundError:
+            mark = ""
+        if mark != self.lease.token:
+            raise self.store.lock_lost_error(
+                self.scene, f"its staging folder {self.folder} was revoked by the scene's next lock holder"
+            )
 
     def appender(
         self,
@@ -331,6 +383,7 @@ class PartWriter:
         self, frame_index: int, frame_id: str, status: str, reason: str = "", seconds: float = 0.0
     ) -> None:
         """One row of this part's frame table (status "ok", "skipped" or "failed")."""
+        self.ensure_held()
         self.frame_rows.append(
             {
                 "scene": self.scene,
@@ -344,7 +397,10 @@ class PartWriter:
         )
 
     def commit(self, provenance: dict[str, Any]) -> None:
-        """Flush, write provenance, write the frame table, then rename the part into its scene."""
+        """Flush, write provenance, write the frame table, then rename the part into its scene: fenced
+        (a writer that lost the scene's lock raises SceneLockLostError and changes nothing committed), and
+        a committed part is replaced only when the writer was opened with overwrite=True."""
+        self.ensure_held()
         for app in self._appenders.values():
             app.flush()
         commit = uuid.uuid4().hex
@@ -356,17 +412,23 @@ class PartWriter:
             "committed_at": _now(),
             "provenance": provenance,
         }
-        self.store._write_frame_table(self.scene, self.part, commit, self.frame_rows)
-        self.store._install_part(self.scene, self.part, self.staging)
+        self._fence()
+        table = self.store._write_frame_table(self.scene, self.part, commit, self.frame_rows)
+        try:
+            self.store._install_part(self.scene, self.part, self.staging, self.overwrite, self._fence)
+        except BaseException:
+            table.unlink(missing_ok=True)
+            raise
 
 
 @dataclass(frozen=True)
 class SceneLock:
-    """Proof that this process holds a scene's lock (from `Store.lock_scene`); `write_part(lock=...)`
-    writes under it instead of locking again."""
+    """Proof that this process took a scene's lock (from `Store.lock_scene`); `write_part(lock=...)`
+    writes under it instead of locking again. `lease` says whether it still holds (schemas.locks)."""
 
     root: Path
     scene: str
+    lease: Lease
 
 
 # the entries of a store's root folder (anything else: not a store, or not only a store)
@@ -584,30 +646,50 @@ class Store:
         _check_name(scene, "scene")
         with contextlib.ExitStack() as stack:
             try:
-                stack.enter_context(exclusive_lock(self.root / ".locks" / f"{scene}.lock"))
+                lease = stack.enter_context(exclusive_lock(self.root / ".locks" / f"{scene}.lock"))
             except LockHeldError as exc:
                 raise SceneLockedError(
                     f"{self.root}: scene {scene!r} is being written by another process ({exc})"
                 ) from exc
             self._recover_scene(scene, leftovers)
-            yield SceneLock(self.root, scene)
+            yield SceneLock(self.root, scene, lease)
+
+    def lock_lost_error(self, scene: str, reason: str) -> SceneLockLostError:
+        """The error a writer of `scene` raises once it finds its lock taken (`reason`: how it found out)."""
+        return SceneLockLostError(
+            f"{self.root}: scene {scene!r}: this writer lost the scene's lock: {reason}. Nothing of this "
+            "run was committed for it, and what the scene's new writer commits stands; rerun to write it "
+            "again (with --overwrite to replace that writer's part)"
+        )
 
     def _recover_scene(self, scene: str, leftovers: tuple[Path, ...] = ()) -> None:
-        """Under the scene's lock: put back a part that a killed `--overwrite` moved aside before its
-        replacement arrived, delete the scene's other staging folders with the frame tables written for
-        them (their commit ids are in their attributes), then `leftovers` (what `recover` found of this
-        scene in the manifests: unfinished temporary files, frame tables of commits that never happened),
-        and write the scene's manifest row if it is stale. Only names the store makes are touched, and
-        nothing here lists a folder that grows with the store, so a commit costs the same at any size."""
+        """Under the scene's lock: revoke the scene's staging folders (each renamed away in one step, so a
+        writer that lost the lock and runs again can no longer commit from it, then deleted with the frame
+        table written for it), put back a part that a killed `--overwrite` moved aside before its
+        replacement arrived (and delete those whose replacement did arrive), then delete `leftovers` (what
+        `recover` found of this scene in the manifests: unfinished temporary files, frame tables of
+        commits that never happened) and write the scene's manifest row if it is stale. Only names the
+        store makes are touched, and nothing here lists a folder that grows with the store, so a commit
+        costs the same at any size."""
         staging = self.root / ".staging"
-        for old in sorted(staging.glob(f"{glob.escape(scene)}~*~old~*")):
+        mine = sorted(staging.glob(f"{glob.escape(scene)}~*"))
+        for folder in [p for p in mine if "~old~" not in p.name]:
+            revoked = staging / _scratch_name("revoked")
+            try:
+                os.rename(folder, revoked)
+            except FileNotFoundError:
+                continue
+            self._drop_frame_table_of(scene, revoked)
+            shutil.rmtree(revoked, ignore_errors=True)
+        for old in [p for p in mine if "~old~" in p.name]:
             part = old.name.split("~")[1]
             target = self.scene_dir(scene) / part
-            if part in PARTS and not target.exists() and (old / "zarr.json").exists():
-                os.rename(old, target)
-        for leftover in staging.glob(f"{glob.escape(scene)}~*"):
-            self._drop_frame_table_of(scene, leftover)
-            shutil.rmtree(leftover, ignore_errors=True)
+            with contextlib.suppress(FileNotFoundError):
+                if part in PARTS and not target.exists() and (old / "zarr.json").exists():
+                    os.rename(old, target)
+                    continue
+                self._drop_frame_table_of(scene, old)
+                shutil.rmtree(old, ignore_errors=True)
         for path in leftovers:
             match = _MANIFEST_LEFTOVER.fullmatch(path.name)
             table = (
@@ -620,10 +702,13 @@ class Store:
             self._write_scene_row(scene)
 
     def _drop_frame_table_of(self, scene: str, folder: Path) -> None:
-        """Delete the frame table written for a staged (or moved-aside) part that is not the committed one."""
+        """Delete the frame table written for a staged (or moved-aside) part that is not the committed one
+        (`folder`: a part, or a writer folder holding one)."""
+        metadata = [folder / "zarr.json", *(folder / part / "zarr.json" for part in PARTS)]
         try:
-            info = json.loads((folder / "zarr.json").read_text()).get("attributes", {}).get(ATTR_KEY, {})
-        except (OSError, json.JSONDecodeError, AttributeError):
+            found = next(p for p in metadata if p.is_file())
+            info = json.loads(found.read_text()).get("attributes", {}).get(ATTR_KEY, {})
+        except (StopIteration, OSError, json.JSONDecodeError, AttributeError):
             return
         part, commit = info.get("part"), info.get("commit")
         committed = self.part_commit(scene, part) if part in PARTS else None
@@ -688,17 +773,23 @@ class Store:
             raise StoreError(f"writing scene {scene!r} of {self.root} under the lock of {lock.scene!r}")
         with contextlib.ExitStack() as stack:
             if lock is None:
-                stack.enter_context(self.lock_scene(scene))
-            if self.has_part(scene, part) and not overwrite:
-                raise StoreError(f"{self.root}: scene {scene!r} already has a committed {part!r} part")
-            staging = self.root / ".staging" / f"{scene}~{part}~{uuid.uuid4().hex}"
+                lock = stack.enter_context(self.lock_scene(scene))
+            self._refuse_replacing(scene, part, overwrite)
+            folder = self.root / ".staging" / f"{scene}~{part}~{uuid.uuid4().hex}"
             self._ensure_scene_group(scene, source_layout, source_path)
-            writer = PartWriter(self, scene, part, staging)
+            writer = PartWriter(self, scene, part, folder, lock.lease, overwrite)
             try:
                 yield writer
             finally:
-                if staging.exists():
-                    shutil.rmtree(staging, ignore_errors=True)
+                # this writer's folder, or what zarr re-created at its path after a revocation
+                shutil.rmtree(folder, ignore_errors=True)
+
+    def _refuse_replacing(self, scene: str, part: str, overwrite: bool) -> None:
+        if self.has_part(scene, part) and not overwrite:
+            raise StoreError(
+                f"{self.root}: scene {scene!r} already has a committed {part!r} part (pass overwrite / "
+                "--overwrite to replace it)"
+            )
 
     def _ensure_scene_group(self, scene: str, source_layout: str, source_path: str) -> None:
         target = self.scene_dir(scene)
@@ -720,26 +811,50 @@ class Store:
         group.attrs[ATTR_KEY] = {"scene": scene, "source_layout": source_layout, "source_path": source_path}
         os.rename(staging, target)
 
-    def _install_part(self, scene: str, part: str, staging: Path) -> None:
-        """Rename a complete staged part into its scene; an existing part is moved aside first and
-        deleted after (a kill in between is undone by the scene's next lock holder)."""
+    def _install_part(
+        self, scene: str, part: str, staging: Path, overwrite: bool, fence: Callable[[], None]
+    ) -> None:
+        """Rename a complete staged part into its scene, `fence()` (raises when this writer lost the lock)
+        checked right before. Without `overwrite` the rename goes onto no part at all: a part committed
+        meanwhile makes it fail (a rename never replaces a folder that holds files). With `overwrite` an
+        existing part is moved aside first and deleted after (put back when the new part cannot follow;
+        a kill in between is undone by the scene's next lock holder)."""
         target = self.scene_dir(scene) / part
         old_commit = self.part_commit(scene, part)
+        committed_meanwhile = StoreError(
+            f"{self.root}: scene {scene!r}: another writer committed its {part!r} part meanwhile; nothing "
+            "of this run was committed for it (pass overwrite / --overwrite to replace it)"
+        )
+        if old_commit is not None and not overwrite:
+            raise committed_meanwhile
+        fence()
+        aside = self.root / ".staging" / f"{scene}~{part}~old~{uuid.uuid4().hex}"
         if old_commit is not None:
-            aside = self.root / ".staging" / f"{scene}~{part}~old~{uuid.uuid4().hex}"
             os.rename(target, aside)
+        try:
             os.rename(staging, target)
+        except OSError as exc:
+            if old_commit is not None:
+                with contextlib.suppress(OSError):
+                    os.rename(aside, target)  # fails only when the scene's next holder put it back first
+            if exc.errno == errno.ENOENT:
+                why = f"its staging folder {staging.parent} was revoked"
+                raise self.lock_lost_error(scene, why) from None
+            if exc.errno in (errno.ENOTEMPTY, errno.EEXIST):
+                raise committed_meanwhile from None
+            raise
+        if old_commit is not None:
             self._frame_table_path(scene, part, old_commit).unlink(missing_ok=True)
             shutil.rmtree(aside, ignore_errors=True)
-        else:
-            os.rename(staging, target)
         self._write_scene_row(scene)
 
-    def _write_frame_table(self, scene: str, part: str, commit: str, rows: list[dict[str, Any]]) -> None:
+    def _write_frame_table(self, scene: str, part: str, commit: str, rows: list[dict[str, Any]]) -> Path:
         table = pa.Table.from_pylist(rows, schema=FRAME_TABLE_SCHEMA)
         sink = pa.BufferOutputStream()
         pq.write_table(table, sink)
-        _atomic_write_bytes(self._frame_table_path(scene, part, commit), sink.getvalue().to_pybytes())
+        path = self._frame_table_path(scene, part, commit)
+        _atomic_write_bytes(path, sink.getvalue().to_pybytes())
+        return path
 
 
 def _root_info(meta_path: Path) -> Any:

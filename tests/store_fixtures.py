@@ -9,7 +9,7 @@ import time
 import numpy as np
 
 from schemas.layout import PER_FRAME_ARRAYS
-from schemas.store import Store
+from schemas.store import PartWriter, Store
 
 T, H, W, h, w, F = 5, 12, 16, 6, 8, 8
 
@@ -61,7 +61,8 @@ def write_labels(store: Store, scene: str, seed: int = 0, sleep: float = 0.0) ->
     return data
 
 
-def write_points(store: Store, scene: str, seed: int = 0) -> dict[str, np.ndarray]:
+def fill_points(writer: PartWriter, seed: int = 0) -> dict[str, np.ndarray]:
+    """Write a small points part's arrays (3 chunks) into `writer`; returns them."""
     rng = np.random.default_rng(seed)
     sizes = np.array([50, 20, 30])
     frames = [np.array([0, 2, 4, 6, 8]), np.array([0, 2]), np.array([4, 6, 8])]
@@ -74,9 +75,14 @@ def write_points(store: Store, scene: str, seed: int = 0) -> dict[str, np.ndarra
         "chunk_frames": np.concatenate(frames).astype(np.int64),
         "gt_instance": rng.integers(0, 5, int(sizes.sum())).astype(np.int32),
     }
+    for k, v in data.items():
+        writer.write(k, v)
+    return data
+
+
+def write_points(store: Store, scene: str, seed: int = 0) -> dict[str, np.ndarray]:
     with store.write_part(scene, "points", source_layout="scannet") as writer:
-        for k, v in data.items():
-            writer.write(k, v)
+        data = fill_points(writer, seed)
         writer.commit({"voxel": 0.05})
     return data
 

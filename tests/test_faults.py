@@ -52,18 +52,21 @@ BOTH_SIDES = os.environ.get("LIFTGS_FAULTS_BOTH_SIDES") == "1"
 def _campaign(server, job, fresh, expected: dict, check=None, both_sides: bool = BOTH_SIDES) -> list[str]:
     """Kill `job(out)` at its visible mutations (after each, and before the first; before each too
     when `both_sides`), `check(out)` what the kill left, run the job again, compare with `expected`;
-    the failures."""
+    the failures, which include every planned kill that did not happen (a campaign that killed nothing
+    fails)."""
     code, total = server.run(job(fresh()))
     assert code == 0 and total > 0, (code, total)
     points = [("before", k) for k in range(1, total + 1 if both_sides else 2)]
     points += [("after", k) for k in range(1, total + 1)]
     failures = []
+    killed = 0
     for when, k in points:
         out = fresh()
         code, _ = server.run(job(out), kill_at=k, when=when)
         if code != KILLED:
             failures.append(f"kill {when} mutation {k}/{total}: exited {code} instead of being killed")
             continue
+        killed += 1
         if check is not None and (problem := check(out)):
             failures.append(f"kill {when} mutation {k}/{total}: {problem}")
         code, _ = server.run(job(out))
@@ -72,6 +75,8 @@ def _campaign(server, job, fresh, expected: dict, check=None, both_sides: bool =
         elif (found := store_digest(out)) != expected:
             diff = sorted(key for key in expected if expected[key] != found[key])
             failures.append(f"kill {when} mutation {k}/{total}: store differs in {diff}")
+    if killed != len(points):  # every planned kill point was reached and killed the job
+        failures.append(f"{killed} of {len(points)} planned kills happened")
     return failures
 
 
@@ -265,6 +270,14 @@ def test_an_unreadable_scan_is_skipped_under_on_error_skip_and_stops_the_job_und
         fuse_main, [str(root), "--out", str(tmp_path / "f.zarr"), "--on-error", "fail"]
     )
     assert result.exit_code == 1 and "(--on-error fail)" in result.output, result.output
+    # every scene that needed work unreadable: exit 1 (a script sees that nothing was fused) ...
+    shutil.rmtree(root / "room1" / "intrinsic")
+    result = CliRunner().invoke(fuse_main, [str(root), "--out", str(tmp_path / "none.zarr")])
+    assert result.exit_code == 1, result.output
+    assert "fused 0 scene(s) (0 already done, 0 locked elsewhere, 2 unreadable: room0:" in result.output
+    # ... while a rerun with nothing left to do is a success
+    result = CliRunner().invoke(fuse_main, [str(scans), "--out", str(out)])
+    assert result.exit_code == 0 and "1 already done" in result.output, result.output
 
 
 def test_the_odd_sized_frame_fails_on_every_run_whichever_thread_decodes_first(scans: Path, tmp_path: Path):

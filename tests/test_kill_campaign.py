@@ -1,5 +1,6 @@
 """`make test-faults`: real `kill -9` of liftgs-label, liftgs-fuse and liftgs-train at random moments, then
-a rerun (a resume for training), compared with an uninterrupted run. Prints "<stage>: N/N identical".
+a rerun (a resume for training), compared with an uninterrupted run. Prints "<stage>: N/N identical, N/N
+killed mid-run"; a campaign in which a planned kill did not land (the job finished first) fails.
 
 N kills per stage: LIFTGS_KILLS (default 5); the moments are uniform over the uninterrupted run's wall
 time, drawn from LIFTGS_KILL_SEED (default 0), and printed so a failure can be replayed.
@@ -47,26 +48,36 @@ def _run(cmd: list[str], kill_after: float | None = None) -> tuple[int, float]:
 
 
 def _campaign(stage: str, command, digest, fresh) -> None:
-    """command(out) -> argv; digest(out) -> what must match; fresh() -> a new output path."""
+    """command(out) -> argv; digest(out) -> what must match; fresh() -> a new output path. Every planned
+    kill must land while the job runs: a run that finished before its moment is tried again at half the
+    moment (at most 4 times), and a campaign with a kill that never landed fails."""
     reference = fresh()
     _, seconds = _run(command(reference))
     expected = digest(reference)
-    moments = sorted(RNG.uniform(0.0, seconds) for _ in range(KILLS))
-    identical, killed = 0, 0
+    moments = sorted(RNG.uniform(0.05, 0.9) * seconds for _ in range(KILLS))
+    identical, landed = 0, []
     problems = []
     for moment in moments:
-        out = fresh()
-        code, _ = _run(command(out), kill_after=moment)
-        killed += code == -signal.SIGKILL
+        for _try in range(4):
+            out = fresh()
+            code, _ = _run(command(out), kill_after=moment)
+            if code == -signal.SIGKILL:
+                break
+            moment /= 2  # it finished first (this run was faster than the reference)
+        else:
+            problems.append(f"no kill landed: each run finished before its moment (last {moment:.2f} s)")
+            continue
+        landed.append(moment)
         _run(command(out))  # the rerun (the commands resume)
         if digest(out) == expected:
             identical += 1
         else:
             problems.append(f"killed at {moment:.2f} s: differs")
     print(
-        f"\n{stage}: {identical}/{KILLS} identical ({killed} killed mid-run at "
-        f"{', '.join(f'{m:.2f}' for m in moments)} s of a {seconds:.2f} s run)"
+        f"\n{stage}: {identical}/{KILLS} identical, {len(landed)}/{KILLS} killed mid-run (at "
+        f"{', '.join(f'{m:.2f}' for m in landed)} s of a {seconds:.2f} s run)"
     )
+    assert len(landed) == KILLS > 0, problems
     assert identical == KILLS, problems
 
 

@@ -170,8 +170,11 @@ def test_a_failing_server_fails_frames_and_keeps_what_was_committed(stub_bundles
             stub_bundles, synth_scan, out, "--captioner", server.url, "--captioner-retries", "0",
             "--overwrite",
         )  # fmt: skip
-        assert result.exit_code == 0 and "1 unreadable" in result.output, result.output
-        assert "answered none of its frames" in result.output
+        # every scene asked for failed: exit 1, the scene and its cause named once in the summary
+        assert result.exit_code == 1, result.output
+        summary = result.output.strip().splitlines()[-1]
+        assert f"1 failed: {synth_scan.name}: the captioner answered none of its frames" in summary
+        assert summary.count(synth_scan.name) == 1 and "unreadable" not in summary
     assert Store.open(out).scene(synth_scan.name).part_attrs("labels")["commit"] == committed
 
 

@@ -36,8 +36,16 @@ def _holder_process(path: Path) -> subprocess.Popen[str]:
     return proc
 
 
-def _fake_lock(path: Path, host: str, pid: int, start: str = "", age_s: float = 0.0) -> None:
-    path.write_text(json.dumps({"host": host, "pid": pid, "start": start, "token": "x" * 32}))
+def _fake_lock(
+    path: Path, host: str, pid: int, start: str = "", age_s: float = 0.0, namespace: bool = True
+) -> None:
+    """A lock file naming `host`/`pid`; `namespace`: with this process's boot id and PID namespace (as a
+    holder in this namespace writes them), else without (as an older liftgs or another namespace)."""
+    info = {"host": host, "pid": pid, "start": start, "token": "x" * 32}
+    if namespace:
+        info |= {"boot": Path("/proc/sys/kernel/random/boot_id").read_text().strip()}
+        info |= {"pidns": os.readlink("/proc/self/ns/pid")}
+    path.write_text(json.dumps(info))
     if age_s:
         then = time.time() - age_s
         os.utime(path, (then, then))
@@ -85,6 +93,18 @@ def test_a_reused_pid_does_not_keep_a_dead_holders_lock(tmp_path: Path):
     assert "no longer running" in (stale_reason(path) or "")
     with exclusive_lock(path):
         pass
+
+
+def test_a_holder_that_names_no_pid_namespace_is_judged_by_its_heartbeat_only(tmp_path: Path):
+    """A lock of this host name without boot id and PID namespace (an older liftgs, or /proc hidden): its
+    pid may belong to another namespace, so a dead-looking pid does not free it before the limit."""
+    path = tmp_path / "scene.lock"
+    _fake_lock(path, socket.gethostname(), 2**22 - 7, namespace=False)
+    assert stale_reason(path) is None
+    with pytest.raises(LockHeldError), exclusive_lock(path):
+        pass
+    _fake_lock(path, socket.gethostname(), 2**22 - 7, namespace=False, age_s=300)
+    assert "has not refreshed it" in (stale_reason(path) or "")
 
 
 def test_the_holder_refreshes_its_heartbeat(tmp_path: Path):

@@ -147,6 +147,73 @@ def test_a_scene_that_fails_on_every_try_is_recorded_and_the_others_go_on(cluste
     assert "1 failed: room1: RuntimeError: cannot do room1" in summary.skipped_text()
 
 
+class HangsOnce:
+    """A stage whose first try of `scene` never returns (and never dies), the next ones run `stage`."""
+
+    def __init__(self, scene: str, stage, marker: Path):
+        self.scene, self.stage, self.marker = scene, stage, marker
+
+    def __call__(self, folder: Path, lock):
+        if folder.name == self.scene and not self.marker.exists():
+            self.marker.write_text(str(os.getpid()))
+            while True:
+                time.sleep(1)
+        return self.stage(folder, lock)
+
+
+def test_a_hung_worker_is_killed_at_the_scene_time_limit_and_the_scene_retried(cluster, scans, tmp_path):
+    ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
+    store = Store.create(tmp_path / "ray.zarr")
+    fuse = FuseStage(store.root, FuseOptions(window=2), {"stage": "fuse"}, progress=False)
+    stage = HangsOnce("room1", fuse, tmp_path / "hung")
+    lines: list[str] = []
+    options = RayOptions(num_cpus=0.5, actors=2, max_retries=1, scene_timeout=8.0)
+    start = time.monotonic()
+    summary = run_scenes_on_ray(sorted(scans.iterdir()), store, "points", stage, options, log=lines.append)
+    assert time.monotonic() - start < 90
+    hung_pid = int((tmp_path / "hung").read_text())
+    with pytest.raises(ProcessLookupError):
+        os.kill(hung_pid, 0)  # the hung actor's process was killed, not left behind
+    assert len(summary.done) == 3 and summary.failed == [], lines
+    assert any(
+        "room1: try 1 failed (timed out after 8 s (--ray-scene-timeout); its actor was killed)" in line
+        for line in lines
+    ), lines
+    assert any("8 s per scene" in line for line in lines), lines
+    assert store.scenes() == ["room0", "room1", "room2"]
+    assert not list((store.root / ".staging").iterdir())
+
+
+class SlowFrames:
+    """A stage that reports its frames one by one, slowly, before running `stage`."""
+
+    frames = None  # set by the Ray worker: its frame counter
+
+    def __init__(self, stage, count: int):
+        self.stage, self.count = stage, count
+
+    def __call__(self, folder: Path, lock):
+        for _ in range(self.count):
+            time.sleep(0.6)
+            self.frames.update(1)
+        return self.stage(folder, lock)
+
+
+def test_progress_on_ray_moves_per_frame_while_a_scene_runs(cluster, scans, tmp_path, capsys):
+    ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
+    store = Store.create(tmp_path / "ray.zarr")
+    fuse = FuseStage(store.root, FuseOptions(window=2), {"stage": "fuse"}, progress=False)
+    room = scans / "room1"  # 6 frames
+    summary = run_scenes_on_ray(
+        [room], store, "points", SlowFrames(fuse, 6), RayOptions(num_cpus=0.5, actors=1)
+    )
+    assert len(summary.done) == 1
+    bar = capsys.readouterr().err
+    seen = {n for n in range(7) if f"| {n}/6 [" in bar}
+    assert seen & {1, 2, 3, 4, 5}, bar  # frames appeared on the bar before the scene was done
+    assert 6 in seen and "scenes 1/1" in bar
+
+
 @pytest.mark.slow  # 25-29 s (two Ray clusters of its own); the resume protocol: tests/test_faults.py
 def test_a_killed_driver_is_resumed_by_a_rerun(scans, stub_bundles, plain_store, tmp_path):
     """The driver (with the local cluster it started) is killed after its first commit; the rerun skips
@@ -205,9 +272,11 @@ def test_ray_options_size_the_actors_to_the_cluster_and_the_flag_takes_an_option
     assert ray_options_from(None, 0, 1.0, 2) is None
     assert ray_options_from("local-or-running", 0, 1.0, 2).address is None  # `--ray` alone
     assert ray_options_from("auto", 0, 1.0, 2).address == "auto"
-    assert ray_options_from("ray://head:10001", 3, 0.5, 1, 0.25) == RayOptions(
-        "ray://head:10001", 3, 0.5, 0.25, 1
+    assert ray_options_from("ray://head:10001", 3, 0.5, 1, 60.0, 0.25) == RayOptions(
+        "ray://head:10001", 3, 0.5, 0.25, 1, 60.0
     )
+    with pytest.raises(ValueError, match="--ray-scene-timeout cannot be negative"):
+        RayOptions(scene_timeout=-1)
 
 
 def test_a_label_stage_opens_its_sessions_once_and_does_not_ship_them(

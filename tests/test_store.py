@@ -115,7 +115,8 @@ def test_sigkill_mid_scene_leaves_no_scene_and_rerun_succeeds(tmp_path: Path):
     proc = subprocess.Popen([sys.executable, str(helper), str(path), "scene0000_00", "0.5"], env=env)
     store = Store.open(path)
     deadline = time.time() + 60
-    while time.time() < deadline and not list((path / ".staging").glob("scene0000_00~labels~*/frames/color")):
+    staged = "scene0000_00~labels~*/labels/frames/color"
+    while time.time() < deadline and not list((path / ".staging").glob(staged)):
         time.sleep(0.05)
     time.sleep(0.6)  # mid-way through the frames
     proc.send_signal(signal.SIGKILL)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 import pickle
+import shutil
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -54,12 +55,26 @@ def save_atomic(path: Path, state: dict[str, Any]) -> None:
     try:
         torch.save(state, tmp)
         os.replace(tmp, path)
-    except OSError as exc:
+    except (OSError, RuntimeError) as exc:  # a full disk is a RuntimeError from torch's zip writer
         tmp.unlink(missing_ok=True)
+        if isinstance(exc, RuntimeError) and not _write_failure(exc):
+            raise
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        try:
+            free = f"{shutil.disk_usage(path.parent).free / 2**20:.1f} MiB free there"
+        except OSError:
+            free = "free space unknown"
         raise CheckpointError(
-            f"{path}: writing the checkpoint failed ({exc}); the previous checkpoint, if any, is "
-            "intact: free space and rerun with --resume"
+            f"{path}: writing the checkpoint failed ({first}; {free}); the previous checkpoint, if any, "
+            f"is intact and no temporary is left: free space on {path.parent} and rerun with --resume"
         ) from None
+
+
+def _write_failure(exc: RuntimeError) -> bool:
+    """Whether torch.save's RuntimeError is a failed write (its zip writer's "file write failed" /
+    "enforce fail at inline_container.cc", raised for ENOSPC and EDQUOT) rather than a bug."""
+    text = str(exc)
+    return "inline_container" in text or "write failed" in text or "No space left" in text
 
 
 def remove_stale_temporaries(run: Path) -> None:

@@ -99,10 +99,20 @@ def main(
     ray_actors: int,
     ray_cpus: float,
     ray_retries: int,
+    ray_scene_timeout: float,
 ) -> None:
     """Fuse the depth of SCANS (scan folders, or folders of them) into 5 cm point chunks in STORE.
 
     Resumable: scenes whose points are already committed are skipped; a killed run leaves no partial scene.
+
+    \b
+    Exit status:
+      0  every scene asked for was fused, already done or being fused by another process,
+         or some were and the rest failed (the summary names each failed scene and why)
+      1  every scene that needed fusing failed (unreadable scans, a lock lost to another writer,
+         given up on Ray); a write failed (disk full, permissions); or a scan could not be read
+         under --on-error fail
+      2  bad arguments, label map or store: nothing was fused
     """
     if depth_range[0] >= depth_range[1]:
         raise click.BadParameter(
@@ -120,7 +130,7 @@ def main(
     )
     try:
         label_map = read_label_map(label_map_path, label_column) if label_map_path else None
-        ray = ray_options_from(ray_address, ray_actors, ray_cpus, ray_retries)
+        ray = ray_options_from(ray_address, ray_actors, ray_cpus, ray_retries, ray_scene_timeout)
         summary = fuse_scenes(
             list(scans),
             out,
@@ -144,6 +154,7 @@ def main(
         click.echo(f"liftgs-fuse: {exc}", err=True)
         sys.exit(1)
     click.echo(summary.text())
+    sys.exit(summary.scenes.exit_code())
 
 
 if __name__ == "__main__":

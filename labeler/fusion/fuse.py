@@ -19,6 +19,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from labeler.driver import FrameProgress
 from labeler.fusion.voxel import VOXEL_NEIGHBOURS, VoxelAccumulator, VoxelCloud, voxel_keys
 from labeler.scans import OnError, ScanReader, ScanReport, iter_frames
 from schemas.frame import Frame, points_agreeing_with_depth, unproject_depth
@@ -184,6 +185,7 @@ def _fuse(
     report: ScanReport,
     views: list[_ViewGeometry] | None = None,
     progress: tqdm | None = None,
+    frames: FrameProgress | None = None,
 ) -> tuple[VoxelCloud, int]:
     acc = VoxelAccumulator(opts.voxel)
     for frame in iter_frames(reader, on_error=on_error, report=report, records=records):
@@ -193,6 +195,8 @@ def _fuse(
             views.append(view_geometry(frame, opts.visibility_step))
         if progress is not None:
             progress.update(1)
+        if frames is not None:
+            frames.update(1)
     return acc.result(), acc.points_added
 
 
@@ -208,9 +212,15 @@ def window_starts(n: int, window: int, stride: int) -> list[int]:
 
 
 def fuse_scan(
-    reader: ScanReader, opts: FuseOptions, on_error: OnError = "skip", progress: bool = False
+    reader: ScanReader,
+    opts: FuseOptions,
+    on_error: OnError = "skip",
+    progress: bool = False,
+    frames: FrameProgress | None = None,
 ) -> FusedScene:
     """Fuse every `frame_stride`-th frame of a scan into a scene chunk plus optional window chunks.
+    `progress`: a tqdm bar per frame of the scene pass; `frames`: told of each such frame too (a Ray
+    actor's counter).
 
     Frames are streamed: memory holds the voxel totals and one depth map per used frame (for the
     visibility test); windows read their frames a second time rather than keeping points around.
@@ -222,7 +232,7 @@ def fuse_scan(
     with tqdm(
         total=len(records), desc=f"fuse {reader.name}", unit="frame", leave=False, disable=not progress
     ) as bar:
-        scene_cloud, points_in = _fuse(reader, records, opts, on_error, report, views, bar)
+        scene_cloud, points_in = _fuse(reader, records, opts, on_error, report, views, bar, frames)
     chunks = [_chunk(scene_cloud, np.asarray([v.index for v in views], np.int64), 0)]
     if opts.window > 0 and views:
         used = {v.index for v in views}
