@@ -4,6 +4,7 @@ host *and* PID namespace. Real processes throughout: SIGSTOP / SIGCONT, `unshare
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -12,6 +13,8 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -48,9 +51,30 @@ def _staged(store: Path, scene: str) -> bool:
     return bool(list((store / ".staging").glob(f"{scene}~labels~*/labels/frames/color")))
 
 
-def _pause_past_the_limit(proc: subprocess.Popen) -> None:
-    proc.send_signal(signal.SIGSTOP)
-    time.sleep(STALE_S + 1.0)  # its heartbeat stops with it: the lock turns stale
+@dataclass
+class Paused:
+    proc: subprocess.Popen
+    output: str = ""
+
+
+@contextlib.contextmanager
+def paused_writer(argv: list[str], env: dict[str, str], store: Path, scene: str) -> Iterator[Paused]:
+    """Start writer A, wait until it staged frames of `scene`, SIGSTOP it past the stale limit (its
+    heartbeat stops with it) and yield while it is paused; on exit it is resumed and run to its end."""
+    proc = subprocess.Popen(argv, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    a = Paused(proc)
+    try:
+        _wait_for(lambda: _staged(store, scene), what="A to stage its first frames")
+        time.sleep(0.3)
+        proc.send_signal(signal.SIGSTOP)
+        time.sleep(STALE_S + 1.0)
+        yield a
+        proc.send_signal(signal.SIGCONT)
+        a.output, _ = proc.communicate(timeout=300)
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGCONT)
+            proc.kill()
 
 
 @pytest.fixture()
@@ -65,35 +89,20 @@ def test_a_paused_labeler_whose_lock_was_taken_commits_nothing_and_exits_non_zer
     """liftgs-label A is paused early in its frames, past the stale limit; B (other settings) breaks the
     lock, labels and commits; A resumes: the store stays B's, byte for byte, and A says which scene it lost
     and why."""
-    opts = SynthOptions(frames=12, width=160, height=120, depth_width=160, depth_height=120, objects=4)
+    opts = SynthOptions(frames=8, width=160, height=120, depth_width=160, depth_height=120, objects=4)
     scan = write_synthetic_scan(tmp_path / "scans" / "room0", 3, opts)
     out = tmp_path / "store.zarr"
     label = [str(BIN / "liftgs-label"), str(scan), "--sam", str(stub_bundles["sam"])]
     label += ["--clip", str(stub_bundles["clip"]), "--out", str(out), "--set", "min_segment_pixels=30"]
-    a = subprocess.Popen(
-        [*label, "--set", "amg.points_per_side=8"],
-        env=short_stale,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-    )
-    try:
-        _wait_for(lambda: _staged(out, "room0"), what="A to stage its first frames")
-        _pause_past_the_limit(a)
+    with paused_writer([*label, "--set", "amg.points_per_side=8"], short_stale, out, "room0") as a:
         b = subprocess.run(
             [*label, "--set", "amg.points_per_side=4"], env=short_stale, capture_output=True, text=True
         )
         assert b.returncode == 0 and "labeled 1 scene(s)" in b.stdout, b.stdout + b.stderr
         after_b = tree_digest(out)
-        a.send_signal(signal.SIGCONT)
-        a_output, _ = a.communicate(timeout=300)
-    finally:
-        if a.poll() is None:
-            a.send_signal(signal.SIGCONT)
-            a.kill()
-    assert a.returncode == 1, a_output
-    assert "room0" in a_output and "lost the scene's lock" in a_output, a_output
-    assert "broken and taken over" in a_output and "Traceback" not in a_output, a_output
+    assert a.proc.returncode == 1, a.output
+    assert "room0" in a.output and "lost the scene's lock" in a.output, a.output
+    assert "broken and taken over" in a.output and "Traceback" not in a.output, a.output
     assert tree_digest(out) == after_b  # B's output, byte for byte
     store = Store.open(out)
     assert store.scene("room0").part_attrs("labels")["provenance"]["config"]["amg"]["points_per_side"] == 4
@@ -109,26 +118,10 @@ def test_a_paused_store_writer_whose_lock_was_taken_cannot_commit_a_part(short_s
     store = Store.create(path)
     helper = Path(__file__).with_name("store_fixtures.py")
     env = {**short_stale, "PYTHONPATH": os.pathsep.join([str(helper.parent), str(Path.cwd())])}
-    a = subprocess.Popen(
-        [sys.executable, str(helper), str(path), "scene0", "0.3"],
-        env=env,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-    )
-    try:
-        _wait_for(lambda: _staged(path, "scene0"), what="A to stage")
-        time.sleep(0.4)
-        _pause_past_the_limit(a)
+    with paused_writer([sys.executable, str(helper), str(path), "scene0", "0.3"], env, path, "scene0") as a:
         expected = write_labels(store, "scene0", seed=1)  # B, in this process
         after_b = tree_digest(path)
-        a.send_signal(signal.SIGCONT)
-        a_output, _ = a.communicate(timeout=120)
-    finally:
-        if a.poll() is None:
-            a.send_signal(signal.SIGCONT)
-            a.kill()
-    assert a.returncode != 0 and "SceneLockLostError" in a_output and "scene0" in a_output, a_output
+    assert a.proc.returncode != 0 and "SceneLockLostError" in a.output and "scene0" in a.output, a.output
     assert tree_digest(path) == after_b
     scene = store.scene("scene0")
     assert scene.part_attrs("labels")["provenance"] == {"stage": "test", "seed": 1}

@@ -109,6 +109,17 @@ def test_training_on_a_full_disk_keeps_the_previous_checkpoint_and_resumes(label
         assert (run_dir / "scalars.csv").read_text() == expected  # as if the disk had never filled
 
 
+def test_training_on_a_disk_full_from_the_start_says_so_in_one_line(labeled_store, tmp_path: Path):
+    """The run's other files (scalars, TensorBoard events) meet the full disk before any checkpoint."""
+    train = [BIN / "liftgs-train", "--store", labeled_store.root, "--steps", "2"]
+    with tmpfs(tmp_path / "disk", 4096) as disk:
+        full = run(*train, "--out", disk / "run", "--model", "small")
+        assert full.returncode == 1, full.stderr
+        message = _one_line_error(full, "liftgs-train")
+        assert "No space left on device" in message and "free space and rerun with --resume" in message
+        assert str(disk / "run") in message, message
+
+
 def _label_or_fuse(
     tool: str, scans: Path, out: Path, stub_bundles, *extra: str
 ) -> subprocess.CompletedProcess[str]:

@@ -167,7 +167,7 @@ def test_a_hung_worker_is_killed_at_the_scene_time_limit_and_the_scene_retried(c
     fuse = FuseStage(store.root, FuseOptions(window=2), {"stage": "fuse"}, progress=False)
     stage = HangsOnce("room1", fuse, tmp_path / "hung")
     lines: list[str] = []
-    options = RayOptions(num_cpus=0.5, actors=2, max_retries=1, scene_timeout=8.0)
+    options = RayOptions(num_cpus=0.5, actors=2, max_retries=1, scene_timeout=5.0)
     start = time.monotonic()
     summary = run_scenes_on_ray(sorted(scans.iterdir()), store, "points", stage, options, log=lines.append)
     assert time.monotonic() - start < 90
@@ -176,10 +176,10 @@ def test_a_hung_worker_is_killed_at_the_scene_time_limit_and_the_scene_retried(c
         os.kill(hung_pid, 0)  # the hung actor's process was killed, not left behind
     assert len(summary.done) == 3 and summary.failed == [], lines
     assert any(
-        "room1: try 1 failed (timed out after 8 s (--ray-scene-timeout); its actor was killed)" in line
+        "room1: try 1 failed (timed out after 5 s (--ray-scene-timeout); its actor was killed)" in line
         for line in lines
     ), lines
-    assert any("8 s per scene" in line for line in lines), lines
+    assert any("5 s per scene" in line for line in lines), lines
     assert store.scenes() == ["room0", "room1", "room2"]
     assert not list((store.root / ".staging").iterdir())
 
@@ -194,7 +194,7 @@ class SlowFrames:
 
     def __call__(self, folder: Path, lock):
         for _ in range(self.count):
-            time.sleep(0.6)
+            time.sleep(0.4)
             self.frames.update(1)
         return self.stage(folder, lock)
 

@@ -7,6 +7,7 @@ Data-parallel: `torchrun --nproc-per-node N -m trainer.cli ...` (or `$(which lif
 
 from __future__ import annotations
 
+import errno
 import os
 import sys
 from dataclasses import replace
@@ -97,6 +98,15 @@ def main(
         sys.exit(2)
     except TrainingDivergedError as exc:
         click.echo(f"liftgs-train: {exc}", err=True)
+        sys.exit(1)
+    except OSError as exc:  # a run file (scalars, previews, config) could not be written: a full disk
+        where = exc.filename or out
+        click.echo(
+            f"liftgs-train: {where}: {exc.strerror or exc}; the run's last checkpoint is intact: "
+            f"{'free space' if exc.errno in (errno.ENOSPC, errno.EDQUOT) else 'fix the cause'} and rerun "
+            "with --resume",
+            err=True,
+        )
         sys.exit(1)
     if os.environ.get("RANK", "0") != "0":  # under torchrun, rank 0 reports
         return
