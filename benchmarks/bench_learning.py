@@ -3,7 +3,11 @@ ground truth labeled by the stub SAM/CLIP bundles:
 
 (a) zero-shot grounding: pretraining with render supervision only, then "the <colour> <category>" for
     every object, on training rooms and on held-out rooms side by side: mask IoU, the best slot's IoU
-    (oracle), text sensitivity, box Acc@0.25 / 0.5 (evaluation.zero_shot), and the untrained model;
+    (oracle), text sensitivity, box Acc@0.25 / 0.5 (evaluation.zero_shot), beside the untrained model
+    and two training-free baselines: a colour lookup (`colour_masks`: the points of the query's colour
+    word, by nearest palette chromaticity) and the lifting of the same pseudo-labels (evaluation.lifting:
+    each point's mean segment CLIP feature, a query's nearest points); `--baselines-only` scores those
+    alone, without training;
 (b) fine-tuning with 3D labels on 10/20/50/100% of the training rooms, from scratch and from the
     pretrained model: instance mAP / AP50 and referential-grounding Acc@0.25 / 0.5 on the held-out rooms;
     the "0%" row scores the pretrained model the same way before any 3D label.
@@ -12,7 +16,10 @@ Every run is trained to a plateau, not a fixed step count: every --eval-every st
 --val-rooms validation rooms (zero-shot mask IoU for pretraining, mAP + Acc@0.25 for fine-tuning), the
 best step is kept, and training stops after --patience scores without improvement, at the step cap, or
 before a piece would end past --pretrain-minutes of wall clock (pretraining only; scoring counts).
-Every cell is mean ± std over --seeds seeds (model initialisation, data order, augmentation). Rooms
+Every cell is mean ± sample std (ddof=1) over --seeds seeds (model initialisation, data order,
+augmentation); the rooms are the same for every seed. Each split's rooms come from its own range of
+generator seeds (SPLIT_RANGES: no setting makes two splits share a room); `--heldout-split final` scores a
+range of fresh seeds instead of the development one that earlier defaults were chosen on. Rooms
 vary per seed of the generator: layout, sizes, colours drawn from the palette, 3 to 10 objects of 6
 categories in 12 colours. Rooms are fused into whole-room chunks (`--window W` adds W-frame window chunks, the
 paper's layout for large scans; these rooms are small). learning.json is rewritten after every run;
@@ -60,16 +67,23 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from evaluation.grounding import grounding_accuracy  # noqa: E402
+from evaluation.grounding import (  # noqa: E402
+    box_iou,
+    grounding_accuracy,
+    points_box,
+)
 from evaluation.instance_ap import average_precision, summarize  # noqa: E402
+from evaluation.lifting import lift_features, lifting_queries  # noqa: E402
 from evaluation.run import Expression, ground_expressions, instance_predictions  # noqa: E402
-from evaluation.zero_shot import summarize_zero_shot, zero_shot_queries  # noqa: E402
+from evaluation.zero_shot import ZeroShotResult, mask_iou, summarize_zero_shot, zero_shot_queries  # noqa: E402
+from inference.cleanup import largest_component  # noqa: E402
 from inference.query import embed_queries, load_model, run_model  # noqa: E402
 from labeler.bundles import ClipImageTower, SamBundle  # noqa: E402
 from labeler.captioner import Captioner, SegmentCaptions  # noqa: E402
 from labeler.fusion.fuse import FuseOptions  # noqa: E402
 from labeler.stubs.build import build_stubs  # noqa: E402
 from labeler.synth.labeled import labeled_rooms  # noqa: E402
+from labeler.synth.palette import COLOR_NAMES, color_table  # noqa: E402
 from labeler.synth.refer import REFER_FILE  # noqa: E402
 from labeler.synth.room import CATEGORIES  # noqa: E402
 from labeler.synth.scan import read_ground_truth  # noqa: E402
@@ -89,8 +103,31 @@ from trainer.train import train  # noqa: E402
 
 RATIOS = (0.1, 0.2, 0.5, 1.0)
 CLASSES = [c for c, n in CATEGORIES.items() if n not in ROOM_SURFACES]
-SPLIT_SEEDS = {"train": 0, "val": 500, "heldout": 100}  # room generator seeds start here per split
+# Room generator seeds of each split: a split of k rooms takes the first k of its range, and the ranges
+# never overlap (split_seeds refuses more rooms than a range holds), so no --*-rooms setting can train on
+# held-out rooms. "heldout" is the development range: earlier defaults were chosen on its scores. "final"
+# holds fresh seeds no benchmark run had used (added 2026-12-21), for the headline scored once at the end:
+# --heldout-split final. The stub CLIP's silhouette tables were calibrated on training seeds 0-11.
+SPLIT_RANGES = {
+    "train": range(0, 100),
+    "heldout": range(100, 500),
+    "val": range(500, 100_000),
+    "final": range(100_000, 200_000),
+}
+BASELINES = {"colour": "colour lookup (no training)", "lifting": "lifting (no training)"}  # model -> label
 PRETRAIN_LR = FINETUNE_LR = 1e-3  # CPU-sized (trainer/configs/cpu.json); fine-tuning's: --finetune-lr
+
+
+def split_seeds(name: str, rooms: int) -> list[int]:
+    """The generator seeds of a split's `rooms` rooms: the first of its range (SPLIT_RANGES)."""
+    seeds = SPLIT_RANGES[name]
+    if not 0 <= rooms <= len(seeds):
+        flag = "heldout" if name == "final" else name
+        raise SystemExit(
+            f"--{flag}-rooms {rooms}: the {name} split holds at most {len(seeds)} rooms (seeds "
+            f"{seeds.start}-{seeds.stop - 1}); more would reuse another split's rooms"
+        )
+    return list(seeds[:rooms])
 
 
 def build_split(
@@ -108,7 +145,7 @@ def build_split(
     split is kept per room count (WORK/heldout-N): it trains nothing, so more held-out rooms can be
     added to a kept benchmark without pretraining again; the training and validation rooms decide what
     the kept runs are, so they are one per folder."""
-    folder = f"{name}-{rooms}" if name == "heldout" else name
+    folder = f"{name}-{rooms}" if name in ("heldout", "final") else name
     done = work / f"{folder}.done"
     settings = {"rooms": rooms, "window": window, "captioned": captions is not None}
     if done.exists():
@@ -121,7 +158,7 @@ def build_split(
     for leftover in (work / f"{folder}.zarr", work / "scans" / folder):  # a split cut short: ours to redo
         shutil.rmtree(leftover, ignore_errors=True)
     store = Store.create(work / f"{folder}.zarr")
-    seeds = list(range(SPLIT_SEEDS[name], SPLIT_SEEDS[name] + rooms))
+    seeds = split_seeds(name, rooms)
     scans = labeled_rooms(
         store,
         work / "scans" / folder,
@@ -137,14 +174,58 @@ def build_split(
     return store, scans
 
 
+def room_queries(scan: Path) -> tuple[list[str], list[int]]:
+    """ "the <colour> <category>" for every ground-truth object of a room, and the objects' instance ids."""
+    objects = read_ground_truth(scan)["instances"]
+    return [f"the {o['color']} {o['category']}" for o in objects], [o["instance_id"] for o in objects]
+
+
 def zero_shot(model: LiftGS, clip: ClipTextTower, store: Store, scans: list[Path]) -> dict:
-    """ "the <colour> <category>" for every ground-truth object (evaluation.zero_shot's summary)."""
+    """room_queries for every room (evaluation.zero_shot's summary)."""
+    results = []
+    for scan in scans:
+        queries, ids = room_queries(scan)
+        results += zero_shot_queries(model, clip, store.scene(scan.name).chunk(0), queries, ids)
+    return summarize_zero_shot(results)
+
+
+def colour_masks(rgb: np.ndarray, xyz: np.ndarray, words: list[str]) -> list[np.ndarray]:
+    """Baseline (a), a colour lookup: rgb [N,3] uint8, xyz [N,3] metres, a colour word per query -> a mask
+    [N] bool per query: the points whose nearest palette colour (chromaticity 3 rgb / sum, the cue the
+    stub SAM separates regions by) is the query's, largest piece kept (inference.cleanup)."""
+    table = color_table()
+    palette = 3 * table / table.sum(axis=1, keepdims=True)
+    colour = rgb.astype(np.float32)
+    chroma = 3 * colour / np.maximum(colour.sum(axis=1, keepdims=True), 1.0)
+    nearest = np.argmin(((chroma[:, None, :] - palette[None]) ** 2).sum(-1), axis=1)
+    return [largest_component(xyz, nearest == COLOR_NAMES.index(word)) for word in words]
+
+
+def colour_zero_shot(store: Store, scans: list[Path]) -> dict:
+    """Baseline (a) on room_queries, scored as the model is (mask IoU, Acc@0.25 / 0.5)."""
     results = []
     for scan in scans:
         objects = read_ground_truth(scan)["instances"]
-        queries = [f"the {o['color']} {o['category']}" for o in objects]
         cloud = store.scene(scan.name).chunk(0)
-        results += zero_shot_queries(model, clip, cloud, queries, [o["instance_id"] for o in objects])
+        masks = colour_masks(cloud.rgb, cloud.xyz, [o["color"] for o in objects])
+        for mask, o in zip(masks, objects, strict=True):
+            target = cloud.gt_instance == o["instance_id"]
+            box = box_iou(points_box(cloud.xyz[mask]), points_box(cloud.xyz[target])) if mask.any() else 0.0
+            iou = mask_iou(mask, target)
+            results.append(ZeroShotResult(iou=iou, oracle_iou=iou, sensitivity=1.0, box_iou=box))
+    return summarize_zero_shot(results)
+
+
+def lifting_zero_shot(clip: ClipTextTower, store: Store, scans: list[Path]) -> dict:
+    """Baseline (b), training-free lifting of the same pseudo-labels (evaluation.lifting), on the same
+    queries and scored alike; deterministic, so one row per split whatever the seeds."""
+    results = []
+    for scan in scans:
+        queries, ids = room_queries(scan)
+        scene = store.scene(scan.name)
+        cloud = scene.chunk(0)
+        text = clip.encode_texts(queries)[0]
+        results += lifting_queries(lift_features(scene, cloud.xyz), cloud.xyz, text, cloud.gt_instance, ids)
     return summarize_zero_shot(results)
 
 
@@ -344,22 +425,30 @@ def write_results(args: argparse.Namespace, zero_rows: list, tune_rows: list, se
 
 
 def mean_std(rows: list[dict], key: str) -> str:
+    """mean ± sample standard deviation (ddof=1) over the rows' values; the mean alone for one value."""
     values = [r[key] for r in rows if r.get(key) is not None]
-    return f"{np.mean(values):.3f} ± {np.std(values):.3f}" if values else "-"
+    if len(values) < 2:
+        return f"{values[0]:.3f} (one seed)" if values else "-"
+    return f"{np.mean(values):.3f} ± {np.std(values, ddof=1):.3f}"
 
 
 def print_tables(zero_rows: list[dict], tune_rows: list[dict], ratios: list[float]) -> None:
-    """The zero-shot and fine-tuning tables, mean ± std over the seeds the rows hold."""
-    seeds = sorted({r["seed"] for r in zero_rows})
-    print(f"\n(a) zero-shot, mean ± std over seeds {seeds}" + ("" if seeds else " (not pretrained)") + ":")
+    """The zero-shot and fine-tuning tables, mean ± sample std over the seeds the rows hold."""
+    seeds = sorted({r["seed"] for r in zero_rows if r["model"] not in BASELINES})
+    over = f"mean ± sample std (ddof=1) over seeds {seeds}"
+    print(f"\n(a) zero-shot, {over}" + ("" if seeds else " (not pretrained)") + ":")
     print("| model | rooms | mask IoU | best slot IoU | text sensitivity | Acc@0.25 | Acc@0.5 |")
     print("|---|---|---|---|---|---|---|")
-    for model in ("untrained", "pretrained"):
-        for split in ("train", "heldout"):
+    keys = ("mask_iou", "oracle_iou", "text_sensitivity", "Acc@0.25", "Acc@0.5")
+    for model in (*BASELINES, "untrained", "pretrained"):
+        for split in [s for s in ("train", "heldout", "final") if any(r["split"] == s for r in zero_rows)]:
             rows = [r for r in zero_rows if r["model"] == model and r["split"] == split]
-            keys = ("mask_iou", "oracle_iou", "text_sensitivity", "Acc@0.25", "Acc@0.5")
+            if model in BASELINES:  # training-free, the same for every seed
+                cells = [f"{rows[0][k]:.3f}" if rows else "-" for k in keys]
+                print(f"| {BASELINES[model]} | {split} | " + " | ".join(cells) + " |")
+                continue
             print(f"| {model} | {split} | " + " | ".join(mean_std(rows, k) for k in keys) + " |")
-    print("\n(b) fine-tuning, held-out rooms, mean ± std over seeds:")
+    print("\n(b) fine-tuning, held-out rooms, mean ± sample std (ddof=1) over seeds:")
     print("| data | init | seeds | mAP | AP50 | Acc@0.25 | Acc@0.5 | p(own name): absent / present names |")
     print("|---|---|---|---|---|---|---|---|")
     for ratio in [0.0, *ratios]:  # 0%: the pretrained model before fine-tuning
@@ -374,6 +463,13 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--train-rooms", type=int, default=24)
     parser.add_argument("--heldout-rooms", type=int, default=4)
+    parser.add_argument(
+        "--heldout-split",
+        choices=("heldout", "final"),
+        default="heldout",
+        help="Held-out rooms scored: the development range (what defaults were chosen on) or the final "
+        "range of fresh seeds, for the headline, scored once at the end (SPLIT_RANGES).",
+    )
     parser.add_argument("--report-train-rooms", type=int, default=4, help="Training rooms scored in (a).")
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument(
@@ -443,6 +539,11 @@ def main() -> None:
     parser.add_argument(
         "--inits", default="scratch,pretrained", help="Fine-tuning starts run in each cell (comma list)."
     )
+    parser.add_argument(
+        "--baselines-only",
+        action="store_true",
+        help="Score the training-free baselines on the rooms and stop (no training).",
+    )
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "learning.json")
     parser.add_argument(
         "--keep",
@@ -471,8 +572,20 @@ def main() -> None:
             work, "train", args.train_rooms, sam, clip, args.window, captions
         )
         val_store, val_scans = build_split(work, "val", args.val_rooms, sam, clip, args.window)
-        held_store, held_scans = build_split(work, "heldout", args.heldout_rooms, sam, clip, args.window)
+        held_store, held_scans = build_split(
+            work, args.heldout_split, args.heldout_rooms, sam, clip, args.window
+        )
         reported = train_scans[: args.report_train_rooms]
+        baselines = []  # training-free, on the rooms the model rows are scored on
+        for split, store, scans in (
+            ("train", train_store, reported),
+            (args.heldout_split, held_store, held_scans),
+        ):
+            for model, summary in (
+                ("colour", colour_zero_shot(store, scans)),
+                ("lifting", lifting_zero_shot(text, store, scans)),
+            ):
+                baselines.append({"seed": None, "model": model, "split": split, **summary})
         print(
             f"data: {args.train_rooms} training, {args.val_rooms} validation and {args.heldout_rooms} "
             f"held-out rooms in {time.perf_counter() - start:.0f} s",
@@ -491,7 +604,11 @@ def main() -> None:
         )
         # runs of a pretraining variant are kept beside the default's; fine-tuning from scratch is shared
         variant = f"-absent{args.absent_queries}" if args.absent_queries else ""
-        zero_rows, tune_rows, pretrained = [], [], {}
+        zero_rows, tune_rows, pretrained = list(baselines), [], {}
+        if args.baselines_only:
+            write_results(args, zero_rows, tune_rows, time.perf_counter() - start)
+            print_tables(zero_rows, tune_rows, [])
+            return
         seeds = range(args.first_seed, args.first_seed + args.seeds)
         # fine-tuning from scratch alone (--inits scratch) needs no pretraining, nor its zero-shot rows
         for seed in seeds if "pretrained" in inits else ():
@@ -515,7 +632,7 @@ def main() -> None:
             pretrained[seed] = best
             for split, store, scans in (
                 ("train", train_store, reported),
-                ("heldout", held_store, held_scans),
+                (args.heldout_split, held_store, held_scans),
             ):
                 zero_rows.append(
                     {

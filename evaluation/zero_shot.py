@@ -33,7 +33,7 @@ class ZeroShotResult:
     box_iou: float
 
 
-def _iou(a: np.ndarray, b: np.ndarray, empty: float = 0.0) -> float:
+def mask_iou(a: np.ndarray, b: np.ndarray, empty: float = 0.0) -> float:
     """IoU of two bool masks; `empty` when both are empty."""
     union = (a | b).sum()
     return float((a & b).sum() / union) if union else empty
@@ -75,9 +75,9 @@ def zero_shot_queries(
         )
         out.append(
             ZeroShotResult(
-                iou=_iou(answer.mask, target),
-                oracle_iou=max((_iou(cleaned[slot], target) for slot in touching), default=0.0),
-                sensitivity=1.0 - _iou(raw, other_masks[answer.mask_index], empty=1.0)
+                iou=mask_iou(answer.mask, target),
+                oracle_iou=max((mask_iou(cleaned[slot], target) for slot in touching), default=0.0),
+                sensitivity=1.0 - mask_iou(raw, other_masks[answer.mask_index], empty=1.0)
                 if len(queries) > 1
                 else 0.0,
                 box_iou=box,

@@ -9,6 +9,7 @@ import importlib.util
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -187,3 +188,46 @@ def test_tables_show_the_pretrained_model_before_fine_tuning(bench, capsys):
         "| 0% | pretrained | 2 | 0.200 ± 0.100 | 0.100 ± 0.000 | 0.200 ± 0.000 | 0.100 ± 0.000 | "
         "0.300 ± 0.000 / 0.600 ± 0.000 |"
     ]
+
+
+def test_the_splits_never_share_a_room_and_no_setting_makes_them(bench):
+    """Held-out discipline: each split's rooms come from its own seed range; asking a split for more rooms
+    than its range holds is refused (before, --train-rooms 101 trained on the first held-out room)."""
+    ranges = bench.SPLIT_RANGES
+    names = sorted(ranges)
+    for i, a in enumerate(names):
+        for b in names[i + 1 :]:
+            assert set(ranges[a]).isdisjoint(ranges[b]), (a, b)
+    assert bench.split_seeds("train", 100) == list(range(100))
+    assert bench.split_seeds("heldout", 16) == list(range(100, 116))  # the development rooms, as before
+    with pytest.raises(SystemExit, match="--train-rooms 101: the train split holds at most 100 rooms"):
+        bench.split_seeds("train", 101)
+    with pytest.raises(SystemExit, match="--heldout-rooms 400001"):
+        bench.split_seeds("final", 400_001)
+    final = set(bench.split_seeds("final", 16))
+    used = set(range(0, 100)) | set(range(100, 500)) | set(range(500, 100_000))
+    assert final and final.isdisjoint(used)
+
+
+def test_the_spread_over_seeds_is_the_sample_standard_deviation(bench):
+    import statistics
+
+    values = [0.522, 0.861, 0.656]
+    rows = [{"iou": v, "seed": s} for s, v in enumerate(values)] + [{"iou": None, "seed": 9}]
+    expected = f"{statistics.mean(values):.3f} ± {statistics.stdev(values):.3f}"  # n - 1 in the denominator
+    assert bench.mean_std(rows, "iou") == expected == "0.680 ± 0.171"
+    assert bench.mean_std(rows[:1], "iou") == "0.522 (one seed)"
+    assert bench.mean_std([], "iou") == "-"
+
+
+def test_the_colour_lookup_baseline_takes_the_largest_piece_of_the_querys_colour(bench):
+    """Baseline (a): nearest palette chromaticity (shading does not change it), the query's largest piece."""
+    from labeler.synth.palette import ALL_COLORS
+
+    red, blue = np.array(ALL_COLORS["red"], np.float32), np.array(ALL_COLORS["blue"], np.float32)
+    rgb = np.stack([red, red * 0.4, red * 0.7, blue, red]).astype(np.uint8)  # shaded reds stay red
+    xyz = np.array([[0, 0, 0], [0.05, 0, 0], [0.1, 0, 0], [0.15, 0, 0], [3, 0, 0]], np.float32)
+    red_mask, blue_mask, green_mask = bench.colour_masks(rgb, xyz, ["red", "blue", "green"])
+    assert red_mask.tolist() == [True, True, True, False, False]  # the far red point is another piece
+    assert blue_mask.tolist() == [False, False, False, True, False]
+    assert not green_mask.any()

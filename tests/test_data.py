@@ -231,6 +231,7 @@ def test_collated_absent_queries_leave_the_feature_bank_aligned(three_rooms):
             assert torch.equal(batch.bank[rows], s.features[orig.pixel_segment[orig.pixel_segment >= 0]])
 
 
+@pytest.mark.slow  # 40 s of training on 2 cores (make test-slow); the absent queries' sampling: above
 def test_pretraining_with_absent_queries_answers_them_no_match(three_rooms, tmp_path):
     """The absent queries' text-seeded slots are matched to nothing, so the token loss pushes them to the
     no-match column: after the same steps their no-match probability is higher than a model's trained

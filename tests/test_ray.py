@@ -161,6 +161,7 @@ class HangsOnce:
         return self.stage(folder, lock)
 
 
+@pytest.mark.slow  # 15 s: a 5 s limit, then the retry (make test-slow)
 def test_a_hung_worker_is_killed_at_the_scene_time_limit_and_the_scene_retried(cluster, scans, tmp_path):
     ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
     store = Store.create(tmp_path / "ray.zarr")
