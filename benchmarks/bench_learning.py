@@ -440,7 +440,9 @@ def print_tables(zero_rows: list[dict], tune_rows: list[dict], ratios: list[floa
     print("| model | rooms | mask IoU | best slot IoU | text sensitivity | Acc@0.25 | Acc@0.5 |")
     print("|---|---|---|---|---|---|---|")
     keys = ("mask_iou", "oracle_iou", "text_sensitivity", "Acc@0.25", "Acc@0.5")
-    for model in (*BASELINES, "untrained", "pretrained"):
+    for model in [
+        m for m in (*BASELINES, "untrained", "pretrained") if any(r["model"] == m for r in zero_rows)
+    ]:
         for split in [s for s in ("train", "heldout", "final") if any(r["split"] == s for r in zero_rows)]:
             rows = [r for r in zero_rows if r["model"] == model and r["split"] == split]
             if model in BASELINES:  # training-free, the same for every seed
