@@ -174,7 +174,7 @@ def test_finetune_runs_of_other_settings_are_kept_beside_the_defaults(bench):
 
 def test_tables_show_the_pretrained_model_before_fine_tuning(bench, capsys):
     """The 0% row (the pretrained model scored by the fine-tuning metrics before any 3D label) comes first,
-    pretrained only, mean ± std over its seeds."""
+    pretrained only, mean ± sample std over its seeds."""
     metrics = {"AP50": 0.1, "Acc@0.25": 0.2, "Acc@0.5": 0.1, "absent_p": 0.3, "present_p": 0.6}
     tune = [
         {"seed": s, "ratio": 0.0, "init": "pretrained", "best_step": 0, "mAP": m, **metrics}
@@ -182,10 +182,10 @@ def test_tables_show_the_pretrained_model_before_fine_tuning(bench, capsys):
     ] + [{"seed": 0, "ratio": 0.1, "init": i, "mAP": 0.5, **metrics} for i in ("scratch", "pretrained")]
     bench.print_tables([], tune, [0.1])
     out = capsys.readouterr().out
-    assert "(a) zero-shot, mean ± std over seeds [] (not pretrained):" in out  # no zero-shot rows given
+    assert "(a) zero-shot, mean ± sample std (ddof=1) over seeds [] (not pretrained):" in out  # no rows given
     rows = [line for line in out.splitlines() if line.startswith("| 0% ")]
-    assert rows == [
-        "| 0% | pretrained | 2 | 0.200 ± 0.100 | 0.100 ± 0.000 | 0.200 ± 0.000 | 0.100 ± 0.000 | "
+    assert rows == [  # mAP 0.1 and 0.3: sample std 0.141 (population std: 0.100)
+        "| 0% | pretrained | 2 | 0.200 ± 0.141 | 0.100 ± 0.000 | 0.200 ± 0.000 | 0.100 ± 0.000 | "
         "0.300 ± 0.000 / 0.600 ± 0.000 |"
     ]
 

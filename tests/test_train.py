@@ -19,6 +19,7 @@ from trainer.train import TrainConfig, TrainingDivergedError, train
 DATA = DataConfig(width=32, height=24, min_pixels=20)
 
 
+@pytest.mark.slow  # 22 s (make test-slow); bit-exact resume is also held by the two tests below
 def test_resume_continues_exactly(labeled_store, tmp_path: Path):
     # batches of two 2-view samples, loaded by a worker process, augmented
     config = TrainConfig(
