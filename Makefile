@@ -50,7 +50,7 @@ FAULT_KILLS ?= 10
 FAULT_SEED ?= 0
 test-faults: setup
 	LIFTGS_KILLS=$(FAULT_KILLS) LIFTGS_KILL_SEED=$(FAULT_SEED) LIFTGS_FAULTS_BOTH_SIDES=1 $(PY) -m pytest -q -s -m "slow or not slow" \
-		tests/test_faults.py tests/test_kill_campaign.py tests/test_full_disk.py $(PYTEST_ARGS)
+		tests/test_faults.py tests/test_kill_campaign.py tests/test_full_disk.py tests/test_fencing.py $(PYTEST_ARGS)
 
 # the lock, fencing, fault and store tests on an NFS mount served on loopback (scripts/test_nfs.sh sets it
 # up and tears it down; skips, saying why, where the machine cannot mount NFS)

@@ -87,6 +87,7 @@ def test_a_run_stopped_after_its_last_piece_trains_no_further(bench, labeled_sto
     assert torch.load(run / "checkpoint.pt", weights_only=True)["step"] == 4
 
 
+@pytest.mark.slow  # 8 s (make test-slow)
 def test_a_step_budget_stops_on_the_full_schedule(bench, labeled_store, tmp_path: Path):
     """stop_step ends the run after that step of the config.steps schedule: the steps it trained are the
     uncapped run's (same learning rates, same weights), not a shorter schedule's."""
@@ -99,6 +100,7 @@ def test_a_step_budget_stops_on_the_full_schedule(bench, labeled_store, tmp_path
         bench.train_to_plateau([labeled_store], run, CONFIG, weight_sum, 2, 5, stop_step=2)
 
 
+@pytest.mark.slow  # 10 s (make test-slow)
 def test_a_raised_step_budget_goes_on_as_the_uncapped_run(bench, labeled_store, tmp_path: Path):
     """A finished run under a step budget, asked for again with the budget dropped, trains the remaining
     pieces only and ends as the run that never had the budget: same scores, same best weights."""

@@ -83,6 +83,7 @@ def short_stale(monkeypatch) -> dict[str, str]:
     return {**os.environ, "LIFTGS_LOCK_STALE_S": str(STALE_S)}
 
 
+@pytest.mark.slow  # 16 s, two liftgs-label runs (make test-faults); the store-API test is in the default run
 def test_a_paused_labeler_whose_lock_was_taken_commits_nothing_and_exits_non_zero(
     stub_bundles, short_stale, tmp_path: Path
 ):

@@ -157,6 +157,7 @@ def _small_scans(root: Path, n: int) -> Path:
     return root
 
 
+@pytest.mark.slow  # 12 s (make test-slow); resumes are held by tests/test_faults.py and the kill campaigns
 def test_killed_run_resumes_to_the_same_store(stub_bundles, tmp_path: Path):
     scans = _small_scans(tmp_path / "scans", 4)
     args = [str(scans), *_bundles(stub_bundles), *FAST]
