@@ -67,15 +67,11 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from evaluation.grounding import (  # noqa: E402
-    box_iou,
-    grounding_accuracy,
-    points_box,
-)
+from evaluation.grounding import grounding_accuracy  # noqa: E402
 from evaluation.instance_ap import average_precision, summarize  # noqa: E402
 from evaluation.lifting import lift_features, lifting_queries  # noqa: E402
 from evaluation.run import Expression, ground_expressions, instance_predictions  # noqa: E402
-from evaluation.zero_shot import ZeroShotResult, mask_iou, summarize_zero_shot, zero_shot_queries  # noqa: E402
+from evaluation.zero_shot import one_mask_results, summarize_zero_shot, zero_shot_queries  # noqa: E402
 from inference.cleanup import largest_component  # noqa: E402
 from inference.query import embed_queries, load_model, run_model  # noqa: E402
 from labeler.bundles import ClipImageTower, SamBundle  # noqa: E402
@@ -206,13 +202,11 @@ def colour_zero_shot(store: Store, scans: list[Path]) -> dict:
     results = []
     for scan in scans:
         objects = read_ground_truth(scan)["instances"]
+        ids = [o["instance_id"] for o in objects]
         cloud = store.scene(scan.name).chunk(0)
         masks = colour_masks(cloud.rgb, cloud.xyz, [o["color"] for o in objects])
-        for mask, o in zip(masks, objects, strict=True):
-            target = cloud.gt_instance == o["instance_id"]
-            box = box_iou(points_box(cloud.xyz[mask]), points_box(cloud.xyz[target])) if mask.any() else 0.0
-            iou = mask_iou(mask, target)
-            results.append(ZeroShotResult(iou=iou, oracle_iou=iou, sensitivity=1.0, box_iou=box))
+        # masks made from the text follow it entirely: sensitivity 1 by construction
+        results += one_mask_results(cloud.xyz, masks, cloud.gt_instance, ids, [1.0] * len(ids))
     return summarize_zero_shot(results)
 
 

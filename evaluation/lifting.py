@@ -14,8 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from evaluation.grounding import box_iou, points_box
-from evaluation.zero_shot import ZeroShotResult, mask_iou
+from evaluation.zero_shot import ZeroShotResult, mask_iou, one_mask_results
 from inference.cleanup import COMPONENT_RADIUS, largest_component
 from schemas.frame import points_agreeing_with_depth
 from schemas.reader import SceneReader
@@ -81,18 +80,7 @@ def lifting_queries(
     box IoU."""
     masks = lifted_masks(features, xyz, text, component_radius)
     rolled = lifted_masks(features, xyz, np.roll(text, -1, axis=0), component_radius)
-    out = []
-    for q, instance in enumerate(instance_ids):
-        target = gt_instance == instance
-        mask = masks[q]
-        box = box_iou(points_box(xyz[mask]), points_box(xyz[target])) if mask.any() else 0.0
-        sensitivity = 1.0 - mask_iou(mask, rolled[q], empty=1.0) if len(text) > 1 else 0.0
-        out.append(
-            ZeroShotResult(
-                iou=mask_iou(mask, target),
-                oracle_iou=mask_iou(mask, target),
-                sensitivity=sensitivity,
-                box_iou=box,
-            )
-        )
-    return out
+    sensitivities = [
+        1.0 - mask_iou(m, r, empty=1.0) if len(text) > 1 else 0.0 for m, r in zip(masks, rolled, strict=True)
+    ]
+    return one_mask_results(xyz, masks, gt_instance, instance_ids, sensitivities)

@@ -39,6 +39,29 @@ def mask_iou(a: np.ndarray, b: np.ndarray, empty: float = 0.0) -> float:
     return float((a & b).sum() / union) if union else empty
 
 
+def mask_box_iou(xyz: np.ndarray, mask: np.ndarray, target: np.ndarray) -> float:
+    """Box IoU of the extremes of a mask's points and of the target's (xyz [N,3]; masks [N] bool); 0 for
+    an empty mask."""
+    return box_iou(points_box(xyz[mask]), points_box(xyz[target])) if mask.any() else 0.0
+
+
+def one_mask_results(
+    xyz: np.ndarray,
+    masks: list[np.ndarray],
+    gt_instance: np.ndarray,
+    instance_ids: list[int],
+    sensitivities: list[float],
+) -> list[ZeroShotResult]:
+    """Results of a method with one mask [N] bool per query and no slots (its best-slot IoU is its IoU),
+    against each query's object (instance id in gt_instance [N]); `sensitivities` per query."""
+    out = []
+    for mask, instance, sensitivity in zip(masks, instance_ids, sensitivities, strict=True):
+        target = gt_instance == instance
+        iou = mask_iou(mask, target)
+        out.append(ZeroShotResult(iou, iou, sensitivity, mask_box_iou(xyz, mask, target)))
+    return out
+
+
 def zero_shot_queries(
     model: LiftGS,
     clip: ClipTextTower,
@@ -68,11 +91,7 @@ def zero_shot_queries(
                     cloud.xyz, all_masks[slot], component_radius, all_probs[slot]
                 )
         raw = all_masks[answer.mask_index]
-        box = (
-            box_iou(points_box(cloud.xyz[answer.mask]), points_box(cloud.xyz[target]))
-            if answer.mask.any()
-            else 0.0
-        )
+        box = mask_box_iou(cloud.xyz, answer.mask, target)
         out.append(
             ZeroShotResult(
                 iou=mask_iou(answer.mask, target),

@@ -13,9 +13,8 @@ is replaced. Progress moves per frame: each actor counts the frames of its curre
 actor, so the driver can ask while the scene runs), and the driver adds them to its bar every second. A
 scene that still fails is recorded with its reason in the run's summary, and the other scenes go on. A
 retried scene whose lock a dead worker on another host still holds waits until that lock is stale
-(schemas.locks). Errors that
-would fail on every worker (SceneFailedError under --on-error fail, SceneWriteError: disk full,
-permissions) stop the run as in a plain run.
+(schemas.locks). Errors that would fail on every worker (SceneFailedError under --on-error fail,
+SceneWriteError: disk full, permissions) stop the run as in a plain run.
 
 Ray is an optional extra (`pip install -e '.[ray]'`); `require_ray` makes its absence a clear error.
 """

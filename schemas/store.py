@@ -398,8 +398,9 @@ class PartWriter:
 
     def commit(self, provenance: dict[str, Any]) -> None:
         """Flush, write provenance, write the frame table, then rename the part into its scene: fenced
-        (a writer that lost the scene's lock raises SceneLockLostError and changes nothing committed), and
-        a committed part is replaced only when the writer was opened with overwrite=True."""
+        right before the rename (a writer that lost the scene's lock raises SceneLockLostError, its frame
+        table is removed, nothing committed changes), and a committed part is replaced only when the writer
+        was opened with overwrite=True."""
         self.ensure_held()
         for app in self._appenders.values():
             app.flush()
@@ -412,7 +413,6 @@ class PartWriter:
             "committed_at": _now(),
             "provenance": provenance,
         }
-        self._fence()
         table = self.store._write_frame_table(self.scene, self.part, commit, self.frame_rows)
         try:
             self.store._install_part(self.scene, self.part, self.staging, self.overwrite, self._fence)
