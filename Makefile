@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.liftgs-setup
 TORCH  ?= torch==2.13.0
 PYTEST_ARGS ?=
 
-.PHONY: setup demo test test-slow test-viewer test-faults test-nfs test-gpu gpu-pack gpu-check bench-gpu lint bench bench-learning labels fuse clean
+.PHONY: setup demo test test-slow test-viewer test-faults test-nfs test-gpu gpu-pack gpu-check bench-gpu lint bench bench-learning bench-learning-quick labels fuse clean
 
 setup: $(STAMP)
 
@@ -87,12 +87,16 @@ bench: setup
 	$(PY) benchmarks/bench_sparse.py
 	$(PY) benchmarks/bench_train.py
 
-# the paper's claims in miniature (zero-shot on training vs held-out rooms; fine-tuning data scaling), 3 seeds,
-# trained to a plateau: several hours on 2 cores; LEARNING_ARGS="--train-rooms 8 --seeds 1" for less.
+# the paper's claims in miniature (zero-shot per skill on training, held-out and shifted rooms beside two
+# training-free baselines; fine-tuning data scaling), 3 seeds, trained to a plateau: several hours on 2 cores.
+# bench-learning-quick: its zero-shot half on fewer rooms and steps (--quick), the form a reviewer can run.
 # Rooms and runs are kept in LEARNING_KEEP: run it again after a stop and it goes on where it stopped
 LEARNING_KEEP ?= bench-learning-work
 bench-learning: setup
 	$(PY) benchmarks/bench_learning.py --out benchmarks/learning.json --keep $(LEARNING_KEEP) $(LEARNING_ARGS)
+
+bench-learning-quick: setup
+	$(PY) benchmarks/bench_learning.py --quick --out benchmarks/learning-quick.json --keep $(LEARNING_KEEP)-quick $(LEARNING_ARGS)
 
 # pseudo-labels then fusion: make labels SCENES="scans/a scans/b" SAM=bundles/sam CLIP=bundles/clip STORE=store.zarr
 labels: setup

@@ -1,36 +1,43 @@
 """The paper's claims in miniature, measured as learning (`make bench-learning`), on synthetic rooms with
-ground truth labeled by the stub SAM/CLIP bundles:
+ground truth labeled by the stub SAM/CLIP bundles, in the grounding style (labeler/synth/style.py: colours
+shared by 2-4 objects, nine categories, objects on tables and shelves and touching, shaped rooms, shadows,
+a hand-held camera, sensor faults) unless --style says otherwise:
 
-(a) zero-shot grounding: pretraining with render supervision only, then "the <colour> <category>" for
-    every object, on training rooms and on held-out rooms side by side: mask IoU, the best slot's IoU
-    (oracle), text sensitivity, box Acc@0.25 / 0.5 (evaluation.zero_shot), beside the untrained model
-    and two training-free baselines: a colour lookup (`colour_masks`: the points of the query's colour
-    word, by nearest palette chromaticity) and the lifting of the same pseudo-labels (evaluation.lifting:
-    each point's mean segment CLIP feature, a query's nearest points); `--baselines-only` scores those
-    alone, without training;
+(a) zero-shot grounding: pretraining with render supervision only, then query sets that isolate skills
+    (labeler.synth.queries): unique colour, shared colour + category, category only, and absent objects
+    (the answer must be "no match": its precision, recall and F1), scored per set (evaluation.skills) on
+    training rooms, held-out rooms and a shifted held-out set (style shifted: other shades, light,
+    noise and room shapes, never trained on) side by side; beside the untrained model and two
+    training-free baselines on the same pseudo-labels and text tower: a colour lookup (`colour_masks`:
+    the points of the query's colour word by nearest palette chromaticity, "no match" where it finds
+    none) and the lifting of the pseudo-labels (evaluation.lifting: each point's mean segment CLIP
+    feature, a query's nearest points above a cosine, "no match" below a score; both thresholds fitted
+    on the validation rooms); `--baselines-only` scores those alone, without training;
 (b) fine-tuning with 3D labels on 10/20/50/100% of the training rooms, from scratch and from the
     pretrained model: instance mAP / AP50 and referential-grounding Acc@0.25 / 0.5 on the held-out rooms;
     the "0%" row scores the pretrained model the same way before any 3D label.
 
 Every run is trained to a plateau, not a fixed step count: every --eval-every steps the model is scored on
---val-rooms validation rooms (zero-shot mask IoU for pretraining, mAP + Acc@0.25 for fine-tuning), the
-best step is kept, and training stops after --patience scores without improvement, at the step cap, or
-before a piece would end past --pretrain-minutes of wall clock (pretraining only; scoring counts).
-Every cell is mean ± sample std (ddof=1) over --seeds seeds (model initialisation, data order,
-augmentation); the rooms are the same for every seed. Each split's rooms come from its own range of
-generator seeds (SPLIT_RANGES: no setting makes two splits share a room); `--heldout-split final` scores a
-range of fresh seeds instead of the development one that earlier defaults were chosen on. Rooms
-vary per seed of the generator: layout, sizes, colours drawn from the palette, 3 to 10 objects of 6
-categories in 12 colours. Rooms are fused into whole-room chunks (`--window W` adds W-frame window chunks, the
-paper's layout for large scans; these rooms are small). learning.json is rewritten after every run;
-with --keep, a stopped benchmark started again goes on where it stopped (see train_to_plateau).
+--val-rooms validation rooms (zero-shot mask IoU over the present queries for pretraining, mAP + Acc@0.25
+for fine-tuning), the best step is kept, and training stops after --patience scores without improvement,
+at the step cap, or before a piece would end past --pretrain-minutes of wall clock (pretraining only;
+scoring counts). Every cell is mean ± sample std (ddof=1) over --seeds seeds; seed k draws the model's
+initialisation, data order and augmentation, and (--resample-rooms, the default) room sample k of the
+training, held-out and shifted splits, so the spread counts the rooms drawn too (the validation rooms
+stay). Each split's rooms come from its own range of generator seeds (SPLIT_RANGES: no setting makes two
+splits share a room); `--heldout-split final` scores a range of fresh seeds instead of the development
+one that earlier defaults were chosen on. Rooms have 3 to 10 objects. Rooms are fused into whole-room
+chunks (`--window W` adds W-frame window chunks, the paper's layout for large scans; these rooms are
+small). learning.json is rewritten after every run; with --keep, a stopped benchmark started again goes
+on where it stopped (see train_to_plateau). `--quick` is a short form (QUICK) a reviewer can run.
 
-    .venv/bin/python benchmarks/bench_learning.py [--train-rooms 24 --heldout-rooms 4 --seeds 3
-        --text-queries --out benchmarks/learning.json]
+    .venv/bin/python benchmarks/bench_learning.py [--quick] [--train-rooms 24 --heldout-rooms 4
+        --seeds 3 --out benchmarks/learning.json]
 
 `--query-source caption` (or `both`) pretrains on caption pseudo-queries instead of CLIP image features
-(paper Sec. 4.6): the training rooms are labeled with the stub captioner as well; run it with the same
-seeds and steps as a default run to compare the two. `--absent-queries N` (pretraining) and
+(paper Sec. 4.6): the training rooms are labeled with the stub captioner as well (it knows the basic
+style's six categories only). `--absent-queries N` (pretraining: N pseudo-queries per sample of other
+rooms' segments, answered no-match; 4 by default, what the absent-object skill learns from) and
 `--text-no-match W` (fine-tuning) are the variants measured for absent category names; their runs are
 kept beside the default's, as are `--finetune-match-learnable`'s and `--finetune-lr`'s (a fine-tuning
 peak learning rate other than pretraining's 1e-3); `--inits pretrained` runs one start of each cell
@@ -44,8 +51,8 @@ alone, and how the category names' text slots answer: mean p(own name) for the n
 and for those it lacks.
 
 The defaults take several hours on 2 cores (the script prints its time); smaller settings measure less.
-The stub CLIP knows colour and category words only, not relations, so grounding of "closest to"
-expressions measures the pipeline, not the paper's model.
+The stub CLIP's text tower embeds relation words and word order, its image tower sees no relation (a crop
+shows none): relations are learnable in fine-tuning only.
 """
 
 from __future__ import annotations
@@ -69,9 +76,10 @@ sys.path.insert(0, str(ROOT))
 
 from evaluation.grounding import grounding_accuracy  # noqa: E402
 from evaluation.instance_ap import average_precision, summarize  # noqa: E402
-from evaluation.lifting import lift_features, lifting_queries  # noqa: E402
+from evaluation.lifting import lift_features, lifted_answers, lifting_method, no_match_threshold  # noqa: E402
 from evaluation.run import Expression, ground_expressions, instance_predictions  # noqa: E402
-from evaluation.zero_shot import one_mask_results, summarize_zero_shot, zero_shot_queries  # noqa: E402
+from evaluation.skills import Method, QuerySets, SkillResults, method_skills, model_skills, summarize_skills  # noqa: E402
+from evaluation.zero_shot import mask_iou  # noqa: E402
 from inference.cleanup import largest_component  # noqa: E402
 from inference.query import embed_queries, load_model, run_model  # noqa: E402
 from labeler.bundles import ClipImageTower, SamBundle  # noqa: E402
@@ -80,11 +88,14 @@ from labeler.fusion.fuse import FuseOptions  # noqa: E402
 from labeler.stubs.build import build_stubs  # noqa: E402
 from labeler.synth.labeled import labeled_rooms  # noqa: E402
 from labeler.synth.palette import COLOR_NAMES, color_table  # noqa: E402
+from labeler.synth.queries import PRESENT_SKILLS, SKILLS, skill_queries  # noqa: E402
 from labeler.synth.refer import REFER_FILE  # noqa: E402
-from labeler.synth.room import CATEGORIES  # noqa: E402
+from labeler.synth.room import CATEGORIES, LABEL_IDS  # noqa: E402
 from labeler.synth.scan import read_ground_truth  # noqa: E402
+from labeler.synth.style import BASIC, SHIFTED, STYLES, RoomStyle, room_style  # noqa: E402
 from schemas.captions import CaptionConfig  # noqa: E402
 from schemas.categories import ROOM_SURFACES  # noqa: E402
+from schemas.reader import Chunk  # noqa: E402
 from schemas.store import Store  # noqa: E402
 from schemas.text_tower import ClipTextTower  # noqa: E402
 from trainer.checkpoint import build_model  # noqa: E402
@@ -98,7 +109,6 @@ from trainer.objective import LossWeights  # noqa: E402
 from trainer.train import train  # noqa: E402
 
 RATIOS = (0.1, 0.2, 0.5, 1.0)
-CLASSES = [c for c, n in CATEGORIES.items() if n not in ROOM_SURFACES]
 # Room generator seeds of each split: a split of k rooms takes the first k of its range, and the ranges
 # never overlap (split_seeds refuses more rooms than a range holds), so no --*-rooms setting can train on
 # held-out rooms. "heldout" is the development range: earlier defaults were chosen on its scores. "final"
@@ -109,21 +119,25 @@ SPLIT_RANGES = {
     "heldout": range(100, 500),
     "val": range(500, 100_000),
     "final": range(100_000, 200_000),
+    "shifted": range(200_000, 300_000),  # the shifted held-out set's rooms (style SHIFTED), added 2026-12-21
 }
+HELD_OUT = ("heldout", "final", "shifted")  # splits that train nothing: kept per room count
 BASELINES = {"colour": "colour lookup (no training)", "lifting": "lifting (no training)"}  # model -> label
 PRETRAIN_LR = FINETUNE_LR = 1e-3  # CPU-sized (trainer/configs/cpu.json); fine-tuning's: --finetune-lr
 
 
-def split_seeds(name: str, rooms: int) -> list[int]:
-    """The generator seeds of a split's `rooms` rooms: the first of its range (SPLIT_RANGES)."""
+def split_seeds(name: str, rooms: int, sample: int = 0) -> list[int]:
+    """The generator seeds of a split's `rooms` rooms: sample k takes the k-th block of `rooms` seeds of
+    its range (SPLIT_RANGES; sample 0 is the range's first rooms)."""
     seeds = SPLIT_RANGES[name]
-    if not 0 <= rooms <= len(seeds):
+    if not 0 <= rooms * (sample + 1) <= len(seeds):
         flag = "heldout" if name == "final" else name
         raise SystemExit(
-            f"--{flag}-rooms {rooms}: the {name} split holds at most {len(seeds)} rooms (seeds "
-            f"{seeds.start}-{seeds.stop - 1}); more would reuse another split's rooms"
+            f"--{flag}-rooms {rooms}" + (f" for room sample {sample}" if sample else "") + f": the {name} "
+            f"split holds at most {len(seeds)} rooms (seeds {seeds.start}-{seeds.stop - 1}); more would "
+            "reuse another split's rooms"
         )
-    return list(seeds[:rooms])
+    return list(seeds[rooms * sample : rooms * (sample + 1)])
 
 
 def build_split(
@@ -134,16 +148,21 @@ def build_split(
     clip: ClipImageTower,
     window: int,
     captions: SegmentCaptions | None = None,
+    style: RoomStyle = BASIC,
+    sample: int = 0,
 ) -> tuple[Store, list[Path]]:
-    """Synthesize, label (every 2nd frame; captioned with `captions` when given) and fuse (whole-room
-    chunks, plus `window`-frame windows when window > 0) the rooms of one split; rooms have 3 to 10
-    objects. A split finished in `work` before (WORK/NAME.done lists its scans) is reused. The held-out
-    split is kept per room count (WORK/heldout-N): it trains nothing, so more held-out rooms can be
-    added to a kept benchmark without pretraining again; the training and validation rooms decide what
-    the kept runs are, so they are one per folder."""
-    folder = f"{name}-{rooms}" if name in ("heldout", "final") else name
+    """Synthesize in `style`, label (every 2nd frame; captioned with `captions` when given) and fuse
+    (whole-room chunks, plus `window`-frame windows when window > 0) room sample `sample` of one split
+    (split_seeds); rooms have 3 to 10 objects. A split finished in `work` before (WORK/NAME.done lists its
+    scans) is reused. Held-out splits (HELD_OUT) are kept per room count (WORK/heldout-N): they train
+    nothing, so more held-out rooms can be added to a kept benchmark without pretraining again; the
+    training and validation rooms decide what the kept runs are, so they are one per folder and sample."""
+    folder = f"{name}-{rooms}" if name in HELD_OUT else name
+    folder += f"-sample{sample}" if sample else ""
     done = work / f"{folder}.done"
-    settings = {"rooms": rooms, "window": window, "captioned": captions is not None}
+    settings: dict = {"rooms": rooms, "window": window, "captioned": captions is not None}
+    if style != BASIC:  # folders kept before styles existed hold basic rooms
+        settings["style"] = style.name
     if done.exists():
         kept = json.loads(done.read_text())
         if kept["settings"] != settings:
@@ -154,98 +173,208 @@ def build_split(
     for leftover in (work / f"{folder}.zarr", work / "scans" / folder):  # a split cut short: ours to redo
         shutil.rmtree(leftover, ignore_errors=True)
     store = Store.create(work / f"{folder}.zarr")
-    seeds = split_seeds(name, rooms)
     scans = labeled_rooms(
         store,
         work / "scans" / folder,
-        seeds,
+        split_seeds(name, rooms, sample),
         sam,
         clip,
         lambda seed: 3 + seed % 8,
         FuseOptions(window=window),
         stage="bench",
         captions=captions,
+        style=style,
     )
     done.write_text(json.dumps({"settings": settings, "scans": [str(p) for p in scans]}))
     return store, scans
 
 
-def room_queries(scan: Path) -> tuple[list[str], list[int]]:
-    """ "the <colour> <category>" for every ground-truth object of a room, and the objects' instance ids."""
-    objects = read_ground_truth(scan)["instances"]
-    return [f"the {o['color']} {o['category']}" for o in objects], [o["instance_id"] for o in objects]
+LIFTING_COSINES = tuple(np.round(np.arange(-0.1, 0.95, 0.1), 2))  # baseline (b)'s candidate thresholds
+MIN_POINTS = 20  # a query's object has at least this many fused points, or it is not asked
 
 
-def zero_shot(model: LiftGS, clip: ClipTextTower, store: Store, scans: list[Path]) -> dict:
-    """room_queries for every room (evaluation.zero_shot's summary)."""
-    results = []
+def room_sets(scan: Path, style: RoomStyle, cloud: Chunk) -> QuerySets:
+    """A room's query sets (labeler.synth.queries: unique colour, shared colour, category only, absent),
+    the present ones only about objects with MIN_POINTS fused points in `cloud` (one the frames hardly
+    saw is not in the cloud to be found)."""
+    sets = skill_queries(read_ground_truth(scan), list(style.categories))
+    count = np.bincount(cloud.gt_instance[cloud.gt_instance > 0].astype(np.int64), minlength=1)
+    seen = {i for i in range(len(count)) if count[i] >= MIN_POINTS}
+    return {
+        skill: [(q.text, q.instance_id) for q in queries if q.instance_id == 0 or q.instance_id in seen]
+        for skill, queries in sets.items()
+    }
+
+
+def flatten_skills(summary: dict) -> dict:
+    """evaluation.skills' summary as one flat row: the present queries' keys as they are (mask_iou, ...),
+    each skill's as "<skill>.<key>"."""
+    row = dict(summary["present"])
+    for skill in SKILLS:
+        row.update({f"{skill}.{k}": v for k, v in summary.get(skill, {}).items()})
+    return row
+
+
+def zero_shot(model: LiftGS, clip: ClipTextTower, store: Store, scans: list[Path], style: RoomStyle) -> dict:
+    """The model on every room's query sets (flatten_skills of evaluation.skills' summary)."""
+    results = SkillResults()
     for scan in scans:
-        queries, ids = room_queries(scan)
-        results += zero_shot_queries(model, clip, store.scene(scan.name).chunk(0), queries, ids)
-    return summarize_zero_shot(results)
+        cloud = store.scene(scan.name).chunk(0)
+        results.extend(model_skills(model, clip, cloud, room_sets(scan, style, cloud)))
+    return flatten_skills(summarize_skills(results))
 
 
-def colour_masks(rgb: np.ndarray, xyz: np.ndarray, words: list[str]) -> list[np.ndarray]:
-    """Baseline (a), a colour lookup: rgb [N,3] uint8, xyz [N,3] metres, a colour word per query -> a mask
-    [N] bool per query: the points whose nearest palette colour (chromaticity 3 rgb / sum, the cue the
-    stub SAM separates regions by) is the query's, largest piece kept (inference.cleanup)."""
+def colour_masks(rgb: np.ndarray, xyz: np.ndarray, words: list[str | None]) -> list[np.ndarray]:
+    """Baseline (a), a colour lookup: rgb [N,3] uint8, xyz [N,3] metres, a colour word per query (None:
+    the query names none) -> a mask [N] bool per query: the points whose nearest palette colour
+    (chromaticity 3 rgb / sum, the cue the stub SAM separates regions by) is the query's, largest piece
+    kept (inference.cleanup); empty for a query without a colour word."""
     table = color_table()
     palette = 3 * table / table.sum(axis=1, keepdims=True)
     colour = rgb.astype(np.float32)
     chroma = 3 * colour / np.maximum(colour.sum(axis=1, keepdims=True), 1.0)
     nearest = np.argmin(((chroma[:, None, :] - palette[None]) ** 2).sum(-1), axis=1)
-    return [largest_component(xyz, nearest == COLOR_NAMES.index(word)) for word in words]
+    empty = np.zeros(len(xyz), bool)
+    return [largest_component(xyz, nearest == COLOR_NAMES.index(w)) if w else empty for w in words]
 
 
-def colour_zero_shot(store: Store, scans: list[Path]) -> dict:
-    """Baseline (a) on room_queries, scored as the model is (mask IoU, Acc@0.25 / 0.5)."""
-    results = []
+def colour_word(text: str) -> str | None:
+    """The first palette colour word of a text, if any."""
+    return next((w for w in text.split() if w in COLOR_NAMES), None)
+
+
+def colour_method(cloud: Chunk) -> Method:
+    """Baseline (a) as an evaluation.skills method on one room: colour_masks, text sensitivity from the
+    texts rotated by one, "no match" where the mask is empty (the colour is not in the room, or the text
+    names none)."""
+
+    def answer(texts: list[str]) -> tuple[list[np.ndarray], list[float], list[bool]]:
+        masks = colour_masks(cloud.rgb, cloud.xyz, [colour_word(t) for t in texts])
+        rolled = masks[1:] + masks[:1]
+        sensitivity = [
+            1.0 - mask_iou(m, r, empty=1.0) if len(texts) > 1 else 0.0
+            for m, r in zip(masks, rolled, strict=True)
+        ]
+        return masks, sensitivity, [not m.any() for m in masks]
+
+    return answer
+
+
+def lifting_thresholds(
+    clip: ClipTextTower, store: Store, scans: list[Path], style: RoomStyle
+) -> tuple[float, float]:
+    """Baseline (b)'s two thresholds, fitted on these (validation) rooms: the cosine a point needs to join
+    a query's mask (LIFTING_COSINES' best mean IoU over the present queries, each set lifted on its own),
+    then the "no match" score (evaluation.lifting.no_match_threshold, every query of a room lifted
+    together). Returns (min_cosine, no_match_threshold)."""
+    background = clip.encode_texts(list(ROOM_SURFACES))[0]
+    rooms = []
     for scan in scans:
-        objects = read_ground_truth(scan)["instances"]
-        ids = [o["instance_id"] for o in objects]
-        cloud = store.scene(scan.name).chunk(0)
-        masks = colour_masks(cloud.rgb, cloud.xyz, [o["color"] for o in objects])
-        # masks made from the text follow it entirely: sensitivity 1 by construction
-        results += one_mask_results(cloud.xyz, masks, cloud.gt_instance, ids, [1.0] * len(ids))
-    return summarize_zero_shot(results)
-
-
-def lifting_zero_shot(clip: ClipTextTower, store: Store, scans: list[Path]) -> dict:
-    """Baseline (b), training-free lifting of the same pseudo-labels (evaluation.lifting), on the same
-    queries and scored alike; deterministic, so one row per split whatever the seeds."""
-    results = []
-    for scan in scans:
-        queries, ids = room_queries(scan)
         scene = store.scene(scan.name)
         cloud = scene.chunk(0)
-        text = clip.encode_texts(queries)[0]
-        results += lifting_queries(lift_features(scene, cloud.xyz), cloud.xyz, text, cloud.gt_instance, ids)
-    return summarize_zero_shot(results)
+        rooms.append((cloud, lift_features(scene, cloud.xyz), room_sets(scan, style, cloud)))
+
+    def mean_iou(min_cosine: float) -> float:
+        ious = []
+        for cloud, features, sets in rooms:
+            for skill in PRESENT_SKILLS:
+                if sets[skill]:
+                    text = clip.encode_texts([t for t, _ in sets[skill]])[0]
+                    masks = lifted_answers(features, cloud.xyz, text, background, min_cosine)[0]
+                    ious += [
+                        mask_iou(m, cloud.gt_instance == i)
+                        for m, (_, i) in zip(masks, sets[skill], strict=True)
+                    ]
+        return float(np.mean(ious)) if ious else 0.0
+
+    min_cosine = max(LIFTING_COSINES, key=mean_iou)
+    scores, absent = [], []
+    for cloud, features, sets in rooms:
+        every = [q for queries in sets.values() for q in queries]
+        text = clip.encode_texts([t for t, _ in every])[0]
+        scores += lifted_answers(features, cloud.xyz, text, background, min_cosine)[1]
+        absent += [i == 0 for _, i in every]
+    return min_cosine, no_match_threshold(scores, absent)
 
 
-def name_answers(prediction: Prediction, present: set[int]) -> tuple[list[float], list[float]]:
-    """The text-seeded slot of each category name (the last len(CLASSES) rows, in CLASSES order): its
+def baseline_zero_shot(
+    store: Store, scans: list[Path], style: RoomStyle, method_for: Callable[[Chunk, object], Method]
+) -> dict:
+    """A training-free method (method_for(cloud, scene) gives it for one room) on every room's query
+    sets, scored as the model is."""
+    results = SkillResults()
+    for scan in scans:
+        scene = store.scene(scan.name)
+        cloud = scene.chunk(0)
+        method = method_for(cloud, scene)
+        results.extend(method_skills(method, cloud.xyz, cloud.gt_instance, room_sets(scan, style, cloud)))
+    return flatten_skills(summarize_skills(results))
+
+
+def baseline_rows(
+    clip: ClipTextTower,
+    thresholds: tuple[float, float],
+    splits: list[tuple[str, Store, list[Path], RoomStyle]],
+    seed: int | None,
+) -> list[dict]:
+    """Rows of baselines (a) colour lookup and (b) lifting (its thresholds given) per split."""
+    min_cosine, no_match = thresholds
+
+    def lifting(cloud: Chunk, scene: object) -> Method:
+        return lifting_method(
+            lift_features(scene, cloud.xyz),
+            cloud.xyz,
+            lambda t: clip.encode_texts(t)[0],
+            no_match,
+            min_cosine,
+        )
+
+    rows = []
+    for split, store, scans, style in splits:
+        for model, method_for in (("colour", lambda cloud, _: colour_method(cloud)), ("lifting", lifting)):
+            rows.append(
+                {
+                    "seed": seed,
+                    "model": model,
+                    "split": split,
+                    **baseline_zero_shot(store, scans, style, method_for),
+                }
+            )
+    return rows
+
+
+def object_classes(style: RoomStyle) -> list[int]:
+    """Label ids of a style's object categories (fine-tuning's instance classes)."""
+    return [LABEL_IDS[c] for c in style.categories]
+
+
+def name_answers(
+    prediction: Prediction, present: set[int], classes: list[int]
+) -> tuple[list[float], list[float]]:
+    """The text-seeded slot of each category name (the last len(classes) rows, in `classes` order): its
     probability of answering its own name, for the names the room has and for those it lacks."""
-    if prediction.text_slots != len(CLASSES):
+    if prediction.text_slots != len(classes):
         return [], []
-    own = prediction.correspondence.float().softmax(-1)[-len(CLASSES) :, : len(CLASSES)].diagonal()
-    rows = list(zip(CLASSES, own.tolist(), strict=True))
+    own = prediction.correspondence.float().softmax(-1)[-len(classes) :, : len(classes)].diagonal()
+    rows = list(zip(classes, own.tolist(), strict=True))
     return [p for c, p in rows if c in present], [p for c, p in rows if c not in present]
 
 
-def finetune_metrics(model: LiftGS, clip: ClipTextTower, store: Store, scans: list[Path]) -> dict:
+def finetune_metrics(
+    model: LiftGS, clip: ClipTextTower, store: Store, scans: list[Path], classes: list[int]
+) -> dict:
     """Instance mAP / AP50 over the category names (and the mAP of the learnable queries' and of the text
     slots' predictions alone), Acc@0.25 / 0.5 of the rooms' referring expressions, and how the category
     names' text slots answer (mean p of their own name, present / absent names)."""
     names = dict(CATEGORIES)
-    text = embed_queries(clip, [names[c] for c in CLASSES])
+    text = embed_queries(clip, [names[c] for c in classes])
     per_scene, results, present_p, absent_p = [], [], [], []
     by_family: tuple[list, list] = ([], [])  # the learnable queries' predictions alone, the text slots'
     for scan in scans:
         cloud = store.scene(scan.name).chunk(0)
         prediction = run_model(model, cloud.xyz, cloud.rgb, text).predictions[-1]
         here = set(np.unique(cloud.gt_label[cloud.gt_instance > 0]).tolist())
-        answers = name_answers(prediction, here)
+        answers = name_answers(prediction, here, classes)
         present_p, absent_p = present_p + answers[0], absent_p + answers[1]
         split = len(prediction.masks) - prediction.text_slots  # rows are scored one by one: no work twice
         families = [
@@ -253,7 +382,7 @@ def finetune_metrics(model: LiftGS, clip: ClipTextTower, store: Store, scans: li
                 replace(
                     prediction, masks=prediction.masks[rows], correspondence=prediction.correspondence[rows]
                 ),
-                CLASSES,
+                classes,
                 xyz=cloud.xyz,
             )
             for rows in (slice(0, split), slice(split, None))
@@ -266,7 +395,7 @@ def finetune_metrics(model: LiftGS, clip: ClipTextTower, store: Store, scans: li
         present = set(np.unique(cloud.gt_instance).tolist())
         results += ground_expressions(model, clip, cloud, [e for e in expressions if e.object_id in present])
     inst, learnable, text_slots = (
-        summarize(average_precision(scenes, CLASSES), [names[c] for c in CLASSES])
+        summarize(average_precision(scenes, classes), [names[c] for c in classes])
         for scenes in (per_scene, *by_family)
     )
     acc = grounding_accuracy(results)["overall"]
@@ -426,24 +555,36 @@ def mean_std(rows: list[dict], key: str) -> str:
     return f"{np.mean(values):.3f} ± {np.std(values, ddof=1):.3f}"
 
 
+SPLITS = ("train", "heldout", "final", "shifted")
+SKILL_COLUMNS = ("unique_colour", "shared_colour", "category")
+
+
 def print_tables(zero_rows: list[dict], tune_rows: list[dict], ratios: list[float]) -> None:
-    """The zero-shot and fine-tuning tables, mean ± sample std over the seeds the rows hold."""
+    """The zero-shot tables (per skill; all present queries) and the fine-tuning table, mean ± sample
+    std over the seeds the rows hold (a seed's rooms are its room sample, baselines included)."""
     seeds = sorted({r["seed"] for r in zero_rows if r["model"] not in BASELINES})
     over = f"mean ± sample std (ddof=1) over seeds {seeds}"
     print(f"\n(a) zero-shot, {over}" + ("" if seeds else " (not pretrained)") + ":")
+    groups = [
+        (model, split, [r for r in zero_rows if r["model"] == model and r["split"] == split])
+        for model in (*BASELINES, "untrained", "pretrained")
+        for split in SPLITS
+    ]
+    groups = [(BASELINES.get(model, model), split, rows) for model, split, rows in groups if rows]
+    print(
+        "| model | rooms | unique colour IoU | shared colour IoU | category-only IoU | no match F1 (P / R) |"
+    )
+    print("|---|---|---|---|---|---|")
+    for label, split, rows in groups:
+        cells = [mean_std(rows, f"{skill}.mask_iou") for skill in SKILL_COLUMNS]
+        f1, p, r = (mean_std(rows, f"absent.no_match_{k}") for k in ("f1", "precision", "recall"))
+        print(f"| {label} | {split} | " + " | ".join(cells) + f" | {f1} ({p} / {r}) |")
+    print("\n(a) every present query:")
     print("| model | rooms | mask IoU | best slot IoU | text sensitivity | Acc@0.25 | Acc@0.5 |")
     print("|---|---|---|---|---|---|---|")
     keys = ("mask_iou", "oracle_iou", "text_sensitivity", "Acc@0.25", "Acc@0.5")
-    for model in [
-        m for m in (*BASELINES, "untrained", "pretrained") if any(r["model"] == m for r in zero_rows)
-    ]:
-        for split in [s for s in ("train", "heldout", "final") if any(r["split"] == s for r in zero_rows)]:
-            rows = [r for r in zero_rows if r["model"] == model and r["split"] == split]
-            if model in BASELINES:  # training-free, the same for every seed
-                cells = [f"{rows[0][k]:.3f}" if rows else "-" for k in keys]
-                print(f"| {BASELINES[model]} | {split} | " + " | ".join(cells) + " |")
-                continue
-            print(f"| {model} | {split} | " + " | ".join(mean_std(rows, k) for k in keys) + " |")
+    for label, split, rows in groups:
+        print(f"| {label} | {split} | " + " | ".join(mean_std(rows, k) for k in keys) + " |")
     print("\n(b) fine-tuning, held-out rooms, mean ± sample std (ddof=1) over seeds:")
     print("| data | init | seeds | mAP | AP50 | Acc@0.25 | Acc@0.5 | p(own name): absent / present names |")
     print("|---|---|---|---|---|---|---|---|")
@@ -453,6 +594,20 @@ def print_tables(zero_rows: list[dict], tune_rows: list[dict], ratios: list[floa
             cells = [mean_std(rows, k) for k in ("mAP", "AP50", "Acc@0.25", "Acc@0.5")]
             cells.append(f"{mean_std(rows, 'absent_p')} / {mean_std(rows, 'present_p')}")
             print(f"| {ratio:.0%} | {init} | {len(rows)} | " + " | ".join(cells) + " |")
+
+
+# --quick: the benchmark a reviewer can run in about half an hour on 2 cores (zero-shot only)
+QUICK = {
+    "train_rooms": 8,
+    "val_rooms": 2,
+    "heldout_rooms": 4,
+    "shifted_rooms": 4,
+    "seeds": 3,
+    "max_steps": 400,
+    "eval_every": 100,
+    "ratios": "",
+    "pretrain_minutes": 0.0,
+}
 
 
 def main() -> None:
@@ -465,6 +620,31 @@ def main() -> None:
         default="heldout",
         help="Held-out rooms scored: the development range (what defaults were chosen on) or the final "
         "range of fresh seeds, for the headline, scored once at the end (SPLIT_RANGES).",
+    )
+    parser.add_argument(
+        "--shifted-rooms",
+        type=int,
+        default=4,
+        help="Rooms of the shifted held-out set (style shifted, its own seed range; 0: none).",
+    )
+    parser.add_argument(
+        "--style",
+        choices=list(STYLES),
+        default="grounding",
+        help="Style of the training, validation and held-out rooms (labeler/synth/style.py); basic is the "
+        "first miniature, where colour alone tells objects apart.",
+    )
+    parser.add_argument(
+        "--resample-rooms",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="Seed k trains and is scored on room sample k of each split (validation rooms stay), so the "
+        "spread counts the rooms drawn; --no-resample-rooms: the same rooms for every seed.",
+    )
+    parser.add_argument(
+        "--quick",
+        action="store_true",
+        help="A short form (QUICK: 8 training rooms, 400 steps, zero-shot only); other flags still apply.",
     )
     parser.add_argument("--report-train-rooms", type=int, default=4, help="Training rooms scored in (a).")
     parser.add_argument("--seeds", type=int, default=3)
@@ -512,7 +692,7 @@ def main() -> None:
     parser.add_argument(
         "--absent-queries",
         type=int,
-        default=0,
+        default=4,
         help="Pseudo-queries per sample of other rooms' segments, answered no-match (data.absent_queries).",
     )
     parser.add_argument(
@@ -550,6 +730,9 @@ def main() -> None:
         "and goes on with a run that was cut short from its last scored piece.",
     )
     args = parser.parse_args()
+    if args.quick:  # the preset's values, except where a flag was given
+        parser.set_defaults(**QUICK)
+        args = parser.parse_args()
     ratios = [float(r) for r in args.ratios.split(",") if r]
     inits = [i for i in args.inits.split(",") if i]
     if set(inits) - {"scratch", "pretrained"}:
@@ -564,27 +747,46 @@ def main() -> None:
         captions = None
         if args.query_source != "clip_image":
             captions = SegmentCaptions(Captioner(str(bundles["captioner"]), CaptionConfig()), text)
-        train_store, train_scans = build_split(
-            work, "train", args.train_rooms, sam, clip, args.window, captions
-        )
-        val_store, val_scans = build_split(work, "val", args.val_rooms, sam, clip, args.window)
-        held_store, held_scans = build_split(
-            work, args.heldout_split, args.heldout_rooms, sam, clip, args.window
-        )
-        reported = train_scans[: args.report_train_rooms]
-        baselines = []  # training-free, on the rooms the model rows are scored on
-        for split, store, scans in (
-            ("train", train_store, reported),
-            (args.heldout_split, held_store, held_scans),
-        ):
-            for model, summary in (
-                ("colour", colour_zero_shot(store, scans)),
-                ("lifting", lifting_zero_shot(text, store, scans)),
-            ):
-                baselines.append({"seed": None, "model": model, "split": split, **summary})
+        style = room_style(args.style)
+        classes = object_classes(style)
+        seeds = range(args.first_seed, args.first_seed + args.seeds)
+        val_store, val_scans = build_split(work, "val", args.val_rooms, sam, clip, args.window, style=style)
+        thresholds = lifting_thresholds(text, val_store, val_scans, style)
+        cache: dict[int, dict] = {}
+
+        def rooms_of(seed: int) -> dict:
+            """A seed's splits {name: (store, scans, style)} (its room sample), built once."""
+            sample = seed if args.resample_rooms else 0
+            if sample not in cache:
+                train = build_split(
+                    work, "train", args.train_rooms, sam, clip, args.window, captions, style, sample
+                )
+                held = build_split(
+                    work, args.heldout_split, args.heldout_rooms, sam, clip, args.window, None, style, sample
+                )
+                cache[sample] = {
+                    "train": (train[0], train[1][: args.report_train_rooms], style),
+                    "train-all": train,
+                    args.heldout_split: (*held, style),
+                }
+                if args.shifted_rooms:
+                    shifted = build_split(
+                        work, "shifted", args.shifted_rooms, sam, clip, args.window, None, SHIFTED, sample
+                    )
+                    cache[sample]["shifted"] = (*shifted, SHIFTED)
+            return cache[sample]
+
+        def scored(seed: int) -> list[tuple[str, Store, list[Path], RoomStyle]]:
+            return [(name, *split) for name, split in rooms_of(seed).items() if name != "train-all"]
+
+        baselines = []  # training-free, on the rooms the model rows are scored on (each seed's sample)
+        for seed in seeds if args.resample_rooms else seeds[:1]:
+            baselines += baseline_rows(text, thresholds, scored(seed), seed if args.resample_rooms else None)
         print(
-            f"data: {args.train_rooms} training, {args.val_rooms} validation and {args.heldout_rooms} "
-            f"held-out rooms in {time.perf_counter() - start:.0f} s",
+            f"data: {args.train_rooms} training, {args.val_rooms} validation, {args.heldout_rooms} "
+            f"held-out and {args.shifted_rooms} shifted rooms per sample ({args.style} style) in "
+            f"{time.perf_counter() - start:.0f} s; lifting's thresholds (cosine, no match) "
+            f"{thresholds[0]:.2f}, {thresholds[1]:.3f} (fitted on the validation rooms)",
             flush=True,
         )
         base = TrainConfig(
@@ -600,12 +802,12 @@ def main() -> None:
         )
         # runs of a pretraining variant are kept beside the default's; fine-tuning from scratch is shared
         variant = f"-absent{args.absent_queries}" if args.absent_queries else ""
+        variant += "" if style == BASIC else f"-{style.name}"
         zero_rows, tune_rows, pretrained = list(baselines), [], {}
         if args.baselines_only:
             write_results(args, zero_rows, tune_rows, time.perf_counter() - start)
             print_tables(zero_rows, tune_rows, [])
             return
-        seeds = range(args.first_seed, args.first_seed + args.seeds)
         # fine-tuning from scratch alone (--inits scratch) needs no pretraining, nor its zero-shot rows
         for seed in seeds if "pretrained" in inits else ():
             t0 = time.perf_counter()
@@ -615,10 +817,10 @@ def main() -> None:
                 "small", text.spec.embed_dim, FuseOptions().voxel, args.text_queries
             ).eval()
             best, history = train_to_plateau(
-                [train_store],
+                [rooms_of(seed)["train-all"][0]],
                 work / f"pretrain-{seed}{variant}",
                 config,
-                lambda m: zero_shot(m, text, val_store, val_scans)["mask_iou"],
+                lambda m: zero_shot(m, text, val_store, val_scans, style)["mask_iou"],
                 args.eval_every,
                 args.patience,
                 args.pretrain_minutes * 60 or None,
@@ -626,38 +828,29 @@ def main() -> None:
             )
             model = load_model(best)[0]
             pretrained[seed] = best
-            for split, store, scans in (
-                ("train", train_store, reported),
-                (args.heldout_split, held_store, held_scans),
-            ):
-                zero_rows.append(
-                    {
+            rows = {}
+            for split, store, scans, split_style in scored(seed):
+                for name, net in (("pretrained", model), ("untrained", untrained)):
+                    rows[name, split] = {
                         "seed": seed,
-                        "model": "pretrained",
+                        "model": name,
                         "split": split,
-                        **zero_shot(model, text, store, scans),
+                        **zero_shot(net, text, store, scans, split_style),
                     }
-                )
-                zero_rows.append(
-                    {
-                        "seed": seed,
-                        "model": "untrained",
-                        "split": split,
-                        **zero_shot(untrained, text, store, scans),
-                    }
-                )
+            best_step = max(history, key=lambda h: h[1])[0]
+            first = rows["pretrained", "train"]
+            first.update(best_step=best_step, history=history, pretrain_seconds=history[-1][2])
+            zero_rows += rows.values()
             # the fine-tuning rows' metrics before any 3D label: what pretraining alone gives the category
             # names (instance mAP) and the referring expressions, the start the pretrained cells build on
-            before = finetune_metrics(model, text, held_store, held_scans)
+            held_store, held_scans, _ = rooms_of(seed)[args.heldout_split]
+            before = finetune_metrics(model, text, held_store, held_scans, classes)
             tune_rows.append({"seed": seed, "ratio": 0.0, "init": "pretrained", "best_step": 0, **before})
-            best_step = max(history, key=lambda h: h[1])[0]
-            zero_rows[-4]["best_step"] = best_step
-            zero_rows[-4]["history"] = history
-            zero_rows[-4]["pretrain_seconds"] = history[-1][2]
             print(
                 f"seed {seed}: pretrained to step {best_step} of {history[-1][0]} in "
-                f"{time.perf_counter() - t0:.0f} s; held-out IoU {zero_rows[-2]['mask_iou']:.3f}, "
-                f"training-room IoU {zero_rows[-4]['mask_iou']:.3f}",
+                f"{time.perf_counter() - t0:.0f} s; held-out IoU "
+                f"{rows['pretrained', args.heldout_split]['mask_iou']:.3f}, training-room IoU "
+                f"{first['mask_iou']:.3f}",
                 flush=True,
             )
             write_results(args, zero_rows, tune_rows, time.perf_counter() - start)
@@ -683,18 +876,19 @@ def main() -> None:
                     )
 
                     def score(m: LiftGS) -> float:
-                        metrics = finetune_metrics(m, text, val_store, val_scans)
+                        metrics = finetune_metrics(m, text, val_store, val_scans, classes)
                         return (metrics["mAP"] or 0.0) + (metrics["Acc@0.25"] or 0.0)
 
                     best, history = train_to_plateau(
-                        [train_store],
+                        [rooms_of(seed)["train-all"][0]],
                         work / finetune_run_name(args, seed, ratio, init, variant),
                         config,
                         score,
                         args.finetune_eval_every or args.eval_every,
                         args.finetune_patience or args.patience,
                     )
-                    metrics = finetune_metrics(load_model(best)[0], text, held_store, held_scans)
+                    held_store, held_scans, _ = rooms_of(seed)[args.heldout_split]
+                    metrics = finetune_metrics(load_model(best)[0], text, held_store, held_scans, classes)
                     tune_rows.append(
                         {
                             "seed": seed,

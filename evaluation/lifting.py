@@ -5,17 +5,22 @@ Each fused point takes the mean of the (unit) CLIP features of the segments it p
 labeled frames that see it: fusion's visibility rule (`schemas.frame.points_agreeing_with_depth`: in front
 of the camera, inside the depth map, its depth within `DEPTH_TOLERANCE` of the measured one), then the
 nearest pixel of the frame's Semantics map. A text query takes the points whose feature is closer to its
-text than to any other query of the scene (each point goes to its nearest query), cleaned as the model's
-answers are (the largest piece within `COMPONENT_RADIUS`). No training; the same labels, text tower and
-cleanup as the model, so the difference is what 3D learning adds.
+text than to any other query of the scene or to a background text ("wall", "floor", "ceiling": each point
+goes to its nearest text), cleaned as the model's answers are (the largest piece within
+`COMPONENT_RADIUS`). It answers "no match" when its mask is empty or its points' mean cosine to the text is
+below a threshold (`no_match_threshold`, fitted on validation rooms). No training; the same labels, text
+tower and cleanup as the model, so the difference is what 3D learning adds.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 
-from evaluation.zero_shot import ZeroShotResult, mask_iou, one_mask_results
+from evaluation.zero_shot import mask_iou
 from inference.cleanup import COMPONENT_RADIUS, largest_component
+from schemas.categories import ROOM_SURFACES
 from schemas.frame import points_agreeing_with_depth
 from schemas.reader import SceneReader
 
@@ -53,34 +58,92 @@ def lift_features(scene: SceneReader, xyz: np.ndarray, tolerance: float = DEPTH_
 
 
 def lifted_masks(
-    features: np.ndarray, xyz: np.ndarray, text: np.ndarray, component_radius: float = COMPONENT_RADIUS
+    features: np.ndarray,
+    xyz: np.ndarray,
+    text: np.ndarray,
+    component_radius: float = COMPONENT_RADIUS,
+    min_cosine: float = -1.0,
 ) -> list[np.ndarray]:
     """features [N,F] (lift_features), xyz [N,3], text [Q,F] unit query embeddings -> Q masks [N] bool:
-    the points nearest (cosine) to each query among the Q, largest piece kept."""
+    the points nearest (cosine) to each query among the Q, and at least `min_cosine` from it (OpenMask3D-
+    style thresholding; -1: any), largest piece kept."""
     scores = features @ np.asarray(text, np.float32).T  # [N,Q]
     nearest = scores.argmax(axis=1)
     felt = np.linalg.norm(features, axis=1) > 0
     return [
-        largest_component(xyz, felt & (nearest == q), component_radius, scores[:, q])
+        largest_component(
+            xyz, felt & (nearest == q) & (scores[:, q] >= min_cosine), component_radius, scores[:, q]
+        )
         for q in range(len(text))
     ]
 
 
-def lifting_queries(
+def lifted_scores(features: np.ndarray, masks: list[np.ndarray], text: np.ndarray) -> list[float]:
+    """Per query [Q,F], the mean cosine of its mask's points (features [N,F]) to its text; 0 when empty."""
+    return [
+        float((features[m] @ np.asarray(t, np.float32)).mean()) if m.any() else 0.0
+        for m, t in zip(masks, text, strict=True)
+    ]
+
+
+def lifted_answers(
     features: np.ndarray,
     xyz: np.ndarray,
     text: np.ndarray,
-    gt_instance: np.ndarray,
-    instance_ids: list[int],
+    background: np.ndarray,
+    min_cosine: float = -1.0,
     component_radius: float = COMPONENT_RADIUS,
-) -> list[ZeroShotResult]:
-    """Each query [Q,F] against its object (instance id in gt_instance [N]), scored as
-    evaluation.zero_shot scores the model: mask IoU, best-slot IoU (the one mask: the same), text
-    sensitivity (1 - IoU with the mask the same query gets when the scene's queries are rotated by one),
-    box IoU."""
-    masks = lifted_masks(features, xyz, text, component_radius)
-    rolled = lifted_masks(features, xyz, np.roll(text, -1, axis=0), component_radius)
-    sensitivities = [
-        1.0 - mask_iou(m, r, empty=1.0) if len(text) > 1 else 0.0 for m, r in zip(masks, rolled, strict=True)
-    ]
-    return one_mask_results(xyz, masks, gt_instance, instance_ids, sensitivities)
+) -> tuple[list[np.ndarray], list[float]]:
+    """Per query [Q,F]: its lifted mask [N] bool (lifted_masks) and lifted_scores, the queries competing
+    with the `background` texts [B,F] for the points (ConceptFusion-style: what the room is made of
+    besides the objects, e.g. "wall", "floor", "ceiling", so that a query is not handed every point of
+    the room; the stub CLIP's image tower sees no surface category, hence also `min_cosine`)."""
+    both = np.concatenate([np.asarray(text, np.float32), np.asarray(background, np.float32)])
+    masks = lifted_masks(features, xyz, both, component_radius, min_cosine)[: len(text)]
+    return masks, lifted_scores(features, masks, text)
+
+
+def lifting_method(
+    features: np.ndarray,
+    xyz: np.ndarray,
+    encode: Callable[[list[str]], np.ndarray],
+    threshold: float,
+    min_cosine: float = -1.0,
+    background: tuple[str, ...] = ROOM_SURFACES,
+    component_radius: float = COMPONENT_RADIUS,
+) -> Callable[[list[str]], tuple[list[np.ndarray], list[float], list[bool]]]:
+    """Lifting as an evaluation.skills method on one room: texts -> (lifted_answers' masks against the
+    `background` texts, text sensitivities (1 - IoU with the mask each text gets when the texts are
+    rotated by one), "no match" where the mask is empty or its score < threshold). encode: texts ->
+    [Q,F] unit text embeddings."""
+    behind = encode(list(background))
+
+    def answer(texts: list[str]) -> tuple[list[np.ndarray], list[float], list[bool]]:
+        text = encode(texts)
+        masks, scores = lifted_answers(features, xyz, text, behind, min_cosine, component_radius)
+        rolled_text = np.roll(text, -1, axis=0)
+        rolled, _ = lifted_answers(features, xyz, rolled_text, behind, min_cosine, component_radius)
+        sensitivities = [
+            1.0 - mask_iou(m, r, empty=1.0) if len(texts) > 1 else 0.0
+            for m, r in zip(masks, rolled, strict=True)
+        ]
+        said = [not m.any() or sc < threshold for m, sc in zip(masks, scores, strict=True)]
+        return masks, sensitivities, said
+
+    return answer
+
+
+def no_match_threshold(scores: list[float], absent: list[bool]) -> float:
+    """The threshold t for "no match when score < t" with the best no-match F1 on these queries
+    (positives: `absent`); candidates midway between sorted scores; the lowest best one on ties."""
+    s, a = np.asarray(scores, np.float64), np.asarray(absent, bool)
+    order = np.unique(s)
+    candidates = [order[0] - 1e-6, *((order[1:] + order[:-1]) / 2), order[-1] + 1e-6]
+    best, best_f1 = candidates[0], -1.0
+    for t in candidates:
+        said = s < t
+        hits = (said & a).sum()
+        f1 = 2 * hits / (said.sum() + a.sum()) if said.sum() + a.sum() else 0.0
+        if f1 > best_f1 + 1e-12:
+            best, best_f1 = float(t), f1
+    return best

@@ -70,12 +70,20 @@ def embed_queries(clip: ClipTextTower, texts: list[str], per_token: bool = False
 @dataclass(frozen=True)
 class QueryAnswer:
     """The chosen mask for one query: its row among the model's masks, score (correspondence
-    probability over the query's span), per-point probabilities [N] float32 and the mask [N] bool."""
+    probability over the query's span), per-point probabilities [N] float32, the mask [N] bool, and the
+    chosen mask's no-match probability (its correspondence's last column)."""
 
     mask_index: int
     score: float
     probabilities: np.ndarray
     mask: np.ndarray
+    no_match: float = 0.0
+
+    @property
+    def says_no_match(self) -> bool:
+        """The model's answer is "no match": its mask is empty, or it is surer of no match than of the
+        query (paper eq. 2's extra column)."""
+        return not self.mask.any() or self.no_match > self.score
 
 
 def select_masks(
@@ -98,7 +106,7 @@ def select_masks(
         )
         best = int(rows[score[rows].argmax()])
         p = masks[best].detach().cpu().numpy()
-        answers.append(QueryAnswer(best, float(score[best]), p, p > threshold))
+        answers.append(QueryAnswer(best, float(score[best]), p, p > threshold, float(probs[best, -1])))
     return answers
 
 

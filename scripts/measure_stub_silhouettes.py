@@ -8,13 +8,16 @@ tower does (ClipImageTower.preprocess), thresholded to its silhouette as the stu
 summarised by silhouette_stats. Per category: the mean and std of those statistics (stds floored at 0.1),
 printed as the SILHOUETTES table; then the top-1 accuracy of the diagonal Gaussians on the same crops and,
 with --check, on other rooms. The rooms are the learning benchmark's (12 frames at 320x240, 3 + seed % 8
-objects; the stub was calibrated on training seeds 0-11: this script gives its 737 crops and its table,
-to 0.01 where float rounding falls on a half, and 70% top-1 on them). --captioner: every such instance is
-drawn as the captioner is shown a segment (labeler.captioner.prompt.prompt_image, the default
-CaptionConfig, at the stub's 64-pixel input), and the highlighted pixels of the inner half are the
-silhouette, as the stub captioner's encoder finds them.
+objects; the stub's six first categories were calibrated on basic-style training seeds 0-11: this script
+gives their 737 crops and their rows, to 0.01 where float rounding falls on a half, and 70% top-1 on them;
+shelf, bottle and bowl on grounding-style seeds 0-23, `--style grounding --seeds 0-23`, 762 crops; the
+whole table is 60% top-1 there). --captioner: every such instance is drawn as the captioner is shown a
+segment (labeler.captioner.prompt.prompt_image, the default CaptionConfig, at the stub's 64-pixel input),
+and the highlighted pixels of the inner half are the silhouette, as the stub captioner's encoder finds
+them.
 
     .venv/bin/python scripts/measure_stub_silhouettes.py [--seeds 0-11] [--check 300-302] [--captioner]
+        [--style grounding]
 """
 
 from __future__ import annotations
@@ -37,8 +40,8 @@ from labeler.scans import open_scan  # noqa: E402
 from labeler.segments import segment_crop  # noqa: E402
 from labeler.stubs import captioner as stub_captioner  # noqa: E402
 from labeler.stubs.clip import SILHOUETTES, StubClipImage, export_clip_stub, silhouette_stats  # noqa: E402
-from labeler.synth.room import OBJECT_CATEGORIES  # noqa: E402
-from labeler.synth.scan import SynthOptions, read_ground_truth, scene_name, write_synthetic_scan  # noqa: E402
+from labeler.synth.scan import read_ground_truth, scene_name, style_options, write_synthetic_scan  # noqa: E402
+from labeler.synth.style import STYLES, room_style  # noqa: E402
 from schemas.captions import CaptionConfig  # noqa: E402
 
 # (frame [H,W,3] uint8, masks [N,H,W] bool, boxes [N,4] xyxy inclusive) -> [N,5] silhouette statistics
@@ -114,6 +117,9 @@ def main() -> None:
     parser.add_argument("--min-pixels", type=int, default=100)
     parser.add_argument("--scans", type=Path, default=None, help="Folder with the rooms (else synthesized).")
     parser.add_argument("--captioner", action="store_true", help="The stub captioner's table instead.")
+    parser.add_argument(
+        "--style", choices=list(STYLES), default="basic", help="Room style (labeler.synth.style) measured."
+    )
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
@@ -133,7 +139,7 @@ def main() -> None:
             for seed in seeds:
                 scan = (args.scans or work) / scene_name(seed)
                 if not scan.exists():
-                    options = SynthOptions(frames=12, width=320, height=240, objects=3 + seed % 8)
+                    options = style_options(room_style(args.style), 12, 320, 240, 3 + seed % 8)
                     write_synthetic_scan(scan, seed, options)
                 s, n = room_stats(scan, silhouettes, args.min_pixels)
                 stats.append(s)
@@ -142,7 +148,7 @@ def main() -> None:
 
         stats, names = rooms(args.seeds)
         table = {}
-        for name in OBJECT_CATEGORIES:
+        for name in room_style(args.style).categories:
             rows = stats[[n == name for n in names]].astype(np.float64)
             mean, std = rows.mean(0).round(2), np.maximum(rows.std(0), 0.1).round(2)
             table[name] = (tuple(float(v) for v in mean), tuple(float(v) for v in std))

@@ -149,19 +149,22 @@ def test_stub_bundles_are_built_once_per_work_folder(bench, tmp_path: Path):
 
 
 def test_name_answers_reads_each_category_names_own_slot(bench):
-    """The text slot of category CLASSES[k] is row m - len(CLASSES) + k; its answer is p(own name) under
+    """The text slot of category classes[k] is row m - len(classes) + k; its answer is p(own name) under
     the softmax over names + no-match, split by whether the room has the category."""
+    from labeler.synth.style import GROUNDING
     from trainer.model.decoder import Prediction
 
-    k = len(bench.CLASSES)
+    classes = bench.object_classes(GROUNDING)
+    k = len(classes)
+    assert k == 9
     corr = torch.randn(3 + k, k + 1, generator=torch.Generator().manual_seed(0))
     pred = Prediction(torch.zeros(3 + k, 5), corr, text_slots=k)
-    present = {bench.CLASSES[0], bench.CLASSES[2]}
-    have, lack = bench.name_answers(pred, present)
+    present = {classes[0], classes[2]}
+    have, lack = bench.name_answers(pred, present, classes)
     own = [float(corr[3 + i].softmax(-1)[i]) for i in range(k)]
     assert have == pytest.approx([own[0], own[2]])
     assert lack == pytest.approx([p for i, p in enumerate(own) if i not in (0, 2)])
-    assert bench.name_answers(Prediction(torch.zeros(3, 5), corr[:3]), present) == ([], [])
+    assert bench.name_answers(Prediction(torch.zeros(3, 5), corr[:3]), present, classes) == ([], [])
 
 
 def test_finetune_runs_of_other_settings_are_kept_beside_the_defaults(bench):
@@ -209,6 +212,14 @@ def test_the_splits_never_share_a_room_and_no_setting_makes_them(bench):
     final = set(bench.split_seeds("final", 16))
     used = set(range(0, 100)) | set(range(100, 500)) | set(range(500, 100_000))
     assert final and final.isdisjoint(used)
+    # room samples: seed k's rooms are the k-th block of the range, disjoint from the others'
+    samples = [set(bench.split_seeds("train", 24, k)) for k in range(4)]
+    assert samples[0] == set(range(24)) and all(
+        a.isdisjoint(b) for a in samples for b in samples if a is not b
+    )
+    with pytest.raises(SystemExit, match="--train-rooms 24 for room sample 4: the train split"):
+        bench.split_seeds("train", 24, 4)
+    assert set(bench.split_seeds("shifted", 4, 2)) <= set(ranges["shifted"])
 
 
 def test_the_spread_over_seeds_is_the_sample_standard_deviation(bench):
@@ -229,7 +240,30 @@ def test_the_colour_lookup_baseline_takes_the_largest_piece_of_the_querys_colour
     red, blue = np.array(ALL_COLORS["red"], np.float32), np.array(ALL_COLORS["blue"], np.float32)
     rgb = np.stack([red, red * 0.4, red * 0.7, blue, red]).astype(np.uint8)  # shaded reds stay red
     xyz = np.array([[0, 0, 0], [0.05, 0, 0], [0.1, 0, 0], [0.15, 0, 0], [3, 0, 0]], np.float32)
-    red_mask, blue_mask, green_mask = bench.colour_masks(rgb, xyz, ["red", "blue", "green"])
+    red_mask, blue_mask, green_mask, none = bench.colour_masks(rgb, xyz, ["red", "blue", "green", None])
     assert red_mask.tolist() == [True, True, True, False, False]  # the far red point is another piece
     assert blue_mask.tolist() == [False, False, False, True, False]
-    assert not green_mask.any()
+    assert not green_mask.any() and not none.any()  # no colour word: nothing to look up
+    assert bench.colour_word("the red box") == "red" and bench.colour_word("the box") is None
+
+
+def test_tables_show_each_skill_and_the_no_match_f1(bench, capsys):
+    """The zero-shot table has a column per skill and the no-match F1 with its precision and recall,
+    mean ± sample std over the rows' seeds (room samples), baselines included."""
+    row = {"mask_iou": 0.5, "unique_colour.mask_iou": 0.9, "shared_colour.mask_iou": 0.4}
+    rows = [
+        {"seed": s, "model": "lifting", "split": "heldout", **row, "category.mask_iou": c}
+        | {"absent.no_match_f1": 0.5, "absent.no_match_precision": 0.4, "absent.no_match_recall": None}
+        for s, c in ((0, 0.1), (1, 0.3))
+    ]
+    bench.print_tables(rows, [], [])
+    out = capsys.readouterr().out
+    assert (
+        "| model | rooms | unique colour IoU | shared colour IoU | category-only IoU | no match F1 (P / R) |"
+        in out
+    )
+    line = next(x for x in out.splitlines() if x.startswith("| lifting (no training) | heldout | 0.900"))
+    assert line == (
+        "| lifting (no training) | heldout | 0.900 ± 0.000 | 0.400 ± 0.000 | 0.200 ± 0.141 | "
+        "0.500 ± 0.000 (0.400 ± 0.000 / -) |"
+    )

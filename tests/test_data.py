@@ -80,7 +80,7 @@ def test_augmentation_keeps_every_point_on_its_pixel(labeled_store):
     xyz, rgb = sample.xyz.numpy(), sample.rgb.numpy()
     inside = points_in_view(xyz, view)
     assert len(inside) > 100
-    config = AugmentConfig(scale=(0.5, 2.0), brightness=0.2, contrast=0.3)
+    config = AugmentConfig(scale=(0.5, 2.0), brightness=0.2, contrast=0.3, hue=0.05)
     rng = np.random.default_rng(3)
     xyz2, rgb2, views2 = augment(xyz, rgb, [view], config, rng)
     before = _project(
@@ -97,10 +97,16 @@ def test_augmentation_keeps_every_point_on_its_pixel(labeled_store):
     np.testing.assert_allclose(xyz2[:, 2], s * xyz[:, 2], rtol=1e-4, atol=1e-5)
     np.testing.assert_allclose(np.hypot(*xyz2[:, :2].T), s * np.hypot(*xyz[:, :2].T), rtol=1e-4, atol=1e-5)
     assert 0.5 <= s <= 2.0
-    # one colour transform for points and images: the same affine map (where nothing clips)
-    a, b = np.polyfit(view.image.numpy().ravel(), views2[0].image.numpy().ravel(), 1)
-    unclipped = (rgb2 > 5) & (rgb2 < 250)
-    np.testing.assert_allclose(rgb2[unclipped] / 255, a * rgb[unclipped] / 255 + b, atol=3 / 255)
+    # one colour transform for points and images: the same affine map of RGB (hue turn, gain, offset),
+    # fitted on the image's unclipped pixels by least squares, applied to the points
+    x, y = view.image.numpy().reshape(-1, 3), views2[0].image.numpy().reshape(-1, 3)
+    keep = np.all((y > 0.02) & (y < 0.98), axis=1)
+    design = np.concatenate([x[keep], np.ones((keep.sum(), 1))], axis=1)
+    fit = np.linalg.lstsq(design, y[keep], rcond=None)[0]  # [4,3]
+    assert not np.allclose(fit[:3], np.diag(np.diag(fit[:3])), atol=1e-3), "the hue turn mixes channels"
+    predicted = np.concatenate([rgb / 255, np.ones((len(rgb), 1))], axis=1) @ fit
+    unclipped = np.all((rgb2 > 5) & (rgb2 < 250), axis=1)
+    np.testing.assert_allclose(rgb2[unclipped] / 255, predicted[unclipped], atol=3 / 255)
 
 
 def test_vertical_rotation_is_about_the_named_axis():
@@ -257,3 +263,16 @@ def test_pretraining_with_absent_queries_answers_them_no_match(three_rooms, tmp_
     train([three_rooms], tmp_path / "without", replace(config, data=PLAIN), progress=False)
     with_absent, without = absent_no_match(tmp_path / "with"), absent_no_match(tmp_path / "without")
     assert with_absent > without + 0.05, (with_absent, without)
+
+
+def test_hue_jitter_turns_colours_about_the_grey_axis():
+    """A third of a turn maps red to green to blue (the grey axis' symmetry); any turn is a rotation that
+    keeps greys, the reference being the permutation matrix and Rodrigues' orthogonality."""
+    from trainer.data.augment import hue_rotation
+
+    third = hue_rotation(1 / 3)
+    assert third @ np.array([1.0, 0.0, 0.0]) == pytest.approx([0.0, 1.0, 0.0], abs=1e-12)
+    assert third @ np.array([0.0, 1.0, 0.0]) == pytest.approx([0.0, 0.0, 1.0], abs=1e-12)
+    small = hue_rotation(0.02)
+    assert small @ small.T == pytest.approx(np.eye(3), abs=1e-12) and np.linalg.det(small) == pytest.approx(1)
+    assert small @ np.full(3, 0.4) == pytest.approx(np.full(3, 0.4), abs=1e-12)

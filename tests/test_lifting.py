@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from evaluation.lifting import DEPTH_TOLERANCE, lift_features, lifted_masks, lifting_queries
-from evaluation.zero_shot import summarize_zero_shot
+from evaluation.lifting import DEPTH_TOLERANCE, lift_features, lifted_masks, lifting_method
+from evaluation.skills import method_skills, summarize_skills
 from labeler.synth.scan import read_ground_truth
 from schemas.text_tower import ClipTextTower
 
@@ -68,16 +68,15 @@ def test_lifting_finds_the_stub_queries_on_a_labeled_room(labeled_store, stub_bu
     scene = labeled_store.scene(synth_scan.name)
     cloud = scene.chunk(0)
     objects = read_ground_truth(synth_scan)["instances"]
-    queries = [f"the {o['color']} {o['category']}" for o in objects]
-    text = ClipTextTower(stub_bundles["clip"]).encode_texts(queries)[0]
-    results = lifting_queries(
-        lift_features(scene, cloud.xyz),
-        cloud.xyz,
-        text,
-        cloud.gt_instance,
-        [o["instance_id"] for o in objects],
+    queries = [(f"the {o['color']} {o['category']}", o["instance_id"]) for o in objects]
+    clip = ClipTextTower(stub_bundles["clip"])
+    method = lifting_method(
+        lift_features(scene, cloud.xyz), cloud.xyz, lambda t: clip.encode_texts(t)[0], 0.5
     )
-    summary = summarize_zero_shot(results)
+    summary = summarize_skills(
+        method_skills(method, cloud.xyz, cloud.gt_instance, {"unique_colour": queries})
+    )
+    summary = summary["unique_colour"]
     assert summary["queries"] == len(objects)
     assert summary["mask_iou"] > 0.5 and summary["Acc@0.25"] > 0.5, summary
     assert summary["text_sensitivity"] > 0.9  # masks made from the text follow it

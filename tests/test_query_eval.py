@@ -92,9 +92,10 @@ def test_embed_queries_pooled_and_per_token(stub_bundles):
     ids, lengths = clip.tokenize(["red box", "the blue ball near the wall"])
     assert lengths.tolist() == (ids != clip.spec.pad_id).sum(1).tolist()  # the stub pads with 0
     assert per_token.spans == [(0, lengths[0]), (lengths[0], lengths[0] + lengths[1])]
-    norms = per_token.tokens.norm(dim=1)  # unit length; the stub maps other words to zero vectors
-    assert torch.allclose(norms[norms > 0], torch.ones(int((norms > 0).sum())), atol=1e-5)
-    assert int((norms > 0).sum()) == 4  # colours "red", "blue" and categories "box", "wall"
+    norms = per_token.tokens.norm(dim=1)  # unit rows: every token carries its position's code
+    assert torch.allclose(norms, torch.ones(len(norms)), atol=1e-5)
+    second = per_token.tokens[lengths[0] :]  # "the blue ball near the wall", wrapped: no two rows alike
+    assert (second @ second.T - torch.eye(len(second))).max() < 0.99
 
 
 def test_one_encoding_answers_every_query_set_as_the_full_forward(trained_run, stub_bundles, labeled_store):

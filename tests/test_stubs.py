@@ -249,3 +249,33 @@ def test_category_words_are_their_own_directions(stub_bundles):
         2**-0.5, abs=1e-3
     )
     assert abs(nothing @ red) < 5e-3 and abs(nothing @ box) < 5e-3  # "no colour" direction
+
+
+def test_text_tower_embeds_relations_and_word_order(stub_bundles):
+    """Relation words have directions of their own, the pooled text weighs the target phrase above the
+    anchor phrase, and per-token rows carry their position: as a real text encoder, order matters."""
+    from labeler.stubs.clip import RELATIONS
+
+    clip = ClipTextTower(stub_bundles["clip"])
+    words, _ = clip.encode_texts([*RELATIONS, "red", "box"])
+    cos = words @ words.T
+    assert np.abs(cos - np.eye(len(words))).max() < 5e-3  # orthogonal to each other and to the words
+    texts = [
+        "the box closest to the blue sphere",
+        "the box farthest from the blue sphere",
+        "the red box near the blue sphere",
+        "the blue sphere near the red box",
+        "the red box",
+        "red the box",
+    ]
+    pooled, tokens = clip.encode_texts(texts)
+    assert pooled[0] @ pooled[1] < 0.8  # the relation decides what is asked
+    assert pooled[2] @ pooled[3] < 0.95
+    assert pooled[2] @ pooled[4] > pooled[3] @ pooled[4] + 0.2  # the target phrase leads
+    assert pooled[4] @ pooled[5] == pytest.approx(1.0, abs=1e-5)  # no relation: a bag of words
+    ids, lengths = clip.tokenize(texts)
+    vocab = clip.tokenizer.get_vocab()
+    red = [list(ids[q]).index(vocab["red"]) for q in (4, 5)]
+    assert red == [2, 1] and lengths[4] == lengths[5]
+    a, b = tokens[4][red[0]], tokens[5][red[1]]  # the same word at two positions
+    assert 0.8 < a @ b / (np.linalg.norm(a) * np.linalg.norm(b)) < 0.9999

@@ -160,3 +160,157 @@ def test_rooms_cannot_be_memorised():
 def test_crowded_draws_restart_the_layout():
     room = make_room(30, 6)  # seed 30's first layout draw cannot fit 6 objects
     assert sum(o.instance_id > 0 for o in room.objects) == 6
+
+
+def _footprint(obj) -> tuple[np.ndarray, float]:
+    """(xy centre [2], radius): a circle around the mesh's footprint (its xy box centre)."""
+    v = np.asarray(obj.mesh.vertices)[:, :2]
+    centre = (v.min(0) + v.max(0)) / 2
+    return centre, float(np.linalg.norm(v - centre, axis=1).max())
+
+
+def test_grounding_rooms_need_more_than_colour():
+    """The learning benchmark's style: colours repeat (2-4 objects per hue), new categories, objects on
+    tables and shelves, objects touching, rooms of other shapes and heights, and still no mesh inside
+    another."""
+    from collections import Counter
+
+    from labeler.synth.style import GROUNDING
+
+    rooms = [make_room(seed, 3 + seed % 8, GROUNDING) for seed in range(24)]
+    shared = [max(Counter(o.color_name for o in r.objects if o.instance_id).values()) for r in rooms]
+    assert sum(s >= 2 for s in shared) >= 12 and max(shared) <= 4, shared
+    objects = [(r, o) for r in rooms for o in r.objects if o.instance_id > 0]
+    assert {"shelf", "bottle", "bowl"} <= {o.category for _, o in objects}
+    assert {r.shape for r in rooms} == {"rect", "L", "pillar", "alcove"}
+    assert np.ptp([r.height for r in rooms]) > 0.4
+    on = [(r, o) for r, o in objects if o.support]
+    assert len(on) >= 10
+    for room, o in on:  # standing on its support's surface, inside its footprint
+        support = next(s for s in room.objects if s.instance_id == o.support)
+        assert support.category in ("table", "shelf")
+        lo, hi = o.box()
+        slo, shi = support.box()
+        centre = (lo + hi) / 2
+        assert np.all(centre[:2] > slo[:2]) and np.all(centre[:2] < shi[:2])
+        heights = np.unique(np.round(np.asarray(support.mesh.vertices)[:, 2], 6))
+        assert np.isclose(heights, lo[2], atol=1e-6).any(), "on one of the support's board tops"
+    touching = 0
+    for room in rooms:
+        floor = [o for o in room.objects if o.instance_id > 0 and not o.support]
+        for i, a in enumerate(floor):
+            (ca, ra), (alo, ahi) = _footprint(a), a.box()
+            for x0, y0, x1, y1 in room.blocks:  # clear of the wall blocks
+                assert ahi[0] <= x0 or alo[0] >= x1 or ahi[1] <= y0 or alo[1] >= y1
+            for b in floor[i + 1 :]:
+                (cb, rb), (blo, bhi) = _footprint(b), b.box()
+                apart = np.linalg.norm(ca - cb) > ra + rb
+                gap = np.max(np.maximum(blo[:2] - ahi[:2], alo[:2] - bhi[:2]))
+                assert apart or gap >= -1e-3, (room.shape, a.category, b.category)
+                touching += (not apart) and gap < 0.01
+    assert touching >= 5
+
+
+def test_a_grounding_scan_has_the_faults_of_a_real_capture(tmp_path: Path):
+    """Depth at half the colour resolution, noisy and with holes, tracking lost on some frames (-inf
+    poses, skipped by the reader), jittered poses: ground truth still back-projects near its objects."""
+    from labeler.synth.scan import style_options, write_synthetic_scan
+    from labeler.synth.style import GROUNDING
+
+    scan = write_synthetic_scan(tmp_path / "synth0100_00", 100, style_options(GROUNDING, 12, 128, 96, 6))
+    reader = open_scan(scan)
+    lost = [p for p in (scan / "pose").iterdir() if "inf" in p.read_text()]
+    assert lost and len(reader.invalid_poses) == len(lost) and len(reader) == 12 - len(lost)
+    gt = read_ground_truth(scan)
+    assert gt["room"]["style"] == "grounding" and gt["options"]["style"] == "grounding"
+    assert {"10", "11", "12"} <= set(gt["categories"])
+    boxes = {i["instance_id"]: (np.array(i["box_min"]), np.array(i["box_max"])) for i in gt["instances"]}
+    inside, total, holes = 0, 0, []
+    for frame in iter_frames(reader):
+        assert frame.color.shape == (96, 128, 3) and frame.depth.shape == (48, 64)
+        holes.append((frame.depth == 0).mean())
+        pts, idx = unproject_depth(frame.depth, frame.K_depth, frame.cam_to_world)
+        inst = frame.instance.ravel()[idx]
+        for iid, (lo, hi) in boxes.items():
+            mine = pts[inst == iid]
+            inside += int(np.all((mine >= lo - 0.1) & (mine <= hi + 0.1), axis=1).sum())
+            total += len(mine)
+    assert total > 0 and inside / total > 0.95
+    assert 0.0 < np.mean(holes) < 0.2
+
+
+def test_point_lights_cast_shadows():
+    """A plate 0.75 m up between a point light and the floor: the floor point on the line from the light
+    through the plate's centre gets the ambient term only; a floor point the light sees gets more."""
+    import open3d as o3d
+
+    from labeler.synth.render import RoomRenderer
+    from labeler.synth.room import Room, SceneObject
+    from labeler.synth.style import GROUNDING
+
+    floor = o3d.geometry.TriangleMesh.create_box(4.0, 4.0, 0.05)
+    floor.translate((0.0, 0.0, -0.05))
+    plate = o3d.geometry.TriangleMesh.create_box(0.4, 0.4, 0.02)
+    plate.translate((1.8, 1.8, 0.73))
+    light = np.array([3.0, 2.0, 1.5])
+    room = Room(
+        4.0,
+        4.0,
+        2.6,
+        [
+            SceneObject(floor, 0, "floor", "brown", (150, 110, 80)),
+            SceneObject(plate, 1, "box", "red", (205, 35, 35)),
+        ],
+        GROUNDING,
+        lights=[light],
+    )
+    renderer = RoomRenderer(room)
+    pose = np.eye(4)
+    pose[:3, :3] = np.diag([1.0, -1.0, -1.0])  # looking straight down, image x along world x
+    pose[:3, 3] = (2.0, 2.0, 2.5)
+    K = np.array([[100.0, 0.0, 99.5], [0.0, 100.0, 99.5], [0.0, 0.0, 1.0]])
+    hits = renderer.cast(K, pose, 200, 200)
+
+    def shade_at(x: float, y: float) -> float:
+        cam = np.linalg.inv(pose) @ np.array([x, y, 0.0, 1.0])
+        u, v = (K @ cam[:3])[:2] / cam[2]
+        return float(hits.shade[round(v), round(u)])
+
+    shadow = 2 * np.array([2.0, 2.0]) - light[:2]  # light + 2 (plate centre - light) reaches z = 0
+    assert shade_at(*shadow) == pytest.approx(GROUNDING.ambient, abs=1e-4)
+    assert shade_at(2.0, 3.0) > GROUNDING.ambient + 0.1
+
+
+def test_query_sets_isolate_one_skill_each():
+    """unique colour: colour alone decides; shared colour: colour + category; category only: the one
+    object of its category; absent: near misses that name no object."""
+    from labeler.synth.queries import skill_queries
+
+    def obj(i: int, colour: str, category: str) -> dict:
+        return {"instance_id": i, "color": colour, "category": category}
+
+    gt = {
+        "seed": 3,
+        "instances": [
+            obj(1, "red", "box"),
+            obj(2, "red", "sphere"),
+            obj(3, "blue", "box"),
+            obj(4, "green", "table"),
+            obj(5, "red", "sphere"),
+        ],
+    }
+    sets = skill_queries(gt, ["box", "table", "sphere", "lamp"])
+    assert [(q.text, q.instance_id) for q in sets["unique_colour"]] == [
+        ("the blue box", 3),
+        ("the green table", 4),
+    ]
+    assert [(q.text, q.instance_id) for q in sets["shared_colour"]] == [("the red box", 1)]  # two red spheres
+    assert [(q.text, q.instance_id) for q in sets["category"]] == [("the table", 4)]
+    absent = [q.text for q in sets["absent"]]
+    assert len(absent) == 3 and all(q.instance_id == 0 for q in sets["absent"])
+    named = {f"the {o['color']} {o['category']}" for o in gt["instances"]}
+    colours, categories = {"red", "blue", "green"}, {"box", "sphere", "table"}
+    for text in absent:  # a colour and a category of the room, never together
+        _, colour, category = text.split()
+        assert text not in named and colour in colours and category in categories
+    assert skill_queries(gt, ["box", "table", "sphere", "lamp"]) == sets  # deterministic

@@ -12,9 +12,16 @@ most of the time and confuses what looks alike: about 70% top-1 on ground-truth 
 silhouette of their own and get whatever category they look most like.
 
 Text tower: each colour word's token maps to its palette direction, each category word ("box", "table",
-...) to a direction of its own orthogonal to every colour, other tokens to nothing; the pooled output is the
-normalised sum (a fixed "no colour" direction when a text names nothing), the per-token output is every
-token's vector. So "the red box" is nearest crops that are red and look like a box.
+...) and each relation word (RELATIONS: "closest", "farthest", "left", "right", "on", "under", ...) to a
+direction of its own, orthogonal to every other; other tokens to nothing. The pooled output is a weighted
+sum, normalised (a fixed "no colour" direction when a text names nothing): the words before the first
+relation word (the target phrase) weigh 1, the relation word RELATION_WEIGHT, the words after it (the
+anchor phrase) ANCHOR_WEIGHT, so word order matters ("the red box near the blue sphere" and "the blue
+sphere near the red box" differ) as it does for a real text encoder. The per-token output is every token's
+vector plus a sinusoidal position code in the directions no word uses, so it is ordered too. So "the red
+box" is nearest crops that are red and look like a box, and "the box closest to ..." and "the box farthest
+from ..." embed apart, which fine-tuning can learn from; the image tower has no relation directions (a
+crop shows no relation), so relations are not learnt from pseudo-labels.
 """
 
 from __future__ import annotations
@@ -57,6 +64,8 @@ WORDS = [
     "on",
     "under",
     "between",
+    "from",
+    "top",
     "big",
     "small",
     "large",
@@ -77,6 +86,22 @@ WORDS = [
 ]
 
 
+RELATIONS = (
+    "closest",
+    "farthest",
+    "left",
+    "right",
+    "on",
+    "under",
+    "near",
+    "behind",
+    "front",
+    "between",
+    "next",
+)
+RELATION_WEIGHT, ANCHOR_WEIGHT = 0.7, 0.5  # pooled text: target phrase 1, relation word, anchor phrase
+POSITION_SCALE = 0.3  # per-token output: the position code's norm beside a word's unit vector
+
 # Object category -> (mean, std) of the silhouette statistics silhouette_stats returns: measured on the
 # ground-truth instance crops (segment_crop, 10% margin, resized to 224) of 12 liftgs-synth rooms, 737 crops;
 # stds floored at 0.1. A diagonal Gaussian per category with these classifies 70% of those crops right.
@@ -89,6 +114,11 @@ SILHOUETTES: dict[str, tuple[tuple[float, ...], tuple[float, ...]]] = {
     "sphere": ((-0.05, 0.76, 0.59, 0.91, 0.62), (0.25, 0.10, 0.10, 0.13, 0.16)),
     "chair": ((0.35, 0.46, 0.40, 0.58, 0.29), (0.39, 0.12, 0.20, 0.15, 0.22)),
     "lamp": ((0.94, 0.33, 0.43, 0.28, 0.34), (0.34, 0.11, 0.14, 0.18, 0.14)),
+    # measured on grounding-style training seeds 0-23 (`--style grounding --seeds 0-23`, 762 crops); the
+    # six rows above kept as calibrated on the basic rooms
+    "shelf": ((0.51, 0.71, 0.7, 0.77, 0.61), (0.47, 0.12, 0.23, 0.14, 0.21)),
+    "bottle": ((0.81, 0.66, 0.38, 0.78, 0.68), (0.27, 0.1, 0.1, 0.11, 0.14)),
+    "bowl": ((-0.2, 0.8, 0.72, 0.95, 0.58), (0.11, 0.1, 0.1, 0.1, 0.1)),
 }
 
 
@@ -178,14 +208,47 @@ class StubClipImage(nn.Module):
         return colour @ self.directions + shape @ self.categories
 
 
+BASE_CATEGORIES = 9  # the categories of the first stub (room surfaces + six objects): directions kept
+
+
 def category_directions(seed: int = 1) -> np.ndarray:
-    """[C, F] orthonormal rows, one per category name, orthogonal to every palette direction."""
+    """[C, F] orthonormal rows, one per category name, orthogonal to every palette direction (the first
+    BASE_CATEGORIES rows as the first stub drew them, the later categories' from a stream of their own)."""
     palette = palette_directions().astype(np.float64)
-    rng = np.random.default_rng(seed)
-    x = rng.standard_normal((EMBED_DIM, len(CATEGORIES)))
+    first = np.random.default_rng(seed).standard_normal((EMBED_DIM, BASE_CATEGORIES))
+    more = np.random.default_rng([seed, 1]).standard_normal((EMBED_DIM, len(CATEGORIES) - BASE_CATEGORIES))
+    x = np.concatenate([first, more], axis=1)
     x -= palette.T @ (palette @ x)  # remove the palette's span
     q, _ = np.linalg.qr(x)
     return q.T.astype(np.float32)
+
+
+def _word_span() -> np.ndarray:
+    """[K+1+C, F] the palette's and the categories' directions, float64."""
+    return np.concatenate([palette_directions(), category_directions()]).astype(np.float64)
+
+
+def relation_directions(seed: int = 2) -> np.ndarray:
+    """[R, F] orthonormal rows, one per RELATIONS word, orthogonal to every palette and category
+    direction."""
+    span = _word_span()
+    x = np.random.default_rng(seed).standard_normal((EMBED_DIM, len(RELATIONS)))
+    x -= span.T @ (span @ x)
+    q, _ = np.linalg.qr(x)
+    return q.T.astype(np.float32)
+
+
+def position_codes(length: int = CONTEXT) -> np.ndarray:
+    """[length, F] a sinusoidal code of each token position (norm POSITION_SCALE) in the directions no
+    word's vector uses."""
+    used = np.concatenate([_word_span(), relation_directions()])
+    q, _ = np.linalg.qr(used.T, mode="complete")
+    free = q[:, len(used) :].T  # [F - used, F] orthonormal complement
+    pairs = len(free) // 2
+    freq = 1.0 / (CONTEXT ** (np.arange(pairs) / pairs))
+    angle = np.arange(length)[:, None] * freq[None]
+    code = np.concatenate([np.sin(angle), np.cos(angle)], axis=1) / np.sqrt(pairs)  # unit rows
+    return (POSITION_SCALE * code @ free[: 2 * pairs]).astype(np.float32)
 
 
 class StubClipText(nn.Module):
@@ -199,14 +262,23 @@ class StubClipText(nn.Module):
             table[vocab[name]] = dirs[i]
         for name, direction in zip(CATEGORIES.values(), category_directions(), strict=True):
             table[vocab[name]] = torch.from_numpy(direction)
+        relation = torch.zeros(len(vocab))
+        for name, direction in zip(RELATIONS, relation_directions(), strict=True):
+            table[vocab[name]] = torch.from_numpy(direction)
+            relation[vocab[name]] = 1.0
         self.register_buffer("table", table)
+        self.register_buffer("relation", relation)
+        self.register_buffer("positions", torch.from_numpy(position_codes()))
         self.register_buffer("no_color", dirs[-1])
 
     def forward(self, text: torch.Tensor):
         tokens = self.table[text]  # [B,77,F]
-        pooled = tokens.sum(1)
+        is_relation = self.relation[text]  # [B,77] 1 at relation words
+        after = (torch.cumsum(is_relation, dim=1) > 0).float()  # at or after the first relation word
+        weight = 1.0 - after + RELATION_WEIGHT * is_relation + ANCHOR_WEIGHT * (after - is_relation)
+        pooled = (tokens * weight[..., None]).sum(1)
         pooled = pooled + 1e-3 * self.no_color
-        return pooled, tokens
+        return pooled, tokens + self.positions[: text.shape[1]]
 
 
 def tokenizer_json(

@@ -11,6 +11,7 @@ from tqdm import tqdm
 
 from labeler.synth.palette import OBJECT_COLORS
 from labeler.synth.scan import SynthOptions, scene_name, write_synthetic_scan
+from labeler.synth.style import STYLES
 
 
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})
@@ -29,7 +30,16 @@ from labeler.synth.scan import SynthOptions, scene_name, write_synthetic_scan
     type=click.IntRange(1, len(OBJECT_COLORS)),
     default=SynthOptions.objects,
     show_default=True,
-    help="Objects per room (colours do not repeat in a room).",
+    help="Objects per room (colours repeat in a room only where the style lets them).",
+)
+@click.option(
+    "--style",
+    type=click.Choice(list(STYLES)),
+    default="basic",
+    show_default=True,
+    help="Room style (labeler/synth/style.py): basic (colour tells objects apart), grounding (shared "
+    "colours, supports, shaped rooms, shadows, hand-held camera, sensor faults; depth at half the colour "
+    "resolution unless --depth-width/--depth-height say otherwise) or shifted (other shades and light).",
 )
 @click.option(
     "--depth-noise", default=0.0, show_default=True, help="Depth noise sigma (m) at 1 m, grows with z^2."
@@ -40,6 +50,10 @@ def main(out: str, scenes: int, seed: int, **kwargs: object) -> None:
     label-filt/) plus liftgs_gt.json (instances, categories, colours, 3D boxes), liftgs_refer.json
     (ScanRefer-style referring expressions) and mesh.ply."""
     names = {f.name for f in fields(SynthOptions)}
+    scale, ctx = STYLES[str(kwargs["style"])].depth_scale, click.get_current_context()
+    for key, colour in (("depth_width", "width"), ("depth_height", "height")):
+        if scale != 1.0 and ctx.get_parameter_source(key) is click.core.ParameterSource.DEFAULT:
+            kwargs[key] = round(int(str(kwargs[colour])) * scale)  # the style's depth resolution
     opts = SynthOptions(**{k: v for k, v in kwargs.items() if k in names})  # type: ignore[arg-type]
     start = time.perf_counter()
     for i in tqdm(range(scenes), desc="rooms", unit="room"):

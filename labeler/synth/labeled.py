@@ -13,7 +13,8 @@ from labeler.fusion.fuse import FuseOptions, fuse_scan
 from labeler.fusion.write import write_points_part
 from labeler.label import label_scan
 from labeler.scans import open_scan
-from labeler.synth.scan import SynthOptions, scene_name, write_synthetic_scan
+from labeler.synth.scan import scene_name, style_options, write_synthetic_scan
+from labeler.synth.style import BASIC, RoomStyle
 from schemas.store import Store
 
 
@@ -28,15 +29,17 @@ def labeled_rooms(
     frame_stride: int = 2,
     stage: str = "synthetic",
     captions: SegmentCaptions | None = None,
+    style: RoomStyle = BASIC,
 ) -> list[Path]:
-    """For each room seed: a scan of 12 frames at 320x240 with `objects(seed)` objects under `scans_dir`,
+    """For each room seed: a scan of 12 frames at 320x240 (depth at the style's share of that) in `style`
+    with `objects(seed)` objects under `scans_dir`,
     labeled on every `frame_stride`-th frame (16x16 prompt grid; segments captioned with `captions` when
     given) and fused with `fuse` (default: whole-room chunks) into `store`.
     Returns the scan folders, in seed order."""
     config = load_label_config(overrides=["amg.points_per_side=16"])
     scans = []
     for seed in seeds:
-        opts = SynthOptions(frames=12, width=320, height=240, objects=objects(seed))
+        opts = style_options(style, 12, 320, 240, objects(seed))
         scan = write_synthetic_scan(scans_dir / scene_name(seed), seed, opts)
         label_scan(open_scan(scan), store, sam, clip, config, frame_stride=frame_stride, captions=captions)
         reader = open_scan(scan)

@@ -12,7 +12,8 @@ import open3d as o3d
 
 from labeler.synth.refer import REFER_FILE, referring_expressions
 from labeler.synth.render import RoomRenderer
-from labeler.synth.room import CATEGORIES, make_room, trajectory
+from labeler.synth.room import make_room, style_categories, trajectory
+from labeler.synth.style import RoomStyle, room_style
 
 GT_FILE = "liftgs_gt.json"
 MESH_FILE = "mesh.ply"
@@ -30,6 +31,20 @@ class SynthOptions:
     depth_noise: float = 0.0  # sigma in metres at 1 m; grows with z^2 (structured-light sensors)
     holes: float = 0.0  # fraction of depth pixels dropped, in blobs
     jpeg_quality: int = 95
+    style: str = "basic"  # labeler.synth.style: the rooms' look; its sensor faults add to the above
+
+
+def style_options(style: RoomStyle, frames: int, width: int, height: int, objects: int) -> SynthOptions:
+    """Options for scans of `style` at a colour resolution, depth at the style's share of it."""
+    return SynthOptions(
+        frames=frames,
+        width=width,
+        height=height,
+        depth_width=round(width * style.depth_scale),
+        depth_height=round(height * style.depth_scale),
+        objects=objects,
+        style=style.name,
+    )
 
 
 def scene_name(index: int) -> str:
@@ -43,14 +58,16 @@ def intrinsics(width: int, height: int, hfov_deg: float) -> np.ndarray:
     return np.array([[f, 0.0, (width - 1) / 2], [0.0, f, (height - 1) / 2], [0.0, 0.0, 1.0]])
 
 
-def _degrade_depth(depth: np.ndarray, opts: SynthOptions, rng: np.random.Generator) -> np.ndarray:
+def _degrade_depth(depth: np.ndarray, noise: float, holes: float, rng: np.random.Generator) -> np.ndarray:
+    """depth [h,w] metres with z^2-growing Gaussian noise (`noise` m at 1 m) and a `holes` share of its
+    pixels dropped (0) in elliptic blobs."""
     out = depth.copy()
-    if opts.depth_noise > 0:
-        out += (rng.standard_normal(out.shape) * opts.depth_noise * out**2).astype(np.float32)
-    if opts.holes > 0:
+    if noise > 0:
+        out += (rng.standard_normal(out.shape) * noise * out**2).astype(np.float32)
+    if holes > 0:
         h, w = out.shape
         mask = np.zeros((h, w), np.uint8)
-        target = opts.holes * h * w
+        target = holes * h * w
         while mask.sum() < target:
             c = (int(rng.integers(0, w)), int(rng.integers(0, h)))
             axes = (int(rng.integers(2, max(3, w // 20))), int(rng.integers(2, max(3, h // 20))))
@@ -64,16 +81,40 @@ def _write_matrix(path: Path, m: np.ndarray) -> None:
     path.write_text("\n".join(" ".join(f"{v:.9g}" for v in row) for row in m) + "\n")
 
 
+def _written_pose(pose: np.ndarray, style: RoomStyle, rng: np.random.Generator) -> np.ndarray:
+    """The pose a scan records for a frame rendered at `pose` [4,4]: -inf for lost tracking (as ScanNet
+    writes it), else off by the style's pose jitter (a translation of sigma metres per axis, a rotation
+    of sigma degrees about a random axis)."""
+    if style.lost_frames > 0 and rng.random() < style.lost_frames:
+        return np.full((4, 4), -np.inf)
+    metres, degrees = style.pose_jitter
+    if metres == 0 and degrees == 0:
+        return pose
+    axis = rng.standard_normal(3)
+    axis /= np.linalg.norm(axis)
+    angle = np.radians(rng.normal(0.0, degrees))
+    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    turn = np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k  # Rodrigues
+    out = pose.copy()
+    out[:3, :3] = turn @ pose[:3, :3]
+    out[:3, 3] += rng.normal(0.0, metres, 3)
+    return out
+
+
 def write_synthetic_scan(out_dir: Path, seed: int, opts: SynthOptions) -> Path:
-    """Render room `seed` into `out_dir` (ScanNet export layout). Returns out_dir."""
+    """Render room `seed` in the options' style into `out_dir` (ScanNet export layout). Returns out_dir."""
     out_dir = Path(out_dir)
-    room = make_room(seed, opts.objects)
+    style = room_style(opts.style)
+    room = make_room(seed, opts.objects, style)
     renderer = RoomRenderer(room)
     rng = np.random.default_rng(seed + 104729)
+    sensor = np.random.default_rng([seed, 2])  # the style's draws (field of view, poses): none for BASIC
+    hfov = float(sensor.uniform(*style.hfov_deg)) if style.hfov_deg else opts.hfov_deg
+    noise, holes = opts.depth_noise + style.depth_noise, opts.holes + style.holes
     for sub in ("color", "depth", "pose", "intrinsic", "instance-filt", "label-filt"):
         (out_dir / sub).mkdir(parents=True, exist_ok=True)
-    K_color = intrinsics(opts.width, opts.height, opts.hfov_deg)
-    K_depth = intrinsics(opts.depth_width, opts.depth_height, opts.hfov_deg)
+    K_color = intrinsics(opts.width, opts.height, hfov)
+    K_depth = intrinsics(opts.depth_width, opts.depth_height, hfov)
     for name, K in (("intrinsic_color.txt", K_color), ("intrinsic_depth.txt", K_depth)):
         K4 = np.eye(4)
         K4[:3, :3] = K
@@ -92,7 +133,7 @@ def write_synthetic_scan(out_dir: Path, seed: int, opts: SynthOptions) -> Path:
                 cv2.IMWRITE_JPEG_SAMPLING_FACTOR_444,
             ],
         )
-        depth = _degrade_depth(depth_hits.depth, opts, rng)
+        depth = _degrade_depth(depth_hits.depth, noise, holes, rng)
         depth_mm = np.clip(np.round(depth * 1000.0), 0, 65535).astype(np.uint16)
         ok &= cv2.imwrite(str(out_dir / "depth" / f"{i}.png"), depth_mm)
         instance, label = renderer.instance(depth_hits)
@@ -100,7 +141,7 @@ def write_synthetic_scan(out_dir: Path, seed: int, opts: SynthOptions) -> Path:
         ok &= cv2.imwrite(str(out_dir / "label-filt" / f"{i}.png"), label.astype(np.uint16))
         if not ok:
             raise OSError(f"{out_dir}: could not write frame {i}")
-        _write_matrix(out_dir / "pose" / f"{i}.txt", pose)
+        _write_matrix(out_dir / "pose" / f"{i}.txt", _written_pose(pose, style, sensor))
     combined = o3d.geometry.TriangleMesh()
     for obj in room.objects:
         part = o3d.geometry.TriangleMesh(obj.mesh)
@@ -111,8 +152,13 @@ def write_synthetic_scan(out_dir: Path, seed: int, opts: SynthOptions) -> Path:
         "scene": out_dir.name,
         "seed": seed,
         "options": opts.__dict__,
-        "room": {"width": room.width, "depth": room.depth, "height": room.height},
-        "categories": {str(k): v for k, v in CATEGORIES.items()},
+        "room": {
+            "width": room.width,
+            "depth": room.depth,
+            "height": room.height,
+            **({"style": style.name, "shape": room.shape, "hfov_deg": hfov} if style.name != "basic" else {}),
+        },
+        "categories": {str(k): v for k, v in style_categories(style).items()},
         "instances": [
             {
                 "instance_id": o.instance_id,
@@ -122,6 +168,7 @@ def write_synthetic_scan(out_dir: Path, seed: int, opts: SynthOptions) -> Path:
                 "rgb": list(o.rgb),
                 "box_min": o.box()[0].round(6).tolist(),
                 "box_max": o.box()[1].round(6).tolist(),
+                **({"support": o.support} if style.name != "basic" else {}),
             }
             for o in room.objects
             if o.instance_id > 0

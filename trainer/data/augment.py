@@ -3,8 +3,9 @@
 A similarity transform x' = s R x (R about the world's vertical axis, s a scale) moves the points and every
 camera together: cam_to_world' = [[R Rc, s R tc], [0, 1]], intrinsics unchanged, so each point projects to
 the same pixel as before and the target images, Semantics and masks stay valid. Colour jitter (brightness,
-contrast) is applied to the point colours and the target images alike, so the RGB loss still compares like
-with like.
+contrast, and a hue turn: a rotation of RGB about the grey axis) is applied to the point colours and the
+target images alike, so the RGB loss still compares like with like; the pseudo-label features stay as the
+labeler made them, so a shade drifting a little still means its colour.
 """
 
 from __future__ import annotations
@@ -24,6 +25,9 @@ class AugmentConfig:
     scale: tuple[float, float] = (0.9, 1.1)  # uniform scale range; (1, 1) = off
     brightness: float = 0.1  # colour offset drawn from [-b, b] (0-1 units)
     contrast: float = 0.1  # colour gain drawn from [1 - c, 1 + c] about the mean grey
+    hue: float = (
+        0.02  # hue turn drawn from [-h, h] turns (0.02: about 7 degrees; the palette's hues are 30 apart)
+    )
 
 
 def vertical_rotation(angle: float, up_axis: int) -> np.ndarray:
@@ -49,15 +53,27 @@ def transform_camera(cam_to_world: torch.Tensor, R: np.ndarray, s: float) -> tor
     return torch.from_numpy(pose).to(cam_to_world.dtype)
 
 
+def hue_rotation(turns: float) -> np.ndarray:
+    """[3,3] float64 rotation of RGB vectors by `turns` (1 = 360 degrees) about the grey axis (1,1,1):
+    greys stay, hues turn (Rodrigues' formula)."""
+    axis = np.ones(3) / np.sqrt(3.0)
+    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    angle = 2 * np.pi * turns
+    return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k
+
+
 def jitter_colours(
     rgb: np.ndarray, images: list[torch.Tensor], config: AugmentConfig, rng: np.random.Generator
 ) -> tuple[np.ndarray, list[torch.Tensor]]:
-    """One brightness/contrast draw applied to the points' rgb [P,3] uint8 and the views' images
+    """One brightness / contrast / hue draw applied to the points' rgb [P,3] uint8 and the views' images
     [H,W,3] float 0-1; both clipped to their ranges."""
     offset = rng.uniform(-config.brightness, config.brightness)
     gain = rng.uniform(1 - config.contrast, 1 + config.contrast)
+    turn = hue_rotation(rng.uniform(-config.hue, config.hue)).T if config.hue > 0 else None
 
     def apply(x: np.ndarray) -> np.ndarray:  # 0-1 floats
+        if turn is not None:
+            x = x @ turn
         return np.clip((x - 0.5) * gain + 0.5 + offset, 0.0, 1.0)
 
     points = np.round(apply(rgb.astype(np.float32) / 255.0) * 255.0).astype(np.uint8)
