@@ -586,24 +586,34 @@ def print_tables(zero_rows: list[dict], tune_rows: list[dict], ratios: list[floa
     for label, split, rows in groups:
         print(f"| {label} | {split} | " + " | ".join(mean_std(rows, k) for k in keys) + " |")
     print("\n(b) fine-tuning, held-out rooms, mean ± sample std (ddof=1) over seeds:")
-    print("| data | init | seeds | mAP | AP50 | Acc@0.25 | Acc@0.5 | p(own name): absent / present names |")
-    print("|---|---|---|---|---|---|---|---|")
+    print(
+        "| data | init | seeds | mAP | AP50 | Acc@0.25 | Acc@0.5 | p(own name): absent / present names "
+        "| best step at the cap |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|")
     for ratio in [0.0, *ratios]:  # 0%: the pretrained model before fine-tuning
         for init in ("scratch", "pretrained") if ratio else ("pretrained",):
             rows = [r for r in tune_rows if r["ratio"] == ratio and r["init"] == init]
             cells = [mean_std(rows, k) for k in ("mAP", "AP50", "Acc@0.25", "Acc@0.5")]
             cells.append(f"{mean_std(rows, 'absent_p')} / {mean_std(rows, 'present_p')}")
+            capped = [r for r in rows if r.get("step_cap")]  # a run still improving when the cap stopped it
+            cells.append(
+                f"{sum(r['best_step'] >= r['step_cap'] for r in capped)} of {len(capped)}" if capped else "-"
+            )
             print(f"| {ratio:.0%} | {init} | {len(rows)} | " + " | ".join(cells) + " |")
 
 
-# --quick: the benchmark a reviewer can run in about half an hour on 2 cores (zero-shot only)
+# --quick: the benchmark's first 200 steps on fewer rooms, zero-shot only, for a reviewer to see the pipeline,
+# the baselines and the start of learning in about half an hour on 2 cores (not the targets: at 3 s a step
+# on a 2-core AMD EPYC, 300 steps reached held-out mask IoU 0.13; benchmarks/RESULTS.md, 2026-12-21 evening)
 QUICK = {
-    "train_rooms": 8,
+    "train_rooms": 6,
     "val_rooms": 2,
-    "heldout_rooms": 4,
-    "shifted_rooms": 4,
-    "seeds": 3,
-    "max_steps": 400,
+    "heldout_rooms": 3,
+    "shifted_rooms": 3,
+    "seeds": 2,
+    "max_steps": 2000,
+    "pretrain_stop_step": 200,
     "eval_every": 100,
     "ratios": "",
     "pretrain_minutes": 0.0,
@@ -644,7 +654,8 @@ def main() -> None:
     parser.add_argument(
         "--quick",
         action="store_true",
-        help="A short form (QUICK: 8 training rooms, 400 steps, zero-shot only); other flags still apply.",
+        help="A short form (QUICK: 6 training rooms, 2 seeds, the first 200 steps, zero-shot only); other "
+        "flags still apply.",
     )
     parser.add_argument("--report-train-rooms", type=int, default=4, help="Training rooms scored in (a).")
     parser.add_argument("--seeds", type=int, default=3)
@@ -843,9 +854,10 @@ def main() -> None:
             zero_rows += rows.values()
             # the fine-tuning rows' metrics before any 3D label: what pretraining alone gives the category
             # names (instance mAP) and the referring expressions, the start the pretrained cells build on
-            held_store, held_scans, _ = rooms_of(seed)[args.heldout_split]
-            before = finetune_metrics(model, text, held_store, held_scans, classes)
-            tune_rows.append({"seed": seed, "ratio": 0.0, "init": "pretrained", "best_step": 0, **before})
+            if ratios:
+                held_store, held_scans, _ = rooms_of(seed)[args.heldout_split]
+                before = finetune_metrics(model, text, held_store, held_scans, classes)
+                tune_rows.append({"seed": seed, "ratio": 0.0, "init": "pretrained", "best_step": 0, **before})
             print(
                 f"seed {seed}: pretrained to step {best_step} of {history[-1][0]} in "
                 f"{time.perf_counter() - t0:.0f} s; held-out IoU "
@@ -898,6 +910,7 @@ def main() -> None:
                             "match_learnable": args.finetune_match_learnable,
                             "lr": args.finetune_lr,
                             "best_step": max(history, key=lambda h: h[1])[0],
+                            "step_cap": args.finetune_max_steps,
                             **metrics,
                         }
                     )

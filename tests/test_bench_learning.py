@@ -184,14 +184,21 @@ def test_tables_show_the_pretrained_model_before_fine_tuning(bench, capsys):
     tune = [
         {"seed": s, "ratio": 0.0, "init": "pretrained", "best_step": 0, "mAP": m, **metrics}
         for s, m in ((0, 0.1), (1, 0.3))
-    ] + [{"seed": 0, "ratio": 0.1, "init": i, "mAP": 0.5, **metrics} for i in ("scratch", "pretrained")]
+    ] + [
+        {"seed": 0, "ratio": 0.1, "init": i, "mAP": 0.5, "best_step": b, "step_cap": 300, **metrics}
+        for i, b in (("scratch", 300), ("pretrained", 100))
+    ]
     bench.print_tables([], tune, [0.1])
     out = capsys.readouterr().out
+    assert [line.split(" | ")[-1] for line in out.splitlines() if line.startswith("| 10% ")] == [
+        "1 of 1 |",  # scratch's best step is the cap: it was still improving
+        "0 of 1 |",
+    ]
     assert "(a) zero-shot, mean ± sample std (ddof=1) over seeds [] (not pretrained):" in out  # no rows given
     rows = [line for line in out.splitlines() if line.startswith("| 0% ")]
     assert rows == [  # mAP 0.1 and 0.3: sample std 0.141 (population std: 0.100)
         "| 0% | pretrained | 2 | 0.200 ± 0.141 | 0.100 ± 0.000 | 0.200 ± 0.000 | 0.100 ± 0.000 | "
-        "0.300 ± 0.000 / 0.600 ± 0.000 |"
+        "0.300 ± 0.000 / 0.600 ± 0.000 | - |"
     ]
 
 

@@ -5,10 +5,11 @@ Image tower: un-normalises the crop and finds its non-black pixels (the labeler 
 pads with black). Colour: their mean colour, soft-assigned to the palette by chromaticity and brightness,
 gives a mixture of the palette's orthonormal directions. Shape: five statistics of the silhouette (log
 aspect ratio, fill of its box, mean width of its top, middle and bottom rows), scored against each object
-category's Gaussian (SILHOUETTES), give a posterior over the six object categories and a mixture of their
+category's Gaussian (SILHOUETTES), give a posterior over the nine object categories and a mixture of their
 directions. The embedding is the sum of the two. Like real CLIP on object crops, the shape cue is right
-most of the time and confuses what looks alike: about 70% top-1 on ground-truth crops of liftgs-synth rooms
-(box, cylinder and sphere mix up; truncated and occluded crops are wrong more often). Room surfaces have no
+more often than not and confuses what looks alike: about 65% top-1 on ground-truth crops of unseen basic
+liftgs-synth rooms (seeds 300-311), 52% on unseen grounding-style rooms (seeds 100-111; box, cylinder, shelf
+and sphere, bowl mix up; truncated and occluded crops are wrong more often). Room surfaces have no
 silhouette of their own and get whatever category they look most like.
 
 Text tower: each colour word's token maps to its palette direction, each category word ("box", "table",
