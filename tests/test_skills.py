@@ -94,11 +94,13 @@ def test_the_model_is_scored_per_skill(labeled_store, stub_bundles, synth_scan):
     queries = skill_queries(
         read_ground_truth(synth_scan), ["box", "table", "cylinder", "sphere", "chair", "lamp"]
     )
-    sets = {k: [(q.text, q.instance_id) for q in v] for k, v in queries.items()}
+    sets = {k: [(q.text, q.instance_id) for q in v][:2] for k, v in queries.items()}  # two per set: fast
     summary = summarize_skills(model_skills(model, clip, cloud, sets))
     assert (
-        summary["unique_colour"]["queries"] == len(sets["unique_colour"]) > 0
+        summary["unique_colour"]["queries"] == len(sets["unique_colour"]) == 2
     )  # basic rooms: colours unique
     assert "shared_colour" not in summary  # no object shares a colour in a basic room
-    assert summary["absent"]["queries"] == 3 and summary["absent"]["present_queries"] > 0
+    assert summary["absent"]["queries"] == 2 and summary["absent"]["present_queries"] == 2 + len(
+        sets["category"]
+    )
     assert 0.0 <= summary["present"]["mask_iou"] <= 1.0

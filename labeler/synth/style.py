@@ -18,7 +18,7 @@ Every draw a preset switches off is not made, so `BASIC` rooms are the rooms the
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 FLOOR_CATEGORIES = ("box", "table", "cylinder", "sphere", "chair", "lamp", "shelf")
 SMALL_CATEGORIES = ("box", "cylinder", "sphere", "bottle", "bowl")  # what can stand on a table or shelf
@@ -72,29 +72,22 @@ GROUNDING = RoomStyle(
     holes=0.02,
     depth_scale=0.5,
 )
-SHIFTED = RoomStyle(
-    "shifted",
-    categories=GROUNDING.categories,
-    same_colour_max=4,
+SHIFTED = replace(  # what differs from GROUNDING
+    GROUNDING,
+    name="shifted",
     shade_jitter=(0.015, 0.1, 0.1),
     shade_shift=(0.02, 0.8, 0.85),
-    surface_tints=3,
     ceiling=(2.3, 3.4),
     shapes=("L", "pillar", "alcove"),
-    on_support=0.6,
-    touching=0.3,
     lights=2,
     light_tint=(1.0, 0.9, 0.78),
     ambient=0.35,
     texture=0.18,
-    handheld=True,
     hfov_deg=(70.0, 90.0),
     roll_deg=12.0,
-    lost_frames=0.08,
     pose_jitter=(0.015, 0.8),
     depth_noise=0.008,
     holes=0.04,
-    depth_scale=0.5,
 )
 STYLES: dict[str, RoomStyle] = {s.name: s for s in (BASIC, GROUNDING, SHIFTED)}
 
