@@ -9,6 +9,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import open3d as o3d
+from scipy.spatial.transform import Rotation
 
 from labeler.synth.refer import REFER_FILE, referring_expressions
 from labeler.synth.render import RoomRenderer
@@ -92,9 +93,7 @@ def _written_pose(pose: np.ndarray, style: RoomStyle, rng: np.random.Generator) 
         return pose
     axis = rng.standard_normal(3)
     axis /= np.linalg.norm(axis)
-    angle = np.radians(rng.normal(0.0, degrees))
-    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    turn = np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k  # Rodrigues
+    turn = Rotation.from_rotvec(np.radians(rng.normal(0.0, degrees)) * axis).as_matrix()
     out = pose.copy()
     out[:3, :3] = turn @ pose[:3, :3]
     out[:3, 3] += rng.normal(0.0, metres, 3)

@@ -14,6 +14,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
+from scipy.spatial.transform import Rotation
 
 from trainer.data.batch import View
 
@@ -55,11 +56,8 @@ def transform_camera(cam_to_world: torch.Tensor, R: np.ndarray, s: float) -> tor
 
 def hue_rotation(turns: float) -> np.ndarray:
     """[3,3] float64 rotation of RGB vectors by `turns` (1 = 360 degrees) about the grey axis (1,1,1):
-    greys stay, hues turn (Rodrigues' formula)."""
-    axis = np.ones(3) / np.sqrt(3.0)
-    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    angle = 2 * np.pi * turns
-    return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k
+    greys stay, hues turn."""
+    return Rotation.from_rotvec(2 * np.pi * turns * np.ones(3) / np.sqrt(3.0)).as_matrix()
 
 
 def jitter_colours(
