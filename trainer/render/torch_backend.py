@@ -26,7 +26,7 @@ class WeightedScatter(torch.autograd.Function):
         step = max(1, CHUNK_ELEMENTS // max(1, values.shape[1]))
         for lo in range(0, len(weight), step):
             sl = slice(lo, lo + step)
-            out.index_add_(0, pixel[sl], weight[sl, None] * values[gauss[sl]])
+            out.index_add_(0, pixel[sl], weight[sl, None] * values.index_select(0, gauss[sl]))
         ctx.save_for_backward(weight, gauss, pixel, values)
         return out
 
@@ -38,9 +38,9 @@ class WeightedScatter(torch.autograd.Function):
         step = max(1, CHUNK_ELEMENTS // max(1, values.shape[1]))
         for lo in range(0, len(weight), step):
             sl = slice(lo, lo + step)
-            g_pix = grad_out[pixel[sl]]
+            g_pix = grad_out.index_select(0, pixel[sl])
             if grad_w is not None:
-                grad_w[sl] = (g_pix * values[gauss[sl]]).sum(-1)
+                grad_w[sl] = (g_pix * values.index_select(0, gauss[sl])).sum(-1)
             if grad_v is not None:
                 grad_v.index_add_(0, gauss[sl], weight[sl, None] * g_pix)
         return grad_w, None, None, grad_v, None

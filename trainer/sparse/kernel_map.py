@@ -40,11 +40,12 @@ def submanifold_map(sites: CoordinateSet, kernel: int, device: torch.device | No
     key = ("subm", kernel)
     if key not in sites.maps:
         rows = neighbour_rows(sites, offsets(kernel, centred=True))  # [K, N], one vectorised lookup
-        k_index, out_rows = torch.nonzero(rows >= 0, as_tuple=True)  # sorted by offset, then output row
+        n = rows.shape[1]
+        flat = torch.nonzero(rows.reshape(-1) >= 0).squeeze(1)  # sorted by offset, then output row
+        k_index, out_rows = flat // n, flat % n
         counts = torch.bincount(k_index, minlength=len(rows)).tolist()
-        sites.maps[key] = list(
-            zip(rows[k_index, out_rows].split(counts), out_rows.split(counts), strict=True)
-        )
+        in_rows = rows.reshape(-1).index_select(0, flat)
+        sites.maps[key] = list(zip(in_rows.split(counts), out_rows.split(counts), strict=True))
     return pairs_on(sites, key, sites.maps[key], device)
 
 

@@ -32,7 +32,7 @@ class _GatherGemmScatter(torch.autograd.Function):
         out = features.new_zeros(n_out, weight.shape[0])
         for k, (src, dst) in enumerate(pairs):
             if len(src):
-                out.index_add_(0, dst, (features[src] @ w[:, k, :].T).to(out.dtype))
+                out.index_add_(0, dst, (features.index_select(0, src) @ w[:, k, :].T).to(out.dtype))
         ctx.pairs = pairs
         ctx.save_for_backward(features, weight)
         return out
@@ -46,9 +46,9 @@ class _GatherGemmScatter(torch.autograd.Function):
         for k, (src, dst) in enumerate(ctx.pairs):
             if not len(src):
                 continue
-            g = grad[dst]
+            g = grad.index_select(0, dst)
             if grad_w is not None:
-                grad_w[:, k, :] = g.T @ features[src].to(g.dtype)
+                grad_w[:, k, :] = g.T @ features.index_select(0, src).to(g.dtype)
             if grad_x is not None:
                 grad_x.index_add_(0, src, (g @ w[:, k, :].to(g.dtype)).to(grad_x.dtype))
         return grad_x, None if grad_w is None else grad_w.reshape(weight.shape), None, None

@@ -104,7 +104,8 @@ def neighbour_rows(sites: CoordinateSet, offsets: torch.Tensor) -> torch.Tensor:
         return sites.lookup(shifted.reshape(-1, 4)).reshape(len(offsets), n)
     table, lin, strides = packed
     delta = (offsets * strides[1:]).sum(1)
-    return table[lin[None, :] + delta[:, None]]
+    # index_select, not table[...]: advanced indexing is several times slower on the CPU
+    return table.index_select(0, (lin[None, :] + delta[:, None]).reshape(-1)).reshape(len(offsets), n)
 
 
 @dataclass
