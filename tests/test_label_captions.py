@@ -109,7 +109,7 @@ def test_pretraining_on_caption_queries_keeps_image_features_as_the_feature_targ
     segments = scene.segments(0)
     chosen = np.arange(len(segments.features))
     image = segments.features.astype(np.float32)
-    mixed = pick_queries(segments, chosen, image, "both", np.random.default_rng(0))
+    mixed = pick_queries(segments.caption_features, chosen, image, "both", np.random.default_rng(0))
     from_caption = np.all(mixed == segments.caption_features.astype(np.float32), axis=1)
     from_image = np.all(mixed == image, axis=1)
     assert np.all(from_caption | from_image)

@@ -145,6 +145,38 @@ def voxel_size(stores: list[Store]) -> float:
     return next(iter(sizes))
 
 
+@dataclass(frozen=True)
+class SegmentTable:
+    """Every segment of a scene, frame after frame: features [U,F] (as stored), unit [U,F] float32 (the
+    same, L2-normalised), captions [U,F] (caption text embeddings; None unless asked for and present),
+    offsets [T+1] int64 (frame row t's segments are rows offsets[t]:offsets[t+1])."""
+
+    features: np.ndarray
+    unit: np.ndarray
+    captions: np.ndarray | None
+    offsets: np.ndarray
+
+    @classmethod
+    def read(cls, scene: SceneReader, captions: bool) -> SegmentTable:
+        features = np.asarray(scene.array("labels", "segments/features")[:])
+        unit = features.astype(np.float32)
+        unit /= np.maximum(np.linalg.norm(unit, axis=1, keepdims=True), 1e-12)
+        caption_features = None
+        if captions and scene.has_captions:
+            caption_features = np.asarray(scene.array("labels", "segments/caption_features")[:])
+        return cls(features, unit, caption_features, scene.segment_offsets)
+
+
+def _cached(cache: OrderedDict, key: tuple, size: int, make):
+    """cache[key], made by make() when missing; the least recently used entry leaves beyond `size`."""
+    if key not in cache:
+        cache[key] = make()
+        if len(cache) > size:
+            cache.popitem(last=False)
+    cache.move_to_end(key)
+    return cache[key]
+
+
 class StoreDataset(SeededStream):
     """Iterates (position, Sample) forever, epoch after epoch, from `start` = (epoch, samples taken)."""
 
@@ -160,31 +192,33 @@ class StoreDataset(SeededStream):
         self.stores, self.config = stores, config
         self.refs = index_samples(stores)
         self.check_split("the stores need scenes with both labels and points parts")
-        self._supervised: OrderedDict[tuple[int, str, int], np.ndarray] = OrderedDict()  # bounded cache
-        self._scene_features: OrderedDict[tuple[int, str], np.ndarray] = OrderedDict()  # bounded cache
+        # bounded caches, least recently used out: the readers keep their scenes' offsets and arrays open
+        self._readers: OrderedDict[tuple[int, str], SceneReader] = OrderedDict()
+        self._supervised: OrderedDict[tuple[int, str, int], np.ndarray] = OrderedDict()
+        self._segment_tables: OrderedDict[tuple[int, str], SegmentTable] = OrderedDict()
+
+    def scene(self, store: int, name: str) -> SceneReader:
+        """The reader of a scene, opened once (the last 64 kept): a new reader reads its offsets again."""
+        return _cached(self._readers, (store, name), 64, lambda: self.stores[store].scene(name))
 
     def supervised(self, ref: SampleRef, xyz: np.ndarray) -> np.ndarray:
         """supervised_points of the sample's chunk, computed once per chunk (the last 256 kept)."""
-        key = (ref.store, ref.scene, ref.chunk)
-        if key not in self._supervised:
-            self._supervised[key] = supervised_points(self.stores[ref.store].scene(ref.scene), ref.chunk, xyz)
-            if len(self._supervised) > 256:
-                self._supervised.popitem(last=False)
-        self._supervised.move_to_end(key)
-        return self._supervised[key]
+        return _cached(
+            self._supervised,
+            (ref.store, ref.scene, ref.chunk),
+            256,
+            lambda: supervised_points(self.scene(ref.store, ref.scene), ref.chunk, xyz),
+        )
 
-    def scene_features(self, ref: SampleRef) -> np.ndarray:
-        """[U,F] float32: the L2-normalised CLIP image features of every segment of the sample's scene
-        (the last 256 scenes kept)."""
-        key = (ref.store, ref.scene)
-        if key not in self._scene_features:
-            scene = self.stores[ref.store].scene(ref.scene)
-            f = np.asarray(scene.array("labels", "segments/features")[:], np.float32)
-            self._scene_features[key] = f / np.maximum(np.linalg.norm(f, axis=1, keepdims=True), 1e-12)
-            if len(self._scene_features) > 256:
-                self._scene_features.popitem(last=False)
-        self._scene_features.move_to_end(key)
-        return self._scene_features[key]
+    def segment_table(self, store: int, name: str) -> SegmentTable:
+        """Every segment's features of a scene, read once (the last 64 scenes kept)."""
+        captions = self.config.query_source != "clip_image"
+        return _cached(
+            self._segment_tables,
+            (store, name),
+            64,
+            lambda: SegmentTable.read(self.scene(store, name), captions),
+        )
 
     def absent_queries(self, ref: SampleRef, rng: np.random.Generator) -> np.ndarray:
         """[A,F] float32, A <= config.absent_queries: queries (of config.query_source) of segments drawn
@@ -192,7 +226,7 @@ class StoreDataset(SeededStream):
         segment of this scene. At most 4 draws per query, so fewer when few are unlike this scene (none
         in a store of one scene)."""
         config = self.config
-        own = self.scene_features(ref)
+        own = self.segment_table(ref.store, ref.scene).unit
         found: list[np.ndarray] = []
         for _ in range(4 * config.absent_queries):
             if len(found) == config.absent_queries:
@@ -200,15 +234,17 @@ class StoreDataset(SeededStream):
             other = self.refs[int(rng.integers(len(self.refs)))]
             if (other.store, other.scene) == (ref.store, ref.scene):
                 continue
-            segments = self.stores[other.store].scene(other.scene).segments(other.frame_row)
-            if not len(segments.features):
+            table = self.segment_table(other.store, other.scene)
+            lo, hi = (int(v) for v in table.offsets[other.frame_row : other.frame_row + 2])
+            if hi == lo:
                 continue
-            chosen = rng.integers(len(segments.features), size=1)
-            feature = segments.features[chosen].astype(np.float32)
+            chosen = rng.integers(hi - lo, size=1)
+            feature = table.features[lo + chosen].astype(np.float32)
             direction = feature[0] / max(float(np.linalg.norm(feature[0])), 1e-12)
             if len(own) and float((own @ direction).max()) >= config.absent_max_cosine:
                 continue
-            found.append(pick_queries(segments, chosen, feature, config.query_source, rng))
+            captions = None if table.captions is None else table.captions[lo:hi]
+            found.append(pick_queries(captions, chosen, feature, config.query_source, rng))
         return np.concatenate(found) if found else np.zeros((0, own.shape[1]), np.float32)
 
     def view_rows(self, ref: SampleRef, rng: np.random.Generator) -> list[int]:
@@ -216,7 +252,7 @@ class StoreDataset(SeededStream):
         that see the chunk, drawn at random."""
         if self.config.views == 1:
             return [ref.frame_row]
-        scene = self.stores[ref.store].scene(ref.scene)
+        scene = self.scene(ref.store, ref.scene)
         lo, hi = scene.chunk_frame_offsets[ref.chunk], scene.chunk_frame_offsets[ref.chunk + 1]
         labeled = {int(f): t for t, f in enumerate(scene.frame_indices)}
         seen = scene.array("points", "chunk_frames")[int(lo) : int(hi)]
@@ -225,7 +261,7 @@ class StoreDataset(SeededStream):
 
     def load(self, ref: SampleRef, epoch: int, index: int) -> Sample:
         config = self.config
-        scene = self.stores[ref.store].scene(ref.scene)
+        scene = self.scene(ref.store, ref.scene)
         chunk = scene.chunk(ref.chunk)
         keep = self.supervised(ref, chunk.xyz)
         keep = keep if keep.any() else np.ones_like(keep)  # depth that agrees nowhere: train on all points

@@ -63,7 +63,7 @@ def make_view(
     return (
         view,
         torch.from_numpy(features),
-        torch.from_numpy(pick_queries(segments, chosen, features, query_source, rng)),
+        torch.from_numpy(pick_queries(segments.caption_features, chosen, features, query_source, rng)),
     )
 
 
@@ -71,15 +71,20 @@ QUERY_SOURCES = ("clip_image", "caption", "both")
 
 
 def pick_queries(
-    segments: Segments, chosen: np.ndarray, features: np.ndarray, source: str, rng: np.random.Generator
+    caption_features: np.ndarray | None,
+    chosen: np.ndarray,
+    features: np.ndarray,
+    source: str,
+    rng: np.random.Generator,
 ) -> np.ndarray:
-    """[S,F] float32 queries of the `chosen` segments: their image features ("clip_image"), their
-    captions' text embeddings ("caption"), or one of the two at random per segment ("both")."""
+    """[S,F] float32 queries of the `chosen` rows of a frame's segments: their image features `features`
+    [S,F] ("clip_image"), their captions' text embeddings (rows of the frame's caption_features [S',F]:
+    "caption"), or one of the two at random per segment ("both")."""
     if source == "clip_image":
         return features
-    if segments.caption_features is None:
+    if caption_features is None:
         raise ValueError(f"query_source {source!r}: these labels have no captions (label with --captioner)")
-    captions = segments.caption_features[chosen].astype(np.float32)
+    captions = caption_features[chosen].astype(np.float32)
     if source == "caption":
         return captions
     take = rng.random(len(chosen)) < 0.5
