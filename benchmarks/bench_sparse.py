@@ -16,17 +16,22 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from schemas.cpu import keep_freed_memory
 from trainer.sparse import SubMConv3d, collate
+from trainer.sparse.kernel_map import submanifold_table
+from trainer.sparse.layers import IM2COL_OCCUPANCY
 from trainer.sparse.tensor import unique_coords
 
 
-def sites(n: int, c: int, seed: int = 0):
-    """n voxels on a noisy 2-manifold (a wavy floor), like a fused indoor scan."""
+def sites(n: int, c: int, seed: int = 0, layers: int = 1):
+    """n voxels on a wavy floor `layers` voxels thick: one layer is an ideal surface; the grounding rooms'
+    fused scans (depth noise) fill their 3^3 neighbourhoods about as three layers do (51%)."""
     g = torch.Generator().manual_seed(seed)
-    side = int(n**0.5 * 1.2)
+    side = int((n / layers) ** 0.5 * 1.2)
     xy = torch.stack(torch.meshgrid(torch.arange(side), torch.arange(side), indexing="ij"), -1).reshape(-1, 2)
     z = (8 * torch.sin(xy[:, :1] / 9.0) * torch.cos(xy[:, 1:] / 7.0)).round().long() + 20
-    xyz = torch.unique(torch.cat([xy, z], 1), dim=0)[torch.randperm(len(xy), generator=g)[:n]]
+    xyz = torch.cat([torch.cat([xy, z + k], 1) for k in range(layers)])
+    xyz = torch.unique(xyz, dim=0)[torch.randperm(len(xyz), generator=g)[:n]]
     return collate([(xyz, torch.randn(len(xyz), c, generator=g))])[0]
 
 
@@ -53,10 +58,13 @@ def dedup_rows() -> None:
     )
 
 
-def main() -> None:
-    x = sites(50_000, 32)
+def compare(layers: int) -> None:
+    """Torch backend forward + backward (its default path) against spconv's one-thread CPU forward."""
+    x = sites(50_000, 32, layers=layers)
     conv = SubMConv3d(32, 32, 3)
-    print(f"sparse conv benchmark: {len(x.coords):,} voxels x 32 channels, submanifold k=3")
+    occupancy = submanifold_table(x.coord_set, 3)[1]
+    path = "im2col" if occupancy >= IM2COL_OCCUPANCY else "kernel pairs"
+    print(f"  {layers} voxel(s) thick: 3^3 neighbourhoods {100 * occupancy:.0f}% full, torch path {path}")
 
     def ours_fwd_bwd() -> None:
         x.coord_set.maps.clear()  # include building the kernel map, as a new batch does
@@ -69,14 +77,14 @@ def main() -> None:
             conv(x)
 
     threads = torch.get_num_threads()
-    dedup_rows()
     t_ours = best(ours_fwd_bwd)
     torch.set_num_threads(1)
     t_ours_fwd_1 = best(ours_fwd)
     try:
         import spconv.pytorch as spconv
     except ImportError:
-        print(f"  torch backend forward+backward: {t_ours:.3f} s ({threads} threads); spconv not installed")
+        torch.set_num_threads(threads)
+        print(f"    torch backend forward+backward: {t_ours:.3f} s ({threads} threads); spconv not installed")
         return
     theirs = spconv.SubMConv3d(32, 32, 3, bias=False)
     with torch.no_grad():
@@ -89,12 +97,19 @@ def main() -> None:
 
     t_sp = best(spconv_fwd)
     torch.set_num_threads(threads)
-    print(f"  torch backend forward+backward: {t_ours:.3f} s ({threads} threads)")
-    print(f"  one thread, forward only: torch backend {t_ours_fwd_1:.3f} s, spconv CPU {t_sp:.3f} s")
+    print(f"    one thread, forward only: torch backend {t_ours_fwd_1:.3f} s, spconv CPU {t_sp:.3f} s")
     print(
-        f"  torch fwd+bwd ({threads} threads) / spconv CPU fwd (1 thread): {t_ours / t_sp:.2f}x "
-        "(target <= 2x)"
+        f"    torch fwd+bwd ({threads} threads) {t_ours:.3f} s / spconv CPU fwd (1 thread): "
+        f"{t_ours / t_sp:.2f}x (target <= 1x)"
     )
+
+
+def main() -> None:
+    keep_freed_memory()
+    print("sparse conv benchmark: 50,000 voxels x 32 channels, submanifold k=3")
+    dedup_rows()
+    for layers in (1, 3):  # an ideal surface; a fused scan's thickness (the trainer's 51%, measured)
+        compare(layers)
 
 
 if __name__ == "__main__":

@@ -6,7 +6,15 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from trainer.sparse import BatchNormReLU, SparseConv3d, SparseInverseConv3d, SparseTensor, SubMConv3d, collate
+from trainer.sparse import (
+    BatchNormReLU,
+    SparseConv3d,
+    SparseInverseConv3d,
+    SparseTensor,
+    SubMConv3d,
+    collate,
+    layers,
+)
 
 GRID = 8
 
@@ -33,8 +41,16 @@ def _at(vol: torch.Tensor, coords: torch.Tensor) -> torch.Tensor:
     return vol[coords[:, 0], :, coords[:, 1], coords[:, 2], coords[:, 3]]
 
 
+@pytest.fixture(params=["pairs", "im2col"])
+def subm_path(request, monkeypatch):
+    """Runs a test with each CPU submanifold path: gather-GEMM-scatter over kernel pairs, and im2col over
+    the neighbour table (chosen by the table's occupancy; forced here)."""
+    monkeypatch.setattr(layers, "IM2COL_OCCUPANCY", 2.0 if request.param == "pairs" else 0.0)
+    return request.param
+
+
 @pytest.mark.parametrize("kernel", [3, 5])
-def test_submanifold_matches_dense_forward_and_backward(kernel):
+def test_submanifold_matches_dense_forward_and_backward(kernel, subm_path):
     x, offsets = _random_sites(kernel)
     assert offsets.tolist() == [0, 60, 120]
     conv = SubMConv3d(3, 4, kernel).double()
@@ -101,7 +117,7 @@ def test_strided_and_inverse_match_dense_and_restore_sites():
         torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-10)
 
 
-def test_deterministic_for_any_thread_count():
+def test_deterministic_for_any_thread_count(subm_path):
     x, _ = _random_sites(3, batch=2, per_batch=300, c=16)
     x = x.replace(x.features.float())
     conv = SubMConv3d(16, 32, 3)
@@ -121,6 +137,28 @@ def test_deterministic_for_any_thread_count():
         torch.set_num_threads(before)
     for a, b in zip(*results, strict=True):
         assert torch.equal(a, b)
+
+
+def test_a_thick_fused_surface_takes_im2col_with_the_same_result():
+    """A slab 3 voxels thick (like a fused scan with depth noise) fills most of each neighbourhood: the
+    default dispatch takes im2col, and outputs and gradients agree with the pairs path in float32."""
+    from trainer.sparse.kernel_map import submanifold_table
+
+    xy = torch.stack(torch.meshgrid(torch.arange(30), torch.arange(30), torch.arange(3), indexing="ij"), -1)
+    x, _ = collate([(xy.reshape(-1, 3), torch.randn(2700, 8, generator=torch.Generator().manual_seed(0)))])
+    assert submanifold_table(x.coord_set, 3)[1] >= layers.IM2COL_OCCUPANCY
+    conv = SubMConv3d(8, 16, 3)
+    results = []
+    for threshold in (layers.IM2COL_OCCUPANCY, 2.0):  # the default choice, then pairs forced
+        layers.IM2COL_OCCUPANCY, saved = threshold, layers.IM2COL_OCCUPANCY
+        try:
+            feats = x.features.clone().requires_grad_(True)
+            out = conv(x.replace(feats)).features
+            results.append((out, *torch.autograd.grad(out.square().sum(), (feats, conv.weight))))
+        finally:
+            layers.IM2COL_OCCUPANCY = saved
+    for a, b in zip(*results, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5 * float(b.abs().max()))  # float32 sums
 
 
 def test_kernel_maps_are_copied_to_a_device_once_per_coordinate_set():

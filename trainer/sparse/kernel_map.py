@@ -34,12 +34,34 @@ def pairs_on(sites: CoordinateSet, key: tuple, pairs: Pairs, device: torch.devic
     return sites.maps[cache_key]
 
 
+def _submanifold_rows(sites: CoordinateSet, kernel: int) -> torch.Tensor:
+    """[K, N] int64: the row of site n shifted by offset k, -1 where absent (one vectorised lookup)."""
+    key = ("subm-rows", kernel)
+    if key not in sites.maps:
+        sites.maps[key] = neighbour_rows(sites, offsets(kernel, centred=True))
+    return sites.maps[key]
+
+
+def submanifold_table(sites: CoordinateSet, kernel: int) -> tuple[torch.Tensor, float]:
+    """The neighbour table of a submanifold conv (CPU): [N, K] int64, entry (n, k) the row of site n +
+    offset k, or N where that site is absent (a zero row appended to the features), and the occupancy
+    (present entries / N K)."""
+    key = ("subm-table", kernel)
+    if key not in sites.maps:
+        rows = _submanifold_rows(sites, kernel)
+        n = rows.shape[1]
+        present = rows >= 0
+        table = torch.where(present, rows, n).T.contiguous()
+        sites.maps[key] = (table, float(present.sum()) / max(1, present.numel()))
+    return sites.maps[key]
+
+
 def submanifold_map(sites: CoordinateSet, kernel: int, device: torch.device | None = None) -> Pairs:
     """Pairs of a submanifold conv: output sites = input sites, input p + offset feeds output p
     (on `device`; built on the CPU)."""
     key = ("subm", kernel)
     if key not in sites.maps:
-        rows = neighbour_rows(sites, offsets(kernel, centred=True))  # [K, N], one vectorised lookup
+        rows = _submanifold_rows(sites, kernel)
         n = rows.shape[1]
         flat = torch.nonzero(rows.reshape(-1) >= 0).squeeze(1)  # sorted by offset, then output row
         k_index, out_rows = flat // n, flat % n

@@ -13,7 +13,7 @@ import torch
 from torch import nn
 
 from trainer.sparse import spconv_backend
-from trainer.sparse.kernel_map import Pairs, downsample_map, submanifold_map
+from trainer.sparse.kernel_map import Pairs, downsample_map, submanifold_map, submanifold_table
 from trainer.sparse.tensor import SparseTensor
 
 
@@ -52,6 +52,59 @@ class _GatherGemmScatter(torch.autograd.Function):
             if grad_x is not None:
                 grad_x.index_add_(0, src, (g @ w[:, k, :].to(g.dtype)).to(grad_x.dtype))
         return grad_x, None if grad_w is None else grad_w.reshape(weight.shape), None, None
+
+
+IM2COL_ELEMENTS = 1 << 21  # gathered values per block of output rows (8 MiB of float32)
+IM2COL_OCCUPANCY = 0.35  # CPU submanifold convs whose neighbour table is at least this full use im2col
+
+
+class _Im2colConv(torch.autograd.Function):
+    """Submanifold conv as one GEMM per block of output rows: out[p] = [x[t[p, 0]], ..., x[t[p, K-1]]] @
+    W^T, the absent neighbours reading a zero row appended to x. The backward gathers too, never scatters:
+    offset K-1-k is minus offset k and the sites are the same, so grad_x[q] = sum_k grad[t[q, K-1-k]] W_k.
+
+    Faster than gather-GEMM-scatter on the CPU when most of the table is present (fused scans with depth
+    noise fill about half of a 3^3 and 40% of a 5^3 neighbourhood), slower on thin surfaces."""
+
+    @staticmethod
+    def forward(ctx, features, weight, table):  # type: ignore[override]
+        n, c_in = features.shape
+        k = table.shape[1]
+        w = weight.reshape(weight.shape[0], k * c_in)  # [out, K in], the weight's own layout
+        padded = torch.cat([features, features.new_zeros(1, c_in)])
+        out = features.new_empty(n, weight.shape[0])
+        block = max(1, IM2COL_ELEMENTS // (k * c_in))
+        for lo in range(0, n, block):
+            cols = padded.index_select(0, table[lo : lo + block].reshape(-1)).reshape(-1, k * c_in)
+            torch.mm(cols, w.T, out=out[lo : lo + block])
+        ctx.save_for_backward(features, weight, table)
+        return out
+
+    @staticmethod
+    def backward(ctx, grad):  # type: ignore[override]
+        features, weight, table = ctx.saved_tensors
+        grad = grad.contiguous()
+        n, c_in = features.shape
+        c_out, k = weight.shape[0], table.shape[1]
+        grad_x = grad_w = None
+        if ctx.needs_input_grad[1]:
+            padded = torch.cat([features, features.new_zeros(1, c_in)])
+            grad_w = features.new_zeros(c_out, k * c_in)
+            block = max(1, IM2COL_ELEMENTS // (k * c_in))
+            for lo in range(0, n, block):
+                cols = padded.index_select(0, table[lo : lo + block].reshape(-1)).reshape(-1, k * c_in)
+                grad_w.addmm_(grad[lo : lo + block].T, cols)
+            grad_w = grad_w.reshape(weight.shape)
+        if ctx.needs_input_grad[0]:
+            w_t = weight.reshape(c_out, k, c_in).transpose(0, 1).reshape(k * c_out, c_in)  # [K out, in]
+            padded = torch.cat([grad, grad.new_zeros(1, c_out)])
+            flipped = table.flip(1)
+            grad_x = features.new_empty(n, c_in)
+            block = max(1, IM2COL_ELEMENTS // (k * c_out))
+            for lo in range(0, n, block):
+                cols = padded.index_select(0, flipped[lo : lo + block].reshape(-1)).reshape(-1, k * c_out)
+                torch.mm(cols, w_t, out=grad_x[lo : lo + block])
+        return grad_x, grad_w, None
 
 
 def gather_gemm_scatter(
@@ -120,6 +173,10 @@ class SubMConv3d(_SparseConvBase):
     def forward(self, x: SparseTensor) -> SparseTensor:
         if self._use_spconv(x):
             return x.replace(self._bias(spconv_backend.subm_forward(self, x)))
+        if not x.features.is_cuda and not torch.is_autocast_enabled("cpu"):
+            table, occupancy = submanifold_table(x.coord_set, self.kernel_size)
+            if occupancy >= IM2COL_OCCUPANCY:
+                return x.replace(self._bias(_Im2colConv.apply(x.features, self.weight, table)))
         pairs = submanifold_map(x.coord_set, self.kernel_size, x.features.device)
         return x.replace(self._bias(gather_gemm_scatter(x.features, self.weight, pairs, len(x.coords))))
 
