@@ -26,6 +26,7 @@ from labeler.fusion.fuse import FuseOptions, frame_points, fuse_scan  # noqa: E4
 from labeler.fusion.voxel import VoxelAccumulator  # noqa: E402
 from labeler.scans import ScanReader, open_scan  # noqa: E402
 from labeler.scans.base import FrameRecord  # noqa: E402
+from schemas.cpu import keep_freed_memory  # noqa: E402
 from schemas.frame import Frame  # noqa: E402
 
 SAMPLE = ROOT.parent / "shared" / "data" / "7scenes-sample"
@@ -103,6 +104,7 @@ def peak_memory_child(n: int) -> None:
 
 
 def main() -> None:
+    keep_freed_memory()  # schemas.cpu: freed tensors' pages are reused, not faulted in again
     parser = argparse.ArgumentParser()
     parser.add_argument("--frames", type=int, default=1000, help="frames for the peak-memory run")
     parser.add_argument("--child", type=int, default=0, help=argparse.SUPPRESS)

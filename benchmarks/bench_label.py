@@ -38,6 +38,7 @@ from labeler.stubs import export_onnx  # noqa: E402
 from labeler.stubs.build import build_stubs  # noqa: E402
 from labeler.synth.scan import SynthOptions, write_synthetic_scan  # noqa: E402
 from schemas.bundles import SAM_DECODER_INPUTS, SAM_DECODER_OUTPUTS, SamSpec  # noqa: E402
+from schemas.cpu import keep_freed_memory  # noqa: E402
 from schemas.store import Store  # noqa: E402
 
 
@@ -161,6 +162,7 @@ def run(
 
 
 def main() -> None:
+    keep_freed_memory()  # schemas.cpu: freed tensors' pages are reused, not faulted in again
     parser = argparse.ArgumentParser()
     parser.add_argument("--frames", type=int, default=3)
     parser.add_argument("--points-per-side", type=int, default=32)

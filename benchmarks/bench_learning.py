@@ -95,6 +95,7 @@ from labeler.synth.scan import read_ground_truth  # noqa: E402
 from labeler.synth.style import BASIC, SHIFTED, STYLES, RoomStyle, room_style  # noqa: E402
 from schemas.captions import CaptionConfig  # noqa: E402
 from schemas.categories import ROOM_SURFACES  # noqa: E402
+from schemas.cpu import keep_freed_memory  # noqa: E402
 from schemas.reader import Chunk  # noqa: E402
 from schemas.store import Store  # noqa: E402
 from schemas.text_tower import ClipTextTower  # noqa: E402
@@ -621,6 +622,7 @@ QUICK = {
 
 
 def main() -> None:
+    keep_freed_memory()  # schemas.cpu: freed tensors' pages are reused, not faulted in again
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--train-rooms", type=int, default=24)
     parser.add_argument("--heldout-rooms", type=int, default=4)

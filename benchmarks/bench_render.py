@@ -15,6 +15,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from schemas.cpu import keep_freed_memory
 from trainer.render import render
 
 
@@ -64,6 +65,7 @@ def step(n: int, size: int, c: int, backend: str, views: int = 1, repeats: int =
 
 
 def main() -> None:
+    keep_freed_memory()  # schemas.cpu: freed tensors' pages are reused, not faulted in again
     torch.set_num_threads(max(1, torch.get_num_threads()))
     print(f"render benchmark (forward + backward, CPU, {torch.get_num_threads()} threads)")
     t_torch, _ = step(5000, 64, 16, "torch")

@@ -1,6 +1,7 @@
 """Trainer benchmark on CPU: steps/s of the small config with the share of time in data, encoder,
-decoder, rendering, losses and backward + optimiser; the data pipeline alone in samples/s as a ratio to
-the training step rate; and peak memory of the data pipeline when the store grows 10x.
+decoder, rendering, losses and backward + optimiser; the same steps beside busy processes (one per
+core, started and stopped here) as a ratio to the steps alone; the data pipeline alone in samples/s as a
+ratio to the training step rate; and peak memory of the data pipeline when the store grows 10x.
 
     .venv/bin/python benchmarks/bench_train.py [--steps 8] [--width 128 --height 96]
 
@@ -33,6 +34,7 @@ from labeler.label import label_scan  # noqa: E402
 from labeler.scans import open_scan  # noqa: E402
 from labeler.stubs.build import build_stubs  # noqa: E402
 from labeler.synth.scan import SynthOptions, write_synthetic_scan  # noqa: E402
+from schemas.cpu import FairShare, available_cores, keep_freed_memory  # noqa: E402
 from schemas.store import Store  # noqa: E402
 from trainer.checkpoint import build_model  # noqa: E402
 from trainer.data.dataset import DataConfig, StoreDataset, collate  # noqa: E402
@@ -89,7 +91,8 @@ class Timer:
 
 
 def bench_steps(store: Store, data: DataConfig, steps: int) -> tuple[float, dict[str, float]]:
-    """Training steps/s (after 2 warm-up steps) and seconds per phase per step."""
+    """Training steps/s (after 2 warm-up steps) and seconds per phase per step; the threads follow the
+    machine's load as the training loop's do (schemas.cpu.FairShare)."""
     torch.manual_seed(0)
     dataset = StoreDataset([store], data)
     samples = iter(dataset)
@@ -98,6 +101,7 @@ def bench_steps(store: Store, data: DataConfig, steps: int) -> tuple[float, dict
     task = PretrainTask([store], data)
     optimiser = torch.optim.AdamW(model.parameters(), lr=1e-4)
     generator = torch.Generator().manual_seed(0)
+    share, threads_before = FairShare(), torch.get_num_threads()
     timer = Timer()
     timer.hook("encoder", model.encoder)
     timer.hook("decoder", model.decoder)
@@ -111,6 +115,7 @@ def bench_steps(store: Store, data: DataConfig, steps: int) -> tuple[float, dict
             if s == 2:
                 timer.seconds.clear()
                 start = time.perf_counter()
+            share.follow_torch()
             t0 = time.perf_counter()
             batch = collate([next(samples)[1]])
             timer.seconds["data"] += time.perf_counter() - t0
@@ -123,9 +128,30 @@ def bench_steps(store: Store, data: DataConfig, steps: int) -> tuple[float, dict
         wall = time.perf_counter() - start
     finally:
         objective.render, pretrain_module.sample_loss = real_render, real_loss
+        torch.set_num_threads(threads_before)
     phases = dict(timer.seconds)
     phases["losses (matching, terms)"] = phases.pop("render + losses") - phases["render"]
     return steps / wall, {k: v / steps for k, v in phases.items()}
+
+
+def busy_neighbours(count: int) -> list[subprocess.Popen]:
+    """`count` processes that spin a core each (pure Python), until killed."""
+    return [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(count)]
+
+
+def bench_loaded(store: Store, data: DataConfig, steps: int) -> tuple[float, float, int]:
+    """(steps/s alone, steps/s beside one busy process per available core, that count), measured one
+    after the other in this run."""
+    alone, _ = bench_steps(store, data, steps)
+    count = available_cores()
+    neighbours = busy_neighbours(count)
+    try:
+        loaded, _ = bench_steps(store, data, steps)
+    finally:
+        for proc in neighbours:
+            proc.kill()
+            proc.wait()
+    return alone, loaded, count
 
 
 def bench_data(store: Store, data: DataConfig, samples: int) -> float:
@@ -162,6 +188,7 @@ def peak_memory(store: Store, data: DataConfig, samples: int) -> tuple[float, in
 
 
 def main() -> None:
+    keep_freed_memory()  # schemas.cpu: freed tensors' pages are reused, not faulted in again
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=8)
     parser.add_argument("--width", type=int, default=128)
@@ -182,6 +209,11 @@ def main() -> None:
         print(f"  {rate:.2f} steps/s ({step_time:.2f} s/step)")
         for name, seconds in sorted(phases.items(), key=lambda kv: -kv[1]):
             print(f"  {name:28s} {seconds:7.3f} s/step  {100 * seconds / step_time:5.1f} %")
+        alone, loaded, busy = bench_loaded(store, data, args.steps)
+        print(
+            f"\nbeside {busy} busy processes (one per core): {1 / loaded:.2f} s/step vs {1 / alone:.2f} "
+            f"alone -> {alone / loaded:.2f}x the time (fair share about 2x, target <= 2.5x)"
+        )
         data_rate = bench_data(store, data, 3 * args.steps)
         print(
             f"\ndata pipeline alone: {data_rate:.1f} samples/s = {data_rate / rate:.1f}x the step rate "

@@ -23,6 +23,7 @@ from inference.cleanup import COMPONENT_RADIUS, COMPONENT_RADIUS_HELP
 from inference.query import RunError
 from schemas.bundles import BundleError
 from schemas.categories import CategoryError
+from schemas.cpu import keep_freed_memory
 from schemas.scannet_labels import LabelMapError
 from schemas.store import StoreError
 from trainer.devices import DeviceError
@@ -104,6 +105,7 @@ def main(
 ) -> None:
     """Evaluate a trained model: open-vocabulary instance AP or referential-grounding accuracy; or score
     any method's prediction files (--pred, --gt) by the ScanNet benchmark's rules."""
+    keep_freed_memory()  # schemas.cpu: freed tensors' pages are reused, not faulted in again
     start = time.perf_counter()
     if pred_dir or gt_dir:
         if not (pred_dir and gt_dir) or (task == "refer" and not refer_path):

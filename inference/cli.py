@@ -19,6 +19,7 @@ from inference.answer import answer_lines, answer_queries
 from inference.cleanup import COMPONENT_RADIUS, COMPONENT_RADIUS_HELP
 from inference.query import RunError
 from schemas.bundles import BundleError
+from schemas.cpu import keep_freed_memory
 from schemas.store import StoreError
 
 
@@ -54,6 +55,7 @@ def main(
     queries: tuple[str, ...],
 ) -> None:
     """Answer text queries with 3D masks on a scene's point cloud."""
+    keep_freed_memory()  # schemas.cpu: freed tensors' pages are reused, not faulted in again
     try:
         report = answer_queries(
             ckpt,

@@ -15,6 +15,7 @@ from labeler.driver import SceneFailedError, SceneWriteError
 from labeler.jobs import bundle_settings, label_scenes
 from labeler.scans import LAYOUTS, ScanError
 from schemas.bundles import BundleError
+from schemas.cpu import keep_freed_memory
 from schemas.store import StoreError
 
 
@@ -121,6 +122,7 @@ def main(
          nothing, a lock lost to another writer, given up on Ray); a write failed (disk full,
          permissions); or a scan could not be read under --on-error fail
       2  bad arguments, config, bundles or store: nothing was labeled"""
+    keep_freed_memory()  # schemas.cpu: freed tensors' pages are reused, not faulted in again
     if print_bundle:
         try:
             click.echo(json.dumps(bundle_settings(sam_dir, clip_dir, providers, threads), indent=2))

@@ -33,6 +33,7 @@ from labeler.scans import ScanReport, iter_frames, open_scan
 from labeler.stubs.build import build_stubs
 from labeler.synth.refer import REFER_FILE
 from labeler.synth.scan import SynthOptions, read_ground_truth, scene_name, write_synthetic_scan
+from schemas.cpu import keep_freed_memory
 from schemas.ply import write_ply
 from schemas.store import Store
 from schemas.text_tower import ClipTextTower
@@ -132,6 +133,7 @@ def instance_purity(xyz: np.ndarray, instance: np.ndarray, gt: dict) -> float:
 @click.option("--train-steps", default=360, show_default=True)
 def main(out: str, scenes: int, frames: int, train_steps: int) -> None:
     """Run the demo into OUT and print a summary."""
+    keep_freed_memory()  # schemas.cpu: freed tensors' pages are reused, not faulted in again
     start = time.perf_counter()
     root = Path(out)
     opts = SynthOptions(frames=frames, width=640, height=480, depth_width=640, depth_height=480)

@@ -7,6 +7,10 @@ from pathlib import Path
 
 import pytest
 
+# A fixed thread count: the bit-for-bit training tests must not follow a passing load (schemas.cpu);
+# tests/test_cpu.py lifts it where it tests the following.
+os.environ.setdefault("LIFTGS_THREADS", str(len(os.sched_getaffinity(0))))
+
 SHARED_DATA = Path(
     os.environ.get("LIFTGS_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data")
 )

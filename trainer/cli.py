@@ -16,6 +16,7 @@ from pathlib import Path
 import click
 
 from schemas.bundles import BundleError
+from schemas.cpu import keep_freed_memory
 from schemas.store import Store, StoreError
 from trainer.config import load_train_config
 from trainer.data.labeled import FinetuneConfig
@@ -71,6 +72,7 @@ def main(
 ) -> None:
     """Train LIFT-GS with render supervision on the labeled, fused scenes of the stores (or, with
     --finetune, with their 3D ground truth)."""
+    keep_freed_memory()  # schemas.cpu: freed tensors' pages are reused, not faulted in again
     try:
         config = load_train_config(config_path)
     except ValueError as exc:

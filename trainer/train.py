@@ -19,6 +19,7 @@ import torch
 import torch.distributed as dist
 from tqdm import tqdm
 
+from schemas.cpu import FairShare
 from schemas.store import Store, StoreError
 from schemas.validate import validate_store
 from trainer.checkpoint import (
@@ -279,9 +280,14 @@ def _train(
         total=config.steps, initial=step, desc="train", unit="step", disable=not (progress and ranks.is_main)
     )
     start, seen = time.perf_counter(), 0
+    # CPU threads follow the cores left free by other processes (schemas.cpu); restored at the end
+    share = FairShare(share_of=ranks.world) if ranks.device.type == "cpu" else None
+    threads_before = torch.get_num_threads()
     try:
         stop = config.steps if until is None else min(until, config.steps)
         while step < stop:
+            if share is not None:
+                share.follow_torch()
             items: list = []
             for _ in range(config.batch_size):
                 position, sample = next(samples)
@@ -344,6 +350,7 @@ def _train(
             _check_in_sync(model, ranks)
     finally:
         bar.close()
+        torch.set_num_threads(threads_before)
         if logs is not None:
             logs.close()
     return losses

@@ -10,6 +10,7 @@ import click
 from inference.query import RunError
 from schemas.bundles import BundleError
 from schemas.categories import CategoryError
+from schemas.cpu import keep_freed_memory
 from schemas.store import Store, StoreError
 from schemas.text_tower import ClipTextTower
 from viewer.app import Viewer, ViewerOptions, serve_forever
@@ -57,6 +58,7 @@ from viewer.vocabulary import build_vocabulary, category_words
 def main(store, scene, ckpt, clip, categories, run, host, port, max_points, device) -> None:
     """Show STORE's scenes in a browser: fused clouds, cameras, frames with their segments, and (with
     --ckpt and --clip) the answers to text queries. Never writes to STORE."""
+    keep_freed_memory()  # schemas.cpu: freed tensors' pages are reused, not faulted in again
     if ckpt and not clip:
         raise click.UsageError("--ckpt needs --clip (the CLIP bundle whose text tower embeds the queries)")
     try:

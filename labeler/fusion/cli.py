@@ -12,6 +12,7 @@ from labeler.driver import SceneFailedError, SceneWriteError
 from labeler.fusion.fuse import FuseOptions
 from labeler.jobs import fuse_scenes
 from labeler.scans import LAYOUTS, ScanError
+from schemas.cpu import keep_freed_memory
 from schemas.scannet_labels import DEFAULT_COLUMN, read_label_map
 from schemas.store import StoreError
 
@@ -114,6 +115,7 @@ def main(
          under --on-error fail
       2  bad arguments, label map or store: nothing was fused
     """
+    keep_freed_memory()  # schemas.cpu: freed tensors' pages are reused, not faulted in again
     if depth_range[0] >= depth_range[1]:
         raise click.BadParameter(
             f"{depth_range[0]} {depth_range[1]}: MIN must be below MAX (metres)", param_hint="--depth-range"

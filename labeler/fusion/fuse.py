@@ -22,6 +22,7 @@ from tqdm import tqdm
 from labeler.driver import FrameProgress
 from labeler.fusion.voxel import VOXEL_NEIGHBOURS, VoxelAccumulator, VoxelCloud, voxel_keys
 from labeler.scans import OnError, ScanReader, ScanReport, iter_frames
+from schemas.cpu import FairShare, torch_fair_share
 from schemas.frame import Frame, points_agreeing_with_depth, unproject_depth
 
 LABEL_BASE = 1 << 16  # instance and label ids vote jointly as instance * LABEL_BASE + label
@@ -178,6 +179,7 @@ def view_geometry(frame: Frame, step: int) -> _ViewGeometry:
 
 
 def _fuse(
+    share: FairShare,
     reader: ScanReader,
     records: list,
     opts: FuseOptions,
@@ -189,6 +191,7 @@ def _fuse(
 ) -> tuple[VoxelCloud, int]:
     acc = VoxelAccumulator(opts.voxel)
     for frame in iter_frames(reader, on_error=on_error, report=report, records=records):
+        share.follow_torch()
         xyz, rgb, votes = frame_points(frame, opts)
         acc.add(xyz, rgb, votes)
         if views is not None:
@@ -229,16 +232,19 @@ def fuse_scan(
     report = ScanReport()
     records = reader.records[:: max(1, opts.frame_stride)]
     views: list[_ViewGeometry] = []
-    with tqdm(
-        total=len(records), desc=f"fuse {reader.name}", unit="frame", leave=False, disable=not progress
-    ) as bar:
-        scene_cloud, points_in = _fuse(reader, records, opts, on_error, report, views, bar, frames)
-    chunks = [_chunk(scene_cloud, np.asarray([v.index for v in views], np.int64), 0)]
-    if opts.window > 0 and views:
-        used = {v.index for v in views}
-        usable = [r for r in records if r.index in used]
-        stride = opts.window_stride or max(1, opts.window // 2)
-        for s in window_starts(len(usable), opts.window, stride):
-            cloud, _ = _fuse(reader, usable[s : s + opts.window], opts, "skip", ScanReport())
-            chunks.append(_chunk(cloud, visible_frames(cloud, views, opts), 1))
+    with (
+        torch_fair_share() as share,  # torch's threads leave other processes' cores alone (schemas.cpu)
+        tqdm(
+            total=len(records), desc=f"fuse {reader.name}", unit="frame", leave=False, disable=not progress
+        ) as bar,
+    ):
+        scene_cloud, points_in = _fuse(share, reader, records, opts, on_error, report, views, bar, frames)
+        chunks = [_chunk(scene_cloud, np.asarray([v.index for v in views], np.int64), 0)]
+        if opts.window > 0 and views:
+            used = {v.index for v in views}
+            usable = [r for r in records if r.index in used]
+            stride = opts.window_stride or max(1, opts.window // 2)
+            for s in window_starts(len(usable), opts.window, stride):
+                cloud, _ = _fuse(share, reader, usable[s : s + opts.window], opts, "skip", ScanReport())
+                chunks.append(_chunk(cloud, visible_frames(cloud, views, opts), 1))
     return FusedScene(chunks, report, opts, [v.index for v in views], points_in, time.perf_counter() - start)
