@@ -7,6 +7,7 @@ reference can hold, then the torch backend alone at the trainer's size, and how 
 from __future__ import annotations
 
 import contextlib
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -64,8 +65,23 @@ def step(n: int, size: int, c: int, backend: str, views: int = 1, repeats: int =
     return best, peak_rss_mb()
 
 
+def step_alone(n: int, size: int, c: int) -> tuple[float, float]:
+    """step() of the torch backend in a process of its own: its peak RSS is that size's alone (freed memory
+    stays with a process that keeps it, schemas.cpu.keep_freed_memory)."""
+    out = subprocess.run(
+        [sys.executable, __file__, "--step", str(n), str(size), str(c)],
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout.split()
+    return float(out[-2]), float(out[-1])
+
+
 def main() -> None:
     keep_freed_memory()  # schemas.cpu: freed tensors' pages are reused, not faulted in again
+    if sys.argv[1:2] == ["--step"]:
+        print(*step(*(int(v) for v in sys.argv[2:5]), "torch", repeats=3))
+        return
     torch.set_num_threads(max(1, torch.get_num_threads()))
     print(f"render benchmark (forward + backward, CPU, {torch.get_num_threads()} threads)")
     t_torch, _ = step(5000, 64, 16, "torch")
@@ -74,18 +90,21 @@ def main() -> None:
         f"  5k Gaussians, 64x64, 16 channels: torch {t_torch:.3f} s, dense reference {t_dense:.3f} s "
         f"-> {t_dense / t_torch:.1f}x faster (target >= 10x)"
     )
-    t_big, mem = step(50_000, 128, 64, "torch")
+    t_big, mem = step_alone(50_000, 128, 64)
     print(
         f"  trainer size, 50k Gaussians, 128x128, 64 channels: {t_big:.3f} s per step, peak RSS {mem:.0f} MB"
     )
-    base = t_big
+    base, base_mem = t_big, mem
     for label, args in (
         ("2x pixels (181x181)", (50_000, 181, 64)),
         ("2x Gaussians (100k)", (100_000, 128, 64)),
         ("2x channels (128)", (50_000, 128, 128)),
     ):
-        t, mem = step(*args, "torch")
-        print(f"  {label}: {t:.3f} s ({t / base:.2f}x the trainer size), peak RSS {mem:.0f} MB")
+        t, mem = step_alone(*args)
+        print(
+            f"  {label}: {t:.3f} s ({t / base:.2f}x the trainer size), peak RSS {mem:.0f} MB "
+            f"({mem / base_mem:.2f}x; target <= 2.2x for both)"
+        )
 
 
 if __name__ == "__main__":
