@@ -51,13 +51,15 @@ def model_skills(
 ) -> SkillResults:
     """The model on one room's query sets (cloud.gt_instance holds the instance ids)."""
     out = SkillResults()
+    encoded = encode_cloud(model, cloud.xyz, cloud.rgb)  # once for every query set
     for skill, queries in sets.items():
         if skill != ABSENT and queries:
             texts, ids = zip(*queries, strict=True)
-            out.present[skill] = zero_shot_queries(model, clip, cloud, list(texts), list(ids), radius)
+            out.present[skill] = zero_shot_queries(
+                model, clip, cloud, list(texts), list(ids), radius, encoded
+            )
     every = [q for queries in sets.values() for q in queries]
     if every:
-        encoded = encode_cloud(model, cloud.xyz, cloud.rgb)
         text = embed_queries(clip, [t for t, _ in every])
         answers = answer_encoded(model, encoded, text, cloud.xyz, radius)[1]
         out.absent = [i == 0 for _, i in every]

@@ -17,7 +17,14 @@ import numpy as np
 
 from evaluation.grounding import box_iou, points_box
 from inference.cleanup import COMPONENT_RADIUS, largest_component
-from inference.query import clean_answers, decode_queries, embed_queries, encode_cloud, select_masks
+from inference.query import (
+    EncodedCloud,
+    clean_answers,
+    decode_queries,
+    embed_queries,
+    encode_cloud,
+    select_masks,
+)
 from schemas.reader import Chunk
 from schemas.text_tower import ClipTextTower
 from trainer.model.lift_gs import LiftGS
@@ -69,9 +76,11 @@ def zero_shot_queries(
     queries: list[str],
     instance_ids: list[int],
     component_radius: float = COMPONENT_RADIUS,
+    encoded: EncodedCloud | None = None,
 ) -> list[ZeroShotResult]:
-    """Each query against its object (instance id in cloud.gt_instance), the cloud encoded once."""
-    encoded = encode_cloud(model, cloud.xyz, cloud.rgb)
+    """Each query against its object (instance id in cloud.gt_instance), the cloud encoded once (or
+    `encoded`: encode_cloud of this cloud, shared by several query sets)."""
+    encoded = encode_cloud(model, cloud.xyz, cloud.rgb) if encoded is None else encoded
     text = embed_queries(clip, queries)
     prediction = decode_queries(model, encoded, text).predictions[-1]
     answers = clean_answers(select_masks(prediction, text.spans), cloud.xyz, component_radius)
