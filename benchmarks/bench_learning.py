@@ -586,6 +586,9 @@ def print_tables(zero_rows: list[dict], tune_rows: list[dict], ratios: list[floa
     keys = ("mask_iou", "oracle_iou", "text_sensitivity", "Acc@0.25", "Acc@0.5")
     for label, split, rows in groups:
         print(f"| {label} | {split} | " + " | ".join(mean_std(rows, k) for k in keys) + " |")
+    if not tune_rows:  # --quick, --baselines-only: no fine-tuning ran
+        print("\n(b) fine-tuning: not run")
+        return
     print("\n(b) fine-tuning, held-out rooms, mean ± sample std (ddof=1) over seeds:")
     print(
         "| data | init | seeds | mAP | AP50 | Acc@0.25 | Acc@0.5 | p(own name): absent / present names "
