@@ -104,9 +104,9 @@ class FairShare:
     minus the other threads seen in each of the last `window` samples (a sustained load, not a passing
     process), at least 1. With a fixed LIFTGS_THREADS it always answers that.
 
-    Why: an OpenMP pool with as many spinning threads as cores, beside two busy processes on 2 cores, ran
-    a training step 19.5x slower than alone (benchmarks/bench_train.py --loaded); one thread per free core
-    keeps the fair ~2x."""
+    Why: an OpenMP pool with as many spinning threads as cores, beside two busy processes on 2 cores,
+    ran a training step 19.5x slower than alone; one thread per free core keeps about the fair 2x
+    (benchmarks/bench_train.py's loaded row)."""
 
     def __init__(self, window: int = 3, share_of: int = 1):
         """share_of: processes splitting this machine's cores evenly (ranks of one CPU job)."""
