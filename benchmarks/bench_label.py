@@ -169,6 +169,12 @@ def main() -> None:
     parser.add_argument(
         "--layouts", action=argparse.BooleanOptionalAction, default=True, help="Rows per SAM layout (#18)."
     )
+    parser.add_argument(
+        "--layout-frames",
+        type=int,
+        default=1,
+        help="Frames per layout row (15-18x the batched row's time each: 3 took 8 of make bench's 20 min).",
+    )
     args = parser.parse_args()
     work = Path(tempfile.mkdtemp(prefix="liftgs-bench-"))
     scan = write_synthetic_scan(work / "synth0000_00", 0, SynthOptions(frames=args.frames))
@@ -196,9 +202,13 @@ def main() -> None:
         "(target >= 5x)"
     )
     if args.layouts:
-        print("  per layout (random-weight transformers models of CPU-realistic width, batched decoders):")
+        print(
+            "  per layout (random-weight transformers models of CPU-realistic width, batched decoders; "
+            "IoU and stability thresholds 0, as random weights score low, so every mask is post-processed):"
+        )
         for layout, folder in layout_bundles(work / "layouts").items():
-            r = run(scan, folder, clip_dir, args.frames, args.points_per_side)
+            frames = min(args.layout_frames, args.frames)
+            r = run(scan, folder, clip_dir, frames, args.points_per_side, open_filters=True)
             print(
                 f"    {layout:<8} {1 / r['per_frame']:.3f} frames/s ({r['per_frame']:.2f} s/frame, "
                 f"{r['per_frame'] / batched['per_frame']:.2f}x the batched row's time), "
