@@ -608,8 +608,8 @@ def print_tables(zero_rows: list[dict], tune_rows: list[dict], ratios: list[floa
 
 
 # --quick: the benchmark's first 200 steps on fewer rooms, zero-shot only, for a reviewer to see the pipeline,
-# the baselines and the start of learning in about half an hour on 2 cores (not the targets: at 3 s a step
-# on a 2-core AMD EPYC, 300 steps reached held-out mask IoU 0.13; benchmarks/RESULTS.md, 2026-12-21 evening)
+# the baselines and the start of learning (1,262 s alone on a 2-core AMD EPYC; not the targets: held-out
+# mask IoU 0.14; benchmarks/RESULTS.md, 2026-12-21 night)
 QUICK = {
     "train_rooms": 6,
     "val_rooms": 2,

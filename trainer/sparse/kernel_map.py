@@ -34,21 +34,13 @@ def pairs_on(sites: CoordinateSet, key: tuple, pairs: Pairs, device: torch.devic
     return sites.maps[cache_key]
 
 
-def _submanifold_rows(sites: CoordinateSet, kernel: int) -> torch.Tensor:
-    """[K, N] int64: the row of site n shifted by offset k, -1 where absent (one vectorised lookup)."""
-    key = ("subm-rows", kernel)
-    if key not in sites.maps:
-        sites.maps[key] = neighbour_rows(sites, offsets(kernel, centred=True))
-    return sites.maps[key]
-
-
 def submanifold_table(sites: CoordinateSet, kernel: int) -> tuple[torch.Tensor, float]:
     """The neighbour table of a submanifold conv (CPU): [N, K] int64, entry (n, k) the row of site n +
     offset k, or N where that site is absent (a zero row appended to the features), and the occupancy
-    (present entries / N K)."""
+    (present entries / N K). Built once per coordinate set and kernel."""
     key = ("subm-table", kernel)
     if key not in sites.maps:
-        rows = _submanifold_rows(sites, kernel)
+        rows = neighbour_rows(sites, offsets(kernel, centred=True))  # [K, N], one vectorised lookup
         n = rows.shape[1]
         present = rows >= 0
         table = torch.where(present, rows, n).T.contiguous()
@@ -56,17 +48,27 @@ def submanifold_table(sites: CoordinateSet, kernel: int) -> tuple[torch.Tensor, 
     return sites.maps[key]
 
 
+def reversed_table(sites: CoordinateSet, kernel: int) -> torch.Tensor:
+    """submanifold_table's table with its offsets reversed, [N, K] (offset K-1-k is minus offset k: the
+    im2col backward's gather), built once per coordinate set and kernel."""
+    key = ("subm-table-reversed", kernel)
+    if key not in sites.maps:
+        sites.maps[key] = submanifold_table(sites, kernel)[0].flip(1)
+    return sites.maps[key]
+
+
 def submanifold_map(sites: CoordinateSet, kernel: int, device: torch.device | None = None) -> Pairs:
     """Pairs of a submanifold conv: output sites = input sites, input p + offset feeds output p
-    (on `device`; built on the CPU)."""
+    (on `device`; built on the CPU from the neighbour table)."""
     key = ("subm", kernel)
     if key not in sites.maps:
-        rows = _submanifold_rows(sites, kernel)
-        n = rows.shape[1]
-        flat = torch.nonzero(rows.reshape(-1) >= 0).squeeze(1)  # sorted by offset, then output row
+        table = submanifold_table(sites, kernel)[0]
+        n = table.shape[0]
+        by_offset = table.T.reshape(-1)  # [K N], offset-major
+        flat = torch.nonzero(by_offset < n).squeeze(1)  # sorted by offset, then output row
         k_index, out_rows = flat // n, flat % n
-        counts = torch.bincount(k_index, minlength=len(rows)).tolist()
-        in_rows = rows.reshape(-1).index_select(0, flat)
+        counts = torch.bincount(k_index, minlength=table.shape[1]).tolist()
+        in_rows = by_offset.index_select(0, flat)
         sites.maps[key] = list(zip(in_rows.split(counts), out_rows.split(counts), strict=True))
     return pairs_on(sites, key, sites.maps[key], device)
 

@@ -13,7 +13,13 @@ import torch
 from torch import nn
 
 from trainer.sparse import spconv_backend
-from trainer.sparse.kernel_map import Pairs, downsample_map, submanifold_map, submanifold_table
+from trainer.sparse.kernel_map import (
+    Pairs,
+    downsample_map,
+    reversed_table,
+    submanifold_map,
+    submanifold_table,
+)
 from trainer.sparse.tensor import SparseTensor
 
 
@@ -67,7 +73,7 @@ class _Im2colConv(torch.autograd.Function):
     noise fill about half of a 3^3 and 40% of a 5^3 neighbourhood), slower on thin surfaces."""
 
     @staticmethod
-    def forward(ctx, features, weight, table):  # type: ignore[override]
+    def forward(ctx, features, weight, table, flipped):  # type: ignore[override]
         n, c_in = features.shape
         k = table.shape[1]
         w = weight.reshape(weight.shape[0], k * c_in)  # [out, K in], the weight's own layout
@@ -77,12 +83,12 @@ class _Im2colConv(torch.autograd.Function):
         for lo in range(0, n, block):
             cols = padded.index_select(0, table[lo : lo + block].reshape(-1)).reshape(-1, k * c_in)
             torch.mm(cols, w.T, out=out[lo : lo + block])
-        ctx.save_for_backward(features, weight, table)
+        ctx.save_for_backward(features, weight, table, flipped)
         return out
 
     @staticmethod
     def backward(ctx, grad):  # type: ignore[override]
-        features, weight, table = ctx.saved_tensors
+        features, weight, table, flipped = ctx.saved_tensors
         grad = grad.contiguous()
         n, c_in = features.shape
         c_out, k = weight.shape[0], table.shape[1]
@@ -98,13 +104,12 @@ class _Im2colConv(torch.autograd.Function):
         if ctx.needs_input_grad[0]:
             w_t = weight.reshape(c_out, k, c_in).transpose(0, 1).reshape(k * c_out, c_in)  # [K out, in]
             padded = torch.cat([grad, grad.new_zeros(1, c_out)])
-            flipped = table.flip(1)
             grad_x = features.new_empty(n, c_in)
             block = max(1, IM2COL_ELEMENTS // (k * c_out))
             for lo in range(0, n, block):
                 cols = padded.index_select(0, flipped[lo : lo + block].reshape(-1)).reshape(-1, k * c_out)
                 torch.mm(cols, w_t, out=grad_x[lo : lo + block])
-        return grad_x, grad_w, None
+        return grad_x, grad_w, None, None
 
 
 def gather_gemm_scatter(
@@ -176,7 +181,8 @@ class SubMConv3d(_SparseConvBase):
         if not x.features.is_cuda and not torch.is_autocast_enabled("cpu"):
             table, occupancy = submanifold_table(x.coord_set, self.kernel_size)
             if occupancy >= IM2COL_OCCUPANCY:
-                return x.replace(self._bias(_Im2colConv.apply(x.features, self.weight, table)))
+                flipped = reversed_table(x.coord_set, self.kernel_size)
+                return x.replace(self._bias(_Im2colConv.apply(x.features, self.weight, table, flipped)))
         pairs = submanifold_map(x.coord_set, self.kernel_size, x.features.device)
         return x.replace(self._bias(gather_gemm_scatter(x.features, self.weight, pairs, len(x.coords))))
 
