@@ -26,15 +26,15 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))
 
-from labeler.amg import AmgConfig, MaskGenerator  # noqa: E402
-from labeler.bundles import ClipImageTower, SamBundle  # noqa: E402
-from labeler.captioner import ENCODE_CHUNK, Captioner, ServerOptions  # noqa: E402
-from labeler.scans import open_scan  # noqa: E402
-from labeler.segments import frame_segments  # noqa: E402
-from labeler.stubs.build import build_stubs  # noqa: E402
-from labeler.stubs.vlm_server import StubVlmServer  # noqa: E402
-from labeler.synth.scan import SynthOptions, write_synthetic_scan  # noqa: E402
-from schemas.captions import CaptionConfig  # noqa: E402
+from liftgs.labeler.amg import AmgConfig, MaskGenerator  # noqa: E402
+from liftgs.labeler.bundles import ClipImageTower, SamBundle  # noqa: E402
+from liftgs.labeler.captioner import ENCODE_CHUNK, Captioner, ServerOptions  # noqa: E402
+from liftgs.labeler.scans import open_scan  # noqa: E402
+from liftgs.labeler.segments import frame_segments  # noqa: E402
+from liftgs.labeler.stubs.build import build_stubs  # noqa: E402
+from liftgs.labeler.stubs.vlm_server import StubVlmServer  # noqa: E402
+from liftgs.labeler.synth.scan import SynthOptions, write_synthetic_scan  # noqa: E402
+from liftgs.schemas.captions import CaptionConfig  # noqa: E402
 
 
 def frames_with_segments(work: Path, bundles: dict[str, Path], frames: int) -> list[tuple]:

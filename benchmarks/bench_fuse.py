@@ -22,12 +22,12 @@ import open3d as o3d
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from labeler.fusion.fuse import FuseOptions, frame_points, fuse_scan  # noqa: E402
-from labeler.fusion.voxel import VoxelAccumulator  # noqa: E402
-from labeler.scans import ScanReader, open_scan  # noqa: E402
-from labeler.scans.base import FrameRecord  # noqa: E402
-from schemas.cpu import keep_freed_memory  # noqa: E402
-from schemas.frame import Frame  # noqa: E402
+from liftgs.labeler.fusion.fuse import FuseOptions, frame_points, fuse_scan  # noqa: E402
+from liftgs.labeler.fusion.voxel import VoxelAccumulator  # noqa: E402
+from liftgs.labeler.scans import ScanReader, open_scan  # noqa: E402
+from liftgs.labeler.scans.base import FrameRecord  # noqa: E402
+from liftgs.schemas.cpu import keep_freed_memory  # noqa: E402
+from liftgs.schemas.frame import Frame  # noqa: E402
 
 SAMPLE = ROOT.parent / "shared" / "data" / "7scenes-sample"
 
@@ -35,7 +35,7 @@ SAMPLE = ROOT.parent / "shared" / "data" / "7scenes-sample"
 def source_scan() -> ScanReader:
     if SAMPLE.exists():
         return open_scan(SAMPLE)
-    from labeler.synth.scan import SynthOptions, write_synthetic_scan
+    from liftgs.labeler.synth.scan import SynthOptions, write_synthetic_scan
 
     folder = Path(tempfile.mkdtemp()) / "synth0000_00"
     opts = SynthOptions(frames=40, width=640, height=480, depth_width=640, depth_height=480)

@@ -28,17 +28,17 @@ sys.path.insert(0, str(ROOT))
 from bench_render import cameras, scene  # noqa: E402
 from bench_sparse import sites  # noqa: E402
 
-import trainer.objective as objective  # noqa: E402
-from schemas.store import Store  # noqa: E402
-from trainer.checkpoint import build_model  # noqa: E402
-from trainer.data.dataset import DataConfig, StoreDataset, collate  # noqa: E402
-from trainer.devices import synchronize  # noqa: E402
-from trainer.objective import LossWeights  # noqa: E402
-from trainer.pretrain import PretrainTask  # noqa: E402
-from trainer.render import render  # noqa: E402
-from trainer.render.api import gsplat_available  # noqa: E402
-from trainer.sparse import SparseConv3d, SparseInverseConv3d, SubMConv3d, spconv_backend  # noqa: E402
-from trainer.task import batch_loss  # noqa: E402
+import liftgs.trainer.objective as objective  # noqa: E402
+from liftgs.schemas.store import Store  # noqa: E402
+from liftgs.trainer.checkpoint import build_model  # noqa: E402
+from liftgs.trainer.data.dataset import DataConfig, StoreDataset, collate  # noqa: E402
+from liftgs.trainer.devices import synchronize  # noqa: E402
+from liftgs.trainer.objective import LossWeights  # noqa: E402
+from liftgs.trainer.pretrain import PretrainTask  # noqa: E402
+from liftgs.trainer.render import render  # noqa: E402
+from liftgs.trainer.render.api import gsplat_available  # noqa: E402
+from liftgs.trainer.sparse import SparseConv3d, SparseInverseConv3d, SubMConv3d, spconv_backend  # noqa: E402
+from liftgs.trainer.task import batch_loss  # noqa: E402
 
 
 def timed(device: torch.device, f: Callable[[], None], repeats: int = 5) -> float:

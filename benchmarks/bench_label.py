@@ -29,17 +29,17 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))
 
-from labeler.amg import AmgConfig  # noqa: E402
-from labeler.bundles import ClipImageTower, SamBundle  # noqa: E402
-from labeler.config import LabelConfig  # noqa: E402
-from labeler.label import label_scan  # noqa: E402
-from labeler.scans import open_scan  # noqa: E402
-from labeler.stubs import export_onnx  # noqa: E402
-from labeler.stubs.build import build_stubs  # noqa: E402
-from labeler.synth.scan import SynthOptions, write_synthetic_scan  # noqa: E402
-from schemas.bundles import SAM_DECODER_INPUTS, SAM_DECODER_OUTPUTS, SamSpec  # noqa: E402
-from schemas.cpu import keep_freed_memory  # noqa: E402
-from schemas.store import Store  # noqa: E402
+from liftgs.labeler.amg import AmgConfig  # noqa: E402
+from liftgs.labeler.bundles import ClipImageTower, SamBundle  # noqa: E402
+from liftgs.labeler.config import LabelConfig  # noqa: E402
+from liftgs.labeler.label import label_scan  # noqa: E402
+from liftgs.labeler.scans import open_scan  # noqa: E402
+from liftgs.labeler.stubs import export_onnx  # noqa: E402
+from liftgs.labeler.stubs.build import build_stubs  # noqa: E402
+from liftgs.labeler.synth.scan import SynthOptions, write_synthetic_scan  # noqa: E402
+from liftgs.schemas.bundles import SAM_DECODER_INPUTS, SAM_DECODER_OUTPUTS, SamSpec  # noqa: E402
+from liftgs.schemas.cpu import keep_freed_memory  # noqa: E402
+from liftgs.schemas.store import Store  # noqa: E402
 
 
 class Encoder(nn.Module):
@@ -225,7 +225,7 @@ def layout_bundles(work: Path) -> dict[str, Path]:
 
     from hf_models import export_sam2_like_samexporter, tiny_sam, tiny_sam2
 
-    from labeler.export.hf_sam import export_hf_sam
+    from liftgs.labeler.export.hf_sam import export_hf_sam
 
     warnings.simplefilter("ignore")
     sam = tiny_sam(work / "sam-checkpoint", width=256, layers=4)

@@ -74,40 +74,47 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from evaluation.grounding import grounding_accuracy  # noqa: E402
-from evaluation.instance_ap import average_precision, summarize  # noqa: E402
-from evaluation.lifting import lift_features, lifted_answers, lifting_method, no_match_threshold  # noqa: E402
-from evaluation.run import Expression, ground_expressions, instance_predictions  # noqa: E402
-from evaluation.skills import Method, QuerySets, SkillResults, method_skills, model_skills, summarize_skills  # noqa: E402
-from evaluation.zero_shot import mask_iou  # noqa: E402
-from inference.cleanup import largest_component  # noqa: E402
-from inference.query import embed_queries, load_model, run_model  # noqa: E402
-from labeler.bundles import ClipImageTower, SamBundle  # noqa: E402
-from labeler.captioner import Captioner, SegmentCaptions  # noqa: E402
-from labeler.fusion.fuse import FuseOptions  # noqa: E402
-from labeler.stubs.build import build_stubs  # noqa: E402
-from labeler.synth.labeled import labeled_rooms  # noqa: E402
-from labeler.synth.palette import COLOR_NAMES, color_table  # noqa: E402
-from labeler.synth.queries import PRESENT_SKILLS, SKILLS, skill_queries  # noqa: E402
-from labeler.synth.refer import REFER_FILE  # noqa: E402
-from labeler.synth.room import CATEGORIES, LABEL_IDS  # noqa: E402
-from labeler.synth.scan import read_ground_truth  # noqa: E402
-from labeler.synth.style import BASIC, SHIFTED, STYLES, RoomStyle, room_style  # noqa: E402
-from schemas.captions import CaptionConfig  # noqa: E402
-from schemas.categories import ROOM_SURFACES  # noqa: E402
-from schemas.cpu import keep_freed_memory  # noqa: E402
-from schemas.reader import Chunk  # noqa: E402
-from schemas.store import Store  # noqa: E402
-from schemas.text_tower import ClipTextTower  # noqa: E402
-from trainer.checkpoint import build_model  # noqa: E402
-from trainer.config import TrainConfig  # noqa: E402
-from trainer.data.dataset import DataConfig  # noqa: E402
-from trainer.data.labeled import FinetuneConfig  # noqa: E402
-from trainer.data.views import QUERY_SOURCES  # noqa: E402
-from trainer.model.decoder import Prediction  # noqa: E402
-from trainer.model.lift_gs import LiftGS  # noqa: E402
-from trainer.objective import LossWeights  # noqa: E402
-from trainer.train import train  # noqa: E402
+from liftgs.evaluation.grounding import grounding_accuracy  # noqa: E402
+from liftgs.evaluation.instance_ap import average_precision, summarize  # noqa: E402
+from liftgs.evaluation.lifting import lift_features, lifted_answers, lifting_method, no_match_threshold  # noqa: E402
+from liftgs.evaluation.run import Expression, ground_expressions, instance_predictions  # noqa: E402
+from liftgs.evaluation.skills import (  # noqa: E402
+    Method,
+    QuerySets,
+    SkillResults,
+    method_skills,
+    model_skills,
+    summarize_skills,
+)
+from liftgs.evaluation.zero_shot import mask_iou  # noqa: E402
+from liftgs.inference.cleanup import largest_component  # noqa: E402
+from liftgs.inference.query import embed_queries, load_model, run_model  # noqa: E402
+from liftgs.labeler.bundles import ClipImageTower, SamBundle  # noqa: E402
+from liftgs.labeler.captioner import Captioner, SegmentCaptions  # noqa: E402
+from liftgs.labeler.fusion.fuse import FuseOptions  # noqa: E402
+from liftgs.labeler.stubs.build import build_stubs  # noqa: E402
+from liftgs.labeler.synth.labeled import labeled_rooms  # noqa: E402
+from liftgs.labeler.synth.palette import COLOR_NAMES, color_table  # noqa: E402
+from liftgs.labeler.synth.queries import PRESENT_SKILLS, SKILLS, skill_queries  # noqa: E402
+from liftgs.labeler.synth.refer import REFER_FILE  # noqa: E402
+from liftgs.labeler.synth.room import CATEGORIES, LABEL_IDS  # noqa: E402
+from liftgs.labeler.synth.scan import read_ground_truth  # noqa: E402
+from liftgs.labeler.synth.style import BASIC, SHIFTED, STYLES, RoomStyle, room_style  # noqa: E402
+from liftgs.schemas.captions import CaptionConfig  # noqa: E402
+from liftgs.schemas.categories import ROOM_SURFACES  # noqa: E402
+from liftgs.schemas.cpu import keep_freed_memory  # noqa: E402
+from liftgs.schemas.reader import Chunk  # noqa: E402
+from liftgs.schemas.store import Store  # noqa: E402
+from liftgs.schemas.text_tower import ClipTextTower  # noqa: E402
+from liftgs.trainer.checkpoint import build_model  # noqa: E402
+from liftgs.trainer.config import TrainConfig  # noqa: E402
+from liftgs.trainer.data.dataset import DataConfig  # noqa: E402
+from liftgs.trainer.data.labeled import FinetuneConfig  # noqa: E402
+from liftgs.trainer.data.views import QUERY_SOURCES  # noqa: E402
+from liftgs.trainer.model.decoder import Prediction  # noqa: E402
+from liftgs.trainer.model.lift_gs import LiftGS  # noqa: E402
+from liftgs.trainer.objective import LossWeights  # noqa: E402
+from liftgs.trainer.train import train  # noqa: E402
 
 RATIOS = (0.1, 0.2, 0.5, 1.0)
 # Room generator seeds of each split: a split of k rooms takes the first k of its range, and the ranges
@@ -208,8 +215,8 @@ def room_sets(scan: Path, style: RoomStyle, cloud: Chunk) -> QuerySets:
 
 
 def flatten_skills(summary: dict) -> dict:
-    """evaluation.skills' summary as one flat row: the present queries' keys as they are (mask_iou, ...),
-    each skill's as "<skill>.<key>"."""
+    """liftgs.evaluation.skills' summary as one flat row: the present queries' keys as they are
+    (mask_iou, ...), each skill's as "<skill>.<key>"."""
     row = dict(summary["present"])
     for skill in SKILLS:
         row.update({f"{skill}.{k}": v for k, v in summary.get(skill, {}).items()})

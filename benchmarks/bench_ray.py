@@ -21,10 +21,10 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from bench_label import export_realistic_sam  # noqa: E402
 
-from labeler.jobs import LabelSummary, label_scenes  # noqa: E402
-from labeler.ray_runner import RayOptions, require_ray  # noqa: E402
-from labeler.stubs.build import build_stubs  # noqa: E402
-from labeler.synth.scan import SynthOptions, write_synthetic_scan  # noqa: E402
+from liftgs.labeler.jobs import LabelSummary, label_scenes  # noqa: E402
+from liftgs.labeler.ray_runner import RayOptions, require_ray  # noqa: E402
+from liftgs.labeler.stubs.build import build_stubs  # noqa: E402
+from liftgs.labeler.synth.scan import SynthOptions, write_synthetic_scan  # noqa: E402
 
 
 def measure(summary: LabelSummary) -> dict[str, float]:

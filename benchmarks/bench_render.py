@@ -16,8 +16,8 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from schemas.cpu import keep_freed_memory
-from trainer.render import render
+from liftgs.schemas.cpu import keep_freed_memory
+from liftgs.trainer.render import render
 
 
 def scene(n: int, c: int, seed: int = 0):

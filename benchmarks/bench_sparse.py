@@ -16,11 +16,11 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from schemas.cpu import keep_freed_memory
-from trainer.sparse import SubMConv3d, collate
-from trainer.sparse.kernel_map import submanifold_table
-from trainer.sparse.layers import IM2COL_OCCUPANCY
-from trainer.sparse.tensor import unique_coords
+from liftgs.schemas.cpu import keep_freed_memory
+from liftgs.trainer.sparse import SubMConv3d, collate
+from liftgs.trainer.sparse.kernel_map import submanifold_table
+from liftgs.trainer.sparse.layers import IM2COL_OCCUPANCY
+from liftgs.trainer.sparse.tensor import unique_coords
 
 
 def sites(n: int, c: int, seed: int = 0, layers: int = 1):

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from schemas.store import Store
+from liftgs.schemas.store import Store
 
 
 def commit_tiny_scene(store: Store, scene: str) -> float:

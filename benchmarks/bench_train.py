@@ -25,22 +25,22 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-import trainer.objective as objective  # noqa: E402
-from labeler.bundles import ClipImageTower, SamBundle  # noqa: E402
-from labeler.config import load_label_config  # noqa: E402
-from labeler.fusion.fuse import FuseOptions, fuse_scan  # noqa: E402
-from labeler.fusion.write import write_points_part  # noqa: E402
-from labeler.label import label_scan  # noqa: E402
-from labeler.scans import open_scan  # noqa: E402
-from labeler.stubs.build import build_stubs  # noqa: E402
-from labeler.synth.scan import SynthOptions, write_synthetic_scan  # noqa: E402
-from schemas.cpu import FairShare, available_cores, keep_freed_memory  # noqa: E402
-from schemas.store import Store  # noqa: E402
-from trainer.checkpoint import build_model  # noqa: E402
-from trainer.data.dataset import DataConfig, StoreDataset, collate  # noqa: E402
-from trainer.objective import LossWeights  # noqa: E402
-from trainer.pretrain import PretrainTask  # noqa: E402
-from trainer.task import batch_loss  # noqa: E402
+import liftgs.trainer.objective as objective  # noqa: E402
+from liftgs.labeler.bundles import ClipImageTower, SamBundle  # noqa: E402
+from liftgs.labeler.config import load_label_config  # noqa: E402
+from liftgs.labeler.fusion.fuse import FuseOptions, fuse_scan  # noqa: E402
+from liftgs.labeler.fusion.write import write_points_part  # noqa: E402
+from liftgs.labeler.label import label_scan  # noqa: E402
+from liftgs.labeler.scans import open_scan  # noqa: E402
+from liftgs.labeler.stubs.build import build_stubs  # noqa: E402
+from liftgs.labeler.synth.scan import SynthOptions, write_synthetic_scan  # noqa: E402
+from liftgs.schemas.cpu import FairShare, available_cores, keep_freed_memory  # noqa: E402
+from liftgs.schemas.store import Store  # noqa: E402
+from liftgs.trainer.checkpoint import build_model  # noqa: E402
+from liftgs.trainer.data.dataset import DataConfig, StoreDataset, collate  # noqa: E402
+from liftgs.trainer.objective import LossWeights  # noqa: E402
+from liftgs.trainer.pretrain import PretrainTask  # noqa: E402
+from liftgs.trainer.task import batch_loss  # noqa: E402
 
 
 def build_store(work: Path) -> Store:
@@ -107,7 +107,7 @@ def bench_steps(store: Store, data: DataConfig, steps: int) -> tuple[float, dict
     timer.hook("decoder", model.decoder)
     real_render, real_loss = objective.render, objective.sample_loss
     objective.render = timer.wrap("render", real_render)
-    import trainer.pretrain as pretrain_module
+    import liftgs.trainer.pretrain as pretrain_module
 
     pretrain_module.sample_loss = timer.wrap("render + losses", real_loss)
     try:
@@ -169,8 +169,8 @@ PEAK_SCRIPT = """
 import sys
 from itertools import islice
 sys.path.insert(0, {root!r})
-from schemas.store import Store
-from trainer.data.dataset import DataConfig, StoreDataset
+from liftgs.schemas.store import Store
+from liftgs.trainer.data.dataset import DataConfig, StoreDataset
 dataset = StoreDataset([Store.open({store!r})], DataConfig(width={w}, height={h}))
 for _ in islice(iter(dataset), {n}):
     pass

@@ -15,18 +15,18 @@ from pathlib import Path
 
 import click
 
-from evaluation.evaluate import evaluate, score_files, score_refer
-from evaluation.run import EvalDataError
-from evaluation.scannet_format import MeshError, PredictionFileError
-from evaluation.scannet_gt import ScanNetGtError
-from inference.cleanup import COMPONENT_RADIUS, COMPONENT_RADIUS_HELP
-from inference.query import RunError
-from schemas.bundles import BundleError
-from schemas.categories import CategoryError
-from schemas.cpu import keep_freed_memory
-from schemas.scannet_labels import LabelMapError
-from schemas.store import StoreError
-from trainer.devices import DeviceError
+from liftgs.evaluation.evaluate import evaluate, score_files, score_refer
+from liftgs.evaluation.run import EvalDataError
+from liftgs.evaluation.scannet_format import MeshError, PredictionFileError
+from liftgs.evaluation.scannet_gt import ScanNetGtError
+from liftgs.inference.cleanup import COMPONENT_RADIUS, COMPONENT_RADIUS_HELP
+from liftgs.inference.query import RunError
+from liftgs.schemas.bundles import BundleError
+from liftgs.schemas.categories import CategoryError
+from liftgs.schemas.cpu import keep_freed_memory
+from liftgs.schemas.scannet_labels import LabelMapError
+from liftgs.schemas.store import StoreError
+from liftgs.trainer.devices import DeviceError
 
 
 def _table(rows: list[list[str]]) -> str:

@@ -10,9 +10,9 @@ from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
-from evaluation.grounding import grounding_accuracy
-from evaluation.instance_ap import average_precision, summarize, summarize_splits
-from evaluation.run import (
+from liftgs.evaluation.grounding import grounding_accuracy
+from liftgs.evaluation.instance_ap import average_precision, summarize, summarize_splits
+from liftgs.evaluation.run import (
     EvalDataError,
     ground_expressions,
     load_expressions,
@@ -21,12 +21,17 @@ from evaluation.run import (
     scanrefer_multiple,
     scene_cloud,
 )
-from evaluation.scannet_format import find_mesh, point_for_vertex, read_mesh_vertices, write_predictions
-from evaluation.scannet_gt import axis_alignment
-from evaluation.score_files import score_instseg_files, score_refer_files
-from inference.cleanup import COMPONENT_RADIUS
-from inference.query import load_model
-from schemas.categories import (
+from liftgs.evaluation.scannet_format import (
+    find_mesh,
+    point_for_vertex,
+    read_mesh_vertices,
+    write_predictions,
+)
+from liftgs.evaluation.scannet_gt import axis_alignment
+from liftgs.evaluation.score_files import score_instseg_files, score_refer_files
+from liftgs.inference.cleanup import COMPONENT_RADIUS
+from liftgs.inference.query import load_model
+from liftgs.schemas.categories import (
     ROOM_SURFACES,
     SCANNET20,
     class_set_name,
@@ -35,10 +40,10 @@ from schemas.categories import (
     load_categories,
     load_class_splits,
 )
-from schemas.scannet_labels import DEFAULT_COLUMN, read_label_map
-from schemas.store import Store
-from schemas.text_tower import ClipTextTower
-from trainer.devices import resolve_device
+from liftgs.schemas.scannet_labels import DEFAULT_COLUMN, read_label_map
+from liftgs.schemas.store import Store
+from liftgs.schemas.text_tower import ClipTextTower
+from liftgs.trainer.devices import resolve_device
 
 
 def evaluate_instseg(

@@ -18,11 +18,11 @@ from collections.abc import Callable
 
 import numpy as np
 
-from evaluation.zero_shot import mask_iou
-from inference.cleanup import COMPONENT_RADIUS, largest_component
-from schemas.categories import ROOM_SURFACES
-from schemas.frame import points_agreeing_with_depth
-from schemas.reader import SceneReader
+from liftgs.evaluation.zero_shot import mask_iou
+from liftgs.inference.cleanup import COMPONENT_RADIUS, largest_component
+from liftgs.schemas.categories import ROOM_SURFACES
+from liftgs.schemas.frame import points_agreeing_with_depth
+from liftgs.schemas.reader import SceneReader
 
 DEPTH_TOLERANCE = 0.05  # metres: a frame sees a point whose depth it measures within this
 

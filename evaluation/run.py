@@ -18,10 +18,10 @@ from pathlib import Path
 
 import numpy as np
 
-from evaluation.grounding import GroundingResult, box_iou, points_box
-from evaluation.instance_ap import InstancePrediction
-from inference.cleanup import COMPONENT_RADIUS, largest_component
-from inference.query import (
+from liftgs.evaluation.grounding import GroundingResult, box_iou, points_box
+from liftgs.evaluation.instance_ap import InstancePrediction
+from liftgs.inference.cleanup import COMPONENT_RADIUS, largest_component
+from liftgs.inference.query import (
     clean_answers,
     decode_queries,
     embed_queries,
@@ -29,12 +29,12 @@ from inference.query import (
     run_model,
     select_masks,
 )
-from schemas.categories import SCANNET20
-from schemas.reader import Chunk, SceneReader
-from schemas.scannet_labels import LabelMap
-from schemas.text_tower import ClipTextTower
-from trainer.model.decoder import Prediction
-from trainer.model.lift_gs import LiftGS
+from liftgs.schemas.categories import SCANNET20
+from liftgs.schemas.reader import Chunk, SceneReader
+from liftgs.schemas.scannet_labels import LabelMap
+from liftgs.schemas.text_tower import ClipTextTower
+from liftgs.trainer.model.decoder import Prediction
+from liftgs.trainer.model.lift_gs import LiftGS
 
 
 class EvalDataError(ValueError):

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
-from evaluation.instance_ap import InstancePrediction
+from liftgs.evaluation.instance_ap import InstancePrediction
 
 MESH_SUFFIX = "_vh_clean_2.ply"
 MAX_DISTANCE = 0.1  # metres: two 5 cm voxels

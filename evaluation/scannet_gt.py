@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from schemas.scannet_labels import LabelMap
+from liftgs.schemas.scannet_labels import LabelMap
 
 SEGS_SUFFIX = "_vh_clean_2.0.010000.segs.json"
 AGGREGATION_SUFFIX = ".aggregation.json"

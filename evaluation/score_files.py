@@ -19,12 +19,23 @@ from pathlib import Path
 
 import numpy as np
 
-from evaluation.grounding import GroundingResult, box_iou, grounding_accuracy, points_box
-from evaluation.instance_ap import average_precision, summarize
-from evaluation.run import Expression, load_expressions, scanrefer_class_of_nyu40, scanrefer_multiple
-from evaluation.scannet_format import PredictionFileError, find_mesh, read_mesh_vertices, read_predictions
-from evaluation.scannet_gt import AGGREGATION_SUFFIX, ScanNetGtError, axis_alignment, scene_gt, scene_objects
-from schemas.scannet_labels import LabelMap
+from liftgs.evaluation.grounding import GroundingResult, box_iou, grounding_accuracy, points_box
+from liftgs.evaluation.instance_ap import average_precision, summarize
+from liftgs.evaluation.run import Expression, load_expressions, scanrefer_class_of_nyu40, scanrefer_multiple
+from liftgs.evaluation.scannet_format import (
+    PredictionFileError,
+    find_mesh,
+    read_mesh_vertices,
+    read_predictions,
+)
+from liftgs.evaluation.scannet_gt import (
+    AGGREGATION_SUFFIX,
+    ScanNetGtError,
+    axis_alignment,
+    scene_gt,
+    scene_objects,
+)
+from liftgs.schemas.scannet_labels import LabelMap
 
 
 def read_gt_file(path: Path) -> tuple[np.ndarray, np.ndarray]:

@@ -17,12 +17,17 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from evaluation.zero_shot import ZeroShotResult, one_mask_results, summarize_zero_shot, zero_shot_queries
-from inference.cleanup import COMPONENT_RADIUS
-from inference.query import answer_encoded, embed_queries, encode_cloud
-from schemas.reader import Chunk
-from schemas.text_tower import ClipTextTower
-from trainer.model.lift_gs import LiftGS
+from liftgs.evaluation.zero_shot import (
+    ZeroShotResult,
+    one_mask_results,
+    summarize_zero_shot,
+    zero_shot_queries,
+)
+from liftgs.inference.cleanup import COMPONENT_RADIUS
+from liftgs.inference.query import answer_encoded, embed_queries, encode_cloud
+from liftgs.schemas.reader import Chunk
+from liftgs.schemas.text_tower import ClipTextTower
+from liftgs.trainer.model.lift_gs import LiftGS
 
 QuerySets = dict[str, list[tuple[str, int]]]  # skill -> (text, instance id; 0: names no object)
 ABSENT = "absent"

@@ -15,9 +15,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from evaluation.grounding import box_iou, points_box
-from inference.cleanup import COMPONENT_RADIUS, largest_component
-from inference.query import (
+from liftgs.evaluation.grounding import box_iou, points_box
+from liftgs.inference.cleanup import COMPONENT_RADIUS, largest_component
+from liftgs.inference.query import (
     EncodedCloud,
     clean_answers,
     decode_queries,
@@ -25,9 +25,9 @@ from inference.query import (
     encode_cloud,
     select_masks,
 )
-from schemas.reader import Chunk
-from schemas.text_tower import ClipTextTower
-from trainer.model.lift_gs import LiftGS
+from liftgs.schemas.reader import Chunk
+from liftgs.schemas.text_tower import ClipTextTower
+from liftgs.trainer.model.lift_gs import LiftGS
 
 
 @dataclass(frozen=True)

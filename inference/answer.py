@@ -18,15 +18,15 @@ from typing import Any
 import cv2
 import numpy as np
 
-from inference.cleanup import COMPONENT_RADIUS
-from inference.figure import HIGHLIGHT, query_panels
-from inference.query import answer_encoded, embed_queries, encode_cloud, load_model
-from schemas.bundles import BundleError
-from schemas.frame import scale_intrinsics
-from schemas.ply import write_ply
-from schemas.store import Store, StoreError
-from schemas.text_tower import ClipTextTower
-from trainer.devices import resolve_device, synchronize
+from liftgs.inference.cleanup import COMPONENT_RADIUS
+from liftgs.inference.figure import HIGHLIGHT, query_panels
+from liftgs.inference.query import answer_encoded, embed_queries, encode_cloud, load_model
+from liftgs.schemas.bundles import BundleError
+from liftgs.schemas.frame import scale_intrinsics
+from liftgs.schemas.ply import write_ply
+from liftgs.schemas.store import Store, StoreError
+from liftgs.schemas.text_tower import ClipTextTower
+from liftgs.trainer.devices import resolve_device, synchronize
 
 
 def slug(text: str) -> str:

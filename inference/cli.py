@@ -15,12 +15,12 @@ import sys
 
 import click
 
-from inference.answer import answer_lines, answer_queries
-from inference.cleanup import COMPONENT_RADIUS, COMPONENT_RADIUS_HELP
-from inference.query import RunError
-from schemas.bundles import BundleError
-from schemas.cpu import keep_freed_memory
-from schemas.store import StoreError
+from liftgs.inference.answer import answer_lines, answer_queries
+from liftgs.inference.cleanup import COMPONENT_RADIUS, COMPONENT_RADIUS_HELP
+from liftgs.inference.query import RunError
+from liftgs.schemas.bundles import BundleError
+from liftgs.schemas.cpu import keep_freed_memory
+from liftgs.schemas.store import StoreError
 
 
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})

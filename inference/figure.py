@@ -6,8 +6,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from trainer.model.gaussians import Gaussians
-from trainer.render import render
+from liftgs.trainer.model.gaussians import Gaussians
+from liftgs.trainer.render import render
 
 HIGHLIGHT = np.array([1.0, 0.25, 0.1], np.float32)
 

@@ -15,12 +15,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from inference.cleanup import COMPONENT_RADIUS, largest_component
-from schemas.text_tower import ClipTextTower
-from trainer.checkpoint import CheckpointError, checkpoint_path, load_state, model_from_state
-from trainer.model.decoder import Prediction
-from trainer.model.gaussians import Gaussians
-from trainer.model.lift_gs import LiftGS, SampleOutput
+from liftgs.inference.cleanup import COMPONENT_RADIUS, largest_component
+from liftgs.schemas.text_tower import ClipTextTower
+from liftgs.trainer.checkpoint import CheckpointError, checkpoint_path, load_state, model_from_state
+from liftgs.trainer.model.decoder import Prediction
+from liftgs.trainer.model.gaussians import Gaussians
+from liftgs.trainer.model.lift_gs import LiftGS, SampleOutput
 
 
 class RunError(Exception):

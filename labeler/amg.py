@@ -23,8 +23,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from labeler.bundles import SamBundle, SamImage
-from schemas.bundles import SAM2_AMG_PRED_IOU_THRESH, SAM2_FAMILY
+from liftgs.labeler.bundles import SamBundle, SamImage
+from liftgs.schemas.bundles import SAM2_AMG_PRED_IOU_THRESH, SAM2_FAMILY
 
 
 @dataclass(frozen=True)

@@ -13,7 +13,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from schemas.bundles import (
+from liftgs.schemas.bundles import (
     SAM_DECODER_INPUTS,
     SAM_DECODER_OUTPUTS,
     SAM_EMBEDDINGS,

@@ -9,14 +9,14 @@ import sys
 
 import click
 
-from labeler.captioner import CaptionerError, ServerOptions
-from labeler.cli_options import ray_options, ray_options_from
-from labeler.driver import SceneFailedError, SceneWriteError
-from labeler.jobs import bundle_settings, label_scenes
-from labeler.scans import LAYOUTS, ScanError
-from schemas.bundles import BundleError
-from schemas.cpu import keep_freed_memory
-from schemas.store import StoreError
+from liftgs.labeler.captioner import CaptionerError, ServerOptions
+from liftgs.labeler.cli_options import ray_options, ray_options_from
+from liftgs.labeler.driver import SceneFailedError, SceneWriteError
+from liftgs.labeler.jobs import bundle_settings, label_scenes
+from liftgs.labeler.scans import LAYOUTS, ScanError
+from liftgs.schemas.bundles import BundleError
+from liftgs.schemas.cpu import keep_freed_memory
+from liftgs.schemas.store import StoreError
 
 
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})

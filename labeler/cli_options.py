@@ -7,7 +7,7 @@ from typing import Any
 
 import click
 
-from labeler.ray_runner import SCENE_TIMEOUT_S, RayOptions
+from liftgs.labeler.ray_runner import SCENE_TIMEOUT_S, RayOptions
 
 JOIN_OR_LOCAL = "local-or-running"  # `--ray` without an address
 

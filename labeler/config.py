@@ -9,8 +9,8 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from labeler.amg import AmgConfig
-from schemas.captions import CaptionConfig
+from liftgs.labeler.amg import AmgConfig
+from liftgs.schemas.captions import CaptionConfig
 
 
 @dataclass(frozen=True)
@@ -104,7 +104,7 @@ def load_label_config(
     path: str | Path | None = None, overrides: list[str] | tuple[str, ...] = ()
 ) -> LabelConfig:
     """Defaults from the packaged label.json, then the file at `path`, then "key=value" overrides."""
-    data = json.loads(resources.files("labeler").joinpath("configs/label.json").read_text())
+    data = json.loads(resources.files("liftgs.labeler").joinpath("configs/label.json").read_text())
     if path is not None:
         try:
             user = json.loads(Path(path).read_text())

@@ -19,9 +19,9 @@ from typing import Generic, Protocol, TypeVar
 
 from tqdm import tqdm
 
-from labeler.scans import FrameError, OnError, ScanError
-from schemas.locks import LockLostError
-from schemas.store import SceneLock, SceneLockedError, SceneLockLostError, Store
+from liftgs.labeler.scans import FrameError, OnError, ScanError
+from liftgs.schemas.locks import LockLostError
+from liftgs.schemas.store import SceneLock, SceneLockedError, SceneLockLostError, Store
 
 T = TypeVar("T")
 

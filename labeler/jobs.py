@@ -13,21 +13,21 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from labeler.bundles import ClipImageTower, SamBundle
-from labeler.captioner import Captioner, SegmentCaptions, ServerOptions
-from labeler.config import LabelConfig, load_label_config
-from labeler.driver import DriverSummary, FrameProgress, run_scenes
-from labeler.fusion.fuse import FusedScene, FuseOptions, fuse_scan
-from labeler.fusion.write import write_points_part
-from labeler.label import SceneLabelStats, label_scan
-from labeler.ray_runner import RayOptions, require_ray, run_scenes_on_ray
-from labeler.scans import OnError, open_scan
-from labeler.sharding import parse_shard, scans_in_shard
-from schemas import TOOL_VERSION
-from schemas.ply import write_ply
-from schemas.scannet_labels import LabelMap
-from schemas.store import SceneLock, Store
-from schemas.text_tower import ClipTextTower
+from liftgs.labeler.bundles import ClipImageTower, SamBundle
+from liftgs.labeler.captioner import Captioner, SegmentCaptions, ServerOptions
+from liftgs.labeler.config import LabelConfig, load_label_config
+from liftgs.labeler.driver import DriverSummary, FrameProgress, run_scenes
+from liftgs.labeler.fusion.fuse import FusedScene, FuseOptions, fuse_scan
+from liftgs.labeler.fusion.write import write_points_part
+from liftgs.labeler.label import SceneLabelStats, label_scan
+from liftgs.labeler.ray_runner import RayOptions, require_ray, run_scenes_on_ray
+from liftgs.labeler.scans import OnError, open_scan
+from liftgs.labeler.sharding import parse_shard, scans_in_shard
+from liftgs.schemas import TOOL_VERSION
+from liftgs.schemas.ply import write_ply
+from liftgs.schemas.scannet_labels import LabelMap
+from liftgs.schemas.store import SceneLock, Store
+from liftgs.schemas.text_tower import ClipTextTower
 
 
 def _quiet(_: str) -> None:

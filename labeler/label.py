@@ -16,18 +16,18 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from labeler.amg import MaskGenerator
-from labeler.bundles import ClipImageTower, SamBundle
-from labeler.captioner import CaptionCache, CaptionerError, SegmentCaptions
-from labeler.config import LabelConfig
-from labeler.driver import FrameProgress, SceneGaveUpError
-from labeler.scans import FrameError, FrameRecord, OnError, ScanReader
-from labeler.segments import frame_segments
-from schemas import TOOL_VERSION
-from schemas.captions import CaptionCounts
-from schemas.frame import Frame, scale_intrinsics
-from schemas.layout import LABELS, PER_FRAME_ARRAYS, empty_row_shape
-from schemas.store import SceneLock, Store
+from liftgs.labeler.amg import MaskGenerator
+from liftgs.labeler.bundles import ClipImageTower, SamBundle
+from liftgs.labeler.captioner import CaptionCache, CaptionerError, SegmentCaptions
+from liftgs.labeler.config import LabelConfig
+from liftgs.labeler.driver import FrameProgress, SceneGaveUpError
+from liftgs.labeler.scans import FrameError, FrameRecord, OnError, ScanReader
+from liftgs.labeler.segments import frame_segments
+from liftgs.schemas import TOOL_VERSION
+from liftgs.schemas.captions import CaptionCounts
+from liftgs.schemas.frame import Frame, scale_intrinsics
+from liftgs.schemas.layout import LABELS, PER_FRAME_ARRAYS, empty_row_shape
+from liftgs.schemas.store import SceneLock, Store
 
 SEGMENT_FIELDS = ("features", "area", "box", "pred_iou", "stability")  # FrameSegments -> segments/<name>
 

@@ -32,7 +32,7 @@ from typing import Any, Generic, TypeVar
 
 from tqdm import tqdm
 
-from labeler.driver import (
+from liftgs.labeler.driver import (
     DriverSummary,
     FrameCounter,
     SceneFailedError,
@@ -40,10 +40,10 @@ from labeler.driver import (
     SceneWriteError,
     prepare_store,
 )
-from labeler.driver import run_scene as _run_scene
-from labeler.scans import OnError, ScanError, open_scan
-from schemas.locks import stale_after_s
-from schemas.store import SceneLock, Store
+from liftgs.labeler.driver import run_scene as _run_scene
+from liftgs.labeler.scans import OnError, ScanError, open_scan
+from liftgs.schemas.locks import stale_after_s
+from liftgs.schemas.store import SceneLock, Store
 
 T = TypeVar("T")
 

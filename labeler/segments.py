@@ -9,8 +9,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.ndimage import find_objects
 
-from labeler.amg import Mask
-from labeler.bundles import ClipImageTower
+from liftgs.labeler.amg import Mask
+from liftgs.labeler.bundles import ClipImageTower
 
 
 @dataclass

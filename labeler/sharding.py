@@ -5,8 +5,8 @@ from __future__ import annotations
 import hashlib
 from pathlib import Path
 
-from labeler.scans import ScanError, find_scans
-from schemas.store import scene_name_problem
+from liftgs.labeler.scans import ScanError, find_scans
+from liftgs.schemas.store import scene_name_problem
 
 
 def parse_shard(text: str | None) -> tuple[int, int]:

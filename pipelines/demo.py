@@ -20,26 +20,26 @@ import click
 import cv2
 import numpy as np
 
-from evaluation.evaluate import evaluate
-from evaluation.zero_shot import summarize_zero_shot, zero_shot_queries
-from inference.answer import answer_lines, answer_queries
-from inference.query import load_model
-from labeler.bundles import ClipImageTower, SamBundle
-from labeler.config import load_label_config
-from labeler.fusion.fuse import FuseOptions, fuse_scan
-from labeler.fusion.write import write_points_part
-from labeler.label import label_scan
-from labeler.scans import ScanReport, iter_frames, open_scan
-from labeler.stubs.build import build_stubs
-from labeler.synth.refer import REFER_FILE
-from labeler.synth.scan import SynthOptions, read_ground_truth, scene_name, write_synthetic_scan
-from schemas.cpu import keep_freed_memory
-from schemas.ply import write_ply
-from schemas.store import Store
-from schemas.text_tower import ClipTextTower
-from schemas.validate import validate_store
-from trainer.config import cpu_train_config
-from trainer.train import train
+from liftgs.evaluation.evaluate import evaluate
+from liftgs.evaluation.zero_shot import summarize_zero_shot, zero_shot_queries
+from liftgs.inference.answer import answer_lines, answer_queries
+from liftgs.inference.query import load_model
+from liftgs.labeler.bundles import ClipImageTower, SamBundle
+from liftgs.labeler.config import load_label_config
+from liftgs.labeler.fusion.fuse import FuseOptions, fuse_scan
+from liftgs.labeler.fusion.write import write_points_part
+from liftgs.labeler.label import label_scan
+from liftgs.labeler.scans import ScanReport, iter_frames, open_scan
+from liftgs.labeler.stubs.build import build_stubs
+from liftgs.labeler.synth.refer import REFER_FILE
+from liftgs.labeler.synth.scan import SynthOptions, read_ground_truth, scene_name, write_synthetic_scan
+from liftgs.schemas.cpu import keep_freed_memory
+from liftgs.schemas.ply import write_ply
+from liftgs.schemas.store import Store
+from liftgs.schemas.text_tower import ClipTextTower
+from liftgs.schemas.validate import validate_store
+from liftgs.trainer.config import cpu_train_config
+from liftgs.trainer.train import train
 
 
 def interior_point(mask: np.ndarray) -> tuple[float, float]:

@@ -8,7 +8,7 @@ import ast
 import json
 from pathlib import Path
 
-from schemas.store import Store
+from liftgs.schemas.store import Store
 
 GT_TABLE = "liftgs_gt.json"  # written by liftgs-synth
 ROOM_SURFACES = ("wall", "floor", "ceiling")  # not object instances: no instance queries or AP by default

@@ -8,9 +8,9 @@ from collections import Counter
 
 import click
 
-from schemas.reader import SceneReader
-from schemas.store import Store, StoreError
-from schemas.validate import validate_store
+from liftgs.schemas.reader import SceneReader
+from liftgs.schemas.store import Store, StoreError
+from liftgs.schemas.validate import validate_store
 
 
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})

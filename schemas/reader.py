@@ -14,8 +14,8 @@ from typing import Any
 import numpy as np
 import zarr
 
-from schemas.errors import StoreError
-from schemas.layout import ATTR_KEY
+from liftgs.schemas.errors import StoreError
+from liftgs.schemas.layout import ATTR_KEY
 
 
 @dataclass(frozen=True)

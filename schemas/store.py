@@ -52,15 +52,15 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import zarr
 
-from schemas import READABLE_SCHEMA_VERSIONS, SCHEMA_VERSION, TOOL_VERSION
-from schemas.errors import (  # re-exported: the store's errors
+from liftgs.schemas import READABLE_SCHEMA_VERSIONS, SCHEMA_VERSION, TOOL_VERSION
+from liftgs.schemas.errors import (  # re-exported: the store's errors
     SceneLockedError,
     SceneLockLostError,
     StoreError,
     StoreVersionError,
 )
-from schemas.layout import ATTR_KEY, PART_LAYOUTS, PARTS
-from schemas.locks import (
+from liftgs.schemas.layout import ATTR_KEY, PART_LAYOUTS, PARTS
+from liftgs.schemas.locks import (
     Lease,
     LockHeldError,
     LockLostError,
@@ -69,7 +69,7 @@ from schemas.locks import (
     namespace_id,
     pid_alive,
 )
-from schemas.reader import SceneReader
+from liftgs.schemas.reader import SceneReader
 
 FRAME_TABLE_SCHEMA = pa.schema(
     [

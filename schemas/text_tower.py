@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from schemas.bundles import (
+from liftgs.schemas.bundles import (
     BundleError,
     ClipSpec,
     check_signature,

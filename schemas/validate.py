@@ -8,8 +8,8 @@ from __future__ import annotations
 import numpy as np
 import zarr
 
-from schemas.layout import ATTR_KEY, OFFSETS, PART_LAYOUTS, PARTS, ArraySpec
-from schemas.store import Store
+from liftgs.schemas.layout import ATTR_KEY, OFFSETS, PART_LAYOUTS, PARTS, ArraySpec
+from liftgs.schemas.store import Store
 
 
 def _dtype_name(array: zarr.Array) -> str:

@@ -56,7 +56,12 @@ if [ "$here" != "$(cat "$PACK/python-version")" ]; then
 fi
 rm -rf "$SITE" "$GSPLAT_SITE" && mkdir -p "$SITE" "$GSPLAT_SITE"
 tar -xJf "$PACK/site.tar.xz" -C "$SITE" && tar -xJf "$PACK/gsplat.tar.xz" -C "$GSPLAT_SITE" || exit 2
-export PYTHONPATH="$SITE:$PWD"
+# this checkout as the installed `liftgs` namespace (pyproject.toml's package-dir, without pip): liftgs/ with
+# the repository's folders linked in; PYTHONSAFEPATH keeps the checkout's own liftgs/ (the bare namespace
+# package, no subpackages beside it) off the front of sys.path
+mkdir -p "$SITE/liftgs" && cp liftgs/*.py "$SITE/liftgs/"
+for folder in schemas labeler trainer inference evaluation viewer pipelines; do ln -s "$PWD/$folder" "$SITE/liftgs/$folder"; done
+export PYTHONPATH="$SITE" PYTHONSAFEPATH=1
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader || true
 $PY - <<'EOF'
 import platform
@@ -86,7 +91,7 @@ build=$!
 
 run "spconv GPU tests" 180 $PY -m pytest -q -p no:cacheprovider -m gpu tests/test_gpu.py -k spconv
 run "liftgs-train on CUDA: spconv, torch renderer, bf16" 240 \
-  $PY -m trainer.cli --store "$PACK/store.zarr" --out /tmp/liftgs-run-torch-render --overwrite \
+  $PY -m liftgs.trainer.cli --store "$PACK/store.zarr" --out /tmp/liftgs-run-torch-render --overwrite \
   --steps 20 --device cuda
 
 step "waiting for the gsplat build"
@@ -99,8 +104,8 @@ else
 fi
 run "every GPU test" 240 $PY -m pytest -q -p no:cacheprovider -m gpu tests/test_gpu.py -rs
 run "liftgs-train on CUDA: gsplat, spconv, bf16" 180 \
-  $PY -m trainer.cli --store "$PACK/store.zarr" --out /tmp/liftgs-run-gsplat --overwrite --steps 20 --device cuda
-run "liftgs-query on CUDA" 120 $PY -m inference.cli --ckpt /tmp/liftgs-run-gsplat --clip "$PACK/clip" \
+  $PY -m liftgs.trainer.cli --store "$PACK/store.zarr" --out /tmp/liftgs-run-gsplat --overwrite --steps 20 --device cuda
+run "liftgs-query on CUDA" 120 $PY -m liftgs.inference.cli --ckpt /tmp/liftgs-run-gsplat --clip "$PACK/clip" \
   --store "$PACK/store.zarr" --scene synth0000_00 --out /tmp/liftgs-query --device cuda "the red box" "a blue ball"
 cp /tmp/liftgs-query/answers.json "$OUT_DIR/query-answers.json" 2>/dev/null  # $OUT: 8 files at most
 

@@ -34,15 +34,15 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from labeler.bundles import ClipImageTower  # noqa: E402
-from labeler.captioner.prompt import prompt_image  # noqa: E402
-from labeler.scans import open_scan  # noqa: E402
-from labeler.segments import segment_crop  # noqa: E402
-from labeler.stubs import captioner as stub_captioner  # noqa: E402
-from labeler.stubs.clip import SILHOUETTES, StubClipImage, export_clip_stub, silhouette_stats  # noqa: E402
-from labeler.synth.scan import read_ground_truth, scene_name, style_options, write_synthetic_scan  # noqa: E402
-from labeler.synth.style import STYLES, room_style  # noqa: E402
-from schemas.captions import CaptionConfig  # noqa: E402
+from liftgs.labeler.bundles import ClipImageTower  # noqa: E402
+from liftgs.labeler.captioner.prompt import prompt_image  # noqa: E402
+from liftgs.labeler.scans import open_scan  # noqa: E402
+from liftgs.labeler.segments import segment_crop  # noqa: E402
+from liftgs.labeler.stubs import captioner as stub_captioner  # noqa: E402
+from liftgs.labeler.stubs.clip import SILHOUETTES, StubClipImage, export_clip_stub, silhouette_stats  # noqa: E402
+from liftgs.labeler.synth.scan import read_ground_truth, scene_name, style_options, write_synthetic_scan  # noqa: E402
+from liftgs.labeler.synth.style import STYLES, room_style  # noqa: E402
+from liftgs.schemas.captions import CaptionConfig  # noqa: E402
 
 # (frame [H,W,3] uint8, masks [N,H,W] bool, boxes [N,4] xyxy inclusive) -> [N,5] silhouette statistics
 Silhouettes = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]

@@ -26,7 +26,7 @@ def seven_scenes() -> Path:
 
 @pytest.fixture(scope="session")
 def stub_bundles(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
-    from labeler.stubs.build import build_stubs
+    from liftgs.labeler.stubs.build import build_stubs
 
     return build_stubs(tmp_path_factory.mktemp("stubs"))
 
@@ -34,7 +34,7 @@ def stub_bundles(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
 @pytest.fixture(scope="session")
 def synth_scan(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """One synthetic room, 6 frames, colour 320x240 and depth/ground truth 160x120."""
-    from labeler.synth.scan import SynthOptions, write_synthetic_scan
+    from liftgs.labeler.synth.scan import SynthOptions, write_synthetic_scan
 
     opts = SynthOptions(frames=6, width=320, height=240, depth_width=160, depth_height=120, objects=6)
     return write_synthetic_scan(tmp_path_factory.mktemp("synth") / "synth0000_00", 0, opts)
@@ -44,7 +44,7 @@ def synth_scan(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def unseen_rooms(tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
     """Three synthetic rooms no stub was calibrated on (seeds 300-302): 6 frames, colour, depth and
     ground truth at 320x240, 8 objects each."""
-    from labeler.synth.scan import SynthOptions, write_synthetic_scan
+    from liftgs.labeler.synth.scan import SynthOptions, write_synthetic_scan
 
     opts = SynthOptions(frames=6, width=320, height=240, depth_width=320, depth_height=240, objects=8)
     folder = tmp_path_factory.mktemp("unseen")
@@ -54,7 +54,7 @@ def unseen_rooms(tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
 @pytest.fixture(scope="session")
 def synth_scan_full_res(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """Colour and 2D ground truth at the same 640x480 resolution (for mask IoU checks)."""
-    from labeler.synth.scan import SynthOptions, write_synthetic_scan
+    from liftgs.labeler.synth.scan import SynthOptions, write_synthetic_scan
 
     opts = SynthOptions(frames=4, width=640, height=480, depth_width=640, depth_height=480, objects=6)
     return write_synthetic_scan(tmp_path_factory.mktemp("synth_full") / "synth0001_00", 1, opts)
@@ -65,9 +65,9 @@ def labeled_store(stub_bundles, synth_scan, tmp_path_factory):
     """The synthetic scan labeled with the stub bundles, fused with training windows (3 frames, stride 2)."""
     from click.testing import CliRunner
 
-    from labeler.cli import main as label_main
-    from labeler.fusion.cli import main as fuse_main
-    from schemas.store import Store
+    from liftgs.labeler.cli import main as label_main
+    from liftgs.labeler.fusion.cli import main as fuse_main
+    from liftgs.schemas.store import Store
 
     out = tmp_path_factory.mktemp("labeled") / "store.zarr"
     args = [str(synth_scan), "--out", str(out)]
@@ -93,8 +93,8 @@ def labeled_store(stub_bundles, synth_scan, tmp_path_factory):
 def trained_run(labeled_store, tmp_path_factory) -> Path:
     """A run folder: the small model trained for 20 steps on labeled_store (fewer leave every mask below
     0.5 everywhere: no instance predictions to test the writers on)."""
-    from trainer.data.dataset import DataConfig
-    from trainer.train import TrainConfig, train
+    from liftgs.trainer.data.dataset import DataConfig
+    from liftgs.trainer.train import TrainConfig, train
 
     run = tmp_path_factory.mktemp("trained") / "run"
     config = TrainConfig(

@@ -16,7 +16,7 @@ import torch
 from onnx import TensorProto, helper
 from torch import nn
 
-from labeler.stubs import export_onnx
+from liftgs.labeler.stubs import export_onnx
 
 VOCAB = 48
 LAYERS = 2
@@ -168,7 +168,7 @@ def _export(model, onnx_dir: Path) -> None:
 
 def word_tokenizer(size: int = VOCAB) -> dict:
     """A WordLevel tokenizer.json over `size` tokens: <pad>, <s>, </s>, <unk>, then w4, w5, ..."""
-    from labeler.stubs.clip import tokenizer_json
+    from liftgs.labeler.stubs.clip import tokenizer_json
 
     special = ["<pad>", "<s>", "</s>", "<unk>"]
     vocab = {t: i for i, t in enumerate(special + [f"w{i}" for i in range(len(special), size)])}

@@ -129,7 +129,7 @@ def export_sam2_like_samexporter(source: Path, out: Path) -> Path:
     naming (<model>.encoder.onnx, <model>.decoder.onnx, no bundle.json, no preprocessor_config.json)."""
     from transformers import Sam2Model
 
-    from labeler.stubs import export_onnx
+    from liftgs.labeler.stubs import export_onnx
 
     model = Sam2Model.from_pretrained(str(source), local_files_only=True).eval()
     out.mkdir(parents=True, exist_ok=True)

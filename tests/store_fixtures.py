@@ -8,8 +8,8 @@ import time
 
 import numpy as np
 
-from schemas.layout import PER_FRAME_ARRAYS
-from schemas.store import PartWriter, Store
+from liftgs.schemas.layout import PER_FRAME_ARRAYS
+from liftgs.schemas.store import PartWriter, Store
 
 T, H, W, h, w, F = 5, 12, 16, 6, 8, 8
 

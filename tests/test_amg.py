@@ -7,7 +7,7 @@ import itertools
 import numpy as np
 import pytest
 
-from labeler.amg import (
+from liftgs.labeler.amg import (
     AmgConfig,
     MaskGenerator,
     box_iou,
@@ -19,9 +19,9 @@ from labeler.amg import (
     remove_small_regions,
     stability_score,
 )
-from labeler.bundles import SamBundle
-from labeler.config import LabelConfig, load_label_config
-from labeler.segments import paint_semantics
+from liftgs.labeler.bundles import SamBundle
+from liftgs.labeler.config import LabelConfig, load_label_config
+from liftgs.labeler.segments import paint_semantics
 
 RNG = np.random.default_rng(0)
 
@@ -99,7 +99,7 @@ def test_remove_small_regions():
 
 
 def test_paint_semantics_small_objects_stay_on_top():
-    from labeler.amg import Mask
+    from liftgs.labeler.amg import Mask
 
     big = np.zeros((20, 20), bool)
     big[:, :] = True
@@ -144,7 +144,7 @@ def _reference_amg(sam: SamBundle, image: np.ndarray, cfg: AmgConfig) -> list[tu
 
 
 def test_generator_equals_reference_and_batched_equals_batch1(stub_bundles, synth_scan):
-    from labeler.scans import open_scan
+    from liftgs.labeler.scans import open_scan
 
     reader = open_scan(synth_scan)
     image = reader.load(reader.records[2]).color
@@ -161,7 +161,7 @@ def test_generator_equals_reference_and_batched_equals_batch1(stub_bundles, synt
 
 
 def test_crop_layers_run_and_keep_masks_inside_the_image(stub_bundles, synth_scan):
-    from labeler.scans import open_scan
+    from liftgs.labeler.scans import open_scan
 
     reader = open_scan(synth_scan)
     image = reader.load(reader.records[0]).color
@@ -199,7 +199,7 @@ def test_settings_of_the_wrong_type_or_range_are_refused(override: str, message:
 
 
 def test_segment_boxes_brute_force():
-    from labeler.segments import segment_boxes
+    from liftgs.labeler.segments import segment_boxes
 
     semantics = RNG.integers(-1, 5, (30, 40)).astype(np.int32)
     semantics[semantics == 3] = -1  # segment 3 absent

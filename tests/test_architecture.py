@@ -13,9 +13,11 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
+# the repository's folders; installed, each is a subpackage of the one `liftgs` namespace (pyproject.toml)
 PACKAGES = ("schemas", "labeler", "trainer", "inference", "evaluation", "viewer", "pipelines")
-# package -> the project packages it may import (besides itself)
+# package -> the project packages it may import (besides itself); "liftgs" is the namespace's own API
 ALLOWED = {
+    "liftgs": {"schemas", "trainer", "inference"},
     "schemas": set(),
     "labeler": {"schemas"},
     "trainer": {"schemas"},
@@ -25,15 +27,23 @@ ALLOWED = {
     "pipelines": {"schemas", "labeler", "trainer", "inference", "evaluation"},
     "benchmarks": {"schemas", "labeler", "trainer", "inference", "evaluation"},
 }
-ONNXRUNTIME_OUTSIDE_LABELER = {"schemas.text_tower"}
+ONNXRUNTIME_OUTSIDE_LABELER = {"liftgs.schemas.text_tower"}
 
 
 def module_name(path: Path) -> str:
+    """The importable name: `liftgs.<folder>...` for the packages, the plain path for benchmarks/tests."""
     parts = path.relative_to(ROOT).with_suffix("").parts
-    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+    parts = parts[:-1] if parts[-1] == "__init__" else parts
+    return ".".join(("liftgs", *parts) if parts[0] in PACKAGES else parts)
 
 
-def source_files(folders: tuple[str, ...] = PACKAGES) -> dict[str, Path]:
+def package_of(name: str) -> str:
+    """`liftgs.trainer.train` -> `trainer`; `liftgs` -> `liftgs`; `bench_train` -> `bench_train`."""
+    parts = name.split(".")
+    return parts[1] if parts[0] == "liftgs" and len(parts) > 1 else parts[0]
+
+
+def source_files(folders: tuple[str, ...] = (*PACKAGES, "liftgs")) -> dict[str, Path]:
     return {module_name(p): p for folder in folders for p in sorted((ROOT / folder).rglob("*.py"))}
 
 
@@ -76,10 +86,10 @@ def graph(folders: tuple[str, ...] = PACKAGES) -> dict[str, set[str]]:
 
 def test_packages_import_only_what_the_rules_allow():
     problems = []
-    for name, deps in graph((*PACKAGES, "benchmarks")).items():
-        top = name.split(".")[0]
+    for name, deps in graph((*PACKAGES, "liftgs", "benchmarks")).items():
+        top = package_of(name)
         for dep in deps:
-            other = dep.split(".")[0]
+            other = package_of(dep)
             if other in ALLOWED and other != top and other not in ALLOWED[top]:
                 problems.append(f"{name} imports {dep}")
     assert not problems, problems
@@ -90,7 +100,7 @@ def test_only_the_labeler_and_the_text_tower_import_onnxruntime():
         name
         for name, deps in graph().items()
         if "onnxruntime" in deps
-        and not name.startswith("labeler")
+        and not name.startswith("liftgs.labeler")
         and name not in ONNXRUNTIME_OUTSIDE_LABELER
     ]
     assert not offenders, offenders
@@ -99,13 +109,13 @@ def test_only_the_labeler_and_the_text_tower_import_onnxruntime():
 def test_nothing_imports_a_cli():
     deps = graph((*PACKAGES, "benchmarks"))
     clis = {n for n in deps if n.endswith(".cli") or n.endswith("_cli")}
-    assert {"labeler.cli", "trainer.cli", "inference.cli", "evaluation.cli", "schemas.inspect_cli"} <= clis
+    assert {f"liftgs.{c}" for c in ("labeler.cli", "trainer.cli", "inference.cli", "schemas.inspect_cli")} <= clis
     offenders = [f"{name} imports {d}" for name, ds in deps.items() for d in ds if d in clis]
     assert not offenders, offenders
 
 
 def test_no_import_cycles():
-    deps = {name: {d for d in ds if d.split(".")[0] in PACKAGES} for name, ds in graph().items()}
+    deps = {name: {d for d in ds if d.split(".")[0] == "liftgs"} for name, ds in graph().items()}
     cycles, state = [], {}
 
     def visit(node: str, stack: list[str]) -> None:
@@ -126,16 +136,16 @@ def test_no_import_cycles():
 @pytest.mark.parametrize(
     ("source", "expected"),
     [
-        ("from schemas.store import Store\n", {"schemas.store"}),
-        ("from trainer.sparse import spconv_backend\n", {"trainer.sparse.spconv_backend"}),
-        ("def f():\n    from labeler.scans import open_scan\n", {"labeler.scans"}),
+        ("from liftgs.schemas.store import Store\n", {"liftgs.schemas.store"}),
+        ("from liftgs.trainer.sparse import spconv_backend\n", {"liftgs.trainer.sparse.spconv_backend"}),
+        ("def f():\n    from liftgs.labeler.scans import open_scan\n", {"liftgs.labeler.scans"}),
         ("import onnxruntime as ort\n", {"onnxruntime"}),
-        ("from .query import load_model\n", {"inference.query"}),
+        ("from .query import load_model\n", {"liftgs.inference.query"}),
     ],
 )
 def test_the_walk_sees_every_kind_of_import(source: str, expected: set[str]):
     """The checker itself: module-level, function-level, submodule and relative imports are all seen."""
-    assert imports_in(source, "inference.probe", False, set(source_files())) == expected
+    assert imports_in(source, "liftgs.inference.probe", False, set(source_files())) == expected
 
 
 def test_every_pointer_to_the_design_names_one_of_its_sections():
@@ -156,8 +166,8 @@ def test_every_pointer_to_the_design_names_one_of_its_sections():
 
 def test_importing_the_trainer_loads_neither_the_labeler_nor_onnxruntime():
     code = (
-        "import sys, trainer.train, inference.query, evaluation.evaluate\n"
-        "print(sorted(m for m in sys.modules if m.split('.')[0] in ('labeler', 'onnxruntime')))"
+        "import sys, liftgs.trainer.train, liftgs.inference.query, liftgs.evaluation.evaluate\n"
+        "print(sorted(m for m in sys.modules if m.startswith(('liftgs.labeler', 'onnxruntime'))))"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, check=True)
     assert out.stdout.strip() == "[]", out.stdout

@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 import torch
 
-from trainer.data.dataset import DataConfig
-from trainer.train import TrainConfig
+from liftgs.trainer.data.dataset import DataConfig
+from liftgs.trainer.train import TrainConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = TrainConfig(
@@ -151,8 +151,8 @@ def test_stub_bundles_are_built_once_per_work_folder(bench, tmp_path: Path):
 def test_name_answers_reads_each_category_names_own_slot(bench):
     """The text slot of category classes[k] is row m - len(classes) + k; its answer is p(own name) under
     the softmax over names + no-match, split by whether the room has the category."""
-    from labeler.synth.style import GROUNDING
-    from trainer.model.decoder import Prediction
+    from liftgs.labeler.synth.style import GROUNDING
+    from liftgs.trainer.model.decoder import Prediction
 
     classes = bench.object_classes(GROUNDING)
     k = len(classes)
@@ -242,7 +242,7 @@ def test_the_spread_over_seeds_is_the_sample_standard_deviation(bench):
 
 def test_the_colour_lookup_baseline_takes_the_largest_piece_of_the_querys_colour(bench):
     """Baseline (a): nearest palette chromaticity (shading does not change it), the query's largest piece."""
-    from labeler.synth.palette import ALL_COLORS
+    from liftgs.labeler.synth.palette import ALL_COLORS
 
     red, blue = np.array(ALL_COLORS["red"], np.float32), np.array(ALL_COLORS["blue"], np.float32)
     rgb = np.stack([red, red * 0.4, red * 0.7, blue, red]).astype(np.uint8)  # shaded reds stay red

@@ -10,16 +10,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from labeler.captioner import CaptionCache, Captioner, CaptionerError, ServerOptions
-from labeler.captioner.hf_onnx import OnnxCaptioner
-from labeler.captioner.prompt import context_window, prompt_image
-from labeler.scans import open_scan
-from labeler.stubs.captioner import export_captioner_stub
-from labeler.stubs.vlm_server import MODEL_NAME, StubVlmServer
-from labeler.synth.room import OBJECT_CATEGORIES
-from labeler.synth.scan import read_ground_truth
-from schemas.bundles import BundleError
-from schemas.captions import CaptionConfig, CaptionCounts, clean_caption
+from liftgs.labeler.captioner import CaptionCache, Captioner, CaptionerError, ServerOptions
+from liftgs.labeler.captioner.hf_onnx import OnnxCaptioner
+from liftgs.labeler.captioner.prompt import context_window, prompt_image
+from liftgs.labeler.scans import open_scan
+from liftgs.labeler.stubs.captioner import export_captioner_stub
+from liftgs.labeler.stubs.vlm_server import MODEL_NAME, StubVlmServer
+from liftgs.labeler.synth.room import OBJECT_CATEGORIES
+from liftgs.labeler.synth.scan import read_ground_truth
+from liftgs.schemas.bundles import BundleError
+from liftgs.schemas.captions import CaptionConfig, CaptionCounts, clean_caption
 
 WALL = (140, 165, 220)
 
@@ -220,7 +220,7 @@ def test_beam_search_decodes_as_transformers_beam_search(tmp_path, merged, beams
 def test_beam_search_is_a_label_setting_named_in_the_provenance(stub_bundle, bundle_captions):
     """`--set caption.beams=3` reaches the decoder; the provenance says how captions were decoded; a width
     below 1 is refused with the setting's name."""
-    from labeler.config import load_label_config
+    from liftgs.labeler.config import load_label_config
 
     config = load_label_config(overrides=["caption.beams=3", "caption.length_penalty=0.5"]).caption
     assert (config.beams, config.length_penalty) == (3, 0.5)

@@ -12,8 +12,8 @@ import open3d as o3d
 import pytest
 from click.testing import CliRunner
 
-from inference.cleanup import largest_component
-from inference.cli import main as query_main
+from liftgs.inference.cleanup import largest_component
+from liftgs.inference.cli import main as query_main
 
 
 def _open3d_largest(

@@ -15,15 +15,15 @@ import torch
 from click.testing import CliRunner
 from hf_models import hub_layout, tiny_clip, tiny_siglip
 
-from labeler.bundles import ClipImageTower
-from labeler.cli import main as label_main
-from labeler.export.cli import main as export_main
-from labeler.export.common import probe_image
-from labeler.stubs import export_onnx
-from labeler.synth.scan import SynthOptions, write_synthetic_scan
-from schemas.bundles import BundleError
-from schemas.store import Store
-from schemas.text_tower import ClipTextTower
+from liftgs.labeler.bundles import ClipImageTower
+from liftgs.labeler.cli import main as label_main
+from liftgs.labeler.export.cli import main as export_main
+from liftgs.labeler.export.common import probe_image
+from liftgs.labeler.stubs import export_onnx
+from liftgs.labeler.synth.scan import SynthOptions, write_synthetic_scan
+from liftgs.schemas.bundles import BundleError
+from liftgs.schemas.store import Store
+from liftgs.schemas.text_tower import ClipTextTower
 
 TEXTS = ["a red chair", "The lamp next to the bed", "a very long description of " * 6]
 
@@ -210,7 +210,7 @@ def test_clip_folders_that_cannot_be_used_get_errors_naming_what_was_expected(ex
 def test_per_token_queries_keep_every_real_token_whatever_the_pad_id(exported):
     """CLIP pads with its end token: padding is told apart by length, not by id, so the end token (the one
     CLIP pools) stays among a query's tokens."""
-    from inference.query import embed_queries
+    from liftgs.inference.query import embed_queries
 
     tower = ClipTextTower(exported["siglip"])  # as wide as its embeddings: has per-token output
     assert tower.has_tokens

@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from schemas import cpu
+from liftgs.schemas import cpu
 
 
 def test_cgroup_quota_reads_v2_and_v1_files(tmp_path: Path):
@@ -93,8 +93,8 @@ def test_keep_freed_memory_respects_the_users_settings(monkeypatch):
 def test_training_follows_the_load_and_restores_the_thread_count(labeled_store, tmp_path, monkeypatch):
     """Beside a sustained load of one other thread the loop trains with one thread fewer, and the
     process's thread count is what it was afterwards."""
-    from trainer.data.dataset import DataConfig
-    from trainer.train import TrainConfig, train
+    from liftgs.trainer.data.dataset import DataConfig
+    from liftgs.trainer.train import TrainConfig, train
 
     monkeypatch.delenv(cpu.THREADS_ENV, raising=False)
     monkeypatch.setattr(cpu, "available_cores", lambda: 2)

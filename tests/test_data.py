@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 import torch
 
-from trainer.data.augment import AugmentConfig, augment, vertical_rotation
-from trainer.data.dataset import DataConfig, StoreDataset, collate, index_samples
-from trainer.data.views import points_in_view
+from liftgs.trainer.data.augment import AugmentConfig, augment, vertical_rotation
+from liftgs.trainer.data.dataset import DataConfig, StoreDataset, collate, index_samples
+from liftgs.trainer.data.views import points_in_view
 
 PLAIN = DataConfig(width=32, height=24, min_pixels=20, augment=None)
 
@@ -177,9 +177,9 @@ def test_samples_leave_out_points_no_labeled_frame_sees(labeled_store):
 @pytest.fixture(scope="module")
 def three_rooms(stub_bundles, tmp_path_factory):
     """Three synthetic rooms of 4 objects in one store, labeled with the stub bundles."""
-    from labeler.bundles import ClipImageTower, SamBundle
-    from labeler.synth.labeled import labeled_rooms
-    from schemas.store import Store
+    from liftgs.labeler.bundles import ClipImageTower, SamBundle
+    from liftgs.labeler.synth.labeled import labeled_rooms
+    from liftgs.schemas.store import Store
 
     root = tmp_path_factory.mktemp("rooms")
     store = Store.create(root / "store.zarr")
@@ -242,8 +242,8 @@ def test_pretraining_with_absent_queries_answers_them_no_match(three_rooms, tmp_
     """The absent queries' text-seeded slots are matched to nothing, so the token loss pushes them to the
     no-match column: after the same steps their no-match probability is higher than a model's trained
     without absent queries."""
-    from inference.query import load_model
-    from trainer.train import TrainConfig, train
+    from liftgs.inference.query import load_model
+    from liftgs.trainer.train import TrainConfig, train
 
     data = replace(PLAIN, absent_queries=3)
     _, sample = next(iter(StoreDataset([three_rooms], data)))
@@ -268,7 +268,7 @@ def test_pretraining_with_absent_queries_answers_them_no_match(three_rooms, tmp_
 def test_hue_jitter_turns_colours_about_the_grey_axis():
     """A third of a turn maps red to green to blue (the grey axis' symmetry); any turn is a rotation that
     keeps greys, the reference being the permutation matrix and Rodrigues' orthogonality."""
-    from trainer.data.augment import hue_rotation
+    from liftgs.trainer.data.augment import hue_rotation
 
     third = hue_rotation(1 / 3)
     assert third @ np.array([1.0, 0.0, 0.0]) == pytest.approx([0.0, 1.0, 0.0], abs=1e-12)

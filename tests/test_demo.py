@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 from click.testing import CliRunner
 
-from pipelines.demo import main as demo_main
+from liftgs.pipelines.demo import main as demo_main
 
 
 @pytest.mark.slow  # about 2 minutes on 2 cores

@@ -7,8 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from evaluation.grounding import GroundingResult, box_iou, grounding_accuracy, points_box
-from evaluation.instance_ap import OVERLAPS, InstancePrediction, average_precision, summarize
+from liftgs.evaluation.grounding import GroundingResult, box_iou, grounding_accuracy, points_box
+from liftgs.evaluation.instance_ap import OVERLAPS, InstancePrediction, average_precision, summarize
 
 # 1000 points: instance 1 (class 4) on 0..199, instance 2 (class 5) on 200..449, void (class 1) 450..999
 GT_INSTANCE = np.zeros(1000, int)
@@ -112,8 +112,8 @@ def test_a_class_whose_predictions_all_fall_on_void_scores_zero_where_the_offici
 def test_scanrefers_unique_and_multiple_count_described_objects_by_scanrefer_class():
     """ScanRefer's split: classes through the label table (otherfurniture and unmapped names are
     "others"); only objects that have descriptions count."""
-    from evaluation.run import Expression, scanrefer_class, scanrefer_multiple
-    from schemas.scannet_labels import LabelMap
+    from liftgs.evaluation.run import Expression, scanrefer_class, scanrefer_multiple
+    from liftgs.schemas.scannet_labels import LabelMap
 
     labels = LabelMap(
         Path("t.tsv"),

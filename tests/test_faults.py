@@ -15,10 +15,10 @@ import zarr
 from click.testing import CliRunner
 from faults import KILLED, KillServer, part_digest, store_digest
 
-from labeler.fusion.cli import main as fuse_main
-from labeler.synth.scan import SynthOptions, write_synthetic_scan
-from schemas.inspect_cli import main as inspect_main
-from schemas.store import Store
+from liftgs.labeler.fusion.cli import main as fuse_main
+from liftgs.labeler.synth.scan import SynthOptions, write_synthetic_scan
+from liftgs.schemas.inspect_cli import main as inspect_main
+from liftgs.schemas.store import Store
 
 OPTS = SynthOptions(frames=3, width=96, height=72, depth_width=96, depth_height=72, objects=3)
 FAST_LABEL = ["--set", "amg.points_per_side=4", "--set", "min_segment_pixels=10"]
@@ -40,7 +40,12 @@ def scans(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def _fuse(scans: Path, out: Path, *extra: str) -> list:
     """The fork server's job: liftgs-fuse SCANS --out OUT --window 2 EXTRA."""
-    return ["faults", "cli", "labeler.fusion.cli", [str(scans), "--out", str(out), "--window", "2", *extra]]
+    return [
+        "faults",
+        "cli",
+        "liftgs.labeler.fusion.cli",
+        [str(scans), "--out", str(out), "--window", "2", *extra],
+    ]
 
 
 # `make test-faults`: every mutation killed on both sides. By default just after each one and just before
@@ -134,7 +139,7 @@ def test_a_kill_after_the_last_commit_leaves_a_stale_manifest_row_that_inspect_r
 ):
     out = tmp_path / "s.zarr"
     # killed at the second manifest row: the second scene's commit rename is done, its row not written
-    job = ["faults", "kill_on_call", "schemas.store:Store._write_scene_row", 2, *_fuse(scans, out)]
+    job = ["faults", "kill_on_call", "liftgs.schemas.store:Store._write_scene_row", 2, *_fuse(scans, out)]
     assert server.run(job)[0] == KILLED
     store = Store.open(out)
     assert store.scenes() == ["room0", "room1"]
@@ -160,7 +165,7 @@ def test_a_kill_at_any_point_of_labeling_resumes_to_the_uninterrupted_store(
 
     def label(out: Path) -> list:
         argv = [str(one), *bundles, *FAST_LABEL, "--frame-stride", "3", "--out", str(out)]  # one frame
-        return ["faults", "cli", "labeler.cli", argv]
+        return ["faults", "cli", "liftgs.labeler.cli", argv]
 
     reference = tmp_path / "reference.zarr"
     assert server.run(label(reference))[0] == 0
@@ -210,17 +215,17 @@ def test_an_unfinished_creation_by_an_older_liftgs_is_finished(scans: Path, tmp_
 def test_a_second_writer_takes_the_lock_first_and_skips_without_working(
     scans: Path, tmp_path: Path, monkeypatch
 ):
-    import labeler.jobs
+    import liftgs.labeler.jobs
 
     out = tmp_path / "s.zarr"
     fused: list[str] = []
-    original = labeler.jobs.fuse_scan
+    original = liftgs.labeler.jobs.fuse_scan
 
     def counting(reader, *args, **kwargs):
         fused.append(reader.name)
         return original(reader, *args, **kwargs)
 
-    monkeypatch.setattr(labeler.jobs, "fuse_scan", counting)
+    monkeypatch.setattr(liftgs.labeler.jobs, "fuse_scan", counting)
     store = Store.create(out)
     with store.lock_scene("room0"):  # another process is writing room0
         result = CliRunner().invoke(fuse_main, [str(scans), "--out", str(out), "--window", "2"])
@@ -285,7 +290,7 @@ def test_the_odd_sized_frame_fails_on_every_run_whichever_thread_decodes_first(s
     thread finished first: the same frame is the odd one on every run, and only it fails."""
     import cv2
 
-    from labeler.scans import FrameError, open_scan
+    from liftgs.labeler.scans import FrameError, open_scan
 
     scan = tmp_path / "odd"
     shutil.copytree(scans / "room0", scan)
@@ -312,8 +317,8 @@ def test_the_odd_sized_frame_fails_on_every_run_whichever_thread_decodes_first(s
 def test_an_encoder_exported_for_another_size_is_refused_when_the_bundle_opens(stub_bundles, tmp_path: Path):
     import json
 
-    from labeler.bundles import SamBundle
-    from schemas.bundles import BundleError
+    from liftgs.labeler.bundles import SamBundle
+    from liftgs.schemas.bundles import BundleError
 
     sam = tmp_path / "sam"
     shutil.copytree(stub_bundles["sam"], sam)

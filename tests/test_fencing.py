@@ -21,10 +21,10 @@ import numpy as np
 import pytest
 from store_fixtures import fill_points, write_labels
 
-from labeler.synth.scan import SynthOptions, write_synthetic_scan
-from schemas.locks import LockHeldError, exclusive_lock, stale_reason
-from schemas.store import Store, StoreError
-from schemas.validate import validate_store
+from liftgs.labeler.synth.scan import SynthOptions, write_synthetic_scan
+from liftgs.schemas.locks import LockHeldError, exclusive_lock, stale_reason
+from liftgs.schemas.store import Store, StoreError
+from liftgs.schemas.validate import validate_store
 
 STALE_S = 2.0  # the stale limit every process of these tests uses (LIFTGS_LOCK_STALE_S)
 BIN = Path(sys.executable).parent

@@ -13,18 +13,18 @@ import pytest
 import torch
 from click.testing import CliRunner
 
-from schemas.categories import ROOM_SURFACES
-from schemas.text_tower import ClipTextTower
-from trainer.checkpoint import build_model
-from trainer.cli import main as train_main
-from trainer.data.labeled import FinetuneConfig, LabeledDataset, select_scenes
-from trainer.finetune import point_loss
-from trainer.losses.grounding import dice_loss, mask_bce
-from trainer.model.decoder import Prediction
-from trainer.model.gaussians import Gaussians
-from trainer.model.lift_gs import SampleOutput
-from trainer.objective import LossWeights
-from trainer.train import init_weights
+from liftgs.schemas.categories import ROOM_SURFACES
+from liftgs.schemas.text_tower import ClipTextTower
+from liftgs.trainer.checkpoint import build_model
+from liftgs.trainer.cli import main as train_main
+from liftgs.trainer.data.labeled import FinetuneConfig, LabeledDataset, select_scenes
+from liftgs.trainer.finetune import point_loss
+from liftgs.trainer.losses.grounding import dice_loss, mask_bce
+from liftgs.trainer.model.decoder import Prediction
+from liftgs.trainer.model.gaussians import Gaussians
+from liftgs.trainer.model.lift_gs import SampleOutput
+from liftgs.trainer.objective import LossWeights
+from liftgs.trainer.train import init_weights
 
 
 def test_select_scenes_is_seeded_nested_and_at_least_one():
@@ -190,7 +190,7 @@ def test_finetune_cli_from_a_pretrained_run(trained_run, labeled_store, stub_bun
 
 
 def test_finetune_loss_falls_from_scratch(labeled_store, stub_bundles, tmp_path: Path):
-    from trainer.train import TrainConfig, train
+    from liftgs.trainer.train import TrainConfig, train
 
     tune = FinetuneConfig(clip=str(stub_bundles["clip"]), task="instseg", min_points=5)
     config = TrainConfig(steps=12, warmup=2, lr=1e-3, preview_every=0, finetune=tune)
@@ -203,8 +203,8 @@ def test_finetuning_teaches_absent_category_names_no_match(labeled_store, stub_b
     """The text-seeded slots of category names the chunk lacks answer no-match with weight
     losses.text_no_match: after the same steps, their no-match probability is higher at 1.0 than at
     DETR's 0.1 (the weight every other unmatched query keeps)."""
-    from inference.query import load_model
-    from trainer.train import TrainConfig, train
+    from liftgs.inference.query import load_model
+    from liftgs.trainer.train import TrainConfig, train
 
     tune = FinetuneConfig(clip=str(stub_bundles["clip"]), task="instseg", min_points=5)
     samples = [s for _, s in islice(iter(LabeledDataset([labeled_store], tune)), 4)]

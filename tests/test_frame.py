@@ -2,7 +2,7 @@ import cv2
 import numpy as np
 import pytest
 
-from schemas.frame import pose_problem, scale_intrinsics, unproject_depth
+from liftgs.schemas.frame import pose_problem, scale_intrinsics, unproject_depth
 
 
 def test_scale_intrinsics_matches_cv2_resize():

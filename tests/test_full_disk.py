@@ -18,8 +18,8 @@ import pytest
 import torch
 from faults import store_digest
 
-from labeler.stubs.vlm_server import StubVlmServer
-from labeler.synth.scan import SynthOptions, write_synthetic_scan
+from liftgs.labeler.stubs.vlm_server import StubVlmServer
+from liftgs.labeler.synth.scan import SynthOptions, write_synthetic_scan
 
 pytestmark = pytest.mark.slow
 BIN = Path(sys.executable).parent

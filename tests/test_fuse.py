@@ -8,10 +8,10 @@ import numpy as np
 import open3d as o3d
 import pytest
 
-from labeler.fusion.fuse import FuseOptions, fuse_scan, window_starts
-from labeler.scans import open_scan
-from labeler.synth.scan import MESH_FILE, read_ground_truth
-from schemas.ply import write_ply
+from liftgs.labeler.fusion.fuse import FuseOptions, fuse_scan, window_starts
+from liftgs.labeler.scans import open_scan
+from liftgs.labeler.synth.scan import MESH_FILE, read_ground_truth
+from liftgs.schemas.ply import write_ply
 
 
 def test_synthetic_scene_points_lie_on_the_surfaces_and_keep_instances(synth_scan: Path):

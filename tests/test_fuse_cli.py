@@ -14,12 +14,12 @@ import open3d as o3d
 import pytest
 from click.testing import CliRunner
 
-from labeler.fusion.cli import main as fuse_main
-from labeler.sharding import in_shard, parse_shard
-from labeler.synth.scan import SynthOptions, write_synthetic_scan
-from schemas.inspect_cli import main as inspect_main
-from schemas.store import Store
-from schemas.validate import validate_store
+from liftgs.labeler.fusion.cli import main as fuse_main
+from liftgs.labeler.sharding import in_shard, parse_shard
+from liftgs.labeler.synth.scan import SynthOptions, write_synthetic_scan
+from liftgs.schemas.inspect_cli import main as inspect_main
+from liftgs.schemas.store import Store
+from liftgs.schemas.validate import validate_store
 
 OPTS = SynthOptions(frames=4, width=160, height=120, depth_width=80, depth_height=60, objects=4)
 POINT_ARRAYS = (
@@ -82,7 +82,16 @@ def test_killed_run_resumes_to_the_same_store(tmp_path: Path):
     CliRunner().invoke(fuse_main, [str(scans), "--out", str(tmp_path / "ref.zarr"), "--window", "2"])
     reference = _arrays(Store.open(tmp_path / "ref.zarr"))
     target = tmp_path / "killed.zarr"
-    cmd = [sys.executable, "-m", "labeler.fusion.cli", str(scans), "--out", str(target), "--window", "2"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "liftgs.labeler.fusion.cli",
+        str(scans),
+        "--out",
+        str(target),
+        "--window",
+        "2",
+    ]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env={**os.environ})
     deadline = time.time() + 120
     while time.time() < deadline and not (target / "scenes" / "synth0000_00" / "points").exists():

@@ -23,7 +23,7 @@ def _scene(n: int, c: int, max_opacity: float):
 
 
 def _both_backends(params, background=None):
-    from trainer.render import render
+    from liftgs.trainer.render import render
 
     c2w = torch.eye(4).repeat(2, 1, 1).cuda()
     c2w[1, 0, 3] = 0.2
@@ -73,7 +73,7 @@ def test_gsplat_and_torch_backend_at_full_opacity_differ_only_in_the_rims():
 
 def test_torch_sparse_conv_matches_spconv_cuda():
     spconv = pytest.importorskip("spconv.pytorch")
-    from trainer.sparse import SubMConv3d, collate
+    from liftgs.trainer.sparse import SubMConv3d, collate
 
     g = torch.Generator().manual_seed(0)
     flat = torch.randperm(32**3, generator=g)[:5000]
@@ -89,7 +89,7 @@ def test_torch_sparse_conv_matches_spconv_cuda():
 
 def test_spconv_backend_layers_match_torch_backend_with_gradients():
     pytest.importorskip("spconv.pytorch")
-    from trainer.sparse import SparseConv3d, SparseInverseConv3d, SparseTensor, SubMConv3d, collate
+    from liftgs.trainer.sparse import SparseConv3d, SparseInverseConv3d, SparseTensor, SubMConv3d, collate
 
     g = torch.Generator().manual_seed(1)
     flat = torch.randperm(32**3, generator=g)[:4000]

@@ -21,7 +21,7 @@ import pytest
 import torch
 from faults import store_digest
 
-from labeler.synth.scan import SynthOptions, write_synthetic_scan
+from liftgs.labeler.synth.scan import SynthOptions, write_synthetic_scan
 
 pytestmark = pytest.mark.slow
 

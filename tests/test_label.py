@@ -15,13 +15,13 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from labeler.cli import main as label_main
-from labeler.synth.room import LABEL_IDS
-from labeler.synth.scan import SynthOptions, read_ground_truth, write_synthetic_scan
-from schemas.inspect_cli import main as inspect_main
-from schemas.store import PartWriter, Store
-from schemas.text_tower import ClipTextTower
-from schemas.validate import validate_store
+from liftgs.labeler.cli import main as label_main
+from liftgs.labeler.synth.room import LABEL_IDS
+from liftgs.labeler.synth.scan import SynthOptions, read_ground_truth, write_synthetic_scan
+from liftgs.schemas.inspect_cli import main as inspect_main
+from liftgs.schemas.store import PartWriter, Store
+from liftgs.schemas.text_tower import ClipTextTower
+from liftgs.schemas.validate import validate_store
 
 SMALL = SynthOptions(frames=3, width=160, height=120, depth_width=160, depth_height=120, objects=4)
 FAST = ["--set", "amg.points_per_side=8", "--set", "min_segment_pixels=30"]
@@ -84,7 +84,7 @@ def test_pseudo_labels_cover_objects_and_match_colour_words(stub_bundles, synth_
     gt = {i["instance_id"]: i["color"] for i in read_ground_truth(synth_scan)["instances"]}
     words = sorted(set(gt.values()))
     text, _ = clip.encode_texts(words)
-    from labeler.scans import open_scan
+    from liftgs.labeler.scans import open_scan
 
     reader = open_scan(synth_scan)
     checked = surfaces = 0
@@ -164,7 +164,7 @@ def test_killed_run_resumes_to_the_same_store(stub_bundles, tmp_path: Path):
     assert CliRunner().invoke(label_main, [*args, "--out", str(tmp_path / "ref.zarr")]).exit_code == 0
     target = tmp_path / "killed.zarr"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "labeler.cli", *args, "--out", str(target)],
+        [sys.executable, "-m", "liftgs.labeler.cli", *args, "--out", str(target)],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
         env={**os.environ},
@@ -192,7 +192,7 @@ def test_shards_in_parallel_and_a_locked_scene(stub_bundles, tmp_path: Path):
     args = [str(scans), *_bundles(stub_bundles), *FAST, "--out", str(out)]
     procs = [
         subprocess.Popen(
-            [sys.executable, "-m", "labeler.cli", *args, "--shard", f"{i}/2"],
+            [sys.executable, "-m", "liftgs.labeler.cli", *args, "--shard", f"{i}/2"],
             stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT,
             text=True,

@@ -11,19 +11,19 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from labeler.cli import main as label_main
-from labeler.fusion.cli import main as fuse_main
-from labeler.scans import open_scan
-from labeler.stubs.vlm_server import StubVlmServer
-from labeler.synth.room import OBJECT_CATEGORIES
-from labeler.synth.scan import read_ground_truth
-from schemas.inspect_cli import main as inspect_main
-from schemas.store import Store
-from schemas.text_tower import ClipTextTower
-from trainer.data.dataset import DataConfig, StoreDataset
-from trainer.data.views import pick_queries
-from trainer.pretrain import PretrainTask
-from trainer.train import TrainConfig, train
+from liftgs.labeler.cli import main as label_main
+from liftgs.labeler.fusion.cli import main as fuse_main
+from liftgs.labeler.scans import open_scan
+from liftgs.labeler.stubs.vlm_server import StubVlmServer
+from liftgs.labeler.synth.room import OBJECT_CATEGORIES
+from liftgs.labeler.synth.scan import read_ground_truth
+from liftgs.schemas.inspect_cli import main as inspect_main
+from liftgs.schemas.store import Store
+from liftgs.schemas.text_tower import ClipTextTower
+from liftgs.trainer.data.dataset import DataConfig, StoreDataset
+from liftgs.trainer.data.views import pick_queries
+from liftgs.trainer.pretrain import PretrainTask
+from liftgs.trainer.train import TrainConfig, train
 
 FAST = ["--set", "amg.points_per_side=12", "--set", "min_segment_pixels=30", "--frame-stride", "2"]
 

@@ -10,17 +10,17 @@ from pathlib import Path
 import pytest
 import torch
 
-from evaluation.zero_shot import summarize_zero_shot, zero_shot_queries
-from inference.query import load_model
-from labeler.bundles import ClipImageTower, SamBundle
-from labeler.fusion.fuse import FuseOptions
-from labeler.synth.labeled import labeled_rooms
-from labeler.synth.scan import read_ground_truth
-from schemas.store import Store
-from schemas.text_tower import ClipTextTower
-from trainer.checkpoint import build_model
-from trainer.config import cpu_train_config
-from trainer.train import train
+from liftgs.evaluation.zero_shot import summarize_zero_shot, zero_shot_queries
+from liftgs.inference.query import load_model
+from liftgs.labeler.bundles import ClipImageTower, SamBundle
+from liftgs.labeler.fusion.fuse import FuseOptions
+from liftgs.labeler.synth.labeled import labeled_rooms
+from liftgs.labeler.synth.scan import read_ground_truth
+from liftgs.schemas.store import Store
+from liftgs.schemas.text_tower import ClipTextTower
+from liftgs.trainer.checkpoint import build_model
+from liftgs.trainer.config import cpu_train_config
+from liftgs.trainer.train import train
 
 
 def _rooms(root: Path, seeds: list[int], bundles: dict[str, Path]) -> tuple[Store, list[Path]]:

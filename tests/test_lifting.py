@@ -5,10 +5,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from evaluation.lifting import DEPTH_TOLERANCE, lift_features, lifted_masks, lifting_method
-from evaluation.skills import method_skills, summarize_skills
-from labeler.synth.scan import read_ground_truth
-from schemas.text_tower import ClipTextTower
+from liftgs.evaluation.lifting import DEPTH_TOLERANCE, lift_features, lifted_masks, lifting_method
+from liftgs.evaluation.skills import method_skills, summarize_skills
+from liftgs.labeler.synth.scan import read_ground_truth
+from liftgs.schemas.text_tower import ClipTextTower
 
 
 def _reference_features(scene, xyz: np.ndarray) -> np.ndarray:

@@ -11,10 +11,16 @@ import pytest
 import torch
 from scipy.ndimage import gaussian_filter
 
-from trainer.losses.feature import feature_infonce
-from trainer.losses.grounding import dice_loss, mask_bce, soft_token_loss
-from trainer.losses.matching import MatchWeights, hungarian_match, match_cost, pairwise_bce, pairwise_dice
-from trainer.losses.photometric import rgb_loss, ssim
+from liftgs.trainer.losses.feature import feature_infonce
+from liftgs.trainer.losses.grounding import dice_loss, mask_bce, soft_token_loss
+from liftgs.trainer.losses.matching import (
+    MatchWeights,
+    hungarian_match,
+    match_cost,
+    pairwise_bce,
+    pairwise_dice,
+)
+from liftgs.trainer.losses.photometric import rgb_loss, ssim
 
 G = torch.Generator().manual_seed(0)
 
@@ -118,8 +124,8 @@ def test_masked_ssim_is_the_ssim_of_the_windows_inside_the_mask():
 def test_text_seeded_slots_take_their_own_tokens_targets():
     """With text-seeded slots (the last rows, one per token) each target is matched to its token's slot,
     even where another slot would match it better; with repeated tokens matching is Hungarian again."""
-    from trainer.losses.grounding import dice_loss, mask_bce
-    from trainer.objective import LossWeights, matched_terms
+    from liftgs.trainer.losses.grounding import dice_loss, mask_bce
+    from liftgs.trainer.objective import LossWeights, matched_terms
 
     targets = torch.tensor([[1.0, 1, 0, 0], [0.0, 0, 1, 1]])
     perfect = 20 * (targets - 0.5)
@@ -141,9 +147,9 @@ def test_text_seeded_targets_are_also_matched_among_the_learnable_queries():
     rows (checked against every assignment by brute force); the token loss then covers both sets of rows."""
     import itertools
 
-    from trainer.losses.grounding import dice_loss, mask_bce, soft_token_loss
-    from trainer.losses.matching import match_cost
-    from trainer.objective import LossWeights, matched_terms
+    from liftgs.trainer.losses.grounding import dice_loss, mask_bce, soft_token_loss
+    from liftgs.trainer.losses.matching import match_cost
+    from liftgs.trainer.objective import LossWeights, matched_terms
 
     gen = torch.Generator().manual_seed(3)
     targets = (torch.rand(2, 12, generator=gen) > 0.5).float()
@@ -175,7 +181,7 @@ def test_text_seeded_targets_are_also_matched_among_the_learnable_queries():
 def test_unmatched_text_slots_take_their_own_no_match_weight():
     """Fine-tuning's absent category names: an unmatched text-seeded slot weighs text_no_match in the
     token loss, the learnable rows keep no_match; the hand-computed cross-entropy."""
-    from trainer.objective import LossWeights, matched_terms
+    from liftgs.trainer.objective import LossWeights, matched_terms
 
     gen = torch.Generator().manual_seed(5)
     targets = (torch.rand(1, 10, generator=gen) > 0.5).float()

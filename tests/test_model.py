@@ -5,9 +5,9 @@ from __future__ import annotations
 import pytest
 import torch
 
-from trainer.model.decoder import SMALL_DECODER, GroundingDecoder
-from trainer.model.encoder import SMALL_ENCODER, SpUNet, voxelize_points
-from trainer.model.lift_gs import LiftGS, small_config
+from liftgs.trainer.model.decoder import SMALL_DECODER, GroundingDecoder
+from liftgs.trainer.model.encoder import SMALL_ENCODER, SpUNet, voxelize_points
+from liftgs.trainer.model.lift_gs import LiftGS, small_config
 
 
 def _clouds(seed: int = 0):
@@ -66,7 +66,7 @@ def test_point_permutation_permutes_masks():
 
 
 def test_masked_cross_attention_ignores_blocked_gaussians():
-    from trainer.model.decoder import _Layer
+    from liftgs.trainer.model.decoder import _Layer
 
     torch.manual_seed(2)
     layer = _Layer(SMALL_DECODER).eval()

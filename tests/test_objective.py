@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 import torch
 
-from trainer.data.views import make_view, points_in_view
-from trainer.model.lift_gs import LiftGS, small_config
-from trainer.objective import LossWeights, matched_masks, sample_loss
+from liftgs.trainer.data.views import make_view, points_in_view
+from liftgs.trainer.model.lift_gs import LiftGS, small_config
+from liftgs.trainer.objective import LossWeights, matched_masks, sample_loss
 
 
 def test_loss_terms_are_finite_and_switchable(labeled_store):
@@ -99,7 +99,7 @@ def test_small_model_overfits_one_sample(labeled_store):
 
 
 def test_coverage_marks_the_pixels_the_points_reach():
-    from trainer.data.views import coverage
+    from liftgs.trainer.data.views import coverage
 
     K = np.array([[20.0, 0, 15.5], [0, 20.0, 11.5], [0, 0, 1]])
     # three points 2 m ahead: at the principal point, 10 px right, and one behind the camera

@@ -23,17 +23,17 @@ import pytest
 import torch
 from click.testing import CliRunner
 
-from labeler.bundles import ClipImageTower
-from labeler.export.cli import main as export_main
-from labeler.export.common import ExportError
-from labeler.export.open_clip_checkpoint import (
+from liftgs.labeler.bundles import ClipImageTower
+from liftgs.labeler.export.cli import main as export_main
+from liftgs.labeler.export.common import ExportError
+from liftgs.labeler.export.open_clip_checkpoint import (
     export_open_clip,
     find_config,
     read_arch,
     read_weights,
     to_clip_model,
 )
-from schemas.text_tower import ClipTextTower
+from liftgs.schemas.text_tower import ClipTextTower
 
 TEXTS = ["a red chair", "The lamp next to the bed!", "a café's 3 stools", "a very long description of " * 20]
 VISION = {"image_size": 32, "layers": 2, "width": 64, "head_width": 32, "patch_size": 8}

@@ -13,14 +13,14 @@ import pytest
 import torch
 from click.testing import CliRunner
 
-from evaluation.cli import main as eval_main
-from evaluation.run import instance_predictions
-from inference.answer import answer_lines
-from inference.cli import main as query_main
-from inference.query import decode_queries, embed_queries, encode_cloud, load_model, select_masks
-from labeler.synth.room import CATEGORIES, OBJECT_CATEGORIES
-from schemas.text_tower import ClipTextTower
-from trainer.model.decoder import Prediction
+from liftgs.evaluation.cli import main as eval_main
+from liftgs.evaluation.run import instance_predictions
+from liftgs.inference.answer import answer_lines
+from liftgs.inference.cli import main as query_main
+from liftgs.inference.query import decode_queries, embed_queries, encode_cloud, load_model, select_masks
+from liftgs.labeler.synth.room import CATEGORIES, OBJECT_CATEGORIES
+from liftgs.schemas.text_tower import ClipTextTower
+from liftgs.trainer.model.decoder import Prediction
 
 
 def test_select_masks_by_correspondence_over_spans():
@@ -217,8 +217,8 @@ def test_eval_cli_instseg_and_refer(run_args, labeled_store, tmp_path: Path):
 
 
 def test_zero_shot_metrics_on_a_trained_model(trained_run, stub_bundles, labeled_store, synth_scan):
-    from evaluation.zero_shot import summarize_zero_shot, zero_shot_queries
-    from labeler.synth.scan import read_ground_truth
+    from liftgs.evaluation.zero_shot import summarize_zero_shot, zero_shot_queries
+    from liftgs.labeler.synth.scan import read_ground_truth
 
     model = load_model(trained_run)[0]
     clip = ClipTextTower(stub_bundles["clip"])

@@ -16,14 +16,14 @@ import pytest
 from click.testing import CliRunner
 from faults import store_digest
 
-from labeler.cli import main as label_main
-from labeler.fusion.cli import main as fuse_main
-from labeler.fusion.fuse import FuseOptions
-from labeler.jobs import FuseStage
-from labeler.ray_runner import RayOptions, run_scenes_on_ray
-from labeler.synth.scan import SynthOptions, write_synthetic_scan
-from schemas.locks import _read_holder
-from schemas.store import Store
+from liftgs.labeler.cli import main as label_main
+from liftgs.labeler.fusion.cli import main as fuse_main
+from liftgs.labeler.fusion.fuse import FuseOptions
+from liftgs.labeler.jobs import FuseStage
+from liftgs.labeler.ray_runner import RayOptions, run_scenes_on_ray
+from liftgs.labeler.synth.scan import SynthOptions, write_synthetic_scan
+from liftgs.schemas.locks import _read_holder
+from liftgs.schemas.store import Store
 
 ray = pytest.importorskip("ray")
 
@@ -221,7 +221,7 @@ def test_a_killed_driver_is_resumed_by_a_rerun(scans, stub_bundles, plain_store,
     what was committed, labels the rest, and the store equals the plain run's."""
     out = tmp_path / "ray.zarr"
     one_actor = ["--ray", "--ray-cpus", "0.5", "--ray-actors", "1"]  # at most one scene in flight
-    argv = [sys.executable, "-m", "labeler.cli", *_label(scans, out, stub_bundles, *one_actor)]
+    argv = [sys.executable, "-m", "liftgs.labeler.cli", *_label(scans, out, stub_bundles, *one_actor)]
     env = {**os.environ, "RAY_ADDRESS": ""}  # start a cluster of its own, not the tests'
     driver = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
     rows = out / "manifests" / "scenes"
@@ -255,7 +255,7 @@ def test_without_ray_the_flag_is_a_clear_error(scans, stub_bundles, tmp_path, mo
 
 
 def test_ray_options_size_the_actors_to_the_cluster_and_the_flag_takes_an_optional_address():
-    from labeler.cli_options import ray_options_from
+    from liftgs.labeler.cli_options import ray_options_from
 
     cluster = {"CPU": 64.0, "GPU": 8.0}
     assert RayOptions(num_gpus=0.5, num_cpus=2).actor_count(cluster, scenes=1513) == 16  # 2 per GPU
@@ -287,8 +287,8 @@ def test_a_label_stage_opens_its_sessions_once_and_does_not_ship_them(
     first scene, then keeps them for every further scene."""
     import pickle
 
-    import labeler.jobs as jobs
-    from labeler.config import load_label_config
+    import liftgs.labeler.jobs as jobs
+    from liftgs.labeler.config import load_label_config
 
     opened: list[str] = []
     real = jobs.SamBundle

@@ -9,8 +9,8 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from trainer.render import render
-from trainer.render.projection import quat_to_rotmat
+from liftgs.trainer.render import render
+from liftgs.trainer.render.projection import quat_to_rotmat
 
 
 def _scene(n: int, c: int, seed: int, dtype=torch.float64):
@@ -155,8 +155,8 @@ def test_footprint_rule_against_gsplats(max_opacity):
     3-sigma square of 3DGS and clamps at 0.99. Below opacity 0.35 alpha < 1/255 beyond 3 sigma, so the
     rules give the same images and gradients (what the GPU parity test relies on); above they differ in
     the faint rims only."""
-    from trainer.render.projection import project
-    from trainer.render.reference import rasterize_dense
+    from liftgs.trainer.render.projection import project
+    from liftgs.trainer.render.reference import rasterize_dense
 
     scene = [t.requires_grad_(True) for t in _scene(200, 3, 5)]
     with torch.no_grad():

@@ -28,17 +28,17 @@ import pytest
 import torch
 from click.testing import CliRunner
 
-from labeler.bundles import SamBundle
-from labeler.cli import main as label_main
-from labeler.export.cli import main as export_main
-from labeler.export.common import ExportError
-from labeler.export.sam_checkpoint import (
+from liftgs.labeler.bundles import SamBundle
+from liftgs.labeler.cli import main as label_main
+from liftgs.labeler.export.cli import main as export_main
+from liftgs.labeler.export.common import ExportError
+from liftgs.labeler.export.sam_checkpoint import (
     export_sam_checkpoint,
     sam_architecture,
     tinyvit_architecture,
 )
-from labeler.synth.scan import SynthOptions, write_synthetic_scan
-from schemas.store import Store
+from liftgs.labeler.synth.scan import SynthOptions, write_synthetic_scan
+from liftgs.schemas.store import Store
 
 
 def _stand_in(*_args, **_kwargs):

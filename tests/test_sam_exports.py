@@ -17,14 +17,14 @@ import pytest
 import torch
 from click.testing import CliRunner
 
-from labeler.amg import AmgConfig, MaskGenerator
-from labeler.bundles import SamBundle
-from labeler.cli import main as label_main
-from labeler.stubs.sam import TinySamImageEncoder, export_sam_encoder
-from labeler.synth.scan import SynthOptions, write_synthetic_scan
-from schemas.bundles import SAM_PIXEL_MEAN, SAM_PIXEL_STD, BundleError
-from schemas.store import Store
-from schemas.text_tower import ClipTextTower
+from liftgs.labeler.amg import AmgConfig, MaskGenerator
+from liftgs.labeler.bundles import SamBundle
+from liftgs.labeler.cli import main as label_main
+from liftgs.labeler.stubs.sam import TinySamImageEncoder, export_sam_encoder
+from liftgs.labeler.synth.scan import SynthOptions, write_synthetic_scan
+from liftgs.schemas.bundles import SAM_PIXEL_MEAN, SAM_PIXEL_STD, BundleError
+from liftgs.schemas.store import Store
+from liftgs.schemas.text_tower import ClipTextTower
 
 EXPORTS = [
     ("nchw", "x"),
@@ -125,7 +125,7 @@ class _Odd(torch.nn.Module):
 
 
 def _export_odd(path: Path, example: torch.Tensor, out_channels: int = 256, names=("x",)) -> None:
-    from labeler.stubs import export_onnx
+    from liftgs.labeler.stubs import export_onnx
 
     export_onnx(_Odd(out_channels), (example,), path, input_names=list(names), output_names=["emb"])
 

@@ -15,14 +15,14 @@ import pytest
 from click.testing import CliRunner
 from hf_models import export_sam2_like_samexporter, hub_layout, tiny_sam, tiny_sam2
 
-from labeler.amg import AmgConfig, MaskGenerator
-from labeler.bundles import SamBundle
-from labeler.cli import main as label_main
-from labeler.export.cli import main as export_main
-from labeler.export.common import probe_image
-from labeler.synth.scan import SynthOptions, write_synthetic_scan
-from schemas.bundles import SAM_PIXEL_MEAN, SAM_PIXEL_STD, BundleError
-from schemas.store import Store
+from liftgs.labeler.amg import AmgConfig, MaskGenerator
+from liftgs.labeler.bundles import SamBundle
+from liftgs.labeler.cli import main as label_main
+from liftgs.labeler.export.cli import main as export_main
+from liftgs.labeler.export.common import probe_image
+from liftgs.labeler.synth.scan import SynthOptions, write_synthetic_scan
+from liftgs.schemas.bundles import SAM_PIXEL_MEAN, SAM_PIXEL_STD, BundleError
+from liftgs.schemas.store import Store
 
 
 @pytest.fixture(scope="module")

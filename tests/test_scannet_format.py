@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from evaluation.instance_ap import InstancePrediction, average_precision
-from evaluation.scannet_format import (
+from liftgs.evaluation.instance_ap import InstancePrediction, average_precision
+from liftgs.evaluation.scannet_format import (
     MeshError,
     PredictionFileError,
     point_for_vertex,
@@ -64,7 +64,7 @@ def test_mesh_vertex_order_and_a_misaligned_mesh(tmp_path: Path):
 
 
 def test_eval_cli_writes_predictions_over_mesh_vertices(run_args, labeled_store, tmp_path):
-    from evaluation.cli import main as eval_main
+    from liftgs.evaluation.cli import main as eval_main
 
     scene = labeled_store.scenes()[0]
     xyz = labeled_store.scene(scene).chunk(0).xyz
@@ -150,7 +150,7 @@ def test_liftgs_eval_scores_any_methods_files_over_the_benchmark_classes(tmp_pat
     """A chair predicted on a sofa: over ScanNet20 (the benchmark's class set) it is a false positive;
     with --classes chair the sofa is void and the same files score AP 1 (and the output says that this is
     not the benchmark's class set)."""
-    from evaluation.cli import main as eval_main
+    from liftgs.evaluation.cli import main as eval_main
 
     gt = _gt_file(tmp_path / "gt" / "scene0000_00.txt", [(5, 200), (6, 200)], void=100)  # chair, sofa
     on = lambda lo, hi: np.isin(np.arange(len(gt)), np.arange(lo, hi))  # noqa: E731
@@ -213,8 +213,8 @@ def test_the_benchmarks_own_scannet200_files_give_its_class_set_and_splits_witho
     """`--categories scannet200_constants.py` (the user's copy of the benchmark script) is parsed, never
     executed: classes by raw category id less wall/floor, the head/common/tail split from
     scannet200_splits.py beside it, and GT labels mapped with the label table's raw `id` column."""
-    from evaluation.cli import main as eval_main
-    from schemas.categories import CategoryError, load_categories, load_class_splits
+    from liftgs.evaluation.cli import main as eval_main
+    from liftgs.schemas.categories import CategoryError, load_categories, load_class_splits
 
     bench = tmp_path / "ScanNet200"
     bench.mkdir()
@@ -254,8 +254,8 @@ def test_the_benchmarks_own_scannet200_files_give_its_class_set_and_splits_witho
     assert scored["classes"]["lamp"]["AP50"] is None and "wall" not in scored["classes"]
     assert scored["splits"]["head"]["AP50"] == 1.0 and scored["splits"]["common"]["AP50"] == 0.0
     # GT from annotation files (--label-map) is mapped to the raw ids ScanNet200 counts in, not nyu40 ids
-    from schemas.categories import label_column_for
-    from schemas.scannet_labels import read_label_map
+    from liftgs.schemas.categories import label_column_for
+    from liftgs.schemas.scannet_labels import read_label_map
 
     (tmp_path / "labels.tsv").write_text(TSV)
     column = label_column_for(bench / "scannet200_constants.py")
@@ -272,10 +272,10 @@ TSV = (
 def test_ground_truth_from_scannets_annotation_files(tmp_path: Path):
     """segs.json + aggregation.json + the label table, in their real layouts: each vertex takes its
     object's instance (objectId + 1) and nyu40 label; an unlisted category and unsegmented vertices are 0."""
-    from evaluation.scannet_gt import axis_alignment, scene_gt
-    from evaluation.score_files import score_instseg_files
-    from schemas.categories import SCANNET20
-    from schemas.scannet_labels import read_label_map
+    from liftgs.evaluation.scannet_gt import axis_alignment, scene_gt
+    from liftgs.evaluation.score_files import score_instseg_files
+    from liftgs.schemas.categories import SCANNET20
+    from liftgs.schemas.scannet_labels import read_label_map
 
     scan = tmp_path / "scans" / "scene0000_00"
     scan.mkdir(parents=True)
@@ -320,7 +320,7 @@ def test_liftgs_eval_scores_scanrefer_boxes_in_the_axis_aligned_frame(tmp_path: 
     """ScanRefer-format predicted boxes against the annotated objects' vertices, taken in the frame of
     <scene>.txt's axisAlignment: a box right in that frame scores IoU ~1, the same box in the scan's frame
     does not; a missing prediction scores 0 and is counted."""
-    from evaluation.cli import main as eval_main
+    from liftgs.evaluation.cli import main as eval_main
 
     scene = "scene0000_00"
     scan = tmp_path / "scans" / scene
@@ -370,9 +370,9 @@ def test_liftgs_eval_scores_scanrefer_boxes_in_the_axis_aligned_frame(tmp_path: 
 def test_scannet200_classes_over_a_store_need_points_fused_with_raw_ids(tmp_path: Path):
     from store_fixtures import write_points
 
-    from evaluation.evaluate import _check_label_column
-    from evaluation.run import EvalDataError
-    from schemas.store import Store
+    from liftgs.evaluation.evaluate import _check_label_column
+    from liftgs.evaluation.run import EvalDataError
+    from liftgs.schemas.store import Store
 
     constants = tmp_path / "scannet200_constants.py"
     constants.write_text(CONSTANTS)

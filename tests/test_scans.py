@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from labeler.scans import (
+from liftgs.labeler.scans import (
     FrameError,
     ScanError,
     ScanReport,

@@ -15,11 +15,11 @@ import pytest
 import torch
 from click.testing import CliRunner
 
-from evaluation.cli import main as eval_main
-from inference.cli import main as query_main
-from labeler.scans import open_scan
-from schemas.store import Store, StoreError
-from trainer.cli import main as train_main
+from liftgs.evaluation.cli import main as eval_main
+from liftgs.inference.cli import main as query_main
+from liftgs.labeler.scans import open_scan
+from liftgs.schemas.store import Store, StoreError
+from liftgs.trainer.cli import main as train_main
 
 
 class _Payload:
@@ -175,7 +175,7 @@ def test_a_query_makes_no_network_calls(run_args, labeled_store, tmp_path: Path)
     """onnxruntime 1.32 looks up a telemetry host unless told not to; liftgs turns it off in every
     process that loads onnxruntime. strace sees every socket the query opens."""
     trace = tmp_path / "trace.txt"
-    query = [sys.executable, "-m", "inference.cli", *run_args, "--scene", labeled_store.scenes()[0]]
+    query = [sys.executable, "-m", "liftgs.inference.cli", *run_args, "--scene", labeled_store.scenes()[0]]
     env = {k: v for k, v in os.environ.items() if k != "ORT_DISABLE_TELEMETRY"}
     subprocess.run(
         ["strace", "-f", "-e", "trace=connect,sendto,sendmsg,sendmmsg", "-o", str(trace),

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 import torch
 
-from evaluation.lifting import lifted_masks, no_match_threshold
-from evaluation.skills import method_skills, model_skills, no_match_summary, summarize_skills
-from inference.query import select_masks
-from trainer.model.decoder import Prediction
+from liftgs.evaluation.lifting import lifted_masks, no_match_threshold
+from liftgs.evaluation.skills import method_skills, model_skills, no_match_summary, summarize_skills
+from liftgs.inference.query import select_masks
+from liftgs.trainer.model.decoder import Prediction
 
 
 def test_no_match_precision_recall_and_f1_by_hand():
@@ -82,10 +82,10 @@ def test_method_skills_score_each_set_and_ask_every_query_for_no_match():
 
 
 def test_the_model_is_scored_per_skill(labeled_store, stub_bundles, synth_scan):
-    from labeler.synth.queries import skill_queries
-    from labeler.synth.scan import read_ground_truth
-    from schemas.text_tower import ClipTextTower
-    from trainer.checkpoint import build_model
+    from liftgs.labeler.synth.queries import skill_queries
+    from liftgs.labeler.synth.scan import read_ground_truth
+    from liftgs.schemas.text_tower import ClipTextTower
+    from liftgs.trainer.checkpoint import build_model
 
     clip = ClipTextTower(stub_bundles["clip"])
     torch.manual_seed(0)

@@ -6,7 +6,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from trainer.sparse import (
+from liftgs.trainer.sparse import (
     BatchNormReLU,
     SparseConv3d,
     SparseInverseConv3d,
@@ -142,7 +142,7 @@ def test_deterministic_for_any_thread_count(subm_path):
 def test_a_thick_fused_surface_takes_im2col_with_the_same_result():
     """A slab 3 voxels thick (like a fused scan with depth noise) fills most of each neighbourhood: the
     default dispatch takes im2col, and outputs and gradients agree with the pairs path in float32."""
-    from trainer.sparse.kernel_map import submanifold_table
+    from liftgs.trainer.sparse.kernel_map import submanifold_table
 
     xy = torch.stack(torch.meshgrid(torch.arange(30), torch.arange(30), torch.arange(3), indexing="ij"), -1)
     x, _ = collate([(xy.reshape(-1, 3), torch.randn(2700, 8, generator=torch.Generator().manual_seed(0)))])
@@ -162,7 +162,7 @@ def test_a_thick_fused_surface_takes_im2col_with_the_same_result():
 
 
 def test_kernel_maps_are_copied_to_a_device_once_per_coordinate_set():
-    from trainer.sparse.kernel_map import downsample_map, submanifold_map
+    from liftgs.trainer.sparse.kernel_map import downsample_map, submanifold_map
 
     x, _ = _random_sites(4)
     meta = torch.device("meta")  # stands in for a GPU: a real copy, no memory
@@ -255,7 +255,7 @@ def test_spconv_backend_runs_the_same_network_with_the_same_weights():
 def test_unique_coords_is_torch_unique_over_rows():
     """The keyed unique gives torch.unique(dim=0)'s rows, order and inverse, negative coordinates and
     several batches included (the encoder's voxelisation and the strided maps rely on its order)."""
-    from trainer.sparse.tensor import unique_coords
+    from liftgs.trainer.sparse.tensor import unique_coords
 
     g = torch.Generator().manual_seed(0)
     coords = torch.cat(

@@ -17,9 +17,9 @@ import zarr
 from click.testing import CliRunner
 from store_fixtures import T, write_labels, write_points
 
-from schemas.inspect_cli import main as inspect_main
-from schemas.store import SceneLockedError, Store, StoreError, StoreVersionError
-from schemas.validate import validate_store
+from liftgs.schemas.inspect_cli import main as inspect_main
+from liftgs.schemas.store import SceneLockedError, Store, StoreError, StoreVersionError
+from liftgs.schemas.validate import validate_store
 
 
 def test_round_trip_every_array(tmp_path: Path):

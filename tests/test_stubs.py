@@ -11,14 +11,14 @@ import pytest
 import torch
 from click.testing import CliRunner
 
-from labeler.bundles import ClipImageTower, SamBundle
-from labeler.scans import open_scan
-from labeler.stubs import export_onnx
-from labeler.stubs.cli import main as stubs_main
-from labeler.synth.scan import read_ground_truth
-from pipelines.demo import interior_point
-from schemas.bundles import BundleError
-from schemas.text_tower import ClipTextTower
+from liftgs.labeler.bundles import ClipImageTower, SamBundle
+from liftgs.labeler.scans import open_scan
+from liftgs.labeler.stubs import export_onnx
+from liftgs.labeler.stubs.cli import main as stubs_main
+from liftgs.labeler.synth.scan import read_ground_truth
+from liftgs.pipelines.demo import interior_point
+from liftgs.schemas.bundles import BundleError
+from liftgs.schemas.text_tower import ClipTextTower
 
 
 def _shapes(session) -> dict[str, list]:
@@ -121,7 +121,7 @@ def silhouette_stats_reference(valid: np.ndarray) -> np.ndarray:
 
 
 def test_silhouette_statistics_match_a_per_row_reference():
-    from labeler.stubs.clip import silhouette_stats
+    from liftgs.labeler.stubs.clip import silhouette_stats
 
     rng = np.random.default_rng(0)
     shapes = np.zeros((6, 40, 40), bool)
@@ -141,8 +141,8 @@ def test_stub_clip_tells_categories_apart_by_shape_most_of_the_time(stub_bundles
     """Ground-truth crops of rooms that calibrated nothing (seeds 300-302): the category word nearest each
     crop's embedding is its own category for most crops, as with real CLIP on object crops, but not all
     (box, cylinder and sphere silhouettes overlap)."""
-    from labeler.segments import segment_crop
-    from labeler.synth.room import OBJECT_CATEGORIES
+    from liftgs.labeler.segments import segment_crop
+    from liftgs.labeler.synth.room import OBJECT_CATEGORIES
 
     clip, text_tower = ClipImageTower(stub_bundles["clip"]), ClipTextTower(stub_bundles["clip"])
     words, _ = text_tower.encode_texts(OBJECT_CATEGORIES)
@@ -224,7 +224,7 @@ def test_stubs_cli(tmp_path: Path):
 
 
 def test_encoder_with_its_own_preprocessing_gives_the_same_embeddings(stub_bundles, tmp_path: Path):
-    from labeler.stubs.sam import export_sam_encoder
+    from liftgs.labeler.stubs.sam import export_sam_encoder
 
     folder = tmp_path / "sam-preprocess"
     shutil.copytree(stub_bundles["sam"], folder)
@@ -254,7 +254,7 @@ def test_category_words_are_their_own_directions(stub_bundles):
 def test_text_tower_embeds_relations_and_word_order(stub_bundles):
     """Relation words have directions of their own, the pooled text weighs the target phrase above the
     anchor phrase, and per-token rows carry their position: as a real text encoder, order matters."""
-    from labeler.stubs.clip import RELATIONS
+    from liftgs.labeler.stubs.clip import RELATIONS
 
     clip = ClipTextTower(stub_bundles["clip"])
     words, _ = clip.encode_texts([*RELATIONS, "red", "box"])

@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from labeler.scans import iter_frames, open_scan
-from labeler.synth.cli import main as synth_main
-from labeler.synth.palette import ALL_COLORS, OBJECT_COLORS
-from labeler.synth.room import OBJECT_CATEGORIES, make_room
-from labeler.synth.scan import read_ground_truth
-from schemas.frame import unproject_depth
+from liftgs.labeler.scans import iter_frames, open_scan
+from liftgs.labeler.synth.cli import main as synth_main
+from liftgs.labeler.synth.palette import ALL_COLORS, OBJECT_COLORS
+from liftgs.labeler.synth.room import OBJECT_CATEGORIES, make_room
+from liftgs.labeler.synth.scan import read_ground_truth
+from liftgs.schemas.frame import unproject_depth
 
 VOXEL = 0.05
 
@@ -94,7 +94,7 @@ def test_reads_like_a_scannet_export(synth_scan: Path):
 
 
 def test_referring_expressions_single_out_the_target():
-    from labeler.synth.refer import referring_expressions
+    from liftgs.labeler.synth.refer import referring_expressions
 
     def obj(i, category, color, x, y):
         return {"instance_id": i, "category": category, "color": color, "box_min": [x - 0.2, y - 0.2, 0],
@@ -175,7 +175,7 @@ def test_grounding_rooms_need_more_than_colour():
     another."""
     from collections import Counter
 
-    from labeler.synth.style import GROUNDING
+    from liftgs.labeler.synth.style import GROUNDING
 
     rooms = [make_room(seed, 3 + seed % 8, GROUNDING) for seed in range(24)]
     shared = [max(Counter(o.color_name for o in r.objects if o.instance_id).values()) for r in rooms]
@@ -214,8 +214,8 @@ def test_grounding_rooms_need_more_than_colour():
 def test_a_grounding_scan_has_the_faults_of_a_real_capture(tmp_path: Path):
     """Depth at half the colour resolution, noisy and with holes, tracking lost on some frames (-inf
     poses, skipped by the reader), jittered poses: ground truth still back-projects near its objects."""
-    from labeler.synth.scan import style_options, write_synthetic_scan
-    from labeler.synth.style import GROUNDING
+    from liftgs.labeler.synth.scan import style_options, write_synthetic_scan
+    from liftgs.labeler.synth.style import GROUNDING
 
     scan = write_synthetic_scan(tmp_path / "synth0100_00", 100, style_options(GROUNDING, 12, 128, 96, 6))
     reader = open_scan(scan)
@@ -244,9 +244,9 @@ def test_point_lights_cast_shadows():
     through the plate's centre gets the ambient term only; a floor point the light sees gets more."""
     import open3d as o3d
 
-    from labeler.synth.render import RoomRenderer
-    from labeler.synth.room import Room, SceneObject
-    from labeler.synth.style import GROUNDING
+    from liftgs.labeler.synth.render import RoomRenderer
+    from liftgs.labeler.synth.room import Room, SceneObject
+    from liftgs.labeler.synth.style import GROUNDING
 
     floor = o3d.geometry.TriangleMesh.create_box(4.0, 4.0, 0.05)
     floor.translate((0.0, 0.0, -0.05))
@@ -284,7 +284,7 @@ def test_point_lights_cast_shadows():
 def test_query_sets_isolate_one_skill_each():
     """unique colour: colour alone decides; shared colour: colour + category; category only: the one
     object of its category; absent: near misses that name no object."""
-    from labeler.synth.queries import skill_queries
+    from liftgs.labeler.synth.queries import skill_queries
 
     def obj(i: int, colour: str, category: str) -> dict:
         return {"instance_id": i, "color": colour, "category": category}

@@ -13,8 +13,8 @@ import pytest
 import torch
 from click.testing import CliRunner
 
-from trainer.data.dataset import DataConfig
-from trainer.train import TrainConfig, TrainingDivergedError, train
+from liftgs.trainer.data.dataset import DataConfig
+from liftgs.trainer.train import TrainConfig, TrainingDivergedError, train
 
 DATA = DataConfig(width=32, height=24, min_pixels=20)
 
@@ -73,8 +73,8 @@ def test_a_full_disk_during_a_checkpoint_is_a_message_and_leaves_nothing(
 ):
     import errno
 
-    import trainer.checkpoint
-    from trainer.checkpoint import CheckpointError
+    import liftgs.trainer.checkpoint
+    from liftgs.trainer.checkpoint import CheckpointError
 
     run = tmp_path / "run"
     run.mkdir()
@@ -84,7 +84,7 @@ def test_a_full_disk_during_a_checkpoint_is_a_message_and_leaves_nothing(
         Path(path).write_bytes(b"partial")
         raise OSError(errno.ENOSPC, "No space left on device")
 
-    monkeypatch.setattr(trainer.checkpoint.torch, "save", full)
+    monkeypatch.setattr(liftgs.trainer.checkpoint.torch, "save", full)
     config = TrainConfig(steps=1, checkpoint_every=1, warmup=1, data=DATA, preview_every=0)
     with pytest.raises(
         CheckpointError, match=r"checkpoint.pt: writing the checkpoint failed .*No space left"
@@ -98,7 +98,7 @@ def test_training_refuses_an_invalid_store_before_the_first_step(labeled_store, 
 
     import zarr
 
-    from schemas.store import Store, StoreError
+    from liftgs.schemas.store import Store, StoreError
 
     copy = tmp_path / "store.zarr"
     shutil.copytree(labeled_store.root, copy)
@@ -120,7 +120,7 @@ def test_loss_falls(labeled_store, tmp_path: Path):
 
 
 def test_non_finite_loss_names_step_and_scene(labeled_store, tmp_path: Path, monkeypatch):
-    import trainer.pretrain as pretrain_module
+    import liftgs.trainer.pretrain as pretrain_module
 
     real = pretrain_module.sample_loss
 
@@ -138,7 +138,7 @@ def test_non_finite_loss_names_step_and_scene(labeled_store, tmp_path: Path, mon
 
 def test_device_cuda_means_this_processs_gpu(monkeypatch):
     """--device cuda used to reach torch.cuda.set_device without an index, which refuses it."""
-    from trainer.train import setup_ranks
+    from liftgs.trainer.train import setup_ranks
 
     chosen = []
     monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
@@ -152,7 +152,7 @@ def test_device_cuda_means_this_processs_gpu(monkeypatch):
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="checks the machine without CUDA")
 def test_cuda_device_without_cuda_is_a_clear_error(labeled_store, tmp_path: Path):
-    from trainer.cli import main as train_main
+    from liftgs.trainer.cli import main as train_main
 
     args = ["--store", str(labeled_store.root), "--out", str(tmp_path / "run"), "--device", "cuda"]
     result = CliRunner().invoke(train_main, args)
@@ -175,7 +175,7 @@ def test_workers_never_finalise_what_they_inherit(labeled_store, tmp_path: Path,
     """A DataLoader worker that collects garbage it inherited runs that object's destructor in the fork;
     for an ONNX Runtime session left over from earlier work that hung the worker for good (seen in CI).
     Garbage is now freed before the fork, and the workers never collect what they inherited."""
-    import trainer.data.stream as stream
+    import liftgs.trainer.data.stream as stream
 
     real_iter = stream.SeededStream.__iter__
 
@@ -198,7 +198,7 @@ def test_workers_never_finalise_what_they_inherit(labeled_store, tmp_path: Path,
 
 
 def test_train_cli(labeled_store, tmp_path: Path):
-    from trainer.cli import main as train_main
+    from liftgs.trainer.cli import main as train_main
 
     config = tmp_path / "train.json"
     config.write_text(
@@ -252,13 +252,13 @@ def test_pretraining_and_finetuning_steps_under_bf16_autocast(
 ):
     """The loops as they run on CUDA with amp (the default there), with CPU autocast in its place: finite
     losses and a checkpoint, previews included."""
-    import trainer.task
-    from trainer.finetune import FinetuneConfig
+    import liftgs.trainer.task
+    from liftgs.trainer.finetune import FinetuneConfig
 
     def cpu_autocast(device: torch.device, enabled: bool):
         return torch.autocast("cpu", dtype=torch.bfloat16, enabled=enabled)
 
-    monkeypatch.setattr(trainer.task, "mixed_precision", cpu_autocast)  # the one forward of both tasks
+    monkeypatch.setattr(liftgs.trainer.task, "mixed_precision", cpu_autocast)  # the one forward of both tasks
     config = TrainConfig(steps=2, warmup=1, preview_every=2, amp=True, data=DATA)
     tune = FinetuneConfig(clip=str(stub_bundles["clip"]), task="instseg", min_points=5)
     for name, run_config in (("render", config), ("finetune", replace(config, finetune=tune))):
@@ -285,7 +285,7 @@ def test_torchrun_two_processes_gloo(labeled_store, stub_bundles, tmp_path: Path
         port = s.getsockname()[1]
     command = [
         sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-addr", "127.0.0.1",
-        "--master-port", str(port), "-m", "trainer.cli", "--store", str(labeled_store.root),
+        "--master-port", str(port), "-m", "liftgs.trainer.cli", "--store", str(labeled_store.root),
         "--out", str(tmp_path / "run"), "--config", str(config), "--steps", "2",
     ]  # fmt: skip
     if mode == "finetune":
@@ -304,8 +304,8 @@ def test_the_encoder_voxelises_at_the_stores_fusion_voxel_size(tmp_path: Path):
     """The voxel size has one owner, fusion: the trainer reads it from the points parts and refuses a mix."""
     from store_fixtures import write_labels, write_points
 
-    from schemas.store import Store, StoreError
-    from trainer.data.dataset import voxel_size
+    from liftgs.schemas.store import Store, StoreError
+    from liftgs.trainer.data.dataset import voxel_size
 
     a, b = Store.create(tmp_path / "a.zarr"), Store.create(tmp_path / "b.zarr")
     for store in (a, b):
@@ -326,7 +326,7 @@ def test_the_encoder_voxelises_at_the_stores_fusion_voxel_size(tmp_path: Path):
 def test_a_checkpoint_records_the_voxel_size_it_was_trained_at(trained_run):
     state = torch.load(trained_run / "checkpoint.pt", weights_only=True)
     assert state["voxel"] == 0.05
-    from inference.query import load_model
+    from liftgs.inference.query import load_model
 
     model, _ = load_model(trained_run)
     assert model.config.encoder.voxel == 0.05

@@ -11,8 +11,8 @@ import torch.nn.functional as F
 from scipy.ndimage import gaussian_filter
 from scipy.spatial.transform import Rotation
 
-from labeler.bundles import SamBundle, SamImage
-from trainer.render.projection import project
+from liftgs.labeler.bundles import SamBundle, SamImage
+from liftgs.trainer.render.projection import project
 
 
 def _pinhole(p_cam: np.ndarray, K: np.ndarray) -> np.ndarray:

@@ -18,10 +18,10 @@ import pytest
 from click.testing import CliRunner
 from scipy.spatial.transform import Rotation
 
-from schemas.store import Store
-from viewer.colours import UNLABELED, id_colours, semantics_overlay
-from viewer.lift import DEPTH_TOLERANCE, feature_basis, lift_labels, nearest_words
-from viewer.scene import display_sample, rotation_to_wxyz
+from liftgs.schemas.store import Store
+from liftgs.viewer.colours import UNLABELED, id_colours, semantics_overlay
+from liftgs.viewer.lift import DEPTH_TOLERANCE, feature_basis, lift_labels, nearest_words
+from liftgs.viewer.scene import display_sample, rotation_to_wxyz
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -62,8 +62,8 @@ def lift_reference(reader, xyz: np.ndarray, words: np.ndarray):
 
 @pytest.fixture(scope="module")
 def vocabulary(stub_bundles, labeled_store):
-    from schemas.text_tower import ClipTextTower
-    from viewer.vocabulary import build_vocabulary, category_words
+    from liftgs.schemas.text_tower import ClipTextTower
+    from liftgs.viewer.vocabulary import build_vocabulary, category_words
 
     clip = ClipTextTower(stub_bundles["clip"])
     return build_vocabulary(clip, category_words(labeled_store, labeled_store.scenes()))
@@ -137,9 +137,9 @@ def store_snapshot(root: Path) -> dict[str, tuple[int, int]]:
 @pytest.fixture(scope="module")
 def viewer(labeled_store, trained_run, stub_bundles, vocabulary):
     """The page over labeled_store with the trained run's model, opened read-only, on a free port."""
-    from schemas.text_tower import ClipTextTower
-    from viewer.app import Viewer, ViewerOptions
-    from viewer.queries import QueryEngine
+    from liftgs.schemas.text_tower import ClipTextTower
+    from liftgs.viewer.app import Viewer, ViewerOptions
+    from liftgs.viewer.queries import QueryEngine
 
     before = store_snapshot(labeled_store.root)
     engine = QueryEngine(trained_run, ClipTextTower(stub_bundles["clip"]), "cpu")
@@ -183,7 +183,7 @@ def test_viewer_panels_follow_the_store(viewer, labeled_store):
 def test_viewer_answers_equal_liftgs_query_and_highlight_the_mask(
     viewer, labeled_store, trained_run, stub_bundles, tmp_path
 ):
-    from inference.answer import answer_queries
+    from liftgs.inference.answer import answer_queries
 
     query = "the red box"
     before = viewer.point_colours.copy()
@@ -204,7 +204,7 @@ def test_viewer_answers_equal_liftgs_query_and_highlight_the_mask(
 
 
 def test_liftgs_view_cli_errors_and_serves_on_loopback(labeled_store, tmp_path):
-    from viewer.cli import main
+    from liftgs.viewer.cli import main
 
     result = CliRunner().invoke(main, [str(tmp_path)])
     assert result.exit_code == 2 and "not a liftgs store" in result.output
@@ -286,10 +286,10 @@ def page_viewer(request, stub_bundles):
     if not demo:
         yield request.getfixturevalue("viewer")
         return
-    from schemas.text_tower import ClipTextTower
-    from viewer.app import Viewer, ViewerOptions
-    from viewer.queries import QueryEngine
-    from viewer.vocabulary import build_vocabulary, category_words
+    from liftgs.schemas.text_tower import ClipTextTower
+    from liftgs.viewer.app import Viewer, ViewerOptions
+    from liftgs.viewer.queries import QueryEngine
+    from liftgs.viewer.vocabulary import build_vocabulary, category_words
 
     demo = Path(demo) if Path(demo).is_absolute() else ROOT / demo
     store = Store.open(demo / "store.zarr", read_only=True)
@@ -351,7 +351,7 @@ def test_viewer_page_renders_and_a_typed_query_highlights_points(page_viewer):
 def test_run_curves_and_previews_are_read_from_the_run_folder(trained_run, tmp_path):
     import csv
 
-    from viewer.runs import RunFolderError, preview_images, read_scalars
+    from liftgs.viewer.runs import RunFolderError, preview_images, read_scalars
 
     curves = read_scalars(trained_run)
     with (trained_run / "scalars.csv").open() as f:

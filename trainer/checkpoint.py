@@ -16,8 +16,8 @@ from typing import Any
 
 import torch
 
-from trainer.model.decoder import DecoderConfig
-from trainer.model.lift_gs import LiftGS, ModelConfig, small_config
+from liftgs.trainer.model.decoder import DecoderConfig
+from liftgs.trainer.model.lift_gs import LiftGS, ModelConfig, small_config
 
 CHECKPOINT = "checkpoint.pt"
 DEFAULT_VOXEL = 0.05  # metres; checkpoints written before the voxel size was recorded used it

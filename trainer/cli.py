@@ -3,7 +3,7 @@
 Fine-tuning with 3D labels: `liftgs-train --finetune [--init RUN] --clip BUNDLE --store STORE --out RUN2
 [--task instseg|refer|both] [--data-ratio R] [--refer FILE ...] [--categories FILE]`.
 
-Data-parallel: `torchrun --nproc-per-node N -m trainer.cli ...` (or `$(which liftgs-train)`)."""
+Data-parallel: `torchrun --nproc-per-node N -m liftgs.trainer.cli ...` (or `$(which liftgs-train)`)."""
 
 from __future__ import annotations
 
@@ -15,12 +15,12 @@ from pathlib import Path
 
 import click
 
-from schemas.bundles import BundleError
-from schemas.cpu import keep_freed_memory
-from schemas.store import Store, StoreError
-from trainer.config import load_train_config
-from trainer.data.labeled import FinetuneConfig
-from trainer.train import TrainingDivergedError, train
+from liftgs.schemas.bundles import BundleError
+from liftgs.schemas.cpu import keep_freed_memory
+from liftgs.schemas.store import Store, StoreError
+from liftgs.trainer.config import load_train_config
+from liftgs.trainer.data.labeled import FinetuneConfig
+from liftgs.trainer.train import TrainingDivergedError, train
 
 
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})

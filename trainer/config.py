@@ -10,11 +10,11 @@ from dataclasses import dataclass, field, fields, replace
 from importlib import resources
 from pathlib import Path
 
-from trainer.data.augment import AugmentConfig
-from trainer.data.dataset import DataConfig
-from trainer.data.labeled import FinetuneConfig
-from trainer.losses.matching import MatchWeights
-from trainer.objective import LossWeights
+from liftgs.trainer.data.augment import AugmentConfig
+from liftgs.trainer.data.dataset import DataConfig
+from liftgs.trainer.data.labeled import FinetuneConfig
+from liftgs.trainer.losses.matching import MatchWeights
+from liftgs.trainer.objective import LossWeights
 
 
 @dataclass(frozen=True)
@@ -79,7 +79,7 @@ def _data_config(settings: dict) -> DataConfig:
     return DataConfig(**settings)
 
 
-CPU_CONFIG = resources.files("trainer").joinpath("configs/cpu.json")
+CPU_CONFIG = resources.files("liftgs.trainer").joinpath("configs/cpu.json")
 
 
 def cpu_train_config(**overrides: object) -> TrainConfig:

@@ -12,11 +12,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from schemas.store import Store
-from trainer.data.augment import AugmentConfig
-from trainer.data.labeled import FinetuneConfig, LabeledBatch, LabeledDataset, collate_labeled
-from trainer.model.lift_gs import SampleOutput
-from trainer.objective import LossWeights, matched_terms
+from liftgs.schemas.store import Store
+from liftgs.trainer.data.augment import AugmentConfig
+from liftgs.trainer.data.labeled import FinetuneConfig, LabeledBatch, LabeledDataset, collate_labeled
+from liftgs.trainer.model.lift_gs import SampleOutput
+from liftgs.trainer.objective import LossWeights, matched_terms
 
 __all__ = ["FinetuneConfig", "FinetuneTask", "point_loss"]
 

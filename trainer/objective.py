@@ -10,13 +10,13 @@ from dataclasses import dataclass, field
 
 import torch
 
-from trainer.data.batch import View
-from trainer.losses.feature import feature_infonce
-from trainer.losses.grounding import dice_loss, mask_bce, soft_token_loss
-from trainer.losses.matching import MatchWeights, hungarian_match, match_cost
-from trainer.losses.photometric import rgb_loss
-from trainer.model.lift_gs import SampleOutput
-from trainer.render import render
+from liftgs.trainer.data.batch import View
+from liftgs.trainer.losses.feature import feature_infonce
+from liftgs.trainer.losses.grounding import dice_loss, mask_bce, soft_token_loss
+from liftgs.trainer.losses.matching import MatchWeights, hungarian_match, match_cost
+from liftgs.trainer.losses.photometric import rgb_loss
+from liftgs.trainer.model.lift_gs import SampleOutput
+from liftgs.trainer.render import render
 
 
 @dataclass(frozen=True)

@@ -7,15 +7,15 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from schemas.store import Store
-from trainer.data.dataset import Batch, DataConfig, StoreDataset, collate
-from trainer.model.lift_gs import SampleOutput
-from trainer.objective import LossWeights, sample_loss
-from trainer.preview import preview_panel
+from liftgs.schemas.store import Store
+from liftgs.trainer.data.dataset import Batch, DataConfig, StoreDataset, collate
+from liftgs.trainer.model.lift_gs import SampleOutput
+from liftgs.trainer.objective import LossWeights, sample_loss
+from liftgs.trainer.preview import preview_panel
 
 
 class PretrainTask:
-    """trainer.task.TrainingTask for render-supervised pretraining on pseudo-labels."""
+    """liftgs.trainer.task.TrainingTask for render-supervised pretraining on pseudo-labels."""
 
     init = None
 

@@ -10,10 +10,10 @@ import cv2
 import numpy as np
 import torch
 
-from trainer.data.batch import View
-from trainer.model.lift_gs import SampleOutput
-from trainer.objective import matched_masks
-from trainer.render import render
+from liftgs.trainer.data.batch import View
+from liftgs.trainer.model.lift_gs import SampleOutput
+from liftgs.trainer.objective import matched_masks
+from liftgs.trainer.render import render
 
 
 def segment_colours(n: int) -> np.ndarray:

@@ -10,9 +10,9 @@ from typing import Any, Protocol
 import numpy as np
 import torch
 
-from trainer.data.stream import SeededStream
-from trainer.model.lift_gs import SampleOutput, mixed_precision
-from trainer.objective import LossWeights, average_terms
+from liftgs.trainer.data.stream import SeededStream
+from liftgs.trainer.model.lift_gs import SampleOutput, mixed_precision
+from liftgs.trainer.objective import LossWeights, average_terms
 
 
 class TrainingTask(Protocol):

@@ -19,10 +19,10 @@ import torch
 import torch.distributed as dist
 from tqdm import tqdm
 
-from schemas.cpu import FairShare
-from schemas.store import Store, StoreError
-from schemas.validate import validate_store
-from trainer.checkpoint import (
+from liftgs.schemas.cpu import FairShare
+from liftgs.schemas.store import Store, StoreError
+from liftgs.schemas.validate import validate_store
+from liftgs.trainer.checkpoint import (
     CHECKPOINT,
     RESUME_KEYS,
     build_model,
@@ -32,13 +32,13 @@ from trainer.checkpoint import (
     remove_stale_temporaries,
     save_atomic,
 )
-from trainer.config import TrainConfig
-from trainer.data.dataset import voxel_size
-from trainer.devices import resolve_device
-from trainer.finetune import FinetuneTask
-from trainer.pretrain import PretrainTask
-from trainer.preview import write_preview
-from trainer.task import TrainingTask, batch_loss
+from liftgs.trainer.config import TrainConfig
+from liftgs.trainer.data.dataset import voxel_size
+from liftgs.trainer.devices import resolve_device
+from liftgs.trainer.finetune import FinetuneTask
+from liftgs.trainer.pretrain import PretrainTask
+from liftgs.trainer.preview import write_preview
+from liftgs.trainer.task import TrainingTask, batch_loss
 
 
 class TrainingDivergedError(RuntimeError):

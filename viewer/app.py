@@ -15,13 +15,13 @@ import numpy as np
 import viser
 import viser.uplot
 
-from inference.figure import HIGHLIGHT
-from schemas.store import Store
-from viewer.colours import semantics_overlay
-from viewer.queries import QueryEngine, ViewerAnswer
-from viewer.runs import preview_images, read_scalars
-from viewer.scene import SceneData, rotation_to_wxyz, thumbnail, vertical_fov
-from viewer.vocabulary import Vocabulary, describe_segments
+from liftgs.inference.figure import HIGHLIGHT
+from liftgs.schemas.store import Store
+from liftgs.viewer.colours import semantics_overlay
+from liftgs.viewer.queries import QueryEngine, ViewerAnswer
+from liftgs.viewer.runs import preview_images, read_scalars
+from liftgs.viewer.scene import SceneData, rotation_to_wxyz, thumbnail, vertical_fov
+from liftgs.viewer.vocabulary import Vocabulary, describe_segments
 
 MAX_SEGMENT_ROWS = 40  # rows of the frame panel's segment table (largest segments first)
 FRUSTUM_SCALE = 0.04  # drawn camera size, as a fraction of the cloud's bounding-box diagonal

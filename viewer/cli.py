@@ -7,17 +7,17 @@ from pathlib import Path
 
 import click
 
-from inference.query import RunError
-from schemas.bundles import BundleError
-from schemas.categories import CategoryError
-from schemas.cpu import keep_freed_memory
-from schemas.store import Store, StoreError
-from schemas.text_tower import ClipTextTower
-from viewer.app import Viewer, ViewerOptions, serve_forever
-from viewer.queries import QueryEngine
-from viewer.runs import RunFolderError
-from viewer.scene import MAX_POINTS
-from viewer.vocabulary import build_vocabulary, category_words
+from liftgs.inference.query import RunError
+from liftgs.schemas.bundles import BundleError
+from liftgs.schemas.categories import CategoryError
+from liftgs.schemas.cpu import keep_freed_memory
+from liftgs.schemas.store import Store, StoreError
+from liftgs.schemas.text_tower import ClipTextTower
+from liftgs.viewer.app import Viewer, ViewerOptions, serve_forever
+from liftgs.viewer.queries import QueryEngine
+from liftgs.viewer.runs import RunFolderError
+from liftgs.viewer.scene import MAX_POINTS
+from liftgs.viewer.vocabulary import build_vocabulary, category_words
 
 
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})

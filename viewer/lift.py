@@ -12,8 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from schemas.frame import points_agreeing_with_depth
-from schemas.reader import SceneReader
+from liftgs.schemas.frame import points_agreeing_with_depth
+from liftgs.schemas.reader import SceneReader
 
 DEPTH_TOLERANCE = 0.05  # metres: a point a frame's depth puts further off is hidden in that frame
 

@@ -10,11 +10,11 @@ from pathlib import Path
 
 import numpy as np
 
-from inference.cleanup import COMPONENT_RADIUS
-from inference.query import EncodedCloud, answer_encoded, embed_queries, encode_cloud, load_model
-from schemas.bundles import BundleError
-from schemas.text_tower import ClipTextTower
-from trainer.devices import resolve_device, synchronize
+from liftgs.inference.cleanup import COMPONENT_RADIUS
+from liftgs.inference.query import EncodedCloud, answer_encoded, embed_queries, encode_cloud, load_model
+from liftgs.schemas.bundles import BundleError
+from liftgs.schemas.text_tower import ClipTextTower
+from liftgs.trainer.devices import resolve_device, synchronize
 
 
 @dataclass(frozen=True)

@@ -10,9 +10,9 @@ import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
-from schemas.reader import SceneReader
-from viewer.colours import component_colours, id_colours
-from viewer.lift import LiftedLabels, lift_labels
+from liftgs.schemas.reader import SceneReader
+from liftgs.viewer.colours import component_colours, id_colours
+from liftgs.viewer.lift import LiftedLabels, lift_labels
 
 MAX_POINTS = 200_000  # displayed points per scene (a uniform sample of the fused cloud beyond that)
 MAX_FRUSTUMS = 200  # labeled frames drawn as cameras (evenly spaced beyond that)

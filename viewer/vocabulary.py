@@ -9,10 +9,10 @@ from pathlib import Path
 
 import numpy as np
 
-from schemas.categories import ROOM_SURFACES, SCANNET20, CategoryError, find_categories
-from schemas.store import Store
-from schemas.text_tower import ClipTextTower
-from viewer.lift import nearest_words
+from liftgs.schemas.categories import ROOM_SURFACES, SCANNET20, CategoryError, find_categories
+from liftgs.schemas.store import Store
+from liftgs.schemas.text_tower import ClipTextTower
+from liftgs.viewer.lift import nearest_words
 
 COLOUR_WORDS = (
     "red", "orange", "yellow", "lime", "green", "teal", "cyan", "azure", "blue", "purple", "magenta",

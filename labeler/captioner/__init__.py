@@ -14,11 +14,11 @@ from typing import Any
 
 import numpy as np
 
-from labeler.captioner.hf_onnx import OnnxCaptioner
-from labeler.captioner.prompt import prompt_images
-from labeler.captioner.server import CaptionerError, ServerCaptioner, ServerOptions, jpeg_data_url
-from schemas.captions import CaptionConfig, CaptionCounts, clean_caption
-from schemas.text_tower import ClipTextTower
+from liftgs.labeler.captioner.hf_onnx import OnnxCaptioner
+from liftgs.labeler.captioner.prompt import prompt_images
+from liftgs.labeler.captioner.server import CaptionerError, ServerCaptioner, ServerOptions, jpeg_data_url
+from liftgs.schemas.captions import CaptionConfig, CaptionCounts, clean_caption
+from liftgs.schemas.text_tower import ClipTextTower
 
 __all__ = [
     "ENCODE_CHUNK",

@@ -15,9 +15,9 @@ from typing import Any
 import cv2
 import numpy as np
 
-from labeler.bundles import open_session
-from schemas.bundles import BundleError, Sig, TensorInfo, check_signature, describe, sha256
-from schemas.captions import (
+from liftgs.labeler.bundles import open_session
+from liftgs.schemas.bundles import BundleError, Sig, TensorInfo, check_signature, describe, sha256
+from liftgs.schemas.captions import (
     HF_DECODER,
     HF_DECODER_MERGED,
     HF_DECODER_WITH_PAST,

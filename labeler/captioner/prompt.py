@@ -7,7 +7,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from schemas.captions import CaptionConfig
+from liftgs.schemas.captions import CaptionConfig
 
 
 def context_window(box: np.ndarray, shape: tuple[int, int], context: float) -> tuple[int, int, int, int]:

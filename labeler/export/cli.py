@@ -8,7 +8,7 @@ from pathlib import Path
 
 import click
 
-from labeler.export.common import ExportError, Parity
+from liftgs.labeler.export.common import ExportError, Parity
 
 
 def _report(out: Path, parity: Parity, notes: list[str]) -> None:
@@ -59,11 +59,11 @@ def sam(hf: Path | None, checkpoint: Path | None, out: Path) -> None:
     if (hf is None) == (checkpoint is None):
         raise click.UsageError("give one of --hf DIR or --checkpoint FILE")
     if hf is not None:
-        from labeler.export.hf_sam import export_hf_sam
+        from liftgs.labeler.export.hf_sam import export_hf_sam
 
         _run(export_hf_sam, hf, out)
     else:
-        from labeler.export.sam_checkpoint import export_sam_checkpoint
+        from liftgs.labeler.export.sam_checkpoint import export_sam_checkpoint
 
         _run(export_sam_checkpoint, checkpoint, out)
 
@@ -105,10 +105,10 @@ def clip(
     if hf is not None:
         if arch or tokenizer:
             raise click.UsageError("--arch and --tokenizer go with --open-clip")
-        from labeler.export.hf_clip import export_hf_clip
+        from liftgs.labeler.export.hf_clip import export_hf_clip
 
         _run(export_hf_clip, hf, out)
     else:
-        from labeler.export.open_clip_checkpoint import export_open_clip
+        from liftgs.labeler.export.open_clip_checkpoint import export_open_clip
 
         _run(partial(export_open_clip, arch=arch, tokenizer=tokenizer), open_clip, out)

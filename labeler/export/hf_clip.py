@@ -12,9 +12,9 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from labeler.export.common import ExportError, Parity, copy_if_present, load_hf, max_abs, probe_image
-from labeler.stubs import export_onnx
-from schemas.bundles import CLIP_LAYOUTS, SIGMOID_MODEL_TYPES
+from liftgs.labeler.export.common import ExportError, Parity, copy_if_present, load_hf, max_abs, probe_image
+from liftgs.labeler.stubs import export_onnx
+from liftgs.schemas.bundles import CLIP_LAYOUTS, SIGMOID_MODEL_TYPES
 
 CLIP_CLASSES = {"clip": "CLIPModel", "siglip": "SiglipModel"}  # Siglip2Model (NaFlex inputs): not yet
 CONFIG_FILES = ("tokenizer.json", "tokenizer_config.json", "special_tokens_map.json", "config.json")
@@ -99,8 +99,8 @@ def export_clip_towers(
     """Write a transformers CLIPModel / SiglipModel's two towers into `out` (which already holds the
     tokenizer and configs), then the bundle.json; returns (the parity check of liftgs' own runtimes on the
     written bundle against the torch model, notes)."""
-    from labeler.bundles import ClipImageTower
-    from schemas.text_tower import ClipTextTower
+    from liftgs.labeler.bundles import ClipImageTower
+    from liftgs.schemas.text_tower import ClipTextTower
 
     size = int(model.config.vision_config.image_size)
     context = int(model.config.text_config.max_position_embeddings)

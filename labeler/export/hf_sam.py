@@ -11,7 +11,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from labeler.export.common import (
+from liftgs.labeler.export.common import (
     ExportError,
     Parity,
     copy_if_present,
@@ -20,8 +20,8 @@ from labeler.export.common import (
     probe_image,
     probe_prompts,
 )
-from labeler.stubs import export_onnx
-from schemas.bundles import (
+from liftgs.labeler.stubs import export_onnx
+from liftgs.schemas.bundles import (
     HF_SAM2_ENCODER_OUTPUTS,
     HF_SAM_ENCODER_OUTPUTS,
     SAM_EMBEDDINGS,
@@ -105,7 +105,7 @@ def _preprocessor(source: Path, out: Path, sam2: bool, size: int) -> str:
 
 def export_hf_sam(source: Path, out: Path) -> tuple[Parity, list[str]]:
     """Export the SamModel / Sam2Model in `source` to `out`; returns (the parity check, notes)."""
-    from labeler.bundles import SamBundle
+    from liftgs.labeler.bundles import SamBundle
 
     model, model_type = load_hf(source, SAM_CLASSES)
     sam2 = model_type == "sam2"

@@ -24,8 +24,8 @@ from typing import Any
 
 import torch
 
-from labeler.export.common import ExportError, Parity, copy_if_present, load_weights_only, need
-from labeler.export.hf_clip import export_clip_towers, image_processor_config
+from liftgs.labeler.export.common import ExportError, Parity, copy_if_present, load_weights_only, need
+from liftgs.labeler.export.hf_clip import export_clip_towers, image_processor_config
 
 # the files open_clip's hub folders hold (open_clip.constants), safetensors first as open_clip reads them
 WEIGHT_FILES = ("open_clip_model.safetensors", "open_clip_pytorch_model.bin")

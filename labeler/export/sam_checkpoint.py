@@ -26,7 +26,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from labeler.export.common import (
+from liftgs.labeler.export.common import (
     ExportError,
     Parity,
     load_weights_only,
@@ -35,8 +35,8 @@ from labeler.export.common import (
     probe_image,
     probe_prompts,
 )
-from labeler.stubs import export_onnx
-from schemas.bundles import (
+from liftgs.labeler.stubs import export_onnx
+from liftgs.schemas.bundles import (
     SAM_DECODER_INPUTS,
     SAM_DECODER_OUTPUTS,
     SAM_LAYOUTS,
@@ -257,7 +257,7 @@ def batched_decoder(sam: nn.Module, package: str = "segment_anything") -> nn.Mod
 
 def export_sam_checkpoint(checkpoint: Path, out: Path) -> tuple[Parity, list[str]]:
     """Export the segment-anything checkpoint to `out`; returns (the parity check, notes)."""
-    from labeler.bundles import SamBundle
+    from liftgs.labeler.bundles import SamBundle
 
     state = read_state(checkpoint)
     arch: SamArchitecture | TinyVitArchitecture

@@ -7,14 +7,14 @@ import sys
 
 import click
 
-from labeler.cli_options import ray_options, ray_options_from
-from labeler.driver import SceneFailedError, SceneWriteError
-from labeler.fusion.fuse import FuseOptions
-from labeler.jobs import fuse_scenes
-from labeler.scans import LAYOUTS, ScanError
-from schemas.cpu import keep_freed_memory
-from schemas.scannet_labels import DEFAULT_COLUMN, read_label_map
-from schemas.store import StoreError
+from liftgs.labeler.cli_options import ray_options, ray_options_from
+from liftgs.labeler.driver import SceneFailedError, SceneWriteError
+from liftgs.labeler.fusion.fuse import FuseOptions
+from liftgs.labeler.jobs import fuse_scenes
+from liftgs.labeler.scans import LAYOUTS, ScanError
+from liftgs.schemas.cpu import keep_freed_memory
+from liftgs.schemas.scannet_labels import DEFAULT_COLUMN, read_label_map
+from liftgs.schemas.store import StoreError
 
 
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})

@@ -19,11 +19,11 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from labeler.driver import FrameProgress
-from labeler.fusion.voxel import VOXEL_NEIGHBOURS, VoxelAccumulator, VoxelCloud, voxel_keys
-from labeler.scans import OnError, ScanReader, ScanReport, iter_frames
-from schemas.cpu import FairShare, torch_fair_share
-from schemas.frame import Frame, points_agreeing_with_depth, unproject_depth
+from liftgs.labeler.driver import FrameProgress
+from liftgs.labeler.fusion.voxel import VOXEL_NEIGHBOURS, VoxelAccumulator, VoxelCloud, voxel_keys
+from liftgs.labeler.scans import OnError, ScanReader, ScanReport, iter_frames
+from liftgs.schemas.cpu import FairShare, torch_fair_share
+from liftgs.schemas.frame import Frame, points_agreeing_with_depth, unproject_depth
 
 LABEL_BASE = 1 << 16  # instance and label ids vote jointly as instance * LABEL_BASE + label
 

@@ -7,9 +7,9 @@ from typing import Any
 
 import numpy as np
 
-from labeler.fusion.fuse import FusedScene
-from labeler.scans import ScanReader
-from schemas.store import SceneLock, Store
+from liftgs.labeler.fusion.fuse import FusedScene
+from liftgs.labeler.scans import ScanReader
+from liftgs.schemas.store import SceneLock, Store
 
 
 def write_points_part(

@@ -8,8 +8,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from labeler.scans import scannet, sevenscenes, tum
-from labeler.scans.base import (
+from liftgs.labeler.scans import scannet, sevenscenes, tum
+from liftgs.labeler.scans.base import (
     FrameRecord,
     OnError,
     ScanError,
@@ -18,10 +18,10 @@ from labeler.scans.base import (
     iter_frames,
     natural_key,
 )
-from labeler.scans.images import FrameError
-from labeler.scans.scannet import ScanNetReader
-from labeler.scans.sevenscenes import SevenScenesReader
-from labeler.scans.tum import TumReader
+from liftgs.labeler.scans.images import FrameError
+from liftgs.labeler.scans.scannet import ScanNetReader
+from liftgs.labeler.scans.sevenscenes import SevenScenesReader
+from liftgs.labeler.scans.tum import TumReader
 
 LAYOUTS: dict[str, tuple[type[ScanReader], object]] = {
     "scannet": (ScanNetReader, scannet.looks_like),

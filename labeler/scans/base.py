@@ -16,9 +16,9 @@ from typing import Literal
 
 import numpy as np
 
-from labeler.scans.images import FrameError
-from schemas.frame import Frame, pose_problem
-from schemas.scannet_labels import LabelMap
+from liftgs.labeler.scans.images import FrameError
+from liftgs.schemas.frame import Frame, pose_problem
+from liftgs.schemas.scannet_labels import LabelMap
 
 OnError = Literal["fail", "skip"]
 

@@ -9,9 +9,9 @@ from pathlib import Path
 
 import numpy as np
 
-from labeler.scans.base import FrameRecord, ScanError, ScanReader, natural_key
-from labeler.scans.images import FrameError, read_color, read_matrix, read_uint16_png
-from schemas.frame import Frame
+from liftgs.labeler.scans.base import FrameRecord, ScanError, ScanReader, natural_key
+from liftgs.labeler.scans.images import FrameError, read_color, read_matrix, read_uint16_png
+from liftgs.schemas.frame import Frame
 
 DEPTH_SCALE = 1000.0
 INVALID_DEPTH = 65535

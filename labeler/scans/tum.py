@@ -15,9 +15,9 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
-from labeler.scans.base import FrameRecord, ScanError, ScanReader
-from labeler.scans.images import FrameError, read_color, read_matrix, read_uint16_png
-from schemas.frame import Frame
+from liftgs.labeler.scans.base import FrameRecord, ScanError, ScanReader
+from liftgs.labeler.scans.images import FrameError, read_color, read_matrix, read_uint16_png
+from liftgs.schemas.frame import Frame
 
 DEPTH_SCALE = 5000.0
 FREIBURG_K = {  # fx, fy, cx, cy from the TUM RGB-D calibration page

@@ -11,12 +11,12 @@ import json
 from dataclasses import asdict
 from pathlib import Path
 
-from labeler.bundles import ClipImageTower, SamBundle
-from labeler.captioner.hf_onnx import OnnxCaptioner
-from labeler.stubs.captioner import export_captioner_stub
-from labeler.stubs.clip import CONTEXT, EMBED_DIM, export_clip_stub
-from labeler.stubs.sam import export_sam_stub
-from schemas.bundles import ClipSpec, SamSpec
+from liftgs.labeler.bundles import ClipImageTower, SamBundle
+from liftgs.labeler.captioner.hf_onnx import OnnxCaptioner
+from liftgs.labeler.stubs.captioner import export_captioner_stub
+from liftgs.labeler.stubs.clip import CONTEXT, EMBED_DIM, export_clip_stub
+from liftgs.labeler.stubs.sam import export_sam_stub
+from liftgs.schemas.bundles import ClipSpec, SamSpec
 
 
 def _write_spec(folder: Path, spec: object) -> None:

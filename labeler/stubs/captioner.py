@@ -23,11 +23,11 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from labeler.stubs import export_onnx
-from labeler.stubs.clip import ColourShapeCues, tokenizer_json
-from labeler.synth.palette import COLOR_NAMES
-from labeler.synth.room import OBJECT_CATEGORIES
-from schemas.captions import HF_DECODER, HF_DECODER_WITH_PAST, HF_ENCODER, CaptionConfig
+from liftgs.labeler.stubs import export_onnx
+from liftgs.labeler.stubs.clip import ColourShapeCues, tokenizer_json
+from liftgs.labeler.synth.palette import COLOR_NAMES
+from liftgs.labeler.synth.room import OBJECT_CATEGORIES
+from liftgs.schemas.captions import HF_DECODER, HF_DECODER_WITH_PAST, HF_ENCODER, CaptionConfig
 
 SIDE = 64
 SPECIAL = ["<pad>", "<s>", "</s>", "<unk>"]

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import click
 
-from labeler.stubs.build import build_stubs
+from liftgs.labeler.stubs.build import build_stubs
 
 
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})

@@ -34,10 +34,10 @@ import numpy as np
 import torch
 from torch import nn
 
-from labeler.stubs import export_onnx
-from labeler.synth.palette import COLOR_NAMES, color_table
-from labeler.synth.room import CATEGORIES
-from schemas.bundles import CLIP_MEAN, CLIP_STD
+from liftgs.labeler.stubs import export_onnx
+from liftgs.labeler.synth.palette import COLOR_NAMES, color_table
+from liftgs.labeler.synth.room import CATEGORIES
+from liftgs.schemas.bundles import CLIP_MEAN, CLIP_STD
 
 EMBED_DIM = 64
 CONTEXT = 77

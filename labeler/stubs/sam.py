@@ -19,8 +19,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from labeler.stubs import export_onnx
-from schemas.bundles import SAM_DECODER_INPUTS, SAM_DECODER_OUTPUTS, SAM_PIXEL_MEAN, SAM_PIXEL_STD
+from liftgs.labeler.stubs import export_onnx
+from liftgs.schemas.bundles import SAM_DECODER_INPUTS, SAM_DECODER_OUTPUTS, SAM_PIXEL_MEAN, SAM_PIXEL_STD
 
 LOW = 256  # low-res mask size
 RADII = (0.0, 24.0, 64.0, 1.0e4)  # per output token; index 0 reuses the medium radius below

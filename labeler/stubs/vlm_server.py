@@ -17,7 +17,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from labeler.captioner.hf_onnx import OnnxCaptioner
+from liftgs.labeler.captioner.hf_onnx import OnnxCaptioner
 
 MODEL_NAME = "liftgs-stub-vlm"
 

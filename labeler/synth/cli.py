@@ -9,9 +9,9 @@ from pathlib import Path
 import click
 from tqdm import tqdm
 
-from labeler.synth.palette import OBJECT_COLORS
-from labeler.synth.scan import SynthOptions, scene_name, write_synthetic_scan
-from labeler.synth.style import STYLES
+from liftgs.labeler.synth.palette import OBJECT_COLORS
+from liftgs.labeler.synth.scan import SynthOptions, scene_name, write_synthetic_scan
+from liftgs.labeler.synth.style import STYLES
 
 
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})

@@ -6,16 +6,16 @@ from __future__ import annotations
 from collections.abc import Callable
 from pathlib import Path
 
-from labeler.bundles import ClipImageTower, SamBundle
-from labeler.captioner import SegmentCaptions
-from labeler.config import load_label_config
-from labeler.fusion.fuse import FuseOptions, fuse_scan
-from labeler.fusion.write import write_points_part
-from labeler.label import label_scan
-from labeler.scans import open_scan
-from labeler.synth.scan import scene_name, style_options, write_synthetic_scan
-from labeler.synth.style import BASIC, RoomStyle
-from schemas.store import Store
+from liftgs.labeler.bundles import ClipImageTower, SamBundle
+from liftgs.labeler.captioner import SegmentCaptions
+from liftgs.labeler.config import load_label_config
+from liftgs.labeler.fusion.fuse import FuseOptions, fuse_scan
+from liftgs.labeler.fusion.write import write_points_part
+from liftgs.labeler.label import label_scan
+from liftgs.labeler.scans import open_scan
+from liftgs.labeler.synth.scan import scene_name, style_options, write_synthetic_scan
+from liftgs.labeler.synth.style import BASIC, RoomStyle
+from liftgs.schemas.store import Store
 
 
 def labeled_rooms(

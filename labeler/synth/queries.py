@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from labeler.synth.palette import OBJECT_COLORS
+from liftgs.labeler.synth.palette import OBJECT_COLORS
 
 SKILLS = ("unique_colour", "shared_colour", "category", "absent")
 PRESENT_SKILLS = SKILLS[:3]

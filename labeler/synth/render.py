@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 import open3d as o3d
 
-from labeler.synth.room import Room
+from liftgs.labeler.synth.room import Room
 
 LIGHT = np.array([0.55, 0.4, 0.75]) / np.linalg.norm([0.55, 0.4, 0.75])
 AMBIENT = 0.45

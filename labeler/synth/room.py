@@ -13,8 +13,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import open3d as o3d
 
-from labeler.synth.palette import OBJECT_COLORS, SURFACE_COLORS
-from labeler.synth.style import BASIC, SMALL_CATEGORIES, RoomStyle
+from liftgs.labeler.synth.palette import OBJECT_COLORS, SURFACE_COLORS
+from liftgs.labeler.synth.style import BASIC, SMALL_CATEGORIES, RoomStyle
 
 CATEGORIES: dict[int, str] = {
     1: "wall",

@@ -11,10 +11,10 @@ import numpy as np
 import open3d as o3d
 from scipy.spatial.transform import Rotation
 
-from labeler.synth.refer import REFER_FILE, referring_expressions
-from labeler.synth.render import RoomRenderer
-from labeler.synth.room import make_room, style_categories, trajectory
-from labeler.synth.style import RoomStyle, room_style
+from liftgs.labeler.synth.refer import REFER_FILE, referring_expressions
+from liftgs.labeler.synth.render import RoomRenderer
+from liftgs.labeler.synth.room import make_room, style_categories, trajectory
+from liftgs.labeler.synth.style import RoomStyle, room_style
 
 GT_FILE = "liftgs_gt.json"
 MESH_FILE = "mesh.ply"

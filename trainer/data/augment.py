@@ -16,7 +16,7 @@ import numpy as np
 import torch
 from scipy.spatial.transform import Rotation
 
-from trainer.data.batch import View
+from liftgs.trainer.data.batch import View
 
 
 @dataclass(frozen=True)

@@ -16,14 +16,14 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import torch
 
-from schemas.frame import points_agreeing_with_depth
-from schemas.layout import CHUNK_WINDOW
-from schemas.reader import SceneReader
-from schemas.store import Store, StoreError
-from trainer.data.augment import AugmentConfig, augment
-from trainer.data.batch import View, to_device
-from trainer.data.stream import SeededStream
-from trainer.data.views import QUERY_SOURCES, make_view, pick_queries
+from liftgs.schemas.frame import points_agreeing_with_depth
+from liftgs.schemas.layout import CHUNK_WINDOW
+from liftgs.schemas.reader import SceneReader
+from liftgs.schemas.store import Store, StoreError
+from liftgs.trainer.data.augment import AugmentConfig, augment
+from liftgs.trainer.data.batch import View, to_device
+from liftgs.trainer.data.stream import SeededStream
+from liftgs.trainer.data.views import QUERY_SOURCES, make_view, pick_queries
 
 
 @dataclass(frozen=True)

@@ -24,14 +24,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from schemas.categories import ROOM_SURFACES, find_categories
-from schemas.layout import CHUNK_WINDOW
-from schemas.store import Store
-from schemas.text_tower import ClipTextTower
-from trainer.data.augment import AugmentConfig, similarity
-from trainer.data.batch import to_device
-from trainer.data.dataset import SampleRef
-from trainer.data.stream import SeededStream
+from liftgs.schemas.categories import ROOM_SURFACES, find_categories
+from liftgs.schemas.layout import CHUNK_WINDOW
+from liftgs.schemas.store import Store
+from liftgs.schemas.text_tower import ClipTextTower
+from liftgs.trainer.data.augment import AugmentConfig, similarity
+from liftgs.trainer.data.batch import to_device
+from liftgs.trainer.data.dataset import SampleRef
+from liftgs.trainer.data.stream import SeededStream
 
 REFER_TABLE = "liftgs_refer.json"  # written by liftgs-synth next to each scan
 

@@ -12,9 +12,9 @@ import cv2
 import numpy as np
 import torch
 
-from schemas.frame import scale_intrinsics
-from schemas.reader import Segments, StoredFrame
-from trainer.data.batch import View
+from liftgs.schemas.frame import scale_intrinsics
+from liftgs.schemas.reader import Segments, StoredFrame
+from liftgs.trainer.data.batch import View
 
 
 def make_view(

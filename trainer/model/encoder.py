@@ -8,8 +8,8 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from trainer.sparse import BatchNormReLU, SparseConv3d, SparseInverseConv3d, SparseTensor, SubMConv3d
-from trainer.sparse.tensor import unique_coords
+from liftgs.trainer.sparse import BatchNormReLU, SparseConv3d, SparseInverseConv3d, SparseTensor, SubMConv3d
+from liftgs.trainer.sparse.tensor import unique_coords
 
 
 @dataclass(frozen=True)

@@ -9,9 +9,9 @@ from dataclasses import dataclass, field
 import torch
 from torch import nn
 
-from trainer.model.decoder import SMALL_DECODER, DecoderConfig, GroundingDecoder, Prediction
-from trainer.model.encoder import SMALL_ENCODER, EncoderConfig, SpUNet, voxelize_points
-from trainer.model.gaussians import GaussianHead, Gaussians
+from liftgs.trainer.model.decoder import SMALL_DECODER, DecoderConfig, GroundingDecoder, Prediction
+from liftgs.trainer.model.encoder import SMALL_ENCODER, EncoderConfig, SpUNet, voxelize_points
+from liftgs.trainer.model.gaussians import GaussianHead, Gaussians
 
 
 @dataclass(frozen=True)

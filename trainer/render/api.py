@@ -6,8 +6,8 @@ from typing import Literal
 
 import torch
 
-from trainer.render.output import RenderOutput
-from trainer.render.projection import project
+from liftgs.trainer.render.output import RenderOutput
+from liftgs.trainer.render.projection import project
 
 Backend = Literal["auto", "torch", "gsplat", "dense"]
 
@@ -50,7 +50,7 @@ def render(
     if backend == "auto":
         backend = "gsplat" if means.is_cuda and gsplat_available() else "torch"
     if backend == "gsplat":
-        from trainer.render.gsplat_backend import render_gsplat
+        from liftgs.trainer.render.gsplat_backend import render_gsplat
 
         return render_gsplat(
             means,
@@ -85,9 +85,9 @@ def render(
         eps2d=eps2d,
     )
     if backend == "torch":
-        from trainer.render.torch_backend import rasterize
+        from liftgs.trainer.render.torch_backend import rasterize
     elif backend == "dense":
-        from trainer.render.reference import rasterize_dense as rasterize
+        from liftgs.trainer.render.reference import rasterize_dense as rasterize
     else:
         raise ValueError(f"unknown render backend {backend!r}; expected auto, torch, gsplat or dense")
     image, alpha, depth = rasterize(proj, opacities, values, width, height, background)

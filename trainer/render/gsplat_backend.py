@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import torch
 
-from trainer.render.output import RenderOutput
+from liftgs.trainer.render.output import RenderOutput
 
 CHANNEL_CHUNK = 32
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import torch
 
-from trainer.render.projection import Projected
-from trainer.render.torch_backend import ALPHA_MAX, ALPHA_MIN, T_MIN
+from liftgs.trainer.render.projection import Projected
+from liftgs.trainer.render.torch_backend import ALPHA_MAX, ALPHA_MIN, T_MIN
 
 
 def rasterize_dense(

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import torch
 
-from trainer.render.projection import Projected
+from liftgs.trainer.render.projection import Projected
 
 ALPHA_MIN = 1.0 / 255.0
 ALPHA_MAX = 0.99

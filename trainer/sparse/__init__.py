@@ -2,7 +2,7 @@
 coordinates, kernel maps per offset, gather-GEMM-scatter) that runs anywhere and is the test oracle, and
 spconv on CUDA, with one parameter layout."""
 
-from trainer.sparse.layers import BatchNormReLU, SparseConv3d, SparseInverseConv3d, SubMConv3d
-from trainer.sparse.tensor import SparseTensor, collate
+from liftgs.trainer.sparse.layers import BatchNormReLU, SparseConv3d, SparseInverseConv3d, SubMConv3d
+from liftgs.trainer.sparse.tensor import SparseTensor, collate
 
 __all__ = ["BatchNormReLU", "SparseConv3d", "SparseInverseConv3d", "SparseTensor", "SubMConv3d", "collate"]

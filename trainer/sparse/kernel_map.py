@@ -12,7 +12,7 @@ import itertools
 
 import torch
 
-from trainer.sparse.tensor import CoordinateSet, neighbour_rows, unique_coords
+from liftgs.trainer.sparse.tensor import CoordinateSet, neighbour_rows, unique_coords
 
 Pairs = list[tuple[torch.Tensor, torch.Tensor]]  # per offset: (input rows [P], output rows [P]) int64
 

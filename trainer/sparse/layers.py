@@ -12,15 +12,15 @@ import math
 import torch
 from torch import nn
 
-from trainer.sparse import spconv_backend
-from trainer.sparse.kernel_map import (
+from liftgs.trainer.sparse import spconv_backend
+from liftgs.trainer.sparse.kernel_map import (
     Pairs,
     downsample_map,
     reversed_table,
     submanifold_map,
     submanifold_table,
 )
-from trainer.sparse.tensor import SparseTensor
+from liftgs.trainer.sparse.tensor import SparseTensor
 
 
 class _GatherGemmScatter(torch.autograd.Function):

@@ -15,7 +15,7 @@ from typing import Any
 
 import torch
 
-from trainer.sparse.tensor import CoordinateSet, SparseTensor
+from liftgs.trainer.sparse.tensor import CoordinateSet, SparseTensor
 
 SHIFT_MULTIPLE = 256
 
