@@ -86,6 +86,7 @@ bench: setup
 	$(PY) benchmarks/bench_render.py
 	$(PY) benchmarks/bench_sparse.py
 	$(PY) benchmarks/bench_train.py
+	$(PY) benchmarks/bench_api.py
 
 # the paper's claims in miniature (zero-shot per skill on training, held-out and shifted rooms beside two
 # training-free baselines; fine-tuning data scaling), 3 seeds, trained to a plateau: several hours on 2 cores.

@@ -23,11 +23,11 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from liftgs.labeler.fusion.fuse import FuseOptions, frame_points, fuse_scan  # noqa: E402
-from liftgs.labeler.fusion.voxel import VoxelAccumulator  # noqa: E402
 from liftgs.labeler.scans import ScanReader, open_scan  # noqa: E402
 from liftgs.labeler.scans.base import FrameRecord  # noqa: E402
 from liftgs.schemas.cpu import keep_freed_memory  # noqa: E402
 from liftgs.schemas.frame import Frame  # noqa: E402
+from liftgs.schemas.voxel import VoxelAccumulator  # noqa: E402
 
 SAMPLE = ROOT.parent / "shared" / "data" / "7scenes-sample"
 

@@ -1,13 +1,13 @@
-"""`liftgs-query --ckpt RUN --clip BUNDLE --store STORE --scene SCENE [--out DIR] "red chair" ...`
-(inference.answer does the work).
+"""`liftgs-query --ckpt RUN --clip BUNDLE (--store STORE --scene SCENE | --cloud FILE) [--out DIR]
+[--gaussians OUT.ply] "red chair" ...` (inference.answer does the work, on the Python API).
 
-Writes DIR/answers.json (per query: score, mask row, point count, highest point probability, axis-aligned
-box; an empty mask is printed as an empty answer), DIR/masks.npz
-("masks": [queries, points] bool over the scene's fused points, in store order), DIR/<k>_<query>.ply
-(the scene's points, the mask highlighted) and DIR/<k>_<query>.png (input points | 3D mask | rendered RGB |
-rendered mask, from a labeled frame's pose), and prints the latency split into load (checkpoint, bundle,
-store), the text tower, encode (sparse-conv encoder + Gaussian head, once per scene) and decode (grounding
-decoder)."""
+Writes DIR/answers.json (per query: score, mask row, point count, highest point probability, no-match
+flag, axis-aligned box; an empty mask is printed as an empty answer), DIR/masks.npz ("masks": [queries,
+points] bool over the cloud's points), DIR/<k>_<query>.ply (the points, the mask highlighted) and, for a
+store scene, DIR/<k>_<query>.png (input points | 3D mask | rendered RGB | rendered mask, from a labeled
+frame's pose); --gaussians writes the encoded cloud's predicted Gaussians as a 3DGS PLY. Prints the
+latency split into load (checkpoint, bundle, cloud), the text tower, encode (sparse-conv encoder +
+Gaussian head, once per cloud) and decode (grounding decoder)."""
 
 from __future__ import annotations
 
@@ -16,8 +16,8 @@ import sys
 import click
 
 from liftgs.inference.answer import answer_lines, answer_queries
+from liftgs.inference.api import CloudError, RunError
 from liftgs.inference.cleanup import COMPONENT_RADIUS, COMPONENT_RADIUS_HELP
-from liftgs.inference.query import RunError
 from liftgs.schemas.bundles import BundleError
 from liftgs.schemas.cpu import keep_freed_memory
 from liftgs.schemas.store import StoreError
@@ -26,8 +26,27 @@ from liftgs.schemas.store import StoreError
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})
 @click.option("--ckpt", required=True, type=click.Path(exists=True), help="liftgs-train run folder.")
 @click.option("--clip", "clip_dir", required=True, type=click.Path(file_okay=False, exists=True))
-@click.option("--store", required=True, type=click.Path(file_okay=False, exists=True))
-@click.option("--scene", required=True)
+@click.option("--store", type=click.Path(file_okay=False, exists=True), help="A store (with --scene).")
+@click.option("--scene", help="The store scene to ask.")
+@click.option(
+    "--cloud",
+    "cloud_file",
+    type=click.Path(dir_okay=False, exists=True),
+    help="Instead of a store scene: any coloured point cloud open3d reads (.ply, .pcd, .xyzrgb, .pts), "
+    "voxelised at the checkpoint's voxel size as fusion does.",
+)
+@click.option(
+    "--cloud-scale",
+    type=click.FloatRange(min=0, min_open=True),
+    default=1.0,
+    show_default=True,
+    help="Multiply the --cloud's coordinates by this to get metres (0.001 for millimetres).",
+)
+@click.option(
+    "--gaussians",
+    type=click.Path(dir_okay=False),
+    help="Write the encoded cloud's predicted Gaussians here as a 3D Gaussian Splatting PLY.",
+)
 @click.option("--out", default="query-out", type=click.Path(file_okay=False), show_default=True)
 @click.option("--tokens", is_flag=True, help="Attend to per-token text embeddings (bundles that have them).")
 @click.option("--frame", type=int, default=0, help="Labeled frame (row) whose pose the figures use.")
@@ -44,8 +63,11 @@ from liftgs.schemas.store import StoreError
 def main(
     ckpt: str,
     clip_dir: str,
-    store: str,
-    scene: str,
+    store: str | None,
+    scene: str | None,
+    cloud_file: str | None,
+    cloud_scale: float,
+    gaussians: str | None,
     out: str,
     tokens: bool,
     frame: int,
@@ -54,7 +76,7 @@ def main(
     component_radius: float,
     queries: tuple[str, ...],
 ) -> None:
-    """Answer text queries with 3D masks on a scene's point cloud."""
+    """Answer text queries with 3D masks on a store scene's point cloud or on a point cloud file."""
     keep_freed_memory()  # schemas.cpu: freed tensors' pages are reused, not faulted in again
     try:
         report = answer_queries(
@@ -64,13 +86,16 @@ def main(
             scene,
             list(queries),
             out,
+            cloud_file=cloud_file,
+            cloud_scale=cloud_scale,
+            gaussians=gaussians,
             tokens=tokens,
             frame=frame,
             width=width,
             device=device,
             component_radius=component_radius,
         )
-    except (RunError, BundleError, StoreError, ValueError) as exc:
+    except (RunError, BundleError, StoreError, CloudError, ValueError) as exc:
         click.echo(f"liftgs-query: {exc}", err=True)
         sys.exit(2)
     for line in answer_lines(report, out):

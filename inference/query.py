@@ -17,7 +17,13 @@ import torch
 
 from liftgs.inference.cleanup import COMPONENT_RADIUS, largest_component
 from liftgs.schemas.text_tower import ClipTextTower
-from liftgs.trainer.checkpoint import CheckpointError, checkpoint_path, load_state, model_from_state
+from liftgs.trainer.checkpoint import (
+    DEFAULT_VOXEL,
+    CheckpointError,
+    checkpoint_path,
+    load_state,
+    model_from_state,
+)
 from liftgs.trainer.model.decoder import Prediction
 from liftgs.trainer.model.gaussians import Gaussians
 from liftgs.trainer.model.lift_gs import LiftGS, SampleOutput
@@ -29,7 +35,8 @@ class RunError(Exception):
 
 def load_model(run: Path, device: str | torch.device = "cpu") -> tuple[LiftGS, dict]:
     """The model of RUN/checkpoint.pt in eval mode on `device`, and the checkpoint's metadata (config,
-    step). A checkpoint trained on any device loads on any other."""
+    step, text_dim, voxel: the fusion voxel size in metres it was trained on). A checkpoint trained on any
+    device loads on any other."""
     path = checkpoint_path(run)
     if not path.is_file():
         raise RunError(f"{path}: no checkpoint (expected a liftgs-train run folder or a checkpoint.pt)")
@@ -38,7 +45,8 @@ def load_model(run: Path, device: str | torch.device = "cpu") -> tuple[LiftGS, d
         model = model_from_state(state, path)
     except CheckpointError as exc:
         raise RunError(str(exc)) from None
-    return model.to(device).eval(), {k: state[k] for k in ("config", "step", "text_dim")}
+    meta = {k: state[k] for k in ("config", "step", "text_dim")}
+    return model.to(device).eval(), {**meta, "voxel": float(state.get("voxel", DEFAULT_VOXEL))}
 
 
 @dataclass(frozen=True)

@@ -269,22 +269,22 @@ def main(out: str, scenes: int, frames: int, train_steps: int) -> None:
         "| query | score | points | mask IoU with the object | best slot's IoU | text sensitivity |",
         "|---|---|---|---|---|---|",
     ]
-    for answer, result in zip(answers["answers"], zero_shot, strict=True):
-        points = answer["points"] or f"none (empty mask: highest p {answer['max_probability']:.2f})"
+    for answer, result in zip(answers.answers, zero_shot, strict=True):
+        points = answer.points or f"none (empty mask: highest p {answer.max_probability:.2f})"
         lines.append(
-            f"| {answer['query']} | {answer['score']:.3f} | {points} | {result.iou:.3f} | "
+            f"| {answer.query} | {answer.score:.3f} | {points} | {result.iou:.3f} | "
             f"{result.oracle_iou:.3f} | {result.sensitivity:.3f} |"
         )
-    latency = answers["latency"]
+    latency = answers.latency
     lines += [
         "",
         f"Mean IoU {summary['mask_iou']:.3f} (best slot {summary['oracle_iou']:.3f}), text sensitivity "
         f"{summary['text_sensitivity']:.3f} (1 - IoU of a slot's mask with its own text and with another "
-        f"object's), box Acc@0.25 {summary['Acc@0.25']:.2f}. Latency: load {latency['load_s']:.2f} s, "
-        f"text tower {latency['text_s']:.3f} s, encode {latency['encode_s']:.3f} s, decode "
-        f"{latency['decode_s']:.3f} s. Input points | 3D mask | rendered RGB | rendered mask:",
+        f"object's), box Acc@0.25 {summary['Acc@0.25']:.2f}. Latency: load {latency.load_s:.2f} s, "
+        f"text tower {latency.text_s:.3f} s, encode {latency.encode_s:.3f} s, decode "
+        f"{latency.decode_s:.3f} s. Input points | 3D mask | rendered RGB | rendered mask:",
         "",
-        f"![query](query/{max(answers['answers'], key=lambda a: a['points'])['png']})",
+        f"![query](query/{max(answers.answers, key=lambda a: a.points).png})",
     ]
     click.echo(
         f"  mean mask IoU of the {len(zero_shot)} queries with their objects: {summary['mask_iou']:.3f} "

@@ -17,7 +17,7 @@ ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("schemas", "labeler", "trainer", "inference", "evaluation", "viewer", "pipelines")
 # package -> the project packages it may import (besides itself); "liftgs" is the namespace's own API
 ALLOWED = {
-    "liftgs": {"schemas", "trainer", "inference"},
+    "liftgs": {"inference"},
     "schemas": set(),
     "labeler": {"schemas"},
     "trainer": {"schemas"},
@@ -109,7 +109,8 @@ def test_only_the_labeler_and_the_text_tower_import_onnxruntime():
 def test_nothing_imports_a_cli():
     deps = graph((*PACKAGES, "benchmarks"))
     clis = {n for n in deps if n.endswith(".cli") or n.endswith("_cli")}
-    assert {f"liftgs.{c}" for c in ("labeler.cli", "trainer.cli", "inference.cli", "schemas.inspect_cli")} <= clis
+    expected = ("labeler.cli", "trainer.cli", "inference.cli", "evaluation.cli", "schemas.inspect_cli")
+    assert {f"liftgs.{c}" for c in expected} <= clis
     offenders = [f"{name} imports {d}" for name, ds in deps.items() for d in ds if d in clis]
     assert not offenders, offenders
 

@@ -4,6 +4,7 @@ repository's folders; every entry point and every module importable from the ins
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 import sysconfig
@@ -34,8 +35,16 @@ def installed(tmp_path_factory) -> tuple[Path, set[str]]:
     """The wheel built from this checkout, installed without dependencies into a fresh virtualenv:
     (its python, the names the install added to site-packages)."""
     work = tmp_path_factory.mktemp("wheel")
+    # built from a copy of what the wheel is made of: setuptools' build/ folder in the checkout could
+    # hold modules deleted since, and would put them into the wheel
+    source = work / "source"
+    for name in ("pyproject.toml", "README.md", "LICENSE"):
+        (source / name).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(ROOT / name, source / name)
+    for folder in ("liftgs", *FOLDERS):
+        shutil.copytree(ROOT / folder, source / folder, ignore=shutil.ignore_patterns("__pycache__"))
     subprocess.run(
-        [sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation", "-w", work, ROOT],
+        [sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation", "-w", work, source],
         check=True,
         capture_output=True,
     )

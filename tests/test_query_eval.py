@@ -15,7 +15,7 @@ from click.testing import CliRunner
 
 from liftgs.evaluation.cli import main as eval_main
 from liftgs.evaluation.run import instance_predictions
-from liftgs.inference.answer import answer_lines
+from liftgs.inference.answer import AnswerRecord, Latency, QueryReport, answer_lines
 from liftgs.inference.cli import main as query_main
 from liftgs.inference.query import decode_queries, embed_queries, encode_cloud, load_model, select_masks
 from liftgs.labeler.synth.room import CATEGORIES, OBJECT_CATEGORIES
@@ -49,27 +49,21 @@ def test_select_masks_answers_a_query_with_its_own_text_seeded_slots():
 
 
 def test_an_empty_answer_is_printed_as_one():
-    report = {
-        "answers": [
-            {
-                "query": "red box",
-                "score": 0.9,
-                "points": 3,
-                "max_probability": 0.8,
-                "box_min": [0, 0, 0],
-                "box_max": [1, 1, 1],
-            },
-            {
-                "query": "the yellow lamp",
-                "score": 1.0,
-                "points": 0,
-                "max_probability": 0.49,
-                "box_min": None,
-                "box_max": None,
-            },
+    def record(query, score, points, highest, box):
+        return AnswerRecord(query, score, 0, points, highest, points == 0, *box, "a.ply", None)
+
+    report = QueryReport(
+        "scene0000_00",
+        "store:scene0000_00",
+        10,
+        5,
+        0.16,
+        Latency(0.1, 0.0, 0.3, 0.05),
+        [
+            record("red box", 0.9, 3, 0.8, ([0, 0, 0], [1, 1, 1])),
+            record("the yellow lamp", 1.0, 0, 0.49, (None, None)),
         ],
-        "latency": {"load_s": 0.1, "text_s": 0.0, "encode_s": 0.3, "decode_s": 0.05},
-    }
+    )
     found, empty, _ = answer_lines(report, "q")
     assert found.startswith("'red box': score 0.900, 3 points, box [0, 0, 0]")
     assert "empty mask: no point above probability 0.5 (highest 0.490)" in empty and "box" not in empty

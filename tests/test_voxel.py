@@ -6,7 +6,7 @@ import numpy as np
 import open3d as o3d
 import pytest
 
-from liftgs.labeler.fusion.voxel import VoxelAccumulator, key_cells, voxel_keys, voxelize
+from liftgs.schemas.voxel import VoxelAccumulator, key_cells, voxel_keys, voxelize
 
 
 def test_matches_open3d_voxel_down_sample():

@@ -20,10 +20,10 @@ import torch
 from tqdm import tqdm
 
 from liftgs.labeler.driver import FrameProgress
-from liftgs.labeler.fusion.voxel import VOXEL_NEIGHBOURS, VoxelAccumulator, VoxelCloud, voxel_keys
 from liftgs.labeler.scans import OnError, ScanReader, ScanReport, iter_frames
 from liftgs.schemas.cpu import FairShare, torch_fair_share
 from liftgs.schemas.frame import Frame, points_agreeing_with_depth, unproject_depth
+from liftgs.schemas.voxel import VOXEL_NEIGHBOURS, VoxelAccumulator, VoxelCloud, cloud_points, voxel_keys
 
 LABEL_BASE = 1 << 16  # instance and label ids vote jointly as instance * LABEL_BASE + label
 
@@ -160,14 +160,7 @@ def _chunk(cloud: VoxelCloud, frames: np.ndarray, kind: int) -> FusedChunk:
     if cloud.instance is not None:
         inst = (cloud.instance // LABEL_BASE).astype(np.int32)
         label = (cloud.instance % LABEL_BASE).astype(np.int32)
-    return FusedChunk(
-        cloud.xyz.astype(np.float32),
-        np.clip(np.rint(cloud.rgb), 0, 255).astype(np.uint8),
-        frames,
-        kind,
-        inst,
-        label,
-    )
+    return FusedChunk(*cloud_points(cloud), frames, kind, inst, label)
 
 
 def view_geometry(frame: Frame, step: int) -> _ViewGeometry:

@@ -1,4 +1,6 @@
-"""Vectorised voxel-grid averaging of coloured points, streaming over frames with bounded memory.
+"""Vectorised voxel-grid averaging of coloured points, streaming over frames with bounded memory: the rule
+fusion builds every scene cloud with, and the one a cloud from another tool is voxelised with before a
+query (`cloud_points`), so both reach the model alike.
 
 A voxel is the integer cell floor((p - origin) / size). Each occupied voxel keeps the sum of its points'
 positions and colours, its point count and, when 2D instance ids are given, a vote count per instance, so
@@ -208,3 +210,9 @@ def voxelize(
     acc = VoxelAccumulator(size, origin)
     acc.add(points, colors, instance)
     return acc.result()
+
+
+def cloud_points(cloud: VoxelCloud) -> tuple[np.ndarray, np.ndarray]:
+    """The stored form of a voxel cloud (a scene chunk's points): xyz [V,3] float32 metres, rgb [V,3]
+    uint8 (the mean colour rounded to the nearest integer)."""
+    return cloud.xyz.astype(np.float32), np.clip(np.rint(cloud.rgb), 0, 255).astype(np.uint8)
