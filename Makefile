@@ -34,10 +34,11 @@ test-slow: setup
 	$(PY) -m pytest -q -m slow $(PYTEST_ARGS) || [ $$? -eq 5 ]  # 5: no test marked slow yet
 
 # liftgs-view in a real browser: Debian's chromium + chromium-driver (installed when missing), headless;
-# saves the page's screenshot to docs/viewer.png (the README's picture; of demo-out after `make demo`)
+# saves the page's screenshots to docs/viewer.png and docs/gaussians.png (the README's pictures; of
+# demo-out after `make demo`)
 test-viewer: setup
 	bash scripts/setup_browser.sh
-	LIFTGS_VIEWER_SCREENSHOT=docs/viewer.png \
+	LIFTGS_VIEWER_SCREENSHOT=docs/viewer.png LIFTGS_GAUSSIANS_SCREENSHOT=docs/gaussians.png \
 	LIFTGS_VIEWER_DEMO=$(if $(wildcard demo-out/run/checkpoint.pt),demo-out,) $(PY) -m pytest -q -m slow tests/test_viewer.py $(PYTEST_ARGS)
 
 # every fault-injection test: kills just before and just after each store mutation of fusion, --overwrite

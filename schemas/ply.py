@@ -5,6 +5,7 @@ tools."""
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -89,3 +90,103 @@ def write_gaussian_ply(
     partial = path.with_name(path.name + ".partial")
     partial.write_bytes(header.encode("ascii") + rows.astype("<f4").tobytes())
     partial.replace(path)
+
+
+_PLY_TYPES = {
+    "float": "f4",
+    "float32": "f4",
+    "double": "f8",
+    "float64": "f8",
+    "uchar": "u1",
+    "uint8": "u1",
+    "char": "i1",
+    "int8": "i1",
+    "ushort": "u2",
+    "uint16": "u2",
+    "short": "i2",
+    "int16": "i2",
+    "uint": "u4",
+    "uint32": "u4",
+    "int": "i4",
+    "int32": "i4",
+}
+
+
+@dataclass(frozen=True)
+class GaussianCloud:
+    """3D Gaussians as a renderer takes them: means [N,3] metres, quats [N,4] (w,x,y,z) unit, scales
+    [N,3] metres, opacities [N] in (0,1), rgb [N,3] in [0,1] (from the SH DC term; higher bands ignored)."""
+
+    means: np.ndarray
+    quats: np.ndarray
+    scales: np.ndarray
+    opacities: np.ndarray
+    rgb: np.ndarray
+
+    def covariances(self) -> np.ndarray:
+        """[N,3,3] R diag(scales^2) R^T, the form splat viewers (viser) take."""
+        w, x, y, z = self.quats.T
+        R = np.stack(
+            [
+                np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+                np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+                np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+            ],
+            axis=1,
+        )
+        return (R * self.scales[:, None, :] ** 2) @ R.transpose(0, 2, 1)
+
+
+def read_gaussian_ply(path: Path) -> GaussianCloud:
+    """A binary little-endian 3DGS PLY (written by the reference implementation, gsplat, nerfstudio or
+    liftgs), activated as the reference implementation's loader does: exp scales, sigmoid opacity,
+    normalised quaternion, rgb = 0.5 + SH_C0 * f_dc. Raises ValueError naming the file and what is
+    missing."""
+    path = Path(path)
+    with path.open("rb") as f:
+        if f.readline().strip() != b"ply":
+            raise ValueError(f"{path}: not a PLY file (no 'ply' magic line)")
+        fields: list[tuple[str, str]] = []
+        count, in_vertex, fmt = 0, False, ""
+        while True:
+            line = f.readline()
+            if not line:
+                raise ValueError(f"{path}: the PLY header has no end_header line")
+            words = line.decode("ascii", "replace").split()
+            if not words or words[0] in ("comment", "obj_info"):
+                continue
+            if words[0] == "end_header":
+                break
+            if words[0] == "format":
+                fmt = words[1]
+            elif words[0] == "element":
+                in_vertex = words[1] == "vertex"
+                if in_vertex:
+                    count = int(words[2])
+                elif not fields:
+                    raise ValueError(f"{path}: expected the vertex element first, found {words[1]!r}")
+            elif words[0] == "property" and in_vertex:
+                if words[1] == "list" or words[1] not in _PLY_TYPES:
+                    raise ValueError(f"{path}: unsupported vertex property {' '.join(words[1:])!r}")
+                fields.append((words[2], "<" + _PLY_TYPES[words[1]]))
+        if fmt != "binary_little_endian":
+            raise ValueError(f"{path}: format {fmt!r}; 3DGS PLY files are binary_little_endian")
+        vertex = np.frombuffer(f.read(count * np.dtype(fields).itemsize), dtype=np.dtype(fields), count=count)
+    names = set(vertex.dtype.names or ())
+    need = ["x", "y", "z", "f_dc_0", "f_dc_1", "f_dc_2", "opacity"]
+    need += [f"scale_{i}" for i in range(3)] + [f"rot_{i}" for i in range(4)]
+    missing = [n for n in need if n not in names]
+    if missing:
+        raise ValueError(f"{path}: not a 3D Gaussian Splatting PLY: no vertex properties {missing}")
+
+    def stack(*keys: str) -> np.ndarray:
+        return np.stack([vertex[k].astype(np.float64) for k in keys], axis=1)
+
+    quats = stack("rot_0", "rot_1", "rot_2", "rot_3")
+    return GaussianCloud(
+        stack("x", "y", "z").astype(np.float32),
+        (quats / np.maximum(np.linalg.norm(quats, axis=1, keepdims=True), 1e-12)).astype(np.float32),
+        np.exp(stack("scale_0", "scale_1", "scale_2")).astype(np.float32),
+        (1 / (1 + np.exp(-vertex["opacity"].astype(np.float64)))).astype(np.float32),
+        np.clip(0.5 + SH_C0 * stack("f_dc_0", "f_dc_1", "f_dc_2"), 0, 1).astype(np.float32),
+    )

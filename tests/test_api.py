@@ -228,3 +228,26 @@ def test_the_readme_example_runs_as_written(trained_run, stub_bundles, scene_clo
     lines = out.stdout.splitlines()
     assert [line.split(" ")[:3] for line in lines[:2]] == [["the", "red", "box"], ["the", "yellow", "lamp"]]
     assert lines[2].startswith("encode ") and (demo / "gaussians.ply").stat().st_size > 62 * 4 * 100
+
+
+def test_read_gaussian_ply_activates_as_the_reference_loader(model, scene_cloud, tmp_path):
+    """liftgs' reader of any tool's 3DGS PLY (the viewer's) against the encoded Gaussians it came from;
+    its covariances against scipy's rotation matrices."""
+    from scipy.spatial.transform import Rotation
+
+    from liftgs.schemas.ply import read_gaussian_ply
+
+    encoded = model.encode(scene_cloud)
+    g = read_gaussian_ply(model.write_gaussians(encoded, tmp_path / "splat.ply"))
+    ref = encoded.gaussians
+    np.testing.assert_allclose(g.means, ref.means.numpy(), atol=1e-6)
+    np.testing.assert_allclose(g.scales, ref.scales.numpy(), rtol=1e-5)
+    np.testing.assert_allclose(g.opacities, ref.opacities.numpy().clip(1e-7, 1 - 1e-7), atol=1e-6)
+    np.testing.assert_allclose(g.rgb, ref.rgb.numpy(), atol=1e-6)
+    np.testing.assert_allclose(np.abs((g.quats * ref.quats.numpy()).sum(1)), 1, atol=1e-6)
+    R = Rotation.from_quat(g.quats[:, [1, 2, 3, 0]].astype(np.float64)).as_matrix()
+    expected = R @ (np.eye(3) * g.scales[:, None, :].astype(np.float64) ** 2) @ R.transpose(0, 2, 1)
+    np.testing.assert_allclose(g.covariances(), expected, atol=1e-9)
+    with pytest.raises(ValueError, match=r"scene.ply: not a 3D Gaussian Splatting PLY: no vertex properties"):
+        write_ply(tmp_path / "scene.ply", scene_cloud.xyz, scene_cloud.rgb)
+        read_gaussian_ply(tmp_path / "scene.ply")

@@ -203,6 +203,29 @@ def test_viewer_answers_equal_liftgs_query_and_highlight_the_mask(
     assert viewer.answer.query == query
 
 
+def test_a_gaussian_splat_file_is_drawn_in_place_of_the_points(
+    labeled_store, trained_run, stub_bundles, tmp_path
+):
+    """liftgs-view --gaussians: the 3DGS PLY liftgs-query writes, read back and drawn as viser splats;
+    its checkbox swaps splats and points."""
+    import liftgs
+    from liftgs.viewer.app import Viewer, ViewerOptions
+
+    model = liftgs.load(trained_run, clip=stub_bundles["clip"], device="cpu")
+    scene = labeled_store.scenes()[0]
+    path = model.write_gaussians(model.encode(liftgs.store_cloud(labeled_store, scene)), tmp_path / "g.ply")
+    store = Store.open(labeled_store.root, read_only=True)
+    app = Viewer(store, scene, options=ViewerOptions(port=0, max_points=5000), gaussians=path)
+    try:
+        assert app._splats is not None and app._splats.visible
+        assert len(app.gaussian_cloud.means) == len(store.scene(scene).chunk(0).xyz)
+        assert app.gaussian_toggle.label.startswith("Gaussians (")
+        app.show_gaussians(False)
+        assert not app._splats.visible
+    finally:
+        app.close()
+
+
 def test_liftgs_view_cli_errors_and_serves_on_loopback(labeled_store, tmp_path):
     from liftgs.viewer.cli import main
 
@@ -346,6 +369,51 @@ def test_viewer_page_renders_and_a_typed_query_highlights_points(page_viewer):
             driver.save_screenshot(str(ROOT / out if not Path(out).is_absolute() else out))
     finally:
         driver.quit()
+
+
+@pytest.mark.slow
+def test_the_gaussians_file_renders_in_the_browser(labeled_store, trained_run, stub_bundles, tmp_path):
+    """The splats of a --gaussians file drawn by the page in headless Chromium: the canvas with them
+    differs from the one with the points (LIFTGS_VIEWER_DEMO=DIR: the demo's first room, and with
+    LIFTGS_GAUSSIANS_SCREENSHOT=PATH the README's picture of it)."""
+    import liftgs
+    from liftgs.viewer.app import Viewer, ViewerOptions
+
+    demo = os.environ.get("LIFTGS_VIEWER_DEMO")
+    root = (Path(demo) if Path(demo).is_absolute() else ROOT / demo) if demo else None
+    run, clip = (root / "run", root / "bundles" / "clip") if root else (trained_run, stub_bundles["clip"])
+    store = Store.open(root / "store.zarr" if root else labeled_store.root, read_only=True)
+    scene = store.scenes()[0]
+    model = liftgs.load(run, clip=clip, device="cpu")
+    path = model.write_gaussians(model.encode(liftgs.store_cloud(store, scene)), tmp_path / "g.ply")
+    app = Viewer(store, scene, options=ViewerOptions(port=0), gaussians=path)
+    app.camera_toggle.value = False
+    driver = headless_chromium()
+    try:
+        driver.get(app.url)
+        assert wait_for(lambda: len(app.server.get_clients()) > 0), "the page never connected"
+
+        def canvas() -> np.ndarray:
+            shot = screenshot(driver)
+            return shot[:, : int(shot.shape[1] * 0.7)]
+
+        assert wait_for(lambda: canvas().std() > 20, timeout=60), "the splats were never drawn"
+        from selenium.webdriver.common.by import By
+
+        for close in driver.find_elements(By.CSS_SELECTOR, "button[class*='Notification-close']"):
+            close.click()  # the "software WebGL" notice over the view
+        time.sleep(1.0)  # the last splats sort and blend
+        splats = canvas()
+        out = os.environ.get("LIFTGS_GAUSSIANS_SCREENSHOT")
+        if out:
+            driver.save_screenshot(str(ROOT / out if not Path(out).is_absolute() else out))
+        app.show_gaussians(False)
+        assert wait_for(lambda: np.abs(canvas().astype(int) - splats.astype(int)).max(-1).mean() > 5, 30), (
+            "the page looks the same with points as with splats"
+        )
+    finally:
+        driver.quit()
+        app.close()
 
 
 def test_run_curves_and_previews_are_read_from_the_run_folder(trained_run, tmp_path):

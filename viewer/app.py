@@ -16,6 +16,7 @@ import viser
 import viser.uplot
 
 from liftgs.inference.figure import HIGHLIGHT
+from liftgs.schemas.ply import read_gaussian_ply
 from liftgs.schemas.store import Store
 from liftgs.viewer.colours import semantics_overlay
 from liftgs.viewer.queries import QueryEngine, ViewerAnswer
@@ -46,7 +47,9 @@ def box_segments(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
 
 class Viewer:
     """One viser server over one store. Public methods are what the GUI calls and what tests drive:
-    show_scene, set_colouring, show_frame, ask, show_answer; `point_colours` is the cloud as shown."""
+    show_scene, set_colouring, show_frame, ask, show_answer, show_gaussians; `point_colours` is the cloud
+    as shown. `gaussians`: a 3DGS PLY file (liftgs-query --gaussians, or any tool's) drawn as splats in
+    the scene's frame, in place of the point cloud while its checkbox is on."""
 
     def __init__(
         self,
@@ -56,8 +59,11 @@ class Viewer:
         vocabulary: Vocabulary | None = None,
         run: Path | None = None,
         options: ViewerOptions = ViewerOptions(),
+        gaussians: Path | None = None,
     ):
         self.store = store
+        self.gaussian_cloud = read_gaussian_ply(gaussians) if gaussians is not None else None
+        self.gaussians_file = gaussians
         self.engine, self.vocabulary, self.options = engine, vocabulary, options
         self.scenes = store.scenes()
         if not self.scenes:
@@ -73,10 +79,13 @@ class Viewer:
         self.point_colours = np.zeros((0, 3), np.uint8)
         self._box: viser.LineSegmentsHandle | None = None
         self._cameras: list[viser.CameraFrustumHandle] = []
+        self._splats: viser.GaussianSplatHandle | None = None
         self.server = viser.ViserServer(host=options.host, port=options.port, verbose=False)
         self.url = f"http://{options.host}:{self.server.get_port()}"
         self._build_gui(run)
         self.show_scene(scene or self.scenes[0])
+        if self.gaussian_cloud is not None:
+            self.show_gaussians(True)
 
     # ---- state -------------------------------------------------------------------------------------
     @property
@@ -101,6 +110,12 @@ class Viewer:
                 "Point size", 0.005, 0.1, 0.005, initial_value=self.options.point_size
             )
             self.camera_toggle = gui.add_checkbox("Cameras", initial_value=True)
+            if self.gaussian_cloud is not None:
+                label = f"Gaussians ({len(self.gaussian_cloud.means):,})"
+                self.gaussian_toggle = gui.add_checkbox(label, initial_value=True)
+                self.gaussian_toggle.on_update(
+                    lambda _: self.show_gaussians(bool(self.gaussian_toggle.value))
+                )
             self.scene_info = gui.add_markdown("")
         with tabs.add_tab("Frame"):
             self.frame_slider = gui.add_slider("Frame", 0, 1, 1, initial_value=0)
@@ -208,7 +223,22 @@ class Viewer:
             point_size=float(self.size_slider.value),
             point_shape="rounded",
             point_shading="flat",
+            visible=self._splats is None or not self._splats.visible,
         )
+
+    def show_gaussians(self, visible: bool) -> None:
+        """Draw the --gaussians file's splats (once) and show them instead of the point cloud, or hide
+        them and show the cloud again."""
+        with self._lock:
+            g = self.gaussian_cloud
+            if g is None:
+                raise ValueError("the viewer was started without a --gaussians file")
+            if self._splats is None:
+                self._splats = self.server.scene.add_gaussian_splats(
+                    "/gaussians", g.means, g.covariances(), g.rgb, g.opacities[:, None]
+                )
+            self._splats.visible = visible
+            self._draw_cloud()
 
     def _draw_cameras(self) -> None:
         """The shown scene's labeled frames as wireframe cameras (none when the Cameras box is off);

@@ -55,7 +55,13 @@ from liftgs.viewer.vocabulary import build_vocabulary, category_words
     help="Points displayed per scene (a uniform sample beyond that).",
 )
 @click.option("--device", default="auto", help="Device for the model (auto, cpu, cuda).")
-def main(store, scene, ckpt, clip, categories, run, host, port, max_points, device) -> None:
+@click.option(
+    "--gaussians",
+    default=None,
+    type=click.Path(dir_okay=False, exists=True),
+    help="A 3D Gaussian Splatting PLY (liftgs-query --gaussians, or any tool's) to draw as splats.",
+)
+def main(store, scene, ckpt, clip, categories, run, host, port, max_points, device, gaussians) -> None:
     """Show STORE's scenes in a browser: fused clouds, cameras, frames with their segments, and (with
     --ckpt and --clip) the answers to text queries. Never writes to STORE."""
     keep_freed_memory()  # schemas.cpu: freed tensors' pages are reused, not faulted in again
@@ -75,6 +81,7 @@ def main(store, scene, ckpt, clip, categories, run, host, port, max_points, devi
             vocabulary,
             Path(run) if run else None,
             ViewerOptions(host=host, port=port, max_points=max_points),
+            Path(gaussians) if gaussians else None,
         )
     except (StoreError, BundleError, RunError, CategoryError, RunFolderError, ValueError) as exc:
         click.echo(f"liftgs-view: {exc}", err=True)
