@@ -507,6 +507,19 @@ SIMILARITIES = {
     "sigmoid": "SigLIP: sigmoid(logit_scale * cosine + logit_bias), each pair on its own",
 }
 SIGMOID_MODEL_TYPES = ("siglip", "siglip2")  # config.json model_type of SigLIP-style checkpoints
+TEXT_RULES = {
+    # transformers' SiglipTokenizer (SentencePiece): lower-cased, ASCII punctuation removed, runs of
+    # whitespace made one space, stripped, before the SentencePiece model; its end token appended when the
+    # tokenizer.json's post-processor does not add it (a tokenizer.json converted from spiece.model has none)
+    "siglip": "lowercase, strip punctuation and whitespace, append the end token (SiglipTokenizer)",
+}
+TOKENIZER_CLASS_RULES = {"SiglipTokenizer": "siglip"}  # tokenizer_config.json's tokenizer_class -> rules
+UNSUPPORTED_TOKENIZERS = {
+    # SigLIP 2's Gemma tokenizer pads on the left and lower-cases in the class, not the file
+    "Siglip2Tokenizer": "SigLIP 2 (its Gemma tokenizer pads on the left)",
+    "GemmaTokenizer": "SigLIP 2 (its Gemma tokenizer pads on the left)",
+    "GemmaTokenizerFast": "SigLIP 2 (its Gemma tokenizer pads on the left)",
+}
 
 
 @dataclass
@@ -526,6 +539,13 @@ class ClipSpec:
     std: tuple[float, float, float] = CLIP_STD
     context_length: int = 77  # every text is padded (and truncated) to this length
     pad_id: int = 0
+    # special tokens by name (a Hugging Face folder's tokenizer_config.json / special_tokens_map.json): the
+    # text tower looks their ids up in tokenizer.json whatever its model type (BPE, WordPiece, Unigram)
+    pad_token: str = ""
+    eos_token: str = ""
+    eos_id: int = -1  # -1 = eos_token's id (only SigLIP's text rules use it)
+    # the tokenizer class's own text rules beyond tokenizer.json (TEXT_RULES); "" = tokenizer.json as is
+    text_rules: str = ""
     image_input: str = "image"
     image_output: str = "image_embeds"
     text_input: str = "text"
@@ -591,7 +611,10 @@ def apply_hf_clip_configs(spec: ClipSpec, folder: Path, stated: set[str]) -> Non
     """What a Hugging Face folder's own files say, for the settings bundle.json did not state:
     preprocessor_config.json (image_size from crop_size / size, mean/std, given in 0-1 units as liftgs
     uses them), config.json (context_length = text_config.max_position_embeddings; similarity from
-    model_type) and tokenizer_config.json (pad_id = the id of its pad_token in tokenizer.json)."""
+    model_type) and tokenizer_config.json / special_tokens_map.json (pad_token and eos_token by name, looked
+    up in tokenizer.json by the text tower; text_rules from the tokenizer_class). config.json's
+    pad_token_id is not read: transformers' tokenizers pad with the tokenizer's pad_token (CLIP's
+    config.json says 1, its tokenizer pads with <|endoftext|>)."""
     pre = _json_file(folder / "preprocessor_config.json")
     size = pre.get("crop_size") or pre.get("size") or {}
     side = size.get("height") or size.get("shortest_edge") if isinstance(size, dict) else size
@@ -608,11 +631,22 @@ def apply_hf_clip_configs(spec: ClipSpec, folder: Path, stated: set[str]) -> Non
         updates["context_length"] = int(text_config["max_position_embeddings"])
     if model_type:
         updates["similarity"] = "sigmoid" if model_type in SIGMOID_MODEL_TYPES else "softmax"
-    pad = _json_file(folder / "tokenizer_config.json").get("pad_token")
-    pad = pad.get("content") if isinstance(pad, dict) else pad
-    vocab = (_json_file(folder / spec.tokenizer).get("model") or {}).get("vocab")
-    if isinstance(pad, str) and isinstance(vocab, dict) and pad in vocab:
-        updates["pad_id"] = int(vocab[pad])
+    tokenizer_config = _json_file(folder / "tokenizer_config.json")
+    special = _json_file(folder / "special_tokens_map.json")
+    for key in ("pad_token", "eos_token"):
+        token = tokenizer_config.get(key) or special.get(key)
+        token = token.get("content") if isinstance(token, dict) else token
+        if isinstance(token, str) and token:
+            updates[key] = token
+    tokenizer_class = str(tokenizer_config.get("tokenizer_class", ""))
+    if tokenizer_class in UNSUPPORTED_TOKENIZERS:
+        raise BundleError(
+            f"{folder / 'tokenizer_config.json'}: tokenizer_class {tokenizer_class!r} is "
+            f"{UNSUPPORTED_TOKENIZERS[tokenizer_class]}, which liftgs does not tokenise as transformers "
+            f"does yet; use a CLIP or SigLIP bundle"
+        )
+    if tokenizer_class in TOKENIZER_CLASS_RULES:
+        updates["text_rules"] = TOKENIZER_CLASS_RULES[tokenizer_class]
     for key, value in updates.items():
         if key not in stated:
             setattr(spec, key, value)
@@ -624,6 +658,11 @@ def resolve_clip_spec(folder: Path, spec: ClipSpec, stated: set[str]) -> None:
     find_clip_files(folder, spec)
     if spec.layout == "hf-clip":
         apply_hf_clip_configs(spec, folder, stated)
+    if spec.text_rules and spec.text_rules not in TEXT_RULES:
+        raise BundleError(
+            f"{folder / 'bundle.json'}: text_rules {spec.text_rules!r}, expected '' or one of "
+            f"{sorted(TEXT_RULES)}"
+        )
     if spec.similarity and spec.similarity not in SIMILARITIES:
         raise BundleError(
             f"{folder / 'bundle.json'}: similarity {spec.similarity!r}, "

@@ -5,6 +5,8 @@ against is `schemas.bundles`."""
 
 from __future__ import annotations
 
+import re
+import string
 from pathlib import Path
 
 import numpy as np
@@ -84,6 +86,38 @@ class ClipTextTower:
             raise BundleError(f"{self.tokenizer_path}: not a Hugging Face tokenizer.json: {exc}") from None
         self.tokenizer.no_padding()
         self.tokenizer.no_truncation()
+        self.spec.pad_id = self._token_id("pad", stated, self.spec.pad_id)
+        self.spec.eos_id = self._token_id("eos", stated, self.spec.eos_id)
+        if self.spec.text_rules == "siglip" and self.spec.eos_id < 0:
+            raise BundleError(
+                f"{self.folder}: SigLIP's tokenizer appends its end token, but no eos_token is named "
+                f"(tokenizer_config.json, special_tokens_map.json or bundle.json)"
+            )
+
+    def _token_id(self, kind: str, stated: set[str], default: int) -> int:
+        """The id of spec.<kind>_token in tokenizer.json (any model type: BPE and WordPiece vocabularies
+        are dicts, Unigram's a list, special tokens may live in added_tokens only); bundle.json's
+        <kind>_id wins. A named token the vocabulary lacks is a BundleError."""
+        if f"{kind}_id" in stated:
+            return int(getattr(self.spec, f"{kind}_id"))
+        token = getattr(self.spec, f"{kind}_token")
+        if not token:
+            return default
+        found = self.tokenizer.token_to_id(token)
+        if found is None:
+            raise BundleError(
+                f"{self.tokenizer_path}: the {kind} token {token!r} (named by the folder's tokenizer "
+                f"configs) is not in the vocabulary"
+            )
+        return int(found)
+
+    def prepare(self, text: str) -> str:
+        """A text as the tokenizer class reads it before tokenizer.json (schemas.bundles.TEXT_RULES):
+        SigLIP's canonical form, or the text itself."""
+        if self.spec.text_rules != "siglip":
+            return text
+        text = text.lower().translate(str.maketrans("", "", string.punctuation))
+        return re.sub(r"\s+", " ", text).strip()
 
     @property
     def has_tokens(self) -> bool:
@@ -91,12 +125,15 @@ class ClipTextTower:
 
     def tokenize(self, texts: list[str]) -> tuple[np.ndarray, np.ndarray]:
         """(ids [B, context_length] int64, truncated keeping the end token and padded with pad_id; real
-        tokens per text [B] int64: CLIP pads with its end token, so padding is not told apart by id)."""
+        tokens per text [B] int64: CLIP pads with its end token, so padding is not told apart by id).
+        Equal to the model's own transformers tokenizer with padding="max_length", truncation=True."""
         n = self.spec.context_length
         ids = np.full((len(texts), n), self.spec.pad_id, dtype=np.int64)
         lengths = np.zeros(len(texts), np.int64)
-        for i, enc in enumerate(self.tokenizer.encode_batch(texts)):
+        for i, enc in enumerate(self.tokenizer.encode_batch([self.prepare(t) for t in texts])):
             row = enc.ids
+            if self.spec.text_rules == "siglip" and (not row or row[-1] != self.spec.eos_id):
+                row = [*row, self.spec.eos_id]  # SiglipTokenizer's _add_eos_if_not_present
             if len(row) > n:
                 row = [*row[: n - 1], row[-1]]
             ids[i, : len(row)] = row

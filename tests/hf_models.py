@@ -8,6 +8,7 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
+import pytest
 import torch
 
 
@@ -170,62 +171,36 @@ def export_sam2_like_samexporter(source: Path, out: Path) -> Path:
     return out
 
 
-WORDS = [
-    "a",
-    "the",
-    "red",
-    "green",
-    "blue",
-    "chair",
-    "lamp",
-    "bed",
-    "table",
-    "next",
-    "to",
-    "very",
-    "long",
-    "description",
-    "of",
-]
+def clip_bpe_tokenizer(out: Path) -> None:
+    """OpenAI CLIP's real BPE tokenizer (49,408 ids, from open_clip's packaged vocabulary) saved by
+    transformers' CLIPTokenizer: tokenizer.json, tokenizer_config.json, special_tokens_map.json."""
+    import importlib.util
 
+    from liftgs.labeler.export.open_clip_checkpoint import BPE_FILE, bpe_tokenizer
 
-def _tokenizer(out: Path, bos: str, eos: str, pad: str) -> None:
-    """A word-level tokenizer.json (lower-cased, whitespace-split, `bos` text `eos` as CLIP's post-processor
-    adds them; `bos` "" for SigLIP, which adds only the end token) and tokenizer_config.json naming `pad`."""
-    import json
-
-    from tokenizers import Tokenizer, models, normalizers, pre_tokenizers, processors
-
-    specials = [t for t in ("<unk>", bos, eos, pad) if t]
-    vocab = {t: i for i, t in enumerate(dict.fromkeys([*WORDS, *specials]))}  # words 0..14, specials after
-    tok = Tokenizer(models.WordLevel(vocab, unk_token="<unk>"))
-    tok.normalizer = normalizers.Lowercase()
-    tok.pre_tokenizer = pre_tokenizers.Whitespace()
-    single = f"{bos} $A {eos}" if bos else f"$A {eos}"
-    tok.post_processor = processors.TemplateProcessing(
-        single=single, special_tokens=[(t, vocab[t]) for t in (bos, eos) if t]
-    )
-    tok.save(str(out / "tokenizer.json"))
-    (out / "tokenizer_config.json").write_text(json.dumps({"pad_token": pad, "eos_token": eos}))
+    spec = importlib.util.find_spec("open_clip")
+    if spec is None or not spec.submodule_search_locations:
+        pytest.skip("open_clip is not installed (make setup installs it): its BPE vocabulary is the vocab")
+    bpe_tokenizer(Path(spec.submodule_search_locations[0]) / BPE_FILE, out)
 
 
 def tiny_clip(out: Path, seed: int = 0) -> Path:
-    """A CLIPModel (2-layer 32-wide towers, 32x32 images in 8x8 patches, projection 24, 16 positions) with a
-    CLIP-style tokenizer: padded with the end token, pooled at the first end token."""
+    """A CLIPModel (2-layer 32-wide towers, 32x32 images in 8x8 patches, projection 24, 16 positions) with
+    CLIP's own BPE tokenizer: padded with the end token, pooled at the first end token."""
     from transformers import CLIPConfig, CLIPModel
 
     torch.manual_seed(seed)
     out.mkdir(parents=True, exist_ok=True)
-    _tokenizer(out, "<|startoftext|>", "<|endoftext|>", "<|endoftext|>")
+    clip_bpe_tokenizer(out)
     common = {"hidden_size": 32, "intermediate_size": 64, "num_hidden_layers": 2, "num_attention_heads": 2}
     config = CLIPConfig(
         text_config={
             **common,
-            "vocab_size": 32,
+            "vocab_size": 49408,
             "max_position_embeddings": 16,
-            "eos_token_id": 17,  # the vocabulary's <|endoftext|> (see _tokenizer)
-            "bos_token_id": 16,
-            "pad_token_id": 17,
+            "eos_token_id": 49407,  # <|endoftext|>
+            "bos_token_id": 49406,  # <|startoftext|>
+            "pad_token_id": 1,  # what CLIP's config.json says; its tokenizer pads with <|endoftext|>
         },
         vision_config={**common, "image_size": 32, "patch_size": 8},
         projection_dim=24,
@@ -235,14 +210,57 @@ def tiny_clip(out: Path, seed: int = 0) -> Path:
     return out
 
 
+SENTENCEPIECE_CORPUS = [
+    "a photo of a red chair",
+    "the blue sofa near the window",
+    "a wooden table by the wall",
+    "the lamp on the desk",
+    "a green ball under the bed",
+]
+
+
+def sentencepiece_siglip_tokenizer(out: Path, vocab_size: int = 32) -> None:
+    """SigLIP's real tokenizer kind, trained here: a SentencePiece Unigram model (spiece.model; pad 0,
+    </s> 1, <unk> 2) saved by transformers' SiglipTokenizer (tokenizer_config.json names the class), and
+    the tokenizer.json a conversion of it gives (transformers' SpmConverter: a Unigram model whose vocab is
+    a list, no post-processor, no lower-casing), as hub folders and ONNX exports carry it."""
+    import sentencepiece as spm
+    from transformers import SiglipTokenizer
+    from transformers.convert_slow_tokenizer import SpmConverter
+
+    out.mkdir(parents=True, exist_ok=True)
+    corpus = out / "corpus.txt"
+    corpus.write_text("\n".join(SENTENCEPIECE_CORPUS * 40))
+    spm.SentencePieceTrainer.train(
+        input=str(corpus),
+        model_prefix=str(out / "spiece"),
+        vocab_size=vocab_size,
+        model_type="unigram",
+        pad_id=0,
+        eos_id=1,
+        unk_id=2,
+        bos_id=-1,
+        pad_piece="<pad>",
+        eos_piece="</s>",
+        unk_piece="<unk>",
+        minloglevel=2,
+    )
+    corpus.unlink()
+    (out / "spiece.vocab").unlink()
+    tokenizer = SiglipTokenizer(vocab_file=str(out / "spiece.model"), model_max_length=16)
+    tokenizer.save_pretrained(str(out))
+    SpmConverter(tokenizer).converted().save(str(out / "tokenizer.json"))
+
+
 def tiny_siglip(out: Path, seed: int = 0) -> Path:
-    """A SiglipModel (2-layer 32-wide towers, 32x32 images in 8x8 patches, 16 positions) with a SigLIP-style
-    tokenizer: the end token only, every text padded to the full length."""
+    """A SiglipModel (2-layer 32-wide towers, 32x32 images in 8x8 patches, 16 positions) with SigLIP's own
+    tokenizer kind (sentencepiece_siglip_tokenizer): the end token only, every text padded to the full
+    length with </s>."""
     from transformers import SiglipConfig, SiglipModel
 
     torch.manual_seed(seed)
     out.mkdir(parents=True, exist_ok=True)
-    _tokenizer(out, "", "</s>", "<pad>")
+    sentencepiece_siglip_tokenizer(out)
     common = {"hidden_size": 32, "intermediate_size": 64, "num_hidden_layers": 2, "num_attention_heads": 2}
     config = SiglipConfig(
         text_config={**common, "vocab_size": 32, "max_position_embeddings": 16, "projection_size": 32},

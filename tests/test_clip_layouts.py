@@ -76,33 +76,56 @@ def test_liftgs_export_clip_prints_parity_and_the_towers_match_the_model(exporte
     )
 
 
-def test_tokenization_matches_transformers_tokenizer_for_clip_and_siglip(exported):
-    """CLIP: start + words + end, padded with the end token (its pad_token) to context_length, the mask 1
-    on real tokens; SigLIP: words + </s>, padded with <pad> to the full length, the mask all ones (the
-    model was trained on fixed-length text, pooled at the last position)."""
-    from transformers import PreTrainedTokenizerFast
+PROMPTS = ["a red chair", "The LAMP, next to the bed!", "  the   blue sofa... near (the) window? ", TEXTS[2]]
 
-    for name in ("clip", "siglip"):
-        folder = exported[name]
-        tower = ClipTextTower(folder)
-        reference = PreTrainedTokenizerFast(tokenizer_file=str(folder / "tokenizer.json"))
-        reference.pad_token = json.loads((folder / "tokenizer_config.json").read_text())["pad_token"]
-        expected = reference(TEXTS[:2], padding="max_length", max_length=16, return_tensors="np")
-        feed = tower.feed(TEXTS[:2])
-        np.testing.assert_array_equal(feed["input_ids"], expected["input_ids"])
-        if name == "clip":
-            np.testing.assert_array_equal(feed["attention_mask"], expected["attention_mask"])
-            assert (
-                tower.spec.pad_id
-                == reference.pad_token_id
-                == reference.convert_tokens_to_ids("<|endoftext|>")
-            )
-        else:
-            assert (feed["attention_mask"] == 1).all() and tower.spec.pad_id == reference.pad_token_id
-        # truncation keeps the end token
-        eos = json.loads((folder / "tokenizer_config.json").read_text())["eos_token"]
-        long = tower.feed([TEXTS[2]])["input_ids"][0]
-        assert len(long) == 16 and long[-1] == reference.convert_tokens_to_ids(eos)
+
+@pytest.mark.parametrize("name", ["clip", "siglip"])
+def test_tokenization_matches_the_models_own_transformers_tokenizer(exported, name):
+    """The ids liftgs feeds equal AutoTokenizer's of the checkpoint (CLIP's BPE CLIPTokenizer; SigLIP's
+    SentencePiece SiglipTokenizer, whose lower-casing, punctuation removal and end token are not in the
+    converted tokenizer.json) with padding="max_length", truncation=True, on punctuation, case, runs of
+    whitespace and over-long text. CLIP: start + words + end, padded with its pad_token (the end token),
+    the mask 1 on real tokens, as the tokenizer's. SigLIP: words + </s>, padded with its pad_token </s>
+    (id 1 here; 0 before, read only from dict vocabularies), the mask all ones: SigLIP was trained without
+    a padding mask (big_vision, open_clip); transformers' tokenizer returns one, but the model's pooled
+    embedding of the ids alone is what liftgs' equals."""
+    from transformers import AutoTokenizer
+
+    tower = ClipTextTower(exported[name])
+    reference = AutoTokenizer.from_pretrained(str(exported[f"{name}-src"]), local_files_only=True)
+    assert type(reference).__name__ == ("SiglipTokenizer" if name == "siglip" else "CLIPTokenizer")
+    expected = reference(PROMPTS, padding="max_length", max_length=16, truncation=True, return_tensors="np")
+    feed = tower.feed(PROMPTS)
+    np.testing.assert_array_equal(feed["input_ids"], expected["input_ids"])
+    assert tower.spec.pad_id == reference.pad_token_id
+    assert feed["input_ids"][-1, -1] == reference.eos_token_id  # truncation keeps the end token
+    if name == "clip":
+        np.testing.assert_array_equal(feed["attention_mask"], expected["attention_mask"])
+        assert tower.spec.pad_id == reference.convert_tokens_to_ids("<|endoftext|>") == 49407
+        return
+    assert (
+        (feed["attention_mask"] == 1).all() and tower.spec.pad_id == 1 and tower.spec.text_rules == "siglip"
+    )
+    model = _hf_model(exported["siglip-src"])
+    with torch.no_grad():
+        theirs = model.get_text_features(input_ids=torch.from_numpy(expected["input_ids"]))
+    theirs = getattr(theirs, "pooler_output", theirs)
+    cosine = (torch.nn.functional.normalize(theirs, dim=-1).numpy() * tower.encode_texts(PROMPTS)[0]).sum(-1)
+    np.testing.assert_allclose(cosine, 1.0, atol=1e-5)
+
+
+def test_a_tokenizer_liftgs_cannot_match_is_refused(exported, tmp_path):
+    folder = tmp_path / "siglip2"
+    shutil.copytree(exported["siglip"], folder)
+    config = json.loads((folder / "tokenizer_config.json").read_text())
+    (folder / "tokenizer_config.json").write_text(json.dumps({**config, "tokenizer_class": "GemmaTokenizer"}))
+    with pytest.raises(BundleError, match=r"tokenizer_class 'GemmaTokenizer' is SigLIP 2"):
+        ClipTextTower(folder)
+    (folder / "tokenizer_config.json").write_text(json.dumps({**config, "pad_token": "<nothing>"}))
+    with pytest.raises(
+        BundleError, match=r"tokenizer.json: the pad token '<nothing>' .* is not in the vocabulary"
+    ):
+        ClipTextTower(folder)
 
 
 def test_similarity_is_softmax_for_clip_and_a_sigmoid_per_pair_for_siglip(exported):
@@ -202,9 +225,19 @@ def test_clip_folders_that_cannot_be_used_get_errors_naming_what_was_expected(ex
         ClipImageTower(folder)
     source = tmp_path / "no-tokenizer"
     shutil.copytree(exported["clip-src"], source)
-    (source / "tokenizer.json").unlink()
+    for name in (
+        "tokenizer.json",
+        "tokenizer_config.json",
+        "special_tokens_map.json",
+        "vocab.json",
+        "merges.txt",
+    ):
+        (source / name).unlink(missing_ok=True)
     result = CliRunner().invoke(export_main, ["clip", "--hf", str(source), "--out", str(tmp_path / "o")])
-    assert result.exit_code != 0 and "no tokenizer.json" in result.output
+    assert (
+        result.exit_code != 0
+        and "no tokenizer files (tokenizer.json, or one of spiece.model" in result.output
+    )
 
 
 def test_per_token_queries_keep_every_real_token_whatever_the_pad_id(exported):

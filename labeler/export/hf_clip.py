@@ -9,14 +9,23 @@ import json
 import math
 from pathlib import Path
 
+import numpy as np
 import torch
 from torch import nn
 
 from liftgs.labeler.export.common import ExportError, Parity, copy_if_present, load_hf, max_abs, probe_image
 from liftgs.labeler.stubs import export_onnx
-from liftgs.schemas.bundles import CLIP_LAYOUTS, SIGMOID_MODEL_TYPES
+from liftgs.schemas.bundles import CLIP_LAYOUTS, SIGMOID_MODEL_TYPES, text_tower_inputs
 
 CLIP_CLASSES = {"clip": "CLIPModel", "siglip": "SiglipModel"}  # Siglip2Model (NaFlex inputs): not yet
+# the files a transformers tokenizer without tokenizer.json is built from (SentencePiece models, BPE vocab)
+SLOW_TOKENIZER_FILES = (
+    "spiece.model",
+    "tokenizer.model",
+    "sentencepiece.bpe.model",
+    "vocab.json",
+    "vocab.txt",
+)
 CONFIG_FILES = ("tokenizer.json", "tokenizer_config.json", "special_tokens_map.json", "config.json")
 OPENAI_MEAN = (0.48145466, 0.4578275, 0.40821073)  # CLIPImageProcessor's and open_clip's defaults
 OPENAI_STD = (0.26862954, 0.26130258, 0.27577711)
@@ -77,28 +86,55 @@ def _preprocessor(source: Path, out: Path, sigmoid: bool, size: int) -> str:
     return f"{source} has no preprocessor_config.json: wrote {config['image_processor_type']}'s defaults"
 
 
+def _tokenizer_json(source: Path, out: Path) -> str | None:
+    """A source without tokenizer.json (SigLIP checkpoints ship SentencePiece's spiece.model): the
+    tokenizer.json its transformers tokenizer converts to, written into `out`; None when the source has one.
+    SigLIP's own text rules (lower case, no punctuation, the end token) are not in the converted file:
+    the text tower applies them from tokenizer_config.json's tokenizer_class (schemas.bundles.TEXT_RULES)."""
+    if (source / "tokenizer.json").is_file():
+        return None
+    if not any((source / name).is_file() for name in SLOW_TOKENIZER_FILES):
+        raise ExportError(
+            f"{source}: no tokenizer files (tokenizer.json, or one of {', '.join(SLOW_TOKENIZER_FILES)}); "
+            "save the tokenizer beside it: AutoTokenizer.from_pretrained(...).save_pretrained(DIR)"
+        )
+    from transformers import AutoTokenizer
+    from transformers.convert_slow_tokenizer import SpmConverter
+
+    try:
+        tokenizer = AutoTokenizer.from_pretrained(str(source), local_files_only=True)
+    except Exception as exc:  # no tokenizer files, or sentencepiece / protobuf missing
+        raise ExportError(
+            f"{source}: no tokenizer.json, and transformers cannot open the folder's tokenizer to convert "
+            f"one ({type(exc).__name__}: {exc}); SigLIP's spiece.model needs `pip install sentencepiece "
+            f"protobuf`"
+        ) from None
+    backend = getattr(tokenizer, "backend_tokenizer", None)
+    converted = backend if backend is not None else SpmConverter(tokenizer).converted()
+    converted.save(str(out / "tokenizer.json"))
+    return f"{source} has no tokenizer.json: wrote the one its {type(tokenizer).__name__} converts to"
+
+
 def export_hf_clip(source: Path, out: Path) -> tuple[Parity, list[str]]:
     """Export the CLIPModel / SiglipModel in `source` to `out`; returns (the parity check, notes)."""
-    if not (source / "tokenizer.json").is_file():
-        raise ExportError(
-            f"{source}: no tokenizer.json; the bundle's text tower needs the Hugging Face fast tokenizer "
-            "file (save it with the checkpoint: AutoTokenizer.from_pretrained(...).save_pretrained(DIR))"
-        )
     model, model_type = load_hf(source, CLIP_CLASSES)
     sigmoid = model_type in SIGMOID_MODEL_TYPES
     out.mkdir(parents=True, exist_ok=True)
     notes = [_preprocessor(source, out, sigmoid, int(model.config.vision_config.image_size))]
     notes += [f"copied {n}" for n in copy_if_present(source, out, CONFIG_FILES)]
+    converted = _tokenizer_json(source, out)
+    notes += [converted] if converted else []
     note = f"liftgs-export clip --hf {source} ({CLIP_CLASSES[model_type]})"
-    return export_clip_towers(model, sigmoid, out, note, notes)
+    return export_clip_towers(model, sigmoid, out, note, notes, source)
 
 
 def export_clip_towers(
-    model: nn.Module, sigmoid: bool, out: Path, note: str, notes: list[str]
+    model: nn.Module, sigmoid: bool, out: Path, note: str, notes: list[str], tokenizer_source: Path | None
 ) -> tuple[Parity, list[str]]:
     """Write a transformers CLIPModel / SiglipModel's two towers into `out` (which already holds the
     tokenizer and configs), then the bundle.json; returns (the parity check of liftgs' own runtimes on the
-    written bundle against the torch model, notes)."""
+    written bundle against the torch model fed by transformers' own tokenizer of `tokenizer_source`, or by
+    liftgs' ids when None: an open_clip checkpoint, whose tokenizer is not transformers', notes)."""
     from liftgs.labeler.bundles import ClipImageTower
     from liftgs.schemas.text_tower import ClipTextTower
 
@@ -152,10 +188,22 @@ def export_clip_towers(
     crops = [probe_image(size // 2, seed) for seed in range(3)]
     crops = [c[:, : c.shape[0]] for c in crops]  # square crops, as the labeler sends
     pixels = image_tower.preprocess(crops)
-    texts = ["a red chair", "the lamp next to the bed", "a very long description " * 12]
+    texts = ["a red chair", "The lamp, next to the BED!", "a very long description " * 12]
     ours_image = image_tower.encode_images(pixels)
     ours_text, tokens = text_tower.encode_texts(texts)
-    feed = {k: torch.from_numpy(v) for k, v in text_tower.feed(texts).items()}
+    # the torch model is fed transformers' own ids for the texts (not liftgs'), with liftgs' mask rule
+    # (schemas.bundles.text_tower_inputs: SigLIP was trained without a padding mask)
+    ours_ids, lengths = text_tower.tokenize(texts)
+    reference_ids = ours_ids
+    if tokenizer_source is not None:
+        reference_ids = transformers_ids(tokenizer_source, texts, context)
+    else:
+        notes.append(
+            "tokenizer ids not compared here: open_clip's SimpleTokenizer is their reference (tests)"
+        )
+    feed = {
+        k: torch.from_numpy(v) for k, v in text_tower_inputs(text_tower.spec, reference_ids, lengths).items()
+    }
     with torch.no_grad():
         ref_image = nn.functional.normalize(vision(torch.from_numpy(pixels)), dim=-1)
         ref_text, ref_tokens = text(feed["input_ids"], feed["attention_mask"])
@@ -167,6 +215,8 @@ def export_clip_towers(
         f"{text_name}: text_embeds": max_abs(ours_text, ref_text),
         "similarity": max_abs(text_tower.similarity(ours_image, ours_text), ref_prob),
     }
+    if tokenizer_source is not None:
+        diffs["tokenizer: input_ids vs transformers' own"] = float(np.abs(ours_ids - reference_ids).max())
     if tokens is not None:
         diffs[f"{text_name}: last_hidden_state"] = max_abs(tokens, ref_tokens)
     else:
@@ -174,3 +224,13 @@ def export_clip_towers(
     if not math.isfinite(max(diffs.values())):
         raise ExportError(f"{out}: the export produced non-finite values")
     return Parity(diffs, tolerance=1e-3), notes
+
+
+def transformers_ids(folder: Path, texts: list[str], context: int) -> np.ndarray:
+    """[B, context] int64: the ids transformers' own tokenizer of the checkpoint `folder` (AutoTokenizer)
+    gives `texts`, padded and truncated as CLIP / SigLIP are used (padding="max_length", truncation=True)."""
+    from transformers import AutoTokenizer
+
+    tokenizer = AutoTokenizer.from_pretrained(str(folder), local_files_only=True)
+    encoded = tokenizer(texts, padding="max_length", max_length=context, truncation=True, return_tensors="np")
+    return encoded["input_ids"].astype(np.int64)

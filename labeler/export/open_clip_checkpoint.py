@@ -474,4 +474,6 @@ def export_open_clip(
                 f"{CONFIG_FILE} preprocess_cfg {key}={preprocess[key]!r}: the bundle resizes square "
                 "crops bicubic to the input size (the labeler's crops are square)"
             )
-    return export_clip_towers(model, False, out, f"liftgs-export clip --open-clip {path} ({where})", notes)
+    return export_clip_towers(
+        model, False, out, f"liftgs-export clip --open-clip {path} ({where})", notes, None
+    )
