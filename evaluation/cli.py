@@ -120,8 +120,6 @@ def main(
             click.echo(f"liftgs-eval: {exc}", err=True)
             sys.exit(2)
         _print(task, result, start, out)
-        if task == "instseg" and result["class_set"] not in ("ScanNet20", "ScanNet200"):
-            click.echo(f"note: classes {result['class_set']}, not a benchmark's class set (ScanNet20/200)")
         return
     if not (ckpt and clip_dir and store):
         raise click.UsageError("--ckpt, --clip and --store are required (unless --pred and --gt)")
@@ -157,6 +155,23 @@ def main(
     _print(task, result, start, out)
 
 
+def _notes(task: str, result: dict) -> list[str]:
+    """What a reader of the numbers must know: a class set that is not a benchmark's; referring boxes
+    scored in the scan's own frame (ScanRefer scores them in ScanNet's axis-aligned one)."""
+    notes = []
+    if task == "instseg" and result.get("class_set") not in ("ScanNet20", "ScanNet200"):
+        notes.append(f"note: classes {result['class_set']}, not a benchmark's class set (ScanNet20/200)")
+    if task == "refer" and "axis_aligned" in result:
+        unaligned = [s for s in result["scenes"] if s not in result["axis_aligned"]]
+        if unaligned:
+            notes.append(
+                f"note: boxes of {len(unaligned)} scene(s) ({', '.join(unaligned[:3])}"
+                f"{', ...' if len(unaligned) > 3 else ''}) scored in the scan's own frame, not ScanRefer's "
+                f"axis-aligned one (pass --meshes SCANS, ScanNet's scans/ folder with <scene>.txt)"
+            )
+    return notes
+
+
 def _print(task: str, result: dict, start: float, out: str) -> None:
     if task == "instseg":
         rows = [["class", "AP", "AP50", "AP25"]]
@@ -173,6 +188,8 @@ def _print(task: str, result: dict, start: float, out: str) -> None:
         f"{len(result['scenes'])} scene(s) in {time.perf_counter() - start:.1f} s; "
         f"wrote {Path(out) / f'{task}.json'}"
     )
+    for note in _notes(task, result):
+        click.echo(note)
 
 
 if __name__ == "__main__":

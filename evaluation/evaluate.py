@@ -126,6 +126,17 @@ def class_ids(table: dict[int, str], classes: list[str] | None) -> list[int]:
     return [by_name[c] for c in classes]
 
 
+def class_set_label(table: dict[int, str], categories: str | None, classes: list[str] | None) -> str:
+    """The name of the class set a model is scored on: "ScanNet20" (the benchmark's table, as labels
+    mapped to nyu40 give it) or "ScanNet200" (the benchmark's constants file), unless `classes` picks a
+    subset; any other set is the scored class names, comma-separated (not a benchmark's)."""
+    if not classes:
+        benchmark = class_set_name(categories) or ("ScanNet20" if table == SCANNET20 else None)
+        if benchmark:
+            return benchmark
+    return ",".join(table[i] for i in class_ids(table, classes))
+
+
 def _written(result: dict[str, Any], out: str | Path) -> dict[str, Any]:
     """`result` written to OUT/<result["task"]>.json; returned."""
     out_dir = Path(out)
@@ -212,7 +223,9 @@ def evaluate(
         ids = class_ids(table, classes)
         mesh_dir = Path(meshes) if meshes else None
         result = evaluate_instseg(model, clip, opened, names, table, ids, out_dir, mesh_dir, component_radius)
-        result = _with_splits(result, categories, classes)
+        result = _with_splits(result, categories, classes) | {
+            "class_set": class_set_label(table, categories, classes)
+        }
     elif task == "refer":
         if refer is None:
             raise EvalDataError("--task refer needs --refer FILE (ScanRefer-style JSON)")

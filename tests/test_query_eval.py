@@ -161,6 +161,9 @@ def test_eval_cli_instseg_and_refer(run_args, labeled_store, tmp_path: Path):
     report = json.loads((out / "instseg.json").read_text())
     assert set(report["classes"]) == set(OBJECT_CATEGORIES)  # room surfaces left out
     assert report["mAP"] is None or 0 <= report["mAP"] <= 1
+    # the synthetic rooms' categories are not a benchmark's class set: the output says so
+    assert set(report["class_set"].split(",")) == set(OBJECT_CATEGORIES)
+    assert "not a benchmark's class set (ScanNet20/200)" in result.output
     scene = labeled_store.scenes()[0]
     points = len(labeled_store.scene(scene).chunk(0).xyz)
     for line in (out / "scannet_pred" / f"{scene}.txt").read_text().splitlines():
@@ -181,6 +184,7 @@ def test_eval_cli_instseg_and_refer(run_args, labeled_store, tmp_path: Path):
     assert acc["overall"]["count"] == len(objects)
     assert acc["unique"]["count"] + acc["multiple"]["count"] == len(objects)
     assert acc["axis_aligned"] == []
+    assert f"boxes of 1 scene(s) ({scene}) scored in the scan's own frame" in result.output
     # ScanRefer's frame: with the scans folder, boxes are taken after <scene>.txt's axisAlignment
     c, s_ = np.cos(np.pi / 6), np.sin(np.pi / 6)
     matrix = [c, -s_, 0, 1.5, s_, c, 0, -2.0, 0, 0, 1, 0, 0, 0, 0, 1]
@@ -203,6 +207,7 @@ def test_eval_cli_instseg_and_refer(run_args, labeled_store, tmp_path: Path):
     assert result.exit_code == 0, result.output
     aligned = json.loads((out / "refer.json").read_text())
     assert aligned["axis_aligned"] == [scene] and aligned["overall"]["count"] == len(objects)
+    assert "scan's own frame" not in result.output
     missing = CliRunner().invoke(eval_main, [*args, "--task", "refer", "--out", str(out)])
     assert missing.exit_code == 2 and "needs --refer" in missing.output
     if not torch.cuda.is_available():
