@@ -279,17 +279,3 @@ def load(run: str | Path, clip: str | Path, device: str = "auto") -> Model:
     network, meta = load_model(Path(run), dev)
     return Model(network, ClipTextTower(clip), meta, dev, Path(run))
 
-
-__all__ = [
-    "Answer",
-    "Answers",
-    "Cloud",
-    "CloudError",
-    "Encoded",
-    "Model",
-    "RunError",
-    "load",
-    "prepare_cloud",
-    "read_cloud",
-    "store_cloud",
-]

@@ -29,7 +29,6 @@ from liftgs.schemas.bundles import (
     find_sam_files,
     image_tower_signature,
     infer_image_tower_names,
-    infer_text_tower_names,
     infer_unstated_names,
     load_spec,
     no_onnxruntime_telemetry,
@@ -42,6 +41,20 @@ from liftgs.schemas.bundles import (
 
 no_onnxruntime_telemetry()  # before onnxruntime loads
 import onnxruntime as ort  # noqa: E402
+
+# the ClipSpec fields the text tower resolves when it opens (bundle_settings reads them from it)
+TEXT_TOWER_SETTINGS = (
+    "text_input",
+    "text_output",
+    "text_mask_input",
+    "token_output",
+    "context_length",
+    "pad_id",
+    "pad_token",
+    "eos_id",
+    "eos_token",
+    "text_rules",
+)
 
 ort.disable_telemetry_events()
 
@@ -321,15 +334,14 @@ class ClipImageTower:
         return clip_hashes(self.folder, self.spec)
 
     def bundle_settings(self) -> dict[str, object]:
-        """The whole bundle's settings as a bundle.json would state them: the text tower's names are read
-        from its signature too where bundle.json does not state them (the trainer's text tower reads
-        them so)."""
-        spec = replace(self.spec)
-        if self.inferred or spec.layout == "hf-clip":
-            text = open_session(self.folder / spec.text)
-            inputs, outputs = describe(text.get_inputs()), describe(text.get_outputs())
-            infer_unstated_names(spec, infer_text_tower_names, inputs, outputs, self.stated)
-        return asdict(spec)
+        """The whole bundle's settings as a bundle.json would state them and as both towers run: the image
+        tower's from this one, the text tower's (names read from its signature, pad and end ids looked up
+        in tokenizer.json, the tokenizer class's text rules) from the ClipTextTower the trainer and the
+        caption embedder open on the same folder."""
+        from liftgs.schemas.text_tower import ClipTextTower
+
+        text = ClipTextTower(self.folder).spec
+        return asdict(replace(self.spec, **{name: getattr(text, name) for name in TEXT_TOWER_SETTINGS}))
 
     def preprocess(self, crops: list[np.ndarray]) -> np.ndarray:
         """Square uint8 RGB crops [S,S,3] -> [B,3,size,size] float32 normalised (area-averaged when

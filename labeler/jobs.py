@@ -190,18 +190,19 @@ def label_scenes(
     captions = open_captions(
         captioner, Path(clip_dir), config, server, "cpu" if ray else providers, 1 if ray else threads
     )
-    for bundle in (sam, clip):
+    settings = {"sam": asdict(sam.spec), "clip": clip.bundle_settings()}  # as the sessions run them
+    for bundle, name in ((sam, "sam"), (clip, "clip")):
         if bundle.inferred:
             log(
                 f"no bundle.json in {bundle.folder}: using the settings inferred from the ONNX signatures "
-                f"(recorded in the store's provenance): {asdict(bundle.spec)}"
+                f"(recorded in the store's provenance): {settings[name]}"
             )
     folders = scans_in_shard(list(scans), layout, shard)
     store = Store.create(out)
     provenance: dict[str, object] = {
         "models": {"sam": sam.hashes(), "clip": clip.hashes()},
         "providers": providers,
-        "bundles": {"sam": asdict(sam.spec), "clip": asdict(clip.spec)},
+        "bundles": settings,
     }
     stage = LabelStage(
         store.root,

@@ -19,6 +19,7 @@ from liftgs.labeler.bundles import ClipImageTower
 from liftgs.labeler.cli import main as label_main
 from liftgs.labeler.export.cli import main as export_main
 from liftgs.labeler.export.common import probe_image
+from liftgs.labeler.jobs import label_scenes
 from liftgs.labeler.stubs import export_onnx
 from liftgs.labeler.synth.scan import SynthOptions, write_synthetic_scan
 from liftgs.schemas.bundles import BundleError
@@ -146,7 +147,9 @@ def test_similarity_is_softmax_for_clip_and_a_sigmoid_per_pair_for_siglip(export
 
 
 @pytest.mark.parametrize("name", ["clip", "siglip"])
-def test_a_hub_folder_without_bundle_json_is_read_from_its_own_configs(exported, tmp_path, name):
+def test_a_hub_folder_without_bundle_json_is_read_from_its_own_configs(
+    exported, tmp_path, name, stub_bundles
+):
     hub = hub_layout(exported[name], tmp_path / "hub")
     text, image = ClipTextTower(hub), ClipImageTower(hub)
     assert text.inferred and text.spec.text == "onnx/text_model.onnx"
@@ -159,6 +162,21 @@ def test_a_hub_folder_without_bundle_json_is_read_from_its_own_configs(exported,
     )
     settings = image.bundle_settings()
     assert settings["text_input"] == "input_ids" and settings["text_mask_input"] == "attention_mask"
+    assert settings["pad_id"] == text.spec.pad_id == (1 if name == "siglip" else 49407)
+    # what liftgs-label logs for a folder without bundle.json, and records, is the same
+    options = SynthOptions(frames=1, width=64, height=48, depth_width=64, depth_height=48, objects=2)
+    scan = write_synthetic_scan(tmp_path / "scans" / "room", 2, options)
+    lines: list[str] = []
+    sam = stub_bundles["sam-batched"]
+    label_scenes(
+        [str(scan)], tmp_path / "s.zarr", sam, hub, overrides=("amg.points_per_side=4",), log=lines.append
+    )
+    recorded = (
+        Store.open(tmp_path / "s.zarr").scene("room").part_attrs("labels")["provenance"]["bundles"]["clip"]
+    )
+    assert recorded == json.loads(json.dumps(settings))  # (tuples are JSON lists)
+    logged = [line for line in lines if line.startswith(f"no bundle.json in {hub}")]
+    assert len(logged) == 1 and "'text_input': 'input_ids'" in logged[0] and "'text': 'text'" not in logged[0]
 
 
 class _Joint(torch.nn.Module):
@@ -211,6 +229,15 @@ def test_liftgs_label_labels_a_scan_with_an_exported_clip(exported, tmp_path, st
     assert features.shape[0] > 0 and features.shape[1] == 32
     recorded = scene.part_attrs("labels")["provenance"]["bundles"]["clip"]
     assert recorded["similarity"] == "sigmoid" and recorded["layout"] == "hf-clip"
+    # the provenance names what the towers run with: the text tower's real inputs, pad and end ids
+    text = ClipTextTower(exported["siglip"]).spec
+    assert (recorded["text_input"], recorded["text_mask_input"]) == ("input_ids", "attention_mask")
+    assert (recorded["pad_id"], recorded["eos_id"], recorded["text_rules"]) == (1, 1, "siglip")
+    assert {k: recorded[k] for k in ("image_input", "image_output", "text_output")} == {
+        "image_input": "pixel_values",
+        "image_output": "image_embeds",
+        "text_output": text.text_output,
+    }
 
 
 def test_clip_folders_that_cannot_be_used_get_errors_naming_what_was_expected(exported, tmp_path):
