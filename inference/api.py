@@ -28,12 +28,12 @@ from liftgs.inference.cleanup import COMPONENT_RADIUS
 from liftgs.inference.query import (
     EncodedCloud,
     QueryAnswer,
-    RunError,
     answer_encoded,
     embed_queries,
     encode_cloud,
     load_model,
 )
+from liftgs.inference.query import RunError as RunError  # re-exported: liftgs.RunError
 from liftgs.schemas.bundles import BundleError
 from liftgs.schemas.ply import write_gaussian_ply
 from liftgs.schemas.store import Store, StoreError
@@ -278,4 +278,3 @@ def load(run: str | Path, clip: str | Path, device: str = "auto") -> Model:
     dev = resolve_device(device)
     network, meta = load_model(Path(run), dev)
     return Model(network, ClipTextTower(clip), meta, dev, Path(run))
-
