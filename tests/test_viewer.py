@@ -226,6 +226,56 @@ def test_a_gaussian_splat_file_is_drawn_in_place_of_the_points(
         app.close()
 
 
+def test_captions_are_listed_shown_per_segment_and_asked_in_one_click(
+    stub_bundles, synth_scan, trained_run, vocabulary, tmp_path_factory
+):
+    """A store labeled with --captioner: the scene panel lists its caption vocabulary (counted here
+    independently over every frame's segments), the segment table shows each segment's caption beside its
+    nearest words, and a caption picked in the Query tab is asked as the query."""
+    from collections import Counter
+
+    from liftgs.labeler.cli import main as label_main
+    from liftgs.labeler.fusion.cli import main as fuse_main
+    from liftgs.schemas.text_tower import ClipTextTower
+    from liftgs.viewer.app import Viewer, ViewerOptions
+    from liftgs.viewer.queries import QueryEngine
+
+    out = tmp_path_factory.mktemp("captioned") / "store.zarr"
+    args = [str(synth_scan), "--sam", str(stub_bundles["sam-batched"]), "--clip", str(stub_bundles["clip"])]
+    fast = [
+        "--set",
+        "amg.points_per_side=12",
+        "--frame-stride",
+        "3",
+        "--captioner",
+        str(stub_bundles["captioner"]),
+    ]
+    result = CliRunner().invoke(label_main, [*args, "--out", str(out), *fast])
+    assert result.exit_code == 0, result.output
+    assert CliRunner().invoke(fuse_main, [str(synth_scan), "--out", str(out)]).exit_code == 0
+    store = Store.open(out, read_only=True)
+    reader = store.scene(synth_scan.name)
+    counts = Counter(c for row in range(reader.num_frames) for c in reader.segments(row).captions)
+    engine = QueryEngine(trained_run, ClipTextTower(stub_bundles["clip"]), "cpu")
+    app = Viewer(store, None, engine, vocabulary, None, ViewerOptions(port=0, max_points=5000))
+    try:
+        assert dict(app.captions) == dict(counts) and app.captions[0][1] == max(counts.values())
+        top = app.captions[0][0]
+        assert f"- {top} ({counts[top]})" in app.caption_info.content
+        assert app.caption_picker.options[1] == top
+        segments = reader.segments(0)
+        largest = int(np.argmax(segments.area))
+        assert "caption |" in app.segment_table.content.splitlines()[2]
+        assert f"| {largest} | {int(segments.area[largest])} |" in app.segment_table.content
+        assert segments.captions[largest] in app.segment_table.content
+        answer = app.ask_caption(top)
+        assert app.query_text.value == top and app.answers[-1].query == top
+        data = app.data
+        np.testing.assert_array_equal(answer.mask, engine.answer(app.scene, data.xyz, data.rgb, top).mask)
+    finally:
+        app.close()
+
+
 def test_liftgs_view_cli_errors_and_serves_on_loopback(labeled_store, tmp_path):
     from liftgs.viewer.cli import main
 

@@ -22,9 +22,11 @@ from liftgs.viewer.colours import semantics_overlay
 from liftgs.viewer.queries import QueryEngine, ViewerAnswer
 from liftgs.viewer.runs import preview_images, read_scalars
 from liftgs.viewer.scene import SceneData, rotation_to_wxyz, thumbnail, vertical_fov
-from liftgs.viewer.vocabulary import Vocabulary, describe_segments
+from liftgs.viewer.vocabulary import Vocabulary, caption_vocabulary, describe_segments
 
 MAX_SEGMENT_ROWS = 40  # rows of the frame panel's segment table (largest segments first)
+MAX_CAPTIONS = 30  # captions listed in the scene panel and offered as queries (most frequent first)
+NO_CAPTION = "(pick a caption)"
 FRUSTUM_SCALE = 0.04  # drawn camera size, as a fraction of the cloud's bounding-box diagonal
 BOX_EDGES = [(0, 1), (1, 3), (3, 2), (2, 0), (4, 5), (5, 7), (7, 6), (6, 4), (0, 4), (1, 5), (2, 6), (3, 7)]
 
@@ -47,9 +49,10 @@ def box_segments(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
 
 class Viewer:
     """One viser server over one store. Public methods are what the GUI calls and what tests drive:
-    show_scene, set_colouring, show_frame, ask, show_answer, show_gaussians; `point_colours` is the cloud
-    as shown. `gaussians`: a 3DGS PLY file (liftgs-query --gaussians, or any tool's) drawn as splats in
-    the scene's frame, in place of the point cloud while its checkbox is on."""
+    show_scene, set_colouring, show_frame, ask, ask_caption, show_answer, show_gaussians. `point_colours`
+    is the cloud as shown; `captions` the shown scene's caption vocabulary (captioned labels only);
+    `gaussians` a 3DGS PLY file (liftgs-query --gaussians, or any tool's) drawn as splats in the scene's
+    frame, in place of the point cloud while its checkbox is on."""
 
     def __init__(
         self,
@@ -76,6 +79,7 @@ class Viewer:
         self.answer: ViewerAnswer | None = None
         self.colouring = "rgb"
         self.frame_row = 0
+        self.captions: list[tuple[str, int]] = []
         self.point_colours = np.zeros((0, 3), np.uint8)
         self._box: viser.LineSegmentsHandle | None = None
         self._cameras: list[viser.CameraFrustumHandle] = []
@@ -117,6 +121,7 @@ class Viewer:
                     lambda _: self.show_gaussians(bool(self.gaussian_toggle.value))
                 )
             self.scene_info = gui.add_markdown("")
+            self.caption_info = gui.add_markdown("")
         with tabs.add_tab("Frame"):
             self.frame_slider = gui.add_slider("Frame", 0, 1, 1, initial_value=0)
             self.frame_image = gui.add_image(np.zeros((4, 4, 3), np.uint8), label="Semantics")
@@ -127,7 +132,11 @@ class Viewer:
                 self.ask_button = gui.add_button("Ask")
                 self.answer_info = gui.add_markdown("")
                 self.answer_picker = gui.add_dropdown("Answers", ["(none)"], initial_value="(none)")
+                self.caption_picker = gui.add_dropdown(
+                    "From captions", [NO_CAPTION], initial_value=NO_CAPTION
+                )
             self.ask_button.on_click(lambda _: self.ask(self.query_text.value))
+            self.caption_picker.on_update(lambda _: self.ask_caption(self.caption_picker.value))
             self.answer_picker.on_update(lambda _: self._pick_answer())
         if run is not None:
             with tabs.add_tab("Run"):
@@ -184,6 +193,7 @@ class Viewer:
                 f"(at most {self.options.max_points:,}), {data.reader.num_frames} labeled frames, "
                 f"{data.reader.num_chunks} chunks"
             )
+            self._show_captions(data)
             self._draw_cloud()
             self._draw_cameras()
             self._place_camera()
@@ -191,6 +201,29 @@ class Viewer:
             self.frame_slider.max = max(frames - 1, 1)
             self.frame_slider.disabled = frames < 2
             self.show_frame(0)
+
+    def _show_captions(self, data: SceneData) -> None:
+        """The scene's caption vocabulary in the scene panel and as one-click queries."""
+        self.captions = caption_vocabulary(data.reader)
+        top = self.captions[:MAX_CAPTIONS]
+        if not top:
+            self.caption_info.content = (
+                "" if data.reader.has_captions else "(no captions: liftgs-label --captioner)"
+            )
+        else:
+            lines = [f"**captions** ({len(self.captions)} distinct, the {len(top)} most frequent):", ""]
+            lines += [f"- {text} ({count})" for text, count in top]
+            self.caption_info.content = "\n".join(lines)
+        if self.engine is not None:
+            self.caption_picker.options = [NO_CAPTION, *(text for text, _ in top)]
+            self.caption_picker.value = NO_CAPTION
+
+    def ask_caption(self, caption: str) -> ViewerAnswer | None:
+        """A caption of the scene's vocabulary asked as a query (the Query tab's "From captions")."""
+        if caption == NO_CAPTION or not caption:
+            return None
+        self.query_text.value = caption
+        return self.ask(caption)
 
     def set_colouring(self, colouring: str) -> None:
         """Colour the cloud by one of the scene's available colourings (viewer.scene.COLOURINGS)."""
@@ -323,8 +356,11 @@ class Viewer:
         head = f"**frame {frame_id}** (row {row}): {len(segments.area)} segments"
         if len(order) < len(segments.area):
             head += f", the {len(order)} largest listed"
-        cols = "| seg | area | pred IoU | stability |" + (
-            " nearest category | nearest colour |" if words else ""
+        captions = segments.captions
+        cols = (
+            "| seg | area | pred IoU | stability |"
+            + (" nearest category | nearest colour |" if words else "")
+            + (" caption |" if captions is not None else "")
         )
         lines = [head, "", cols, "|" + "---|" * (cols.count("|") - 1)]
         for k, s in enumerate(order):
@@ -333,6 +369,8 @@ class Viewer:
             if words:
                 (cat, cs), (col, cc) = words[k]["category"], words[k]["colour"]
                 line += f" {cat} ({cs:.2f}) | {col} ({cc:.2f}) |"
+            if captions is not None:
+                line += f" {captions[s].replace('|', '/')} |"
             lines.append(line)
         if not words:
             lines += ["", "(pass --clip BUNDLE to see each segment's nearest words)"]

@@ -4,12 +4,14 @@ colour words, embedded once with the CLIP text tower."""
 
 from __future__ import annotations
 
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from liftgs.schemas.categories import ROOM_SURFACES, SCANNET20, CategoryError, find_categories
+from liftgs.schemas.reader import SceneReader
 from liftgs.schemas.store import Store
 from liftgs.schemas.text_tower import ClipTextTower
 from liftgs.viewer.lift import nearest_words
@@ -59,3 +61,12 @@ def describe_segments(features: np.ndarray, vocabulary: Vocabulary) -> list[dict
         for s, (j, c) in enumerate(zip(best, cosine, strict=True)):
             out[s][kind] = (vocabulary.words[rows[j]], float(c))
     return out
+
+
+def caption_vocabulary(reader: SceneReader) -> list[tuple[str, int]]:
+    """The scene's segment captions over every labeled frame, with how many segments carry each, most
+    frequent first (ties by text); [] when its labels were not captioned (liftgs-label --captioner)."""
+    if not reader.has_captions:
+        return []
+    counts = Counter(c for row in range(reader.num_frames) for c in reader.segments(row).captions or [] if c)
+    return sorted(counts.items(), key=lambda item: (-item[1], item[0]))
