@@ -14,8 +14,6 @@ import cv2
 import numpy as np
 
 from liftgs.schemas.bundles import (
-    SAM_DECODER_INPUTS,
-    SAM_DECODER_OUTPUTS,
     SAM_EMBEDDINGS,
     SAM_LOW_RES,
     BundleError,
@@ -24,6 +22,7 @@ from liftgs.schemas.bundles import (
     apply_hf_preprocessor,
     check_signature,
     clip_hashes,
+    clip_signature_fix,
     describe,
     embed_dim_of,
     find_sam_files,
@@ -35,6 +34,7 @@ from liftgs.schemas.bundles import (
     read_bundle_json,
     resolve_clip_spec,
     resolve_sam_layout,
+    sam_decoder_sigs,
     sha256,
     subgraph,
 )
@@ -59,8 +59,11 @@ TEXT_TOWER_SETTINGS = (
 ort.disable_telemetry_events()
 
 
-def check_session(session: ort.InferenceSession, path: Path, inputs: list, outputs: list) -> None:
-    check_signature(path, describe(session.get_inputs()), describe(session.get_outputs()), inputs, outputs)
+def check_session(session: ort.InferenceSession, path: Path, inputs: list, outputs: list, fix=None) -> None:
+    """The session's signature against the expected one (schemas.bundles.check_signature; `fix` turns
+    pairable renames into the bundle.json line a refusal prints)."""
+    inputs_found, outputs_found = describe(session.get_inputs()), describe(session.get_outputs())
+    check_signature(path, inputs_found, outputs_found, inputs, outputs, fix=fix)
 
 
 def providers_for(name: str) -> list[str]:
@@ -146,22 +149,24 @@ class SamBundle:
         self.spec.decoder = self.decoder_path.relative_to(self.folder).as_posix()
         decoder_inputs = {n.name: n for n in self.decoder.get_inputs()}
         layout = self.spec.layout
+        # this export's decoder tensor names, by the layout's official name (bundle.json's renames)
+        official_in, official_out = sam_decoder_sigs(layout)
+        official_names = [s.name for s in official_in] + (["input_boxes"] if layout.startswith("hf-") else [])
+        self._in = {name: self.spec.decoder_inputs.get(name, name) for name in official_names}
+        self._out = {s.name: self.spec.decoder_outputs.get(s.name, s.name) for s in official_out}
         if layout == "segment-anything":
-            # this export's decoder tensor names, by official name
-            self._in = {s.name: self.spec.decoder_inputs.get(s.name, s.name) for s in SAM_DECODER_INPUTS}
-            self._out = {s.name: self.spec.decoder_outputs.get(s.name, s.name) for s in SAM_DECODER_OUTPUTS}
             prompt_axis = decoder_inputs[self._in["point_coords"]].shape[0]
             # The official export also upsamples every mask to the original image size ("masks"); the
             # labeler upsamples only the masks it keeps, so it runs a copy of the graph without that output.
             self._outputs = [self._out["low_res_masks"], self._out["iou_predictions"]]
             self._decoder = pruned_session(self.decoder_path, self._outputs, providers, threads)
         elif layout == "sam2":
-            prompt_axis = decoder_inputs["point_coords"].shape[0]
-            self._outputs, self._decoder = ["masks", "iou_predictions"], self.decoder
+            prompt_axis = decoder_inputs[self._in["point_coords"]].shape[0]
+            self._outputs, self._decoder = [self._out["masks"], self._out["iou_predictions"]], self.decoder
         else:
-            prompt_axis = decoder_inputs["input_points"].shape[1]  # the point-batch axis
-            self._outputs, self._decoder = ["pred_masks", "iou_scores"], self.decoder
-            self._boxes = "input_boxes" in decoder_inputs  # Sam2Model exports take (no) boxes too
+            prompt_axis = decoder_inputs[self._in["input_points"]].shape[1]  # the point-batch axis
+            self._outputs, self._decoder = [self._out["pred_masks"], self._out["iou_scores"]], self.decoder
+            self._boxes = self._in["input_boxes"] in decoder_inputs  # Sam2Model exports take (no) boxes too
         self.batched = not isinstance(prompt_axis, int)
         self._encoder_outputs = [t.name for t in describe(self.encoder.get_outputs())]
 
@@ -244,7 +249,6 @@ class SamBundle:
                 "mask_input": np.zeros((n, 1, SAM_LOW_RES, SAM_LOW_RES), np.float32),
                 "has_mask_input": np.zeros(n, np.float32),
             }
-            feed = {self._in[name]: value for name, value in feed.items()}
         elif layout == "sam2":  # the graph adds the padding point itself
             low_res = self.spec.image_size // 4
             feed = {
@@ -264,6 +268,8 @@ class SamBundle:
             }
             if self._boxes:
                 feed["input_boxes"] = np.zeros((1, 0, 4), np.float32)
+        # official names (and the encoder's outputs, passed on by name) -> this export's decoder names
+        feed = {self._in.get(name, name): value for name, value in feed.items()}
         low, iou = self._decoder.run(self._outputs, feed)
         if layout.startswith("hf-"):
             low, iou = low[0], iou[0]
@@ -320,7 +326,8 @@ class ClipImageTower:
                 describe(session.get_outputs()),
                 self.stated,
             )
-        check_session(session, self.image_path, *image_tower_signature(self.spec))
+        fix = clip_signature_fix(self.spec, self.folder / "bundle.json")
+        check_session(session, self.image_path, *image_tower_signature(self.spec), fix=fix)
         pooled = next(o for o in describe(session.get_outputs()) if o.name == self.spec.image_output)
         self.spec.embed_dim = embed_dim_of(self.spec, self.image_path, pooled)
         if len(session.get_inputs()) > 1:  # one model.onnx with both towers: the image tower's subgraph

@@ -82,9 +82,11 @@ def check_signature(
     found_outputs: list[TensorInfo],
     inputs: list[Sig],
     outputs: list[Sig],
+    fix: Any = None,
 ) -> None:
     """Raise BundleError unless the model at `path` has every expected input and output (name, rank,
-    dtype)."""
+    dtype). `fix`: called with the missing (inputs, outputs) renames it can pair by rank and dtype
+    (rename_suggestion), it returns the line that tells what bundle.json would be accepted."""
     problems = []
     for kind, expected, nodes in (("input", inputs, found_inputs), ("output", outputs, found_outputs)):
         by_name = {n.name: n for n in nodes}
@@ -98,13 +100,43 @@ def check_signature(
                     f"expected rank {sig.rank} {sig.dtype}"
                 )
     if problems:
+        hint = ""
+        if fix is not None:
+            renames = rename_suggestion(inputs, found_inputs), rename_suggestion(outputs, found_outputs)
+            hint = "\n  " + fix(*renames) if any(renames) else ""
         raise BundleError(
             f"{path}: ONNX signature does not match: {'; '.join(problems)}.\n"
             f"  expected inputs:  {', '.join(map(str, inputs))}\n"
             f"  expected outputs: {', '.join(map(str, outputs))}\n"
             f"  found inputs:     {', '.join(map(str, found_inputs))}\n"
-            f"  found outputs:    {', '.join(map(str, found_outputs))}"
+            f"  found outputs:    {', '.join(map(str, found_outputs))}" + hint
         )
+
+
+def rename_suggestion(expected: list[Sig], found: list[TensorInfo]) -> dict[str, str]:
+    """{expected name: found name} for each expected tensor missing by name, paired in order with a found
+    tensor of the same rank and dtype that no expected name has (the export names tensors its own way)."""
+    names = {s.name for s in expected}
+    spare = [t for t in found if t.name not in names]
+    pairs: dict[str, str] = {}
+    for sig in expected:
+        if any(t.name == sig.name for t in found):
+            continue
+        match = next((t for t in spare if len(t.shape) == sig.rank and t.dtype == sig.dtype), None)
+        if match is not None:
+            pairs[sig.name] = match.name
+            spare.remove(match)
+    return pairs
+
+
+def accepted_bundle_json(bundle_json: Path, kind: str, **settings: Any) -> str:
+    """The bundle.json that would be accepted: the folder's own (if any) with `settings` merged in (dicts
+    merged key by key), as one JSON line to write to `bundle_json`."""
+    current = read_bundle_json(bundle_json.parent) or {}
+    merged: dict[str, Any] = {"kind": kind, **current}
+    for key, value in settings.items():
+        merged[key] = {**merged.get(key, {}), **value} if isinstance(value, dict) else value
+    return f"write {bundle_json}: {json.dumps(merged)}"
 
 
 def subgraph(path: Path, outputs: list[str], inputs: list[str] | None = None) -> bytes:
@@ -472,12 +504,21 @@ def check_sam_encoder_size(spec: SamSpec, path: Path, image: TensorInfo, bundle_
             )
 
 
-def sam_decoder_signature(spec: SamSpec, bundle_json: Path) -> tuple[list[Sig], list[Sig]]:
-    """The decoder's expected signature under this export's names (official names unless bundle.json's
-    decoder_inputs / decoder_outputs rename them)."""
+def sam_decoder_sigs(layout: str) -> tuple[list[Sig], list[Sig]]:
+    """The official (inputs, outputs) of a layout's decoder, the names decoder_inputs / decoder_outputs
+    rename from."""
+    return sam_layout_signature(layout)[2:]
+
+
+def sam_decoder_signature(spec: SamSpec, bundle_json: Path, layout: str = "") -> tuple[list[Sig], list[Sig]]:
+    """The decoder's expected signature under this export's names (the layout's official names unless
+    bundle.json's decoder_inputs / decoder_outputs rename them; every layout)."""
+    layout = layout or spec.layout or "segment-anything"
+    official_in, official_out = sam_decoder_sigs(layout)
+    optional = [Sig("input_boxes", 3, "float32")] if layout.startswith("hf-") else []  # fed when present
     for key, renames, sigs in (
-        ("decoder_inputs", spec.decoder_inputs, SAM_DECODER_INPUTS),
-        ("decoder_outputs", spec.decoder_outputs, SAM_DECODER_OUTPUTS),
+        ("decoder_inputs", spec.decoder_inputs, [*official_in, *optional]),
+        ("decoder_outputs", spec.decoder_outputs, official_out),
     ):
         unknown = sorted(set(renames) - {sig.name for sig in sigs})
         if unknown:
@@ -486,9 +527,36 @@ def sam_decoder_signature(spec: SamSpec, bundle_json: Path) -> tuple[list[Sig], 
                 f"{key[8:]} are {[sig.name for sig in sigs]} (map each official name to your export's)"
             )
     return (
-        [Sig(spec.decoder_inputs.get(s.name, s.name), s.rank, s.dtype) for s in SAM_DECODER_INPUTS],
-        [Sig(spec.decoder_outputs.get(s.name, s.name), s.rank, s.dtype) for s in SAM_DECODER_OUTPUTS],
+        [Sig(spec.decoder_inputs.get(s.name, s.name), s.rank, s.dtype) for s in official_in],
+        [Sig(spec.decoder_outputs.get(s.name, s.name), s.rank, s.dtype) for s in official_out],
     )
+
+
+def check_sam_decoder(
+    spec: SamSpec,
+    path: Path,
+    inputs: list[TensorInfo],
+    outputs: list[TensorInfo],
+    layout: str,
+    bundle_json: Path,
+) -> None:
+    """The decoder against its layout's signature under bundle.json's renames; a refusal names the
+    bundle.json (decoder_inputs / decoder_outputs from official to this export's names) that would be
+    accepted when the missing tensors pair with found ones by rank and dtype."""
+    back_in = {v: k for k, v in spec.decoder_inputs.items()}
+    back_out = {v: k for k, v in spec.decoder_outputs.items()}
+
+    def fix(renamed_in: dict[str, str], renamed_out: dict[str, str]) -> str:
+        settings: dict[str, Any] = {"layout": layout}
+        if renamed_in:
+            settings["decoder_inputs"] = {back_in.get(k, k): v for k, v in renamed_in.items()}
+        if renamed_out:
+            settings["decoder_outputs"] = {back_out.get(k, k): v for k, v in renamed_out.items()}
+        return "map the official names to this export's: " + accepted_bundle_json(
+            bundle_json, "sam", **settings
+        )
+
+    check_signature(path, inputs, outputs, *sam_decoder_signature(spec, bundle_json, layout), fix=fix)
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -684,6 +752,22 @@ def text_tower_signature(spec: ClipSpec) -> tuple[list[Sig], list[Sig]]:
     return [Sig(spec.text_input, 2, "int64")], outputs
 
 
+CLIP_NAME_SETTINGS = ("image_input", "image_output", "text_input", "text_output", "token_output")
+
+
+def clip_signature_fix(spec: ClipSpec, bundle_json: Path) -> Any:
+    """check_signature's `fix` for a CLIP tower: the renames it pairs, as the bundle.json settings
+    (image_input, text_output, ...) that name this export's tensors."""
+    setting_of = {getattr(spec, key): key for key in CLIP_NAME_SETTINGS if getattr(spec, key)}
+
+    def fix(renamed_in: dict[str, str], renamed_out: dict[str, str]) -> str:
+        pairs = {**renamed_in, **renamed_out}
+        settings = {setting_of[name]: found for name, found in pairs.items() if name in setting_of}
+        return "name this export's tensors: " + accepted_bundle_json(bundle_json, "clip", **settings)
+
+    return fix
+
+
 def infer_image_tower_names(spec: ClipSpec, inputs: list[TensorInfo], outputs: list[TensorInfo]) -> None:
     """Names the bundle did not state: a Hugging Face tower's pixel_values -> image_embeds (or SigLIP's
     pooler_output); otherwise the first input and the first output."""
@@ -793,9 +877,9 @@ def resolve_sam_layout(
         raise BundleError(f"{bundle_json}: resize {spec.resize!r}, expected 'longest' or 'square'")
     if layout == "segment-anything":
         resolve_sam_encoder(spec, enc_path, enc_in, enc_out, bundle_json)
-        check_signature(dec_path, dec_in, dec_out, *sam_decoder_signature(spec, bundle_json))
+        check_sam_decoder(spec, dec_path, dec_in, dec_out, layout, bundle_json)
     else:
-        enc_inputs, enc_outputs, dec_inputs, dec_outputs = sam_layout_signature(layout)
+        enc_inputs, enc_outputs = sam_layout_signature(layout)[:2]
         if len(enc_in) != 1:
             raise BundleError(
                 f"{enc_path}: {len(enc_in)} inputs, expected one image input "
@@ -803,8 +887,10 @@ def resolve_sam_layout(
             )
         image = enc_in[0]
         check_signature(enc_path, enc_in, enc_out, enc_inputs or [Sig(image.name, 4, "float32")], enc_outputs)
-        check_signature(dec_path, dec_in, dec_out, dec_inputs, dec_outputs)
-        feedable = {s.name for s in dec_inputs} | ({"input_boxes"} if layout.startswith("hf-") else set())
+        check_sam_decoder(spec, dec_path, dec_in, dec_out, layout, bundle_json)
+        dec_inputs = sam_decoder_signature(spec, bundle_json, layout)[0]
+        boxes = {spec.decoder_inputs.get("input_boxes", "input_boxes")} if layout.startswith("hf-") else set()
+        feedable = {s.name for s in dec_inputs} | boxes
         unknown = [t for t in dec_in if t.name not in feedable]
         if unknown:  # e.g. a SAM 2 decoder exported with orig_im_size (not samexporter's)
             raise BundleError(

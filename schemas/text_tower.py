@@ -15,6 +15,7 @@ from liftgs.schemas.bundles import (
     BundleError,
     ClipSpec,
     check_signature,
+    clip_signature_fix,
     describe,
     embed_dim_of,
     infer_text_tower_names,
@@ -61,7 +62,8 @@ class ClipTextTower:
         inputs, outputs = describe(self.session.get_inputs()), describe(self.session.get_outputs())
         if self.inferred or self.spec.layout == "hf-clip":
             infer_unstated_names(self.spec, infer_text_tower_names, inputs, outputs, stated)
-        check_signature(self.text_path, inputs, outputs, *text_tower_signature(self.spec))
+        fix = clip_signature_fix(self.spec, self.folder / "bundle.json")
+        check_signature(self.text_path, inputs, outputs, *text_tower_signature(self.spec), fix=fix)
         pooled = next(o for o in outputs if o.name == self.spec.text_output)
         self.spec.embed_dim = embed_dim_of(self.spec, self.text_path, pooled)
         tokens = next((o for o in outputs if o.name == self.spec.token_output), None)

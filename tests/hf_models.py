@@ -269,3 +269,24 @@ def tiny_siglip(out: Path, seed: int = 0) -> Path:
     model = SiglipModel(config).eval()
     model.save_pretrained(str(out))
     return out
+
+
+def rename_tensors(path: Path, renames: dict[str, str]) -> None:
+    """Rename graph inputs / outputs (and every node's use of them) of the ONNX file at `path` in place:
+    an export whose tensors are named its own way."""
+    import onnx
+
+    model = onnx.load(str(path))
+    for tensor in [*model.graph.input, *model.graph.output]:
+        tensor.name = renames.get(tensor.name, tensor.name)
+    for node in model.graph.node:
+        node.input[:] = [renames.get(n, n) for n in node.input]
+        node.output[:] = [renames.get(n, n) for n in node.output]
+    onnx.save(model, str(path))
+
+
+def accepted_line(message: str, bundle_json: Path) -> str:
+    """The bundle.json a refusal says would be accepted ("write <bundle_json>: {...}")."""
+    marker = f"write {bundle_json}: "
+    assert marker in message, message
+    return message.split(marker, 1)[1].splitlines()[0]

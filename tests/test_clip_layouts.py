@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import torch
 from click.testing import CliRunner
-from hf_models import hub_layout, tiny_clip, tiny_siglip
+from hf_models import accepted_line, hub_layout, rename_tensors, tiny_clip, tiny_siglip
 
 from liftgs.labeler.bundles import ClipImageTower
 from liftgs.labeler.cli import main as label_main
@@ -297,3 +297,29 @@ def test_crops_are_preprocessed_as_transformers_image_processors_do(exported):
             theirs = reference(images=crop, return_tensors="np")["pixel_values"]
             diff = np.abs(tower.preprocess([crop]) - theirs)
             assert diff.mean() < 0.02 and diff.max() < 0.3, (name, side, diff.mean(), diff.max())
+
+
+def test_a_clip_export_with_its_own_tensor_names_is_refused_with_the_bundle_json_that_opens_it(
+    stub_bundles, tmp_path
+):
+    """Both towers' refusals print the bundle.json naming the export's tensors; written back (one tower
+    after the other), the bundle opens and embeds as the original."""
+    folder = tmp_path / "clip"
+    shutil.copytree(stub_bundles["clip"], folder)
+    rename_tensors(folder / "text.onnx", {"text": "tokens", "text_embeds": "pooled"})
+    rename_tensors(folder / "image.onnx", {"image_embeds": "embeds"})
+    with pytest.raises(BundleError, match="missing input 'text'") as err:
+        ClipTextTower(folder)
+    line = accepted_line(str(err.value), folder / "bundle.json")
+    assert json.loads(line)["text_input"] == "tokens" and json.loads(line)["text_output"] == "pooled"
+    (folder / "bundle.json").write_text(line)
+    with pytest.raises(BundleError, match="missing output 'image_embeds'") as err:
+        ClipImageTower(folder)
+    line = accepted_line(str(err.value), folder / "bundle.json")
+    assert json.loads(line)["image_output"] == "embeds" and json.loads(line)["text_input"] == "tokens"
+    (folder / "bundle.json").write_text(line)
+    text, original_text = ClipTextTower(folder), ClipTextTower(stub_bundles["clip"])
+    np.testing.assert_array_equal(text.encode_texts(TEXTS)[0], original_text.encode_texts(TEXTS)[0])
+    image, original_image = ClipImageTower(folder), ClipImageTower(stub_bundles["clip"])
+    pixels = image.preprocess([probe_image(224)[:, :224]])
+    np.testing.assert_array_equal(image.encode_images(pixels), original_image.encode_images(pixels))

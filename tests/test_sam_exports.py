@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 import torch
 from click.testing import CliRunner
+from hf_models import accepted_line, rename_tensors
 
 from liftgs.labeler.amg import AmgConfig, MaskGenerator
 from liftgs.labeler.bundles import SamBundle
@@ -168,23 +169,18 @@ def test_wrongly_shaped_exports_get_errors_that_say_what_was_found_expected_and_
 
 
 def test_a_decoder_with_renamed_tensors_is_mapped_by_bundle_json(stub_bundles, tmp_path: Path, frame):
-    import onnx
-
+    """The refusal prints the bundle.json that maps the official names to the export's; written back, it
+    is accepted and the masks are the official export's."""
     folder = tmp_path / "sam"
     shutil.copytree(stub_bundles["sam-batched"], folder)
-    model = onnx.load(str(folder / "decoder.onnx"))
-    renames = {"point_coords": "coords", "iou_predictions": "scores"}
-    for tensor in [*model.graph.input, *model.graph.output]:
-        tensor.name = renames.get(tensor.name, tensor.name)
-    for node in model.graph.node:
-        node.input[:] = [renames.get(n, n) for n in node.input]
-        node.output[:] = [renames.get(n, n) for n in node.output]
-    onnx.save(model, str(folder / "decoder.onnx"))
-    with pytest.raises(BundleError, match="missing input 'point_coords'"):
+    rename_tensors(folder / "decoder.onnx", {"point_coords": "coords", "iou_predictions": "scores"})
+    with pytest.raises(BundleError, match="missing input 'point_coords'") as err:
         SamBundle(folder)
-    spec = json.loads((folder / "bundle.json").read_text())
-    spec.update(decoder_inputs={"point_coords": "coords"}, decoder_outputs={"iou_predictions": "scores"})
-    (folder / "bundle.json").write_text(json.dumps(spec))
+    line = accepted_line(str(err.value), folder / "bundle.json")
+    spec = json.loads(line)
+    assert spec["decoder_inputs"] == {"point_coords": "coords"}
+    assert spec["decoder_outputs"] == {"iou_predictions": "scores"}
+    (folder / "bundle.json").write_text(line)
     renamed, official = SamBundle(folder), SamBundle(stub_bundles["sam-batched"])
     points = np.array([[40.0, 30.0], [200.0, 150.0]])
     image = official.encode(frame)

@@ -13,7 +13,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 from click.testing import CliRunner
-from hf_models import export_sam2_like_samexporter, hub_layout, tiny_sam, tiny_sam2
+from hf_models import (
+    accepted_line,
+    export_sam2_like_samexporter,
+    hub_layout,
+    rename_tensors,
+    tiny_sam,
+    tiny_sam2,
+)
 
 from liftgs.labeler.amg import AmgConfig, MaskGenerator
 from liftgs.labeler.bundles import SamBundle
@@ -127,6 +134,36 @@ def test_liftgs_label_labels_a_scan_with_a_downloaded_layout(exported, tmp_path,
     assert scene.num_frames == 2 and scene.array("labels", "segments/features").shape[0] > 0
     recorded = scene.part_attrs("labels")["provenance"]["bundles"]["sam"]
     assert recorded["layout"] == layout
+
+
+RENAMES = {
+    "hf-sam": {"input_points": "points", "iou_scores": "scores"},
+    "hf-sam2": {"input_points": "points", "iou_scores": "scores"},
+    "sam2": {"point_coords": "coords", "masks": "low_res"},
+}
+
+
+@pytest.mark.parametrize("layout", sorted(RENAMES))
+def test_decoder_renames_work_for_every_layout_and_the_refusal_prints_them(exported, tmp_path, layout):
+    """A decoder whose tensors are named its own way: the refusal prints the bundle.json (decoder_inputs /
+    decoder_outputs from the layout's official names); written back, it opens and gives the same masks."""
+    folder = tmp_path / layout
+    shutil.copytree(exported[layout], folder)
+    (decoder,) = [p for p in folder.rglob("*.onnx") if "decoder" in p.name]
+    rename_tensors(decoder, RENAMES[layout])
+    with pytest.raises(BundleError, match="ONNX signature does not match") as err:
+        SamBundle(folder)
+    line = accepted_line(str(err.value), folder / "bundle.json")
+    spec = json.loads(line)
+    official_in, official_out = list(RENAMES[layout].items())
+    assert spec["layout"] == layout
+    assert spec["decoder_inputs"] == dict([official_in]) and spec["decoder_outputs"] == dict([official_out])
+    (folder / "bundle.json").write_text(line)
+    renamed, original = SamBundle(folder), SamBundle(exported[layout])
+    image = original.encode(probe_image(96)[:, :80])
+    points = np.array([[20.0, 30.0], [60.0, 50.0]])
+    for a, b in zip(renamed.decode_points(image, points), original.decode_points(image, points), strict=True):
+        np.testing.assert_array_equal(a, b)
 
 
 def test_a_decoder_of_another_layout_is_refused_with_expected_and_found(exported, tmp_path):
