@@ -1,6 +1,7 @@
 """Labeler benchmark: frames/s, share of wall time inside model calls, and the batched decoder against the
 official batch-1 decoder, with models whose cost is realistic on a CPU (not the near-free stubs); then one
-row per downloaded SAM layout (hf-sam, hf-sam2, sam2) with random-weight transformers models.
+row per CLIP layout (open-clip, hf-clip, hf-joint, siglip) and one per downloaded SAM layout (hf-sam,
+hf-sam2, sam2), with random-weight transformers models.
 
     .venv/bin/python benchmarks/bench_label.py [--frames 3] [--points-per-side 32]
 
@@ -175,10 +176,14 @@ def main() -> None:
         default=1,
         help="Frames per layout row (15-18x the batched row's time each: 3 took 8 of make bench's 20 min).",
     )
+    parser.add_argument(
+        "--clip-layouts", action=argparse.BooleanOptionalAction, default=True, help="Rows per CLIP layout."
+    )
     args = parser.parse_args()
     work = Path(tempfile.mkdtemp(prefix="liftgs-bench-"))
     scan = write_synthetic_scan(work / "synth0000_00", 0, SynthOptions(frames=args.frames))
-    clip_dir = build_stubs(work / "stubs")["clip"]
+    stubs = build_stubs(work / "stubs")
+    clip_dir = stubs["clip"]
     one = export_realistic_sam(work / "sam-1", batched=False)
     many = export_realistic_sam(work / "sam-n", batched=True)
     sam = SamBundle(many)
@@ -201,6 +206,18 @@ def main() -> None:
         f"  batched / batch-1 speed per frame: {single['per_frame'] / batched['per_frame']:.1f}x "
         "(target >= 5x)"
     )
+    if args.clip_layouts:
+        print(
+            "  per CLIP layout (random-weight CLIPModel / SiglipModel, ViT 256 wide, 4 layers, 224 px in 16 "
+            "px patches, one crop per segment; the stub SAM, whose colour regions give real segments):"
+        )
+        for layout, folder in clip_layout_bundles(work / "clip-layouts").items():
+            r = run(scan, stubs["sam-batched"], folder, args.frames, 16)
+            print(
+                f"    {layout:<9} {1 / r['per_frame']:.3f} frames/s ({r['per_frame']:.2f} s/frame), "
+                f"{100 * r['model_share']:.1f}% of wall time in model calls (target >= 90%), "
+                f"{r['segments']:.1f} segments/frame"
+            )
     if args.layouts:
         print(
             "  per layout (random-weight transformers models of CPU-realistic width, batched decoders; "
@@ -234,6 +251,39 @@ def layout_bundles(work: Path) -> dict[str, Path]:
     export_hf_sam(sam2, work / "hf-sam2")
     export_sam2_like_samexporter(sam2, work / "sam2")
     return {name: work / name for name in ("hf-sam", "hf-sam2", "sam2")}
+
+
+def clip_layout_bundles(work: Path) -> dict[str, Path]:
+    """One bundle per CLIP layout from random-weight transformers models of CPU-realistic size: hf-clip
+    (CLIPModel through liftgs-export: vision_model.onnx + text_model.onnx), hf-joint (the same model as
+    optimum's one model.onnx with both towers, in onnx/ as on the hubs), open-clip (the two towers as
+    image.onnx + text.onnx named in bundle.json) and siglip (SiglipModel through liftgs-export)."""
+    import shutil
+    import warnings
+
+    from hf_models import export_joint_clip, tiny_clip, tiny_siglip
+    from transformers import AutoModel
+
+    from liftgs.labeler.export.hf_clip import export_hf_clip
+
+    warnings.simplefilter("ignore")
+    size = {"width": 256, "layers": 4, "image_size": 224, "patch": 16}
+    clip = tiny_clip(work / "clip-checkpoint", **size)
+    export_hf_clip(clip, work / "hf-clip")
+    export_hf_clip(tiny_siglip(work / "siglip-checkpoint", **size), work / "siglip")
+    joint = work / "hf-joint"
+    shutil.copytree(work / "hf-clip", joint, ignore=shutil.ignore_patterns("*.onnx", "bundle.json"))
+    (joint / "onnx").mkdir()
+    export_joint_clip(AutoModel.from_pretrained(str(clip)).eval(), joint / "onnx" / "model.onnx", 16, 224)
+    towers = work / "open-clip"
+    shutil.copytree(work / "hf-clip", towers)
+    (towers / "vision_model.onnx").rename(towers / "image.onnx")
+    (towers / "text_model.onnx").rename(towers / "text.onnx")
+    spec = json.loads((towers / "bundle.json").read_text())
+    names = {"image_input": "pixel_values", "text_input": "input_ids", "text_mask_input": "attention_mask"}
+    spec |= {"layout": "open-clip", "image": "image.onnx", "text": "text.onnx", **names}
+    (towers / "bundle.json").write_text(json.dumps(spec))
+    return {name: work / name for name in ("open-clip", "hf-clip", "hf-joint", "siglip")}
 
 
 if __name__ == "__main__":

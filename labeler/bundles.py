@@ -246,8 +246,8 @@ class SamBundle:
                 "orig_im_size": np.array([h, w], np.float32),
                 "point_coords": pc,
                 "point_labels": np.tile(np.array([[1.0, -1.0]], np.float32), (n, 1)),
-                "mask_input": np.zeros((n, 1, SAM_LOW_RES, SAM_LOW_RES), np.float32),
-                "has_mask_input": np.zeros(n, np.float32),
+                "mask_input": self._zeros((n, 1, SAM_LOW_RES, SAM_LOW_RES)),
+                "has_mask_input": self._zeros((n,)),
             }
         elif layout == "sam2":  # the graph adds the padding point itself
             low_res = self.spec.image_size // 4
@@ -256,8 +256,8 @@ class SamBundle:
                 **image.extra,
                 "point_coords": coords[:, None, :],
                 "point_labels": np.ones((n, 1), np.float32),
-                "mask_input": np.zeros((n, 1, low_res, low_res), np.float32),
-                "has_mask_input": np.zeros(n, np.float32),
+                "mask_input": self._zeros((n, 1, low_res, low_res)),
+                "has_mask_input": self._zeros((n,)),
             }
         else:  # Hugging Face: prompts on the point-batch axis; the model pads point-only prompts
             feed = {
@@ -274,6 +274,17 @@ class SamBundle:
         if layout.startswith("hf-"):
             low, iou = low[0], iou[0]
         return low, iou
+
+    def _zeros(self, shape: tuple[int, ...]) -> np.ndarray:
+        """A read-only float32 zero array of `shape`, made once per shape: the "no mask prompt" inputs
+        (64 MB for 256 prompts of segment-anything's [P,1,256,256]) are the same every call."""
+        cache = self.__dict__.setdefault("_zero_inputs", {})
+        if shape not in cache:
+            if len(cache) >= 4:  # two inputs x (a full and a last, smaller prompt batch)
+                cache.clear()
+            cache[shape] = np.zeros(shape, np.float32)
+            cache[shape].flags.writeable = False
+        return cache[shape]
 
     def upsample_one(self, image: SamImage, logits: np.ndarray) -> np.ndarray:
         """[256,256] low-res logits of the padded frame -> [H,W] float32 logits at original size.

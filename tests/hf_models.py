@@ -184,7 +184,9 @@ def clip_bpe_tokenizer(out: Path) -> None:
     bpe_tokenizer(Path(spec.submodule_search_locations[0]) / BPE_FILE, out)
 
 
-def tiny_clip(out: Path, seed: int = 0) -> Path:
+def tiny_clip(
+    out: Path, seed: int = 0, width: int = 32, layers: int = 2, image_size: int = 32, patch: int = 8
+) -> Path:
     """A CLIPModel (2-layer 32-wide towers, 32x32 images in 8x8 patches, projection 24, 16 positions) with
     CLIP's own BPE tokenizer: padded with the end token, pooled at the first end token."""
     from transformers import CLIPConfig, CLIPModel
@@ -192,7 +194,12 @@ def tiny_clip(out: Path, seed: int = 0) -> Path:
     torch.manual_seed(seed)
     out.mkdir(parents=True, exist_ok=True)
     clip_bpe_tokenizer(out)
-    common = {"hidden_size": 32, "intermediate_size": 64, "num_hidden_layers": 2, "num_attention_heads": 2}
+    common = {
+        "hidden_size": width,
+        "intermediate_size": 2 * width,
+        "num_hidden_layers": layers,
+        "num_attention_heads": max(2, width // 64),
+    }
     config = CLIPConfig(
         text_config={
             **common,
@@ -202,7 +209,7 @@ def tiny_clip(out: Path, seed: int = 0) -> Path:
             "bos_token_id": 49406,  # <|startoftext|>
             "pad_token_id": 1,  # what CLIP's config.json says; its tokenizer pads with <|endoftext|>
         },
-        vision_config={**common, "image_size": 32, "patch_size": 8},
+        vision_config={**common, "image_size": image_size, "patch_size": patch},
         projection_dim=24,
     )
     model = CLIPModel(config).eval()
@@ -252,7 +259,9 @@ def sentencepiece_siglip_tokenizer(out: Path, vocab_size: int = 32) -> None:
     SpmConverter(tokenizer).converted().save(str(out / "tokenizer.json"))
 
 
-def tiny_siglip(out: Path, seed: int = 0) -> Path:
+def tiny_siglip(
+    out: Path, seed: int = 0, width: int = 32, layers: int = 2, image_size: int = 32, patch: int = 8
+) -> Path:
     """A SiglipModel (2-layer 32-wide towers, 32x32 images in 8x8 patches, 16 positions) with SigLIP's own
     tokenizer kind (sentencepiece_siglip_tokenizer): the end token only, every text padded to the full
     length with </s>."""
@@ -261,10 +270,15 @@ def tiny_siglip(out: Path, seed: int = 0) -> Path:
     torch.manual_seed(seed)
     out.mkdir(parents=True, exist_ok=True)
     sentencepiece_siglip_tokenizer(out)
-    common = {"hidden_size": 32, "intermediate_size": 64, "num_hidden_layers": 2, "num_attention_heads": 2}
+    common = {
+        "hidden_size": width,
+        "intermediate_size": 2 * width,
+        "num_hidden_layers": layers,
+        "num_attention_heads": max(2, width // 64),
+    }
     config = SiglipConfig(
-        text_config={**common, "vocab_size": 32, "max_position_embeddings": 16, "projection_size": 32},
-        vision_config={**common, "image_size": 32, "patch_size": 8},
+        text_config={**common, "vocab_size": 32, "max_position_embeddings": 16, "projection_size": width},
+        vision_config={**common, "image_size": image_size, "patch_size": patch},
     )
     model = SiglipModel(config).eval()
     model.save_pretrained(str(out))
@@ -290,3 +304,32 @@ def accepted_line(message: str, bundle_json: Path) -> str:
     marker = f"write {bundle_json}: "
     assert marker in message, message
     return message.split(marker, 1)[1].splitlines()[0]
+
+
+class JointClip(torch.nn.Module):
+    """optimum's one-file CLIP export: input_ids, pixel_values, attention_mask -> logits_per_image,
+    logits_per_text, text_embeds, image_embeds (normalised, as CLIPModel.forward returns them)."""
+
+    def __init__(self, model: torch.nn.Module):
+        super().__init__()
+        self.model = model
+
+    def forward(self, input_ids, pixel_values, attention_mask):
+        out = self.model(input_ids=input_ids, pixel_values=pixel_values, attention_mask=attention_mask)
+        return out.logits_per_image, out.logits_per_text, out.text_embeds, out.image_embeds
+
+
+def export_joint_clip(model: torch.nn.Module, path: Path, context: int, image_size: int) -> None:
+    """The CLIPModel as optimum writes it: one model.onnx with both towers (dynamic text and image
+    batches)."""
+    from liftgs.labeler.stubs import export_onnx
+
+    ids = torch.ones(2, context, dtype=torch.int64)
+    export_onnx(
+        JointClip(model).eval(),
+        (ids, torch.zeros(1, 3, image_size, image_size), torch.ones_like(ids)),
+        path,
+        input_names=["input_ids", "pixel_values", "attention_mask"],
+        output_names=["logits_per_image", "logits_per_text", "text_embeds", "image_embeds"],
+        dynamic_axes={"input_ids": {0: "t"}, "attention_mask": {0: "t"}, "pixel_values": {0: "b"}},
+    )

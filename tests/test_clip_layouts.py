@@ -13,14 +13,13 @@ import numpy as np
 import pytest
 import torch
 from click.testing import CliRunner
-from hf_models import accepted_line, hub_layout, rename_tensors, tiny_clip, tiny_siglip
+from hf_models import accepted_line, export_joint_clip, hub_layout, rename_tensors, tiny_clip, tiny_siglip
 
 from liftgs.labeler.bundles import ClipImageTower
 from liftgs.labeler.cli import main as label_main
 from liftgs.labeler.export.cli import main as export_main
 from liftgs.labeler.export.common import probe_image
 from liftgs.labeler.jobs import label_scenes
-from liftgs.labeler.stubs import export_onnx
 from liftgs.labeler.synth.scan import SynthOptions, write_synthetic_scan
 from liftgs.schemas.bundles import BundleError
 from liftgs.schemas.store import Store
@@ -179,33 +178,11 @@ def test_a_hub_folder_without_bundle_json_is_read_from_its_own_configs(
     assert len(logged) == 1 and "'text_input': 'input_ids'" in logged[0] and "'text': 'text'" not in logged[0]
 
 
-class _Joint(torch.nn.Module):
-    """optimum's one-file CLIP export: input_ids, pixel_values, attention_mask -> logits_per_image,
-    logits_per_text, text_embeds, image_embeds (normalised, as CLIPModel.forward returns them)."""
-
-    def __init__(self, model: torch.nn.Module):
-        super().__init__()
-        self.model = model
-
-    def forward(self, input_ids, pixel_values, attention_mask):
-        out = self.model(input_ids=input_ids, pixel_values=pixel_values, attention_mask=attention_mask)
-        return out.logits_per_image, out.logits_per_text, out.text_embeds, out.image_embeds
-
-
 def test_one_model_onnx_with_both_towers_is_split_into_its_two_towers(exported, tmp_path):
     hub = hub_layout(exported["clip"], tmp_path / "hub")
     for f in (hub / "onnx").iterdir():
         f.unlink()
-    model = _hf_model(exported["clip-src"])
-    ids = torch.ones(2, 16, dtype=torch.int64)
-    export_onnx(
-        _Joint(model).eval(),
-        (ids, torch.zeros(1, 3, 32, 32), torch.ones_like(ids)),
-        hub / "onnx" / "model.onnx",
-        input_names=["input_ids", "pixel_values", "attention_mask"],
-        output_names=["logits_per_image", "logits_per_text", "text_embeds", "image_embeds"],
-        dynamic_axes={"input_ids": {0: "t"}, "attention_mask": {0: "t"}, "pixel_values": {0: "b"}},
-    )
+    export_joint_clip(_hf_model(exported["clip-src"]), hub / "onnx" / "model.onnx", 16, 32)
     text, image = ClipTextTower(hub), ClipImageTower(hub)
     assert text.spec.text == image.spec.image == "onnx/model.onnx" and not text.has_tokens
     separate_text, separate_image = ClipTextTower(exported["clip"]), ClipImageTower(exported["clip"])
