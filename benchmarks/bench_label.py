@@ -42,6 +42,8 @@ from liftgs.schemas.bundles import SAM_DECODER_INPUTS, SAM_DECODER_OUTPUTS, SamS
 from liftgs.schemas.cpu import keep_freed_memory  # noqa: E402
 from liftgs.schemas.store import Store  # noqa: E402
 
+CLIP_FRAMES = 8  # frames per CLIP-layout row (about 0.7 s each): the first frame's read is not amortised by 3
+
 
 class Encoder(nn.Module):
     def __init__(self, width: int = 96, blocks: int = 44) -> None:
@@ -211,8 +213,9 @@ def main() -> None:
             "  per CLIP layout (random-weight CLIPModel / SiglipModel, ViT 256 wide, 4 layers, 224 px in 16 "
             "px patches, one crop per segment; the stub SAM, whose colour regions give real segments):"
         )
+        clip_scan = write_synthetic_scan(work / "synth0001_00", 1, SynthOptions(frames=CLIP_FRAMES))
         for layout, folder in clip_layout_bundles(work / "clip-layouts").items():
-            r = run(scan, stubs["sam-batched"], folder, args.frames, 16)
+            r = run(clip_scan, stubs["sam-batched"], folder, CLIP_FRAMES, 16)
             print(
                 f"    {layout:<9} {1 / r['per_frame']:.3f} frames/s ({r['per_frame']:.2f} s/frame), "
                 f"{100 * r['model_share']:.1f}% of wall time in model calls (target >= 90%), "
