@@ -351,74 +351,154 @@ def wait_for(condition, timeout: float = 60.0, step: float = 0.25) -> bool:
     return False
 
 
-@pytest.fixture()
-def page_viewer(request, stub_bundles):
-    """The viewer the browser test opens: the module's (labeled_store, 20-step run), or with
-    LIFTGS_VIEWER_DEMO=DIR the store and run of `make demo --out DIR` (for the README's picture)."""
-    demo = os.environ.get("LIFTGS_VIEWER_DEMO")
-    if not demo:
-        yield request.getfixturevalue("viewer")
-        return
-    from liftgs.schemas.text_tower import ClipTextTower
-    from liftgs.viewer.app import Viewer, ViewerOptions
-    from liftgs.viewer.queries import QueryEngine
-    from liftgs.viewer.vocabulary import build_vocabulary, category_words
+def free_port() -> int:
+    import socket
 
-    demo = Path(demo) if Path(demo).is_absolute() else ROOT / demo
-    store = Store.open(demo / "store.zarr", read_only=True)
-    clip = ClipTextTower(demo / "bundles" / "clip")
-    vocabulary = build_vocabulary(clip, category_words(store, store.scenes()))
-    app = Viewer(
-        store, None, QueryEngine(demo / "run", clip, "cpu"), vocabulary, demo / "run", ViewerOptions(port=0)
-    )
-    yield app
-    app.close()
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def project(points: np.ndarray, view, width: int, height: int) -> np.ndarray:
+    """[N,3] world points -> [N,2] pixel coordinates (NaN behind the camera) of a three.js perspective
+    camera at view.position looking at view.look_at with view.up and vertical fov view.fov (radians),
+    drawing a width x height canvas."""
+    back = view.position - view.look_at
+    z = back / np.linalg.norm(back)
+    x = np.cross(view.up, z)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    d = points - view.position
+    xc, yc, zc = d @ x, d @ y, d @ z
+    f = 1.0 / np.tan(view.fov / 2)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = (f * height / width * xc / -zc + 1) / 2 * width
+        v = (1 - f * yc / -zc) / 2 * height
+    uv = np.stack([u, v], axis=1)
+    uv[zc >= 0] = np.nan
+    return uv
 
 
 @pytest.mark.slow
-def test_viewer_page_renders_and_a_typed_query_highlights_points(page_viewer):
+def test_liftgs_view_as_a_user_starts_it_highlights_the_answers_points(
+    labeled_store, trained_run, stub_bundles
+):
+    """`liftgs-view STORE --ckpt RUN --clip BUNDLE --port P` started as the README says; headless Chromium
+    opens it at the viewer's own initial camera (passed as viser's initialCamera URL parameters, so the
+    test knows the client's camera), waits until the scene is drawn and stops changing (no fixed sleep),
+    asks a query in the Query tab, and the highlighted pixels must be where the answer's points project:
+    at least 90% of the highlight within 8 px of a projected answer point (little else is highlighted)
+    and at least 60% of the answer's in-view points with highlight within 8 px (the rest hidden behind
+    nearer points). LIFTGS_VIEWER_DEMO=DIR: the store and run of `make demo --out DIR`;
+    LIFTGS_VIEWER_SCREENSHOT=PATH saves the page (the README's picture)."""
+    from urllib.parse import urlencode
+
+    from scipy.spatial import cKDTree
     from selenium.webdriver.common.by import By
 
-    viewer = page_viewer
-    # the demo room's lamp (docs/demo-query.jpg); on the fixture, a query whose answer is not empty
-    # (its model is trained for 20 steps only)
-    queries = ["the yellow lamp"]
-    if not os.environ.get("LIFTGS_VIEWER_DEMO"):
-        queries = ["the red box", "the blue sphere", "the green table", "the yellow cylinder"]
-    data = viewer.data
-    query = max(
-        queries, key=lambda q: int(viewer.engine.answer(viewer.scene, data.xyz, data.rgb, q).mask.sum())
+    import liftgs
+    from liftgs.viewer.scene import SceneData, initial_view
+
+    demo = os.environ.get("LIFTGS_VIEWER_DEMO")
+    if demo:
+        root = Path(demo) if Path(demo).is_absolute() else ROOT / demo
+        store_path, run, clip, query = (
+            root / "store.zarr",
+            root / "run",
+            root / "bundles" / "clip",
+            "the yellow lamp",
+        )
+    else:
+        store_path, run, clip = labeled_store.root, trained_run, stub_bundles["clip"]
+        query = "the red box"
+    store = Store.open(store_path, read_only=True)
+    scene = store.scenes()[0]
+    data = SceneData(store.scene(scene))  # as the viewer builds it: the same displayed sample
+    model = liftgs.load(run, clip=clip, device="cpu")
+    answer = model.ask(model.encode(liftgs.store_cloud(store, scene)), [query])[0]
+    assert answer.mask.any(), "the query's answer is empty: nothing to look for"
+    shown = answer.mask[data.shown]
+    view = initial_view(data)
+    port = free_port()
+    command = [
+        Path(sys.executable).parent / "liftgs-view",
+        str(store_path),
+        "--ckpt",
+        str(run),
+        "--clip",
+        str(clip),
+    ]
+    server = subprocess.Popen(
+        [*map(str, command), "--port", str(port)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
     )
-    viewer.answers.clear()
-    viewer.answer = None
-    viewer.set_colouring("rgb")
-    driver = headless_chromium()
+    driver = None
     try:
-        driver.get(viewer.url)
-        assert wait_for(lambda: len(viewer.server.get_clients()) > 0), "the page never connected"
-        time.sleep(3.0)  # the cloud and cameras arrive and render
-        before = screenshot(driver)
-        canvas = before[:, : int(before.shape[1] * 0.7)]  # the 3D view, left of the control panel
-        assert canvas.std() > 20 and len(np.unique(canvas.reshape(-1, 3), axis=0)) > 200, "blank canvas"
-        assert highlighted_pixels(before) < 50
+        lines = []
+        for line in server.stdout:  # the CLI says where it serves once the page is up
+            lines.append(line)
+            if "serving" in line:
+                break
+        assert f"serving {store_path} at http://127.0.0.1:{port}" in "".join(lines), lines
+        driver = headless_chromium()
+        params = {
+            "initialCameraPosition": ",".join(f"{v:.6f}" for v in view.position),
+            "initialCameraLookAt": ",".join(f"{v:.6f}" for v in view.look_at),
+            "initialCameraUp": ",".join(f"{v:.6f}" for v in view.up),
+            "initialCameraFov": f"{view.fov:.6f}",
+        }
+        driver.get(f"http://127.0.0.1:{port}/?{urlencode(params)}")
+        cameras = driver.find_elements(By.XPATH, "//label[normalize-space()='Cameras']/following::input[1]")
+        assert wait_for(lambda: bool(cameras) or bool(driver.find_elements(By.XPATH, "//*[@role='tab']")), 30)
+
+        def settled() -> bool:  # the cloud is drawn and two screenshots a moment apart agree
+            first = screenshot(driver)
+            time.sleep(0.5)
+            second = screenshot(driver)
+            drawn = first[:, : int(first.shape[1] * 0.65)].std() > 20
+            return drawn and np.abs(first.astype(int) - second.astype(int)).max(-1).mean() < 0.5
+
+        assert wait_for(settled, timeout=90), "the scene was never drawn"
+        for box in driver.find_elements(By.XPATH, "//label[normalize-space()='Cameras']/following::input[1]"):
+            box.click()  # the frustums and the frame image would cover the cloud
+        for close in driver.find_elements(By.CSS_SELECTOR, "button[class*='Notification-close']"):
+            close.click()
         driver.find_element(By.XPATH, "//*[@role='tab' and normalize-space()='Query']").click()
         box = driver.find_element(By.XPATH, "//label[normalize-space()='Query']/following::input[1]")
         box.clear()
         box.send_keys(query)
-        wait_for(lambda: viewer.query_text.value == query, timeout=10)
         driver.find_element(By.XPATH, "//button[normalize-space()='Ask']").click()
-        assert wait_for(lambda: len(viewer.answers) == 1), "the query never reached the server"
-        assert viewer.answers[0].query == query
-        assert wait_for(lambda: highlighted_pixels(screenshot(driver)) > 100, timeout=30), (
-            "no highlight drawn"
+        assert wait_for(lambda: highlighted_pixels(screenshot(driver)) > 50, timeout=60), "no highlight drawn"
+        assert wait_for(settled, timeout=30)
+        page = screenshot(driver)
+        height, width = page.shape[:2]
+        # the highlight exactly (flat-shaded points); the answer's box is drawn one level off (255, 64, 26)
+        diff = np.abs(page[..., :3].astype(int) - np.array([255, 63, 25])).max(-1)
+        lit = np.argwhere(diff == 0)[:, ::-1].astype(float)  # (x, y) of highlighted pixels
+        uv = project(data.xyz[data.shown][shown], view, width, height)
+        inside = (
+            np.isfinite(uv).all(1)
+            & (uv[:, 0] >= 0)
+            & (uv[:, 0] < width)
+            & (uv[:, 1] >= 0)
+            & (uv[:, 1] < height)
         )
-        after = screenshot(driver)
-        assert np.abs(after.astype(int) - before.astype(int)).max(-1).astype(bool).mean() > 0.01
+        assert inside.sum() >= 10, "the answer's points are not in the initial view"
+        near_answer = cKDTree(uv[inside]).query(lit, distance_upper_bound=8)[0] < np.inf
+        covered = cKDTree(lit).query(uv[inside], distance_upper_bound=8)[0] < np.inf
+        assert near_answer.mean() >= 0.9, f"{near_answer.mean():.2f} of the highlight is near the answer"
+        assert covered.mean() >= 0.6, f"{covered.mean():.2f} of the answer's points are highlighted"
         out = os.environ.get("LIFTGS_VIEWER_SCREENSHOT")
         if out:
             driver.save_screenshot(str(ROOT / out if not Path(out).is_absolute() else out))
     finally:
-        driver.quit()
+        if driver is not None:
+            driver.quit()
+        server.terminate()
+        server.wait(timeout=30)
 
 
 @pytest.mark.slow

@@ -21,7 +21,7 @@ from liftgs.schemas.store import Store
 from liftgs.viewer.colours import semantics_overlay
 from liftgs.viewer.queries import QueryEngine, ViewerAnswer
 from liftgs.viewer.runs import preview_images, read_scalars
-from liftgs.viewer.scene import SceneData, rotation_to_wxyz, thumbnail, vertical_fov
+from liftgs.viewer.scene import SceneData, initial_view, rotation_to_wxyz, thumbnail, vertical_fov
 from liftgs.viewer.vocabulary import Vocabulary, caption_vocabulary, describe_segments
 
 MAX_SEGMENT_ROWS = 40  # rows of the frame panel's segment table (largest segments first)
@@ -316,20 +316,17 @@ class Viewer:
         )
 
     def _place_camera(self) -> None:
-        """The browser's initial view: from a little behind and above the first labeled frame's camera,
-        looking where it looks (as far as the cloud's centre), so the page opens on that frame's view
-        with its camera and image in front."""
-        data = self.data
-        if not data.cameras or not len(data.xyz):
+        """The browser's initial view (viewer.scene.initial_view)."""
+        view = initial_view(self.data)
+        if view is None:
             return
-        pose = data.cameras[0].cam_to_world
-        eye, forward, up = pose[:3, 3], pose[:3, 2], -pose[:3, 1]
-        depth = max(float(np.dot(data.xyz[data.shown].mean(0) - eye, forward)), 0.5)
         initial = self.server.initial_camera
-        initial.position = eye - 0.35 * depth * forward + 0.3 * depth * up
-        initial.look_at = eye + depth * forward
-        initial.up = up
-        initial.fov = data.cameras[0].fov
+        initial.position, initial.look_at, initial.up, initial.fov = (
+            view.position,
+            view.look_at,
+            view.up,
+            view.fov,
+        )
 
     # ---- frames ------------------------------------------------------------------------------------
     def show_frame(self, row: int) -> None:

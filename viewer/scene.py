@@ -152,3 +152,26 @@ class SceneData:
         if not len(self.xyz):
             return 1.0
         return float(np.linalg.norm(self.xyz.max(0) - self.xyz.min(0))) or 1.0
+
+
+@dataclass(frozen=True)
+class InitialView:
+    """The browser's first camera: position, look_at, up [3] world metres, vertical fov (radians)."""
+
+    position: np.ndarray
+    look_at: np.ndarray
+    up: np.ndarray
+    fov: float
+
+
+def initial_view(data: SceneData) -> InitialView | None:
+    """From a little behind and above the first labeled frame's camera, looking where it looks (as far
+    as the displayed cloud's centre), so the page opens on that frame's view with its camera and image in
+    front; None without labeled frames or points."""
+    if not data.cameras or not len(data.xyz):
+        return None
+    pose = data.cameras[0].cam_to_world
+    eye, forward, up = pose[:3, 3], pose[:3, 2], -pose[:3, 1]
+    depth = max(float(np.dot(data.xyz[data.shown].mean(0) - eye, forward)), 0.5)
+    position = eye - 0.35 * depth * forward + 0.3 * depth * up
+    return InitialView(position, eye + depth * forward, up, data.cameras[0].fov)
