@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.liftgs-setup
 TORCH  ?= torch==2.13.0
 PYTEST_ARGS ?=
 
-.PHONY: setup demo test test-slow test-viewer test-faults test-nfs test-gpu gpu-pack gpu-check bench-gpu lint bench bench-learning bench-learning-quick labels fuse clean
+.PHONY: setup demo test test-slow test-viewer test-interop test-faults test-nfs test-gpu gpu-pack gpu-check bench-gpu lint bench bench-learning bench-learning-quick labels fuse clean
 
 setup: $(STAMP)
 
@@ -40,6 +40,14 @@ test-viewer: setup
 	bash scripts/setup_browser.sh
 	LIFTGS_VIEWER_SCREENSHOT=docs/viewer.png LIFTGS_GAUSSIANS_SCREENSHOT=docs/gaussians.png \
 	LIFTGS_VIEWER_DEMO=$(if $(wildcard demo-out/run/checkpoint.pt),demo-out,) $(PY) -m pytest -q -m slow tests/test_viewer.py $(PYTEST_ARGS)
+
+# liftgs against files other tools wrote: optimum-cli ONNX exports of tiny random CLIPModel, SiglipModel and
+# SamModel checkpoints, checked against transformers' own outputs. optimum-onnx pins transformers<4.58, so
+# the exporting tools get their own virtualenv (INTEROP_VENV, made once by scripts/setup_interop.sh)
+INTEROP_VENV ?= .venv-interop
+test-interop: setup
+	PYTHON=$(PYTHON) TORCH="$(TORCH)" bash scripts/setup_interop.sh $(INTEROP_VENV)
+	LIFTGS_INTEROP_PYTHON=$(abspath $(INTEROP_VENV))/bin/python $(PY) -m pytest -q -m interop tests/test_interop.py $(PYTEST_ARGS)
 
 # every fault-injection test: kills just before and just after each store mutation of fusion, --overwrite
 # and labeling (the default run: after each, before the first), racing

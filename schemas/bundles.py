@@ -678,7 +678,9 @@ def _json_file(path: Path) -> dict[str, Any]:
 def apply_hf_clip_configs(spec: ClipSpec, folder: Path, stated: set[str]) -> None:
     """What a Hugging Face folder's own files say, for the settings bundle.json did not state:
     preprocessor_config.json (image_size from crop_size / size, mean/std, given in 0-1 units as liftgs
-    uses them), config.json (context_length = text_config.max_position_embeddings; similarity from
+    uses them), config.json (without a preprocessor_config.json, as optimum leaves it out: image_size =
+    vision_config.image_size, and SiglipImageProcessor's mean/std 0.5 for SigLIP; context_length =
+    text_config.max_position_embeddings; similarity from
     model_type) and tokenizer_config.json / special_tokens_map.json (pad_token and eos_token by name, looked
     up in tokenizer.json by the text tower; text_rules from the tokenizer_class). config.json's
     pad_token_id is not read: transformers' tokenizers pad with the tokenizer's pad_token (CLIP's
@@ -695,6 +697,11 @@ def apply_hf_clip_configs(spec: ClipSpec, folder: Path, stated: set[str]) -> Non
     config = _json_file(folder / "config.json")
     model_type = config.get("model_type", "")
     text_config = config.get("text_config") or {}
+    vision_size = (config.get("vision_config") or {}).get("image_size")
+    if "image_size" not in updates and vision_size:  # no preprocessor_config.json (optimum copies none)
+        updates["image_size"] = int(vision_size)
+    if not pre and model_type in SIGMOID_MODEL_TYPES:  # SiglipImageProcessor's defaults
+        updates["mean"] = updates["std"] = (0.5, 0.5, 0.5)
     if text_config.get("max_position_embeddings"):
         updates["context_length"] = int(text_config["max_position_embeddings"])
     if model_type:

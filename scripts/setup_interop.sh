@@ -1,0 +1,22 @@
+#!/usr/bin/env bash
+# The exporting tools users run, in their own virtualenv (make test-interop): optimum-onnx pins
+# transformers<4.58 while liftgs' dev tools use transformers 5, so they cannot share .venv. torch is the
+# same pinned CPU build as .venv's; sentencepiece + protobuf so transformers 4.x opens SigLIP's tokenizer.
+#
+#   bash scripts/setup_interop.sh [VENV]        # default .venv-interop; a few minutes the first time
+set -euo pipefail
+cd "$(dirname "$0")/.."
+VENV=${1:-.venv-interop}
+PYTHON=${PYTHON:-python3.11}
+TORCH=${TORCH:-torch==2.13.0}
+STAMP="$VENV/.liftgs-interop"
+if [ -f "$STAMP" ]; then
+  exit 0
+fi
+test -x "$VENV/bin/python" || "$PYTHON" -m venv "$VENV"
+"$VENV/bin/python" -m pip install -q --upgrade pip
+"$VENV/bin/python" -m pip install -q "$TORCH"
+"$VENV/bin/python" -m pip install -q "optimum-onnx[onnxruntime]==0.1.0" "sentencepiece>=0.2" "protobuf>=4"
+"$VENV/bin/optimum-cli" --help >/dev/null
+"$VENV/bin/python" -c "import transformers, optimum; print('interop tools: transformers', transformers.__version__)"
+touch "$STAMP"

@@ -1,0 +1,136 @@
+"""Files written by the exporting tools users run, not by liftgs (#41 item 2): optimum-cli ONNX exports
+of tiny random transformers models built here (CLIPModel, SiglipModel, SamModel), each opened by liftgs
+and checked against transformers' own outputs on the same inputs (text and image features, masks for a
+point prompt). optimum-onnx pins transformers<4.58, so it lives in its own virtualenv
+(scripts/setup_interop.sh); `make test-interop` makes it and runs these with LIFTGS_INTEROP_PYTHON set.
+Skipped without it."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from hf_models import tiny_clip, tiny_sam, tiny_siglip
+
+from liftgs.labeler.bundles import ClipImageTower, SamBundle
+from liftgs.labeler.export.common import probe_image
+from liftgs.schemas.bundles import BundleError
+from liftgs.schemas.text_tower import ClipTextTower
+
+pytestmark = pytest.mark.interop
+PROMPTS = ["a red chair", "The LAMP, next to the bed!", "the blue sofa near the window"]
+
+
+@pytest.fixture(scope="module")
+def optimum_cli() -> Path:
+    python = os.environ.get("LIFTGS_INTEROP_PYTHON")
+    if not python:
+        pytest.skip("no LIFTGS_INTEROP_PYTHON: run `make test-interop` (makes .venv-interop with optimum)")
+    cli = Path(python).parent / "optimum-cli"
+    assert cli.is_file(), f"{cli}: optimum-cli is not installed in the interop virtualenv"
+    return cli
+
+
+def optimum_export(cli: Path, source: Path, task: str, out: Path) -> Path:
+    """optimum-cli export onnx --model SOURCE --task TASK OUT, as a user runs it."""
+    result = subprocess.run(
+        [str(cli), "export", "onnx", "--model", str(source), "--task", task, str(out)],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    return out
+
+
+def _model(source: Path):
+    from transformers import AutoModel
+
+    return AutoModel.from_pretrained(str(source), local_files_only=True).eval()
+
+
+def _unit(x) -> np.ndarray:
+    x = getattr(x, "pooler_output", x)
+    return torch.nn.functional.normalize(x, dim=-1).numpy()
+
+
+def test_an_optimum_clip_export_embeds_as_transformers(optimum_cli, tmp_path):
+    """optimum's one model.onnx with both towers (and the tokenizer files it copies): liftgs' text and
+    image features equal CLIPModel's get_text_features / get_image_features on the same inputs."""
+    from transformers import AutoTokenizer
+
+    source = tiny_clip(tmp_path / "clip-src")
+    folder = optimum_export(optimum_cli, source, "zero-shot-image-classification", tmp_path / "clip")
+    assert (folder / "model.onnx").is_file() and (folder / "tokenizer.json").is_file()
+    text, image = ClipTextTower(folder), ClipImageTower(folder)
+    assert image.spec.image_size == 32  # no preprocessor_config.json: config.json's vision_config
+    model = _model(source)
+    ids = AutoTokenizer.from_pretrained(str(source))(
+        PROMPTS, padding="max_length", max_length=16, truncation=True, return_tensors="pt"
+    )
+    np.testing.assert_array_equal(text.feed(PROMPTS)["input_ids"], ids["input_ids"].numpy())
+    with torch.no_grad():
+        theirs_text = _unit(model.get_text_features(**ids))
+        pixels = image.preprocess([probe_image(32, s)[:, :32] for s in range(3)])
+        theirs_image = _unit(model.get_image_features(pixel_values=torch.from_numpy(pixels)))
+    np.testing.assert_allclose((text.encode_texts(PROMPTS)[0] * theirs_text).sum(-1), 1.0, atol=1e-5)
+    np.testing.assert_allclose(image.encode_images(pixels), theirs_image, atol=1e-5)
+
+
+def test_an_optimum_siglip_export_needs_its_tokenizer_and_then_embeds_as_transformers(optimum_cli, tmp_path):
+    """optimum writes a SigLIP export without any tokenizer file (SiglipTokenizer is SentencePiece-only):
+    liftgs refuses it naming the missing tokenizer.json; with the checkpoint's tokenizer files copied in
+    (tokenizer.json, tokenizer_config.json), the text features equal SiglipModel's on transformers' ids
+    (SigLIP was trained without a padding mask) and the image features its get_image_features."""
+    from transformers import AutoTokenizer
+
+    source = tiny_siglip(tmp_path / "siglip-src")
+    folder = optimum_export(optimum_cli, source, "zero-shot-image-classification", tmp_path / "siglip")
+    if not (folder / "tokenizer.json").is_file():
+        with pytest.raises(BundleError, match=r"tokenizer\.json is missing"):
+            ClipTextTower(folder)
+        for name in ("tokenizer.json", "tokenizer_config.json"):
+            shutil.copy(source / name, folder / name)
+    text, image = ClipTextTower(folder), ClipImageTower(folder)
+    assert text.spec.similarity == "sigmoid" and text.spec.pad_id == 1 and text.spec.text_rules == "siglip"
+    assert image.spec.image_size == 32 and image.spec.mean == (0.5, 0.5, 0.5)  # SiglipImageProcessor's
+    model = _model(source)
+    ids = AutoTokenizer.from_pretrained(str(source))(
+        PROMPTS, padding="max_length", max_length=16, truncation=True, return_tensors="pt"
+    )["input_ids"]
+    np.testing.assert_array_equal(text.feed(PROMPTS)["input_ids"], ids.numpy())
+    with torch.no_grad():
+        theirs_text = _unit(model.get_text_features(input_ids=ids))
+        pixels = image.preprocess([probe_image(32, s)[:, :32] for s in range(3)])
+        theirs_image = _unit(model.get_image_features(pixel_values=torch.from_numpy(pixels)))
+    np.testing.assert_allclose((text.encode_texts(PROMPTS)[0] * theirs_text).sum(-1), 1.0, atol=1e-5)
+    np.testing.assert_allclose(image.encode_images(pixels), theirs_image, atol=1e-5)
+
+
+def test_an_optimum_sam_export_gives_transformers_masks_for_a_point_prompt(optimum_cli, tmp_path):
+    """optimum's vision_encoder.onnx + prompt_encoder_mask_decoder.onnx (the hf-sam layout): liftgs'
+    low-res mask logits and IoU scores for point prompts equal SamModel's on the same pixels and points."""
+    source = tiny_sam(tmp_path / "sam-src")
+    folder = optimum_export(optimum_cli, source, "feature-extraction", tmp_path / "sam")
+    bundle = SamBundle(folder)
+    assert bundle.spec.layout == "hf-sam" and bundle.batched
+    rgb = probe_image(96)[:, :80]
+    image = bundle.encode(rgb)
+    points = np.array([[20.0, 30.0], [60.0, 50.0]])
+    low, iou = bundle.decode_points(image, points)
+    pixels, (nh, nw) = bundle.pixels(rgb)
+    h, w = rgb.shape[:2]
+    scaled = points * np.array([nw / w, nh / h])
+    with torch.no_grad():
+        out = _model(source)(
+            pixel_values=torch.from_numpy(pixels),
+            input_points=torch.from_numpy(scaled[None, :, None, :].astype(np.float32)),
+            input_labels=torch.ones(1, len(points), 1, dtype=torch.int64),
+        )
+    np.testing.assert_allclose(low, out.pred_masks[0].numpy(), atol=1e-4)
+    np.testing.assert_allclose(iou, out.iou_scores[0].numpy(), atol=1e-5)
