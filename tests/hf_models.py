@@ -184,6 +184,16 @@ def clip_bpe_tokenizer(out: Path) -> None:
     bpe_tokenizer(Path(spec.submodule_search_locations[0]) / BPE_FILE, out)
 
 
+def _tower_size(width: int, layers: int) -> dict[str, int]:
+    """The size settings both towers of a tiny CLIPModel / SiglipModel share."""
+    return {
+        "hidden_size": width,
+        "intermediate_size": 2 * width,
+        "num_hidden_layers": layers,
+        "num_attention_heads": max(2, width // 64),
+    }
+
+
 def tiny_clip(
     out: Path, seed: int = 0, width: int = 32, layers: int = 2, image_size: int = 32, patch: int = 8
 ) -> Path:
@@ -194,12 +204,7 @@ def tiny_clip(
     torch.manual_seed(seed)
     out.mkdir(parents=True, exist_ok=True)
     clip_bpe_tokenizer(out)
-    common = {
-        "hidden_size": width,
-        "intermediate_size": 2 * width,
-        "num_hidden_layers": layers,
-        "num_attention_heads": max(2, width // 64),
-    }
+    common = _tower_size(width, layers)
     config = CLIPConfig(
         text_config={
             **common,
@@ -270,12 +275,7 @@ def tiny_siglip(
     torch.manual_seed(seed)
     out.mkdir(parents=True, exist_ok=True)
     sentencepiece_siglip_tokenizer(out)
-    common = {
-        "hidden_size": width,
-        "intermediate_size": 2 * width,
-        "num_hidden_layers": layers,
-        "num_attention_heads": max(2, width // 64),
-    }
+    common = _tower_size(width, layers)
     config = SiglipConfig(
         text_config={**common, "vocab_size": 32, "max_position_embeddings": 16, "projection_size": width},
         vision_config={**common, "image_size": image_size, "patch_size": patch},
