@@ -255,8 +255,11 @@ class RowAppender:
     Memory held: at most one shard of rows.
     """
 
-    def __init__(self, array: zarr.Array):
+    def __init__(self, array: zarr.Array, fence: Callable[[], None] | None = None):
+        """fence: called when a write finds part of its path gone (raises SceneLockLostError when the
+        scene's next lock holder revoked this writer's staging folder mid-write)."""
         self.array = array
+        self.fence = fence
         self.shard_rows = array.shards[0] if array.shards else array.chunks[0]
         self.rows = 0
         self._buffer: list[np.ndarray] = []
@@ -279,8 +282,15 @@ class RowAppender:
             return
         block = np.concatenate(self._buffer, axis=0)
         start = self.rows
-        self.array.resize((start + block.shape[0], *self.array.shape[1:]))
-        self.array[start : start + block.shape[0]] = block
+        try:
+            self.array.resize((start + block.shape[0], *self.array.shape[1:]))
+            self.array[start : start + block.shape[0]] = block
+        except FileNotFoundError:
+            # a revocation renamed the staging folder away between zarr making a file's parent and
+            # opening the file: the lock was lost, and that is what to say (never a raw traceback)
+            if self.fence is not None:
+                self.fence()
+            raise
         self.rows += block.shape[0]
         self._buffer, self._buffered = [], 0
 
@@ -349,7 +359,7 @@ class PartWriter:
         array = create_array(
             self.group, name, (0, *row_shape), dtype, chunk_rows=chunk_rows, shard_rows=shard_rows
         )
-        self._appenders[name] = RowAppender(array)
+        self._appenders[name] = RowAppender(array, fence=self._fence)
         return self._appenders[name]
 
     def write(self, name: str, data: np.ndarray, dtype: str | None = None) -> None:

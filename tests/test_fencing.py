@@ -131,6 +131,34 @@ def test_a_paused_store_writer_whose_lock_was_taken_cannot_commit_a_part(short_s
     assert validate_store(store) == []
 
 
+def test_a_write_that_finds_its_staging_revoked_mid_write_says_the_lock_was_lost(tmp_path: Path, monkeypatch):
+    """The race a loaded CI machine hit once: the next lock holder renamed the staging folder away between
+    zarr making a file's parent and opening the file, so zarr raised FileNotFoundError inside an append.
+    The writer says it lost the scene's lock (SceneLockLostError, naming the scene), not a raw traceback."""
+    import zarr
+
+    from liftgs.schemas.errors import SceneLockLostError
+
+    store = Store.create(tmp_path / "store.zarr")
+    original = zarr.Array.resize
+    revoked = []
+
+    def revoke_then_fail(self, shape):
+        if not revoked:
+            (folder,) = (tmp_path / "store.zarr" / ".staging").iterdir()
+            folder.rename(folder.with_name(folder.name + ".revoked"))  # as the next holder revokes it
+            revoked.append(folder)
+            raise FileNotFoundError(2, "No such file or directory", str(folder))
+        return original(self, shape)
+
+    monkeypatch.setattr(zarr.Array, "resize", revoke_then_fail)
+    with pytest.raises(
+        SceneLockLostError, match=r"scene 'scene0': this writer lost the scene's lock.*revoked"
+    ):
+        write_labels(store, "scene0")
+    assert revoked and not store.scene_table().num_rows
+
+
 def test_a_commit_never_replaces_a_part_committed_meanwhile_unless_overwriting(tmp_path: Path):
     """Two writers staged under one lock: the second commit of a part finds the first one's and refuses
     (the install is a rename onto no part at all), unless it was opened with overwrite."""
