@@ -18,6 +18,7 @@ import torch
 from click.testing import CliRunner
 
 import liftgs
+from liftgs.inference.answer import QueryReport
 from liftgs.inference.cli import main as query_main
 from liftgs.schemas.ply import SH_C0, gaussian_ply_properties, write_ply
 from liftgs.trainer.render import render
@@ -110,11 +111,13 @@ def test_a_cloud_file_is_answered_as_its_store_scene(
     args = [a for a in run_args if a not in ("--store", str(labeled_store.root))]
     result = CliRunner().invoke(query_main, [*args, "--cloud", str(path), "--out", str(out), *TEXTS])
     assert result.exit_code == 0, result.output
-    report = json.loads((out / "answers.json").read_text())
-    assert report["scene"] is None and report["source"] == str(path)
-    assert all(a["png"] is None for a in report["answers"])  # no labeled frame to draw from
+    report = QueryReport.read(out / "answers.json")  # the one reader of answers.json
+    assert report.scene is None and report.source == str(path) and report.points == len(scene_cloud.xyz)
+    assert all(a.png is None for a in report.answers)  # no labeled frame to draw from
     expected = model.ask(model.encode(scene_cloud), TEXTS)
-    np.testing.assert_array_equal(np.load(out / "masks.npz")["masks"], np.stack([a.mask for a in expected]))
+    masks = np.load(out / "masks.npz")["masks"]
+    np.testing.assert_array_equal(masks, np.stack([a.mask for a in expected]))
+    assert [a.points for a in report.answers] == masks.sum(1).tolist()
 
 
 def test_millimetres_are_refused_and_scaled_back(model, scene_cloud, tmp_path, run_args, labeled_store):
