@@ -141,11 +141,8 @@ def store_cloud(store: str | Path | Store, scene: str) -> Cloud:
     reader = opened.scene(scene)
     if not reader.has("points"):
         raise StoreError(f"{opened.root}: scene {scene!r} has no points part; run liftgs-fuse first")
-    voxel = reader.part_attrs("points").get("provenance", {}).get("voxel")
-    if not isinstance(voxel, int | float) or voxel <= 0:
-        raise StoreError(f"{reader.path / 'points'}: no fusion voxel size in the provenance; found {voxel!r}")
     chunk = reader.chunk(0)
-    return Cloud(chunk.xyz, chunk.rgb, float(voxel), f"{opened.root}:{scene}")
+    return Cloud(chunk.xyz, chunk.rgb, reader.fusion_voxel(), f"{opened.root}:{scene}")
 
 
 @dataclass(frozen=True)

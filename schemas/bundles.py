@@ -11,6 +11,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, TypeVar
@@ -82,7 +83,7 @@ def check_signature(
     found_outputs: list[TensorInfo],
     inputs: list[Sig],
     outputs: list[Sig],
-    fix: Any = None,
+    fix: Callable[[dict[str, str], dict[str, str]], str] | None = None,
 ) -> None:
     """Raise BundleError unless the model at `path` has every expected input and output (name, rank,
     dtype). `fix`: called with the missing (inputs, outputs) renames it can pair by rank and dtype
@@ -762,7 +763,7 @@ def text_tower_signature(spec: ClipSpec) -> tuple[list[Sig], list[Sig]]:
 CLIP_NAME_SETTINGS = ("image_input", "image_output", "text_input", "text_output", "token_output")
 
 
-def clip_signature_fix(spec: ClipSpec, bundle_json: Path) -> Any:
+def clip_signature_fix(spec: ClipSpec, bundle_json: Path) -> Callable[[dict[str, str], dict[str, str]], str]:
     """check_signature's `fix` for a CLIP tower: the renames it pairs, as the bundle.json settings
     (image_input, text_output, ...) that name this export's tensors."""
     setting_of = {getattr(spec, key): key for key in CLIP_NAME_SETTINGS if getattr(spec, key)}

@@ -11,6 +11,14 @@ from pathlib import Path
 import numpy as np
 
 
+def _write_whole(path: Path, data: bytes) -> None:
+    """`data` to `path` through a temporary name and a rename: a reader never sees half a file."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    partial = path.with_name(path.name + ".partial")
+    partial.write_bytes(data)
+    partial.replace(path)
+
+
 def write_ply(path: Path, xyz: np.ndarray, rgb: np.ndarray) -> None:
     """A coloured binary little-endian PLY (float32 x y z, uchar red green blue) that MeshLab,
     CloudCompare and open3d open; written to a temporary name and renamed. xyz [P,3], rgb [P,3] uint8."""
@@ -23,10 +31,7 @@ def write_ply(path: Path, xyz: np.ndarray, rgb: np.ndarray) -> None:
         "property float x\nproperty float y\nproperty float z\n"
         "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n"
     )
-    path.parent.mkdir(parents=True, exist_ok=True)
-    partial = path.with_name(path.name + ".partial")
-    partial.write_bytes(header.encode("ascii") + vertices.tobytes())
-    partial.replace(path)
+    _write_whole(path, header.encode("ascii") + vertices.tobytes())
 
 
 SH_C0 = 0.28209479177387814  # the degree-0 real spherical harmonic, 1 / (2 sqrt(pi))
@@ -86,10 +91,7 @@ def write_gaussian_ply(
             "end_header\n",
         ]
     )
-    path.parent.mkdir(parents=True, exist_ok=True)
-    partial = path.with_name(path.name + ".partial")
-    partial.write_bytes(header.encode("ascii") + rows.astype("<f4").tobytes())
-    partial.replace(path)
+    _write_whole(path, header.encode("ascii") + rows.astype("<f4").tobytes())
 
 
 _PLY_TYPES = {

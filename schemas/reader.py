@@ -97,6 +97,17 @@ class SceneReader:
     def part_attrs(self, part: str) -> dict[str, Any]:
         return dict(self._group(part).attrs.get(ATTR_KEY, {}))
 
+    def fusion_voxel(self) -> float:
+        """The voxel size (metres) the points part was fused at, as liftgs-fuse records it in the part's
+        provenance; StoreError when the part has none (the encoder must voxelise at that size)."""
+        voxel = self.part_attrs("points").get("provenance", {}).get("voxel")
+        if not isinstance(voxel, int | float) or voxel <= 0:
+            raise StoreError(
+                f"{self.path / 'points'}: no fusion voxel size in the provenance (expected a positive "
+                f"'voxel', as liftgs-fuse records); found {voxel!r}"
+            )
+        return float(voxel)
+
     # ---- labels ----------------------------------------------------------------------------------
     @property
     def num_frames(self) -> int:

@@ -249,6 +249,19 @@ def create_array(
     )
 
 
+@contextlib.contextmanager
+def fenced(fence: Callable[[], None] | None) -> Iterator[None]:
+    """A staged write under a writer's fence: when the write finds part of its path gone (the scene's next
+    lock holder renamed the staging folder away between zarr making a file's parent and opening the
+    file), `fence` raises SceneLockLostError, which is what to say; never a raw FileNotFoundError."""
+    try:
+        yield
+    except FileNotFoundError:
+        if fence is not None:
+            fence()
+        raise
+
+
 class RowAppender:
     """Appends rows to a sharded array, flushing whole shards so each shard file is written once.
 
@@ -282,15 +295,9 @@ class RowAppender:
             return
         block = np.concatenate(self._buffer, axis=0)
         start = self.rows
-        try:
+        with fenced(self.fence):
             self.array.resize((start + block.shape[0], *self.array.shape[1:]))
             self.array[start : start + block.shape[0]] = block
-        except FileNotFoundError:
-            # a revocation renamed the staging folder away between zarr making a file's parent and
-            # opening the file: the lock was lost, and that is what to say (never a raw traceback)
-            if self.fence is not None:
-                self.fence()
-            raise
         self.rows += block.shape[0]
         self._buffer, self._buffered = [], 0
 
@@ -365,16 +372,17 @@ class PartWriter:
     def write(self, name: str, data: np.ndarray, dtype: str | None = None) -> None:
         """A whole array at once (offsets, ids, small tables)."""
         self._check_layout(name, dtype or str(np.asarray(data).dtype), np.ndim(data))
-        if dtype == "str":
-            values = np.asarray([str(v) for v in data], dtype=object)
-            array = create_array(self.group, name, (len(values),), "str")
-            if len(values):
-                array[:] = values
-            return
-        data = np.asarray(data, dtype=dtype) if dtype else np.asarray(data)
-        array = create_array(self.group, name, data.shape, str(data.dtype))
-        if data.size:
-            array[...] = data
+        with fenced(self._fence):
+            if dtype == "str":
+                values = np.asarray([str(v) for v in data], dtype=object)
+                array = create_array(self.group, name, (len(values),), "str")
+                if len(values):
+                    array[:] = values
+                return
+            data = np.asarray(data, dtype=dtype) if dtype else np.asarray(data)
+            array = create_array(self.group, name, data.shape, str(data.dtype))
+            if data.size:
+                array[...] = data
 
     def _check_layout(self, name: str, dtype: str, rank: int) -> None:
         """Every array a part holds is in schemas.layout with its dtype and rank: the writer refuses others,

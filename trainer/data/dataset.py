@@ -130,13 +130,7 @@ def voxel_size(stores: list[Store]) -> float:
             scene = store.scene(name)
             if not scene.has("points"):
                 continue
-            voxel = scene.part_attrs("points").get("provenance", {}).get("voxel")
-            if not isinstance(voxel, int | float) or voxel <= 0:
-                raise StoreError(
-                    f"{scene.path / 'points'}: no fusion voxel size in the provenance (expected a positive "
-                    f"'voxel', as liftgs-fuse records); found {voxel!r}"
-                )
-            sizes.setdefault(float(voxel), []).append(f"{store.root}:{name}")
+            sizes.setdefault(scene.fusion_voxel(), []).append(f"{store.root}:{name}")
     if not sizes:
         raise StoreError(f"{', '.join(str(s.root) for s in stores)}: no scene has a points part")
     if len(sizes) > 1:
