@@ -26,6 +26,7 @@ from liftgs.schemas.categories import CategoryError
 from liftgs.schemas.cpu import keep_freed_memory
 from liftgs.schemas.scannet_labels import LabelMapError
 from liftgs.schemas.store import StoreError
+from liftgs.schemas.voxel import REBIN_HELP, VoxelMismatchError
 from liftgs.trainer.devices import DeviceError
 
 
@@ -86,6 +87,7 @@ def _fmt(x: float | None) -> str:
     show_default=True,
     help=COMPONENT_RADIUS_HELP,
 )
+@click.option("--rebin", is_flag=True, help=REBIN_HELP)
 def main(
     ckpt: str | None,
     clip_dir: str | None,
@@ -102,6 +104,7 @@ def main(
     out: str,
     device: str,
     component_radius: float,
+    rebin: bool,
 ) -> None:
     """Evaluate a trained model: open-vocabulary instance AP or referential-grounding accuracy; or score
     any method's prediction files (--pred, --gt) by the ScanNet benchmark's rules."""
@@ -138,6 +141,7 @@ def main(
             device=device,
             component_radius=component_radius,
             label_map=label_map,
+            rebin=rebin,
         )
     except (
         RunError,
@@ -149,6 +153,7 @@ def main(
         MeshError,
         ScanNetGtError,
         LabelMapError,
+        VoxelMismatchError,
     ) as exc:
         click.echo(f"liftgs-eval: {exc}", err=True)
         sys.exit(2)
@@ -158,7 +163,7 @@ def main(
 def _notes(task: str, result: dict) -> list[str]:
     """What a reader of the numbers must know: a class set that is not a benchmark's; referring boxes
     scored in the scan's own frame (ScanRefer scores them in ScanNet's axis-aligned one)."""
-    notes = []
+    notes = [f"note: {n}" for n in result.get("voxel_notes", [])]
     if task == "instseg" and result.get("class_set") not in ("ScanNet20", "ScanNet200"):
         notes.append(f"note: classes {result['class_set']}, not a benchmark's class set (ScanNet20/200)")
     if task == "refer" and "axis_aligned" in result:

@@ -30,7 +30,7 @@ from liftgs.evaluation.scannet_format import (
 from liftgs.evaluation.scannet_gt import axis_alignment
 from liftgs.evaluation.score_files import score_instseg_files, score_refer_files
 from liftgs.inference.cleanup import COMPONENT_RADIUS
-from liftgs.inference.query import load_model
+from liftgs.inference.query import check_store_voxels, load_model
 from liftgs.schemas.categories import (
     ROOM_SURFACES,
     SCANNET20,
@@ -203,19 +203,23 @@ def evaluate(
     device: str = "auto",
     component_radius: float = COMPONENT_RADIUS,
     label_map: str | Path | None = None,
+    rebin: bool = False,
 ) -> dict[str, Any]:
     """Evaluate the run on the store's scenes (default: all with points) for task "instseg" or "refer";
     writes OUT/<task>.json (and OUT/scannet_pred/ for instseg) and returns its contents. Predicted masks
     keep their largest piece of points linked within `component_radius` metres (0: every fragment).
     `meshes`: ScanNet's scans/ folder (instseg files over mesh vertices; refer boxes in each scene's
     axis-aligned frame from <scene>.txt, as ScanRefer scores them). `label_map`: ScanNet's label table,
-    for ScanRefer's classes of the unique/multiple split."""
+    for ScanRefer's classes of the unique/multiple split. Scenes fused at another voxel size than the
+    model's are refused before any work (VoxelMismatchError) unless `rebin` (inference.query.
+    check_store_voxels); the result's "voxel_notes" say which were re-binned."""
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
     model, meta = load_model(Path(ckpt), resolve_device(device))
     clip = ClipTextTower(clip_dir)
     opened = Store.open(store, read_only=True)
     names = list(scenes or []) or [s for s in opened.scenes() if opened.has_part(s, "points")]
+    voxel_notes = check_store_voxels(opened, names, meta["voxel"], ckpt, rebin=rebin)
     if task == "instseg":
         table = benchmark_categories(opened, names) if categories is None else None
         table = table or find_categories(opened, names, categories)
@@ -262,5 +266,6 @@ def evaluate(
         "scenes": names,
         "component_radius": component_radius,
         **result,
+        "voxel_notes": voxel_notes,
     }
     return _written(result, out_dir)

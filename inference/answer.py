@@ -62,7 +62,8 @@ class Latency:
 class QueryReport:
     """answers.json: the cloud asked (scene name, or None for a --cloud file; source names either), its
     point count, the checkpoint's step, the cleanup radius, the latency and one record per query;
-    gaussians: the 3DGS PLY written, if any."""
+    gaussians: the 3DGS PLY written, if any; voxel_note: how a cloud fused at another voxel size than the
+    model's was re-binned (--rebin), None when the sizes agree."""
 
     scene: str | None
     source: str
@@ -72,6 +73,7 @@ class QueryReport:
     latency: Latency
     answers: list[AnswerRecord]
     gaussians: str | None = None
+    voxel_note: str | None = None
 
     def write(self, path: Path) -> None:
         path.write_text(json.dumps(asdict(self), indent=2))
@@ -100,11 +102,13 @@ def answer_queries(
     width: int = 320,
     device: str = "auto",
     component_radius: float = COMPONENT_RADIUS,
+    rebin: bool = False,
 ) -> QueryReport:
     """Answer `queries` on a store's `scene` (or on `cloud_file`, any coloured point cloud open3d reads,
     its coordinates times `cloud_scale` in metres) with the run's model and write the answers into `out`
     (and the predicted Gaussians as a 3DGS PLY to `gaussians`); returns what answers.json holds. Each mask
-    keeps its largest piece of points linked within `component_radius` metres (0: every fragment).
+    keeps its largest piece of points linked within `component_radius` metres (0: every fragment). A
+    store scene fused at another voxel size than the model's is refused unless `rebin` (Model.encode).
     Raises RunError, BundleError, StoreError, CloudError, DeviceError or ValueError before anything is
     written."""
     if (cloud_file is None) == (store is None or scene is None):
@@ -120,7 +124,7 @@ def answer_queries(
         cloud = store_cloud(opened, scene)
         view = _figure_view(opened, scene, frame, width)
     t1 = time.perf_counter()
-    encoded = model.encode(cloud)
+    encoded = model.encode(cloud, rebin=rebin)
     answers = model.ask(encoded, queries, tokens=tokens, component_radius=component_radius)
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -147,6 +151,7 @@ def answer_queries(
         latency,
         records,
         None if gaussians is None else str(gaussians),
+        encoded.voxel_note,
     )
     report.write(out_dir / "answers.json")
     return report
@@ -189,8 +194,9 @@ def _write_answer(out_dir: Path, name: str, cloud: Cloud, answer: Answer, view, 
 
 
 def answer_lines(report: QueryReport, out: str | Path) -> list[str]:
-    """What liftgs-query prints of a report: one line per answer, then the latency."""
-    lines = [
+    """What liftgs-query prints of a report: the voxel note if any, one line per answer, the latency."""
+    lines = [report.voxel_note] if report.voxel_note else []
+    lines += [
         f"{r.query!r}: score {r.score:.3f}, {r.points} points, box {r.box_min} - {r.box_max}"
         if r.points
         else f"{r.query!r}: score {r.score:.3f}, empty mask: no point above probability 0.5 (highest "

@@ -38,7 +38,7 @@ from liftgs.schemas.bundles import BundleError
 from liftgs.schemas.ply import write_gaussian_ply
 from liftgs.schemas.store import Store, StoreError
 from liftgs.schemas.text_tower import ClipTextTower
-from liftgs.schemas.voxel import cloud_points, voxelize
+from liftgs.schemas.voxel import VoxelMismatchError, check_voxel, cloud_points, voxelize
 from liftgs.trainer.devices import resolve_device, synchronize
 from liftgs.trainer.model.gaussians import Gaussians
 from liftgs.trainer.model.lift_gs import LiftGS, SampleOutput
@@ -148,12 +148,14 @@ def store_cloud(store: str | Path | Store, scene: str) -> Cloud:
 @dataclass(frozen=True)
 class Encoded:
     """A cloud after the encoder: its Gaussians (one per point, torch on the model's device) and the
-    per-point features the grounding decoder reads; encode_s the seconds it took."""
+    per-point features the grounding decoder reads; encode_s the seconds it took; voxel_note what was
+    done when the cloud was fused at another voxel size than the model's and re-binned (None if not)."""
 
     cloud: Cloud
     gaussians: Gaussians
     features: torch.Tensor
     encode_s: float
+    voxel_note: str | None = None
 
 
 @dataclass(frozen=True)
@@ -213,22 +215,25 @@ class Model:
         self.step = int(meta["step"])
         self.text_dim = int(meta["text_dim"])
 
-    def encode(self, cloud: Cloud | np.ndarray, rgb: np.ndarray | None = None) -> Encoded:
+    def encode(
+        self, cloud: Cloud | np.ndarray, rgb: np.ndarray | None = None, *, rebin: bool = False
+    ) -> Encoded:
         """A Cloud (read_cloud / store_cloud) or arrays xyz [N,3] metres + rgb [N,3] (voxelised here) ->
-        the encoder's output. Raises CloudError for a cloud at another voxel size than the model's."""
+        the encoder's output. A cloud at another voxel size than the model's raises CloudError, unless
+        `rebin`: then the encoder groups its points into the model's voxels (answers stay per point of
+        the cloud) and Encoded.voxel_note says so (schemas.voxel.check_voxel)."""
         if not isinstance(cloud, Cloud):
             if rgb is None:
                 raise CloudError("arrays: encode(xyz, rgb) needs the colours rgb [N, 3] beside the points")
             cloud = prepare_cloud(cloud, rgb, self.voxel)
-        elif abs(cloud.voxel - self.voxel) > 1e-9:
-            raise CloudError(
-                f"{cloud.source}: voxelised at {cloud.voxel} m, the model at {self.run} was trained on "
-                f"{self.voxel} m voxels; read it again with voxel={self.voxel} (or fuse at that --voxel)"
-            )
+        try:
+            note = check_voxel(cloud.voxel, self.voxel, cloud.source, str(self.run), rebin=rebin)
+        except VoxelMismatchError as exc:
+            raise CloudError(str(exc)) from None
         start = time.perf_counter()
         encoded = encode_cloud(self.network, cloud.xyz, cloud.rgb)
         synchronize(self.device)
-        return Encoded(cloud, encoded.gaussians, encoded.features, time.perf_counter() - start)
+        return Encoded(cloud, encoded.gaussians, encoded.features, time.perf_counter() - start, note)
 
     def ask(
         self,

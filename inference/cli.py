@@ -21,6 +21,7 @@ from liftgs.inference.cleanup import COMPONENT_RADIUS, COMPONENT_RADIUS_HELP
 from liftgs.schemas.bundles import BundleError
 from liftgs.schemas.cpu import keep_freed_memory
 from liftgs.schemas.store import StoreError
+from liftgs.schemas.voxel import REBIN_HELP
 
 
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})
@@ -59,6 +60,7 @@ from liftgs.schemas.store import StoreError
     show_default=True,
     help=COMPONENT_RADIUS_HELP,
 )
+@click.option("--rebin", is_flag=True, help=REBIN_HELP)
 @click.argument("queries", nargs=-1, required=True)
 def main(
     ckpt: str,
@@ -74,6 +76,7 @@ def main(
     width: int,
     device: str,
     component_radius: float,
+    rebin: bool,
     queries: tuple[str, ...],
 ) -> None:
     """Answer text queries with 3D masks on a store scene's point cloud or on a point cloud file."""
@@ -94,6 +97,7 @@ def main(
             width=width,
             device=device,
             component_radius=component_radius,
+            rebin=rebin,
         )
     except (RunError, BundleError, StoreError, CloudError, ValueError) as exc:
         click.echo(f"liftgs-query: {exc}", err=True)

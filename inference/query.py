@@ -16,7 +16,9 @@ import numpy as np
 import torch
 
 from liftgs.inference.cleanup import COMPONENT_RADIUS, largest_component
+from liftgs.schemas.store import Store
 from liftgs.schemas.text_tower import ClipTextTower
+from liftgs.schemas.voxel import check_voxel
 from liftgs.trainer.checkpoint import (
     DEFAULT_VOXEL,
     CheckpointError,
@@ -47,6 +49,23 @@ def load_model(run: Path, device: str | torch.device = "cpu") -> tuple[LiftGS, d
         raise RunError(str(exc)) from None
     meta = {k: state[k] for k in ("config", "step", "text_dim")}
     return model.to(device).eval(), {**meta, "voxel": float(state.get("voxel", DEFAULT_VOXEL))}
+
+
+def check_store_voxels(
+    store: Store, scenes: list[str], voxel: float, model: str | Path, *, rebin: bool = False
+) -> list[str]:
+    """Each scene's fusion voxel size (its points part's provenance) against the `voxel` (metres) that the
+    checkpoint `model` was trained at, before any work: VoxelMismatchError for the first that differs,
+    unless `rebin`; returns the notes of the scenes re-binned (schemas.voxel.check_voxel). Scenes
+    without a points part are left to the caller's own error."""
+    notes, listed = [], set(store.scenes())
+    for name in scenes:
+        if name not in listed or not store.has_part(name, "points"):
+            continue
+        found = store.scene(name).fusion_voxel()
+        note = check_voxel(found, voxel, f"{store.root}:{name}", str(model), rebin=rebin)
+        notes += [note] if note else []
+    return notes
 
 
 @dataclass(frozen=True)

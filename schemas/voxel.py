@@ -8,6 +8,10 @@ the result is the mean position, mean colour and majority instance of the points
 same centroids as open3d's `voxel_down_sample` for the same origin. No Python loop over points or voxels:
 each batch (a frame) is reduced with run sums + `torch.unique` + `index_add_` (multi-threaded), and the
 per-batch voxel rows are merged into the running totals with `np.unique` + `np.bincount`.
+
+The voxel size is fusion's (`FUSION_VOXEL` by default, recorded in each points part's provenance); a model
+encodes at the size its training stores were fused at, and `check_voxel` is the one rule by which query,
+evaluation and the viewer compare a store's size with a checkpoint's.
 """
 
 from __future__ import annotations
@@ -17,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+FUSION_VOXEL = 0.05  # metres: liftgs-fuse's default voxel size (and checkpoints' older than its record)
 _BITS = 21  # per axis: +-1M voxels, 52 km at 5 cm
 _OFFSET = 1 << (_BITS - 1)
 # key offsets of a voxel itself and its 6 face neighbours (packed keys add per axis without carries)
@@ -216,3 +221,30 @@ def cloud_points(cloud: VoxelCloud) -> tuple[np.ndarray, np.ndarray]:
     """The stored form of a voxel cloud (a scene chunk's points): xyz [V,3] float32 metres, rgb [V,3]
     uint8 (the mean colour rounded to the nearest integer)."""
     return cloud.xyz.astype(np.float32), np.clip(np.rint(cloud.rgb), 0, 255).astype(np.uint8)
+
+
+REBIN_HELP = (
+    "Ask a store fused at another voxel size than the model's: the encoder re-bins its points into the "
+    "model's voxels (the model never saw that grid in training; refused without this flag)."
+)
+
+
+class VoxelMismatchError(ValueError):
+    """A cloud fused at one voxel size asked of a model trained at another; the message names both."""
+
+
+def check_voxel(found: float, expected: float, source: str, model: str, *, rebin: bool = False) -> str | None:
+    """Compare a cloud's fusion voxel size `found` (metres; `source` names the cloud) with the size
+    `expected` that the checkpoint `model` was trained at. Equal: None. Different: VoxelMismatchError
+    naming both, unless `rebin`, which returns the note to show the user: the encoder then groups the
+    cloud's points into its own voxels (answers stay per point of the cloud), which the model never saw
+    in training."""
+    if abs(found - expected) <= 1e-9 * max(abs(expected), 1.0):
+        return None
+    said = f"{source}: voxelised at {found:g} m, the model {model} was trained on {expected:g} m voxels"
+    if not rebin:
+        raise VoxelMismatchError(
+            f"{said}; fuse the scans again with liftgs-fuse --voxel {expected:g}, or pass --rebin "
+            "(rebin=True) to let the encoder re-bin the points into its voxels"
+        )
+    return f"{said}: its points re-binned into {expected:g} m voxels by the encoder (--rebin)"

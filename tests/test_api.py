@@ -149,8 +149,14 @@ def test_bad_clouds_are_refused_with_the_file_and_what_was_expected(model, scene
         model.encode(np.zeros((5, 3), np.float32), np.zeros((5, 4), np.uint8))
     with pytest.raises(liftgs.CloudError, match="finite"):
         model.encode(np.full((5, 3), np.nan, np.float32), np.zeros((5, 3), np.uint8))
-    with pytest.raises(liftgs.CloudError, match=r"voxelised at 0.02 m, .* trained on 0.05 m voxels"):
-        model.encode(liftgs.prepare_cloud(scene_cloud.xyz, scene_cloud.rgb, 0.02))
+    fine = liftgs.prepare_cloud(scene_cloud.xyz, scene_cloud.rgb, 0.02)
+    refused = r"voxelised at 0.02 m, .* trained on 0.05 m voxels; .*--voxel 0.05, or pass --rebin"
+    with pytest.raises(liftgs.CloudError, match=refused):
+        model.encode(fine)
+    rebinned = model.encode(fine, rebin=True)  # the encoder groups the 2 cm points into its 5 cm voxels
+    assert "re-binned into 0.05 m voxels" in rebinned.voxel_note
+    assert model.encode(scene_cloud).voxel_note is None
+    assert model.ask(rebinned, ["red box"])[0].mask.shape == (len(fine.xyz),)
     with pytest.raises(ValueError, match="non-empty texts"):
         model.ask(model.encode(scene_cloud), [])
     with pytest.raises(liftgs.RunError, match="no checkpoint"):

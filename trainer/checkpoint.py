@@ -16,11 +16,12 @@ from typing import Any
 
 import torch
 
+from liftgs.schemas.voxel import FUSION_VOXEL
 from liftgs.trainer.model.decoder import DecoderConfig
 from liftgs.trainer.model.lift_gs import LiftGS, ModelConfig, small_config
 
 CHECKPOINT = "checkpoint.pt"
-DEFAULT_VOXEL = 0.05  # metres; checkpoints written before the voxel size was recorded used it
+DEFAULT_VOXEL = FUSION_VOXEL  # metres; checkpoints written before the voxel size was recorded used it
 
 
 class CheckpointError(ValueError):

@@ -7,12 +7,13 @@ from pathlib import Path
 
 import click
 
-from liftgs.inference.query import RunError
+from liftgs.inference.query import RunError, check_store_voxels
 from liftgs.schemas.bundles import BundleError
 from liftgs.schemas.categories import CategoryError
 from liftgs.schemas.cpu import keep_freed_memory
 from liftgs.schemas.store import Store, StoreError
 from liftgs.schemas.text_tower import ClipTextTower
+from liftgs.schemas.voxel import REBIN_HELP
 from liftgs.viewer.app import Viewer, ViewerOptions, serve_forever
 from liftgs.viewer.queries import QueryEngine
 from liftgs.viewer.runs import RunFolderError
@@ -61,7 +62,8 @@ from liftgs.viewer.vocabulary import build_vocabulary, category_words
     type=click.Path(dir_okay=False, exists=True),
     help="A 3D Gaussian Splatting PLY (liftgs-query --gaussians, or any tool's) to draw as splats.",
 )
-def main(store, scene, ckpt, clip, categories, run, host, port, max_points, device, gaussians) -> None:
+@click.option("--rebin", is_flag=True, help=REBIN_HELP)
+def main(store, scene, ckpt, clip, categories, run, host, port, max_points, device, gaussians, rebin) -> None:
     """Show STORE's scenes in a browser: fused clouds, cameras, frames with their segments, and (with
     --ckpt and --clip) the answers to text queries. Never writes to STORE."""
     keep_freed_memory()  # schemas.cpu: freed tensors' pages are reused, not faulted in again
@@ -74,6 +76,8 @@ def main(store, scene, ckpt, clip, categories, run, host, port, max_points, devi
             build_vocabulary(tower, category_words(opened, opened.scenes(), categories)) if tower else None
         )
         engine = QueryEngine(ckpt, tower, device) if ckpt and tower else None
+        voxel = engine.meta["voxel"] if engine else None  # every scene asked at the model's voxel size
+        notes = check_store_voxels(opened, opened.scenes(), voxel, ckpt, rebin=rebin) if voxel else []
         viewer = Viewer(
             opened,
             scene,
@@ -89,5 +93,7 @@ def main(store, scene, ckpt, clip, categories, run, host, port, max_points, devi
     where = (
         "this machine only" if host in ("127.0.0.1", "localhost", "::1") else "every host that can reach it"
     )
+    for note in notes:
+        click.echo(f"liftgs-view: {note}")
     click.echo(f"liftgs-view: serving {store} at {viewer.url} ({where}); Ctrl-C stops")
     serve_forever(viewer)

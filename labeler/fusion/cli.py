@@ -15,13 +15,18 @@ from liftgs.labeler.scans import LAYOUTS, ScanError
 from liftgs.schemas.cpu import keep_freed_memory
 from liftgs.schemas.scannet_labels import DEFAULT_COLUMN, read_label_map
 from liftgs.schemas.store import StoreError
+from liftgs.schemas.voxel import FUSION_VOXEL
 
 
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})
 @click.argument("scans", nargs=-1, required=True, type=click.Path(exists=True, file_okay=False))
 @click.option("--out", "out", required=True, type=click.Path(file_okay=False), help="Store to write into.")
 @click.option(
-    "--voxel", type=click.FloatRange(min=0, min_open=True), default=0.05, show_default=True, help="Metres."
+    "--voxel",
+    type=click.FloatRange(min=0, min_open=True),
+    default=FUSION_VOXEL,
+    show_default=True,
+    help="Metres.",
 )
 @click.option(
     "--frame-stride", type=click.IntRange(min=1), default=1, show_default=True, help="Every k-th frame."

@@ -23,14 +23,21 @@ from liftgs.labeler.driver import FrameProgress
 from liftgs.labeler.scans import OnError, ScanReader, ScanReport, iter_frames
 from liftgs.schemas.cpu import FairShare, torch_fair_share
 from liftgs.schemas.frame import Frame, points_agreeing_with_depth, unproject_depth
-from liftgs.schemas.voxel import VOXEL_NEIGHBOURS, VoxelAccumulator, VoxelCloud, cloud_points, voxel_keys
+from liftgs.schemas.voxel import (
+    FUSION_VOXEL,
+    VOXEL_NEIGHBOURS,
+    VoxelAccumulator,
+    VoxelCloud,
+    cloud_points,
+    voxel_keys,
+)
 
 LABEL_BASE = 1 << 16  # instance and label ids vote jointly as instance * LABEL_BASE + label
 
 
 @dataclass(frozen=True)
 class FuseOptions:
-    voxel: float = 0.05
+    voxel: float = FUSION_VOXEL
     frame_stride: int = 1
     depth_min: float = 0.1
     depth_max: float = 6.0

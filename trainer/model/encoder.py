@@ -8,6 +8,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from liftgs.schemas.voxel import FUSION_VOXEL
 from liftgs.trainer.sparse import BatchNormReLU, SparseConv3d, SparseInverseConv3d, SparseTensor, SubMConv3d
 from liftgs.trainer.sparse.tensor import unique_coords
 
@@ -19,7 +20,7 @@ class EncoderConfig:
     down: tuple[int, ...] = (64, 128, 256, 256)
     up: tuple[int, ...] = (256, 128, 96, 96)
     out_channels: int = 96
-    voxel: float = 0.05
+    voxel: float = FUSION_VOXEL  # the store's fusion voxel size; build_model sets it from the store
 
 
 SMALL_ENCODER = EncoderConfig(stem=16, down=(32, 48, 64), up=(64, 48, 32), out_channels=32)
