@@ -26,6 +26,7 @@ ALLOWED = {
     "viewer": {"schemas", "trainer", "inference"},
     "pipelines": {"schemas", "labeler", "trainer", "inference", "evaluation"},
     "benchmarks": {"schemas", "labeler", "trainer", "inference", "evaluation"},
+    "scripts": {"schemas", "labeler", "trainer", "inference", "evaluation"},
 }
 ONNXRUNTIME_OUTSIDE_LABELER = {"liftgs.schemas.text_tower"}
 
@@ -58,7 +59,9 @@ def imports_in(source: str, name: str, is_package: bool, modules: set[str]) -> s
     package = name if is_package else name.rpartition(".")[0]
     found: set[str] = set()
     for node in ast.walk(tree):
-        if isinstance(node, ast.Import):
+        if dynamic := dynamic_import(node):  # importlib.import_module("x.y") / __import__("x.y")
+            found.add(dynamic if dynamic in modules else dynamic.split(".")[0])
+        elif isinstance(node, ast.Import):
             found |= {
                 alias.name if alias.name in modules else alias.name.split(".")[0] for alias in node.names
             }
@@ -78,6 +81,17 @@ def imports_in(source: str, name: str, is_package: bool, modules: set[str]) -> s
     return found
 
 
+def dynamic_import(node: ast.AST) -> str | None:
+    """The module a call `importlib.import_module("name")`, `import_module("name")` or
+    `__import__("name")` with a constant name imports; None for any other node."""
+    if not (isinstance(node, ast.Call) and node.args and isinstance(node.args[0], ast.Constant)):
+        return None
+    func = node.func
+    called = func.attr if isinstance(func, ast.Attribute) else getattr(func, "id", None)
+    name = node.args[0].value
+    return name if called in ("import_module", "__import__") and isinstance(name, str) else None
+
+
 def graph(folders: tuple[str, ...] = PACKAGES) -> dict[str, set[str]]:
     files = source_files(folders)
     modules = set(files) | set(source_files())
@@ -86,7 +100,7 @@ def graph(folders: tuple[str, ...] = PACKAGES) -> dict[str, set[str]]:
 
 def test_packages_import_only_what_the_rules_allow():
     problems = []
-    for name, deps in graph((*PACKAGES, "liftgs", "benchmarks")).items():
+    for name, deps in graph((*PACKAGES, "liftgs", "benchmarks", "scripts")).items():
         top = package_of(name)
         for dep in deps:
             other = package_of(dep)
@@ -115,9 +129,23 @@ def test_nothing_imports_a_cli():
     assert not offenders, offenders
 
 
-def test_no_import_cycles():
-    deps = {name: {d for d in ds if d.split(".")[0] == "liftgs"} for name, ds in graph().items()}
-    cycles, state = [], {}
+def with_package_inits(deps: dict[str, set[str]]) -> dict[str, set[str]]:
+    """Importing `a.b.c` first runs the `__init__` of `a` and of `a.b`: each import also depends on the
+    packages above its target, except the importer's own (they are already being initialised)."""
+
+    def ancestors(name: str) -> set[str]:
+        parts = name.split(".")
+        return {".".join(parts[:k]) for k in range(1, len(parts))}
+
+    return {
+        name: {a for d in ds for a in {d, *ancestors(d)} if a in deps} - ancestors(name) - {name}
+        for name, ds in deps.items()
+    }
+
+
+def find_cycles(deps: dict[str, set[str]]) -> list[list[str]]:
+    cycles: list[list[str]] = []
+    state: dict[str, str] = {}
 
     def visit(node: str, stack: list[str]) -> None:
         state[node] = "open"
@@ -131,7 +159,21 @@ def test_no_import_cycles():
     for node in sorted(deps):
         if node not in state:
             visit(node, [node])
+    return cycles
+
+
+def test_no_import_cycles():
+    """No cycle among the modules, counting the package `__init__`s every import runs first."""
+    deps = {name: {d for d in ds if d.split(".")[0] == "liftgs"} for name, ds in graph().items()}
+    cycles = find_cycles(with_package_inits(deps))
     assert not cycles, cycles
+
+
+def test_the_cycle_check_sees_a_cycle_through_a_package_init():
+    """a.x imports b.y; b/__init__ imports b.z, which imports a.x: a cycle only through b's __init__."""
+    deps = {"a": set(), "a.x": {"b.y"}, "b": {"b.z"}, "b.y": set(), "b.z": {"a.x"}}
+    assert find_cycles(deps) == []
+    assert find_cycles(with_package_inits(deps))
 
 
 @pytest.mark.parametrize(
@@ -142,6 +184,11 @@ def test_no_import_cycles():
         ("def f():\n    from liftgs.labeler.scans import open_scan\n", {"liftgs.labeler.scans"}),
         ("import onnxruntime as ort\n", {"onnxruntime"}),
         ("from .query import load_model\n", {"liftgs.inference.query"}),
+        (
+            "import importlib\nimportlib.import_module('liftgs.labeler.label')\n",
+            {"importlib", "liftgs.labeler.label"},
+        ),
+        ("m = __import__('onnxruntime')\n", {"onnxruntime"}),
     ],
 )
 def test_the_walk_sees_every_kind_of_import(source: str, expected: set[str]):
