@@ -103,10 +103,12 @@ bench: setup
 # Rooms and runs are kept in LEARNING_KEEP: run it again after a stop and it goes on where it stopped
 LEARNING_KEEP ?= bench-learning-work
 bench-learning: setup
-	$(PY) benchmarks/bench_learning.py --out benchmarks/learning.json --keep $(LEARNING_KEEP) $(LEARNING_ARGS)
+	$(PY) benchmarks/bench_learning.py --out benchmarks/results/learning.json --keep $(LEARNING_KEEP) $(LEARNING_ARGS)
+	$(PY) benchmarks/index_results.py
 
 bench-learning-quick: setup
-	$(PY) benchmarks/bench_learning.py --quick --out benchmarks/learning-quick.json --keep $(LEARNING_KEEP)-quick $(LEARNING_ARGS)
+	$(PY) benchmarks/bench_learning.py --quick --out benchmarks/results/learning-quick.json --keep $(LEARNING_KEEP)-quick $(LEARNING_ARGS)
+	$(PY) benchmarks/index_results.py
 
 # pseudo-labels then fusion: make labels SCENES="scans/a scans/b" SAM=bundles/sam CLIP=bundles/clip STORE=store.zarr
 labels: setup

@@ -32,7 +32,7 @@ small). learning.json is rewritten after every run; with --keep, a stopped bench
 on where it stopped (see train_to_plateau). `--quick` is a short form (QUICK) a reviewer can run.
 
     .venv/bin/python benchmarks/bench_learning.py [--quick] [--train-rooms 24 --heldout-rooms 4
-        --seeds 3 --out benchmarks/learning.json]
+        --seeds 3 --out benchmarks/results/learning.json]
 
 `--query-source caption` (or `both`) pretrains on caption pseudo-queries instead of CLIP image features
 (paper Sec. 4.6): the training rooms are labeled with the stub captioner as well (it knows the basic
@@ -743,7 +743,7 @@ def main() -> None:
         action="store_true",
         help="Score the training-free baselines on the rooms and stop (no training).",
     )
-    parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "learning.json")
+    parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "learning.json")
     parser.add_argument(
         "--keep",
         type=Path,

@@ -1,5 +1,5 @@
 """The tables of `bench_learning.py` over several of its JSON files (e.g. seeds run in different sessions
-with --first-seed): `.venv/bin/python benchmarks/combine_learning.py benchmarks/learning-*.json`.
+with --first-seed): `.venv/bin/python benchmarks/combine_learning.py benchmarks/results/learning-*.json`.
 A seed present in several files is taken from the last file named."""
 
 from __future__ import annotations

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import importlib
 import re
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -157,3 +159,12 @@ def test_every_package_folder_and_module_is_named(where: str):
                 if module.name != "__init__.py" and module.name not in entries.get(top, ""):
                     unnamed.append(f"{top}/{module.name}")
     assert not unnamed, f"{where} does not name: {unnamed}"
+
+
+def test_benchmark_results_live_in_one_indexed_folder():
+    """Every kept result file is in benchmarks/results/, and its README.md is the index
+    benchmarks/index_results.py writes (rerun it after adding a result)."""
+    loose = sorted(p.name for p in (ROOT / "benchmarks").glob("*.json"))
+    assert not loose, f"result files outside benchmarks/results/: {loose}"
+    check = [sys.executable, str(ROOT / "benchmarks" / "index_results.py"), "--check"]
+    assert subprocess.run(check, cwd=ROOT).returncode == 0, "run benchmarks/index_results.py"
