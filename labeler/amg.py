@@ -24,7 +24,7 @@ import cv2
 import numpy as np
 
 from liftgs.labeler.bundles import SamBundle, SamImage
-from liftgs.schemas.bundles import SAM2_AMG_PRED_IOU_THRESH, SAM2_FAMILY
+from liftgs.labeler.sam_layouts import SAM2_AMG_PRED_IOU_THRESH, SAM2_FAMILY
 
 
 @dataclass(frozen=True)

@@ -13,34 +13,23 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from liftgs.schemas.bundles import (
+from liftgs.labeler.sam_layouts import (
     SAM_EMBEDDINGS,
-    SAM_LOW_RES,
-    BundleError,
-    ClipSpec,
-    SamSpec,
     apply_hf_preprocessor,
-    check_signature,
-    clip_hashes,
-    clip_signature_fix,
-    describe,
-    embed_dim_of,
     find_sam_files,
-    image_tower_signature,
-    infer_image_tower_names,
-    infer_unstated_names,
-    load_spec,
-    no_onnxruntime_telemetry,
-    read_bundle_json,
-    resolve_clip_spec,
     resolve_sam_layout,
     sam_decoder_sigs,
-    sha256,
-    subgraph,
 )
-
-no_onnxruntime_telemetry()  # before onnxruntime loads
-import onnxruntime as ort  # noqa: E402
+from liftgs.schemas.bundles import (
+    SAM_LOW_RES,
+    SamSpec,
+    describe,
+    load_spec,
+    read_bundle_json,
+    sha256,
+)
+from liftgs.schemas.clip_layouts import clip_hashes, open_clip_tower
+from liftgs.schemas.onnx_runtime import open_session, pruned_session
 
 # the ClipSpec fields the text tower resolves when it opens (bundle_settings reads them from it)
 TEXT_TOWER_SETTINGS = (
@@ -55,59 +44,6 @@ TEXT_TOWER_SETTINGS = (
     "eos_token",
     "text_rules",
 )
-
-ort.disable_telemetry_events()
-
-
-def check_session(session: ort.InferenceSession, path: Path, inputs: list, outputs: list, fix=None) -> None:
-    """The session's signature against the expected one (schemas.bundles.check_signature; `fix` turns
-    pairable renames into the bundle.json line a refusal prints)."""
-    inputs_found, outputs_found = describe(session.get_inputs()), describe(session.get_outputs())
-    check_signature(path, inputs_found, outputs_found, inputs, outputs, fix=fix)
-
-
-def providers_for(name: str) -> list[str]:
-    """onnxruntime providers for "cpu" or "cuda" (CUDA falls back to CPU for unsupported nodes only)."""
-    if name == "cpu":
-        return ["CPUExecutionProvider"]
-    if name == "cuda":
-        if "CUDAExecutionProvider" not in ort.get_available_providers():
-            raise BundleError(
-                "--providers cuda: this onnxruntime has no CUDAExecutionProvider "
-                "(install onnxruntime-gpu: pip install 'liftgs[gpu]')"
-            )
-        return ["CUDAExecutionProvider", "CPUExecutionProvider"]
-    raise BundleError(f"unknown providers {name!r}, expected 'cpu' or 'cuda'")
-
-
-def open_session(path: Path, providers: str = "cpu", threads: int = 0) -> ort.InferenceSession:
-    if not path.is_file():
-        raise BundleError(f"{path}: ONNX file is missing")
-    options = ort.SessionOptions()
-    options.intra_op_num_threads = threads
-    options.log_severity_level = 3
-    try:
-        return ort.InferenceSession(str(path), sess_options=options, providers=providers_for(providers))
-    except BundleError:
-        raise
-    except Exception as exc:
-        raise BundleError(f"{path}: not a loadable ONNX model: {exc}") from None
-
-
-def pruned_session(
-    path: Path,
-    outputs: list[str],
-    providers: str = "cpu",
-    threads: int = 0,
-    inputs: list[str] | None = None,
-) -> ort.InferenceSession:
-    """A session of the subgraph of the model at `path` that computes `outputs` from `inputs` (default:
-    every input of the model, so the same feed serves both)."""
-    model = subgraph(path, outputs, inputs)
-    options = ort.SessionOptions()
-    options.intra_op_num_threads = threads
-    options.log_severity_level = 3
-    return ort.InferenceSession(model, sess_options=options, providers=providers_for(providers))
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -324,29 +260,10 @@ class ClipImageTower:
 
     def __init__(self, folder: str | Path, providers: str = "cpu", threads: int = 0):
         self.folder = Path(folder)
-        self.spec, self.inferred = load_spec(self.folder, ClipSpec, "CLIP")
-        self.stated = set(read_bundle_json(self.folder) or {})
-        resolve_clip_spec(self.folder, self.spec, self.stated)
-        self.image_path = self.folder / self.spec.image
-        session = open_session(self.image_path, providers, threads)
-        if self.inferred or self.spec.layout == "hf-clip":
-            infer_unstated_names(
-                self.spec,
-                infer_image_tower_names,
-                describe(session.get_inputs()),
-                describe(session.get_outputs()),
-                self.stated,
-            )
-        fix = clip_signature_fix(self.spec, self.folder / "bundle.json")
-        check_session(session, self.image_path, *image_tower_signature(self.spec), fix=fix)
-        pooled = next(o for o in describe(session.get_outputs()) if o.name == self.spec.image_output)
-        self.spec.embed_dim = embed_dim_of(self.spec, self.image_path, pooled)
-        if len(session.get_inputs()) > 1:  # one model.onnx with both towers: the image tower's subgraph
-            spec = self.spec
-            session = pruned_session(
-                self.image_path, [spec.image_output], providers, threads, [spec.image_input]
-            )
-        self.session = session
+        tower = open_clip_tower(self.folder, "image", providers, threads)
+        tower.keep_only([tower.spec.image_input], [tower.spec.image_output], providers, threads)
+        self.spec, self.inferred, self.stated = tower.spec, tower.inferred, tower.stated
+        self.image_path, self.session = tower.path, tower.session
 
     def hashes(self) -> dict[str, str]:
         return clip_hashes(self.folder, self.spec)

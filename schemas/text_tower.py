@@ -1,7 +1,7 @@
 """The CLIP text tower of a bundle (tokenizer + text session): what the trainer, queries and evaluation
-need of CLIP, and what the labeler embeds captions with. The only module outside the labeler that imports
-onnxruntime, inside the constructor (importing schemas loads no runtime); the bundle contract it validates
-against is `schemas.bundles`."""
+need of CLIP, and what the labeler embeds captions with. Opened as the image tower is
+(`schemas.clip_layouts.open_clip_tower`, on `schemas.onnx_runtime`, which loads onnxruntime on first use:
+importing schemas loads no runtime); the bundle contract it validates against is `schemas.bundles`."""
 
 from __future__ import annotations
 
@@ -11,75 +11,30 @@ from pathlib import Path
 
 import numpy as np
 
-from liftgs.schemas.bundles import (
-    BundleError,
-    ClipSpec,
-    check_signature,
-    clip_signature_fix,
-    describe,
-    embed_dim_of,
-    infer_text_tower_names,
-    infer_unstated_names,
-    load_spec,
-    no_onnxruntime_telemetry,
-    read_bundle_json,
-    resolve_clip_spec,
-    subgraph,
-    text_similarity,
-    text_tower_inputs,
-    text_tower_signature,
-)
+from liftgs.schemas.bundles import BundleError
+from liftgs.schemas.clip_layouts import open_clip_tower, text_similarity, text_tower_inputs
 
 
 class ClipTextTower:
     """Tokenizer and text session of the CLIP bundle in `folder`, validated at open (CPU)."""
 
     def __init__(self, folder: str | Path, threads: int = 0):
-        # imported here: `import trainer.train` (and a GPU box that only trains) needs neither
-        no_onnxruntime_telemetry()  # before onnxruntime loads
-        import onnxruntime as ort
-        from tokenizers import Tokenizer
-
-        ort.disable_telemetry_events()
+        from tokenizers import Tokenizer  # imported here: importing schemas loads neither runtime
 
         self.folder = Path(folder)
-        self.spec, self.inferred = load_spec(self.folder, ClipSpec, "CLIP")
-        stated = set(read_bundle_json(self.folder) or {})
-        resolve_clip_spec(self.folder, self.spec, stated)
-        self.text_path = self.folder / self.spec.text
-        self.tokenizer_path = self.folder / self.spec.tokenizer
-        if not self.text_path.is_file():
-            raise BundleError(f"{self.text_path}: ONNX file is missing")
-        options = ort.SessionOptions()
-        options.intra_op_num_threads = threads
-        options.log_severity_level = 3
-        try:
-            self.session = ort.InferenceSession(
-                str(self.text_path), sess_options=options, providers=["CPUExecutionProvider"]
-            )
-        except Exception as exc:
-            raise BundleError(f"{self.text_path}: not a loadable ONNX model: {exc}") from None
-        inputs, outputs = describe(self.session.get_inputs()), describe(self.session.get_outputs())
-        if self.inferred or self.spec.layout == "hf-clip":
-            infer_unstated_names(self.spec, infer_text_tower_names, inputs, outputs, stated)
-        fix = clip_signature_fix(self.spec, self.folder / "bundle.json")
-        check_signature(self.text_path, inputs, outputs, *text_tower_signature(self.spec), fix=fix)
-        pooled = next(o for o in outputs if o.name == self.spec.text_output)
-        self.spec.embed_dim = embed_dim_of(self.spec, self.text_path, pooled)
-        tokens = next((o for o in outputs if o.name == self.spec.token_output), None)
+        tower = open_clip_tower(self.folder, "text", threads=threads)
+        self.spec, self.inferred, stated = tower.spec, tower.inferred, tower.stated
+        self.text_path, self.tokenizer_path = tower.path, self.folder / self.spec.tokenizer
+        tokens = next((o for o in tower.outputs if o.name == self.spec.token_output), None)
         if tokens is not None and tokens.shape[-1] != self.spec.embed_dim and "token_output" not in stated:
             # a Hugging Face tower's last_hidden_state is narrower or wider than its projection: no tokens
             self.spec.token_output = ""
         text_inputs = [self.spec.text_input] + (
             [self.spec.text_mask_input] if self.spec.text_mask_input else []
         )
-        if len(inputs) > len(text_inputs):  # one model.onnx with both towers: the text tower's subgraph
-            names = [self.spec.text_output] + ([self.spec.token_output] if self.spec.token_output else [])
-            self.session = ort.InferenceSession(
-                subgraph(self.text_path, names, text_inputs),
-                sess_options=options,
-                providers=["CPUExecutionProvider"],
-            )
+        text_outputs = [self.spec.text_output] + ([self.spec.token_output] if self.spec.token_output else [])
+        tower.keep_only(text_inputs, text_outputs, "cpu", threads)  # one model.onnx: the text subgraph
+        self.session = tower.session
         if not self.tokenizer_path.is_file():
             raise BundleError(f"{self.tokenizer_path}: tokenizer.json is missing")
         try:

@@ -28,7 +28,7 @@ ALLOWED = {
     "benchmarks": {"schemas", "labeler", "trainer", "inference", "evaluation"},
     "scripts": {"schemas", "labeler", "trainer", "inference", "evaluation"},
 }
-ONNXRUNTIME_OUTSIDE_LABELER = {"liftgs.schemas.text_tower"}
+ONNXRUNTIME_OUTSIDE_LABELER = {"liftgs.schemas.onnx_runtime"}  # the session helper both towers share
 
 
 def module_name(path: Path) -> str:

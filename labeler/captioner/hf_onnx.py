@@ -15,7 +15,6 @@ from typing import Any
 import cv2
 import numpy as np
 
-from liftgs.labeler.bundles import open_session
 from liftgs.schemas.bundles import BundleError, Sig, TensorInfo, check_signature, describe, sha256
 from liftgs.schemas.captions import (
     HF_DECODER,
@@ -26,6 +25,7 @@ from liftgs.schemas.captions import (
     PAST_PREFIX,
     PRESENT_PREFIX,
 )
+from liftgs.schemas.onnx_runtime import open_session
 
 FLOATS = ("float32", "float16")
 

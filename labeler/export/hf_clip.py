@@ -15,7 +15,7 @@ from torch import nn
 
 from liftgs.labeler.export.common import ExportError, Parity, copy_if_present, load_hf, max_abs, probe_image
 from liftgs.labeler.stubs import export_onnx
-from liftgs.schemas.bundles import CLIP_LAYOUTS, SIGMOID_MODEL_TYPES, text_tower_inputs
+from liftgs.schemas.clip_layouts import CLIP_LAYOUTS, SIGMOID_MODEL_TYPES, text_tower_inputs
 
 CLIP_CLASSES = {"clip": "CLIPModel", "siglip": "SiglipModel"}  # Siglip2Model (NaFlex inputs): not yet
 # the files a transformers tokenizer without tokenizer.json is built from (SentencePiece models, BPE vocab)

@@ -20,15 +20,14 @@ from liftgs.labeler.export.common import (
     probe_image,
     probe_prompts,
 )
-from liftgs.labeler.stubs import export_onnx
-from liftgs.schemas.bundles import (
+from liftgs.labeler.sam_layouts import (
     HF_SAM2_ENCODER_OUTPUTS,
     HF_SAM_ENCODER_OUTPUTS,
     SAM_EMBEDDINGS,
     SAM_LAYOUTS,
-    SAM_PIXEL_MEAN,
-    SAM_PIXEL_STD,
 )
+from liftgs.labeler.stubs import export_onnx
+from liftgs.schemas.bundles import SAM_PIXEL_MEAN, SAM_PIXEL_STD
 
 SAM_CLASSES = {"sam": "SamModel", "sam2": "Sam2Model"}
 

@@ -35,14 +35,9 @@ from liftgs.labeler.export.common import (
     probe_image,
     probe_prompts,
 )
+from liftgs.labeler.sam_layouts import SAM_LAYOUTS
 from liftgs.labeler.stubs import export_onnx
-from liftgs.schemas.bundles import (
-    SAM_DECODER_INPUTS,
-    SAM_DECODER_OUTPUTS,
-    SAM_LAYOUTS,
-    SAM_PIXEL_MEAN,
-    SAM_PIXEL_STD,
-)
+from liftgs.schemas.bundles import SAM_DECODER_INPUTS, SAM_DECODER_OUTPUTS, SAM_PIXEL_MEAN, SAM_PIXEL_STD
 
 PROMPT_DIM = 256  # segment-anything's prompt / mask-decoder width (every released model)
 

@@ -1,0 +1,99 @@
+"""onnxruntime sessions for every bundle runtime (the SAM bundle, both CLIP towers, the captioner): the
+runtime loaded on first use with its telemetry off, providers by name, sessions that name the file they
+could not open, subgraph sessions of one file. Importing this module loads nothing and sets nothing."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+from liftgs.schemas.bundles import BundleError, check_signature, describe
+
+
+def no_onnxruntime_telemetry() -> None:
+    """Call before onnxruntime is imported: onnxruntime 1.32 looks up Microsoft's telemetry host
+    (mobile.events.data.microsoft.com) unless ORT_DISABLE_TELEMETRY is set when it loads. liftgs runs on
+    users' private scans and never phones home; the runtimes also call
+    `onnxruntime.disable_telemetry_events()` once it is loaded."""
+    os.environ["ORT_DISABLE_TELEMETRY"] = "1"
+
+
+def onnxruntime() -> Any:
+    """The onnxruntime module, imported on first use with its telemetry off (no_onnxruntime_telemetry
+    before it loads, disable_telemetry_events after)."""
+    no_onnxruntime_telemetry()
+    import onnxruntime as ort
+
+    ort.disable_telemetry_events()
+    return ort
+
+
+def providers_for(name: str) -> list[str]:
+    """onnxruntime providers for "cpu" or "cuda" (CUDA falls back to CPU for unsupported nodes only)."""
+    if name == "cpu":
+        return ["CPUExecutionProvider"]
+    if name == "cuda":
+        if "CUDAExecutionProvider" not in onnxruntime().get_available_providers():
+            raise BundleError(
+                "--providers cuda: this onnxruntime has no CUDAExecutionProvider "
+                "(install onnxruntime-gpu: pip install 'liftgs[gpu]')"
+            )
+        return ["CUDAExecutionProvider", "CPUExecutionProvider"]
+    raise BundleError(f"unknown providers {name!r}, expected 'cpu' or 'cuda'")
+
+
+def _options(threads: int) -> Any:
+    options = onnxruntime().SessionOptions()
+    options.intra_op_num_threads = threads
+    options.log_severity_level = 3
+    return options
+
+
+def open_session(path: Path, providers: str = "cpu", threads: int = 0) -> Any:
+    """An InferenceSession of the ONNX file at `path` (`threads` intra-op threads, 0: onnxruntime's
+    choice); BundleError naming the file when it is missing or not a loadable model."""
+    if not path.is_file():
+        raise BundleError(f"{path}: ONNX file is missing")
+    try:
+        return onnxruntime().InferenceSession(
+            str(path), sess_options=_options(threads), providers=providers_for(providers)
+        )
+    except BundleError:
+        raise
+    except Exception as exc:
+        raise BundleError(f"{path}: not a loadable ONNX model: {exc}") from None
+
+
+def pruned_session(
+    path: Path,
+    outputs: list[str],
+    providers: str = "cpu",
+    threads: int = 0,
+    inputs: list[str] | None = None,
+) -> Any:
+    """A session of the subgraph of the model at `path` that computes `outputs` from `inputs` (default:
+    every input of the model, so the same feed serves both)."""
+    model = subgraph(path, outputs, inputs)
+    return onnxruntime().InferenceSession(
+        model, sess_options=_options(threads), providers=providers_for(providers)
+    )
+
+
+def check_session(session: Any, path: Path, inputs: list, outputs: list, fix=None) -> None:
+    """The session's signature against the expected one (schemas.bundles.check_signature; `fix` turns
+    pairable renames into the bundle.json line a refusal prints)."""
+    inputs_found, outputs_found = describe(session.get_inputs()), describe(session.get_outputs())
+    check_signature(path, inputs_found, outputs_found, inputs, outputs, fix=fix)
+
+
+def subgraph(path: Path, outputs: list[str], inputs: list[str] | None = None) -> bytes:
+    """The serialized subgraph of the ONNX model at `path` that computes `outputs` from `inputs` (default:
+    every input of the model, so the same feed serves both). For one file holding several models (both
+    CLIP towers) and for dropping outputs the labeler does not use. onnx is imported here only."""
+    import onnx
+    import onnx.utils
+
+    model = onnx.load(str(path))
+    inputs = inputs or [i.name for i in model.graph.input]
+    return onnx.utils.Extractor(model).extract_model(inputs, outputs).SerializeToString()
