@@ -6,7 +6,7 @@ import hashlib
 from pathlib import Path
 
 from liftgs.labeler.scans import ScanError, find_scans
-from liftgs.schemas.store import scene_name_problem
+from liftgs.schemas.store_files import scene_name_problem
 
 
 def parse_shard(text: str | None) -> tuple[int, int]:

@@ -39,37 +39,43 @@ import json
 import os
 import re
 import shutil
-import socket
-import time
 import uuid
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import zarr
 
 from liftgs.schemas import READABLE_SCHEMA_VERSIONS, SCHEMA_VERSION, TOOL_VERSION
+from liftgs.schemas.arrays import group_metadata
 from liftgs.schemas.errors import (  # re-exported: the store's errors
     SceneLockedError,
     SceneLockLostError,
     StoreError,
     StoreVersionError,
 )
-from liftgs.schemas.layout import ATTR_KEY, PART_LAYOUTS, PARTS
+from liftgs.schemas.layout import ATTR_KEY, PARTS
 from liftgs.schemas.locks import (
     Lease,
     LockHeldError,
-    LockLostError,
     exclusive_lock,
-    file_system_problem,
-    namespace_id,
-    pid_alive,
 )
+from liftgs.schemas.part_writer import PartWriter
 from liftgs.schemas.reader import SceneReader
+from liftgs.schemas.store_files import (
+    atomic_write_bytes,
+    check_name,
+    dead_scratch,
+    publish_once,
+    refuse_file_system,
+    refuse_symlinks,
+    scene_name_problem,
+    scratch_name,
+    timestamp,
+)
 
 FRAME_TABLE_SCHEMA = pa.schema(
     [
@@ -84,359 +90,11 @@ FRAME_TABLE_SCHEMA = pa.schema(
 )
 
 
-def _now() -> str:
-    return time.strftime("%Y-%m-%dT%H:%M:%S%z")
-
-
-MAX_NAME_BYTES = 200  # a file name is at most 255 bytes; the staging and lock names add up to 55
-
-
-def scene_name_problem(name: str) -> str | None:
-    """Why `name` cannot be a scene name, or None. Scene names are file names inside the store: no '/',
-    no '~' (the staging names' separator), no leading '.' (hidden, the store's own folders) or '__' (Zarr
-    reserves those), at most MAX_NAME_BYTES bytes of UTF-8."""
-    if not name:
-        return "is empty"
-    for bad, why in (("/", "a '/'"), ("~", "a '~'"), ("\0", "a NUL byte")):
-        if bad in name:
-            return f"contains {why}"
-    if name.startswith("."):
-        return "starts with '.'"
-    if name.startswith("__"):
-        return "starts with '__' (reserved by Zarr)"
-    if len(name.encode()) > MAX_NAME_BYTES:
-        return f"is {len(name.encode())} bytes long, at most {MAX_NAME_BYTES}"
-    return None
-
-
-def _check_name(name: str, what: str) -> None:
-    problem = scene_name_problem(name)
-    if problem:
-        raise StoreError(f"invalid {what} name {name!r}: it {problem}")
-
-
-STORE_FOLDERS = (
-    "scenes",
-    ".staging",
-    ".locks",
-    "manifests",
-    "manifests/frames",
-    "manifests/scenes",
-    "caches",
-)
 _HEX32 = re.compile(r"[0-9a-f]{32}")
 # a frame table (scene, part, commit) or the temporary file of one being written (group 4)
 _MANIFEST_LEFTOVER = re.compile(
     rf"\.?(.+)\.({'|'.join(PARTS)})\.([0-9a-f]{{32}})\.parquet(\.[0-9a-f]{{32}}\.tmp)?"
 )
-
-
-def _refuse_symlinks(root: Path) -> None:
-    """The store writes, renames and deletes inside these folders only: a symlink among them would take
-    those operations outside the store (the root itself may be a symlink)."""
-    for sub in STORE_FOLDERS:
-        if (root / sub).is_symlink():
-            raise StoreError(
-                f"{root / sub}: is a symlink; a store's own folders must be real folders inside it "
-                f"(liftgs never writes or deletes through a link). Replace it with the folder it points to."
-            )
-
-
-def _refuse_file_system(root: Path) -> None:
-    problem = file_system_problem(root)
-    if problem:
-        raise StoreError(problem)
-
-
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Replace `path` by a complete file (temporary `.<name>.<hex32>.tmp` beside it, then os.replace)."""
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
-def _scratch_name(what: str) -> str:
-    """A `.staging/` name for scratch that belongs to no scene: '.'-prefixed (no scene name is), with the
-    host, PID namespace (schemas.locks.namespace_id) and pid so that `Store.recover` deletes only the
-    leftovers of dead processes it can see."""
-    return f".{what}~{socket.gethostname()}~{namespace_id()}~{os.getpid()}~{uuid.uuid4().hex}"
-
-
-def _dead_scratch(name: str) -> bool:
-    """Whether a `_scratch_name` belongs to a process that this one can see (same host and PID namespace)
-    and that no longer runs. Scratch of other hosts or namespaces, or of older liftgs releases (which named
-    no namespace), is left alone."""
-    parts = name[1:].split("~")
-    if len(parts) != 5 or not parts[3].isdigit() or not parts[2]:
-        return False
-    if (parts[1], parts[2]) != (socket.gethostname(), namespace_id()):
-        return False
-    return not pid_alive(int(parts[3]))
-
-
-WRITER_MARK = ".liftgs-writer"  # in a part writer's staging folder: the token of the lock it writes under
-
-
-def _publish_once(path: Path, data: bytes, scratch: Path) -> bool:
-    """Write `path` atomically unless it exists: a complete file appears by `os.link`, which never
-    replaces, so of two racing writers exactly one wins. Returns whether this call wrote it."""
-    tmp = scratch / _scratch_name("publish")
-    try:
-        with open(tmp, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        try:
-            os.link(tmp, path)
-        except FileExistsError:
-            return False
-        return True
-    finally:
-        tmp.unlink(missing_ok=True)
-
-
-def _group_metadata(attrs: dict[str, Any], scratch: Path) -> bytes:
-    """The bytes of a Zarr v3 group's zarr.json with `attrs`, as zarr itself writes them."""
-    folder = scratch / _scratch_name("group")
-    try:
-        group = zarr.open_group(str(folder), mode="w")
-        group.attrs.update(attrs)
-        return (folder / "zarr.json").read_bytes()
-    finally:
-        shutil.rmtree(folder, ignore_errors=True)
-
-
-def _rows_per_chunk(row_shape: tuple[int, ...], itemsize: int, target_bytes: int = 1 << 20) -> int:
-    row_bytes = max(1, int(np.prod(row_shape, dtype=np.int64)) * itemsize)
-    return int(max(1, target_bytes // row_bytes))
-
-
-def create_array(
-    group: zarr.Group,
-    name: str,
-    shape: tuple[int, ...],
-    dtype: str,
-    *,
-    chunk_rows: int | None = None,
-    shard_rows: int | None = None,
-) -> zarr.Array:
-    """Create a row-major array whose first axis is chunked by rows and sharded.
-
-    Per-frame arrays use chunk_rows=1 so one frame is read without touching its neighbours; rows are
-    grouped into shard files of `shard_rows` chunks.
-    """
-    row_shape = tuple(int(s) for s in shape[1:])
-    if dtype == "str":
-        return group.create_array(name, shape=shape, dtype=str, chunks=(max(1, shape[0]),))
-    itemsize = np.dtype(dtype).itemsize
-    if chunk_rows is None:
-        chunk_rows = _rows_per_chunk(row_shape, itemsize)
-    if shard_rows is None:
-        shard_rows = chunk_rows * 64
-    shard_rows = max(chunk_rows, (shard_rows // chunk_rows) * chunk_rows)
-    chunks = (chunk_rows, *row_shape)
-    shards = (shard_rows, *row_shape)
-    return group.create_array(
-        name,
-        shape=shape,
-        dtype=dtype,
-        chunks=tuple(max(1, c) for c in chunks),
-        shards=tuple(max(1, c) for c in shards),
-        fill_value=0,
-    )
-
-
-@contextlib.contextmanager
-def fenced(fence: Callable[[], None] | None) -> Iterator[None]:
-    """A staged write under a writer's fence: when the write finds part of its path gone (the scene's next
-    lock holder renamed the staging folder away between zarr making a file's parent and opening the
-    file), `fence` raises SceneLockLostError, which is what to say; never a raw FileNotFoundError."""
-    try:
-        yield
-    except FileNotFoundError:
-        if fence is not None:
-            fence()
-        raise
-
-
-class RowAppender:
-    """Appends rows to a sharded array, flushing whole shards so each shard file is written once.
-
-    Memory held: at most one shard of rows.
-    """
-
-    def __init__(self, array: zarr.Array, fence: Callable[[], None] | None = None):
-        """fence: called when a write finds part of its path gone (raises SceneLockLostError when the
-        scene's next lock holder revoked this writer's staging folder mid-write)."""
-        self.array = array
-        self.fence = fence
-        self.shard_rows = array.shards[0] if array.shards else array.chunks[0]
-        self.rows = 0
-        self._buffer: list[np.ndarray] = []
-        self._buffered = 0
-
-    def append(self, rows: np.ndarray) -> None:
-        """rows: [k, *row_shape] of the array's dtype."""
-        rows = np.asarray(rows, dtype=self.array.dtype)
-        if rows.shape[1:] != self.array.shape[1:]:
-            raise StoreError(
-                f"{self.array.path}: rows of shape {rows.shape[1:]}, expected {self.array.shape[1:]}"
-            )
-        self._buffer.append(rows)
-        self._buffered += rows.shape[0]
-        if self._buffered >= self.shard_rows:
-            self.flush()
-
-    def flush(self) -> None:
-        if not self._buffered:
-            return
-        block = np.concatenate(self._buffer, axis=0)
-        start = self.rows
-        with fenced(self.fence):
-            self.array.resize((start + block.shape[0], *self.array.shape[1:]))
-            self.array[start : start + block.shape[0]] = block
-        self.rows += block.shape[0]
-        self._buffer, self._buffered = [], 0
-
-
-class PartWriter:
-    """Builds one part of a scene under `.staging/`; `commit()` makes it visible in one rename.
-
-    Use through `Store.write_part`, which holds the scene's lock for the writer's lifetime. The part is
-    staged at `.staging/<scene>~<part>~<hex>/<part>`; the writer folder around it holds WRITER_MARK with
-    the lease's token, written once when the folder is made. A new lock holder revokes the folder by
-    renaming it away before deleting it; zarr may then re-create the path on this writer's next write
-    (it makes missing parents), but never the mark, so `commit` refuses such a folder (see `_fence`).
-    """
-
-    def __init__(self, store: Store, scene: str, part: str, folder: Path, lease: Lease, overwrite: bool):
-        self.store = store
-        self.scene = scene
-        self.part = part
-        self.folder = folder
-        self.staging = folder / part
-        self.lease = lease
-        self.overwrite = overwrite
-        os.mkdir(folder)
-        with open(folder / WRITER_MARK, "x") as f:  # plain open: never re-creates a revoked folder
-            f.write(lease.token)
-        self.group = zarr.open_group(str(self.staging), mode="w")
-        self._appenders: dict[str, RowAppender] = {}
-        self.frame_rows: list[dict[str, Any]] = []
-
-    def ensure_held(self) -> None:
-        """Raise SceneLockLostError once the heartbeat found the scene's lock taken (no I/O): writers call
-        it per frame, so a writer that lost its lock stops staging within one frame of finding out."""
-        reason = self.lease.lost()
-        if reason:
-            raise self.store.lock_lost_error(self.scene, reason)
-
-    def _fence(self) -> None:
-        """Right before the commit's rename: the lock file still carries our token, and the staging folder
-        is the one this writer made (its mark), not one re-created after a new holder revoked ours. Nothing
-        is written between this check and the rename, so a revocation after it makes the rename fail."""
-        try:
-            self.lease.check()
-            mark = (self.folder / WRITER_MARK).read_text()
-        except LockLostError as exc:
-            raise self.store.lock_lost_error(self.scene, str(exc)) from None
-        except FileNotFoundError:
-            mark = ""
-        if mark != self.lease.token:
-            raise self.store.lock_lost_error(
-                self.scene, f"its staging folder {self.folder} was revoked by the scene's next lock holder"
-            )
-
-    def appender(
-        self,
-        name: str,
-        dtype: str,
-        row_shape: tuple[int, ...],
-        *,
-        chunk_rows: int | None = None,
-        shard_rows: int | None = None,
-    ) -> RowAppender:
-        """An array grown by rows (frames, segments, points). Shape [0, *row_shape] until rows arrive."""
-        if name in self._appenders:
-            return self._appenders[name]
-        self._check_layout(name, dtype, 1 + len(row_shape))
-        array = create_array(
-            self.group, name, (0, *row_shape), dtype, chunk_rows=chunk_rows, shard_rows=shard_rows
-        )
-        self._appenders[name] = RowAppender(array, fence=self._fence)
-        return self._appenders[name]
-
-    def write(self, name: str, data: np.ndarray, dtype: str | None = None) -> None:
-        """A whole array at once (offsets, ids, small tables)."""
-        self._check_layout(name, dtype or str(np.asarray(data).dtype), np.ndim(data))
-        with fenced(self._fence):
-            if dtype == "str":
-                values = np.asarray([str(v) for v in data], dtype=object)
-                array = create_array(self.group, name, (len(values),), "str")
-                if len(values):
-                    array[:] = values
-                return
-            data = np.asarray(data, dtype=dtype) if dtype else np.asarray(data)
-            array = create_array(self.group, name, data.shape, str(data.dtype))
-            if data.size:
-                array[...] = data
-
-    def _check_layout(self, name: str, dtype: str, rank: int) -> None:
-        """Every array a part holds is in schemas.layout with its dtype and rank: the writer refuses others,
-        so what a stage writes and what the readers expect cannot drift apart."""
-        layout = PART_LAYOUTS[self.part]
-        spec = layout.get(name)
-        if spec is None:
-            raise StoreError(f"part {self.part!r} has no array {name!r} (schemas.layout: {sorted(layout)})")
-        if spec.dtype != dtype or len(spec.shape) != rank:
-            raise StoreError(
-                f"{self.part}/{name}: writing rank {rank} {dtype}, schemas.layout says "
-                f"rank {len(spec.shape)} {spec.dtype}"
-            )
-
-    def record_frame(
-        self, frame_index: int, frame_id: str, status: str, reason: str = "", seconds: float = 0.0
-    ) -> None:
-        """One row of this part's frame table (status "ok", "skipped" or "failed")."""
-        self.ensure_held()
-        self.frame_rows.append(
-            {
-                "scene": self.scene,
-                "part": self.part,
-                "frame_index": int(frame_index),
-                "frame_id": str(frame_id),
-                "status": status,
-                "reason": reason,
-                "seconds": float(seconds),
-            }
-        )
-
-    def commit(self, provenance: dict[str, Any]) -> None:
-        """Flush, write provenance, write the frame table, then rename the part into its scene: fenced
-        right before the rename (a writer that lost the scene's lock raises SceneLockLostError, its frame
-        table is removed, nothing committed changes), and a committed part is replaced only when the writer
-        was opened with overwrite=True."""
-        self.ensure_held()
-        for app in self._appenders.values():
-            app.flush()
-        commit = uuid.uuid4().hex
-        self.group.attrs[ATTR_KEY] = {
-            "part": self.part,
-            "commit": commit,
-            "schema_version": SCHEMA_VERSION,
-            "tool_version": TOOL_VERSION,
-            "committed_at": _now(),
-            "provenance": provenance,
-        }
-        table = self.store._write_frame_table(self.scene, self.part, commit, self.frame_rows)
-        try:
-            self.store._install_part(self.scene, self.part, self.staging, self.overwrite, self._fence)
-        except BaseException:
-            table.unlink(missing_ok=True)
-            raise
 
 
 @dataclass(frozen=True)
@@ -491,19 +149,19 @@ class Store:
                 f"{root}: folder exists, is not empty and is not a liftgs store (no zarr.json; it holds "
                 f"{', '.join(foreign[:5])}{' ...' if len(foreign) > 5 else ''}); choose a new or empty folder"
             )
-        _refuse_file_system(root)
+        refuse_file_system(root)
         try:
             for sub in (".staging", ".locks", "manifests/frames", "manifests/scenes", "scenes"):
                 (root / sub).mkdir(parents=True, exist_ok=True)
-            _refuse_symlinks(root)
+            refuse_symlinks(root)
             scratch = root / ".staging"
-            _publish_once(root / "scenes" / "zarr.json", _group_metadata({}, scratch), scratch)
-            info = {"schema_version": SCHEMA_VERSION, "tool_version": TOOL_VERSION, "created_at": _now()}
-            metadata = _group_metadata({ATTR_KEY: info}, scratch)
+            publish_once(root / "scenes" / "zarr.json", group_metadata({}, scratch), scratch)
+            info = {"schema_version": SCHEMA_VERSION, "tool_version": TOOL_VERSION, "created_at": timestamp()}
+            metadata = group_metadata({ATTR_KEY: info}, scratch)
             if _unfinished_creation(root):  # an earlier liftgs's creator was killed after its zarr.json
-                _atomic_write_bytes(root / "zarr.json", metadata)
+                atomic_write_bytes(root / "zarr.json", metadata)
             else:
-                _publish_once(root / "zarr.json", metadata, scratch)  # the loser of a race opens the winner's
+                publish_once(root / "zarr.json", metadata, scratch)  # the loser of a race opens the winner's
         except OSError as exc:
             raise StoreError(f"{root}: cannot create store: {exc}") from exc
         return cls.open(root)
@@ -527,10 +185,10 @@ class Store:
                 f"{', '.join(map(str, READABLE_SCHEMA_VERSIONS))}; "
                 "use the liftgs release that wrote it, or rewrite the store"
             )
-        _refuse_symlinks(root)
+        refuse_symlinks(root)
         if read_only:
             return cls(root)
-        _refuse_file_system(root)
+        refuse_file_system(root)
         try:
             for sub in (".staging", ".locks", "manifests/frames", "manifests/scenes"):
                 (root / sub).mkdir(parents=True, exist_ok=True)
@@ -550,8 +208,8 @@ class Store:
         if info["schema_version"] >= version:
             return
         scratch = self.root / ".staging"
-        _atomic_write_bytes(
-            self.root / "zarr.json", _group_metadata({ATTR_KEY: {**info, "schema_version": version}}, scratch)
+        atomic_write_bytes(
+            self.root / "zarr.json", group_metadata({ATTR_KEY: {**info, "schema_version": version}}, scratch)
         )
 
     # ---- listing and reading -------------------------------------------------------------------
@@ -611,8 +269,8 @@ class Store:
     def cache_file(self, kind: str, scene: str) -> Path:
         """caches/<kind>/<scene>.jsonl (the folder is made here; the file is the caller's): where a job
         keeps what it must not ask for again when it resumes the scene."""
-        _check_name(scene, "scene")
-        _check_name(kind, "cache kind")
+        check_name(scene, "scene")
+        check_name(kind, "cache kind")
         folder = self.root / "caches" / kind
         folder.mkdir(parents=True, exist_ok=True)
         if folder.is_symlink():
@@ -638,7 +296,7 @@ class Store:
         """Under the scene's lock: write its manifest row (counts from array shapes) for its current
         commits. One small file per scene, so a commit costs the same in a store of 10 or 10,000 scenes."""
         stored = {"commits": self._part_commits(scene), "row": self.scene(scene).summary()}
-        _atomic_write_bytes(self._scene_row_path(scene), json.dumps(stored).encode())
+        atomic_write_bytes(self._scene_row_path(scene), json.dumps(stored).encode())
 
     def scene_table(self) -> pa.Table:
         """The scene manifest, one row per committed scene (columns: SCENE_TABLE_SCHEMA), assembled from the
@@ -661,7 +319,7 @@ class Store:
         """Exclusive, non-blocking lock on one scene: a lock file created with O_EXCL (schemas.locks), free
         at once when its holder on this host dies and after `STALE_AFTER_S` when its host does. The holder
         first finishes or undoes what a killed writer of the scene left (see the module docstring)."""
-        _check_name(scene, "scene")
+        check_name(scene, "scene")
         with contextlib.ExitStack() as stack:
             try:
                 lease = stack.enter_context(exclusive_lock(self.root / ".locks" / f"{scene}.lock"))
@@ -692,7 +350,7 @@ class Store:
         staging = self.root / ".staging"
         mine = sorted(staging.glob(f"{glob.escape(scene)}~*"))
         for folder in [p for p in mine if "~old~" not in p.name]:
-            revoked = staging / _scratch_name("revoked")
+            revoked = staging / scratch_name("revoked")
             try:
                 os.rename(folder, revoked)
             except FileNotFoundError:
@@ -764,7 +422,7 @@ class Store:
             except SceneLockedError:
                 continue
         for path in staging.glob(".*~*"):
-            if _dead_scratch(path.name):
+            if dead_scratch(path.name):
                 shutil.rmtree(path) if path.is_dir() else path.unlink(missing_ok=True)
         return looked_after
 
@@ -871,7 +529,7 @@ class Store:
         sink = pa.BufferOutputStream()
         pq.write_table(table, sink)
         path = self._frame_table_path(scene, part, commit)
-        _atomic_write_bytes(path, sink.getvalue().to_pybytes())
+        atomic_write_bytes(path, sink.getvalue().to_pybytes())
         return path
 
 

@@ -9,7 +9,8 @@ import time
 import numpy as np
 
 from liftgs.schemas.layout import PER_FRAME_ARRAYS
-from liftgs.schemas.store import PartWriter, Store
+from liftgs.schemas.part_writer import PartWriter
+from liftgs.schemas.store import Store
 
 T, H, W, h, w, F = 5, 12, 16, 6, 8, 8
 

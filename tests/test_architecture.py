@@ -58,7 +58,17 @@ def imports_in(source: str, name: str, is_package: bool, modules: set[str]) -> s
     tree = ast.parse(source, name)
     package = name if is_package else name.rpartition(".")[0]
     found: set[str] = set()
+    typing_only = {  # `if TYPE_CHECKING:` imports never run: annotations only
+        id(inner)
+        for node in ast.walk(tree)
+        if isinstance(node, ast.If)
+        and getattr(node.test, "id", getattr(node.test, "attr", "")) == "TYPE_CHECKING"
+        for stmt in node.body
+        for inner in ast.walk(stmt)
+    }
     for node in ast.walk(tree):
+        if id(node) in typing_only:
+            continue
         if dynamic := dynamic_import(node):  # importlib.import_module("x.y") / __import__("x.y")
             found.add(dynamic if dynamic in modules else dynamic.split(".")[0])
         elif isinstance(node, ast.Import):
@@ -189,6 +199,7 @@ def test_the_cycle_check_sees_a_cycle_through_a_package_init():
             {"importlib", "liftgs.labeler.label"},
         ),
         ("m = __import__('onnxruntime')\n", {"onnxruntime"}),
+        ("from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    import torch\n", {"typing"}),
     ],
 )
 def test_the_walk_sees_every_kind_of_import(source: str, expected: set[str]):

@@ -19,7 +19,8 @@ from liftgs.labeler.cli import main as label_main
 from liftgs.labeler.synth.room import LABEL_IDS
 from liftgs.labeler.synth.scan import SynthOptions, read_ground_truth, write_synthetic_scan
 from liftgs.schemas.inspect_cli import main as inspect_main
-from liftgs.schemas.store import PartWriter, Store
+from liftgs.schemas.part_writer import PartWriter
+from liftgs.schemas.store import Store
 from liftgs.schemas.text_tower import ClipTextTower
 from liftgs.schemas.validate import validate_store
 

@@ -190,7 +190,9 @@ def test_object_storage_mounts_are_refused_and_posix_ones_accepted(tmp_path: Pat
     assert file_system_problem(Path("/mnt/nfs/store.zarr"), MOUNTS) is None
     problem = file_system_problem(Path("/mnt/bucket/store.zarr"), MOUNTS)
     assert problem and "fuse.s3fs" in problem and "atomic rename" in problem
-    monkeypatch.setattr("liftgs.schemas.store.file_system_problem", lambda path: f"{path}: on fuse.s3fs")
+    monkeypatch.setattr(
+        "liftgs.schemas.store_files.file_system_problem", lambda path: f"{path}: on fuse.s3fs"
+    )
     with pytest.raises(StoreError, match=r"fuse\.s3fs"):
         Store.create(tmp_path / "s.zarr")
     assert not (tmp_path / "s.zarr").exists()  # refused before anything is written
