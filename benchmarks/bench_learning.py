@@ -17,11 +17,12 @@ a hand-held camera, sensor faults) unless --style says otherwise:
     pretrained model: instance mAP / AP50 and referential-grounding Acc@0.25 / 0.5 on the held-out rooms;
     the "0%" row scores the pretrained model the same way before any 3D label.
 
-Every run is trained to a plateau, not a fixed step count: every --eval-every steps the model is scored on
---val-rooms validation rooms (zero-shot mask IoU over the present queries for pretraining, mAP + Acc@0.25
-for fine-tuning), the best step is kept, and training stops after --patience scores without improvement,
-at the step cap, or before a piece would end past --pretrain-minutes of wall clock (pretraining only;
-scoring counts). Every cell is mean ± sample std (ddof=1) over --seeds seeds; seed k draws the model's
+Every run is trained to a plateau, not a fixed step count: every --eval-every steps the model is scored
+on --val-rooms validation rooms (zero-shot mask IoU over the present queries for pretraining, mAP +
+Acc@0.25 for fine-tuning), the best step is kept, and training stops after --patience scores without
+improvement (in pretraining, never before --pretrain-min-steps, half the cap by default), at the
+step cap, or before a piece would end past --pretrain-minutes of wall clock (pretraining only; scoring
+counts). Every cell is mean ± sample std (ddof=1) over --seeds seeds; seed k draws the model's
 initialisation, data order and augmentation, and (--resample-rooms, the default) room sample k of the
 training, held-out and shifted splits, so the spread counts the rooms drawn too (the validation rooms
 stay). Each split's rooms come from its own range of generator seeds (SPLIT_RANGES: no setting makes two
@@ -445,12 +446,14 @@ def train_to_plateau(
     patience: int,
     budget_s: float | None = None,
     stop_step: int | None = None,
+    min_step: int = 0,
 ) -> tuple[Path, list[tuple[int, float, float]]]:
     """Train in pieces of `eval_every` steps on one schedule (config.steps is the cap), scoring the model
     after each; returns the best step's checkpoint (RUN/best.pt) and the (step, score, seconds since
     the start) history. With `budget_s`, no piece starts that the last piece's time says would end past
     the budget (training and scoring both count); with `stop_step`, none starts after that step (a step
-    budget on the config.steps schedule, the same on any machine). A run finished before with the same
+    budget on the config.steps schedule, the same on any machine); patience stops no run before
+    `min_step` (the early plateau of a run is not its end). A run finished before with the same
     settings (RUN/history.json) is reused; one cut short (RUN/progress.json, rewritten after every piece)
     goes on from its last scored piece, with the time it had spent counted against the budget, and ends
     as an uninterrupted run would. A run finished under a lower stop_step goes on the same way when the
@@ -459,11 +462,13 @@ def train_to_plateau(
     settings = {"config": repr(config), "eval_every": eval_every, "patience": patience, "budget_s": budget_s}
     if stop_step is not None:
         settings["stop_step"] = stop_step
+    if min_step:  # absent when 0, so runs kept before the rule keep their settings
+        settings["min_step"] = min_step
     record, progress = run / "history.json", run / "progress.json"
     finished = json.loads(record.read_text()) if record.exists() else None
     if finished is not None and raised_step_budget(finished["settings"], settings):
         history = finished["history"]
-        stopped = stops_after(history, patience, budget_s, stop_step)
+        stopped = stops_after(history, patience, budget_s, stop_step, min_step)
         print(f"{run}: step budget raised, going on after step {history[-1][0]}", flush=True)
         write_json(progress, {"settings": settings, "history": history, "stopped": stopped})
         record.unlink()
@@ -493,7 +498,7 @@ def train_to_plateau(
         if value > best:
             best = value
             shutil.copy(run / "checkpoint.pt", run / "best.pt")
-        stopped = stops_after(history, patience, budget_s, stop_step)
+        stopped = stops_after(history, patience, budget_s, stop_step, min_step)
         write_json(progress, {"settings": settings, "history": history, "stopped": stopped})
     write_json(record, {"settings": settings, "history": history})
     progress.unlink(missing_ok=True)
@@ -507,13 +512,16 @@ def raised_step_budget(kept: dict, settings: dict) -> bool:
     return kept == settings and kept_stop is not None and (new_stop is None or new_stop > kept_stop)
 
 
-def stops_after(history: list, patience: int, budget_s: float | None, stop_step: int | None) -> bool:
+def stops_after(
+    history: list, patience: int, budget_s: float | None, stop_step: int | None, min_step: int = 0
+) -> bool:
     """Whether a run whose (step, score, seconds) history this is stops here: `patience` scores without
-    improvement on the best, a next piece (as long as the last one) that would end past `budget_s`, or
-    `stop_step` reached."""
+    improvement on the best (not before step `min_step`), a next piece (as long as the last
+    one) that would end past `budget_s`, or `stop_step` reached."""
     values = [value for _, value, _ in history]
     bad = len(values) - 1 - int(np.argmax(values))  # scores since the best (the first best on ties)
     step, now = history[-1][0], history[-1][2]
+    bad = bad if step >= min_step else 0
     last = history[-2][2] if len(history) > 1 else 0
     return (
         bad >= patience
@@ -700,6 +708,14 @@ def main() -> None:
     parser.add_argument("--val-rooms", type=int, default=3, help="Validation rooms that judge the plateau.")
     parser.add_argument("--patience", type=int, default=3)
     parser.add_argument(
+        "--pretrain-min-steps",
+        type=int,
+        default=None,
+        help="Pretraining's patience stops no run before this step (default: half of --max-steps): "
+        "on the grounding rooms validation IoU dips for the first 500 steps and rises after "
+        "(benchmarks/RESULTS.md, 2026-12-24).",
+    )
+    parser.add_argument(
         "--finetune-patience", type=int, default=None, help="Fine-tuning's patience (default: --patience)."
     )
     parser.add_argument("--ratios", default=",".join(map(str, RATIOS)))
@@ -848,6 +864,7 @@ def main() -> None:
                 args.patience,
                 args.pretrain_minutes * 60 or None,
                 args.pretrain_stop_step,
+                args.max_steps // 2 if args.pretrain_min_steps is None else args.pretrain_min_steps,
             )
             model = load_model(best)[0]
             pretrained[seed] = best

@@ -136,6 +136,13 @@ def test_stops_after_patience_budget_and_step_cap(bench):
     assert bench.stops_after(rising, 5, budget_s=29, stop_step=None)
     assert bench.stops_after(rising, 5, None, stop_step=4)
     assert not bench.stops_after(rising, 5, None, stop_step=6)
+    # the grounding run of 2026-12-24 (steps 100-700): patience 3 would have stopped it at 400 on the
+    # early dip; with min_step 1000 it goes on, and stops at the first score from then on 3 past the best
+    dip = [(100, 0.108, 1), (200, 0.091, 2), (300, 0.066, 3), (400, 0.099, 4), (500, 0.102, 5)]
+    assert bench.stops_after(dip[:4], 3, None, None)
+    assert not bench.stops_after(dip, 3, None, None, min_step=1000)
+    late = [*dip, (1000, 0.101, 10), (1100, 0.1, 11), (1200, 0.1, 12)]
+    assert bench.stops_after(late, 3, None, None, min_step=1000)
 
 
 def test_stub_bundles_are_built_once_per_work_folder(bench, tmp_path: Path):
