@@ -219,7 +219,7 @@ def evaluate(
     clip = ClipTextTower(clip_dir)
     opened = Store.open(store, read_only=True)
     names = list(scenes or []) or [s for s in opened.scenes() if opened.has_part(s, "points")]
-    voxel_notes = check_store_voxels(opened, names, meta["voxel"], ckpt, rebin=rebin)
+    voxel_notes = check_store_voxels(opened, names, meta.voxel, ckpt, rebin=rebin)
     if task == "instseg":
         table = benchmark_categories(opened, names) if categories is None else None
         table = table or find_categories(opened, names, categories)
@@ -262,7 +262,7 @@ def evaluate(
         raise ValueError(f"unknown task {task!r}; expected instseg or refer")
     result = {
         "task": task,
-        "checkpoint_step": meta["step"],
+        "checkpoint_step": meta.step,
         "scenes": names,
         "component_radius": component_radius,
         **result,

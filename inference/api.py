@@ -39,6 +39,7 @@ from liftgs.schemas.ply import write_gaussian_ply
 from liftgs.schemas.store import Store, StoreError
 from liftgs.schemas.text_tower import ClipTextTower
 from liftgs.schemas.voxel import VoxelMismatchError, check_voxel, cloud_points, voxelize
+from liftgs.trainer.checkpoint import CheckpointMeta
 from liftgs.trainer.devices import resolve_device, synchronize
 from liftgs.trainer.model.gaussians import Gaussians
 from liftgs.trainer.model.lift_gs import LiftGS, SampleOutput
@@ -209,11 +210,11 @@ class Model:
     """A trained run, loaded once (`liftgs.load`): `encode` clouds, `ask` texts, `write_gaussians`.
     voxel: the fusion voxel size (metres) it was trained on; step: its training step; device."""
 
-    def __init__(self, model: LiftGS, clip: ClipTextTower, meta: dict, device: torch.device, run: Path):
+    def __init__(
+        self, model: LiftGS, clip: ClipTextTower, meta: CheckpointMeta, device: torch.device, run: Path
+    ):
         self.network, self.clip, self.device, self.run = model, clip, device, run
-        self.voxel = float(meta["voxel"])
-        self.step = int(meta["step"])
-        self.text_dim = int(meta["text_dim"])
+        self.voxel, self.step, self.text_dim = meta.voxel, meta.step, meta.text_dim
 
     def encode(
         self, cloud: Cloud | np.ndarray, rgb: np.ndarray | None = None, *, rebin: bool = False

@@ -20,8 +20,8 @@ from liftgs.schemas.store import Store
 from liftgs.schemas.text_tower import ClipTextTower
 from liftgs.schemas.voxel import check_voxel
 from liftgs.trainer.checkpoint import (
-    DEFAULT_VOXEL,
     CheckpointError,
+    CheckpointMeta,
     checkpoint_path,
     load_state,
     model_from_state,
@@ -35,7 +35,7 @@ class RunError(Exception):
     """A run folder without a usable checkpoint."""
 
 
-def load_model(run: Path, device: str | torch.device = "cpu") -> tuple[LiftGS, dict]:
+def load_model(run: Path, device: str | torch.device = "cpu") -> tuple[LiftGS, CheckpointMeta]:
     """The model of RUN/checkpoint.pt in eval mode on `device`, and the checkpoint's metadata (config,
     step, text_dim, voxel: the fusion voxel size in metres it was trained on). A checkpoint trained on any
     device loads on any other."""
@@ -47,8 +47,7 @@ def load_model(run: Path, device: str | torch.device = "cpu") -> tuple[LiftGS, d
         model = model_from_state(state, path)
     except CheckpointError as exc:
         raise RunError(str(exc)) from None
-    meta = {k: state[k] for k in ("config", "step", "text_dim")}
-    return model.to(device).eval(), {**meta, "voxel": float(state.get("voxel", DEFAULT_VOXEL))}
+    return model.to(device).eval(), CheckpointMeta.of(state)
 
 
 def check_store_voxels(

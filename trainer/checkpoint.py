@@ -10,7 +10,7 @@ from __future__ import annotations
 import os
 import pickle
 import shutil
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -89,6 +89,72 @@ MODEL_KEYS = ("model", "config", "text_dim", "step")  # what a checkpoint needs 
 RESUME_KEYS = (*MODEL_KEYS, "optimiser", "scheduler", "torch_rng", "generators", "position", "world")
 
 
+@dataclass(frozen=True)
+class CheckpointMeta:
+    """What a checkpoint says of its model: the training config as plain values (`dataclasses.asdict` of
+    TrainConfig), the step it was saved at, the text embedding size and the fusion voxel size (metres)
+    the encoder was trained at. `CheckpointMeta.of` is the one reader."""
+
+    config: dict[str, Any]
+    step: int
+    text_dim: int
+    voxel: float
+
+    @classmethod
+    def of(cls, state: dict[str, Any]) -> CheckpointMeta:
+        """A state load_state returned (MODEL_KEYS present); checkpoints older than the voxel record used
+        DEFAULT_VOXEL."""
+        voxel = float(state.get("voxel", DEFAULT_VOXEL))
+        return cls(dict(state["config"]), int(state["step"]), int(state["text_dim"]), voxel)
+
+
+@dataclass(frozen=True)
+class TrainingPosition:
+    """What resuming needs beside the weights: optimiser and scheduler states, torch's RNG state, every
+    rank's pixel-sampling generator state, the data position (epoch, sample) and the world size saved
+    at. `TrainingPosition.of` is the one reader."""
+
+    optimiser: dict[str, Any]
+    scheduler: dict[str, Any]
+    torch_rng: torch.Tensor
+    generators: list[Any]
+    position: tuple[int, int]
+    world: int
+
+    @classmethod
+    def of(cls, state: dict[str, Any]) -> TrainingPosition:
+        """A state load_state returned with RESUME_KEYS (checkpoints before multi-GPU resume: world 1)."""
+        position = tuple(int(p) for p in state["position"])
+        return cls(
+            state["optimiser"],
+            state["scheduler"],
+            state["torch_rng"],
+            list(state["generators"]),
+            (position[0], position[1]),
+            int(state.get("world", 1)),
+        )
+
+
+def checkpoint_state(
+    weights: dict[str, Any], meta: CheckpointMeta, resume: TrainingPosition
+) -> dict[str, Any]:
+    """The one writer of a checkpoint's contents (plain values and tensors only: it loads with
+    weights_only=True): the model's state_dict `weights`, its metadata and the training position."""
+    return {
+        "model": weights,
+        "optimiser": resume.optimiser,
+        "scheduler": resume.scheduler,
+        "torch_rng": resume.torch_rng,
+        "generators": resume.generators,
+        "step": meta.step,
+        "position": list(resume.position),
+        "world": resume.world,
+        "config": meta.config,
+        "text_dim": meta.text_dim,
+        "voxel": meta.voxel,
+    }
+
+
 def load_state(
     path: Path, device: str | torch.device = "cpu", required: tuple[str, ...] = MODEL_KEYS
 ) -> dict[str, Any]:
@@ -132,12 +198,10 @@ def load_weights(model: LiftGS, state: dict[str, Any], path: Path) -> None:
 
 def model_from_state(state: dict[str, Any], path: Path) -> LiftGS:
     """The model a checkpoint (read from `path`) describes, with its weights."""
+    meta = CheckpointMeta.of(state)
     try:
         model = build_model(
-            state["config"]["model"],
-            state["text_dim"],
-            state.get("voxel", DEFAULT_VOXEL),
-            bool(state["config"].get("text_queries", False)),
+            meta.config["model"], meta.text_dim, meta.voxel, bool(meta.config.get("text_queries", False))
         )
     except (ValueError, TypeError) as exc:
         raise CheckpointError(f"{path}: {exc}") from None
@@ -153,14 +217,15 @@ def init_weights(model: LiftGS, source: Path, text_dim: int, voxel: float) -> No
             f"{path}: no checkpoint to initialise from (--init expects a liftgs-train run folder)"
         )
     state = load_state(path)
-    if state["text_dim"] != text_dim:
+    meta = CheckpointMeta.of(state)
+    if meta.text_dim != text_dim:
         raise ValueError(
-            f"{path}: trained with {state['text_dim']}-dim text embeddings, the fine-tuning CLIP bundle "
+            f"{path}: trained with {meta.text_dim}-dim text embeddings, the fine-tuning CLIP bundle "
             f"gives {text_dim}"
         )
-    if state.get("voxel", DEFAULT_VOXEL) != voxel:
+    if meta.voxel != voxel:
         raise ValueError(
-            f"{path}: trained on clouds fused at {state.get('voxel', DEFAULT_VOXEL)} m voxels, the "
-            f"fine-tuning stores are fused at {voxel} m"
+            f"{path}: trained on clouds fused at {meta.voxel} m voxels, the fine-tuning stores are fused "
+            f"at {voxel} m"
         )
     load_weights(model, state, path)

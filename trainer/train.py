@@ -25,7 +25,10 @@ from liftgs.schemas.validate import validate_store
 from liftgs.trainer.checkpoint import (
     CHECKPOINT,
     RESUME_KEYS,
+    CheckpointMeta,
+    TrainingPosition,
     build_model,
+    checkpoint_state,
     init_weights,
     load_state,
     load_weights,
@@ -250,14 +253,15 @@ def _train(
     if resume and ckpt_path.exists():
         state = load_state(ckpt_path, ranks.device, RESUME_KEYS)
         load_weights(model, state, ckpt_path)
-        optimiser.load_state_dict(state["optimiser"])
-        scheduler.load_state_dict(state["scheduler"])
-        torch.set_rng_state(state["torch_rng"])
-        step, position = state["step"], tuple(state["position"])
-        if state.get("world", 1) == ranks.world:
-            generator.set_state(state["generators"][ranks.rank])
+        saved = TrainingPosition.of(state)
+        optimiser.load_state_dict(saved.optimiser)
+        scheduler.load_state_dict(saved.scheduler)
+        torch.set_rng_state(saved.torch_rng)
+        step, position = CheckpointMeta.of(state).step, saved.position
+        if saved.world == ranks.world:
+            generator.set_state(saved.generators[ranks.rank])
         else:  # the same samples overall: each rank takes its share of those not yet seen
-            position = (position[0], position[1] * state["world"] // ranks.world)
+            position = (position[0], position[1] * saved.world // ranks.world)
     elif task.init is not None:
         init_weights(model, task.init, text_dim, voxel)
     trained = model
@@ -376,19 +380,13 @@ def _checkpoint(
         dist.all_gather_object(generators, generator.get_state())
     if not ranks.is_main:
         return
-    save_atomic(
-        path,
-        {
-            "model": model.state_dict(),
-            "optimiser": optimiser.state_dict(),
-            "scheduler": scheduler.state_dict(),
-            "torch_rng": torch.get_rng_state(),
-            "generators": generators,
-            "step": step,
-            "position": list(position),
-            "world": ranks.world,
-            "config": asdict(config),
-            "text_dim": text_dim,
-            "voxel": voxel,
-        },
+    meta = CheckpointMeta(asdict(config), step, text_dim, voxel)
+    resume = TrainingPosition(
+        optimiser.state_dict(),
+        scheduler.state_dict(),
+        torch.get_rng_state(),
+        generators,
+        position,
+        ranks.world,
     )
+    save_atomic(path, checkpoint_state(model.state_dict(), meta, resume))

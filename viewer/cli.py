@@ -76,7 +76,7 @@ def main(store, scene, ckpt, clip, categories, run, host, port, max_points, devi
             build_vocabulary(tower, category_words(opened, opened.scenes(), categories)) if tower else None
         )
         engine = QueryEngine(ckpt, tower, device) if ckpt and tower else None
-        voxel = engine.meta["voxel"] if engine else None  # every scene asked at the model's voxel size
+        voxel = engine.meta.voxel if engine else None  # every scene asked at the model's voxel size
         notes = check_store_voxels(opened, opened.scenes(), voxel, ckpt, rebin=rebin) if voxel else []
         viewer = Viewer(
             opened,

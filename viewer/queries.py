@@ -41,10 +41,10 @@ class QueryEngine:
         self.model, self.meta = load_model(Path(ckpt), self.device)
         self.clip = clip
         probe, _ = clip.encode_texts(["a"])
-        if probe.shape[1] != self.meta["text_dim"]:
+        if probe.shape[1] != self.meta.text_dim:
             raise BundleError(
                 f"{clip.folder}: text embeddings have {probe.shape[1]} dims, the model in {ckpt} was "
-                f"trained with {self.meta['text_dim']}"
+                f"trained with {self.meta.text_dim}"
             )
         self._encoded: dict[str, EncodedCloud] = {}
 
