@@ -15,7 +15,9 @@ from pathlib import Path
 
 import click
 
-from liftgs.evaluation.evaluate import evaluate, score_files, score_refer
+from liftgs.evaluation.evaluate import evaluate, score_predictions
+from liftgs.evaluation.evaluators import EVALUATORS
+from liftgs.evaluation.reports import EvalReport, InstanceReport, ReferReport
 from liftgs.evaluation.run import EvalDataError
 from liftgs.evaluation.scannet_format import MeshError, PredictionFileError
 from liftgs.evaluation.scannet_gt import ScanNetGtError
@@ -66,7 +68,7 @@ def _fmt(x: float | None) -> str:
     help="ScanNet's scannetv2-labels.combined.tsv: raw category names to nyu40 ids (GT from annotation "
     "files; ScanRefer's unique/multiple classes).",
 )
-@click.option("--task", required=True, type=click.Choice(["instseg", "refer"]))
+@click.option("--task", required=True, type=click.Choice(sorted(EVALUATORS)))
 @click.option("--scene", "scenes", multiple=True, help="Scenes to evaluate (default: all with points).")
 @click.option("--categories", default=None, type=click.Path(dir_okay=False, exists=True))
 @click.option("--classes", default=None, help="Comma-separated category names to evaluate (instseg).")
@@ -114,20 +116,25 @@ def main(
         if not (pred_dir and gt_dir) or (task == "refer" and not refer_path):
             raise click.UsageError("--pred and --gt go together (and with --refer for --task refer)")
         try:
-            if task == "refer":
-                result = score_refer(pred_dir, refer_path, gt_dir, out, label_map)  # type: ignore[arg-type]
-            else:
-                chosen = classes.split(",") if classes else None
-                result = score_files(pred_dir, gt_dir, out, categories, chosen, label_map)
+            report = score_predictions(
+                task,
+                pred_dir,
+                gt_dir,
+                out,
+                categories=categories,
+                classes=classes.split(",") if classes else None,
+                refer=refer_path,
+                label_map=label_map,
+            )
         except (EvalDataError, CategoryError, PredictionFileError, ScanNetGtError, LabelMapError) as exc:
             click.echo(f"liftgs-eval: {exc}", err=True)
             sys.exit(2)
-        _print(task, result, start, out)
+        _print(report, start, out)
         return
     if not (ckpt and clip_dir and store):
         raise click.UsageError("--ckpt, --clip and --store are required (unless --pred and --gt)")
     try:
-        result = evaluate(
+        report = evaluate(
             ckpt,
             clip_dir,
             store,
@@ -142,6 +149,7 @@ def main(
             component_radius=component_radius,
             label_map=label_map,
             rebin=rebin,
+            progress=True,
         )
     except (
         RunError,
@@ -157,17 +165,18 @@ def main(
     ) as exc:
         click.echo(f"liftgs-eval: {exc}", err=True)
         sys.exit(2)
-    _print(task, result, start, out)
+    _print(report, start, out)
 
 
-def _notes(task: str, result: dict) -> list[str]:
-    """What a reader of the numbers must know: a class set that is not a benchmark's; referring boxes
-    scored in the scan's own frame (ScanRefer scores them in ScanNet's axis-aligned one)."""
-    notes = [f"note: {n}" for n in result.get("voxel_notes", [])]
-    if task == "instseg" and result.get("class_set") not in ("ScanNet20", "ScanNet200"):
-        notes.append(f"note: classes {result['class_set']}, not a benchmark's class set (ScanNet20/200)")
-    if task == "refer" and "axis_aligned" in result:
-        unaligned = [s for s in result["scenes"] if s not in result["axis_aligned"]]
+def _notes(report: EvalReport) -> list[str]:
+    """What a reader of the numbers must know: scenes re-binned to the model's voxel size; a class set
+    that is not a benchmark's; referring boxes scored in the scan's own frame (ScanRefer scores them in
+    ScanNet's axis-aligned one)."""
+    notes = [f"note: {n}" for n in report.source.voxel_notes]
+    if isinstance(report, InstanceReport) and not report.benchmark_classes:
+        notes.append(f"note: classes {report.class_set}, not a benchmark's class set (ScanNet20/200)")
+    if isinstance(report, ReferReport) and report.axis_aligned is not None:
+        unaligned = [s for s in report.scenes if s not in report.axis_aligned]
         if unaligned:
             notes.append(
                 f"note: boxes of {len(unaligned)} scene(s) ({', '.join(unaligned[:3])}"
@@ -177,23 +186,21 @@ def _notes(task: str, result: dict) -> list[str]:
     return notes
 
 
-def _print(task: str, result: dict, start: float, out: str) -> None:
-    if task == "instseg":
+def _print(report: EvalReport, start: float, out: str) -> None:
+    if isinstance(report, InstanceReport):
         rows = [["class", "AP", "AP50", "AP25"]]
-        rows += [[n, _fmt(v["AP"]), _fmt(v["AP50"]), _fmt(v["AP25"])] for n, v in result["classes"].items()]
-        rows.append(["mean", _fmt(result["mAP"]), _fmt(result["AP50"]), _fmt(result["AP25"])])
-        for split, v in result.get("splits", {}).items():
-            rows.append([f"mean {split}", _fmt(v["mAP"]), _fmt(v["AP50"]), _fmt(v["AP25"])])
+        rows += [[n, _fmt(v.AP), _fmt(v.AP50), _fmt(v.AP25)] for n, v in report.classes.items()]
+        rows.append(["mean", _fmt(report.mAP), _fmt(report.AP50), _fmt(report.AP25)])
+        rows += [[f"mean {n}", _fmt(v.AP), _fmt(v.AP50), _fmt(v.AP25)] for n, v in report.splits.items()]
     else:
-        splits = {k: v for k, v in result.items() if isinstance(v, dict) and "Acc@0.25" in v}
         rows = [["split", "Acc@0.25", "Acc@0.5", "count"]]
-        rows += [[k, _fmt(v["Acc@0.25"]), _fmt(v["Acc@0.5"]), str(v["count"])] for k, v in splits.items()]
+        rows += [[n, _fmt(v.acc25), _fmt(v.acc50), str(v.count)] for n, v in report.splits.items()]
     click.echo(_table(rows))
     click.echo(
-        f"{len(result['scenes'])} scene(s) in {time.perf_counter() - start:.1f} s; "
-        f"wrote {Path(out) / f'{task}.json'}"
+        f"{len(report.scenes)} scene(s) in {time.perf_counter() - start:.1f} s; "
+        f"wrote {Path(out) / f'{report.task}.json'}"
     )
-    for note in _notes(task, result):
+    for note in _notes(report):
         click.echo(note)
 
 

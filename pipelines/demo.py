@@ -21,6 +21,7 @@ import cv2
 import numpy as np
 
 from liftgs.evaluation.evaluate import evaluate
+from liftgs.evaluation.reports import InstanceReport, ReferReport
 from liftgs.evaluation.zero_shot import summarize_zero_shot, zero_shot_queries
 from liftgs.inference.answer import answer_lines, answer_queries
 from liftgs.inference.query import load_model
@@ -298,16 +299,16 @@ def main(out: str, scenes: int, frames: int, train_steps: int) -> None:
     )
     inst = evaluate(run, bundles["clip"], root / "store.zarr", "instseg", root / "eval")
     acc = evaluate(run, bundles["clip"], root / "store.zarr", "refer", root / "eval", refer=refer)
-    splits = ("overall", "unique", "multiple")
+    assert isinstance(inst, InstanceReport) and isinstance(acc, ReferReport)
 
     def fmt(x: float | None) -> str:
         return "-" if x is None else f"{x:.3f}"
 
-    overall = acc["overall"]
+    overall = acc.splits["overall"]
     click.echo(
-        f"  instances: mAP {fmt(inst['mAP'])}, AP50 {fmt(inst['AP50'])}, AP25 {fmt(inst['AP25'])} "
-        f"over {len(inst['classes'])} classes; referring expressions: Acc@0.25 {fmt(overall['Acc@0.25'])}, "
-        f"Acc@0.5 {fmt(overall['Acc@0.5'])} over {overall['count']}; files in {root / 'eval'}"
+        f"  instances: mAP {fmt(inst.mAP)}, AP50 {fmt(inst.AP50)}, AP25 {fmt(inst.AP25)} "
+        f"over {len(inst.classes)} classes; referring expressions: Acc@0.25 {fmt(overall.acc25)}, "
+        f"Acc@0.5 {fmt(overall.acc50)} over {overall.count}; files in {root / 'eval'}"
     )
 
     lines += [
@@ -316,19 +317,12 @@ def main(out: str, scenes: int, frames: int, train_steps: int) -> None:
         "",
         "| class | AP | AP50 | AP25 |",
         "|---|---|---|---|",
-        *[
-            f"| {n} | {fmt(v['AP'])} | {fmt(v['AP50'])} | {fmt(v['AP25'])} |"
-            for n, v in inst["classes"].items()
-        ],
-        f"| **mean** | {fmt(inst['mAP'])} | {fmt(inst['AP50'])} | {fmt(inst['AP25'])} |",
+        *[f"| {n} | {fmt(v.AP)} | {fmt(v.AP50)} | {fmt(v.AP25)} |" for n, v in inst.classes.items()],
+        f"| **mean** | {fmt(inst.mAP)} | {fmt(inst.AP50)} | {fmt(inst.AP25)} |",
         "",
         "| referring expressions | Acc@0.25 | Acc@0.5 | count |",
         "|---|---|---|---|",
-        *[
-            f"| {k} | {fmt(v['Acc@0.25'])} | {fmt(v['Acc@0.5'])} | {v['count']} |"
-            for k, v in acc.items()
-            if k in splits
-        ],
+        *[f"| {k} | {fmt(v.acc25)} | {fmt(v.acc50)} | {v.count} |" for k, v in acc.splits.items()],
         "",
         "Predictions in the ScanNet benchmark's format: `eval/scannet_pred/`. The rooms are the ones the "
         "model trained on, labeled by stub bundles: the numbers show the pipeline learning, not LIFT-GS's "

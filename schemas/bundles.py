@@ -154,7 +154,7 @@ def read_bundle_json(folder: Path) -> dict[str, Any] | None:
     return data
 
 
-SpecT = TypeVar("SpecT", "SamSpec", "ClipSpec")
+SpecT = TypeVar("SpecT", "SamSpec", "ClipSpec", "CaptionerSpec")
 
 
 def load_spec(folder: Path, spec_type: type[SpecT], what: str) -> tuple[SpecT, bool]:
@@ -262,3 +262,17 @@ class ClipSpec:
     similarity: str = ""  # SIMILARITIES; "" = sigmoid for SigLIP checkpoints, else softmax
     logit_scale: float = 100.0  # CLIP's learned temperature (exp of logit_scale), SigLIP's scale
     logit_bias: float = 0.0  # SigLIP's learned bias
+
+
+@dataclass
+class CaptionerSpec:
+    """bundle.json of a captioner bundle (optional; files, tokens and preprocessing come from the Hugging
+    Face folder itself): tensors an export names its own way, mapped from the official names
+    (pixel_values, last_hidden_state; input_ids, encoder_hidden_states, logits, past_key_values.* /
+    present.*) to the export's, for the encoder and for every decoder file."""
+
+    kind: str = "captioner"
+    encoder_inputs: dict[str, str] = field(default_factory=dict)
+    encoder_outputs: dict[str, str] = field(default_factory=dict)
+    decoder_inputs: dict[str, str] = field(default_factory=dict)
+    decoder_outputs: dict[str, str] = field(default_factory=dict)

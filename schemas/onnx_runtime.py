@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 from liftgs.schemas.bundles import BundleError, check_signature, describe
 
@@ -97,3 +97,35 @@ def subgraph(path: Path, outputs: list[str], inputs: list[str] | None = None) ->
     model = onnx.load(str(path))
     inputs = inputs or [i.name for i in model.graph.input]
     return onnx.utils.Extractor(model).extract_model(inputs, outputs).SerializeToString()
+
+
+class _Tensor(NamedTuple):
+    name: str
+    shape: list[Any]
+    type: str
+
+
+class RenamedSession:
+    """A session whose tensors go by their official names: `inputs` / `outputs` map official names to the
+    export's (bundle.json's renames); get_inputs / get_outputs show the official names, run takes and
+    returns them. Names without a rename pass through."""
+
+    def __init__(self, session: Any, inputs: dict[str, str], outputs: dict[str, str]):
+        self.session, self.inputs, self.outputs = session, dict(inputs), dict(outputs)
+        self._official_in = {v: k for k, v in self.inputs.items()}
+        self._official_out = {v: k for k, v in self.outputs.items()}
+
+    def get_inputs(self) -> list[_Tensor]:
+        return [
+            _Tensor(self._official_in.get(n.name, n.name), n.shape, n.type) for n in self.session.get_inputs()
+        ]
+
+    def get_outputs(self) -> list[_Tensor]:
+        return [
+            _Tensor(self._official_out.get(n.name, n.name), n.shape, n.type)
+            for n in self.session.get_outputs()
+        ]
+
+    def run(self, names: list[str], feed: dict[str, Any]) -> list[Any]:
+        renamed = {self.inputs.get(k, k): v for k, v in feed.items()}
+        return self.session.run([self.outputs.get(n, n) for n in names], renamed)

@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
 # The exporting tools users run, in their own virtualenv (make test-interop): optimum-onnx pins
 # transformers<4.58 while liftgs' dev tools use transformers 5, so they cannot share .venv. torch is the
-# same pinned CPU build as .venv's; sentencepiece + protobuf so transformers 4.x opens SigLIP's tokenizer.
+# same pinned CPU build as .venv's; sentencepiece + protobuf so transformers 4.x opens SigLIP's tokenizer;
+# pillow, without which optimum cannot load an image processor and silently leaves preprocessor_config.json
+# out of an image-to-text export (as a user with transformers' vision extra never sees).
 #
 #   bash scripts/setup_interop.sh [VENV]        # default .venv-interop; a few minutes the first time
 set -euo pipefail
@@ -9,14 +11,14 @@ cd "$(dirname "$0")/.."
 VENV=${1:-.venv-interop}
 PYTHON=${PYTHON:-python3.11}
 TORCH=${TORCH:-torch==2.13.0}
-STAMP="$VENV/.liftgs-interop"
+STAMP="$VENV/.liftgs-interop-2"  # -2: pillow added
 if [ -f "$STAMP" ]; then
   exit 0
 fi
 test -x "$VENV/bin/python" || "$PYTHON" -m venv "$VENV"
 "$VENV/bin/python" -m pip install -q --upgrade pip
 "$VENV/bin/python" -m pip install -q "$TORCH"
-"$VENV/bin/python" -m pip install -q "optimum-onnx[onnxruntime]==0.1.0" "sentencepiece>=0.2" "protobuf>=4"
+"$VENV/bin/python" -m pip install -q "optimum-onnx[onnxruntime]==0.1.0" "sentencepiece>=0.2" "protobuf>=4" "pillow>=10"
 "$VENV/bin/optimum-cli" --help >/dev/null
 "$VENV/bin/python" -c "import transformers, optimum; print('interop tools: transformers', transformers.__version__)"
 touch "$STAMP"

@@ -4,6 +4,7 @@ path (concurrency, retries, garbage, cache), and the errors a user sees."""
 
 from __future__ import annotations
 
+import json
 import shutil
 from pathlib import Path
 
@@ -326,3 +327,48 @@ def test_stub_server_stops_by_itself(stub_bundle):
         thread = server._threads[0]
         thread.join(timeout=5)
         assert not thread.is_alive()
+
+
+def _rename_tensors(path: Path, renames: dict[str, str]) -> None:
+    """Rename graph inputs / outputs of the ONNX file at `path` (and every node reference), as an export
+    that names its tensors its own way."""
+    import onnx
+
+    model = onnx.load(str(path))
+    graph = model.graph
+    for value in [*graph.input, *graph.output]:
+        value.name = renames.get(value.name, value.name)
+    for node in graph.node:
+        node.input[:] = [renames.get(n, n) for n in node.input]
+        node.output[:] = [renames.get(n, n) for n in node.output]
+    onnx.save(model, str(path))
+
+
+def test_an_export_with_its_own_tensor_names_is_mapped_by_the_bundle_json_its_refusal_prints(
+    stub_bundle, bundle_captions, tmp_path
+):
+    """Encoder and decoder tensors renamed: each refusal ends with the bundle.json that maps the official
+    names to the export's; written back (encoder first, then the decoders), the bundle captions as the
+    original does."""
+    renamed = tmp_path / "renamed"
+    shutil.copytree(stub_bundle, renamed)
+    _rename_tensors(renamed / "encoder_model.onnx", {"pixel_values": "images", "last_hidden_state": "feats"})
+    for name in ("decoder_model.onnx", "decoder_with_past_model.onnx", "decoder_model_merged.onnx"):
+        if (renamed / name).is_file():
+            _rename_tensors(renamed / name, {"logits": "scores"})
+    for expected in (
+        '"encoder_inputs": {"pixel_values": "images"}',
+        '"decoder_outputs": {"logits": "scores"}',
+    ):
+        with pytest.raises(BundleError) as refused:
+            OnnxCaptioner(renamed)
+        line = str(refused.value).splitlines()[-1].strip()
+        assert expected in line and line.startswith("map the official names to this export's: write ")
+        path, _, text = line.removeprefix("map the official names to this export's: write ").partition(": ")
+        Path(path).write_text(text)  # the accepted bundle.json, merged with what the folder had
+    assert json.loads((renamed / "bundle.json").read_text())["encoder_outputs"] == {
+        "last_hidden_state": "feats"
+    }
+    image, semantics, boxes, _ = frame_with_objects()
+    captions = Captioner(str(renamed), CaptionConfig()).caption_frame(image, semantics, boxes).captions
+    assert captions == bundle_captions

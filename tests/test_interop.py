@@ -1,9 +1,9 @@
-"""Files written by the exporting tools users run, not by liftgs (#41 item 2): optimum-cli ONNX exports
-of tiny random transformers models built here (CLIPModel, SiglipModel, SamModel), each opened by liftgs
-and checked against transformers' own outputs on the same inputs (text and image features, masks for a
-point prompt). optimum-onnx pins transformers<4.58, so it lives in its own virtualenv
-(scripts/setup_interop.sh); `make test-interop` makes it and runs these with LIFTGS_INTEROP_PYTHON set.
-Skipped without it."""
+"""Files written by the exporting tools users run, not by liftgs (#41 item 2): optimum-cli ONNX exports of
+tiny random transformers models built here (CLIPModel, SiglipModel, SamModel, a ViT + GPT-2
+VisionEncoderDecoderModel captioner), each opened by liftgs and checked against transformers' own outputs
+on the same inputs (text and image features, masks for a point prompt, greedy captions). optimum-onnx
+pins transformers<4.58, so it lives in its own virtualenv (scripts/setup_interop.sh); `make test-interop`
+makes it and runs these with LIFTGS_INTEROP_PYTHON set. Skipped without it."""
 
 from __future__ import annotations
 
@@ -134,3 +134,60 @@ def test_an_optimum_sam_export_gives_transformers_masks_for_a_point_prompt(optim
         )
     np.testing.assert_allclose(low, out.pred_masks[0].numpy(), atol=1e-4)
     np.testing.assert_allclose(iou, out.iou_scores[0].numpy(), atol=1e-5)
+
+
+def test_an_optimum_captioner_export_decodes_as_transformers_generate(optimum_cli, tmp_path):
+    """optimum's image-to-text-with-past export of a VisionEncoderDecoderModel (ViT + GPT-2:
+    encoder_model.onnx + decoder_model.onnx + decoder_with_past_model.onnx, the tokenizer and processor
+    files copied from the checkpoint folder): liftgs' greedy captions are transformers' greedy `generate`
+    on the same pixels, token for token."""
+    import json
+
+    from hf_captioner import tiny_model, word_tokenizer
+
+    from liftgs.labeler.captioner.hf_onnx import OnnxCaptioner
+
+    model = tiny_model()
+    source = tmp_path / "captioner-src"
+    model.save_pretrained(str(source))
+    model.generation_config.save_pretrained(str(source))
+    (source / "tokenizer.json").write_text(json.dumps(word_tokenizer(model.config.decoder.vocab_size)))
+    (source / "tokenizer_config.json").write_text(
+        json.dumps(
+            {
+                "tokenizer_class": "PreTrainedTokenizerFast",
+                "bos_token": "<s>",
+                "eos_token": "</s>",
+                "pad_token": "<pad>",
+            }
+        )
+    )
+    image = model.config.encoder.image_size
+    (source / "preprocessor_config.json").write_text(
+        json.dumps(
+            {
+                "image_processor_type": "ViTImageProcessor",
+                "do_resize": True,
+                "size": {"height": image, "width": image},
+                "do_rescale": True,
+                "rescale_factor": 1 / 255,
+                "do_normalize": True,
+                "image_mean": [0.5] * 3,
+                "image_std": [0.5] * 3,
+            }
+        )
+    )
+    folder = optimum_export(optimum_cli, source, "image-to-text-with-past", tmp_path / "captioner")
+    assert (folder / "encoder_model.onnx").is_file() and (folder / "tokenizer.json").is_file()
+    captioner = OnnxCaptioner(folder)
+    rng = np.random.default_rng(0)
+    images = [rng.integers(0, 256, (image, image, 3), dtype=np.uint8) for _ in range(4)]
+    pixels = captioner.pixels(images)
+    ours = captioner.generate(captioner.encode(pixels), max_tokens=10)
+    with torch.no_grad():
+        theirs = model.generate(pixel_values=torch.from_numpy(pixels), max_new_tokens=10, do_sample=False)
+    for row, expected in zip(ours, theirs.tolist(), strict=True):
+        expected = expected[1:]  # the start token
+        cut = next((i for i, t in enumerate(expected) if t == model.config.eos_token_id), len(expected))
+        assert row == expected[:cut]
+    assert sum(len(r) for r in ours) > 10  # it decodes several tokens, not EOS at once

@@ -272,9 +272,8 @@ TSV = (
 def test_ground_truth_from_scannets_annotation_files(tmp_path: Path):
     """segs.json + aggregation.json + the label table, in their real layouts: each vertex takes its
     object's instance (objectId + 1) and nyu40 label; an unlisted category and unsegmented vertices are 0."""
+    from liftgs.evaluation.evaluate import score_predictions
     from liftgs.evaluation.scannet_gt import axis_alignment, scene_gt
-    from liftgs.evaluation.score_files import score_instseg_files
-    from liftgs.schemas.categories import SCANNET20
     from liftgs.schemas.scannet_labels import read_label_map
 
     scan = tmp_path / "scans" / "scene0000_00"
@@ -303,11 +302,14 @@ def test_ground_truth_from_scannets_annotation_files(tmp_path: Path):
     write_predictions(tmp_path / "pred", "scene0000_00", [chair])
     (tmp_path / "gt").mkdir()
     np.savetxt(tmp_path / "gt" / "scene0000_00.txt", expected, fmt="%d")
-    from_files = score_instseg_files(tmp_path / "pred", tmp_path / "gt", SCANNET20)
-    from_annotations = score_instseg_files(tmp_path / "pred", tmp_path / "scans", SCANNET20, labels)
-    assert from_files == from_annotations and from_files["classes"]["chair"]["AP"] == 1.0
+    from_files = score_predictions("instseg", tmp_path / "pred", tmp_path / "gt", tmp_path / "a")
+    tsv = tmp_path / "labels.tsv"
+    from_annotations = score_predictions(
+        "instseg", tmp_path / "pred", tmp_path / "scans", tmp_path / "b", label_map=tsv
+    )
+    assert from_files.classes == from_annotations.classes and from_files.classes["chair"].AP == 1.0
     with pytest.raises(PredictionFileError, match="needs the label table"):
-        score_instseg_files(tmp_path / "pred", tmp_path / "scans", SCANNET20)
+        score_predictions("instseg", tmp_path / "pred", tmp_path / "scans", tmp_path / "c")
     # ScanRefer's frame
     assert axis_alignment(scan) is None
     (scan / "scene0000_00.txt").write_text(
@@ -370,7 +372,7 @@ def test_liftgs_eval_scores_scanrefer_boxes_in_the_axis_aligned_frame(tmp_path: 
 def test_scannet200_classes_over_a_store_need_points_fused_with_raw_ids(tmp_path: Path):
     from store_fixtures import write_points
 
-    from liftgs.evaluation.evaluate import _check_label_column
+    from liftgs.evaluation.class_sets import check_label_column
     from liftgs.evaluation.run import EvalDataError
     from liftgs.schemas.store import Store
 
@@ -379,5 +381,5 @@ def test_scannet200_classes_over_a_store_need_points_fused_with_raw_ids(tmp_path
     store = Store.create(tmp_path / "s.zarr")
     write_points(store, "scene0000_00")  # fused without --label-map
     with pytest.raises(EvalDataError, match="--label-column id"):
-        _check_label_column(store, ["scene0000_00"], str(constants))
-    _check_label_column(store, ["scene0000_00"], None)  # other class files: nothing to check
+        check_label_column(store, ["scene0000_00"], str(constants))
+    check_label_column(store, ["scene0000_00"], None)  # other class files: nothing to check

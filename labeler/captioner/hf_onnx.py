@@ -15,7 +15,17 @@ from typing import Any
 import cv2
 import numpy as np
 
-from liftgs.schemas.bundles import BundleError, Sig, TensorInfo, check_signature, describe, sha256
+from liftgs.schemas.bundles import (
+    BundleError,
+    CaptionerSpec,
+    Sig,
+    TensorInfo,
+    accepted_bundle_json,
+    check_signature,
+    describe,
+    load_spec,
+    sha256,
+)
 from liftgs.schemas.captions import (
     HF_DECODER,
     HF_DECODER_MERGED,
@@ -25,7 +35,7 @@ from liftgs.schemas.captions import (
     PAST_PREFIX,
     PRESENT_PREFIX,
 )
-from liftgs.schemas.onnx_runtime import open_session
+from liftgs.schemas.onnx_runtime import RenamedSession, open_session
 
 FLOATS = ("float32", "float16")
 
@@ -114,6 +124,7 @@ class OnnxCaptioner:
         if not self.folder.is_dir():
             raise BundleError(f"{self.folder}: captioner bundle folder does not exist")
         onnx_dir = self.folder if (self.folder / HF_ENCODER).is_file() else self.folder / "onnx"
+        self.spec = load_spec(self.folder, CaptionerSpec, "captioner")[0]  # bundle.json's renames, if any
         config = _read_json(self.folder / "config.json")
         generation_path = self.folder / "generation_config.json"
         generation = _read_json(generation_path) if generation_path.is_file() else {}
@@ -138,7 +149,8 @@ class OnnxCaptioner:
         self.heads = int(decoder_config.get("num_attention_heads", decoder_config.get("n_head", 0)) or 0)
 
         self.files = {HF_ENCODER: onnx_dir / HF_ENCODER}
-        self.encoder = open_session(self.files[HF_ENCODER], providers, threads)
+        session = open_session(self.files[HF_ENCODER], providers, threads)
+        self.encoder = RenamedSession(session, self.spec.encoder_inputs, self.spec.encoder_outputs)
         enc_in, enc_out = describe(self.encoder.get_inputs()), describe(self.encoder.get_outputs())
         pixel = next((t for t in enc_in if t.name == "pixel_values"), None)
         check_signature(
@@ -147,6 +159,7 @@ class OnnxCaptioner:
             enc_out,
             [Sig("pixel_values", 4, pixel.dtype if pixel and pixel.dtype in FLOATS else "float32")],
             [Sig("last_hidden_state", 3, _dtype(enc_out, "last_hidden_state"))],
+            fix=self._fix("encoder"),
         )
         self.pixel_dtype = pixel.dtype if pixel else "float32"
         self.preprocess = Preprocess.read(self.folder / "preprocessor_config.json", pixel)  # type: ignore[arg-type]
@@ -177,8 +190,27 @@ class OnnxCaptioner:
         except Exception as exc:
             raise BundleError(f"{tokenizer_path}: not a Hugging Face tokenizer.json: {exc}") from None
 
+    def _fix(self, part: str):
+        """check_signature's `fix`: the renames it pairs by rank and dtype, as the bundle.json
+        (<part>_inputs / <part>_outputs, official name -> this export's) that would be accepted."""
+
+        def fix(renamed_in: dict[str, str], renamed_out: dict[str, str]) -> str:
+            settings = {
+                f"{part}_{kind}": names
+                for kind, names in (("inputs", renamed_in), ("outputs", renamed_out))
+                if names
+            }
+            bundle_json = self.folder / "bundle.json"
+            return "map the official names to this export's: " + accepted_bundle_json(
+                bundle_json, "captioner", **settings
+            )
+
+        return fix
+
     def _decoder(self, path: Path, providers: str, threads: int, past: bool) -> Any:
-        session = open_session(path, providers, threads)
+        session = RenamedSession(
+            open_session(path, providers, threads), self.spec.decoder_inputs, self.spec.decoder_outputs
+        )
         self.files[path.name] = path
         inputs, outputs = describe(session.get_inputs()), describe(session.get_outputs())
         names = {t.name for t in inputs}
@@ -195,7 +227,7 @@ class OnnxCaptioner:
             for t in pasts
             if ".encoder." not in t.name or PRESENT_PREFIX + t.name[len(PAST_PREFIX) :] in presents
         ]
-        check_signature(path, inputs, outputs, expected_in, expected_out)
+        check_signature(path, inputs, outputs, expected_in, expected_out, fix=self._fix("decoder"))
         known = {"input_ids", "encoder_hidden_states", "encoder_attention_mask", "attention_mask"}
         known |= {"decoder_attention_mask", "use_cache_branch", "position_ids"}
         unknown = [t.name for t in inputs if t.name not in known and not t.name.startswith(PAST_PREFIX)]
