@@ -10,7 +10,7 @@ from __future__ import annotations
 from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, ClassVar, Protocol
+from typing import ClassVar, Protocol
 
 import numpy as np
 from tqdm import tqdm
@@ -153,30 +153,43 @@ class ModelRun:
         return Source(self.meta.step, self.component_radius, self.voxel_notes)
 
 
+@dataclass(frozen=True)
+class ClassSet:
+    """The classes an instance report scores: table {label id: name}, ids scored, the set's name, and the
+    categories file and --classes subset it came from (for the file's splits)."""
+
+    table: dict[int, str]
+    ids: list[int]
+    name: str
+    categories: str | None
+    classes: list[str] | None
+
+
 def _instance_report(
-    per_scene: list, table: dict[int, str], ids: list[int], scenes: list[str], class_set: str, **extra: Any
+    per_scene: list, scenes: list[str], classes: ClassSet, source: Source, scannet_pred: dict | None = None
 ) -> InstanceReport:
-    """AP over (gt_instance, gt_label, predictions) per scene for the classes `ids` of `table`."""
-    summary = summarize(average_precision(per_scene, ids), [table[i] for i in ids])
-    splits = split_means(summary, extra.pop("categories", None), extra.pop("classes", None))
+    """AP over (gt_instance, gt_label, predictions) per scene for the class set."""
+    summary = summarize(average_precision(per_scene, classes.ids), [classes.table[i] for i in classes.ids])
+    splits = split_means(summary, classes.categories, classes.classes)
     return InstanceReport(
         scenes,
-        class_set,
+        classes.name,
         summary["mAP"],
         summary["AP50"],
         summary["AP25"],
         {name: ClassAP(**ap) for name, ap in summary["classes"].items()},
-        splits={name: ClassAP(s["mAP"], s["AP50"], s["AP25"]) for name, s in splits.items()},
-        **extra,
+        source,
+        {name: ClassAP(s["mAP"], s["AP50"], s["AP25"]) for name, s in splits.items()},
+        scannet_pred,
     )
 
 
 def _refer_report(
-    results: list[GroundingResult], scenes: list[str], source: Source, **extra: Any
+    results: list[GroundingResult], scenes: list[str], source: Source, axis_aligned=None, missing=None
 ) -> ReferReport:
     accuracy = grounding_accuracy(results)
     splits = {name: Accuracy.from_json(accuracy[name]) for name in REFER_SPLITS}
-    return ReferReport(scenes, splits, source, **extra)
+    return ReferReport(scenes, splits, source, axis_aligned, missing)
 
 
 class ModelInstanceSegmentation:
@@ -218,17 +231,9 @@ class ModelInstanceSegmentation:
             "indexes": "mesh vertices" if self.meshes else "fused points",
             "meshes": {name: str(path) for name, path in self.mesh_paths.items()},
         }
-        return _instance_report(
-            self.per_scene,
-            self.table,
-            self.ids,
-            self.run.scenes,
-            class_set_label(self.table, self.categories, self.classes),
-            source=self.run.source,
-            scannet_pred=scannet_pred,
-            categories=self.categories,
-            classes=self.classes,
-        )
+        name = class_set_label(self.table, self.categories, self.classes)
+        classes = ClassSet(self.table, self.ids, name, self.categories, self.classes)
+        return _instance_report(self.per_scene, self.run.scenes, classes, self.run.source, scannet_pred)
 
 
 class ModelReferringExpressions:
@@ -313,16 +318,8 @@ class FilesInstanceSegmentation:
     def score(self) -> InstanceReport:
         ids = sorted(self.table)
         source = Source(pred=str(self.pred_dir), gt=str(self.gt_dir))
-        return _instance_report(
-            self.per_scene,
-            self.table,
-            ids,
-            self.scenes,
-            self.class_set,
-            source=source,
-            categories=self.categories,
-            classes=self.classes,
-        )
+        classes = ClassSet(self.table, ids, self.class_set, self.categories, self.classes)
+        return _instance_report(self.per_scene, self.scenes, classes, source)
 
 
 class FilesReferringExpressions:

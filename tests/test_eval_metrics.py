@@ -132,3 +132,54 @@ def test_scanrefers_unique_and_multiple_count_described_objects_by_scanrefer_cla
     ]
     multiple = scanrefer_multiple(expressions, scanrefer_class(None, labels, nyu40=True))  # type: ignore[arg-type]
     assert multiple == {1: True, 2: True, 3: False, 4: True, 5: True}
+
+
+def test_reports_are_written_from_their_dataclass_and_read_back_through_it(tmp_path):
+    """instseg.json / refer.json keep the benchmarks' keys ("AP50", "Acc@0.25") and read back equal."""
+    import json
+
+    from liftgs.evaluation.reports import Accuracy, ClassAP, InstanceReport, ReferReport, Source
+
+    classes = {"chair": ClassAP(0.5, 0.6, 0.7), "bed": ClassAP(None, None, None)}
+    source = Source(checkpoint_step=3, component_radius=0.16)
+    inst = InstanceReport(
+        ["s0"], "ScanNet20", 0.5, 0.6, 0.7, classes, source, {"head": ClassAP(0.5, 0.6, 0.7)}
+    )
+    path = inst.write(tmp_path)
+    assert InstanceReport.read(path) == inst and inst.benchmark_classes
+    data = json.loads(path.read_text())
+    assert data["classes"]["chair"] == {"AP": 0.5, "AP50": 0.6, "AP25": 0.7} and data["checkpoint_step"] == 3
+    assert data["splits"]["head"] == {"mAP": 0.5, "AP50": 0.6, "AP25": 0.7}
+    refer = ReferReport(
+        ["s0"], {"overall": Accuracy(0.5, 0.25, 4)}, Source(pred="p.json", gt="scans"), missing=1
+    )
+    path = refer.write(tmp_path)
+    assert ReferReport.read(path) == refer
+    assert json.loads(path.read_text())["overall"] == {"Acc@0.25": 0.5, "Acc@0.5": 0.25, "count": 4}
+
+
+def test_any_class_with_prepare_predict_score_runs_as_an_evaluator(tmp_path):
+    """The interface a new benchmark implements: prepare lists the scenes, predict runs once per scene in
+    that order, score's report is written to OUT/<task>.json."""
+    from liftgs.evaluation.evaluators import EVALUATORS, run_evaluator
+    from liftgs.evaluation.reports import Accuracy, ReferReport, Source
+
+    class Toy:
+        task = "refer"
+
+        def __init__(self):
+            self.seen = []
+
+        def prepare(self):
+            return ["b", "a"]
+
+        def predict(self, scene):
+            self.seen.append(scene)
+
+        def score(self):
+            return ReferReport(self.seen, {"overall": Accuracy(1.0, 1.0, len(self.seen))}, Source())
+
+    toy = Toy()
+    report = run_evaluator(toy, tmp_path)
+    assert toy.seen == ["b", "a"] and ReferReport.read(tmp_path / "refer.json") == report
+    assert set(EVALUATORS) == {"instseg", "refer"} and all(len(pair) == 2 for pair in EVALUATORS.values())
