@@ -164,13 +164,17 @@ def _file_system_now(folder: Path) -> float:
         probe.unlink(missing_ok=True)
 
 
+GONE = "gone"  # stale_reason of a lock file that is not there (released meanwhile): nothing to break
+
+
 def stale_reason(path: Path, stale_after: float | None = None) -> str | None:
-    """Why the lock file at `path` may be broken, or None while its holder may still be alive."""
+    """Why the lock file at `path` may be broken, or None while its holder may still be alive; GONE when
+    there is no file."""
     limit = stale_after_s() if stale_after is None else stale_after
     try:
         mtime = path.stat().st_mtime
     except FileNotFoundError:
-        return "gone"
+        return GONE
     holder = _read_holder(path)
     if holder is not None and holder.visible_here() and not pid_alive(holder.pid, holder.start):
         return f"its holder, {holder.text()}, is no longer running"
@@ -182,9 +186,16 @@ def stale_reason(path: Path, stale_after: float | None = None) -> str | None:
 
 
 def _break_stale(path: Path, stale_after: float) -> bool:
-    """Remove a stale lock file; False when it is not stale (or another process broke it first)."""
-    if stale_reason(path, stale_after) is None:
+    """Remove a stale lock file; True when the caller should try to create the lock again (broken, or
+    released meanwhile), False when it is held. A lock released since the caller's create failed is not
+    renamed aside: the rename could move a lock a third process has just taken, and while it was being put
+    back a fourth could take the free path, two holders at once (seen with 4 processes on a loaded
+    machine)."""
+    reason = stale_reason(path, stale_after)
+    if reason is None:
         return False
+    if reason == GONE:
+        return True
     aside = path.with_name(f".{path.name}.broken.{uuid.uuid4().hex}")
     try:
         os.rename(path, aside)

@@ -196,3 +196,26 @@ def test_object_storage_mounts_are_refused_and_posix_ones_accepted(tmp_path: Pat
     with pytest.raises(StoreError, match=r"fuse\.s3fs"):
         Store.create(tmp_path / "s.zarr")
     assert not (tmp_path / "s.zarr").exists()  # refused before anything is written
+
+
+def test_a_lock_released_while_another_looked_is_not_moved_aside(tmp_path: Path, monkeypatch):
+    """The race the 4-process test hit on a loaded machine: B's create failed, the holder released, B
+    found the file gone, C took the lock, B renamed C's live lock aside to check it, D took the free path,
+    and B's put-back failed: C and D held it together. Now a lock found gone is never renamed: C keeps it."""
+    from liftgs.schemas import locks
+
+    path = tmp_path / "scene.lock"
+    real_reason, real_link = locks.stale_reason, os.link
+    seen = iter([locks.GONE])  # what B saw a moment ago; later looks are real
+
+    def d_takes_the_gap(src, dst, *args, **kwargs):  # D creates the lock while B puts C's back
+        if not Path(dst).exists():
+            Path(dst).write_text('{"host": "d", "pid": 1, "start": "", "token": "d"}')
+        return real_link(src, dst, *args, **kwargs)
+
+    with exclusive_lock(path) as c_lease:  # C holds the lock B looks at
+        monkeypatch.setattr(locks, "stale_reason", lambda p, s=None: next(seen, None) or real_reason(p, s))
+        monkeypatch.setattr(locks.os, "link", d_takes_the_gap)
+        assert locks._break_stale(path, 120.0)  # "create it again": that create then finds C's lock
+        monkeypatch.undo()
+        c_lease.check()  # C still holds it: its token is at the path
