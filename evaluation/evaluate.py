@@ -78,8 +78,17 @@ def _evaluators(task: str) -> tuple[type, type]:
     return EVALUATORS[task]
 
 
-def _options(out, categories, classes, refer, meshes, label_map, pred=None, gt=None) -> EvalOptions:
-    def path(value):
+def _options(
+    out: str | Path,
+    categories: str | None,
+    classes: list[str] | None,
+    refer: str | Path | None,
+    meshes: str | Path | None,
+    label_map: str | Path | None,
+    pred: str | Path | None = None,
+    gt: str | Path | None = None,
+) -> EvalOptions:
+    def path(value: str | Path | None) -> Path | None:
         return None if value is None else Path(value)
 
     return EvalOptions(

@@ -185,7 +185,11 @@ def _instance_report(
 
 
 def _refer_report(
-    results: list[GroundingResult], scenes: list[str], source: Source, axis_aligned=None, missing=None
+    results: list[GroundingResult],
+    scenes: list[str],
+    source: Source,
+    axis_aligned: list[str] | None = None,
+    missing: int | None = None,
 ) -> ReferReport:
     accuracy = grounding_accuracy(results)
     splits = {name: Accuracy.from_json(accuracy[name]) for name in REFER_SPLITS}
