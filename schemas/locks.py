@@ -190,7 +190,9 @@ def _break_stale(path: Path, stale_after: float) -> bool:
     released meanwhile), False when it is held. A lock released since the caller's create failed is not
     renamed aside: the rename could move a lock a third process has just taken, and while it was being put
     back a fourth could take the free path, two holders at once (seen with 4 processes on a loaded
-    machine)."""
+    machine). The same gap remains when two processes break one truly stale lock at once and one of them
+    re-takes it in between (rare); the loser's Lease finds the loss, and the store's commit fence
+    refuses its commit."""
     reason = stale_reason(path, stale_after)
     if reason is None:
         return False
