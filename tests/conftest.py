@@ -66,7 +66,7 @@ def labeled_store(stub_bundles, synth_scan, tmp_path_factory):
     from click.testing import CliRunner
 
     from liftgs.labeler.cli import main as label_main
-    from liftgs.labeler.fusion.cli import main as fuse_main
+    from liftgs.labeler.fuse_cli import main as fuse_main
     from liftgs.schemas.store import Store
 
     out = tmp_path_factory.mktemp("labeled") / "store.zarr"

@@ -9,7 +9,7 @@ A job run without a kill point counts them, which gives a campaign its kill poin
 Jobs run in children forked by a `KillServer`: a fresh `python tests/faults.py` process that has imported
 the stages but started no thread pool, because forking the test process itself (torch's and
 onnxruntime's threads running) deadlocks the child. A job is `[module, function, args...]`, e.g.
-`["faults", "cli", "liftgs.labeler.fusion.cli", [argv...]]`.
+`["faults", "cli", "liftgs.labeler.fuse_cli", [argv...]]`.
 
 `store_digest(root)` is what "identical" means: every array's dtype, shape and bytes, the part attributes
 without their commit id and timestamps, the frame table without timings, the scene manifest, and the
@@ -249,6 +249,6 @@ def store_digest(root: Path) -> dict[str, Any]:
 
 if __name__ == "__main__":
     import liftgs.labeler.cli
-    import liftgs.labeler.fusion.cli  # noqa: F401
+    import liftgs.labeler.fuse_cli  # noqa: F401
 
     _serve()

@@ -15,7 +15,7 @@ import zarr
 from click.testing import CliRunner
 from faults import KILLED, KillServer, part_digest, store_digest
 
-from liftgs.labeler.fusion.cli import main as fuse_main
+from liftgs.labeler.fuse_cli import main as fuse_main
 from liftgs.labeler.synth.scan import SynthOptions, write_synthetic_scan
 from liftgs.schemas.inspect_cli import main as inspect_main
 from liftgs.schemas.store import Store
@@ -43,7 +43,7 @@ def _fuse(scans: Path, out: Path, *extra: str) -> list:
     return [
         "faults",
         "cli",
-        "liftgs.labeler.fusion.cli",
+        "liftgs.labeler.fuse_cli",
         [str(scans), "--out", str(out), "--window", "2", *extra],
     ]
 

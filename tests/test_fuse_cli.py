@@ -14,7 +14,7 @@ import open3d as o3d
 import pytest
 from click.testing import CliRunner
 
-from liftgs.labeler.fusion.cli import main as fuse_main
+from liftgs.labeler.fuse_cli import main as fuse_main
 from liftgs.labeler.sharding import in_shard, parse_shard
 from liftgs.labeler.synth.scan import SynthOptions, write_synthetic_scan
 from liftgs.schemas.inspect_cli import main as inspect_main
@@ -85,7 +85,7 @@ def test_killed_run_resumes_to_the_same_store(tmp_path: Path):
     cmd = [
         sys.executable,
         "-m",
-        "liftgs.labeler.fusion.cli",
+        "liftgs.labeler.fuse_cli",
         str(scans),
         "--out",
         str(target),

@@ -12,7 +12,7 @@ import pytest
 from click.testing import CliRunner
 
 from liftgs.labeler.cli import main as label_main
-from liftgs.labeler.fusion.cli import main as fuse_main
+from liftgs.labeler.fuse_cli import main as fuse_main
 from liftgs.labeler.scans import open_scan
 from liftgs.labeler.stubs.vlm_server import StubVlmServer
 from liftgs.labeler.synth.room import OBJECT_CATEGORIES

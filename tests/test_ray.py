@@ -17,7 +17,7 @@ from click.testing import CliRunner
 from faults import store_digest
 
 from liftgs.labeler.cli import main as label_main
-from liftgs.labeler.fusion.cli import main as fuse_main
+from liftgs.labeler.fuse_cli import main as fuse_main
 from liftgs.labeler.fusion.fuse import FuseOptions
 from liftgs.labeler.jobs import FuseStage
 from liftgs.labeler.ray_runner import RayOptions, run_scenes_on_ray

@@ -235,7 +235,7 @@ def test_captions_are_listed_shown_per_segment_and_asked_in_one_click(
     from collections import Counter
 
     from liftgs.labeler.cli import main as label_main
-    from liftgs.labeler.fusion.cli import main as fuse_main
+    from liftgs.labeler.fuse_cli import main as fuse_main
     from liftgs.schemas.text_tower import ClipTextTower
     from liftgs.viewer.app import Viewer, ViewerOptions
     from liftgs.viewer.queries import QueryEngine

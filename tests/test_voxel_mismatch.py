@@ -13,7 +13,7 @@ from click.testing import CliRunner
 
 from liftgs.evaluation.cli import main as eval_main
 from liftgs.inference.cli import main as query_main
-from liftgs.labeler.fusion.cli import main as fuse_main
+from liftgs.labeler.fuse_cli import main as fuse_main
 from liftgs.schemas.store import Store
 from liftgs.schemas.voxel import FUSION_VOXEL, VoxelMismatchError, check_voxel
 from liftgs.viewer import cli as view_cli
