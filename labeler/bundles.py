@@ -62,7 +62,7 @@ class SamImage:
 
 
 class SamBundle:
-    """SAM encoder + decoder sessions of any layout in `schemas.bundles.SAM_LAYOUTS`, validated at open.
+    """SAM encoder + decoder sessions of any layout in `labeler.sam_layouts.SAM_LAYOUTS`, validated at open.
     `batched` is True when the decoder's prompt axis is dynamic, so many prompts go in one call."""
 
     def __init__(self, folder: str | Path, providers: str = "cpu", threads: int = 0):
@@ -256,7 +256,7 @@ class SamBundle:
 # ---------------------------------------------------------------------------------------------------------
 class ClipImageTower:
     """The CLIP image tower of a bundle (preprocessing + image session) in any layout of
-    `schemas.bundles.CLIP_LAYOUTS`, validated at open. Embeddings are L2-normalised here."""
+    `schemas.clip_layouts.CLIP_LAYOUTS`, validated at open. Embeddings are L2-normalised here."""
 
     def __init__(self, folder: str | Path, providers: str = "cpu", threads: int = 0):
         self.folder = Path(folder)

@@ -69,7 +69,7 @@ class ClipTextTower:
         return int(found)
 
     def prepare(self, text: str) -> str:
-        """A text as the tokenizer class reads it before tokenizer.json (schemas.bundles.TEXT_RULES):
+        """A text as the tokenizer class reads it before tokenizer.json (schemas.clip_layouts.TEXT_RULES):
         SigLIP's canonical form, or the text itself."""
         if self.spec.text_rules != "siglip":
             return text

@@ -1,5 +1,5 @@
 """`liftgs-export clip --hf DIR`: a Hugging Face `CLIPModel` or `SiglipModel` folder to a CLIP bundle in the
-hubs' layout (schemas.bundles.CLIP_LAYOUTS "hf-clip"): vision_model.onnx (pixel_values -> image_embeds),
+hubs' layout (schemas.clip_layouts.CLIP_LAYOUTS "hf-clip"): vision_model.onnx (pixel_values -> image_embeds),
 text_model.onnx (input_ids, attention_mask -> text_embeds, last_hidden_state), the folder's tokenizer and
 configs, and a bundle.json with the similarity and its learned scale (and SigLIP's bias)."""
 
@@ -90,7 +90,8 @@ def _tokenizer_json(source: Path, out: Path) -> str | None:
     """A source without tokenizer.json (SigLIP checkpoints ship SentencePiece's spiece.model): the
     tokenizer.json its transformers tokenizer converts to, written into `out`; None when the source has one.
     SigLIP's own text rules (lower case, no punctuation, the end token) are not in the converted file:
-    the text tower applies them from tokenizer_config.json's tokenizer_class (schemas.bundles.TEXT_RULES)."""
+    the text tower applies them from tokenizer_config.json's tokenizer_class
+    (schemas.clip_layouts.TEXT_RULES)."""
     if (source / "tokenizer.json").is_file():
         return None
     if not any((source / name).is_file() for name in SLOW_TOKENIZER_FILES):

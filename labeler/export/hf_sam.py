@@ -1,5 +1,5 @@
 """`liftgs-export sam --hf DIR`: a Hugging Face `SamModel` or `Sam2Model` folder to a SAM bundle in the
-layout optimum / Transformers.js give these models on the hubs (schemas.bundles.SAM_LAYOUTS "hf-sam",
+layout optimum / Transformers.js give these models on the hubs (labeler.sam_layouts.SAM_LAYOUTS "hf-sam",
 "hf-sam2"): vision_encoder.onnx + prompt_encoder_mask_decoder.onnx + preprocessor_config.json."""
 
 from __future__ import annotations

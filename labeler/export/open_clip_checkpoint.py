@@ -1,5 +1,5 @@
 """`liftgs-export clip --open-clip CKPT`: an open_clip (or OpenAI CLIP) ViT checkpoint to a CLIP bundle in the
-hubs' layout (schemas.bundles.CLIP_LAYOUTS "hf-clip"), through transformers' `CLIPModel`, which is the same
+hubs' layout (schemas.clip_layouts.CLIP_LAYOUTS "hf-clip"), through transformers' `CLIPModel`, the same
 network: OpenAI's fused q/k/v projections are split in three and every weight is renamed onto CLIPModel's.
 
 open_clip is not imported (it imports torchvision, whose build must match the user's torch): the weights are

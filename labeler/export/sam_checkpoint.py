@@ -1,5 +1,5 @@
 """`liftgs-export sam --checkpoint FILE.pth`: a segment-anything checkpoint (SAM ViT-B / L / H, or any ViT of
-that architecture) to a bundle in segment-anything's own layout (schemas.bundles.SAM_LAYOUTS
+that architecture) to a bundle in segment-anything's own layout (labeler.sam_layouts.SAM_LAYOUTS
 "segment-anything"): encoder.onnx is the image encoder on the normalised, zero-padded [B,3,S,S] batch
 SamPredictor feeds it; decoder.onnx is segment_anything.utils.onnx.SamOnnxModel (what the package's
 scripts/export_onnx_model.py exports, all four masks) with its prompt axis dynamic, so the labeler decodes a
