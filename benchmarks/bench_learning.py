@@ -38,7 +38,8 @@ on where it stopped (see train_to_plateau). `--quick` is a short form (QUICK) a 
 `--query-source caption` (or `both`) pretrains on caption pseudo-queries instead of CLIP image features
 (paper Sec. 4.6): the training rooms are labeled with the stub captioner as well (it knows the basic
 style's six categories only). `--absent-queries N` (pretraining: N pseudo-queries per sample of other
-rooms' segments, answered no-match; 4 by default, what the absent-object skill learns from) and
+rooms' segments, answered no-match; 4 by default, what the absent-object skill learns from),
+`--absent-candidates K` (each of them the nearest miss of K such draws: data.absent_candidates) and
 `--text-no-match W` (fine-tuning) are the variants measured for absent category names; their runs are
 kept beside the default's, as are `--finetune-match-learnable`'s and `--finetune-lr`'s (a fine-tuning
 peak learning rate other than pretraining's 1e-3); `--inits pretrained` runs one start of each cell
@@ -735,6 +736,12 @@ def main() -> None:
         help="Pseudo-queries per sample of other rooms' segments, answered no-match (data.absent_queries).",
     )
     parser.add_argument(
+        "--absent-candidates",
+        type=int,
+        default=1,
+        help="Each absent pseudo-query the nearest miss of K draws (data.absent_candidates).",
+    )
+    parser.add_argument(
         "--text-no-match",
         type=float,
         default=LossWeights().text_no_match,
@@ -836,11 +843,17 @@ def main() -> None:
             lr=PRETRAIN_LR,
             text_queries=args.text_queries,
             data=DataConfig(
-                width=64, height=48, query_source=args.query_source, absent_queries=args.absent_queries
+                width=64,
+                height=48,
+                query_source=args.query_source,
+                absent_queries=args.absent_queries,
+                absent_candidates=args.absent_candidates,
             ),
         )
         # runs of a pretraining variant are kept beside the default's; fine-tuning from scratch is shared
         variant = f"-absent{args.absent_queries}" if args.absent_queries else ""
+        if args.absent_queries and args.absent_candidates > 1:
+            variant += f"-hard{args.absent_candidates}"
         variant += "" if style == BASIC else f"-{style.name}"
         zero_rows, tune_rows, pretrained = list(baselines), [], {}
         if args.baselines_only:

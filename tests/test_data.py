@@ -216,6 +216,29 @@ def test_absent_queries_are_other_rooms_segments_unlike_any_here(three_rooms):
     assert total >= 12  # most draws find a segment unlike this room's
 
 
+def test_hard_absent_queries_are_the_nearest_misses_of_their_candidates(three_rooms):
+    """absent_candidates K keeps, of K draws below the cap, the one closest to this room's segments: a
+    near miss. Over the same samples its closeness is higher than plain draws' and still under the cap."""
+    features = {
+        name: _unit(three_rooms.scene(name).array("labels", "segments/features")[:])
+        for name in three_rooms.scenes()
+    }
+
+    def closeness(candidates: int) -> list[float]:
+        config = replace(PLAIN, absent_queries=2, absent_candidates=candidates)
+        out = []
+        for _, sample in islice(iter(StoreDataset([three_rooms], config)), 12):
+            for q in _unit(sample.queries[len(sample.features) :].numpy()):
+                out.append(float((features[sample.ref.scene] @ q).max()))
+        return out
+
+    plain, hard = closeness(1), closeness(6)
+    assert hard and max(hard) < PLAIN.absent_max_cosine
+    assert np.mean(hard) > np.mean(plain) + 0.05
+    with pytest.raises(ValueError, match="absent_candidates"):
+        replace(PLAIN, absent_candidates=0)
+
+
 def test_a_store_of_one_scene_has_no_absent_queries(labeled_store):
     dataset = StoreDataset([labeled_store], replace(PLAIN, absent_queries=3))
     _, sample = next(iter(dataset))

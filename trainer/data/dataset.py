@@ -68,6 +68,8 @@ class DataConfig:
     # here: they teach the model to answer no-match, which fine-tuning's and evaluation's absent category
     # names need (every pretraining query otherwise has its segment in view)
     absent_max_cosine: float = 0.9  # a segment this close to one of the scene's (image features): not absent
+    absent_candidates: int = 1  # hard negatives: of this many candidates (each below absent_max_cosine)
+    # keep the one closest to a segment of the scene, a near miss as evaluation's absent queries are
 
     def __post_init__(self) -> None:
         if self.query_source not in QUERY_SOURCES:
@@ -76,6 +78,8 @@ class DataConfig:
             )
         if self.absent_queries < 0:
             raise ValueError(f"data.absent_queries must be >= 0, got {self.absent_queries}")
+        if self.absent_candidates < 1:
+            raise ValueError(f"data.absent_candidates must be >= 1, got {self.absent_candidates}")
 
     @property
     def segment_min_pixels(self) -> int:
@@ -217,12 +221,14 @@ class StoreDataset(SeededStream):
     def absent_queries(self, ref: SampleRef, rng: np.random.Generator) -> np.ndarray:
         """[A,F] float32, A <= config.absent_queries: queries (of config.query_source) of segments drawn
         from other scenes' labeled frames, each below config.absent_max_cosine (image features) to every
-        segment of this scene. At most 4 draws per query, so fewer when few are unlike this scene (none
-        in a store of one scene)."""
+        segment of this scene; of config.absent_candidates such segments, the one most like a segment of
+        this scene (a hard negative). At most 4 draws per candidate, so fewer when few are unlike this
+        scene (none in a store of one scene)."""
         config = self.config
         own = self.segment_table(ref.store, ref.scene).unit
         found: list[np.ndarray] = []
-        for _ in range(4 * config.absent_queries):
+        pool: list[tuple[float, np.ndarray]] = []  # (closeness to this scene, query [1,F])
+        for _ in range(4 * config.absent_queries * config.absent_candidates):
             if len(found) == config.absent_queries:
                 break
             other = self.refs[int(rng.integers(len(self.refs)))]
@@ -235,10 +241,14 @@ class StoreDataset(SeededStream):
             chosen = rng.integers(hi - lo, size=1)
             feature = table.features[lo + chosen].astype(np.float32)
             direction = feature[0] / max(float(np.linalg.norm(feature[0])), 1e-12)
-            if len(own) and float((own @ direction).max()) >= config.absent_max_cosine:
+            closeness = float((own @ direction).max()) if len(own) else 0.0
+            if closeness >= config.absent_max_cosine:
                 continue
             captions = None if table.captions is None else table.captions[lo:hi]
-            found.append(pick_queries(captions, chosen, feature, config.query_source, rng))
+            pool.append((closeness, pick_queries(captions, chosen, feature, config.query_source, rng)))
+            if len(pool) == config.absent_candidates:
+                found.append(max(pool, key=lambda c: c[0])[1])
+                pool = []
         return np.concatenate(found) if found else np.zeros((0, own.shape[1]), np.float32)
 
     def view_rows(self, ref: SampleRef, rng: np.random.Generator) -> list[int]:
