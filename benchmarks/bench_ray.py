@@ -22,6 +22,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 from bench_label import export_realistic_sam  # noqa: E402
 
 from liftgs.labeler.jobs import LabelSummary, label_scenes  # noqa: E402
+from liftgs.labeler.label import LabelOptions  # noqa: E402
 from liftgs.labeler.ray_runner import RayOptions, require_ray  # noqa: E402
 from liftgs.labeler.stubs.build import build_stubs  # noqa: E402
 from liftgs.labeler.synth.scan import SynthOptions, write_synthetic_scan  # noqa: E402
@@ -76,7 +77,7 @@ def main() -> None:
                     work / f"{name[:4]}-{k}.zarr",
                     sam,
                     stubs["clip"],
-                    threads=threads,
+                    LabelOptions(threads=threads),
                     overrides=overrides,
                     ray=options,
                 )

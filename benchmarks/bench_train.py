@@ -30,7 +30,7 @@ from liftgs.labeler.bundles import ClipImageTower, SamBundle  # noqa: E402
 from liftgs.labeler.config import load_label_config  # noqa: E402
 from liftgs.labeler.fusion.fuse import FuseOptions, fuse_scan  # noqa: E402
 from liftgs.labeler.fusion.write import write_points_part  # noqa: E402
-from liftgs.labeler.label import label_scan  # noqa: E402
+from liftgs.labeler.label import LabelOptions, label_scan  # noqa: E402
 from liftgs.labeler.scans import open_scan  # noqa: E402
 from liftgs.labeler.stubs.build import build_stubs  # noqa: E402
 from liftgs.labeler.synth.scan import SynthOptions, write_synthetic_scan  # noqa: E402
@@ -49,7 +49,7 @@ def build_store(work: Path) -> Store:
     store = Store.create(work / "store.zarr")
     sam, clip = SamBundle(bundles["sam-batched"]), ClipImageTower(bundles["clip"])
     config = load_label_config(overrides=["amg.points_per_side=16"])
-    label_scan(open_scan(scan), store, sam, clip, config, frame_stride=2)
+    label_scan(open_scan(scan), store, sam, clip, config, LabelOptions(frame_stride=2))
     reader = open_scan(scan)
     write_points_part(store, reader, fuse_scan(reader, FuseOptions(window=6)), {"stage": "bench"})
     return store

@@ -13,6 +13,7 @@ from liftgs.labeler.captioner import CaptionerError, ServerOptions
 from liftgs.labeler.cli_options import ray_options, ray_options_from
 from liftgs.labeler.driver import SceneFailedError, SceneWriteError
 from liftgs.labeler.jobs import bundle_settings, label_scenes
+from liftgs.labeler.label import LabelOptions
 from liftgs.labeler.scans import LAYOUTS, ScanError
 from liftgs.schemas.bundles import BundleError
 from liftgs.schemas.cpu import keep_freed_memory
@@ -134,25 +135,28 @@ def main(
         raise click.UsageError("SCANS and --out are required (unless --print-bundle)")
     try:
         ray = ray_options_from(ray_address, ray_actors, ray_cpus, ray_retries, ray_scene_timeout, ray_gpus)
+        options = LabelOptions(
+            frame_stride=frame_stride,
+            on_error=on_error,  # type: ignore[arg-type]
+            overwrite=overwrite,
+            layout=layout,
+            providers=providers,
+            threads=threads,
+            captioner=captioner,
+            server=ServerOptions(
+                captioner_model, captioner_concurrency, captioner_retries, captioner_timeout
+            ),
+        )
         summary = label_scenes(
             list(scans),
             out,
             sam_dir,
             clip_dir,
-            frame_stride=frame_stride,
+            options,
             shard=shard,
-            providers=providers,
-            threads=threads,
-            on_error=on_error,  # type: ignore[arg-type]
             config_path=config_path,
             overrides=overrides,
-            layout=layout,
-            overwrite=overwrite,
             ray=ray,
-            captioner=captioner,
-            server=ServerOptions(
-                captioner_model, captioner_concurrency, captioner_retries, captioner_timeout
-            ),
             log=functools.partial(click.echo, err=True),
         )
     except (ValueError, BundleError, ScanError, StoreError, CaptionerError) as exc:

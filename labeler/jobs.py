@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 from liftgs.labeler.bundles import ClipImageTower, SamBundle
@@ -19,7 +19,7 @@ from liftgs.labeler.config import LabelConfig, load_label_config
 from liftgs.labeler.driver import DriverSummary, FrameProgress, run_scenes
 from liftgs.labeler.fusion.fuse import FusedScene, FuseOptions, fuse_scan
 from liftgs.labeler.fusion.write import write_points_part
-from liftgs.labeler.label import SceneLabelStats, label_scan
+from liftgs.labeler.label import LabelOptions, SceneLabelStats, label_scan
 from liftgs.labeler.ray_runner import RayOptions, require_ray, run_scenes_on_ray
 from liftgs.labeler.scans import OnError, open_scan
 from liftgs.labeler.sharding import parse_shard, scans_in_shard
@@ -85,15 +85,8 @@ class LabelStage:
     clip_dir: Path
     config: LabelConfig
     provenance: dict[str, object]
-    providers: str = "cpu"
-    threads: int = 0
-    frame_stride: int = 1
-    on_error: OnError = "skip"
-    layout: str | None = None
-    overwrite: bool = False
+    options: LabelOptions = field(default_factory=LabelOptions)
     progress: bool = True
-    captioner: str | None = None  # a captioner bundle folder or server URL (labeler.captioner)
-    server: ServerOptions | None = None
     frames: FrameProgress | None = None  # told of each frame (a Ray actor's counter)
 
     def __post_init__(self) -> None:
@@ -110,28 +103,25 @@ class LabelStage:
 
     def models(self) -> tuple[SamBundle, ClipImageTower, SegmentCaptions | None]:
         if self._models is None:
+            o = self.options
             self._models = (
-                SamBundle(self.sam_dir, self.providers, self.threads),
-                ClipImageTower(self.clip_dir, self.providers, self.threads),
-                open_captions(
-                    self.captioner, self.clip_dir, self.config, self.server, self.providers, self.threads
-                ),
+                SamBundle(self.sam_dir, o.providers, o.threads),
+                ClipImageTower(self.clip_dir, o.providers, o.threads),
+                open_captions(o.captioner, self.clip_dir, self.config, o.server, o.providers, o.threads),
             )
         return self._models
 
     def __call__(self, folder: Path, lock: SceneLock) -> SceneLabelStats:
         sam, clip, captions = self.models()
         return label_scan(
-            open_scan(folder, self.layout),
+            open_scan(folder, self.options.layout),
             Store.open(self.store_root),
             sam,
             clip,
             self.config,
-            frame_stride=self.frame_stride,
-            on_error=self.on_error,
+            self.options,
             provenance=self.provenance,
             progress=self.progress,
-            overwrite=self.overwrite,
             lock=lock,
             captions=captions,
             frames=self.frames,
@@ -159,36 +149,31 @@ def label_scenes(
     out: str | Path,
     sam_dir: str | Path,
     clip_dir: str | Path,
+    options: LabelOptions | None = None,
     *,
-    frame_stride: int = 1,
     shard: str | None = None,
-    providers: str = "cpu",
-    threads: int = 0,
-    on_error: OnError = "skip",
     config_path: str | None = None,
     overrides: tuple[str, ...] = (),
-    layout: str | None = None,
-    overwrite: bool = False,
     ray: RayOptions | None = None,
-    captioner: str | None = None,
-    server: ServerOptions | None = None,
     log: Callable[[str], None] = _quiet,
 ) -> LabelSummary:
     """Label the scans (scan folders, or folders of them) with the SAM and CLIP bundles into the store at
     `out` (created when missing), in this process or, with `ray`, on Ray actors (labeler.ray_runner).
-    With `captioner` (a bundle folder or server URL) every segment also gets a caption and its CLIP text
-    embedding. Resumable: scenes whose labels are committed are skipped."""
+    With `options.captioner` (a bundle folder or server URL) every segment also gets a caption and its
+    CLIP text embedding. Resumable: scenes whose labels are committed are skipped."""
     start = time.perf_counter()
+    options = options or LabelOptions()
     config = load_label_config(config_path, overrides)
     parse_shard(shard)  # a malformed --shard fails before the bundles load
     if ray is not None:
         require_ray()  # before anything loads
-        providers = ray.providers(providers)
+        options = replace(options, providers=ray.providers(options.providers))
     # bundles are validated here, before any frame is read (a Ray run's actors open their own sessions)
-    sam = SamBundle(sam_dir, "cpu" if ray else providers, 1 if ray else threads)
-    clip = ClipImageTower(clip_dir, "cpu" if ray else providers, 1 if ray else threads)
+    here = replace(options, providers="cpu", threads=1) if ray else options  # this process's sessions
+    sam = SamBundle(sam_dir, here.providers, here.threads)
+    clip = ClipImageTower(clip_dir, here.providers, here.threads)
     captions = open_captions(
-        captioner, Path(clip_dir), config, server, "cpu" if ray else providers, 1 if ray else threads
+        options.captioner, Path(clip_dir), config, options.server, here.providers, here.threads
     )
     settings = {"sam": asdict(sam.spec), "clip": clip.bundle_settings()}  # as the sessions run them
     for bundle, name in ((sam, "sam"), (clip, "clip")):
@@ -197,45 +182,35 @@ def label_scenes(
                 f"no bundle.json in {bundle.folder}: using the settings inferred from the ONNX signatures "
                 f"(recorded in the store's provenance): {settings[name]}"
             )
-    folders = scans_in_shard(list(scans), layout, shard)
+    folders = scans_in_shard(list(scans), options.layout, shard)
     store = Store.create(out)
     provenance: dict[str, object] = {
         "models": {"sam": sam.hashes(), "clip": clip.hashes()},
-        "providers": providers,
+        "providers": options.providers,
         "bundles": settings,
     }
-    stage = LabelStage(
-        store.root,
-        Path(sam_dir),
-        Path(clip_dir),
-        config,
-        provenance,
-        providers=providers,
-        threads=threads,
-        frame_stride=frame_stride,
-        on_error=on_error,
-        layout=layout,
-        overwrite=overwrite,
-        captioner=captioner,
-        server=server,
-    )
     if ray is None:
+        stage = LabelStage(store.root, Path(sam_dir), Path(clip_dir), config, provenance, options)
         stage.use_models(sam, clip, captions)
-        scenes = run_scenes(folders, store, "labels", stage, overwrite=overwrite, on_error=on_error, log=log)
+        scenes = run_scenes(
+            folders, store, "labels", stage, overwrite=options.overwrite, on_error=options.on_error, log=log
+        )
     else:
         del sam, clip, captions
-        stage.threads = threads or ray.threads_per_actor()
-        stage.progress = False
+        actor = replace(options, threads=options.threads or ray.threads_per_actor())
+        stage = LabelStage(
+            store.root, Path(sam_dir), Path(clip_dir), config, provenance, actor, progress=False
+        )
         scenes = run_scenes_on_ray(
             folders,
             store,
             "labels",
             stage,
             ray,
-            overwrite=overwrite,
-            on_error=on_error,
-            layout=layout,
-            frame_stride=frame_stride,
+            overwrite=options.overwrite,
+            on_error=options.on_error,
+            layout=options.layout,
+            frame_stride=options.frame_stride,
             log=log,
         )
     return LabelSummary(scenes, time.perf_counter() - start)

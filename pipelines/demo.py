@@ -29,7 +29,7 @@ from liftgs.labeler.bundles import ClipImageTower, SamBundle
 from liftgs.labeler.config import load_label_config
 from liftgs.labeler.fusion.fuse import FuseOptions, fuse_scan
 from liftgs.labeler.fusion.write import write_points_part
-from liftgs.labeler.label import label_scan
+from liftgs.labeler.label import LabelOptions, label_scan
 from liftgs.labeler.scans import ScanReport, iter_frames, open_scan
 from liftgs.labeler.stubs.build import build_stubs
 from liftgs.labeler.synth.refer import REFER_FILE
@@ -190,7 +190,7 @@ def main(out: str, scenes: int, frames: int, train_steps: int) -> None:
         "|---|---|---|---|---|",
     ]
     for scan in scans:
-        stats = label_scan(open_scan(scan), store, sam, clip, config, frame_stride=3, overwrite=True)
+        stats = label_scan(open_scan(scan), store, sam, clip, config, LabelOptions(3, overwrite=True))
         covered, total = coverage(store, scan)
         lines.append(
             f"| {scan.name} | {stats.labeled} | {stats.segments / max(stats.labeled, 1):.1f} | "

@@ -289,6 +289,7 @@ def test_a_label_stage_opens_its_sessions_once_and_does_not_ship_them(
 
     import liftgs.labeler.jobs as jobs
     from liftgs.labeler.config import load_label_config
+    from liftgs.labeler.label import LabelOptions
 
     opened: list[str] = []
     real = jobs.SamBundle
@@ -305,8 +306,8 @@ def test_a_label_stage_opens_its_sessions_once_and_does_not_ship_them(
         stub_bundles["clip"],
         load_label_config(None, ("amg.points_per_side=4", "min_segment_pixels=10")),
         {"providers": "cpu"},
+        LabelOptions(captioner=str(stub_bundles["captioner"])),  # an ONNX captioner travels as its folder
         progress=False,
-        captioner=str(stub_bundles["captioner"]),  # an ONNX captioner travels as its folder too
     )
     stage.models()
     shipped = pickle.loads(pickle.dumps(stage))

@@ -11,7 +11,7 @@ from liftgs.labeler.captioner import SegmentCaptions
 from liftgs.labeler.config import load_label_config
 from liftgs.labeler.fusion.fuse import FuseOptions, fuse_scan
 from liftgs.labeler.fusion.write import write_points_part
-from liftgs.labeler.label import label_scan
+from liftgs.labeler.label import LabelOptions, label_scan
 from liftgs.labeler.scans import open_scan
 from liftgs.labeler.synth.scan import scene_name, style_options, write_synthetic_scan
 from liftgs.labeler.synth.style import BASIC, RoomStyle
@@ -41,7 +41,7 @@ def labeled_rooms(
     for seed in seeds:
         opts = style_options(style, 12, 320, 240, objects(seed))
         scan = write_synthetic_scan(scans_dir / scene_name(seed), seed, opts)
-        label_scan(open_scan(scan), store, sam, clip, config, frame_stride=frame_stride, captions=captions)
+        label_scan(open_scan(scan), store, sam, clip, config, LabelOptions(frame_stride), captions=captions)
         reader = open_scan(scan)
         write_points_part(store, reader, fuse_scan(reader, fuse or FuseOptions()), {"stage": stage})
         scans.append(scan)
