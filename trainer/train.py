@@ -219,6 +219,145 @@ def train(
             dist.destroy_process_group()
 
 
+def _check_stores(stores: list[Store]) -> None:
+    """What the data pipeline reads must be what schemas.layout says, before step 1."""
+    for store in stores:
+        problems = validate_store(store)
+        if problems:
+            more = f" (and {len(problems) - 3} more)" if len(problems) > 3 else ""
+            raise StoreError(
+                f"{store.root}: not a valid store: {'; '.join(problems[:3])}{more}; liftgs-inspect lists them"
+            )
+
+
+@dataclass
+class _Run:
+    """What a training run carries from step to step: the task, the model (and its data-parallel
+    wrapper `trained`), optimiser, schedule, pixel-sampling generator, the step and the data position
+    (epoch, index) the loader continues from."""
+
+    task: TrainingTask
+    model: torch.nn.Module
+    trained: torch.nn.Module
+    optimiser: torch.optim.Optimizer
+    scheduler: torch.optim.lr_scheduler.LRScheduler
+    generator: torch.Generator
+    voxel: float
+    step: int = 0
+    position: tuple[int, int] = (0, 0)
+
+
+def _start_run(stores: list[Store], config: TrainConfig, ranks: Ranks, resume_from: Path | None) -> _Run:
+    """The run at step 0 (the task's initial weights, if any), or as `resume_from` left it."""
+    torch.manual_seed(config.seed)
+    voxel = voxel_size(stores)  # the encoder voxelises at the size the clouds were fused at
+    task = make_task(stores, config)
+    model = build_model(config.model, task.text_dim, voxel, config.text_queries).to(ranks.device)
+    optimiser = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(
+        optimiser, lambda s: lr_factor(s, config.warmup, config.steps)
+    )
+    generator = torch.Generator().manual_seed(config.seed + ranks.rank)
+    run = _Run(task, model, model, optimiser, scheduler, generator, voxel)
+    if resume_from is not None:
+        state = load_state(resume_from, ranks.device, RESUME_KEYS)
+        load_weights(model, state, resume_from)
+        saved = TrainingPosition.of(state)
+        optimiser.load_state_dict(saved.optimiser)
+        scheduler.load_state_dict(saved.scheduler)
+        torch.set_rng_state(saved.torch_rng)
+        run.step, run.position = CheckpointMeta.of(state).step, saved.position
+        if saved.world == ranks.world:
+            generator.set_state(saved.generators[ranks.rank])
+        else:  # the same samples overall: each rank takes its share of those not yet seen
+            run.position = (run.position[0], run.position[1] * saved.world // ranks.world)
+    elif task.init is not None:
+        init_weights(model, task.init, task.text_dim, voxel)
+    if ranks.world > 1:
+        ids = [ranks.device.index] if ranks.device.type == "cuda" else None
+        run.trained = torch.nn.parallel.DistributedDataParallel(model, device_ids=ids)
+    return run
+
+
+def _samples(run: _Run, config: TrainConfig, ranks: Ranks) -> Iterator:
+    """(position, sample) pairs of this rank's share of the task's data, from the run's position."""
+    loader = torch.utils.data.DataLoader(
+        run.task.dataset(ranks.rank, ranks.world, run.position),
+        batch_size=None,
+        collate_fn=_keep,
+        num_workers=config.num_workers,
+        persistent_workers=config.num_workers > 0,
+        generator=torch.Generator().manual_seed(config.seed),  # workers' seeds; leaves the global RNG alone
+    )
+    return start_workers(loader)
+
+
+def _optimise(
+    run: _Run, batch: Any, config: TrainConfig, ranks: Ranks, last_checkpoint: Path
+) -> tuple[dict[str, float], Any]:
+    """One optimiser step on `batch`: its loss terms averaged over ranks (a non-finite one raises
+    TrainingDivergedError on every rank) and the model's outputs (for previews)."""
+    run.model.train()
+    terms, outs = batch_loss(run.trained, batch, run.task, config.losses, run.generator, config.amp)
+    logged = torch.stack([t.detach() for t in terms.values()])
+    if ranks.world > 1:  # averaged for the logs; a NaN on any rank stops every rank
+        dist.all_reduce(logged)
+        logged /= ranks.world
+    if not torch.isfinite(logged).all():
+        last = last_checkpoint if last_checkpoint.exists() else "none yet"
+        where = ", ".join(f"{r.scene} chunk {r.chunk}" for r in batch.refs)
+        raise TrainingDivergedError(
+            f"non-finite loss at step {run.step} on scene {where} (rank {ranks.rank}); "
+            f"last good checkpoint: {last}"
+        )
+    run.optimiser.zero_grad()
+    terms["total"].backward()
+    torch.nn.utils.clip_grad_norm_(run.model.parameters(), config.grad_clip)
+    run.optimiser.step()
+    run.scheduler.step()
+    run.step += 1
+    return dict(zip(terms, logged.tolist(), strict=True)), outs
+
+
+class _SideJobs:
+    """What happens around the steps: the progress bar (loss, samples/s), rank 0's scalars and previews
+    (every config.preview_every steps and step 1), and checkpoints every config.checkpoint_every steps
+    and at the last step."""
+
+    def __init__(
+        self, out_dir: Path, config: TrainConfig, ranks: Ranks, run: _Run, resume: bool, progress: bool
+    ) -> None:
+        self.out_dir, self.config, self.ranks = out_dir, config, ranks
+        self.checkpoint = out_dir / CHECKPOINT
+        self.logs = _Logs(out_dir, resume, run.step) if ranks.is_main else None
+        show = progress and ranks.is_main
+        self.bar = tqdm(total=config.steps, initial=run.step, desc="train", unit="step", disable=not show)
+        self.start, self.seen = time.perf_counter(), 0
+
+    def after_step(
+        self, run: _Run, values: dict[str, float], outs: Any, batch: Any, samples: int, stop: int
+    ) -> None:
+        step, config = run.step, self.config
+        self.seen += samples * self.ranks.world
+        rate = self.seen / (time.perf_counter() - self.start)
+        self.bar.set_postfix(loss=f"{values['total']:.3f}", samples_s=f"{rate:.2f}")
+        self.bar.update(1)
+        if self.logs is not None:
+            lr = run.scheduler.get_last_lr()[0]
+            self.logs.write({"step": step, "lr": lr, **{k: round(v, 6) for k, v in values.items()}})
+            if config.preview_every and (step % config.preview_every == 0 or step == 1):
+                panel = run.task.preview(outs, batch)
+                if panel is not None:
+                    write_preview(self.out_dir / "previews" / f"step_{step:06d}.png", panel)
+        if step % config.checkpoint_every == 0 or step == stop:
+            _checkpoint(self.checkpoint, run, config, self.ranks)
+
+    def close(self) -> None:
+        self.bar.close()
+        if self.logs is not None:
+            self.logs.close()
+
+
 def _train(
     stores: list[Store],
     out_dir: Path,
@@ -231,162 +370,51 @@ def _train(
     out_dir.mkdir(parents=True, exist_ok=True)
     if ranks.is_main:
         remove_stale_temporaries(out_dir)
-    for store in stores:  # what the data pipeline reads must be what schemas.layout says, before step 1
-        problems = validate_store(store)
-        if problems:
-            more = f" (and {len(problems) - 3} more)" if len(problems) > 3 else ""
-            raise StoreError(
-                f"{store.root}: not a valid store: {'; '.join(problems[:3])}{more}; liftgs-inspect lists them"
-            )
-    torch.manual_seed(config.seed)
-    voxel = voxel_size(stores)  # the encoder voxelises at the size the clouds were fused at
-    task = make_task(stores, config)
-    text_dim = task.text_dim
-    model = build_model(config.model, text_dim, voxel, config.text_queries).to(ranks.device)
-    optimiser = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
-    scheduler = torch.optim.lr_scheduler.LambdaLR(
-        optimiser, lambda s: lr_factor(s, config.warmup, config.steps)
-    )
-    generator = torch.Generator().manual_seed(config.seed + ranks.rank)
-    step, position = 0, (0, 0)
-    ckpt_path = out_dir / CHECKPOINT
-    if resume and ckpt_path.exists():
-        state = load_state(ckpt_path, ranks.device, RESUME_KEYS)
-        load_weights(model, state, ckpt_path)
-        saved = TrainingPosition.of(state)
-        optimiser.load_state_dict(saved.optimiser)
-        scheduler.load_state_dict(saved.scheduler)
-        torch.set_rng_state(saved.torch_rng)
-        step, position = CheckpointMeta.of(state).step, saved.position
-        if saved.world == ranks.world:
-            generator.set_state(saved.generators[ranks.rank])
-        else:  # the same samples overall: each rank takes its share of those not yet seen
-            position = (position[0], position[1] * saved.world // ranks.world)
-    elif task.init is not None:
-        init_weights(model, task.init, text_dim, voxel)
-    trained = model
-    if ranks.world > 1:
-        ids = [ranks.device.index] if ranks.device.type == "cuda" else None
-        trained = torch.nn.parallel.DistributedDataParallel(model, device_ids=ids)
-    dataset = task.dataset(ranks.rank, ranks.world, position)
-    loader = torch.utils.data.DataLoader(
-        dataset,
-        batch_size=None,
-        collate_fn=_keep,
-        num_workers=config.num_workers,
-        persistent_workers=config.num_workers > 0,
-        generator=torch.Generator().manual_seed(config.seed),  # workers' seeds; leaves the global RNG alone
-    )
-    samples = start_workers(loader)
+    _check_stores(stores)
+    checkpoint = out_dir / CHECKPOINT
+    run = _start_run(stores, config, ranks, checkpoint if resume and checkpoint.exists() else None)
+    samples = _samples(run, config, ranks)
     losses: list[float] = []
-    logs = _Logs(out_dir, resume, step) if ranks.is_main else None
-    bar = tqdm(
-        total=config.steps, initial=step, desc="train", unit="step", disable=not (progress and ranks.is_main)
-    )
-    start, seen = time.perf_counter(), 0
+    side = _SideJobs(out_dir, config, ranks, run, resume, progress)
     # CPU threads follow the cores left free by other processes (schemas.cpu); restored at the end
     share = FairShare(share_of=ranks.world) if ranks.device.type == "cpu" else None
     threads_before = torch.get_num_threads()
     try:
         stop = config.steps if until is None else min(until, config.steps)
-        while step < stop:
+        while run.step < stop:
             if share is not None:
                 share.follow_torch()
             items: list = []
             for _ in range(config.batch_size):
-                position, sample = next(samples)
+                run.position, sample = next(samples)
                 items.append(sample)
-            batch = task.collate(items).to(ranks.device)
-            model.train()
-            terms, outs = batch_loss(trained, batch, task, config.losses, generator, config.amp)
-            total = terms["total"]
-            logged = torch.stack([t.detach() for t in terms.values()])
-            if ranks.world > 1:  # averaged for the logs; a NaN on any rank stops every rank
-                dist.all_reduce(logged)
-                logged /= ranks.world
-            if not torch.isfinite(logged).all():
-                last = ckpt_path if ckpt_path.exists() else "none yet"
-                where = ", ".join(f"{r.scene} chunk {r.chunk}" for r in batch.refs)
-                raise TrainingDivergedError(
-                    f"non-finite loss at step {step} on scene {where} (rank {ranks.rank}); "
-                    f"last good checkpoint: {last}"
-                )
-            optimiser.zero_grad()
-            total.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
-            optimiser.step()
-            scheduler.step()
-            step += 1
-            seen += len(items) * ranks.world
-            values = dict(zip(terms, logged.tolist(), strict=True))
+            batch = run.task.collate(items).to(ranks.device)
+            values, outs = _optimise(run, batch, config, ranks, checkpoint)
             losses.append(values["total"])
-            bar.set_postfix(
-                loss=f"{values['total']:.3f}", samples_s=f"{seen / (time.perf_counter() - start):.2f}"
-            )
-            bar.update(1)
-            if logs is not None:
-                logs.write(
-                    {
-                        "step": step,
-                        "lr": scheduler.get_last_lr()[0],
-                        **{k: round(v, 6) for k, v in values.items()},
-                    }
-                )
-                if config.preview_every and (step % config.preview_every == 0 or step == 1):
-                    panel = task.preview(outs, batch)
-                    if panel is not None:
-                        write_preview(out_dir / "previews" / f"step_{step:06d}.png", panel)
-            if step % config.checkpoint_every == 0 or step == stop:
-                _checkpoint(
-                    ckpt_path,
-                    model,
-                    optimiser,
-                    scheduler,
-                    generator,
-                    step,
-                    position,
-                    config,
-                    text_dim,
-                    voxel,
-                    ranks,
-                )
+            side.after_step(run, values, outs, batch, len(items), stop)
         if ranks.world > 1:
-            _check_in_sync(model, ranks)
+            _check_in_sync(run.model, ranks)
     finally:
-        bar.close()
+        side.close()
         torch.set_num_threads(threads_before)
-        if logs is not None:
-            logs.close()
     return losses
 
 
-def _checkpoint(
-    path: Path,
-    model: torch.nn.Module,
-    optimiser: torch.optim.Optimizer,
-    scheduler: torch.optim.lr_scheduler.LRScheduler,
-    generator: torch.Generator,
-    step: int,
-    position: tuple[int, int],
-    config: TrainConfig,
-    text_dim: int,
-    voxel: float,
-    ranks: Ranks,
-) -> None:
+def _checkpoint(path: Path, run: _Run, config: TrainConfig, ranks: Ranks) -> None:
     """Rank 0 writes the checkpoint atomically, with every rank's pixel-sampling generator state."""
-    generators = [generator.get_state()]
+    generators = [run.generator.get_state()]
     if ranks.world > 1:
         generators = [None] * ranks.world
-        dist.all_gather_object(generators, generator.get_state())
+        dist.all_gather_object(generators, run.generator.get_state())
     if not ranks.is_main:
         return
-    meta = CheckpointMeta(asdict(config), step, text_dim, voxel)
+    meta = CheckpointMeta(asdict(config), run.step, run.task.text_dim, run.voxel)
     resume = TrainingPosition(
-        optimiser.state_dict(),
-        scheduler.state_dict(),
+        run.optimiser.state_dict(),
+        run.scheduler.state_dict(),
         torch.get_rng_state(),
         generators,
-        position,
+        run.position,
         ranks.world,
     )
-    save_atomic(path, checkpoint_state(model.state_dict(), meta, resume))
+    save_atomic(path, checkpoint_state(run.model.state_dict(), meta, resume))
