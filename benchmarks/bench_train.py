@@ -51,7 +51,7 @@ def build_store(work: Path) -> Store:
     config = load_label_config(overrides=["amg.points_per_side=16"])
     label_scan(open_scan(scan), store, sam, clip, config, LabelOptions(frame_stride=2))
     reader = open_scan(scan)
-    write_points_part(store, reader, fuse_scan(reader, FuseOptions(window=6)), {"stage": "bench"})
+    write_points_part(store, reader, fuse_scan(reader, FuseOptions(window=6)), "bench")
     return store
 
 

@@ -25,7 +25,8 @@ def benchmark_categories(store: Store, scenes: list[str]) -> dict[int, str] | No
 def fused_label_column(store: Store, scene: str) -> str | None:
     """The label-table column fusion mapped the scene's gt_label to (liftgs-fuse --label-column), None
     when its labels were not mapped."""
-    return store.scene(scene).part_attrs("points").get("provenance", {}).get("label_map", {}).get("column")
+    label_map = store.scene(scene).points_provenance().label_map
+    return None if label_map is None else label_map.column
 
 
 def check_label_column(store: Store, scenes: list[str], categories: str | None) -> None:

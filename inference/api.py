@@ -143,7 +143,7 @@ def store_cloud(store: str | Path | Store, scene: str) -> Cloud:
     if not reader.has("points"):
         raise StoreError(f"{opened.root}: scene {scene!r} has no points part; run liftgs-fuse first")
     chunk = reader.chunk(0)
-    return Cloud(chunk.xyz, chunk.rgb, reader.fusion_voxel(), f"{opened.root}:{scene}")
+    return Cloud(chunk.xyz, chunk.rgb, reader.points_provenance().voxel, f"{opened.root}:{scene}")
 
 
 @dataclass(frozen=True)

@@ -61,7 +61,7 @@ def check_store_voxels(
     for name in scenes:
         if name not in listed or not store.has_part(name, "points"):
             continue
-        found = store.scene(name).fusion_voxel()
+        found = store.scene(name).points_provenance().voxel
         note = check_voxel(found, voxel, f"{store.root}:{name}", str(model), rebin=rebin)
         notes += [note] if note else []
     return notes

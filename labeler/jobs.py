@@ -23,8 +23,8 @@ from liftgs.labeler.label import LabelOptions, SceneLabelStats, label_scan
 from liftgs.labeler.ray_runner import RayOptions, require_ray, run_scenes_on_ray
 from liftgs.labeler.scans import OnError, open_scan
 from liftgs.labeler.sharding import parse_shard, scans_in_shard
-from liftgs.schemas import TOOL_VERSION
 from liftgs.schemas.ply import write_ply
+from liftgs.schemas.provenance import LabelsProvenance
 from liftgs.schemas.scannet_labels import LabelMap
 from liftgs.schemas.store import SceneLock, Store
 from liftgs.schemas.text_tower import ClipTextTower
@@ -84,7 +84,7 @@ class LabelStage:
     sam_dir: Path
     clip_dir: Path
     config: LabelConfig
-    provenance: dict[str, object]
+    provenance: LabelsProvenance  # the run's models, providers and bundles (label_scan adds the rest)
     options: LabelOptions = field(default_factory=LabelOptions)
     progress: bool = True
     frames: FrameProgress | None = None  # told of each frame (a Ray actor's counter)
@@ -184,11 +184,9 @@ def label_scenes(
             )
     folders = scans_in_shard(list(scans), options.layout, shard)
     store = Store.create(out)
-    provenance: dict[str, object] = {
-        "models": {"sam": sam.hashes(), "clip": clip.hashes()},
-        "providers": options.providers,
-        "bundles": settings,
-    }
+    provenance = LabelsProvenance(
+        models={"sam": sam.hashes(), "clip": clip.hashes()}, providers=options.providers, bundles=settings
+    )
     if ray is None:
         stage = LabelStage(store.root, Path(sam_dir), Path(clip_dir), config, provenance, options)
         stage.use_models(sam, clip, captions)
@@ -252,7 +250,6 @@ class FuseStage:
 
     store_root: Path
     options: FuseOptions
-    provenance: dict[str, object]
     ply_dir: Path | None = None
     layout: str | None = None
     on_error: OnError = "skip"
@@ -268,7 +265,8 @@ class FuseStage:
             reader, self.options, on_error=self.on_error, progress=self.progress, frames=self.frames
         )
         store = Store.open(self.store_root)
-        write_points_part(store, reader, fused, self.provenance, overwrite=self.overwrite, lock=lock)
+        label_map = None if self.label_map is None else self.label_map.record()
+        write_points_part(store, reader, fused, "fuse", label_map, overwrite=self.overwrite, lock=lock)
         if self.ply_dir:
             write_ply(self.ply_dir / f"{folder.name}.ply", fused.chunks[0].xyz, fused.chunks[0].rgb)
         return fused
@@ -296,13 +294,9 @@ def fuse_scenes(
         require_ray()
     folders = scans_in_shard(list(scans), layout, shard)
     store = Store.create(out)
-    provenance: dict[str, object] = {"stage": "fuse", "tool_version": TOOL_VERSION}
-    if label_map is not None:
-        provenance["label_map"] = label_map.provenance()
     stage = FuseStage(
         store.root,
         options,
-        provenance,
         ply_dir=Path(ply_dir) if ply_dir else None,
         layout=layout,
         on_error=on_error,

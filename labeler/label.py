@@ -9,7 +9,7 @@ from __future__ import annotations
 import time
 from collections.abc import Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import cv2
@@ -29,11 +29,11 @@ from liftgs.labeler.config import LabelConfig
 from liftgs.labeler.driver import FrameProgress, SceneGaveUpError
 from liftgs.labeler.scans import FrameError, FrameRecord, OnError, ScanReader
 from liftgs.labeler.segments import FrameSegments, frame_segments
-from liftgs.schemas import TOOL_VERSION
 from liftgs.schemas.captions import CaptionCounts
 from liftgs.schemas.frame import Frame, scale_intrinsics
 from liftgs.schemas.layout import LABELS, PER_FRAME_ARRAYS, empty_row_shape
 from liftgs.schemas.part_writer import PartWriter
+from liftgs.schemas.provenance import LabelsProvenance
 from liftgs.schemas.store import SceneLock, Store
 
 SEGMENT_FIELDS = ("features", "area", "box", "pred_iou", "stability")  # FrameSegments -> segments/<name>
@@ -244,7 +244,7 @@ def label_scan(
     config: LabelConfig,
     options: LabelOptions = LabelOptions(),
     *,
-    provenance: dict[str, Any] | None = None,
+    provenance: LabelsProvenance | None = None,
     progress: bool = False,
     lock: SceneLock | None = None,
     captions: SegmentCaptions | None = None,
@@ -295,7 +295,7 @@ def label_scan(
         rows.write(writer, clip.spec.embed_dim)
         if captions is not None:
             store.raise_schema(2)  # readers of version 1 would ignore the captions
-        writer.commit(_label_provenance(config, options, provenance, captions, stats))
+        writer.commit(_label_provenance(config, options, provenance, captions, stats).to_json())
     stats.total_s = time.perf_counter() - start
     return stats
 
@@ -303,28 +303,27 @@ def label_scan(
 def _label_provenance(
     config: LabelConfig,
     options: LabelOptions,
-    provenance: dict[str, Any] | None,
+    provenance: LabelsProvenance | None,
     captions: SegmentCaptions | None,
     stats: SceneLabelStats,
-) -> dict[str, Any]:
-    """The labels part's provenance: stage, tool version, frame stride, the label config, the run's
-    models and bundles (`provenance`), and with captions the captioner and its counts."""
-    out = {
-        "stage": "label",
-        "tool_version": TOOL_VERSION,
-        "frame_stride": options.frame_stride,
-        "config": config.to_dict(),
-        **(provenance or {}),
-    }
+) -> LabelsProvenance:
+    """The labels part's provenance: the run's (`provenance`: models, providers, bundles) with this
+    scene's label config and frame stride, and with captions the captioner and its counts."""
+    captioner = None
     if captions is not None:
-        out["captioner"] = {
+        captioner = {
             **captions.identity(),
             "captions": stats.captions.captions,
             "empty": stats.captions.empty,
             "truncated": stats.captions.truncated,
             "cached": stats.captions_cached,
         }
-    return out
+    return replace(
+        provenance or LabelsProvenance(),
+        config=config.to_dict(),
+        frame_stride=options.frame_stride,
+        captioner=captioner,
+    )
 
 
 def _cat(parts: list[np.ndarray], empty_shape: tuple[int, ...], dtype: str) -> np.ndarray:

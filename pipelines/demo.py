@@ -210,7 +210,7 @@ def main(out: str, scenes: int, frames: int, train_steps: int) -> None:
         reader = open_scan(scan)
         opts = FuseOptions()  # whole-room chunks: each sample sees a whole room (4-6 labeled views)
         fused = fuse_scan(reader, opts)
-        write_points_part(store, reader, fused, {"stage": "demo"}, overwrite=True)
+        write_points_part(store, reader, fused, "demo", overwrite=True)
         write_ply(root / "ply" / f"{scan.name}.ply", fused.chunks[0].xyz, fused.chunks[0].rgb)
         chunk = store.scene(scan.name).chunk(0)
         purity = instance_purity(chunk.xyz, chunk.gt_instance, read_ground_truth(scan))

@@ -16,6 +16,7 @@ import zarr
 
 from liftgs.schemas.errors import StoreError
 from liftgs.schemas.layout import ATTR_KEY
+from liftgs.schemas.provenance import LabelsProvenance, PointsProvenance
 
 
 @dataclass(frozen=True)
@@ -97,16 +98,16 @@ class SceneReader:
     def part_attrs(self, part: str) -> dict[str, Any]:
         return dict(self._group(part).attrs.get(ATTR_KEY, {}))
 
-    def fusion_voxel(self) -> float:
-        """The voxel size (metres) the points part was fused at, as liftgs-fuse records it in the part's
-        provenance; StoreError when the part has none (the encoder must voxelise at that size)."""
-        voxel = self.part_attrs("points").get("provenance", {}).get("voxel")
-        if not isinstance(voxel, int | float) or voxel <= 0:
-            raise StoreError(
-                f"{self.path / 'points'}: no fusion voxel size in the provenance (expected a positive "
-                f"'voxel', as liftgs-fuse records); found {voxel!r}"
-            )
-        return float(voxel)
+    def points_provenance(self) -> PointsProvenance:
+        """What the points part was fused with (schemas.provenance); StoreError when it records no voxel
+        size (the encoder must voxelise at the size the cloud was fused at)."""
+        return PointsProvenance.from_json(
+            self.part_attrs("points").get("provenance", {}), str(self.path / "points")
+        )
+
+    def labels_provenance(self) -> LabelsProvenance:
+        """What labeled the labels part: config, frame stride, models, bundles, captioner."""
+        return LabelsProvenance.from_json(self.part_attrs("labels").get("provenance", {}))
 
     # ---- labels ----------------------------------------------------------------------------------
     @property

@@ -18,6 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
+from liftgs.schemas.provenance import LabelMapRecord
+
 RAW_COLUMN = "id"
 NAME_COLUMN = "raw_category"
 DEFAULT_COLUMN = "nyu40id"
@@ -43,8 +45,9 @@ class LabelMap:
         inside = (raw >= 0) & (raw < len(self.lut))
         return np.where(inside, self.lut[np.clip(raw, 0, len(self.lut) - 1)], 0).astype(np.int32)
 
-    def provenance(self) -> dict[str, str]:
-        return {"file": str(self.path), "sha256": self.sha256, "column": self.column}
+    def record(self) -> LabelMapRecord:
+        """What a points part's provenance records of this table (schemas.provenance)."""
+        return LabelMapRecord(str(self.path), self.sha256, self.column)
 
 
 def read_label_map(path: str | Path, column: str = DEFAULT_COLUMN) -> LabelMap:

@@ -9,7 +9,8 @@ same centroids as open3d's `voxel_down_sample` for the same origin. No Python lo
 each batch (a frame) is reduced with run sums + `torch.unique` + `index_add_` (multi-threaded), and the
 per-batch voxel rows are merged into the running totals with `np.unique` + `np.bincount`.
 
-The voxel size is fusion's (`FUSION_VOXEL` by default, recorded in each points part's provenance); a model
+The voxel size is fusion's (`FUSION_VOXEL` by default, schemas.provenance's: recorded in each points part's
+provenance, `PointsProvenance.voxel`); a model
 encodes at the size its training stores were fused at, and `check_voxel` is the one rule by which query,
 evaluation and the viewer compare a store's size with a checkpoint's.
 """
@@ -21,7 +22,9 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-FUSION_VOXEL = 0.05  # metres: liftgs-fuse's default voxel size (and checkpoints' older than its record)
+# defined beside the provenance that records it (torch-free, for the store's readers); used from here too
+from liftgs.schemas.provenance import FUSION_VOXEL as FUSION_VOXEL
+
 _BITS = 21  # per axis: +-1M voxels, 52 km at 5 cm
 _OFFSET = 1 << (_BITS - 1)
 # key offsets of a voxel itself and its 6 face neighbours (packed keys add per axis without carries)

@@ -131,7 +131,7 @@ def test_a_scene_that_fails_on_every_try_is_recorded_and_the_others_go_on(cluste
     reason in the summary; the other scenes are committed."""
     ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
     store = Store.create(tmp_path / "ray.zarr")
-    fuse = FuseStage(store.root, FuseOptions(window=2), {"stage": "fuse"}, progress=False)
+    fuse = FuseStage(store.root, FuseOptions(window=2), progress=False)
     stage = FailingFor("room1", fuse)
     lines: list[str] = []
     folders = sorted(scans.iterdir())
@@ -165,7 +165,7 @@ class HangsOnce:
 def test_a_hung_worker_is_killed_at_the_scene_time_limit_and_the_scene_retried(cluster, scans, tmp_path):
     ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
     store = Store.create(tmp_path / "ray.zarr")
-    fuse = FuseStage(store.root, FuseOptions(window=2), {"stage": "fuse"}, progress=False)
+    fuse = FuseStage(store.root, FuseOptions(window=2), progress=False)
     stage = HangsOnce("room1", fuse, tmp_path / "hung")
     lines: list[str] = []
     options = RayOptions(num_cpus=0.5, actors=2, max_retries=1, scene_timeout=5.0)
@@ -203,7 +203,7 @@ class SlowFrames:
 def test_progress_on_ray_moves_per_frame_while_a_scene_runs(cluster, scans, tmp_path, capsys):
     ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
     store = Store.create(tmp_path / "ray.zarr")
-    fuse = FuseStage(store.root, FuseOptions(window=2), {"stage": "fuse"}, progress=False)
+    fuse = FuseStage(store.root, FuseOptions(window=2), progress=False)
     room = scans / "room1"  # 6 frames
     summary = run_scenes_on_ray(
         [room], store, "points", SlowFrames(fuse, 6), RayOptions(num_cpus=0.5, actors=1)
@@ -290,6 +290,7 @@ def test_a_label_stage_opens_its_sessions_once_and_does_not_ship_them(
     import liftgs.labeler.jobs as jobs
     from liftgs.labeler.config import load_label_config
     from liftgs.labeler.label import LabelOptions
+    from liftgs.schemas.provenance import LabelsProvenance
 
     opened: list[str] = []
     real = jobs.SamBundle
@@ -305,7 +306,7 @@ def test_a_label_stage_opens_its_sessions_once_and_does_not_ship_them(
         stub_bundles["sam-batched"],
         stub_bundles["clip"],
         load_label_config(None, ("amg.points_per_side=4", "min_segment_pixels=10")),
-        {"providers": "cpu"},
+        LabelsProvenance(providers="cpu"),
         LabelOptions(captioner=str(stub_bundles["captioner"])),  # an ONNX captioner travels as its folder
         progress=False,
     )

@@ -23,8 +23,8 @@ from liftgs.labeler.driver import FrameProgress
 from liftgs.labeler.scans import OnError, ScanReader, ScanReport, iter_frames
 from liftgs.schemas.cpu import FairShare, torch_fair_share
 from liftgs.schemas.frame import Frame, points_agreeing_with_depth, unproject_depth
+from liftgs.schemas.provenance import FuseOptions
 from liftgs.schemas.voxel import (
-    FUSION_VOXEL,
     VOXEL_NEIGHBOURS,
     VoxelAccumulator,
     VoxelCloud,
@@ -33,20 +33,6 @@ from liftgs.schemas.voxel import (
 )
 
 LABEL_BASE = 1 << 16  # instance and label ids vote jointly as instance * LABEL_BASE + label
-
-
-@dataclass(frozen=True)
-class FuseOptions:
-    voxel: float = FUSION_VOXEL
-    frame_stride: int = 1
-    depth_min: float = 0.1
-    depth_max: float = 6.0
-    window: int = 0  # frames per training window; 0 = no windows
-    window_stride: int = 0  # 0 = window // 2
-    min_visible: float = 0.1
-    min_coverage: float = 0.8
-    depth_tolerance: float = 0.1
-    visibility_step: int = 4  # the visibility test samples every k-th depth pixel (memory per frame / k^2)
 
 
 @dataclass

@@ -2,13 +2,11 @@
 
 from __future__ import annotations
 
-from dataclasses import asdict
-from typing import Any
-
 import numpy as np
 
 from liftgs.labeler.fusion.fuse import FusedScene
 from liftgs.labeler.scans import ScanReader
+from liftgs.schemas.provenance import LabelMapRecord, PointsProvenance
 from liftgs.schemas.store import SceneLock, Store
 
 
@@ -16,13 +14,15 @@ def write_points_part(
     store: Store,
     reader: ScanReader,
     fused: FusedScene,
-    provenance: dict[str, Any],
+    stage: str = "fuse",
+    label_map: LabelMapRecord | None = None,
     overwrite: bool = False,
     lock: SceneLock | None = None,
 ) -> None:
-    """Commit `fused` as the scene's `points` part (atomic), with one frame-table row per frame. The
-    provenance always records the fusion options (the trainer reads the voxel size there), then
-    `provenance` (stage, tool version...)."""
+    """Commit `fused` as the scene's `points` part (atomic), with one frame-table row per frame, and its
+    provenance (schemas.provenance.PointsProvenance: the options `fused` was fused with, which the trainer,
+    query and evaluation read the voxel size from; the stage that fused it; the label table that mapped
+    its ground-truth labels)."""
     chunks = fused.chunks
     sizes = [len(c.xyz) for c in chunks]
     frame_counts = [len(c.frames) for c in chunks]
@@ -48,4 +48,4 @@ def write_points_part(
                 writer.record_frame(record.index, record.frame_id, "skipped", "frame stride")
         for k, (frame_id, reason) in enumerate(invalid.items()):
             writer.record_frame(-1 - k, frame_id, "skipped", reason)
-        writer.commit({**asdict(fused.options), **provenance})
+        writer.commit(PointsProvenance(fused.options, stage, label_map=label_map).to_json())

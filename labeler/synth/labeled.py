@@ -43,6 +43,6 @@ def labeled_rooms(
         scan = write_synthetic_scan(scans_dir / scene_name(seed), seed, opts)
         label_scan(open_scan(scan), store, sam, clip, config, LabelOptions(frame_stride), captions=captions)
         reader = open_scan(scan)
-        write_points_part(store, reader, fuse_scan(reader, fuse or FuseOptions()), {"stage": stage})
+        write_points_part(store, reader, fuse_scan(reader, fuse or FuseOptions()), stage)
         scans.append(scan)
     return scans

@@ -110,7 +110,7 @@ def index_samples(stores: list[Store]) -> list[SampleRef]:
 def supervised_points(scene: SceneReader, chunk: int, xyz: np.ndarray) -> np.ndarray:
     """[P] bool over the chunk's points xyz [P,3]: seen by at least one labeled frame that the chunk lists
     (depth agreement within the fusion's depth tolerance, as fusion tests visibility)."""
-    tolerance = float(scene.part_attrs("points").get("provenance", {}).get("depth_tolerance", 0.1))
+    tolerance = scene.points_provenance().options.depth_tolerance
     lo, hi = scene.chunk_frame_offsets[chunk], scene.chunk_frame_offsets[chunk + 1]
     listed = {int(f) for f in scene.array("points", "chunk_frames")[int(lo) : int(hi)]}
     depth, K, pose = (scene.array("labels", f"frames/{n}") for n in ("depth", "K_depth", "cam_to_world"))
@@ -134,7 +134,7 @@ def voxel_size(stores: list[Store]) -> float:
             scene = store.scene(name)
             if not scene.has("points"):
                 continue
-            sizes.setdefault(scene.fusion_voxel(), []).append(f"{store.root}:{name}")
+            sizes.setdefault(scene.points_provenance().voxel, []).append(f"{store.root}:{name}")
     if not sizes:
         raise StoreError(f"{', '.join(str(s.root) for s in stores)}: no scene has a points part")
     if len(sizes) > 1:
