@@ -67,7 +67,7 @@ import sys
 import tempfile
 import time
 from collections.abc import Callable
-from dataclasses import replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -640,9 +640,8 @@ QUICK = {
 }
 
 
-def main() -> None:
-    keep_freed_memory()  # schemas.cpu: freed tensors' pages are reused, not faulted in again
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def add_room_options(parser: argparse.ArgumentParser) -> None:
+    """The rooms: how many per split, which held-out range, their style and sampling, --quick."""
     parser.add_argument("--train-rooms", type=int, default=24)
     parser.add_argument("--heldout-rooms", type=int, default=4)
     parser.add_argument(
@@ -678,6 +677,10 @@ def main() -> None:
         help="A short form (QUICK: 6 training rooms, 2 seeds, the first 200 steps, zero-shot only); other "
         "flags still apply.",
     )
+
+
+def add_run_options(parser: argparse.ArgumentParser) -> None:
+    """Seeds, the pretraining schedule, its budget and its stopping rule."""
     parser.add_argument("--report-train-rooms", type=int, default=4, help="Training rooms scored in (a).")
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument(
@@ -698,6 +701,10 @@ def main() -> None:
         help="Pretraining stops after this step of the --max-steps schedule: a step budget that is the "
         "same on every machine (e.g. to compare with a run that a wall-clock budget ended there).",
     )
+
+
+def add_finetune_options(parser: argparse.ArgumentParser) -> None:
+    """Fine-tuning's schedule, patience and ratios; training windows."""
     parser.add_argument("--finetune-max-steps", type=int, default=800)
     parser.add_argument("--eval-every", type=int, default=100)
     parser.add_argument(
@@ -723,6 +730,10 @@ def main() -> None:
     parser.add_argument(
         "--window", type=int, default=0, help="Frames per training window chunk (0: whole-room chunks)."
     )
+
+
+def add_variant_options(parser: argparse.ArgumentParser) -> None:
+    """The pretraining and fine-tuning variants measured beside the defaults; --baselines-only."""
     parser.add_argument(
         "--query-source",
         choices=QUERY_SOURCES,
@@ -766,6 +777,10 @@ def main() -> None:
         action="store_true",
         help="Score the training-free baselines on the rooms and stop (no training).",
     )
+
+
+def add_output_options(parser: argparse.ArgumentParser) -> None:
+    """Where the results and the work folder go."""
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "learning.json")
     parser.add_argument(
         "--keep",
@@ -775,18 +790,48 @@ def main() -> None:
         "folder reuses the rooms and every run that finished (e.g. fine-tuning cells after pretraining) "
         "and goes on with a run that was cut short from its last scored piece.",
     )
+
+
+def parse_args() -> argparse.Namespace:
+    """The benchmark's arguments (--quick's presets where no flag was given)."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    for add in (add_room_options, add_run_options, add_finetune_options, add_variant_options):
+        add(parser)
+    add_output_options(parser)
     args = parser.parse_args()
     if args.quick:  # the preset's values, except where a flag was given
         parser.set_defaults(**QUICK)
         args = parser.parse_args()
-    ratios = [float(r) for r in args.ratios.split(",") if r]
-    inits = [i for i in args.inits.split(",") if i]
-    if set(inits) - {"scratch", "pretrained"}:
+    args.ratio_list = [float(r) for r in args.ratios.split(",") if r]
+    args.init_list = [i for i in args.inits.split(",") if i]
+    if set(args.init_list) - {"scratch", "pretrained"}:
         parser.error(f"--inits takes scratch and/or pretrained, got {args.inits!r}")
-    start = time.perf_counter()
-    with contextlib.nullcontext(args.keep) if args.keep else tempfile.TemporaryDirectory() as tmp:
-        work = Path(tmp)
-        work.mkdir(parents=True, exist_ok=True)
+    return args
+
+
+@dataclass
+class Bench:
+    """One benchmark run: its arguments, work folder, stub models, style, validation rooms (and lifting's
+    thresholds fitted on them), each seed's room sample (built once), the pretraining config, and every
+    row so far (written to args.out after each run)."""
+
+    args: argparse.Namespace
+    work: Path
+    bundles: dict[str, Path]
+    sam: SamBundle
+    clip: ClipImageTower
+    text: ClipTextTower
+    captions: SegmentCaptions | None
+    style: RoomStyle
+    val_store: Store
+    val_scans: list[Path]
+    start: float
+    zero_rows: list[dict] = field(default_factory=list)
+    tune_rows: list[dict] = field(default_factory=list)
+    samples: dict[int, dict] = field(default_factory=dict)
+
+    @classmethod
+    def open(cls, args: argparse.Namespace, work: Path, start: float) -> Bench:
         bundles = stub_bundles(work)
         sam, clip = SamBundle(bundles["sam-batched"]), ClipImageTower(bundles["clip"])
         text = ClipTextTower(bundles["clip"])
@@ -794,48 +839,61 @@ def main() -> None:
         if args.query_source != "clip_image":
             captions = SegmentCaptions(Captioner(str(bundles["captioner"]), CaptionConfig()), text)
         style = room_style(args.style)
-        classes = object_classes(style)
-        seeds = range(args.first_seed, args.first_seed + args.seeds)
         val_store, val_scans = build_split(work, "val", args.val_rooms, sam, clip, args.window, style=style)
-        thresholds = lifting_thresholds(text, val_store, val_scans, style)
-        cache: dict[int, dict] = {}
+        return cls(args, work, bundles, sam, clip, text, captions, style, val_store, val_scans, start)
 
-        def rooms_of(seed: int) -> dict:
-            """A seed's splits {name: (store, scans, style)} (its room sample), built once."""
-            sample = seed if args.resample_rooms else 0
-            if sample not in cache:
-                train = build_split(
-                    work, "train", args.train_rooms, sam, clip, args.window, captions, style, sample
-                )
-                held = build_split(
-                    work, args.heldout_split, args.heldout_rooms, sam, clip, args.window, None, style, sample
-                )
-                cache[sample] = {
-                    "train": (train[0], train[1][: args.report_train_rooms], style),
-                    "train-all": train,
-                    args.heldout_split: (*held, style),
-                }
-                if args.shifted_rooms:
-                    shifted = build_split(
-                        work, "shifted", args.shifted_rooms, sam, clip, args.window, None, SHIFTED, sample
-                    )
-                    cache[sample]["shifted"] = (*shifted, SHIFTED)
-            return cache[sample]
+    @property
+    def seeds(self) -> range:
+        return range(self.args.first_seed, self.args.first_seed + self.args.seeds)
 
-        def scored(seed: int) -> list[tuple[str, Store, list[Path], RoomStyle]]:
-            return [(name, *split) for name, split in rooms_of(seed).items() if name != "train-all"]
+    @property
+    def classes(self) -> list[int]:
+        return object_classes(self.style)
 
-        baselines = []  # training-free, on the rooms the model rows are scored on (each seed's sample)
-        for seed in seeds if args.resample_rooms else seeds[:1]:
-            baselines += baseline_rows(text, thresholds, scored(seed), seed if args.resample_rooms else None)
-        print(
-            f"data: {args.train_rooms} training, {args.val_rooms} validation, {args.heldout_rooms} "
-            f"held-out and {args.shifted_rooms} shifted rooms per sample ({args.style} style) in "
-            f"{time.perf_counter() - start:.0f} s; lifting's thresholds (cosine, no match) "
-            f"{thresholds[0]:.2f}, {thresholds[1]:.3f} (fitted on the validation rooms)",
-            flush=True,
+    def rooms_of(self, seed: int) -> dict:
+        """A seed's splits {name: (store, scans, style)} (its room sample), built once."""
+        args = self.args
+        sample = seed if args.resample_rooms else 0
+        if sample not in self.samples:
+            train = self.split("train", args.train_rooms, sample, self.captions)
+            held = self.split(args.heldout_split, args.heldout_rooms, sample)
+            self.samples[sample] = {
+                "train": (train[0], train[1][: args.report_train_rooms], self.style),
+                "train-all": train,
+                args.heldout_split: (*held, self.style),
+            }
+            if args.shifted_rooms:
+                shifted = self.split("shifted", args.shifted_rooms, sample, style=SHIFTED)
+                self.samples[sample]["shifted"] = (*shifted, SHIFTED)
+        return self.samples[sample]
+
+    def split(
+        self,
+        name: str,
+        rooms: int,
+        sample: int,
+        captions: SegmentCaptions | None = None,
+        style: RoomStyle | None = None,
+    ) -> tuple[Store, list[Path]]:
+        """build_split with this run's models and window (the run's style unless another is given)."""
+        return build_split(
+            self.work,
+            name,
+            rooms,
+            self.sam,
+            self.clip,
+            self.args.window,
+            captions,
+            style or self.style,
+            sample,
         )
-        base = TrainConfig(
+
+    def scored(self, seed: int) -> list[tuple[str, Store, list[Path], RoomStyle]]:
+        return [(name, *split) for name, split in self.rooms_of(seed).items() if name != "train-all"]
+
+    def pretrain_config(self) -> TrainConfig:
+        args = self.args
+        return TrainConfig(
             steps=args.max_steps,
             checkpoint_every=args.max_steps,
             preview_every=0,
@@ -850,117 +908,159 @@ def main() -> None:
                 absent_candidates=args.absent_candidates,
             ),
         )
-        # runs of a pretraining variant are kept beside the default's; fine-tuning from scratch is shared
+
+    @property
+    def variant(self) -> str:
+        """Runs of a pretraining variant are kept beside the default's; fine-tuning from scratch is shared."""
+        args = self.args
         variant = f"-absent{args.absent_queries}" if args.absent_queries else ""
         if args.absent_queries and args.absent_candidates > 1:
             variant += f"-hard{args.absent_candidates}"
-        variant += "" if style == BASIC else f"-{style.name}"
-        zero_rows, tune_rows, pretrained = list(baselines), [], {}
-        if args.baselines_only:
-            write_results(args, zero_rows, tune_rows, time.perf_counter() - start)
-            print_tables(zero_rows, tune_rows, [])
-            return
-        # fine-tuning from scratch alone (--inits scratch) needs no pretraining, nor its zero-shot rows
-        for seed in seeds if "pretrained" in inits else ():
-            t0 = time.perf_counter()
-            config = replace(base, seed=seed, data=replace(base.data, seed=seed))
-            torch.manual_seed(seed)
-            untrained = build_model(
-                "small", text.spec.embed_dim, FuseOptions().voxel, args.text_queries
-            ).eval()
-            best, history = train_to_plateau(
-                [rooms_of(seed)["train-all"][0]],
-                work / f"pretrain-{seed}{variant}",
-                config,
-                lambda m: zero_shot(m, text, val_store, val_scans, style)["mask_iou"],
-                args.eval_every,
-                args.patience,
-                args.pretrain_minutes * 60 or None,
-                args.pretrain_stop_step,
-                args.max_steps // 2 if args.pretrain_min_steps is None else args.pretrain_min_steps,
-            )
-            model = load_model(best)[0]
-            pretrained[seed] = best
-            rows = {}
-            for split, store, scans, split_style in scored(seed):
-                for name, net in (("pretrained", model), ("untrained", untrained)):
-                    rows[name, split] = {
-                        "seed": seed,
-                        "model": name,
-                        "split": split,
-                        **zero_shot(net, text, store, scans, split_style),
-                    }
-            best_step = max(history, key=lambda h: h[1])[0]
-            first = rows["pretrained", "train"]
-            first.update(best_step=best_step, history=history, pretrain_seconds=history[-1][2])
-            zero_rows += rows.values()
-            # the fine-tuning rows' metrics before any 3D label: what pretraining alone gives the category
-            # names (instance mAP) and the referring expressions, the start the pretrained cells build on
-            if ratios:
-                held_store, held_scans, _ = rooms_of(seed)[args.heldout_split]
-                before = finetune_metrics(model, text, held_store, held_scans, classes)
-                tune_rows.append({"seed": seed, "ratio": 0.0, "init": "pretrained", "best_step": 0, **before})
-            print(
-                f"seed {seed}: pretrained to step {best_step} of {history[-1][0]} in "
-                f"{time.perf_counter() - t0:.0f} s; held-out IoU "
-                f"{rows['pretrained', args.heldout_split]['mask_iou']:.3f}, training-room IoU "
-                f"{first['mask_iou']:.3f}",
-                flush=True,
-            )
-            write_results(args, zero_rows, tune_rows, time.perf_counter() - start)
-        for seed in seeds:
-            for ratio in ratios:
-                for init in inits:
-                    tune = FinetuneConfig(
-                        clip=str(bundles["clip"]),
-                        init=str(pretrained[seed]) if init == "pretrained" else None,
-                        data_ratio=ratio,
-                        min_points=20,
-                        match_learnable=args.finetune_match_learnable,
-                    )
-                    config = replace(
-                        base,
-                        lr=args.finetune_lr,
-                        steps=args.finetune_max_steps,
-                        checkpoint_every=args.finetune_max_steps,
-                        seed=seed,
-                        data=replace(base.data, seed=seed, absent_queries=0),  # a pretraining setting
-                        finetune=tune,
-                        losses=replace(base.losses, text_no_match=args.text_no_match),
-                    )
+        return variant + ("" if self.style == BASIC else f"-{self.style.name}")
 
-                    def score(m: LiftGS) -> float:
-                        metrics = finetune_metrics(m, text, val_store, val_scans, classes)
-                        return (metrics["mAP"] or 0.0) + (metrics["Acc@0.25"] or 0.0)
+    def write(self) -> None:
+        write_results(self.args, self.zero_rows, self.tune_rows, time.perf_counter() - self.start)
 
-                    best, history = train_to_plateau(
-                        [rooms_of(seed)["train-all"][0]],
-                        work / finetune_run_name(args, seed, ratio, init, variant),
-                        config,
-                        score,
-                        args.finetune_eval_every or args.eval_every,
-                        args.finetune_patience or args.patience,
-                    )
-                    held_store, held_scans, _ = rooms_of(seed)[args.heldout_split]
-                    metrics = finetune_metrics(load_model(best)[0], text, held_store, held_scans, classes)
-                    tune_rows.append(
-                        {
-                            "seed": seed,
-                            "ratio": ratio,
-                            "init": init,
-                            "text_no_match": args.text_no_match,
-                            "match_learnable": args.finetune_match_learnable,
-                            "lr": args.finetune_lr,
-                            "best_step": max(history, key=lambda h: h[1])[0],
-                            "step_cap": args.finetune_max_steps,
-                            **metrics,
-                        }
-                    )
-                    print(f"  seed {seed} fine-tune {ratio:.0%} {init}: {metrics}", flush=True)
-                    write_results(args, zero_rows, tune_rows, time.perf_counter() - start)
+
+def score_baselines(bench: Bench) -> None:
+    """The training-free rows, on the rooms the model rows are scored on (each seed's sample)."""
+    args = bench.args
+    thresholds = lifting_thresholds(bench.text, bench.val_store, bench.val_scans, bench.style)
+    for seed in bench.seeds if args.resample_rooms else bench.seeds[:1]:
+        seed_or_none = seed if args.resample_rooms else None
+        bench.zero_rows += baseline_rows(bench.text, thresholds, bench.scored(seed), seed_or_none)
+    print(
+        f"data: {args.train_rooms} training, {args.val_rooms} validation, {args.heldout_rooms} "
+        f"held-out and {args.shifted_rooms} shifted rooms per sample ({args.style} style) in "
+        f"{time.perf_counter() - bench.start:.0f} s; lifting's thresholds (cosine, no match) "
+        f"{thresholds[0]:.2f}, {thresholds[1]:.3f} (fitted on the validation rooms)",
+        flush=True,
+    )
+
+
+def pretrain_seed(bench: Bench, seed: int) -> Path:
+    """Pretrain one seed to its plateau on validation IoU, score it and the untrained model on every split,
+    and (when fine-tuning follows) the pretrained model's fine-tuning metrics before any 3D label (the
+    start the pretrained cells build on). Returns the best checkpoint."""
+    args, text, style = bench.args, bench.text, bench.style
+    t0 = time.perf_counter()
+    base = bench.pretrain_config()
+    config = replace(base, seed=seed, data=replace(base.data, seed=seed))
+    torch.manual_seed(seed)
+    untrained = build_model("small", text.spec.embed_dim, FuseOptions().voxel, args.text_queries).eval()
+    best, history = train_to_plateau(
+        [bench.rooms_of(seed)["train-all"][0]],
+        bench.work / f"pretrain-{seed}{bench.variant}",
+        config,
+        lambda m: zero_shot(m, text, bench.val_store, bench.val_scans, style)["mask_iou"],
+        args.eval_every,
+        args.patience,
+        args.pretrain_minutes * 60 or None,
+        args.pretrain_stop_step,
+        args.max_steps // 2 if args.pretrain_min_steps is None else args.pretrain_min_steps,
+    )
+    model = load_model(best)[0]
+    rows = {}
+    for split, store, scans, split_style in bench.scored(seed):
+        for name, net in (("pretrained", model), ("untrained", untrained)):
+            rows[name, split] = {
+                "seed": seed,
+                "model": name,
+                "split": split,
+                **zero_shot(net, text, store, scans, split_style),
+            }
+    best_step = max(history, key=lambda h: h[1])[0]
+    first = rows["pretrained", "train"]
+    first.update(best_step=best_step, history=history, pretrain_seconds=history[-1][2])
+    bench.zero_rows += rows.values()
+    if args.ratio_list:
+        held_store, held_scans, _ = bench.rooms_of(seed)[args.heldout_split]
+        before = finetune_metrics(model, text, held_store, held_scans, bench.classes)
+        bench.tune_rows.append({"seed": seed, "ratio": 0.0, "init": "pretrained", "best_step": 0, **before})
+    print(
+        f"seed {seed}: pretrained to step {best_step} of {history[-1][0]} in "
+        f"{time.perf_counter() - t0:.0f} s; held-out IoU "
+        f"{rows['pretrained', args.heldout_split]['mask_iou']:.3f}, training-room IoU "
+        f"{first['mask_iou']:.3f}",
+        flush=True,
+    )
+    bench.write()
+    return best
+
+
+def finetune_cell(bench: Bench, seed: int, ratio: float, init: str, pretrained: dict[int, Path]) -> None:
+    """One fine-tuning run (seed, data ratio, start) to its plateau on the validation rooms' mAP +
+    Acc@0.25, scored on the held-out rooms."""
+    args, text = bench.args, bench.text
+    tune = FinetuneConfig(
+        clip=str(bench.bundles["clip"]),
+        init=str(pretrained[seed]) if init == "pretrained" else None,
+        data_ratio=ratio,
+        min_points=20,
+        match_learnable=args.finetune_match_learnable,
+    )
+    base = bench.pretrain_config()
+    config = replace(
+        base,
+        lr=args.finetune_lr,
+        steps=args.finetune_max_steps,
+        checkpoint_every=args.finetune_max_steps,
+        seed=seed,
+        data=replace(base.data, seed=seed, absent_queries=0),  # a pretraining setting
+        finetune=tune,
+        losses=replace(base.losses, text_no_match=args.text_no_match),
+    )
+
+    def score(m: LiftGS) -> float:
+        metrics = finetune_metrics(m, text, bench.val_store, bench.val_scans, bench.classes)
+        return (metrics["mAP"] or 0.0) + (metrics["Acc@0.25"] or 0.0)
+
+    best, history = train_to_plateau(
+        [bench.rooms_of(seed)["train-all"][0]],
+        bench.work / finetune_run_name(args, seed, ratio, init, bench.variant),
+        config,
+        score,
+        args.finetune_eval_every or args.eval_every,
+        args.finetune_patience or args.patience,
+    )
+    held_store, held_scans, _ = bench.rooms_of(seed)[args.heldout_split]
+    metrics = finetune_metrics(load_model(best)[0], text, held_store, held_scans, bench.classes)
+    bench.tune_rows.append(
+        {
+            "seed": seed,
+            "ratio": ratio,
+            "init": init,
+            "text_no_match": args.text_no_match,
+            "match_learnable": args.finetune_match_learnable,
+            "lr": args.finetune_lr,
+            "best_step": max(history, key=lambda h: h[1])[0],
+            "step_cap": args.finetune_max_steps,
+            **metrics,
+        }
+    )
+    print(f"  seed {seed} fine-tune {ratio:.0%} {init}: {metrics}", flush=True)
+    bench.write()
+
+
+def main() -> None:
+    keep_freed_memory()  # schemas.cpu: freed tensors' pages are reused, not faulted in again
+    args = parse_args()
+    start = time.perf_counter()
+    with contextlib.nullcontext(args.keep) if args.keep else tempfile.TemporaryDirectory() as tmp:
+        work = Path(tmp)
+        work.mkdir(parents=True, exist_ok=True)
+        bench = Bench.open(args, work, start)
+        score_baselines(bench)
+        if not args.baselines_only:
+            # fine-tuning from scratch alone (--inits scratch) needs no pretraining, nor its zero-shot rows
+            pretrained = {s: pretrain_seed(bench, s) for s in bench.seeds if "pretrained" in args.init_list}
+            for seed in bench.seeds:
+                for ratio in args.ratio_list:
+                    for init in args.init_list:
+                        finetune_cell(bench, seed, ratio, init, pretrained)
     total = time.perf_counter() - start
-    write_results(args, zero_rows, tune_rows, total)
-    print_tables(zero_rows, tune_rows, ratios)
+    write_results(args, bench.zero_rows, bench.tune_rows, total)
+    print_tables(bench.zero_rows, bench.tune_rows, [] if args.baselines_only else args.ratio_list)
     print(f"\ntotal {total:.0f} s")
 
 

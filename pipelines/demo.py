@@ -127,33 +127,19 @@ def instance_purity(xyz: np.ndarray, instance: np.ndarray, gt: dict) -> float:
     return float(flat.mean()) if flat.size else 0.0
 
 
-@click.command(context_settings={"help_option_names": ["-h", "--help"]})
-@click.option("--out", default="demo-out", show_default=True, type=click.Path(file_okay=False))
-@click.option("--scenes", default=2, show_default=True)
-@click.option("--frames", default=12, show_default=True)
-@click.option("--train-steps", default=360, show_default=True)
-def main(out: str, scenes: int, frames: int, train_steps: int) -> None:
-    """Run the demo into OUT and print a summary."""
-    keep_freed_memory()  # schemas.cpu: freed tensors' pages are reused, not faulted in again
-    start = time.perf_counter()
-    root = Path(out)
-    opts = SynthOptions(frames=frames, width=640, height=480, depth_width=640, depth_height=480)
-    click.echo(f"[1/9] synthesizing {scenes} room(s) of {frames} frames into {root / 'scans'}")
-    scans = [write_synthetic_scan(root / "scans" / scene_name(i), i, opts) for i in range(scenes)]
-    click.echo(f"[2/9] building stub bundles into {root / 'bundles'}")
-    bundles = build_stubs(root / "bundles")
-    sam, clip = SamBundle(bundles["sam-batched"]), ClipImageTower(bundles["clip"])
-    text_tower = ClipTextTower(bundles["clip"])
-    click.echo("[3/9] reading the scans back and checking the stub bundles on them")
-    lines = [
-        "# liftgs demo report",
-        "",
-        "Stub bundles stand in for real SAM/CLIP exports (see README).",
-        "",
-        "| scan | layout | frames | invalid poses | depth range (m) | objects "
-        "| stub SAM mask IoU (min / mean) | crops nearest their colour word | ... their category word |",
-        "|---|---|---|---|---|---|---|---|---|",
-    ]
+SCAN_TABLE = [
+    "| scan | layout | frames | invalid poses | depth range (m) | objects "
+    "| stub SAM mask IoU (min / mean) | crops nearest their colour word | ... their category word |",
+    "|---|---|---|---|---|---|---|---|---|",
+]
+
+
+def check_scans(
+    scans: list[Path], sam: SamBundle, clip: ClipImageTower, text_tower: ClipTextTower
+) -> list[str]:
+    """Step 3: every scan read back through the scan readers, the stub SAM prompted inside each object
+    and the stub CLIP's crops matched to colour and category words (every 4th frame) -> report rows."""
+    lines = list(SCAN_TABLE)
     for scan in scans:
         reader = open_scan(scan)
         report = ScanReport()
@@ -171,20 +157,22 @@ def main(out: str, scenes: int, frames: int, train_steps: int) -> None:
                 category_hits += f_category
                 checked += f_checked
         d = np.concatenate(depths)
-        row = (
+        lines.append(
             f"| {scan.name} | {reader.layout} | {report.frames_read} | {len(report.invalid_poses)} | "
             f"{d.min():.2f}-{d.max():.2f} | {len(names)} | {min(ious):.3f} / {np.mean(ious):.3f} | "
             f"{colour_hits}/{checked} | {category_hits}/{checked} |"
         )
-        lines.append(row)
         click.echo(
             f"  {scan.name}: {report.summary()}; stub SAM IoU min {min(ious):.3f} mean {np.mean(ious):.3f}; "
             f"CLIP colour match {colour_hits}/{checked}, category match {category_hits}/{checked}"
         )
-    click.echo(f"[4/9] labeling every 3rd frame with the stub SAM + CLIP into {root / 'store.zarr'}")
-    store = Store.create(root / "store.zarr")
+    return lines
+
+
+def label_scans(scans: list[Path], store: Store, sam: SamBundle, clip: ClipImageTower) -> list[str]:
+    """Step 4: every 3rd frame labeled with the stub SAM + CLIP (liftgs-label's label_scan) -> rows."""
     config = load_label_config(overrides=["amg.points_per_side=16"])
-    lines += [
+    lines = [
         "",
         "| scan | frames labeled | segments/frame | frames/s | objects covered (IoU >= 0.8) |",
         "|---|---|---|---|---|",
@@ -200,16 +188,20 @@ def main(out: str, scenes: int, frames: int, train_steps: int) -> None:
             f"  {scan.name}: {stats.labeled} frames, {stats.segments / max(stats.labeled, 1):.1f} "
             f"segments/frame, {covered}/{total} ground-truth objects covered by a segment (IoU >= 0.8)"
         )
-    click.echo(f"[5/9] fusing depth into {root / 'store.zarr'}")
-    lines += [
+    return lines
+
+
+def fuse_scans(scans: list[Path], store: Store, root: Path) -> list[str]:
+    """Step 5: depth fused into whole-room chunks (each sample sees a whole room, 4-6 labeled views), a
+    PLY per scene into root/ply, the store validated -> rows."""
+    lines = [
         "",
         "| scan | points in | 5 cm voxels | chunks | objects with points | instance purity |",
         "|---|---|---|---|---|---|",
     ]
     for scan in scans:
         reader = open_scan(scan)
-        opts = FuseOptions()  # whole-room chunks: each sample sees a whole room (4-6 labeled views)
-        fused = fuse_scan(reader, opts)
+        fused = fuse_scan(reader, FuseOptions())
         write_points_part(store, reader, fused, "demo", overwrite=True)
         write_ply(root / "ply" / f"{scan.name}.ply", fused.chunks[0].xyz, fused.chunks[0].rgb)
         chunk = store.scene(scan.name).chunk(0)
@@ -227,22 +219,20 @@ def main(out: str, scenes: int, frames: int, train_steps: int) -> None:
     click.echo(
         f"  store {'valid' if not problems else 'INVALID: ' + '; '.join(problems)}; PLYs in {root / 'ply'}"
     )
-    click.echo(
-        f"[6/9] pretraining a small LIFT-GS ({train_steps} steps, the CPU settings) with render supervision "
-        f"into {root / 'run'}"
-    )
-    # the README's recommended CPU settings (trainer/configs/cpu.json): small model, text-seeded queries
-    train_config = cpu_train_config(
-        steps=train_steps, checkpoint_every=train_steps, preview_every=max(1, train_steps // 2)
-    )
-    run = root / "run"
-    losses = train([store], run, train_config, progress=False, overwrite=True)  # demo-out is scratch
+    return lines
+
+
+def pretrain(store: Store, run: Path, steps: int) -> list[str]:
+    """Step 6: the README's recommended CPU settings (trainer/configs/cpu.json: small model, text-seeded
+    queries) for `steps` steps into `run` (demo-out is scratch: overwritten) -> the report's section."""
+    config = cpu_train_config(steps=steps, checkpoint_every=steps, preview_every=max(1, steps // 2))
+    losses = train([store], run, config, progress=False, overwrite=True)
     head, tail = np.mean(losses[:3]), np.mean(losses[-3:])
-    click.echo(f"  {train_steps} steps: loss {head:.3f} (first 3) -> {tail:.3f} (last 3)")
+    click.echo(f"  {steps} steps: loss {head:.3f} (first 3) -> {tail:.3f} (last 3)")
     previews = sorted((run / "previews").glob("*.png"))
-    lines += [
+    return [
         "",
-        f"## Pretraining ({train_steps} steps, small model, 64x48 renders)",
+        f"## Pretraining ({steps} steps, small model, 64x48 renders)",
         "",
         f"Loss {head:.3f} (first 3 steps) -> {tail:.3f} (last 3). Preview at step "
         f"{int(previews[-1].stem.split('_')[1])} (target | rendered RGB | rendered masks of the matched "
@@ -250,20 +240,24 @@ def main(out: str, scenes: int, frames: int, train_steps: int) -> None:
         "",
         f"![preview](run/previews/{previews[-1].name})",
     ]
-    first = scans[0]
-    click.echo(f"[7/9] answering text queries on {first.name} (liftgs-query) into {root / 'query'}")
-    gt = read_ground_truth(first)
-    objects = sorted(gt["instances"], key=lambda o: o["instance_id"])[:3]
+
+
+def query_first_room(
+    run: Path, clip_dir: Path, store: Store, scan: Path, text_tower: ClipTextTower, out: Path
+) -> list[str]:
+    """Step 7: three objects of the room asked by colour and category (liftgs-query's answer_queries into
+    `out`), their masks scored against the ground truth -> the report's section."""
+    objects = sorted(read_ground_truth(scan)["instances"], key=lambda o: o["instance_id"])[:3]
     queries = [f"the {o['color']} {o['category']}" for o in objects]
-    answers = answer_queries(run, bundles["clip"], root / "store.zarr", first.name, queries, root / "query")
-    for line in answer_lines(answers, root / "query"):
+    answers = answer_queries(run, clip_dir, store.root, scan.name, queries, out)
+    for line in answer_lines(answers, out):
         click.echo(line)
-    cloud = store.scene(first.name).chunk(0)
+    cloud = store.scene(scan.name).chunk(0)
     zero_shot = zero_shot_queries(
         load_model(run)[0], text_tower, cloud, queries, [o["instance_id"] for o in objects]
     )
     summary = summarize_zero_shot(zero_shot)
-    lines += [
+    lines = [
         "",
         "## Zero-shot text queries (first room)",
         "",
@@ -292,42 +286,83 @@ def main(out: str, scenes: int, frames: int, train_steps: int) -> None:
         f"(best slot {summary['oracle_iou']:.3f}); text sensitivity {summary['text_sensitivity']:.3f}; "
         f"box Acc@0.25 {summary['Acc@0.25']:.2f}"
     )
-    click.echo("[8/9] evaluating instance AP and referential grounding (liftgs-eval)")
+    return lines
+
+
+def _fmt(x: float | None) -> str:
+    return "-" if x is None else f"{x:.3f}"
+
+
+def evaluate_run(run: Path, clip_dir: Path, store: Store, scans: list[Path], root: Path) -> list[str]:
+    """Step 8: instance AP and the rooms' referring expressions (liftgs-eval into root/eval) -> the
+    report's section."""
     refer = root / "scanrefer.json"
     refer.write_text(
         json.dumps([row for scan in scans for row in json.loads((scan / REFER_FILE).read_text())])
     )
-    inst = evaluate(run, bundles["clip"], root / "store.zarr", "instseg", root / "eval")
-    acc = evaluate(run, bundles["clip"], root / "store.zarr", "refer", root / "eval", refer=refer)
+    inst = evaluate(run, clip_dir, store.root, "instseg", root / "eval")
+    acc = evaluate(run, clip_dir, store.root, "refer", root / "eval", refer=refer)
     assert isinstance(inst, InstanceReport) and isinstance(acc, ReferReport)
-
-    def fmt(x: float | None) -> str:
-        return "-" if x is None else f"{x:.3f}"
-
     overall = acc.splits["overall"]
     click.echo(
-        f"  instances: mAP {fmt(inst.mAP)}, AP50 {fmt(inst.AP50)}, AP25 {fmt(inst.AP25)} "
-        f"over {len(inst.classes)} classes; referring expressions: Acc@0.25 {fmt(overall.acc25)}, "
-        f"Acc@0.5 {fmt(overall.acc50)} over {overall.count}; files in {root / 'eval'}"
+        f"  instances: mAP {_fmt(inst.mAP)}, AP50 {_fmt(inst.AP50)}, AP25 {_fmt(inst.AP25)} "
+        f"over {len(inst.classes)} classes; referring expressions: Acc@0.25 {_fmt(overall.acc25)}, "
+        f"Acc@0.5 {_fmt(overall.acc50)} over {overall.count}; files in {root / 'eval'}"
     )
-
-    lines += [
+    return [
         "",
         "## Evaluation (zero-shot, after the pretraining: no 3D labels)",
         "",
         "| class | AP | AP50 | AP25 |",
         "|---|---|---|---|",
-        *[f"| {n} | {fmt(v.AP)} | {fmt(v.AP50)} | {fmt(v.AP25)} |" for n, v in inst.classes.items()],
-        f"| **mean** | {fmt(inst.mAP)} | {fmt(inst.AP50)} | {fmt(inst.AP25)} |",
+        *[f"| {n} | {_fmt(v.AP)} | {_fmt(v.AP50)} | {_fmt(v.AP25)} |" for n, v in inst.classes.items()],
+        f"| **mean** | {_fmt(inst.mAP)} | {_fmt(inst.AP50)} | {_fmt(inst.AP25)} |",
         "",
         "| referring expressions | Acc@0.25 | Acc@0.5 | count |",
         "|---|---|---|---|",
-        *[f"| {k} | {fmt(v.acc25)} | {fmt(v.acc50)} | {v.count} |" for k, v in acc.splits.items()],
+        *[f"| {k} | {_fmt(v.acc25)} | {_fmt(v.acc50)} | {v.count} |" for k, v in acc.splits.items()],
         "",
         "Predictions in the ScanNet benchmark's format: `eval/scannet_pred/`. The rooms are the ones the "
         "model trained on, labeled by stub bundles: the numbers show the pipeline learning, not LIFT-GS's "
         "accuracy on new scenes (`make bench-learning` measures held-out rooms).",
     ]
+
+
+@click.command(context_settings={"help_option_names": ["-h", "--help"]})
+@click.option("--out", default="demo-out", show_default=True, type=click.Path(file_okay=False))
+@click.option("--scenes", default=2, show_default=True)
+@click.option("--frames", default=12, show_default=True)
+@click.option("--train-steps", default=360, show_default=True)
+def main(out: str, scenes: int, frames: int, train_steps: int) -> None:
+    """Run the demo into OUT and print a summary."""
+    keep_freed_memory()  # schemas.cpu: freed tensors' pages are reused, not faulted in again
+    start = time.perf_counter()
+    root = Path(out)
+    opts = SynthOptions(frames=frames, width=640, height=480, depth_width=640, depth_height=480)
+    click.echo(f"[1/9] synthesizing {scenes} room(s) of {frames} frames into {root / 'scans'}")
+    scans = [write_synthetic_scan(root / "scans" / scene_name(i), i, opts) for i in range(scenes)]
+    click.echo(f"[2/9] building stub bundles into {root / 'bundles'}")
+    bundles = build_stubs(root / "bundles")
+    sam, clip = SamBundle(bundles["sam-batched"]), ClipImageTower(bundles["clip"])
+    text_tower = ClipTextTower(bundles["clip"])
+    click.echo("[3/9] reading the scans back and checking the stub bundles on them")
+    lines = ["# liftgs demo report", "", "Stub bundles stand in for real SAM/CLIP exports (see README).", ""]
+    lines += check_scans(scans, sam, clip, text_tower)
+    click.echo(f"[4/9] labeling every 3rd frame with the stub SAM + CLIP into {root / 'store.zarr'}")
+    store = Store.create(root / "store.zarr")
+    lines += label_scans(scans, store, sam, clip)
+    click.echo(f"[5/9] fusing depth into {root / 'store.zarr'}")
+    lines += fuse_scans(scans, store, root)
+    click.echo(
+        f"[6/9] pretraining a small LIFT-GS ({train_steps} steps, the CPU settings) with render supervision "
+        f"into {root / 'run'}"
+    )
+    run = root / "run"
+    lines += pretrain(store, run, train_steps)
+    click.echo(f"[7/9] answering text queries on {scans[0].name} (liftgs-query) into {root / 'query'}")
+    lines += query_first_room(run, bundles["clip"], store, scans[0], text_tower, root / "query")
+    click.echo("[8/9] evaluating instance AP and referential grounding (liftgs-eval)")
+    lines += evaluate_run(run, bundles["clip"], store, scans, root)
     click.echo("[9/9] writing the report")
     lines += ["", f"Total time: {time.perf_counter() - start:.1f} s", ""]
     (root / "REPORT.md").write_text("\n".join(lines))

@@ -37,57 +37,20 @@ def main(store_path: str, scenes: tuple[str, ...], as_json: bool) -> None:
         click.echo(f"liftgs-inspect: {exc}", err=True)
         sys.exit(2)
 
-    status_counts: dict[str, int] = {}
-    for status in frame_table.column("status").to_pylist():
-        status_counts[status] = status_counts.get(status, 0) + 1
+    status_counts = dict(Counter(frame_table.column("status").to_pylist()))
     if as_json:
-        click.echo(
-            json.dumps(
-                {
-                    "store": str(store.root),
-                    "attrs": store.attrs,
-                    "scenes": rows,
-                    "provenance": provenance,
-                    "frame_status": status_counts,
-                    "captions": captions,
-                    "problems": problems,
-                },
-                indent=2,
-                default=str,
-            )
-        )
+        report = {
+            "store": str(store.root),
+            "attrs": store.attrs,
+            "scenes": rows,
+            "provenance": provenance,
+            "frame_status": status_counts,
+            "captions": captions,
+            "problems": problems,
+        }
+        click.echo(json.dumps(report, indent=2, default=str))
     else:
-        attrs = store.attrs
-        click.echo(
-            f"store {store.root}  schema v{attrs['schema_version']}  written by liftgs "
-            f"{attrs.get('tool_version', '?')}  created {attrs.get('created_at', '?')}"
-        )
-        header = (
-            f"{'scene':<28} {'layout':<10} {'frames':>7} {'segments':>9} {'points':>9} {'chunks':>7}  parts"
-        )
-        click.echo(header)
-        for row in rows:
-            parts = ",".join(
-                p for p, flag in (("labels", row["has_labels"]), ("points", row["has_points"])) if flag
-            )
-            click.echo(
-                f"{row['scene']:<28} {row['source_layout']:<10} {row['frames']:>7} {row['segments']:>9} "
-                f"{row['points']:>9} {row['chunks']:>7}  {parts}"
-            )
-        click.echo(
-            f"{len(rows)} scene(s); frame table: "
-            + (", ".join(f"{k} {v}" for k, v in sorted(status_counts.items())) or "empty")
-        )
-        for name, summary in captions.items():
-            common = ", ".join(f"{c!r} x{n}" for c, n in summary["most_common"])
-            click.echo(
-                f"  {name}: captions: {summary['segments']} segments, {summary['distinct']} distinct, "
-                f"{summary['empty']} empty; most common {common}"
-            )
-        for name, parts in provenance.items():
-            for part, info in parts.items():
-                prov = json.dumps(info.get("provenance", {}), sort_keys=True, default=str)
-                click.echo(f"  {name}/{part}: committed {info.get('committed_at', '?')} provenance {prov}")
+        print_table(store, rows, status_counts, captions, provenance)
         if problems:
             click.echo(f"INVALID: {len(problems)} problem(s)", err=True)
             for p in problems:
@@ -95,6 +58,47 @@ def main(store_path: str, scenes: tuple[str, ...], as_json: bool) -> None:
         else:
             click.echo("valid")
     sys.exit(1 if problems else 0)
+
+
+def print_table(
+    store: Store,
+    rows: list[dict],
+    status_counts: dict[str, int],
+    captions: dict[str, dict],
+    provenance: dict[str, dict],
+) -> None:
+    """The human-readable form: the store's header, a row per scene, the frame table's counts, each
+    captioned scene's captions and each part's commit time and provenance."""
+    attrs = store.attrs
+    click.echo(
+        f"store {store.root}  schema v{attrs['schema_version']}  written by liftgs "
+        f"{attrs.get('tool_version', '?')}  created {attrs.get('created_at', '?')}"
+    )
+    click.echo(
+        f"{'scene':<28} {'layout':<10} {'frames':>7} {'segments':>9} {'points':>9} {'chunks':>7}  parts"
+    )
+    for row in rows:
+        parts = ",".join(
+            p for p, flag in (("labels", row["has_labels"]), ("points", row["has_points"])) if flag
+        )
+        click.echo(
+            f"{row['scene']:<28} {row['source_layout']:<10} {row['frames']:>7} {row['segments']:>9} "
+            f"{row['points']:>9} {row['chunks']:>7}  {parts}"
+        )
+    click.echo(
+        f"{len(rows)} scene(s); frame table: "
+        + (", ".join(f"{k} {v}" for k, v in sorted(status_counts.items())) or "empty")
+    )
+    for name, summary in captions.items():
+        common = ", ".join(f"{c!r} x{n}" for c, n in summary["most_common"])
+        click.echo(
+            f"  {name}: captions: {summary['segments']} segments, {summary['distinct']} distinct, "
+            f"{summary['empty']} empty; most common {common}"
+        )
+    for name, parts in provenance.items():
+        for part, info in parts.items():
+            prov = json.dumps(info.get("provenance", {}), sort_keys=True, default=str)
+            click.echo(f"  {name}/{part}: committed {info.get('committed_at', '?')} provenance {prov}")
 
 
 def caption_summary(reader: SceneReader, top: int = 5) -> dict[str, object]:

@@ -85,77 +85,80 @@ class StubVlmServer:
             return self.captioner.caption([rgb], int(body.get("max_tokens", 20)))[0]
 
     def _handler(self) -> type[BaseHTTPRequestHandler]:
-        server = self
+        return type("Handler", (_StubHandler,), {"stub": self})
 
-        class Handler(BaseHTTPRequestHandler):
-            def log_message(self, *args: Any) -> None:
-                return
 
-            def _send(self, code: int, payload: bytes, kind: str = "application/json") -> None:
-                self.send_response(code)
-                self.send_header("Content-Type", kind)
-                self.send_header("Content-Length", str(len(payload)))
-                self.end_headers()
-                self.wfile.write(payload)
+class _StubHandler(BaseHTTPRequestHandler):
+    """One request to the stub server `stub` (set per server by StubVlmServer._handler)."""
 
-            def _enter(self) -> bool:
-                with server.lock:
-                    server.last = time.monotonic()
-                    if server.requests >= server.max_requests:
-                        return False
-                    server.requests += 1
-                    server.in_flight += 1
-                    server.max_in_flight = max(server.max_in_flight, server.in_flight)
-                return True
+    stub: StubVlmServer
 
-            def _leave(self) -> None:
-                with server.lock:
-                    server.in_flight -= 1
+    def log_message(self, *args: Any) -> None:
+        return
 
-            def do_GET(self) -> None:
-                self._serve(self._models)
+    def _send(self, code: int, payload: bytes, kind: str = "application/json") -> None:
+        self.send_response(code)
+        self.send_header("Content-Type", kind)
+        self.send_header("Content-Length", str(len(payload)))
+        self.end_headers()
+        self.wfile.write(payload)
 
-            def do_POST(self) -> None:
-                self._serve(self._chat)
+    def _enter(self) -> bool:
+        with self.stub.lock:
+            self.stub.last = time.monotonic()
+            if self.stub.requests >= self.stub.max_requests:
+                return False
+            self.stub.requests += 1
+            self.stub.in_flight += 1
+            self.stub.max_in_flight = max(self.stub.max_in_flight, self.stub.in_flight)
+        return True
 
-            def _serve(self, answer: Any) -> None:
-                """Count the request in flight while it is answered; leave before the reply is sent (a
-                client's next request can follow the reply at once)."""
-                if not self._enter():
-                    return self._send(503, b'{"error": "request budget spent"}')
-                try:
-                    reply = answer()
-                finally:
-                    self._leave()
-                self._send(*reply)
+    def _leave(self) -> None:
+        with self.stub.lock:
+            self.stub.in_flight -= 1
 
-            def _models(self) -> tuple[int, bytes]:
-                if self.path.rstrip("/") != "/v1/models":
-                    return 404, b'{"error": "not found"}'
-                listing = {"object": "list", "data": [{"id": MODEL_NAME, "object": "model"}]}
-                return 200, json.dumps(listing).encode()
+    def do_GET(self) -> None:
+        self._serve(self._models)
 
-            def _chat(self) -> tuple[int, bytes] | tuple[int, bytes, str]:
-                body = json.loads(self.rfile.read(int(self.headers.get("Content-Length", 0))))
-                if self.path.rstrip("/") != "/v1/chat/completions":
-                    return 404, b'{"error": "not found"}'
-                with server.lock:
-                    server.chat_requests += 1
-                    fault = server.faults.pop(0) if server.faults else None
-                if server.delay_s:
-                    time.sleep(server.delay_s)
-                if fault == "http-500":
-                    return 500, b'{"error": "stub fault"}'
-                if fault == "garbage":
-                    return 200, b"<html>not json</html>", "text/html"
-                if fault == "slow":
-                    time.sleep(2.0)
-                text = "" if fault == "empty" else server.answer(body)
-                reply = {
-                    "object": "chat.completion",
-                    "model": body.get("model", MODEL_NAME),
-                    "choices": [{"index": 0, "message": {"role": "assistant", "content": text}}],
-                }
-                return 200, json.dumps(reply).encode()
+    def do_POST(self) -> None:
+        self._serve(self._chat)
 
-        return Handler
+    def _serve(self, answer: Any) -> None:
+        """Count the request in flight while it is answered; leave before the reply is sent (a
+        client's next request can follow the reply at once)."""
+        if not self._enter():
+            return self._send(503, b'{"error": "request budget spent"}')
+        try:
+            reply = answer()
+        finally:
+            self._leave()
+        self._send(*reply)
+
+    def _models(self) -> tuple[int, bytes]:
+        if self.path.rstrip("/") != "/v1/models":
+            return 404, b'{"error": "not found"}'
+        listing = {"object": "list", "data": [{"id": MODEL_NAME, "object": "model"}]}
+        return 200, json.dumps(listing).encode()
+
+    def _chat(self) -> tuple[int, bytes] | tuple[int, bytes, str]:
+        body = json.loads(self.rfile.read(int(self.headers.get("Content-Length", 0))))
+        if self.path.rstrip("/") != "/v1/chat/completions":
+            return 404, b'{"error": "not found"}'
+        with self.stub.lock:
+            self.stub.chat_requests += 1
+            fault = self.stub.faults.pop(0) if self.stub.faults else None
+        if self.stub.delay_s:
+            time.sleep(self.stub.delay_s)
+        if fault == "http-500":
+            return 500, b'{"error": "stub fault"}'
+        if fault == "garbage":
+            return 200, b"<html>not json</html>", "text/html"
+        if fault == "slow":
+            time.sleep(2.0)
+        text = "" if fault == "empty" else self.stub.answer(body)
+        reply = {
+            "object": "chat.completion",
+            "model": body.get("model", MODEL_NAME),
+            "choices": [{"index": 0, "message": {"role": "assistant", "content": text}}],
+        }
+        return 200, json.dumps(reply).encode()
