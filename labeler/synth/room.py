@@ -92,83 +92,117 @@ def _legs(w: float, d: float, leg: float, height: float) -> o3d.geometry.Triangl
     return mesh
 
 
-def _object_mesh(
-    category: str, rng: np.random.Generator, small: bool = False
-) -> tuple[o3d.geometry.TriangleMesh, float, list[tuple[float, float, float, float]]]:
+MeshParts = tuple[o3d.geometry.TriangleMesh, float, list[tuple[float, float, float, float]]]
+
+
+def _box_mesh(rng: np.random.Generator, small: bool) -> MeshParts:
+    w, d, h = rng.uniform(0.08, 0.25, size=3) if small else rng.uniform(0.2, 0.7, size=3)
+    mesh = _box((w, d, h), (-w / 2, -d / 2, 0.0))
+    return mesh, float(np.hypot(w, d) / 2), []
+
+
+def _table_mesh(rng: np.random.Generator, small: bool) -> MeshParts:
+    w, d = rng.uniform(0.8, 1.2), rng.uniform(0.5, 0.8)
+    h, top, leg = rng.uniform(0.68, 0.8), 0.05, 0.06
+    mesh = _box((w, d, top), (-w / 2, -d / 2, h - top)) + _legs(w, d, leg, h - top)
+    return mesh, float(np.hypot(w, d) / 2), [(float(h), w / 2, d / 2, 0.6)]
+
+
+def _chair_mesh(rng: np.random.Generator, small: bool) -> MeshParts:
+    w, d = rng.uniform(0.4, 0.55), rng.uniform(0.4, 0.55)
+    seat, back, leg, t = rng.uniform(0.4, 0.5), rng.uniform(0.35, 0.55), 0.045, 0.05
+    mesh = _box((w, d, t), (-w / 2, -d / 2, seat - t))
+    mesh += _box((w, t, back), (-w / 2, d / 2 - t, seat))
+    mesh += _legs(w, d, leg, seat - t)
+    return mesh, float(np.hypot(w, d) / 2), []
+
+
+def _lamp_mesh(rng: np.random.Generator, small: bool) -> MeshParts:
+    base, pole, h = rng.uniform(0.12, 0.18), 0.04, rng.uniform(1.1, 1.6)
+    shade_r, shade_h = rng.uniform(0.15, 0.25), rng.uniform(0.2, 0.3)
+    mesh = o3d.geometry.TriangleMesh.create_cylinder(radius=base, height=0.04, resolution=24)
+    mesh.translate((0.0, 0.0, 0.02))
+    stem = o3d.geometry.TriangleMesh.create_cylinder(radius=pole, height=h - shade_h, resolution=12)
+    stem.translate((0.0, 0.0, (h - shade_h) / 2))
+    shade = o3d.geometry.TriangleMesh.create_cone(radius=shade_r, height=shade_h, resolution=24)
+    shade.translate((0.0, 0.0, h - shade_h))
+    mesh += stem
+    mesh += shade
+    return mesh, float(max(base, shade_r)), []
+
+
+def _cylinder_mesh(rng: np.random.Generator, small: bool) -> MeshParts:
+    r, h = (
+        (rng.uniform(0.04, 0.1), rng.uniform(0.1, 0.3))
+        if small
+        else (rng.uniform(0.1, 0.3), rng.uniform(0.3, 1.0))
+    )
+    mesh = o3d.geometry.TriangleMesh.create_cylinder(radius=r, height=h, resolution=32)
+    mesh.translate((0.0, 0.0, h / 2))
+    return mesh, float(r), []
+
+
+def _sphere_mesh(rng: np.random.Generator, small: bool) -> MeshParts:
+    r = rng.uniform(0.05, 0.12) if small else rng.uniform(0.1, 0.35)
+    mesh = o3d.geometry.TriangleMesh.create_sphere(radius=r, resolution=24)
+    mesh.translate((0.0, 0.0, r))
+    return mesh, float(r), []
+
+
+def _shelf_mesh(rng: np.random.Generator, small: bool) -> MeshParts:
+    w, d, h, t = rng.uniform(0.6, 1.0), rng.uniform(0.3, 0.4), rng.uniform(1.2, 1.8), 0.03
+    boards = [0.05, h / 3, 2 * h / 3, h - t]
+    mesh = _box((t, d, h), (-w / 2, -d / 2, 0.0)) + _box((t, d, h), (w / 2 - t, -d / 2, 0.0))
+    mesh += _box((w, 0.02, h), (-w / 2, d / 2 - 0.02, 0.0))  # back panel
+    for z in boards:
+        mesh += _box((w - 2 * t, d - 0.02, t), (-w / 2 + t, -d / 2, z - t))
+    surfaces = [
+        (z, w / 2 - t, d / 2 - 0.02, nxt - z - t)
+        for z, nxt in zip(boards, [*boards[1:], h + 0.6], strict=True)
+    ]
+    return mesh, float(np.hypot(w, d) / 2), surfaces
+
+
+def _bottle_mesh(rng: np.random.Generator, small: bool) -> MeshParts:
+    r, h = rng.uniform(0.035, 0.06), rng.uniform(0.15, 0.28)
+    body = o3d.geometry.TriangleMesh.create_cylinder(radius=r, height=h, resolution=24)
+    body.translate((0.0, 0.0, h / 2))
+    neck_h = 0.45 * h
+    neck = o3d.geometry.TriangleMesh.create_cylinder(radius=0.35 * r, height=neck_h, resolution=16)
+    neck.translate((0.0, 0.0, h + neck_h / 2))
+    shoulder = o3d.geometry.TriangleMesh.create_cone(radius=r, height=0.25 * h, resolution=24)
+    shoulder.translate((0.0, 0.0, h))
+    return body + shoulder + neck, float(r), []
+
+
+def _bowl_mesh(rng: np.random.Generator, small: bool) -> MeshParts:
+    r = rng.uniform(0.07, 0.16)
+    mesh = o3d.geometry.TriangleMesh.create_sphere(radius=r, resolution=24)
+    mesh.remove_vertices_by_mask(np.asarray(mesh.vertices)[:, 2] > 0.35 * r)  # an open cap, rim up
+    mesh.translate((0.0, 0.0, r))
+    return mesh, float(r), []
+
+
+_MESHES = {  # category -> its mesh builder
+    "box": _box_mesh,
+    "table": _table_mesh,
+    "chair": _chair_mesh,
+    "lamp": _lamp_mesh,
+    "cylinder": _cylinder_mesh,
+    "sphere": _sphere_mesh,
+    "shelf": _shelf_mesh,
+    "bottle": _bottle_mesh,
+    "bowl": _bowl_mesh,
+}
+
+
+def _object_mesh(category: str, rng: np.random.Generator, small: bool = False) -> MeshParts:
     """A mesh centred on x = y = 0 standing on z = 0, its footprint radius, and the surfaces other objects
     can stand on: (height, half width, half depth, headroom) in its own frame. `small`: the table-top size
     of a box, cylinder or sphere (bottles and bowls are always small)."""
-    if category == "box":
-        w, d, h = rng.uniform(0.08, 0.25, size=3) if small else rng.uniform(0.2, 0.7, size=3)
-        mesh = _box((w, d, h), (-w / 2, -d / 2, 0.0))
-        return mesh, float(np.hypot(w, d) / 2), []
-    if category == "table":
-        w, d = rng.uniform(0.8, 1.2), rng.uniform(0.5, 0.8)
-        h, top, leg = rng.uniform(0.68, 0.8), 0.05, 0.06
-        mesh = _box((w, d, top), (-w / 2, -d / 2, h - top)) + _legs(w, d, leg, h - top)
-        return mesh, float(np.hypot(w, d) / 2), [(float(h), w / 2, d / 2, 0.6)]
-    if category == "chair":
-        w, d = rng.uniform(0.4, 0.55), rng.uniform(0.4, 0.55)
-        seat, back, leg, t = rng.uniform(0.4, 0.5), rng.uniform(0.35, 0.55), 0.045, 0.05
-        mesh = _box((w, d, t), (-w / 2, -d / 2, seat - t))
-        mesh += _box((w, t, back), (-w / 2, d / 2 - t, seat))
-        mesh += _legs(w, d, leg, seat - t)
-        return mesh, float(np.hypot(w, d) / 2), []
-    if category == "lamp":
-        base, pole, h = rng.uniform(0.12, 0.18), 0.04, rng.uniform(1.1, 1.6)
-        shade_r, shade_h = rng.uniform(0.15, 0.25), rng.uniform(0.2, 0.3)
-        mesh = o3d.geometry.TriangleMesh.create_cylinder(radius=base, height=0.04, resolution=24)
-        mesh.translate((0.0, 0.0, 0.02))
-        stem = o3d.geometry.TriangleMesh.create_cylinder(radius=pole, height=h - shade_h, resolution=12)
-        stem.translate((0.0, 0.0, (h - shade_h) / 2))
-        shade = o3d.geometry.TriangleMesh.create_cone(radius=shade_r, height=shade_h, resolution=24)
-        shade.translate((0.0, 0.0, h - shade_h))
-        mesh += stem
-        mesh += shade
-        return mesh, float(max(base, shade_r)), []
-    if category == "cylinder":
-        r, h = (
-            (rng.uniform(0.04, 0.1), rng.uniform(0.1, 0.3))
-            if small
-            else (rng.uniform(0.1, 0.3), rng.uniform(0.3, 1.0))
-        )
-        mesh = o3d.geometry.TriangleMesh.create_cylinder(radius=r, height=h, resolution=32)
-        mesh.translate((0.0, 0.0, h / 2))
-        return mesh, float(r), []
-    if category == "sphere":
-        r = rng.uniform(0.05, 0.12) if small else rng.uniform(0.1, 0.35)
-        mesh = o3d.geometry.TriangleMesh.create_sphere(radius=r, resolution=24)
-        mesh.translate((0.0, 0.0, r))
-        return mesh, float(r), []
-    if category == "shelf":
-        w, d, h, t = rng.uniform(0.6, 1.0), rng.uniform(0.3, 0.4), rng.uniform(1.2, 1.8), 0.03
-        boards = [0.05, h / 3, 2 * h / 3, h - t]
-        mesh = _box((t, d, h), (-w / 2, -d / 2, 0.0)) + _box((t, d, h), (w / 2 - t, -d / 2, 0.0))
-        mesh += _box((w, 0.02, h), (-w / 2, d / 2 - 0.02, 0.0))  # back panel
-        for z in boards:
-            mesh += _box((w - 2 * t, d - 0.02, t), (-w / 2 + t, -d / 2, z - t))
-        surfaces = [
-            (z, w / 2 - t, d / 2 - 0.02, nxt - z - t)
-            for z, nxt in zip(boards, [*boards[1:], h + 0.6], strict=True)
-        ]
-        return mesh, float(np.hypot(w, d) / 2), surfaces
-    if category == "bottle":
-        r, h = rng.uniform(0.035, 0.06), rng.uniform(0.15, 0.28)
-        body = o3d.geometry.TriangleMesh.create_cylinder(radius=r, height=h, resolution=24)
-        body.translate((0.0, 0.0, h / 2))
-        neck_h = 0.45 * h
-        neck = o3d.geometry.TriangleMesh.create_cylinder(radius=0.35 * r, height=neck_h, resolution=16)
-        neck.translate((0.0, 0.0, h + neck_h / 2))
-        shoulder = o3d.geometry.TriangleMesh.create_cone(radius=r, height=0.25 * h, resolution=24)
-        shoulder.translate((0.0, 0.0, h))
-        return body + shoulder + neck, float(r), []
-    if category == "bowl":
-        r = rng.uniform(0.07, 0.16)
-        mesh = o3d.geometry.TriangleMesh.create_sphere(radius=r, resolution=24)
-        mesh.remove_vertices_by_mask(np.asarray(mesh.vertices)[:, 2] > 0.35 * r)  # an open cap, rim up
-        mesh.translate((0.0, 0.0, r))
-        return mesh, float(r), []
-    raise ValueError(f"unknown object category {category!r}")
+    if category not in _MESHES:
+        raise ValueError(f"unknown object category {category!r}")
+    return _MESHES[category](rng, small)
 
 
 def _shade(rgb: tuple[int, int, int], hsv_turn: tuple[float, float, float]) -> tuple[int, int, int]:

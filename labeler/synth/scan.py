@@ -13,7 +13,7 @@ from scipy.spatial.transform import Rotation
 
 from liftgs.labeler.synth.refer import REFER_FILE, referring_expressions
 from liftgs.labeler.synth.render import RoomRenderer
-from liftgs.labeler.synth.room import make_room, style_categories, trajectory
+from liftgs.labeler.synth.room import Room, make_room, style_categories, trajectory
 from liftgs.labeler.synth.style import RoomStyle, room_style
 
 GT_FILE = "liftgs_gt.json"
@@ -109,7 +109,6 @@ def write_synthetic_scan(out_dir: Path, seed: int, opts: SynthOptions) -> Path:
     rng = np.random.default_rng(seed + 104729)
     sensor = np.random.default_rng([seed, 2])  # the style's draws (field of view, poses): none for BASIC
     hfov = float(sensor.uniform(*style.hfov_deg)) if style.hfov_deg else opts.hfov_deg
-    noise, holes = opts.depth_noise + style.depth_noise, opts.holes + style.holes
     for sub in ("color", "depth", "pose", "intrinsic", "instance-filt", "label-filt"):
         (out_dir / sub).mkdir(parents=True, exist_ok=True)
     K_color = intrinsics(opts.width, opts.height, hfov)
@@ -119,27 +118,7 @@ def write_synthetic_scan(out_dir: Path, seed: int, opts: SynthOptions) -> Path:
         K4[:3, :3] = K
         _write_matrix(out_dir / "intrinsic" / name, K4)
     for i, pose in enumerate(trajectory(room, opts.frames, seed)):
-        color_hits = renderer.cast(K_color, pose, opts.width, opts.height)
-        depth_hits = renderer.cast(K_depth, pose, opts.depth_width, opts.depth_height)
-        rgb = renderer.color(color_hits)
-        ok = cv2.imwrite(
-            str(out_dir / "color" / f"{i}.jpg"),
-            cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR),
-            [
-                cv2.IMWRITE_JPEG_QUALITY,
-                opts.jpeg_quality,
-                cv2.IMWRITE_JPEG_SAMPLING_FACTOR,
-                cv2.IMWRITE_JPEG_SAMPLING_FACTOR_444,
-            ],
-        )
-        depth = _degrade_depth(depth_hits.depth, noise, holes, rng)
-        depth_mm = np.clip(np.round(depth * 1000.0), 0, 65535).astype(np.uint16)
-        ok &= cv2.imwrite(str(out_dir / "depth" / f"{i}.png"), depth_mm)
-        instance, label = renderer.instance(depth_hits)
-        ok &= cv2.imwrite(str(out_dir / "instance-filt" / f"{i}.png"), instance.astype(np.uint8))
-        ok &= cv2.imwrite(str(out_dir / "label-filt" / f"{i}.png"), label.astype(np.uint16))
-        if not ok:
-            raise OSError(f"{out_dir}: could not write frame {i}")
+        _write_frame(out_dir, i, renderer, (K_color, K_depth), pose, opts, style, rng)
         _write_matrix(out_dir / "pose" / f"{i}.txt", _written_pose(pose, style, sensor))
     combined = o3d.geometry.TriangleMesh()
     for obj in room.objects:
@@ -147,15 +126,61 @@ def write_synthetic_scan(out_dir: Path, seed: int, opts: SynthOptions) -> Path:
         part.paint_uniform_color(np.array(obj.rgb) / 255.0)
         combined += part
     o3d.io.write_triangle_mesh(str(out_dir / MESH_FILE), combined)
-    gt = {
-        "scene": out_dir.name,
+    gt = ground_truth_table(out_dir.name, seed, opts, room, style, hfov)
+    (out_dir / GT_FILE).write_text(json.dumps(gt, indent=2))
+    (out_dir / REFER_FILE).write_text(json.dumps(referring_expressions(gt), indent=1))
+    return out_dir
+
+
+def _write_frame(
+    out_dir: Path,
+    i: int,
+    renderer: RoomRenderer,
+    intrinsics_: tuple[np.ndarray, np.ndarray],
+    pose: np.ndarray,
+    opts: SynthOptions,
+    style: RoomStyle,
+    rng: np.random.Generator,
+) -> None:
+    """Frame i: colour (JPEG, 4:4:4) at the colour resolution, degraded depth (uint16 mm), instance and
+    label maps at the depth resolution; intrinsics_ (K_color, K_depth) [3,3]; pose [4,4] camera to world."""
+    K_color, K_depth = intrinsics_
+    color_hits = renderer.cast(K_color, pose, opts.width, opts.height)
+    depth_hits = renderer.cast(K_depth, pose, opts.depth_width, opts.depth_height)
+    rgb = renderer.color(color_hits)
+    jpeg = [
+        cv2.IMWRITE_JPEG_QUALITY,
+        opts.jpeg_quality,
+        cv2.IMWRITE_JPEG_SAMPLING_FACTOR,
+        cv2.IMWRITE_JPEG_SAMPLING_FACTOR_444,
+    ]
+    ok = cv2.imwrite(str(out_dir / "color" / f"{i}.jpg"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), jpeg)
+    noise, holes = opts.depth_noise + style.depth_noise, opts.holes + style.holes
+    depth = _degrade_depth(depth_hits.depth, noise, holes, rng)
+    depth_mm = np.clip(np.round(depth * 1000.0), 0, 65535).astype(np.uint16)
+    ok &= cv2.imwrite(str(out_dir / "depth" / f"{i}.png"), depth_mm)
+    instance, label = renderer.instance(depth_hits)
+    ok &= cv2.imwrite(str(out_dir / "instance-filt" / f"{i}.png"), instance.astype(np.uint8))
+    ok &= cv2.imwrite(str(out_dir / "label-filt" / f"{i}.png"), label.astype(np.uint16))
+    if not ok:
+        raise OSError(f"{out_dir}: could not write frame {i}")
+
+
+def ground_truth_table(
+    scene: str, seed: int, opts: SynthOptions, room: Room, style: RoomStyle, hfov: float
+) -> dict:
+    """The liftgs_gt.json table of a room: options, room size (and in other styles than basic its style,
+    shape and field of view), categories, and every object's id, category, colour and 3D box."""
+    basic = style.name == "basic"
+    return {
+        "scene": scene,
         "seed": seed,
         "options": opts.__dict__,
         "room": {
             "width": room.width,
             "depth": room.depth,
             "height": room.height,
-            **({"style": style.name, "shape": room.shape, "hfov_deg": hfov} if style.name != "basic" else {}),
+            **({} if basic else {"style": style.name, "shape": room.shape, "hfov_deg": hfov}),
         },
         "categories": {str(k): v for k, v in style_categories(style).items()},
         "instances": [
@@ -167,15 +192,12 @@ def write_synthetic_scan(out_dir: Path, seed: int, opts: SynthOptions) -> Path:
                 "rgb": list(o.rgb),
                 "box_min": o.box()[0].round(6).tolist(),
                 "box_max": o.box()[1].round(6).tolist(),
-                **({"support": o.support} if style.name != "basic" else {}),
+                **({} if basic else {"support": o.support}),
             }
             for o in room.objects
             if o.instance_id > 0
         ],
     }
-    (out_dir / GT_FILE).write_text(json.dumps(gt, indent=2))
-    (out_dir / REFER_FILE).write_text(json.dumps(referring_expressions(gt), indent=1))
-    return out_dir
 
 
 def read_ground_truth(scan_dir: Path) -> dict:
