@@ -186,6 +186,16 @@ def resolve_sam_encoder(
             f"{bundle_json}: encoder_convention {spec.encoder_convention!r}, expected one of "
             f"{sorted(SAM_ENCODER_CONVENTIONS)} (or leave it out: it is read from the input's shape)"
         )
+    image, convention = _encoder_image(spec, path, inputs, bundle_json, found)
+    embeddings = _encoder_embeddings(spec, path, outputs, bundle_json, found)
+    spec.encoder_input, spec.encoder_output, spec.encoder_convention = image.name, embeddings.name, convention
+    check_sam_encoder_size(spec, path, image, bundle_json)
+
+
+def _encoder_image(
+    spec: SamSpec, path: Path, inputs: list[TensorInfo], bundle_json: Path, found: str
+) -> tuple[TensorInfo, str]:
+    """The encoder's image input (spec.encoder_input, else the only input) and its convention."""
     if spec.encoder_input:
         image = next((t for t in inputs if t.name == spec.encoder_input), None)
         if image is None:
@@ -216,15 +226,23 @@ def resolve_sam_encoder(
             f"the {convention!r} convention ({SAM_ENCODER_CONVENTIONS[convention]}); write "
             f"{_snippet(encoder_input=image.name, encoder_convention=convention)} or leave the convention out"
         )
+    return image, convention
 
-    def embeddings_like(t: TensorInfo) -> bool:
-        channels = t.shape[1] if len(t.shape) == 4 else None
-        return (
-            len(t.shape) == 4
-            and t.dtype == "float32"
-            and (not isinstance(channels, int) or channels == SAM_EMBED_CHANNELS)
-        )
 
+def _embeddings_like(t: TensorInfo) -> bool:
+    """[batch, 256, h, w] float32 (channels unknown allowed)."""
+    channels = t.shape[1] if len(t.shape) == 4 else None
+    return (
+        len(t.shape) == 4
+        and t.dtype == "float32"
+        and (not isinstance(channels, int) or channels == SAM_EMBED_CHANNELS)
+    )
+
+
+def _encoder_embeddings(
+    spec: SamSpec, path: Path, outputs: list[TensorInfo], bundle_json: Path, found: str
+) -> TensorInfo:
+    """The encoder's image-embeddings output (spec.encoder_output, else the one output shaped like it)."""
     if spec.encoder_output:
         embeddings = next((t for t in outputs if t.name == spec.encoder_output), None)
         if embeddings is None:
@@ -232,7 +250,7 @@ def resolve_sam_encoder(
                 f"{path}: no output named {spec.encoder_output!r} (encoder_output in {bundle_json}); {found}"
             )
     else:
-        matches = [t for t in outputs if embeddings_like(t)]
+        matches = [t for t in outputs if _embeddings_like(t)]
         if len(matches) != 1:
             raise BundleError(
                 f"{path}: {len(matches)} outputs look like image embeddings [batch, 256, h, w] float32, "
@@ -244,13 +262,12 @@ def resolve_sam_encoder(
                 )
             )
         embeddings = matches[0]
-    if not embeddings_like(embeddings):
+    if not _embeddings_like(embeddings):
         raise BundleError(
             f"{path}: output {embeddings} is not SAM image embeddings; "
             "expected [batch, 256, S/16, S/16] float32"
         )
-    spec.encoder_input, spec.encoder_output, spec.encoder_convention = image.name, embeddings.name, convention
-    check_sam_encoder_size(spec, path, image, bundle_json)
+    return embeddings
 
 
 def check_sam_encoder_size(spec: SamSpec, path: Path, image: TensorInfo, bundle_json: Path) -> None:

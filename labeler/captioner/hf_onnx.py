@@ -118,13 +118,20 @@ class OnnxCaptioner:
     kind = "onnx"
 
     def __init__(self, folder: str | Path, providers: str = "cpu", threads: int = 0):
-        from tokenizers import Tokenizer
-
         self.folder = Path(folder)
         if not self.folder.is_dir():
             raise BundleError(f"{self.folder}: captioner bundle folder does not exist")
         onnx_dir = self.folder if (self.folder / HF_ENCODER).is_file() else self.folder / "onnx"
         self.spec = load_spec(self.folder, CaptionerSpec, "captioner")[0]  # bundle.json's renames, if any
+        self._read_token_ids()
+        self._open_encoder(onnx_dir, providers, threads)
+        self._open_decoders(onnx_dir, providers, threads)
+        self.model_s = 0.0  # seconds inside onnxruntime calls, summed over this captioner's life
+        self.tokenizer = _read_tokenizer(self.folder / "tokenizer.json")
+
+    def _read_token_ids(self) -> None:
+        """Start, end and pad token ids and the decoder's head count from config.json and
+        generation_config.json (generation's first, then the model's, then its decoder's)."""
         config = _read_json(self.folder / "config.json")
         generation_path = self.folder / "generation_config.json"
         generation = _read_json(generation_path) if generation_path.is_file() else {}
@@ -148,6 +155,9 @@ class OnnxCaptioner:
         self.pad = pad[0] if pad else min(self.eos)
         self.heads = int(decoder_config.get("num_attention_heads", decoder_config.get("n_head", 0)) or 0)
 
+    def _open_encoder(self, onnx_dir: Path, providers: str, threads: int) -> None:
+        """The image encoder's session (renamed by bundle.json), its signature checked, and its
+        preprocessing (preprocessor_config.json)."""
         self.files = {HF_ENCODER: onnx_dir / HF_ENCODER}
         session = open_session(self.files[HF_ENCODER], providers, threads)
         self.encoder = RenamedSession(session, self.spec.encoder_inputs, self.spec.encoder_outputs)
@@ -164,6 +174,9 @@ class OnnxCaptioner:
         self.pixel_dtype = pixel.dtype if pixel else "float32"
         self.preprocess = Preprocess.read(self.folder / "preprocessor_config.json", pixel)  # type: ignore[arg-type]
 
+    def _open_decoders(self, onnx_dir: Path, providers: str, threads: int) -> None:
+        """The text decoder: optimum's pair (decoder_model.onnx, then decoder_with_past_model.onnx when
+        present) or its merged decoder (one session for both)."""
         if (onnx_dir / HF_DECODER).is_file():
             self.first = self._decoder(onnx_dir / HF_DECODER, providers, threads, past=False)
             with_past = onnx_dir / HF_DECODER_WITH_PAST
@@ -181,14 +194,6 @@ class OnnxCaptioner:
                 f"{onnx_dir}: no {HF_DECODER} (with or without {HF_DECODER_WITH_PAST}) and no "
                 f"{HF_DECODER_MERGED}"
             )
-        self.model_s = 0.0  # seconds inside onnxruntime calls, summed over this captioner's life
-        tokenizer_path = self.folder / "tokenizer.json"
-        if not tokenizer_path.is_file():
-            raise BundleError(f"{tokenizer_path}: missing (the captioner's Hugging Face tokenizer)")
-        try:
-            self.tokenizer = Tokenizer.from_file(str(tokenizer_path))
-        except Exception as exc:
-            raise BundleError(f"{tokenizer_path}: not a Hugging Face tokenizer.json: {exc}") from None
 
     def _fix(self, part: str):
         """check_signature's `fix`: the renames it pairs by rank and dtype, as the bundle.json
@@ -417,3 +422,15 @@ def _dtype(nodes: list[TensorInfo], name: str) -> str:
     """The dtype `name` has if it is float16, else float32 (what the check then expects)."""
     found = next((t.dtype for t in nodes if t.name == name), "float32")
     return found if found in FLOATS else "float32"
+
+
+def _read_tokenizer(path: Path) -> Any:
+    """The captioner's Hugging Face tokenizer (tokenizers.Tokenizer) from its tokenizer.json."""
+    from tokenizers import Tokenizer
+
+    if not path.is_file():
+        raise BundleError(f"{path}: missing (the captioner's Hugging Face tokenizer)")
+    try:
+        return Tokenizer.from_file(str(path))
+    except Exception as exc:
+        raise BundleError(f"{path}: not a Hugging Face tokenizer.json: {exc}") from None
