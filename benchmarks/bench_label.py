@@ -209,32 +209,44 @@ def main() -> None:
         "(target >= 5x)"
     )
     if args.clip_layouts:
-        print(
-            "  per CLIP layout (random-weight CLIPModel / SiglipModel, ViT 256 wide, 4 layers, 224 px in 16 "
-            "px patches, one crop per segment; the stub SAM, whose colour regions give real segments):"
-        )
-        clip_scan = write_synthetic_scan(work / "synth0001_00", 1, SynthOptions(frames=CLIP_FRAMES))
-        for layout, folder in clip_layout_bundles(work / "clip-layouts").items():
-            r = run(clip_scan, stubs["sam-batched"], folder, CLIP_FRAMES, 16)
-            print(
-                f"    {layout:<9} {1 / r['per_frame']:.3f} frames/s ({r['per_frame']:.2f} s/frame), "
-                f"{100 * r['model_share']:.1f}% of wall time in model calls (target >= 90%), "
-                f"{r['segments']:.1f} segments/frame"
-            )
+        clip_layout_rows(work, stubs["sam-batched"])
     if args.layouts:
+        sam_layout_rows(work, scan, clip_dir, args, batched["per_frame"])
+
+
+def clip_layout_rows(work: Path, sam_dir: Path) -> None:
+    """A row per CLIP layout, on the stub SAM's segments."""
+    print(
+        "  per CLIP layout (random-weight CLIPModel / SiglipModel, ViT 256 wide, 4 layers, 224 px in 16 "
+        "px patches, one crop per segment; the stub SAM, whose colour regions give real segments):"
+    )
+    clip_scan = write_synthetic_scan(work / "synth0001_00", 1, SynthOptions(frames=CLIP_FRAMES))
+    for layout, folder in clip_layout_bundles(work / "clip-layouts").items():
+        r = run(clip_scan, sam_dir, folder, CLIP_FRAMES, 16)
         print(
-            "  per layout (random-weight transformers models of CPU-realistic width, batched decoders; "
-            "IoU and stability thresholds 0, as random weights score low, so every mask is post-processed):"
+            f"    {layout:<9} {1 / r['per_frame']:.3f} frames/s ({r['per_frame']:.2f} s/frame), "
+            f"{100 * r['model_share']:.1f}% of wall time in model calls (target >= 90%), "
+            f"{r['segments']:.1f} segments/frame"
         )
-        for layout, folder in layout_bundles(work / "layouts").items():
-            frames = min(args.layout_frames, args.frames)
-            r = run(scan, folder, clip_dir, frames, args.points_per_side, open_filters=True)
-            print(
-                f"    {layout:<8} {1 / r['per_frame']:.3f} frames/s ({r['per_frame']:.2f} s/frame, "
-                f"{r['per_frame'] / batched['per_frame']:.2f}x the batched row's time), "
-                f"{100 * r['model_share']:.1f}% of wall time in model calls (target >= 90%), "
-                f"{r['segments']:.1f} segments/frame"
-            )
+
+
+def sam_layout_rows(
+    work: Path, scan: Path, clip_dir: Path, args: argparse.Namespace, batched_per_frame: float
+) -> None:
+    """A row per SAM layout, timed against the batched row (batched_per_frame seconds a frame)."""
+    print(
+        "  per layout (random-weight transformers models of CPU-realistic width, batched decoders; "
+        "IoU and stability thresholds 0, as random weights score low, so every mask is post-processed):"
+    )
+    for layout, folder in layout_bundles(work / "layouts").items():
+        frames = min(args.layout_frames, args.frames)
+        r = run(scan, folder, clip_dir, frames, args.points_per_side, open_filters=True)
+        print(
+            f"    {layout:<8} {1 / r['per_frame']:.3f} frames/s ({r['per_frame']:.2f} s/frame, "
+            f"{r['per_frame'] / batched_per_frame:.2f}x the batched row's time), "
+            f"{100 * r['model_share']:.1f}% of wall time in model calls (target >= 90%), "
+            f"{r['segments']:.1f} segments/frame"
+        )
 
 
 def layout_bundles(work: Path) -> dict[str, Path]:

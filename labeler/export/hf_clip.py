@@ -136,13 +136,36 @@ def export_clip_towers(
     tokenizer and configs), then the bundle.json; returns (the parity check of liftgs' own runtimes on the
     written bundle against the torch model fed by transformers' own tokenizer of `tokenizer_source`, or by
     liftgs' ids when None: an open_clip checkpoint, whose tokenizer is not transformers', notes)."""
-    from liftgs.labeler.bundles import ClipImageTower
-    from liftgs.schemas.text_tower import ClipTextTower
+    vision, text = VisionTower(model).eval(), TextTower(model).eval()
+    _export_towers(model, vision, text, out)
+    with torch.no_grad():
+        scale = float(model.logit_scale.exp())
+        bias = float(model.logit_bias) if sigmoid else 0.0
+    spec = {
+        "kind": "clip",
+        "layout": "hf-clip",
+        "similarity": "sigmoid" if sigmoid else "softmax",
+        "logit_scale": scale,
+        "logit_bias": bias,
+        "note": note,
+    }
+    (out / "bundle.json").write_text(json.dumps(spec, indent=2) + "\n")
+    notes.append(
+        f"similarity {spec['similarity']}, logit_scale {scale:.4g}"
+        + (f", bias {bias:.4g}" if sigmoid else "")
+    )
+    size = int(model.config.vision_config.image_size)
+    context = int(model.config.text_config.max_position_embeddings)
+    parity = _tower_parity(vision, text, out, size, context, (scale, bias, sigmoid), tokenizer_source, notes)
+    return parity, notes
 
+
+def _export_towers(model: nn.Module, vision: nn.Module, text: nn.Module, out: Path) -> None:
+    """The image tower (pixel_values -> image_embeds) and the text tower (input_ids, attention_mask ->
+    text_embeds, last_hidden_state) as the hf-clip layout's two files, batch and length dynamic."""
     size = int(model.config.vision_config.image_size)
     context = int(model.config.text_config.max_position_embeddings)
     image_name, text_name = CLIP_LAYOUTS["hf-clip"]
-    vision, text = VisionTower(model).eval(), TextTower(model).eval()
     with torch.no_grad():
         batch = {0: "batch_size"}
         export_onnx(
@@ -168,23 +191,25 @@ def export_clip_towers(
                 "last_hidden_state": axes,
             },
         )
-        scale = float(model.logit_scale.exp())
-        bias = float(model.logit_bias) if sigmoid else 0.0
-    spec = {
-        "kind": "clip",
-        "layout": "hf-clip",
-        "similarity": "sigmoid" if sigmoid else "softmax",
-        "logit_scale": scale,
-        "logit_bias": bias,
-        "note": note,
-    }
-    (out / "bundle.json").write_text(json.dumps(spec, indent=2) + "\n")
-    notes.append(
-        f"similarity {spec['similarity']}, logit_scale {scale:.4g}"
-        + (f", bias {bias:.4g}" if sigmoid else "")
-    )
 
-    # parity: the labeler's image tower and the trainer's text tower against the torch model
+
+def _tower_parity(
+    vision: nn.Module,
+    text: nn.Module,
+    out: Path,
+    size: int,
+    context: int,
+    similarity: tuple[float, float, bool],
+    tokenizer_source: Path | None,
+    notes: list[str],
+) -> Parity:
+    """The labeler's image tower and the trainer's text tower on the written bundle against the torch
+    towers; similarity (logit scale, bias, sigmoid)."""
+    from liftgs.labeler.bundles import ClipImageTower
+    from liftgs.schemas.text_tower import ClipTextTower
+
+    scale, bias, sigmoid = similarity
+    image_name, text_name = CLIP_LAYOUTS["hf-clip"]
     image_tower, text_tower = ClipImageTower(out), ClipTextTower(out)
     crops = [probe_image(size // 2, seed) for seed in range(3)]
     crops = [c[:, : c.shape[0]] for c in crops]  # square crops, as the labeler sends
@@ -224,7 +249,7 @@ def export_clip_towers(
         notes.append("last_hidden_state is not as wide as the embeddings: the bundle has no per-token output")
     if not math.isfinite(max(diffs.values())):
         raise ExportError(f"{out}: the export produced non-finite values")
-    return Parity(diffs, tolerance=1e-3), notes
+    return Parity(diffs, tolerance=1e-3)
 
 
 def transformers_ids(folder: Path, texts: list[str], context: int) -> np.ndarray:

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -113,14 +114,27 @@ def export_hf_sam(source: Path, out: Path) -> tuple[Parity, list[str]]:
     layout = "hf-sam2" if sam2 else "hf-sam"
     encoder_name, decoder_name = SAM_LAYOUTS[layout]
     vision_names = [s.name for s in (HF_SAM2_ENCODER_OUTPUTS if sam2 else HF_SAM_ENCODER_OUTPUTS)]
-    pixels = torch.zeros(1, 3, size, size)
     vision, decoder = SamVision(model, sam2).eval(), SamPromptDecoder(model, sam2).eval()
+    _export_sam(vision, decoder, size, vision_names, out / encoder_name, out / decoder_name)
+    notes = [_preprocessor(source, out, sam2, size)]
+    notes += [f"copied {n}" for n in copy_if_present(source, out, ("config.json",))]
+    note = f"liftgs-export sam --hf {source} ({SAM_CLASSES[model_type]})"
+    (out / "bundle.json").write_text(json.dumps({"kind": "sam", "layout": layout, "note": note}, indent=2))
+    return _parity(SamBundle(out), model, vision, layout, vision_names, size), notes
+
+
+def _export_sam(
+    vision: nn.Module, decoder: nn.Module, size: int, vision_names: list[str], encoder: Path, prompt: Path
+) -> None:
+    """The vision tower (pixel_values [B,3,size,size] -> vision_names) and the prompt decoder (points,
+    labels and the vision outputs -> iou_scores, pred_masks), point batch and count dynamic."""
+    pixels = torch.zeros(1, 3, size, size)
     with torch.no_grad():
         example = vision(pixels)
         export_onnx(
             vision,
             (pixels,),
-            out / encoder_name,
+            encoder,
             input_names=["pixel_values"],
             output_names=vision_names,
             dynamic_axes={"pixel_values": {0: "batch_size"}, **{n: {0: "batch_size"} for n in vision_names}},
@@ -131,7 +145,7 @@ def export_hf_sam(source: Path, out: Path) -> tuple[Parity, list[str]]:
         export_onnx(
             decoder,
             (points, labels, *example),
-            out / decoder_name,
+            prompt,
             input_names=["input_points", "input_labels", *vision_names],
             output_names=["iou_scores", "pred_masks"],
             dynamic_axes={
@@ -141,13 +155,14 @@ def export_hf_sam(source: Path, out: Path) -> tuple[Parity, list[str]]:
                 "pred_masks": {1: "point_batch_size"},
             },
         )
-    notes = [_preprocessor(source, out, sam2, size)]
-    notes += [f"copied {n}" for n in copy_if_present(source, out, ("config.json",))]
-    note = f"liftgs-export sam --hf {source} ({SAM_CLASSES[model_type]})"
-    (out / "bundle.json").write_text(json.dumps({"kind": "sam", "layout": layout, "note": note}, indent=2))
 
-    # parity: the labeler's own path (preprocessing, both sessions, prompt batching) against the model
-    bundle = SamBundle(out)
+
+def _parity(
+    bundle: Any, model: nn.Module, vision: nn.Module, layout: str, vision_names: list[str], size: int
+) -> Parity:
+    """The labeler's own path (preprocessing, both sessions, prompt batching) against the model."""
+    sam2 = layout == "hf-sam2"
+    encoder_name, decoder_name = SAM_LAYOUTS[layout]
     rgb = probe_image(min(size, 96))
     encoded = bundle.encode(rgb)
     h, w = rgb.shape[:2]
@@ -166,7 +181,7 @@ def export_hf_sam(source: Path, out: Path) -> tuple[Parity, list[str]]:
     diffs = {f"{encoder_name}: {n}": max_abs(ours[n], r) for n, r in pairs}
     diffs[f"{decoder_name}: pred_masks"] = max_abs(low, truth.pred_masks[0])
     diffs[f"{decoder_name}: iou_scores"] = max_abs(iou, truth.iou_scores[0])
-    return Parity(diffs, tolerance=1e-3), notes
+    return Parity(diffs, tolerance=1e-3)
 
 
 __all__ = ["ExportError", "export_hf_sam"]

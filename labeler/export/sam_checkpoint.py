@@ -254,6 +254,29 @@ def export_sam_checkpoint(checkpoint: Path, out: Path) -> tuple[Parity, list[str
     """Export the segment-anything checkpoint to `out`; returns (the parity check, notes)."""
     from liftgs.labeler.bundles import SamBundle
 
+    sam, arch, package, model, note = _load_sam(checkpoint)
+    out.mkdir(parents=True, exist_ok=True)
+    encoder_name, decoder_name = SAM_LAYOUTS["segment-anything"]
+    _export_sam(sam, package, arch.image_size, arch.image_size // arch.patch_size, out)
+    bundle: dict[str, Any] = {
+        "kind": "sam",
+        "layout": "segment-anything",
+        "encoder": encoder_name,
+        "decoder": decoder_name,
+        "image_size": arch.image_size,
+        "pixel_mean": list(SAM_PIXEL_MEAN),
+        "pixel_std": list(SAM_PIXEL_STD),
+        "note": f"liftgs-export sam --checkpoint {checkpoint} ({model})",
+    }
+    (out / "bundle.json").write_text(json.dumps(bundle, indent=2) + "\n")
+    return _parity(SamBundle(out), sam, encoder_name, decoder_name), [note]
+
+
+def _load_sam(
+    checkpoint: Path,
+) -> tuple[nn.Module, SamArchitecture | TinyVitArchitecture, str, str, str]:
+    """The checkpoint's model (segment-anything's ViT or MobileSAM's TinyViT, told apart by its weights)
+    with its weights loaded, in eval mode: (model, architecture, package, model name, a note)."""
     state = read_state(checkpoint)
     arch: SamArchitecture | TinyVitArchitecture
     if is_tinyvit(state):
@@ -280,9 +303,13 @@ def export_sam_checkpoint(checkpoint: Path, out: Path) -> tuple[Parity, list[str
     except RuntimeError as exc:
         raise ExportError(f"{checkpoint}: does not match {model} ({arch}): {exc}") from None
     sam.eval()  # after loading: TinyViT's attention caches its position biases when put in eval mode
-    out.mkdir(parents=True, exist_ok=True)
+    return sam, arch, package, model, note
+
+
+def _export_sam(sam: nn.Module, package: str, size: int, grid: int, out: Path) -> None:
+    """The image encoder ([B,3,size,size] -> [B,256,grid,grid]) and the batched prompt decoder (every
+    input's first axis the prompts) as the segment-anything layout's two files."""
     encoder_name, decoder_name = SAM_LAYOUTS["segment-anything"]
-    size, grid = arch.image_size, arch.image_size // arch.patch_size
     encoder, decoder = sam.image_encoder, batched_decoder(sam, package)
     with torch.no_grad():
         export_onnx(
@@ -318,18 +345,6 @@ def export_sam_checkpoint(checkpoint: Path, out: Path) -> tuple[Parity, list[str
                 "low_res_masks": prompt,
             },
         )
-    bundle: dict[str, Any] = {
-        "kind": "sam",
-        "layout": "segment-anything",
-        "encoder": encoder_name,
-        "decoder": decoder_name,
-        "image_size": size,
-        "pixel_mean": list(SAM_PIXEL_MEAN),
-        "pixel_std": list(SAM_PIXEL_STD),
-        "note": f"liftgs-export sam --checkpoint {checkpoint} ({model})",
-    }
-    (out / "bundle.json").write_text(json.dumps(bundle, indent=2) + "\n")
-    return _parity(SamBundle(out), sam, encoder_name, decoder_name), [note]
 
 
 def _parity(bundle: Any, sam: nn.Module, encoder_name: str, decoder_name: str) -> Parity:

@@ -137,6 +137,13 @@ def export_captioner_stub(out_dir: Path, config: CaptionConfig | None = None) ->
         output_names=["last_hidden_state"],
         dynamic_axes={"pixel_values": {0: "batch_size"}, "last_hidden_state": {0: "batch_size"}},
     )
+    _export_decoder(decoder, b, k, out_dir)
+    _write_configs(out_dir)
+
+
+def _export_decoder(decoder: StubCaptionDecoder, b: int, k: int, out_dir: Path) -> None:
+    """optimum's decoder pair: the first step (input ids + encoder states) and the later steps (one id +
+    the past keys and values), batch and sequence lengths dynamic."""
     kv = ["decoder.key", "decoder.value", "encoder.key", "encoder.value"]
     seq = {"decoder": "past_decoder_sequence_length", "encoder": "encoder_sequence_length"}
     ids = torch.full((b, 1), START)
@@ -168,6 +175,10 @@ def export_captioner_stub(out_dir: Path, config: CaptionConfig | None = None) ->
             "present.0.decoder.value": {0: "batch_size", 2: "decoder_sequence_length"},
         },
     )
+
+
+def _write_configs(out_dir: Path) -> None:
+    """tokenizer.json and the Hugging Face configs (model, generation, preprocessor) of the stub."""
     tokenizer = tokenizer_json(VOCAB, SPECIAL, ("<s>", "</s>"))
     (out_dir / "tokenizer.json").write_text(json.dumps(tokenizer, indent=1))
     decoder_config = {"model_type": "liftgs-stub", "num_attention_heads": 1, "vocab_size": len(VOCAB)}
