@@ -108,42 +108,55 @@ def average_precision(
                 evaluated = {k: g for k, g in gts[label].items() if g.count >= MIN_POINTS}
                 has_gt |= bool(evaluated)
                 has_pred |= bool(preds[label])
-                taken: set[int] = set()
-                for g in evaluated.values():
-                    score = None
-                    for pid, inter in g.matches:
-                        pred = preds[label][pid]
-                        if pid in taken or inter / (g.count + pred.count - inter) <= th:
-                            continue
-                        if score is None:
-                            score = pred.score
-                            taken.add(pid)
-                        else:  # a second match: the lower score is a false positive
-                            y_true.append(0)
-                            y_score.append(min(score, pred.score))
-                            score = max(score, pred.score)
-                    if score is None:
-                        hard_fn += 1
-                    else:
-                        y_true.append(1)
-                        y_score.append(score)
-                for pred in preds[label]:
-                    overlaps = [
-                        inter / (gts[label][k].count + pred.count - inter) for k, inter in pred.matches
-                    ]
-                    if any(o > th for o in overlaps):
-                        continue
-                    ignored = pred.void + sum(
-                        inter for k, inter in pred.matches if gts[label][k].count < MIN_POINTS
-                    )
-                    if ignored / pred.count <= th:
-                        y_true.append(0)
-                        y_score.append(pred.score)
+                hard_fn += _score_ground_truth(evaluated, preds[label], th, y_true, y_score)
+                _score_unmatched(gts[label], preds[label], th, y_true, y_score)
             if has_gt and has_pred:
                 ap[li, oi] = _step_ap(np.array(y_true, float), np.array(y_score, float), hard_fn)
             elif has_gt:
                 ap[li, oi] = 0.0
     return ap
+
+
+def _score_ground_truth(
+    evaluated: dict, preds: list, th: float, y_true: list[int], y_score: list[float]
+) -> int:
+    """Each evaluated ground-truth instance of one class and scene against the class's predictions at
+    overlap `th`, as the benchmark's script: its best match a true positive, a second match's lower score
+    a false positive (appended to y_true / y_score). Returns the instances nothing matched (hard misses)."""
+    taken: set[int] = set()
+    missed = 0
+    for g in evaluated.values():
+        score = None
+        for pid, inter in g.matches:
+            pred = preds[pid]
+            if pid in taken or inter / (g.count + pred.count - inter) <= th:
+                continue
+            if score is None:
+                score = pred.score
+                taken.add(pid)
+            else:  # a second match: the lower score is a false positive
+                y_true.append(0)
+                y_score.append(min(score, pred.score))
+                score = max(score, pred.score)
+        if score is None:
+            missed += 1
+        else:
+            y_true.append(1)
+            y_score.append(score)
+    return missed
+
+
+def _score_unmatched(gts: dict, preds: list, th: float, y_true: list[int], y_score: list[float]) -> None:
+    """Predictions that overlap no ground truth of their class above `th`: false positives, unless more
+    than `th` of their points lie on void or on instances too small to evaluate (then ignored)."""
+    for pred in preds:
+        overlaps = [inter / (gts[k].count + pred.count - inter) for k, inter in pred.matches]
+        if any(o > th for o in overlaps):
+            continue
+        ignored = pred.void + sum(inter for k, inter in pred.matches if gts[k].count < MIN_POINTS)
+        if ignored / pred.count <= th:
+            y_true.append(0)
+            y_score.append(pred.score)
 
 
 def summarize(ap: np.ndarray, names: list[str]) -> dict:

@@ -116,6 +116,15 @@ def apply_hf_clip_configs(spec: ClipSpec, folder: Path, stated: set[str]) -> Non
     up in tokenizer.json by the text tower; text_rules from the tokenizer_class). config.json's
     pad_token_id is not read: transformers' tokenizers pad with the tokenizer's pad_token (CLIP's
     config.json says 1, its tokenizer pads with <|endoftext|>)."""
+    updates = {**_image_settings(folder), **_tokenizer_settings(folder)}
+    for key, value in updates.items():
+        if key not in stated:
+            setattr(spec, key, value)
+
+
+def _image_settings(folder: Path) -> dict[str, Any]:
+    """image_size, mean and std from preprocessor_config.json, else config.json; context_length and
+    similarity from config.json."""
     pre = _json_file(folder / "preprocessor_config.json")
     size = pre.get("crop_size") or pre.get("size") or {}
     side = size.get("height") or size.get("shortest_edge") if isinstance(size, dict) else size
@@ -137,8 +146,15 @@ def apply_hf_clip_configs(spec: ClipSpec, folder: Path, stated: set[str]) -> Non
         updates["context_length"] = int(text_config["max_position_embeddings"])
     if model_type:
         updates["similarity"] = "sigmoid" if model_type in SIGMOID_MODEL_TYPES else "softmax"
+    return updates
+
+
+def _tokenizer_settings(folder: Path) -> dict[str, Any]:
+    """pad_token and eos_token by name (tokenizer_config.json, else special_tokens_map.json) and the
+    text_rules of the tokenizer_class; BundleError for a tokenizer class liftgs does not tokenise."""
     tokenizer_config = _json_file(folder / "tokenizer_config.json")
     special = _json_file(folder / "special_tokens_map.json")
+    updates: dict[str, Any] = {}
     for key in ("pad_token", "eos_token"):
         token = tokenizer_config.get(key) or special.get(key)
         token = token.get("content") if isinstance(token, dict) else token
@@ -153,9 +169,7 @@ def apply_hf_clip_configs(spec: ClipSpec, folder: Path, stated: set[str]) -> Non
         )
     if tokenizer_class in TOKENIZER_CLASS_RULES:
         updates["text_rules"] = TOKENIZER_CLASS_RULES[tokenizer_class]
-    for key, value in updates.items():
-        if key not in stated:
-            setattr(spec, key, value)
+    return updates
 
 
 def resolve_clip_spec(folder: Path, spec: ClipSpec, stated: set[str]) -> None:

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import BinaryIO
 
 import numpy as np
 
@@ -139,6 +140,37 @@ class GaussianCloud:
         return (R * self.scales[:, None, :] ** 2) @ R.transpose(0, 2, 1)
 
 
+def _vertex_header(f: BinaryIO, path: Path) -> tuple[int, list[tuple[str, str]]]:
+    """Read a PLY header up to end_header: (vertex count, numpy fields of the vertex properties). The
+    vertex element must come first and the format be binary_little_endian (ValueError naming `path`)."""
+    fields: list[tuple[str, str]] = []
+    count, in_vertex, fmt = 0, False, ""
+    while True:
+        line = f.readline()
+        if not line:
+            raise ValueError(f"{path}: the PLY header has no end_header line")
+        words = line.decode("ascii", "replace").split()
+        if not words or words[0] in ("comment", "obj_info"):
+            continue
+        if words[0] == "end_header":
+            break
+        if words[0] == "format":
+            fmt = words[1]
+        elif words[0] == "element":
+            in_vertex = words[1] == "vertex"
+            if in_vertex:
+                count = int(words[2])
+            elif not fields:
+                raise ValueError(f"{path}: expected the vertex element first, found {words[1]!r}")
+        elif words[0] == "property" and in_vertex:
+            if words[1] == "list" or words[1] not in _PLY_TYPES:
+                raise ValueError(f"{path}: unsupported vertex property {' '.join(words[1:])!r}")
+            fields.append((words[2], "<" + _PLY_TYPES[words[1]]))
+    if fmt != "binary_little_endian":
+        raise ValueError(f"{path}: format {fmt!r}; 3DGS PLY files are binary_little_endian")
+    return count, fields
+
+
 def read_gaussian_ply(path: Path) -> GaussianCloud:
     """A binary little-endian 3DGS PLY (written by the reference implementation, gsplat, nerfstudio or
     liftgs), activated as the reference implementation's loader does: exp scales, sigmoid opacity,
@@ -148,31 +180,7 @@ def read_gaussian_ply(path: Path) -> GaussianCloud:
     with path.open("rb") as f:
         if f.readline().strip() != b"ply":
             raise ValueError(f"{path}: not a PLY file (no 'ply' magic line)")
-        fields: list[tuple[str, str]] = []
-        count, in_vertex, fmt = 0, False, ""
-        while True:
-            line = f.readline()
-            if not line:
-                raise ValueError(f"{path}: the PLY header has no end_header line")
-            words = line.decode("ascii", "replace").split()
-            if not words or words[0] in ("comment", "obj_info"):
-                continue
-            if words[0] == "end_header":
-                break
-            if words[0] == "format":
-                fmt = words[1]
-            elif words[0] == "element":
-                in_vertex = words[1] == "vertex"
-                if in_vertex:
-                    count = int(words[2])
-                elif not fields:
-                    raise ValueError(f"{path}: expected the vertex element first, found {words[1]!r}")
-            elif words[0] == "property" and in_vertex:
-                if words[1] == "list" or words[1] not in _PLY_TYPES:
-                    raise ValueError(f"{path}: unsupported vertex property {' '.join(words[1:])!r}")
-                fields.append((words[2], "<" + _PLY_TYPES[words[1]]))
-        if fmt != "binary_little_endian":
-            raise ValueError(f"{path}: format {fmt!r}; 3DGS PLY files are binary_little_endian")
+        count, fields = _vertex_header(f, path)
         vertex = np.frombuffer(f.read(count * np.dtype(fields).itemsize), dtype=np.dtype(fields), count=count)
     names = set(vertex.dtype.names or ())
     need = ["x", "y", "z", "f_dc_0", "f_dc_1", "f_dc_2", "opacity"]

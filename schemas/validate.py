@@ -35,8 +35,32 @@ def _bind(sym: str | int, value: int, env: dict[str, int], where: str, problems:
 def validate_part(
     group: zarr.Group, layout: dict[str, ArraySpec], offsets: dict[str, str], where: str
 ) -> list[str]:
+    """Problems of one part against its layout: missing arrays, dtypes, ranks, dimensions that disagree
+    between arrays, and offset arrays that do not start at 0, decrease or miss their rows' count."""
     problems: list[str] = []
+    arrays = _layout_arrays(group, layout, where, problems)
     env: dict[str, int] = {}
+    # Bind plain symbols first so that a truncated offset array is blamed, not the arrays it indexes.
+    ordered = sorted(
+        arrays, key=lambda n: any(isinstance(s, str) and s.endswith("+1") for s in layout[n].shape)
+    )
+    for name in ordered:
+        node, spec = arrays[name], layout[name]
+        if len(node.shape) != len(spec.shape):
+            continue
+        for axis, (sym, value) in enumerate(zip(spec.shape, node.shape, strict=True)):
+            _bind(sym, int(value), env, f"{where}/{name} axis {axis}", problems)
+    for name, ragged in offsets.items():
+        if name in arrays and ragged in env:
+            problems += _offset_problems(np.asarray(arrays[name][:]), env[ragged], ragged, f"{where}/{name}")
+    return problems
+
+
+def _layout_arrays(
+    group: zarr.Group, layout: dict[str, ArraySpec], where: str, problems: list[str]
+) -> dict[str, zarr.Array]:
+    """The part's arrays the layout names (missing ones, groups in their place, wrong dtypes and ranks
+    added to `problems`)."""
     arrays: dict[str, zarr.Array] = {}
     for name, spec in layout.items():
         try:
@@ -54,32 +78,20 @@ def validate_part(
             problems.append(f"{where}/{name}: dtype {found}, expected {spec.dtype}")
         if len(node.shape) != len(spec.shape):
             problems.append(f"{where}/{name}: rank {len(node.shape)} {node.shape}, expected {spec.shape}")
-            continue
-    # Bind plain symbols first so that a truncated offset array is blamed, not the arrays it indexes.
-    ordered = sorted(
-        arrays, key=lambda n: any(isinstance(s, str) and s.endswith("+1") for s in layout[n].shape)
-    )
-    for name in ordered:
-        node, spec = arrays[name], layout[name]
-        if len(node.shape) != len(spec.shape):
-            continue
-        for axis, (sym, value) in enumerate(zip(spec.shape, node.shape, strict=True)):
-            _bind(sym, int(value), env, f"{where}/{name} axis {axis}", problems)
-    for name, ragged in offsets.items():
-        if name not in arrays or ragged not in env:
-            continue
-        values = np.asarray(arrays[name][:])
-        if values.size == 0:
-            problems.append(f"{where}/{name}: empty offset array (expected at least one entry, 0)")
-            continue
-        if values[0] != 0:
-            problems.append(f"{where}/{name}: starts at {values[0]}, expected 0")
-        if np.any(np.diff(values) < 0):
-            problems.append(f"{where}/{name}: offsets decrease")
-        if values[-1] != env[ragged]:
-            problems.append(
-                f"{where}/{name}: ends at {values[-1]}, expected {env[ragged]} (rows of {ragged})"
-            )
+    return arrays
+
+
+def _offset_problems(values: np.ndarray, rows: int, ragged: str, where: str) -> list[str]:
+    """An offset array [n+1] into `rows` rows of `ragged`: starts at 0, never decreases, ends at rows."""
+    if values.size == 0:
+        return [f"{where}: empty offset array (expected at least one entry, 0)"]
+    problems = []
+    if values[0] != 0:
+        problems.append(f"{where}: starts at {values[0]}, expected 0")
+    if np.any(np.diff(values) < 0):
+        problems.append(f"{where}: offsets decrease")
+    if values[-1] != rows:
+        problems.append(f"{where}: ends at {values[-1]}, expected {rows} (rows of {ragged})")
     return problems
 
 

@@ -246,3 +246,52 @@ def test_every_torch_load_is_weights_only():
                 if owner == "torch" and not safe:
                     offenders.append(f"{name}:{node.lineno}")
     assert not offenders, offenders
+
+
+MAX_BODY_LINES = 60  # docs/DESIGN.md, "Functions a reader can hold"
+
+
+def long_functions(source: str, limit: int = MAX_BODY_LINES) -> list[tuple[str, int]]:
+    """(name, body lines) of every function in `source` whose body, after its docstring, is longer than
+    `limit` lines (a nested function counts in its parent too)."""
+    long = []
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
+            body = node.body
+            if isinstance(body[0], ast.Expr) and isinstance(getattr(body[0], "value", None), ast.Constant):
+                body = body[1:]
+            lines = node.end_lineno - body[0].lineno + 1 if body else 0
+            if lines > limit:
+                long.append((node.name, lines))
+    return long
+
+
+def test_no_function_outside_the_tests_is_longer_than_a_reader_can_hold():
+    """Function bodies (docstrings aside) stay within MAX_BODY_LINES in every package, the benchmarks and
+    the scripts; ruff's C901 / PLR0912 / PLR0915 (pyproject.toml) hold complexity, branches, statements."""
+    files = {**source_files((*PACKAGES, "liftgs", "scripts")), **source_files(("benchmarks",))}
+    long = {f"{name}.{fn}": n for name, path in files.items() for fn, n in long_functions(path.read_text())}
+    assert not long, f"functions over {MAX_BODY_LINES} lines: {long}"
+    body = "\n".join(f"    x{i} = {i}" for i in range(MAX_BODY_LINES + 1))
+    assert long_functions(f'def f():\n    """doc"""\n{body}\n') == [("f", MAX_BODY_LINES + 1)]
+
+
+FIXTURES_AND_TOOLS = ("liftgs.labeler.synth", "liftgs.labeler.stubs", "liftgs.labeler.export")
+
+
+def test_the_labeling_path_never_imports_the_fixtures_or_tools():
+    """synth/, stubs/ and export/ are leaves of the labeler (docs/DESIGN.md, "Functions a reader can
+    hold"): no other package or labeler module imports them; benchmarks, the demo and tests may."""
+    deps = graph()
+
+    def fixture(name: str) -> bool:
+        return any(name == f or name.startswith(f + ".") for f in FIXTURES_AND_TOOLS)
+
+    found = sorted(
+        (m, d)
+        for m, targets in deps.items()
+        if not fixture(m) and package_of(m) != "pipelines"
+        for d in targets
+        if fixture(d)
+    )
+    assert not found, found

@@ -22,7 +22,7 @@ def test_what_the_clis_wrote_reads_back_through_the_records(labeled_store, stub_
     scene = labeled_store.scene(labeled_store.scenes()[0])
     raw_points = scene.part_attrs("points")["provenance"]
     points = scene.points_provenance()
-    assert points.options == FuseOptions(window=3, window_stride=2)  # liftgs-fuse --window 3 --window-stride 2
+    assert points.options == FuseOptions(window=3, window_stride=2)  # --window 3 --window-stride 2
     assert points.voxel == 0.05 and points.stage == "fuse" and points.label_map is None and not points.extra
     assert points.to_json() == raw_points  # the record writes exactly what it read: same keys, same order
     assert list(points.to_json()) == list(raw_points)
@@ -49,11 +49,11 @@ def test_keys_this_version_does_not_know_survive_a_round_trip():
         **asdict(FuseOptions(voxel=0.1)),
         "stage": "fuse",
         "tool_version": "9.9.9",
-        "label_map": {"file": "/data/scannetv2-labels.combined.tsv", "sha256": "ab" * 32, "column": "nyu40id"},
+        "label_map": {"file": "/data/labels.tsv", "sha256": "ab" * 32, "column": "nyu40id"},
         "sensor": {"model": "a later liftgs records this"},
     }
     points = PointsProvenance.from_json(json.loads(json.dumps(written)), "p")
-    assert points.label_map == LabelMapRecord("/data/scannetv2-labels.combined.tsv", "ab" * 32, "nyu40id")
+    assert points.label_map == LabelMapRecord("/data/labels.tsv", "ab" * 32, "nyu40id")
     assert points.extra == {"sensor": {"model": "a later liftgs records this"}}
     assert points.to_json() == written
     labels = {"stage": "label", "tool_version": "9.9.9", "frame_stride": 3, "config": {}, "gpu": "H100"}
