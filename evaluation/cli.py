@@ -21,14 +21,14 @@ from liftgs.evaluation.reports import EvalReport, InstanceReport, ReferReport
 from liftgs.evaluation.run import EvalDataError
 from liftgs.evaluation.scannet_format import MeshError, PredictionFileError
 from liftgs.evaluation.scannet_gt import ScanNetGtError
-from liftgs.inference.cleanup import COMPONENT_RADIUS, COMPONENT_RADIUS_HELP
+from liftgs.inference.cli_options import model_run_options
 from liftgs.inference.query import RunError
 from liftgs.schemas.bundles import BundleError
 from liftgs.schemas.categories import CategoryError
 from liftgs.schemas.cpu import keep_freed_memory
 from liftgs.schemas.scannet_labels import LabelMapError
 from liftgs.schemas.store import StoreError
-from liftgs.schemas.voxel import REBIN_HELP, VoxelMismatchError
+from liftgs.schemas.voxel import VoxelMismatchError
 from liftgs.trainer.devices import DeviceError
 
 
@@ -81,15 +81,7 @@ def _fmt(x: float | None) -> str:
     "scene's axis-aligned frame (axisAlignment in <scene>.txt), as ScanRefer scores them.",
 )
 @click.option("--out", default="eval-out", type=click.Path(file_okay=False), show_default=True)
-@click.option("--device", default="auto", show_default=True, help="auto (CUDA if available), cpu, cuda[:N].")
-@click.option(
-    "--component-radius",
-    type=click.FloatRange(min=0),
-    default=COMPONENT_RADIUS,
-    show_default=True,
-    help=COMPONENT_RADIUS_HELP,
-)
-@click.option("--rebin", is_flag=True, help=REBIN_HELP)
+@model_run_options
 def main(
     ckpt: str | None,
     clip_dir: str | None,

@@ -17,11 +17,10 @@ import click
 
 from liftgs.inference.answer import answer_lines, answer_queries
 from liftgs.inference.api import CloudError, RunError
-from liftgs.inference.cleanup import COMPONENT_RADIUS, COMPONENT_RADIUS_HELP
+from liftgs.inference.cli_options import model_run_options
 from liftgs.schemas.bundles import BundleError
 from liftgs.schemas.cpu import keep_freed_memory
 from liftgs.schemas.store import StoreError
-from liftgs.schemas.voxel import REBIN_HELP
 
 
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})
@@ -52,15 +51,7 @@ from liftgs.schemas.voxel import REBIN_HELP
 @click.option("--tokens", is_flag=True, help="Attend to per-token text embeddings (bundles that have them).")
 @click.option("--frame", type=int, default=0, help="Labeled frame (row) whose pose the figures use.")
 @click.option("--width", type=int, default=320, help="Figure panel width (height follows the frame).")
-@click.option("--device", default="auto", show_default=True, help="auto (CUDA if available), cpu, cuda[:N].")
-@click.option(
-    "--component-radius",
-    type=click.FloatRange(min=0),
-    default=COMPONENT_RADIUS,
-    show_default=True,
-    help=COMPONENT_RADIUS_HELP,
-)
-@click.option("--rebin", is_flag=True, help=REBIN_HELP)
+@model_run_options
 @click.argument("queries", nargs=-1, required=True)
 def main(
     ckpt: str,

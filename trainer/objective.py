@@ -15,6 +15,7 @@ from liftgs.trainer.losses.feature import feature_infonce
 from liftgs.trainer.losses.grounding import dice_loss, mask_bce, soft_token_loss
 from liftgs.trainer.losses.matching import MatchWeights, hungarian_match, match_cost
 from liftgs.trainer.losses.photometric import rgb_loss
+from liftgs.trainer.model.gaussians import Gaussians
 from liftgs.trainer.model.lift_gs import SampleOutput
 from liftgs.trainer.render import render
 
@@ -158,23 +159,19 @@ def average_terms(per_sample: list[dict[str, torch.Tensor]]) -> dict[str, torch.
     return {k: sum(t[k] for t in per_sample) / len(per_sample) for k in per_sample[0]}
 
 
+def render_view(g: Gaussians, values: torch.Tensor, view: View, backend: str = "auto") -> torch.Tensor:
+    """values [P,C] of the Gaussians rendered from the view's pose and intrinsics -> [H,W,C]."""
+    h, w = view.image.shape[:2]
+    cam, K = view.cam_to_world[None].float(), view.K[None].float()
+    return render(g.means, g.quats, g.scales, g.opacities, values, cam, K, w, h, backend=backend).values[0]
+
+
 def matched_masks(out: SampleOutput, view: View, backend: str = "auto") -> tuple[torch.Tensor, torch.Tensor]:
     """The last layer's rendered mask probabilities [S,H,W] of the queries matched (on all pixels) to the
     view's segments, and the segments' masks [S,H,W]; for evaluating how well masks were learned."""
-    g, pred = out.gaussians, out.predictions[-1]
+    pred = out.predictions[-1]
     h, w = view.image.shape[:2]
-    probs = render(
-        g.means,
-        g.quats,
-        g.scales,
-        g.opacities,
-        pred.masks.sigmoid().T.contiguous(),
-        view.cam_to_world[None].float(),
-        view.K[None].float(),
-        w,
-        h,
-        backend=backend,
-    ).values[0]
+    probs = render_view(out.gaussians, pred.masks.sigmoid().T.contiguous(), view, backend)
     probs = probs.reshape(h * w, -1).T.clamp(1e-6, 1 - 1e-6)
     targets = view.masks.reshape(len(view.masks), -1).float()
     rows, cols = hungarian_match(match_cost(torch.logit(probs), targets, pred.correspondence, view.tokens))

@@ -12,8 +12,7 @@ import torch
 
 from liftgs.trainer.data.batch import View
 from liftgs.trainer.model.lift_gs import SampleOutput
-from liftgs.trainer.objective import matched_masks
-from liftgs.trainer.render import render
+from liftgs.trainer.objective import matched_masks, render_view
 
 
 def segment_colours(n: int) -> np.ndarray:
@@ -35,20 +34,8 @@ def paint_masks(masks: np.ndarray, colours: np.ndarray) -> np.ndarray:
 def preview_panel(out: SampleOutput, view: View, backend: str = "auto") -> np.ndarray:
     """[H, 4W, 3] uint8 RGB: target | rendered RGB | matched rendered masks | pseudo-label masks."""
     out = out.float()
-    g = out.gaussians
     h, w = view.image.shape[:2]
-    rgb = render(
-        g.means,
-        g.quats,
-        g.scales,
-        g.opacities,
-        g.rgb,
-        view.cam_to_world[None].float(),
-        view.K[None].float(),
-        w,
-        h,
-        backend=backend,
-    ).values[0]
+    rgb = render_view(out.gaussians, out.gaussians.rgb, view, backend)
     colours = segment_colours(len(view.masks))
     if len(view.masks):
         predicted, targets = matched_masks(out, view, backend)
