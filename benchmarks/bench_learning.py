@@ -792,6 +792,16 @@ def add_output_options(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def ratios_of(args: argparse.Namespace) -> list[float]:
+    """--ratios as numbers."""
+    return [float(r) for r in args.ratios.split(",") if r]
+
+
+def inits_of(args: argparse.Namespace) -> list[str]:
+    """--inits as a list."""
+    return [i for i in args.inits.split(",") if i]
+
+
 def parse_args() -> argparse.Namespace:
     """The benchmark's arguments (--quick's presets where no flag was given)."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -802,9 +812,7 @@ def parse_args() -> argparse.Namespace:
     if args.quick:  # the preset's values, except where a flag was given
         parser.set_defaults(**QUICK)
         args = parser.parse_args()
-    args.ratio_list = [float(r) for r in args.ratios.split(",") if r]
-    args.init_list = [i for i in args.inits.split(",") if i]
-    if set(args.init_list) - {"scratch", "pretrained"}:
+    if set(inits_of(args)) - {"scratch", "pretrained"}:
         parser.error(f"--inits takes scratch and/or pretrained, got {args.inits!r}")
     return args
 
@@ -973,7 +981,7 @@ def pretrain_seed(bench: Bench, seed: int) -> Path:
     first = rows["pretrained", "train"]
     first.update(best_step=best_step, history=history, pretrain_seconds=history[-1][2])
     bench.zero_rows += rows.values()
-    if args.ratio_list:
+    if ratios_of(args):
         held_store, held_scans, _ = bench.rooms_of(seed)[args.heldout_split]
         before = finetune_metrics(model, text, held_store, held_scans, bench.classes)
         bench.tune_rows.append({"seed": seed, "ratio": 0.0, "init": "pretrained", "best_step": 0, **before})
@@ -1053,14 +1061,15 @@ def main() -> None:
         score_baselines(bench)
         if not args.baselines_only:
             # fine-tuning from scratch alone (--inits scratch) needs no pretraining, nor its zero-shot rows
-            pretrained = {s: pretrain_seed(bench, s) for s in bench.seeds if "pretrained" in args.init_list}
+            starts = inits_of(args)
+            pretrained = {s: pretrain_seed(bench, s) for s in bench.seeds if "pretrained" in starts}
             for seed in bench.seeds:
-                for ratio in args.ratio_list:
-                    for init in args.init_list:
+                for ratio in ratios_of(args):
+                    for init in starts:
                         finetune_cell(bench, seed, ratio, init, pretrained)
     total = time.perf_counter() - start
     write_results(args, bench.zero_rows, bench.tune_rows, total)
-    print_tables(bench.zero_rows, bench.tune_rows, [] if args.baselines_only else args.ratio_list)
+    print_tables(bench.zero_rows, bench.tune_rows, [] if args.baselines_only else ratios_of(args))
     print(f"\ntotal {total:.0f} s")
 
 

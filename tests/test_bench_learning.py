@@ -7,6 +7,7 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -26,8 +27,10 @@ CONFIG = TrainConfig(
 def bench():
     spec = importlib.util.spec_from_file_location("bench_learning", ROOT / "benchmarks" / "bench_learning.py")
     module = importlib.util.module_from_spec(spec)
+    sys.modules["bench_learning"] = module  # as an import registers it (its dataclasses look it up)
     spec.loader.exec_module(module)
-    return module
+    yield module
+    sys.modules.pop("bench_learning", None)
 
 
 def weight_sum(model: torch.nn.Module) -> float:
