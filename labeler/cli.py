@@ -10,9 +10,8 @@ import sys
 import click
 
 from liftgs.labeler.captioner import CaptionerError, ServerOptions
-from liftgs.labeler.cli_options import ray_options, ray_options_from
-from liftgs.labeler.driver import SceneFailedError, SceneWriteError
-from liftgs.labeler.jobs import bundle_settings, label_scenes
+from liftgs.labeler.cli_options import ray_options, ray_options_from, run_stage
+from liftgs.labeler.jobs import LabelSummary, bundle_settings, label_scenes
 from liftgs.labeler.label import LabelOptions
 from liftgs.labeler.scans import LAYOUTS, ScanError
 from liftgs.schemas.bundles import BundleError
@@ -133,7 +132,8 @@ def main(
         return
     if not scans or not out:
         raise click.UsageError("SCANS and --out are required (unless --print-bundle)")
-    try:
+
+    def job() -> LabelSummary:
         ray = ray_options_from(ray_address, ray_actors, ray_cpus, ray_retries, ray_scene_timeout, ray_gpus)
         options = LabelOptions(
             frame_stride=frame_stride,
@@ -147,7 +147,7 @@ def main(
                 captioner_model, captioner_concurrency, captioner_retries, captioner_timeout
             ),
         )
-        summary = label_scenes(
+        return label_scenes(
             list(scans),
             out,
             sam_dir,
@@ -159,17 +159,8 @@ def main(
             ray=ray,
             log=functools.partial(click.echo, err=True),
         )
-    except (ValueError, BundleError, ScanError, StoreError, CaptionerError) as exc:
-        click.echo(f"liftgs-label: {exc}", err=True)
-        sys.exit(2)
-    except SceneFailedError as exc:
-        click.echo(f"liftgs-label: {exc} (--on-error fail); committed scenes are intact", err=True)
-        sys.exit(1)
-    except SceneWriteError as exc:
-        click.echo(f"liftgs-label: {exc}", err=True)
-        sys.exit(1)
-    click.echo(summary.text())
-    sys.exit(summary.scenes.exit_code())
+
+    run_stage("liftgs-label", job, (ValueError, BundleError, ScanError, StoreError, CaptionerError))
 
 
 if __name__ == "__main__":

@@ -1,12 +1,15 @@
-"""The `--ray` options that liftgs-label and liftgs-fuse share (click decorators, and their RayOptions)."""
+"""What liftgs-label and liftgs-fuse share: the `--ray` options (click decorators, and their RayOptions) and
+how a stage job's outcome becomes a message and an exit status (`run_stage`)."""
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Callable
-from typing import Any
+from typing import Any, NoReturn, Protocol
 
 import click
 
+from liftgs.labeler.driver import DriverSummary, SceneFailedError, SceneWriteError
 from liftgs.labeler.ray_runner import SCENE_TIMEOUT_S, RayOptions
 
 JOIN_OR_LOCAL = "local-or-running"  # `--ray` without an address
@@ -78,3 +81,28 @@ def ray_options_from(
         max_retries=ray_retries,
         scene_timeout=ray_scene_timeout,
     )
+
+
+class StageSummary(Protocol):
+    scenes: DriverSummary[Any]
+
+    def text(self) -> str: ...
+
+
+def run_stage(tool: str, job: Callable[[], StageSummary], bad_input: tuple[type[Exception], ...]) -> NoReturn:
+    """Run a stage job for its CLI and exit: its summary and the scenes' exit status (labeler.driver);
+    status 2 for `bad_input` (nothing ran), 1 for a scene that failed under --on-error fail or a write
+    that failed (disk full, permissions): committed scenes are intact either way."""
+    try:
+        summary = job()
+    except bad_input as exc:
+        click.echo(f"{tool}: {exc}", err=True)
+        sys.exit(2)
+    except SceneFailedError as exc:
+        click.echo(f"{tool}: {exc} (--on-error fail); committed scenes are intact", err=True)
+        sys.exit(1)
+    except SceneWriteError as exc:
+        click.echo(f"{tool}: {exc}", err=True)
+        sys.exit(1)
+    click.echo(summary.text())
+    sys.exit(summary.scenes.exit_code())

@@ -3,14 +3,12 @@
 from __future__ import annotations
 
 import functools
-import sys
 
 import click
 
-from liftgs.labeler.cli_options import ray_options, ray_options_from
-from liftgs.labeler.driver import SceneFailedError, SceneWriteError
+from liftgs.labeler.cli_options import ray_options, ray_options_from, run_stage
 from liftgs.labeler.fusion.fuse import FuseOptions
-from liftgs.labeler.jobs import fuse_scenes
+from liftgs.labeler.jobs import FuseSummary, fuse_scenes
 from liftgs.labeler.scans import LAYOUTS, ScanError
 from liftgs.schemas.cpu import keep_freed_memory
 from liftgs.schemas.scannet_labels import DEFAULT_COLUMN, read_label_map
@@ -135,10 +133,11 @@ def main(
         min_visible=min_visible,
         min_coverage=min_coverage,
     )
-    try:
+
+    def job() -> FuseSummary:
         label_map = read_label_map(label_map_path, label_column) if label_map_path else None
         ray = ray_options_from(ray_address, ray_actors, ray_cpus, ray_retries, ray_scene_timeout)
-        summary = fuse_scenes(
+        return fuse_scenes(
             list(scans),
             out,
             opts,
@@ -151,17 +150,8 @@ def main(
             ray=ray,
             log=functools.partial(click.echo, err=True),
         )
-    except (ValueError, ScanError, StoreError) as exc:  # LabelMapError is a ValueError
-        click.echo(f"liftgs-fuse: {exc}", err=True)
-        sys.exit(2)
-    except SceneFailedError as exc:
-        click.echo(f"liftgs-fuse: {exc} (--on-error fail); committed scenes are intact", err=True)
-        sys.exit(1)
-    except SceneWriteError as exc:
-        click.echo(f"liftgs-fuse: {exc}", err=True)
-        sys.exit(1)
-    click.echo(summary.text())
-    sys.exit(summary.scenes.exit_code())
+
+    run_stage("liftgs-fuse", job, (ValueError, ScanError, StoreError))  # LabelMapError is a ValueError
 
 
 if __name__ == "__main__":
