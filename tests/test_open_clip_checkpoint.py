@@ -281,3 +281,25 @@ def test_the_cli_says_what_it_needs(tmp_path):
         export_main, ["clip", "--open-clip", str(tmp_path / "c.pt"), "--out", str(tmp_path / "b")]
     )
     assert result.exit_code != 0 and "c.pt" in result.output and "Traceback" not in result.output
+
+
+def test_the_exports_own_parity_check_compares_open_clips_token_ids(open_clip, tmp_path, monkeypatch):
+    """liftgs-export's parity check holds liftgs' ids to open_clip's own tokenizer when open_clip imports
+    (here, as where torchvision does, a module whose `tokenize` is open_clip's), and says so when not."""
+    model = tiny_open_clip(open_clip, _config(quick_gelu=True))
+    source, extra = _save(model, _config(quick_gelu=True), "hub", tmp_path / "hub")
+    tokenizer = open_clip.tokenizer.SimpleTokenizer()
+    importable = types.ModuleType("open_clip")  # the installed package's spec: its BPE file is found there
+    importable.__spec__ = importlib.util.find_spec("open_clip")
+    importable.tokenize = lambda texts, context_length: tokenizer(texts, context_length)  # type: ignore[attr-defined]
+    monkeypatch.setitem(sys.modules, "open_clip", importable)
+    args = ["clip", "--open-clip", str(source), *extra]
+    result = CliRunner().invoke(export_main, [*args, "--out", str(tmp_path / "a")])
+    assert result.exit_code == 0, result.output
+    line = next(x for x in result.output.splitlines() if "input_ids vs open_clip's own" in x)
+    assert "over tolerance" not in result.output and float(line.split()[-1].rstrip(")")) == 0.0, line
+    monkeypatch.setitem(sys.modules, "open_clip", None)  # import open_clip raises ImportError
+    own = ["--tokenizer", str(tmp_path / "a")]  # the BPE file is not found either: the first bundle's
+    result = CliRunner().invoke(export_main, [*args, *own, "--out", str(tmp_path / "b")])
+    assert result.exit_code == 0, result.output
+    assert "tokenizer ids not compared with open_clip's: open_clip does not import here" in result.output

@@ -221,12 +221,11 @@ def _tower_parity(
     # (schemas.bundles.text_tower_inputs: SigLIP was trained without a padding mask)
     ours_ids, lengths = text_tower.tokenize(texts)
     reference_ids = ours_ids
+    open_clip_diff = None
     if tokenizer_source is not None:
         reference_ids = transformers_ids(tokenizer_source, texts, context)
     else:
-        notes.append(
-            "tokenizer ids not compared here: open_clip's SimpleTokenizer is their reference (tests)"
-        )
+        open_clip_diff = open_clip_id_difference(ours_ids, lengths, texts, context, notes)
     feed = {
         k: torch.from_numpy(v) for k, v in text_tower_inputs(text_tower.spec, reference_ids, lengths).items()
     }
@@ -243,6 +242,8 @@ def _tower_parity(
     }
     if tokenizer_source is not None:
         diffs["tokenizer: input_ids vs transformers' own"] = float(np.abs(ours_ids - reference_ids).max())
+    if open_clip_diff is not None:
+        diffs["tokenizer: input_ids vs open_clip's own"] = open_clip_diff
     if tokens is not None:
         diffs[f"{text_name}: last_hidden_state"] = max_abs(tokens, ref_tokens)
     else:
@@ -250,6 +251,29 @@ def _tower_parity(
     if not math.isfinite(max(diffs.values())):
         raise ExportError(f"{out}: the export produced non-finite values")
     return Parity(diffs, tolerance=1e-3)
+
+
+def open_clip_id_difference(
+    ours: np.ndarray, lengths: np.ndarray, texts: list[str], context: int, notes: list[str]
+) -> float | None:
+    """The largest id difference between liftgs' ids ours [B, context] (each text's first lengths[b] ids,
+    end token included) and open_clip's own tokenizer (open_clip.tokenize) on the same texts; a text
+    whose open_clip ids are longer or shorter counts as 1e9. open_clip pads with 0 and CLIP's tokenizer
+    with its end token, so only the ids before the padding are compared (the mask hides the rest). None,
+    with a note, where open_clip does not import (it imports torchvision, whose build must match torch)."""
+    try:
+        import open_clip
+    except ImportError as exc:
+        notes.append(f"tokenizer ids not compared with open_clip's: open_clip does not import here ({exc})")
+        return None
+    reference = np.asarray(open_clip.tokenize(texts, context_length=context))
+    worst = 0.0
+    for row, n, ref in zip(ours, lengths, reference, strict=True):
+        real = int(np.flatnonzero(ref)[-1]) + 1 if ref.any() else 0  # the end token is never 0
+        if real != int(n):
+            return 1e9
+        worst = max(worst, float(np.abs(row[:n].astype(np.int64) - ref[:n].astype(np.int64)).max(initial=0)))
+    return worst
 
 
 def transformers_ids(folder: Path, texts: list[str], context: int) -> np.ndarray:
