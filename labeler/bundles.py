@@ -105,6 +105,30 @@ class SamBundle:
             self._boxes = self._in["input_boxes"] in decoder_inputs  # Sam2Model exports take (no) boxes too
         self.batched = not isinstance(prompt_axis, int)
         self._encoder_outputs = [t.name for t in describe(self.encoder.get_outputs())]
+        if self.batched and layout == "sam2":
+            self.batched = self._decodes_a_prompt_batch()
+
+    def _decodes_a_prompt_batch(self) -> bool:
+        """Whether a SAM 2 decoder whose prompt axis is declared dynamic really takes two prompts in one
+        call. samexporter's export_sam2 declares it, but its graph (traced with one prompt) broadcasts
+        the image's batch of 1 against the prompts and fails for more than one (tests/test_interop.py);
+        such a decoder is run one prompt per call. One call on zero inputs shaped as the encoder's
+        outputs; an encoder output of unknown size (other than its batch) means no batching."""
+        extra = {}
+        for t in describe(self.encoder.get_outputs()):
+            shape = (1, *t.shape[1:])
+            if not all(isinstance(d, int) for d in shape):
+                return False
+            extra[t.name] = np.zeros(shape, np.float32)
+        main = extra.pop(SAM_EMBEDDINGS["sam2"], None)
+        if main is None:
+            return False
+        s = self.spec.image_size
+        try:
+            low, iou = self._decode(SamImage(main, (s, s), (s, s), extra), np.zeros((2, 2), np.float32))
+        except Exception:  # onnxruntime's own error types: the graph cannot take the batch
+            return False
+        return len(low) == 2 and len(iou) == 2
 
     def hashes(self) -> dict[str, str]:
         return {self.spec.encoder: sha256(self.encoder_path), self.spec.decoder: sha256(self.decoder_path)}

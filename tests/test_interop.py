@@ -1,7 +1,8 @@
 """Files written by the exporting tools users run, not by liftgs (#41 item 2): optimum-cli ONNX exports of
 tiny random transformers models built here (CLIPModel, SiglipModel, SamModel, a ViT + GPT-2
 VisionEncoderDecoderModel captioner), each opened by liftgs and checked against transformers' own outputs
-on the same inputs (text and image features, masks for a point prompt, greedy captions). optimum-onnx
+on the same inputs (text and image features, masks for a point prompt, greedy captions); and samexporter's
+SAM 2 export of a random-weight checkpoint of the `sam2` package, against sam2's own model. optimum-onnx
 pins transformers<4.58, so it lives in its own virtualenv (scripts/setup_interop.sh); `make test-interop`
 makes it and runs these with LIFTGS_INTEROP_PYTHON set. Skipped without it."""
 
@@ -191,3 +192,51 @@ def test_an_optimum_captioner_export_decodes_as_transformers_generate(optimum_cl
         cut = next((i for i, t in enumerate(expected) if t == model.config.eos_token_id), len(expected))
         assert row == expected[:cut]
     assert sum(len(r) for r in ours) > 10  # it decodes several tokens, not EOS at once
+
+
+def test_a_samexporter_sam2_export_gives_sam2s_own_masks_for_a_point_prompt(optimum_cli, tmp_path):
+    """samexporter's export_sam2 (run as its README says, over a random-weight SAM 2 Hiera-T checkpoint of
+    the `sam2` package): liftgs opens its encoder.onnx + decoder.onnx as the sam2 layout, and the image
+    embedding, low-res mask logits and IoU scores for point prompts equal sam2's own model on the same
+    pixels (tests/sam2_reference.py runs it in the interop virtualenv)."""
+    python = str(optimum_cli.parent / "python")
+    helper = str(Path(__file__).with_name("sam2_reference.py"))
+
+    def run(*args: str) -> None:
+        result = subprocess.run([python, *args], capture_output=True, text=True, timeout=900)
+        assert result.returncode == 0, result.stderr[-3000:]
+
+    checkpoint, folder = tmp_path / "random.pt", tmp_path / "sam2"
+    run(helper, "checkpoint", str(checkpoint))
+    run(
+        "-m",
+        "samexporter.export_sam2",
+        "--checkpoint",
+        str(checkpoint),
+        "--output_encoder",
+        str(folder / "encoder.onnx"),
+        "--output_decoder",
+        str(folder / "decoder.onnx"),
+        "--model_type",
+        "sam2_hiera_tiny",
+    )
+    bundle = SamBundle(folder)
+    assert bundle.spec.layout == "sam2" and not bundle.batched  # its graph takes one prompt a call
+    rgb = probe_image(96)[:, :80]
+    image = bundle.encode(rgb)
+    points = np.array([[20.0, 30.0], [60.0, 50.0]])
+    low, iou = bundle.decode_points(image, points)
+    pixels, (nh, nw) = bundle.pixels(rgb)
+    h, w = rgb.shape[:2]
+    np.save(tmp_path / "pixels.npy", pixels)
+    np.save(tmp_path / "points.npy", (points * np.array([nw / w, nh / h])).astype(np.float32))
+    run(
+        helper,
+        "predict",
+        str(checkpoint),
+        *(str(tmp_path / n) for n in ("pixels.npy", "points.npy", "ref.npz")),
+    )
+    ref = np.load(tmp_path / "ref.npz")
+    np.testing.assert_allclose(image.embeddings, ref["image_embed"], atol=1e-4)
+    np.testing.assert_allclose(low, ref["low_res_masks"], atol=1e-3)
+    np.testing.assert_allclose(iou, ref["iou"], atol=1e-4)
