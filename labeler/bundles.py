@@ -7,6 +7,8 @@ provenance (it never writes into the model folder). The CLIP text tower lives in
 
 from __future__ import annotations
 
+import functools
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
@@ -59,6 +61,22 @@ class SamImage:
     original_size: tuple[int, int]
     input_size: tuple[int, int]
     extra: dict[str, np.ndarray] = field(default_factory=dict)
+
+
+@functools.lru_cache(maxsize=8)
+def _normalise_table(mean: tuple[float, ...], std: tuple[float, ...], divide: float) -> np.ndarray:
+    values = np.arange(256, dtype=np.float32)
+    if divide != 1.0:
+        values = values / np.float32(divide)
+    table = (values[None, :] - np.asarray(mean, np.float32)[:, None]) / np.asarray(std, np.float32)[:, None]
+    table.flags.writeable = False
+    return table
+
+
+def normalise_table(mean: Sequence[float], std: Sequence[float], divide: float = 1.0) -> np.ndarray:
+    """[3,256] float32: (v / divide - mean[c]) / std[c] for every uint8 value v and channel c, in float32
+    as the elementwise formula computes it (a uint8 image normalised by lookup, value for value equal)."""
+    return _normalise_table(tuple(float(m) for m in mean), tuple(float(v) for v in std), float(divide))
 
 
 class SamBundle:
@@ -150,16 +168,15 @@ class SamBundle:
         # transformers' processors (tests/test_sam_layouts.py), where plain bilinear would alias
         shrink = nh < rgb.shape[0] or nw < rgb.shape[1]
         interpolation = cv2.INTER_AREA if shrink else cv2.INTER_LINEAR
-        resized = cv2.resize(rgb, (nw, nh), interpolation=interpolation).astype(np.float32)
+        resized = cv2.resize(rgb, (nw, nh), interpolation=interpolation)
         if self.spec.encoder_convention == "hwc":
-            return resized, (nh, nw)
+            return resized.astype(np.float32), (nh, nw)
         s = self.spec.image_size
-        x = (resized - np.asarray(self.spec.pixel_mean, np.float32)) / np.asarray(
-            self.spec.pixel_std, np.float32
-        )
-        padded = np.zeros((s, s, 3), np.float32)
-        padded[:nh, :nw] = x
-        return padded.transpose(2, 0, 1)[None], (nh, nw)
+        padded = np.zeros((1, 3, s, s), np.float32)
+        table = normalise_table(self.spec.pixel_mean, self.spec.pixel_std)  # [3,256]: (v - mean) / std
+        for c in range(3):  # channel-first straight from the uint8 image: no float HWC copy to transpose
+            padded[0, c, :nh, :nw] = table[c][resized[..., c]]
+        return padded, (nh, nw)
 
     def encode(self, rgb: np.ndarray) -> SamImage:
         """rgb: [H,W,3] uint8 -> SamImage (one encoder call)."""
@@ -307,13 +324,14 @@ class ClipImageTower:
         shrinking, bicubic when enlarging)."""
         s = self.spec.image_size
         out = np.empty((len(crops), 3, s, s), np.float32)
-        mean, std = np.asarray(self.spec.mean, np.float32), np.asarray(self.spec.std, np.float32)
+        table = normalise_table(self.spec.mean, self.spec.std, divide=255.0)  # [3,256]: (v/255 - m) / s
         for i, crop in enumerate(crops):
             # area averaging when shrinking, bicubic when enlarging: close to the antialiased PIL resize
             # of CLIP's and SigLIP's processors (tests/test_clip_layouts.py)
             interpolation = cv2.INTER_AREA if crop.shape[0] > s else cv2.INTER_CUBIC
-            x = cv2.resize(crop, (s, s), interpolation=interpolation).astype(np.float32) / 255.0
-            out[i] = ((x - mean) / std).transpose(2, 0, 1)
+            x = cv2.resize(crop, (s, s), interpolation=interpolation)
+            for c in range(3):
+                out[i, c] = table[c][x[..., c]]
         return out
 
     def encode_images(self, pixels: np.ndarray) -> np.ndarray:
