@@ -113,6 +113,18 @@ def test_an_optimum_siglip_export_needs_its_tokenizer_and_then_embeds_as_transfo
     np.testing.assert_allclose(image.encode_images(pixels), theirs_image, atol=1e-5)
 
 
+def point_prompts(bundle: SamBundle) -> tuple:
+    """liftgs on two point prompts of a probe image: (the encoded image, low-res mask logits, IoU, the
+    encoder's pixels, the points in the input frame [2,2]), for a reference on the same pixels."""
+    rgb = probe_image(96)[:, :80]
+    image = bundle.encode(rgb)
+    points = np.array([[20.0, 30.0], [60.0, 50.0]])
+    low, iou = bundle.decode_points(image, points)
+    pixels, (nh, nw) = bundle.pixels(rgb)
+    h, w = rgb.shape[:2]
+    return image, low, iou, pixels, points * np.array([nw / w, nh / h])
+
+
 def test_an_optimum_sam_export_gives_transformers_masks_for_a_point_prompt(optimum_cli, tmp_path):
     """optimum's vision_encoder.onnx + prompt_encoder_mask_decoder.onnx (the hf-sam layout): liftgs'
     low-res mask logits and IoU scores for point prompts equal SamModel's on the same pixels and points."""
@@ -120,18 +132,12 @@ def test_an_optimum_sam_export_gives_transformers_masks_for_a_point_prompt(optim
     folder = optimum_export(optimum_cli, source, "feature-extraction", tmp_path / "sam")
     bundle = SamBundle(folder)
     assert bundle.spec.layout == "hf-sam" and bundle.batched
-    rgb = probe_image(96)[:, :80]
-    image = bundle.encode(rgb)
-    points = np.array([[20.0, 30.0], [60.0, 50.0]])
-    low, iou = bundle.decode_points(image, points)
-    pixels, (nh, nw) = bundle.pixels(rgb)
-    h, w = rgb.shape[:2]
-    scaled = points * np.array([nw / w, nh / h])
+    _, low, iou, pixels, scaled = point_prompts(bundle)
     with torch.no_grad():
         out = _model(source)(
             pixel_values=torch.from_numpy(pixels),
             input_points=torch.from_numpy(scaled[None, :, None, :].astype(np.float32)),
-            input_labels=torch.ones(1, len(points), 1, dtype=torch.int64),
+            input_labels=torch.ones(1, len(scaled), 1, dtype=torch.int64),
         )
     np.testing.assert_allclose(low, out.pred_masks[0].numpy(), atol=1e-4)
     np.testing.assert_allclose(iou, out.iou_scores[0].numpy(), atol=1e-5)
@@ -222,14 +228,9 @@ def test_a_samexporter_sam2_export_gives_sam2s_own_masks_for_a_point_prompt(opti
     )
     bundle = SamBundle(folder)
     assert bundle.spec.layout == "sam2" and not bundle.batched  # its graph takes one prompt a call
-    rgb = probe_image(96)[:, :80]
-    image = bundle.encode(rgb)
-    points = np.array([[20.0, 30.0], [60.0, 50.0]])
-    low, iou = bundle.decode_points(image, points)
-    pixels, (nh, nw) = bundle.pixels(rgb)
-    h, w = rgb.shape[:2]
+    image, low, iou, pixels, scaled = point_prompts(bundle)
     np.save(tmp_path / "pixels.npy", pixels)
-    np.save(tmp_path / "points.npy", (points * np.array([nw / w, nh / h])).astype(np.float32))
+    np.save(tmp_path / "points.npy", scaled.astype(np.float32))
     run(
         helper,
         "predict",
