@@ -11,7 +11,8 @@ with one writer (`to_json`) and one reader (`from_json`, through `SceneReader.po
 
 The JSON layout is the one stores have always been written with (a store written before these records
 reads the same). A reader fills what an older store lacks with the defaults that applied then, and keeps
-keys it does not know in `extra`, so a round trip through an older liftgs drops nothing.
+the top-level keys it does not know in `extra`, so a round trip through an older liftgs drops none of
+them (a key added inside a record, such as the label map's, is not kept).
 """
 
 from __future__ import annotations
@@ -54,6 +55,10 @@ class LabelMapRecord:
     sha256: str
     column: str
 
+    @classmethod
+    def from_json(cls, value: dict[str, JSON]) -> LabelMapRecord:
+        return cls(str(value.get("file", "")), str(value.get("sha256", "")), str(value.get("column", "")))
+
 
 @dataclass(frozen=True)
 class PointsProvenance:
@@ -95,7 +100,7 @@ class PointsProvenance:
             options,
             str(value.get("stage", "fuse")),
             str(value.get("tool_version", "")),
-            LabelMapRecord(**label_map) if isinstance(label_map, dict) else None,
+            LabelMapRecord.from_json(label_map) if isinstance(label_map, dict) else None,
             {k: v for k, v in value.items() if k not in known},
         )
 
