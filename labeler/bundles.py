@@ -7,7 +7,6 @@ provenance (it never writes into the model folder). The CLIP text tower lives in
 
 from __future__ import annotations
 
-import functools
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -63,20 +62,13 @@ class SamImage:
     extra: dict[str, np.ndarray] = field(default_factory=dict)
 
 
-@functools.lru_cache(maxsize=8)
-def _normalise_table(mean: tuple[float, ...], std: tuple[float, ...], divide: float) -> np.ndarray:
-    values = np.arange(256, dtype=np.float32)
-    if divide != 1.0:
-        values = values / np.float32(divide)
-    table = (values[None, :] - np.asarray(mean, np.float32)[:, None]) / np.asarray(std, np.float32)[:, None]
-    table.flags.writeable = False
-    return table
-
-
 def normalise_table(mean: Sequence[float], std: Sequence[float], divide: float = 1.0) -> np.ndarray:
     """[3,256] float32: (v / divide - mean[c]) / std[c] for every uint8 value v and channel c, in float32
     as the elementwise formula computes it (a uint8 image normalised by lookup, value for value equal)."""
-    return _normalise_table(tuple(float(m) for m in mean), tuple(float(v) for v in std), float(divide))
+    values = np.arange(256, dtype=np.float32)
+    if divide != 1.0:
+        values = values / np.float32(divide)
+    return (values[None, :] - np.asarray(mean, np.float32)[:, None]) / np.asarray(std, np.float32)[:, None]
 
 
 class SamBundle:

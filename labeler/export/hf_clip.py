@@ -263,7 +263,7 @@ def open_clip_id_difference(
     with a note, where open_clip does not import (it imports torchvision, whose build must match torch)."""
     try:
         import open_clip
-    except ImportError as exc:
+    except Exception as exc:  # not installed, or a torchvision of another torch build (RuntimeError)
         notes.append(f"tokenizer ids not compared with open_clip's: open_clip does not import here ({exc})")
         return None
     reference = np.asarray(open_clip.tokenize(texts, context_length=context))
