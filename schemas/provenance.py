@@ -62,6 +62,9 @@ class LabelMapRecord:
 
 @dataclass(frozen=True)
 class PointsProvenance:
+    """A points part's provenance: the options it was fused with, the stage, the tool version, the label
+    table that mapped its ground truth, and keys a later liftgs wrote (`extra`)."""
+
     options: FuseOptions
     stage: str = "fuse"
     tool_version: str = TOOL_VERSION
@@ -107,6 +110,8 @@ class PointsProvenance:
 
 @dataclass(frozen=True)
 class LabelsProvenance:
+    """A labels part's provenance: what labeled it and how (see the module docstring)."""
+
     config: dict[str, JSON] = field(default_factory=dict)  # labeler.config.LabelConfig.to_dict()
     frame_stride: int = 1
     models: dict[str, dict[str, str]] | None = None  # bundle -> {file inside it: SHA-256}
