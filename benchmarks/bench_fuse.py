@@ -125,7 +125,7 @@ def main() -> None:
         f"  unproject + voxelise 5 cm: liftgs {t_ours:.2f} s ({points / t_ours:,.0f} points/s), "
         f"open3d create_from_rgbd_image + voxel_down_sample {t_o3d:.2f} s ({points / t_o3d:,.0f} points/s)"
     )
-    print(f"  ratio liftgs / open3d throughput: {t_o3d / t_ours:.2f}x  (target >= 1.0)  -> {voxels:,} voxels")
+    print(f"  ratio liftgs / open3d throughput: {t_o3d / t_ours:.2f}x  (target >= 2.0)  -> {voxels:,} voxels")
     out = subprocess.run(
         [sys.executable, __file__, "--child", str(args.frames)], capture_output=True, text=True, check=True
     ).stdout.split()

@@ -7,8 +7,6 @@ committed atomically at the end, so a killed job leaves nothing visible and a re
 from __future__ import annotations
 
 import time
-from collections.abc import Iterator
-from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -27,7 +25,7 @@ from liftgs.labeler.captioner import (
 )
 from liftgs.labeler.config import LabelConfig
 from liftgs.labeler.driver import FrameProgress, SceneGaveUpError
-from liftgs.labeler.scans import FrameError, FrameRecord, OnError, ScanReader
+from liftgs.labeler.scans import FrameError, FrameRecord, OnError, ScanReader, prefetch_frames
 from liftgs.labeler.segments import FrameSegments, frame_segments
 from liftgs.schemas.captions import CaptionCounts
 from liftgs.schemas.frame import Frame, scale_intrinsics
@@ -52,28 +50,6 @@ class SceneLabelStats:
     caption_s: float = 0.0
     captions_cached: int = 0
     caption_failures: int = 0
-
-
-def _prefetch(
-    reader: ScanReader, records: list[FrameRecord], workers: int, ahead: int
-) -> Iterator[tuple[FrameRecord, Frame | FrameError]]:
-    """Decoded frames in order, `ahead` of the consumer, decoded by `workers` threads."""
-    with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
-        pending: list[tuple[FrameRecord, Future[Frame]]] = []
-        it = iter(records)
-        for record in it:
-            pending.append((record, pool.submit(reader.load, record)))
-            if len(pending) >= ahead:
-                break
-        while pending:
-            record, future = pending.pop(0)
-            nxt = next(it, None)
-            if nxt is not None:
-                pending.append((nxt, pool.submit(reader.load, nxt)))
-            try:
-                yield record, future.result()
-            except FrameError as exc:
-                yield record, exc
 
 
 def label_resolution(frame: Frame, max_side: int) -> tuple[np.ndarray, np.ndarray]:
@@ -267,7 +243,7 @@ def label_scan(
         rows = _LabelRows(with_captions=captions is not None)
         desc = f"label {reader.name}"
         with tqdm(total=len(records), desc=desc, unit="frame", leave=False, disable=not progress) as bar:
-            for record, item in _prefetch(reader, records, workers=2, ahead=config.prefetch):
+            for record, item in prefetch_frames(reader, records, workers=2, ahead=config.prefetch):
                 bar.update(1)
                 if frames is not None:
                     frames.update(1)

@@ -88,8 +88,10 @@ class VoxelAccumulator:
         points: np.ndarray | torch.Tensor,
         colors: np.ndarray | torch.Tensor,
         instance: np.ndarray | torch.Tensor | None = None,
+        keep: np.ndarray | torch.Tensor | None = None,
     ) -> None:
-        """points [N,3] world metres, colors [N,3] 0-255, instance [N] int (0 = none) or None.
+        """points [N,3] world metres (finite), colors [N,3] 0-255, instance [N] int (0 = none) or None,
+        keep [N] bool or None: the points to add (None: all); the others are read but left out.
 
         The batch is reduced to its own voxels at once, so what waits for the next merge is one row per
         voxel touched, not one per point."""
@@ -97,10 +99,10 @@ class VoxelAccumulator:
             return
         if instance is not None:
             self.has_votes = True
-        uniq, sums, votes = reduce_batch(points, colors, instance, self.size, self.origin)
+        uniq, sums, votes = reduce_batch(points, colors, instance, self.size, self.origin, keep)
         self._pending.append((uniq, sums, votes))
         self._pending_points += len(uniq)
-        self.points_added += len(points)
+        self.points_added += len(points) if keep is None else int(torch.as_tensor(keep).sum())
         if self._pending_points >= self.merge_points:
             self._merge()
 
@@ -155,45 +157,85 @@ def reduce_batch(
     votes: np.ndarray | torch.Tensor | None,
     size: float,
     origin: np.ndarray,
+    keep: np.ndarray | torch.Tensor | None = None,
 ) -> tuple[np.ndarray, np.ndarray, tuple[np.ndarray, np.ndarray, np.ndarray] | None]:
     """Reduce one batch of points to its voxels.
 
-    points [N,3], colors [N,3], votes [N] int (0 = no vote) or None. Returns (keys [V] int64 sorted,
-    sums [V,7] float64 = x, y, z, r, g, b, count, votes as (row into keys, id, count) or None).
+    points [N,3] finite, colors [N,3] 0-255, votes [N] int (0 = no vote) or None, keep [N] bool or None
+    (the points to reduce; the others are skipped). Returns (keys [V] int64 sorted, sums [V,7] float64 =
+    x, y, z, r, g, b, count (a transposed view), votes as (row into keys, id, count) or None).
     Points in scan order (pixels of a depth image) come in runs of the same voxel: runs are summed with
-    one cumulative sum first, so the sort and the scatter work on runs, not on points.
+    one cumulative sum first, so the sort and the scatter work on runs, not on points. Skipped points
+    form runs of their own, which are dropped before the sums are read: a depth image is reduced whole,
+    without gathering its valid pixels first.
     """
     # channels first ([3, N] rows are contiguous for inputs that are transposed views, as frame_points gives)
     pts_cf = torch.as_tensor(points, dtype=torch.float64).T
     n = pts_cf.shape[1]
-    cell = torch.floor((pts_cf - torch.as_tensor(origin, dtype=torch.float64)[:, None]) * (1.0 / size))
-    lo, hi = torch.aminmax(cell)
-    if float(lo) < -_OFFSET or float(hi) >= _OFFSET:
-        raise ValueError(f"points span more than {_OFFSET * size:.0f} m from the grid origin")
-    cell = cell.to(torch.int64) + _OFFSET
-    keys = (cell[0] << (2 * _BITS)) | (cell[1] << _BITS) | cell[2]
+    shifted = pts_cf if not np.any(origin) else pts_cf - torch.as_tensor(origin, dtype=torch.float64)[:, None]
+    cell = torch.mul(shifted, 1.0 / size).floor_()  # [3,N] float64 integral cells
+    # a run ends where the cell (compared as floats: no per-point integer keys), the vote or `keep` changes
     change = torch.ones(n, dtype=torch.bool)
-    change[1:] = keys[1:] != keys[:-1]
+    torch.ne(cell[0, 1:], cell[0, :-1], out=change[1:])
+    change[1:] |= cell[1, 1:] != cell[1, :-1]
+    change[1:] |= cell[2, 1:] != cell[2, :-1]
+    keep_t = None if keep is None else torch.as_tensor(keep, dtype=torch.bool)
+    if keep_t is not None:
+        change[1:] |= keep_t[1:] != keep_t[:-1]
     vote_t = None
     if votes is not None:
         vote_t = torch.as_tensor(votes).to(torch.int64)
         change[1:] |= vote_t[1:] != vote_t[:-1]
     starts = torch.nonzero(change).squeeze(1)
     ends = torch.cat([starts[1:], torch.tensor([n])])
-    csum = torch.empty(6, n + 1, dtype=torch.float64)
-    csum[:, 0] = 0.0
-    torch.cumsum(pts_cf, dim=1, out=csum[:3, 1:])
-    torch.cumsum(torch.as_tensor(colors).T, dim=1, dtype=torch.float64, out=csum[3:, 1:])
+    if keep_t is not None:  # the skipped points' runs go; the kept runs' ends stay theirs
+        kept = torch.nonzero(keep_t[starts]).squeeze(1)
+        starts, ends = starts[kept], ends[kept]
     counts = ends - starts
-    run_sums = torch.cat([(csum[:, ends] - csum[:, starts]), counts.to(torch.float64)[None]]).T
-    uniq, inverse = torch.unique(keys[starts], return_inverse=True)
-    sums = torch.zeros(len(uniq), 7, dtype=torch.float64).index_add_(0, inverse, run_sums)
+    run_keys = _pack_cells(torch.gather(cell, 1, starts.expand(3, -1)), size)  # every point's cell is a run's
+    run_sums = torch.cat([_run_sums(pts_cf, colors, starts, ends), counts.to(torch.float64)[None]])  # [7, R]
+    uniq, inverse = torch.unique(run_keys, return_inverse=True)
+    sums = torch.zeros(7, len(uniq), dtype=torch.float64).index_add_(1, inverse, run_sums)
     reduced_votes = None
     if vote_t is not None:
         run_vote = vote_t[starts]
-        keep = run_vote > 0
-        reduced_votes = _reduce_votes(inverse[keep].numpy(), run_vote[keep].numpy(), counts[keep].numpy())
-    return uniq.numpy(), sums.numpy(), reduced_votes
+        voted = run_vote > 0
+        reduced_votes = _reduce_votes(inverse[voted].numpy(), run_vote[voted].numpy(), counts[voted].numpy())
+    return uniq.numpy(), sums.numpy().T, reduced_votes
+
+
+def _pack_cells(cell: torch.Tensor, size: float) -> torch.Tensor:
+    """[3,R] float64 integral voxel cells -> [R] int64 packed keys (voxel_keys' packing), checked to fit
+    its 21 bits per axis."""
+    lo, hi = torch.aminmax(cell)
+    if len(cell[0]) and (float(lo) < -_OFFSET or float(hi) >= _OFFSET):
+        raise ValueError(f"points span more than {_OFFSET * size:.0f} m from the grid origin")
+    ints = cell.to(torch.int64).add_(_OFFSET)
+    keys = ints[0].bitwise_left_shift_(2 * _BITS)
+    keys.bitwise_or_(ints[1].bitwise_left_shift_(_BITS))
+    return keys.bitwise_or_(ints[2])
+
+
+def _run_sums(
+    pts_cf: torch.Tensor, colors: np.ndarray | torch.Tensor, starts: torch.Tensor, ends: torch.Tensor
+) -> torch.Tensor:
+    """[6,R] float64 sums of x, y, z, r, g, b over the runs [starts, ends) (positions into the N points
+    [3,N]; colours [N,3] 0-255): differences of cumulative sums. Integer colours are summed in integers
+    (exact, and cheaper than float64); other colours in float64."""
+    n = pts_cf.shape[1]
+    csum = torch.empty(3, n + 1, dtype=torch.float64)
+    csum[:, 0] = 0.0
+    torch.cumsum(pts_cf, dim=1, out=csum[:, 1:])
+    col = torch.as_tensor(colors)
+    integer = not col.is_floating_point()
+    col_dtype = (torch.int32 if n * 255 < 2**31 else torch.int64) if integer else torch.float64
+    ccum = torch.empty(3, n + 1, dtype=col_dtype)
+    ccum[:, 0] = 0
+    torch.cumsum(col.T, dim=1, dtype=col_dtype, out=ccum[:, 1:])
+    at_start, at_end = starts.expand(3, -1), ends.expand(3, -1)
+    xyz = torch.gather(csum, 1, at_end) - torch.gather(csum, 1, at_start)
+    rgb = (torch.gather(ccum, 1, at_end) - torch.gather(ccum, 1, at_start)).to(torch.float64)
+    return torch.cat([xyz, rgb])
 
 
 def _reduce_votes(

@@ -106,3 +106,29 @@ def test_window_frames_match_a_per_point_check(synth_scan: Path):
         assert list(chunk.frames) == expected
     assert any(len(c.frames) > 2 for c in fused.chunks[1:]), "some window is seen beyond its own frames"
     assert seen_only > 0, "some frame sees a window that does not explain it"
+
+
+def test_frame_points_are_open3d_rgbd_unprojection(seven_scenes: Path):
+    """Every kept depth pixel is the point open3d's create_from_rgbd_image makes of it, in the same
+    order, with its colour; depth 0 is never kept, even with a depth range from 0 (open3d's own rule)."""
+    from liftgs.labeler.fusion.fuse import frame_points
+
+    reader = open_scan(seven_scenes)
+    frame = reader.load(reader.records[3])
+    opts = FuseOptions(depth_min=0.0, depth_max=4.0)
+    xyz, rgb, _, keep = frame_points(frame, opts)
+    h, w = frame.depth.shape
+    K = frame.K_depth
+    rgbd = o3d.geometry.RGBDImage.create_from_color_and_depth(
+        o3d.geometry.Image(np.ascontiguousarray(frame.color)),
+        o3d.geometry.Image(frame.depth),
+        depth_scale=1.0,
+        depth_trunc=opts.depth_max,
+        convert_rgb_to_intensity=False,
+    )
+    intrinsic = o3d.camera.PinholeCameraIntrinsic(w, h, K[0, 0], K[1, 1], K[0, 2], K[1, 2])
+    ref = o3d.geometry.PointCloud.create_from_rgbd_image(rgbd, intrinsic, np.linalg.inv(frame.cam_to_world))
+    kept = keep.numpy()
+    assert kept.sum() == len(ref.points) and not kept[frame.depth.ravel() == 0].any()
+    np.testing.assert_allclose(xyz.numpy()[kept], np.asarray(ref.points), atol=1e-5)
+    np.testing.assert_allclose(rgb.numpy()[kept] / 255.0, np.asarray(ref.colors), atol=1e-6)

@@ -93,7 +93,9 @@ def test_scannet_numeric_order_and_intrinsics(tmp_path: Path):
     assert frame.index == 10 and frame.instance is None
 
 
-def test_scannet_bad_frames_fail_or_skip(tmp_path: Path):
+@pytest.mark.parametrize("read_ahead", [0, 3])
+def test_scannet_bad_frames_fail_or_skip(tmp_path: Path, read_ahead: int):
+    """The same frames, errors and report whether frames are decoded in turn or ahead in a thread."""
     root = make_scannet(tmp_path / "scene0001_00")
     bad_pose = _pose(2)
     bad_pose[:] = -np.inf
@@ -114,7 +116,7 @@ def test_scannet_bad_frames_fail_or_skip(tmp_path: Path):
     assert len(reader) == 10
 
     report = ScanReport()
-    frames = list(iter_frames(reader, on_error="skip", report=report))
+    frames = list(iter_frames(reader, on_error="skip", report=report, read_ahead=read_ahead))
     assert [f.frame_id for f in frames] == ["0", "1", "9", "10", "11"]
     failed = dict(report.failed)
     assert set(failed) == {"4", "5", "6", "7", "8"}
@@ -127,7 +129,7 @@ def test_scannet_bad_frames_fail_or_skip(tmp_path: Path):
     assert "5 frames read, 2 skipped for invalid poses, 5 skipped" in report.summary()
 
     with pytest.raises(FrameError, match=r"depth/4\.png: file is missing"):
-        list(iter_frames(open_scan(root), on_error="fail"))
+        list(iter_frames(open_scan(root), on_error="fail", read_ahead=read_ahead))
 
 
 def test_scannet_missing_intrinsics_is_a_scan_error(tmp_path: Path):

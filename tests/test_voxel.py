@@ -65,3 +65,30 @@ def test_rejects_bad_size_and_far_points():
         VoxelAccumulator(0.0)
     with pytest.raises(ValueError, match="span more than"):
         voxelize(np.array([[1e6, 0, 0]]), np.zeros((1, 3)), 0.05)
+
+
+@pytest.mark.parametrize("colour_kind", ["uint8", "float"])
+def test_points_not_kept_are_as_if_never_given(colour_kind: str):
+    """`keep` leaves points out of every sum, count and vote without gathering them first, whatever they
+    hold (finite values), including runs of kept points broken by skipped ones."""
+    rng = np.random.default_rng(3)
+    n = 40000
+    pts = np.cumsum(rng.normal(0, 0.01, (n, 3)), axis=0)  # scan-like: neighbours share voxels, in runs
+    cols = rng.integers(0, 256, (n, 3)).astype(np.uint8)
+    if colour_kind == "float":
+        cols = cols / 255.0
+    inst = rng.integers(0, 3, n)
+    keep = rng.uniform(size=n) > 0.3
+    keep[:50] = False  # a skipped run first, as an image's invalid top rows
+    acc = VoxelAccumulator(0.05, merge_points=5000)
+    for lo in range(0, n, 8000):
+        part = slice(lo, lo + 8000)
+        acc.add(pts[part], cols[part], inst[part], keep[part])
+    ours = acc.result()
+    ref = voxelize(pts[keep], cols[keep].astype(np.float64), 0.05, instance=inst[keep])
+    assert acc.points_added == keep.sum()
+    np.testing.assert_array_equal(ours.keys, ref.keys)
+    np.testing.assert_array_equal(ours.count, ref.count)
+    np.testing.assert_allclose(ours.xyz, ref.xyz, atol=1e-9)
+    np.testing.assert_allclose(ours.rgb, ref.rgb, atol=1e-9)
+    np.testing.assert_array_equal(ours.instance, ref.instance)

@@ -60,12 +60,15 @@ class FusedScene:
 
 @dataclass(frozen=True)
 class _ViewGeometry:
-    """What the visibility test needs of a frame: depth [h,w], K_depth [3,3], world_to_cam [4,4]."""
+    """What the visibility test needs of a frame: depth [h,w], K_depth [3,3], world_to_cam [4,4], and
+    the voxels its usable depth pixels back-project into: keys [U] int64 sorted, pixels [U] int64 each."""
 
     index: int
     depth: np.ndarray
     K: np.ndarray
     world_to_cam: np.ndarray
+    voxel_keys: np.ndarray
+    voxel_pixels: np.ndarray
 
 
 @functools.lru_cache(maxsize=8)
@@ -74,10 +77,11 @@ def _pixel_grid(
     depth_hw: tuple[int, int],
     K_color: tuple[float, ...],
     color_hw: tuple[int, int],
-) -> tuple[torch.Tensor, torch.Tensor]:
+) -> tuple[torch.Tensor, torch.Tensor, bool]:
     """Per depth pixel: its camera ray (x/z, y/z, 1) [3,h*w] float64, and the flat index of the colour
-    pixel it lands on, or -1 outside the colour image [h*w] int64. Colour and depth share the pose
-    (registered sensors), so the mapping does not depend on depth: u_c = fx_c (u - cx_d) / fx_d + cx_c."""
+    pixel it lands on, or -1 outside the colour image [h*w] int64; and whether that index is the pixel's
+    own (colour and depth one grid: same size and intrinsics). Colour and depth share the pose (registered
+    sensors), so the mapping does not depend on depth: u_c = fx_c (u - cx_d) / fx_d + cx_c."""
     Kd, Kc = np.array(K_depth).reshape(3, 3), np.array(K_color).reshape(3, 3)
     h, w = depth_hw
     u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
@@ -87,34 +91,38 @@ def _pixel_grid(
     vc = np.rint(Kc[1, 1] * y + Kc[1, 2]).astype(np.int64).ravel()
     ch, cw = color_hw
     flat = np.where((uc >= 0) & (uc < cw) & (vc >= 0) & (vc < ch), vc * cw + uc, -1)
-    return torch.from_numpy(rays), torch.from_numpy(flat)
+    same_grid = bool(np.array_equal(flat, np.arange(h * w)))
+    return torch.from_numpy(rays), torch.from_numpy(flat), same_grid
 
 
-def frame_points(frame: Frame, opts: FuseOptions) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
-    """World points of a frame's valid depth (in range, landing inside the colour image), colours sampled
-    where each point lands in the colour image, and the joint instance/label vote of its depth pixel.
+def frame_points(
+    frame: Frame, opts: FuseOptions
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None, torch.Tensor]:
+    """Every depth pixel of a frame as a world point, its colour sampled where it lands in the colour
+    image, the joint instance/label vote of the pixel, and which pixels to fuse: measured depth (> 0, within
+    [depth_min, depth_max]; NaN never is) landing inside the colour image.
 
-    Returns (xyz [N,3] float64, rgb [N,3] uint8, votes [N] int64 or None without 2D ground truth), in
-    depth-pixel order."""
-    rays, color_index = _pixel_grid(
+    Returns (xyz [h*w,3] float64, rgb [h*w,3] uint8, votes [h*w] int64 or None without 2D ground truth,
+    keep [h*w] bool), in depth-pixel order; pixels not kept hold the camera centre. Nothing is gathered:
+    `VoxelAccumulator.add(..., keep=keep)` skips the others as it reduces the image."""
+    rays, color_index, same_grid = _pixel_grid(
         tuple(frame.K_depth.ravel()), frame.depth.shape, tuple(frame.K_color.ravel()), frame.color.shape[:2]
     )
     depth = torch.from_numpy(frame.depth).reshape(-1)
-    valid = (depth >= opts.depth_min) & (depth <= opts.depth_max) & (color_index >= 0)
-    idx = torch.nonzero(valid).squeeze(1)
+    # depth 0 is no measurement whatever depth_min says (--depth-range 0 6 is allowed)
+    keep = (depth > 0) & (depth >= opts.depth_min) & (depth <= opts.depth_max) & (color_index >= 0)
     # channels-first [3, N] tensors, returned as [N, 3] views: the voxel reduction reads them by channel
-    cam = rays[:, idx] * depth[idx].to(torch.float64)
+    cam = rays * torch.where(keep, depth, 0.0)  # float64: the rays' precision
     pose = torch.from_numpy(np.asarray(frame.cam_to_world, np.float64))
     xyz = torch.addmm(pose[:3, 3:], pose[:3, :3], cam).T
-    rgb = torch.from_numpy(frame.color).reshape(-1, 3).T[:, color_index[idx]].T
+    color = torch.from_numpy(frame.color).reshape(-1, 3)
+    rgb = color if same_grid else color.T[:, color_index.clamp(min=0)].T
     votes = None
     if frame.instance is not None:
-        inst = torch.from_numpy(frame.instance).reshape(-1)[idx].to(torch.int64)
-        label = (
-            torch.from_numpy(frame.label).reshape(-1)[idx].to(torch.int64) if frame.label is not None else 0
-        )
+        inst = torch.from_numpy(frame.instance).reshape(-1).to(torch.int64)
+        label = torch.from_numpy(frame.label).reshape(-1).to(torch.int64) if frame.label is not None else 0
         votes = inst * LABEL_BASE + label
-    return xyz, rgb, votes
+    return xyz, rgb, votes, keep
 
 
 def visible_frames(cloud: VoxelCloud, views: list[_ViewGeometry], opts: FuseOptions) -> np.ndarray:
@@ -123,29 +131,30 @@ def visible_frames(cloud: VoxelCloud, views: list[_ViewGeometry], opts: FuseOpti
     xyz = cloud.xyz
     if len(xyz) == 0:
         return np.zeros(0, np.int64)
+    near = voxels_and_neighbours(cloud.keys)
     seen = []
     for view in views:
         agree = points_agreeing_with_depth(xyz, view.depth, view.K, view.world_to_cam, opts.depth_tolerance)
         sees = agree.sum() >= opts.min_visible * len(xyz)
-        if sees and view_coverage(cloud, view, opts) >= opts.min_coverage:
+        if sees and view_coverage(near, view) >= opts.min_coverage:
             seen.append(view.index)
     return np.asarray(seen, np.int64)
 
 
-def view_coverage(cloud: VoxelCloud, view: _ViewGeometry, opts: FuseOptions) -> float:
+def voxels_and_neighbours(keys: np.ndarray) -> np.ndarray:
+    """[K] int64 sorted keys of the voxels `keys` [V] (packed) and their 6 face neighbours."""
+    return np.unique(np.concatenate([keys + offset for offset in VOXEL_NEIGHBOURS]))
+
+
+def view_coverage(near: np.ndarray, view: _ViewGeometry) -> float:
     """Share of the view's depth pixels within [depth_min, depth_max] whose back-projected point lies in
-    an occupied voxel of `cloud` (keys [V] int64, sorted) or in one of its 6 face neighbours."""
-    depth = np.where((view.depth >= opts.depth_min) & (view.depth <= opts.depth_max), view.depth, 0.0)
-    points, _ = unproject_depth(depth, view.K, np.linalg.inv(view.world_to_cam))
-    if len(points) == 0 or len(cloud.keys) == 0:
+    an occupied voxel of a cloud or in one of its 6 face neighbours (`near`: voxels_and_neighbours of
+    the cloud's keys)."""
+    total = int(view.voxel_pixels.sum())
+    if total == 0 or len(near) == 0:
         return 0.0
-    keys = voxel_keys(points, opts.voxel, np.zeros(3))
-    explained = np.zeros(len(keys), bool)
-    for offset in VOXEL_NEIGHBOURS:
-        probe = keys + offset
-        at = np.minimum(np.searchsorted(cloud.keys, probe), len(cloud.keys) - 1)
-        explained |= cloud.keys[at] == probe
-    return float(explained.mean())
+    at = np.minimum(np.searchsorted(near, view.voxel_keys), len(near) - 1)
+    return int(view.voxel_pixels[near[at] == view.voxel_keys].sum()) / total
 
 
 def _chunk(cloud: VoxelCloud, frames: np.ndarray, kind: int) -> FusedChunk:
@@ -156,12 +165,17 @@ def _chunk(cloud: VoxelCloud, frames: np.ndarray, kind: int) -> FusedChunk:
     return FusedChunk(*cloud_points(cloud), frames, kind, inst, label)
 
 
-def view_geometry(frame: Frame, step: int) -> _ViewGeometry:
-    """The frame's depth sampled every `step` pixels, with intrinsics that map onto the samples."""
+def view_geometry(frame: Frame, opts: FuseOptions) -> _ViewGeometry:
+    """The frame's depth sampled every `visibility_step` pixels, with intrinsics that map onto the
+    samples, and the voxels its samples within [depth_min, depth_max] fall into (each with its count)."""
     K = frame.K_depth.copy()
-    K[:2] /= step
-    depth = np.ascontiguousarray(frame.depth[::step, ::step])
-    return _ViewGeometry(frame.index, depth, K, np.linalg.inv(frame.cam_to_world))
+    K[:2] /= opts.visibility_step
+    depth = np.ascontiguousarray(frame.depth[:: opts.visibility_step, :: opts.visibility_step])
+    world_to_cam = np.linalg.inv(frame.cam_to_world)
+    usable = np.where((depth >= opts.depth_min) & (depth <= opts.depth_max), depth, 0.0)
+    points, _ = unproject_depth(usable, K, np.linalg.inv(world_to_cam))
+    keys, pixels = np.unique(voxel_keys(points, opts.voxel, np.zeros(3)), return_counts=True)
+    return _ViewGeometry(frame.index, depth, K, world_to_cam, keys, pixels.astype(np.int64))
 
 
 def _fuse(
@@ -176,12 +190,13 @@ def _fuse(
     frames: FrameProgress | None = None,
 ) -> tuple[VoxelCloud, int]:
     acc = VoxelAccumulator(opts.voxel)
-    for frame in iter_frames(reader, on_error=on_error, report=report, records=records):
+    # the next frames decode in a thread while this one is reduced (decoding is about a third of fusion)
+    for frame in iter_frames(reader, on_error=on_error, report=report, records=records, read_ahead=2):
         share.follow_torch()
-        xyz, rgb, votes = frame_points(frame, opts)
-        acc.add(xyz, rgb, votes)
+        xyz, rgb, votes, keep = frame_points(frame, opts)
+        acc.add(xyz, rgb, votes, keep)
         if views is not None:
-            views.append(view_geometry(frame, opts.visibility_step))
+            views.append(view_geometry(frame, opts))
         if progress is not None:
             progress.update(1)
         if frames is not None:

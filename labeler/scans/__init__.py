@@ -17,6 +17,7 @@ from liftgs.labeler.scans.base import (
     ScanReport,
     iter_frames,
     natural_key,
+    prefetch_frames,
 )
 from liftgs.labeler.scans.images import FrameError
 from liftgs.labeler.scans.scannet import ScanNetReader
@@ -90,4 +91,5 @@ __all__ = [
     "find_scans",
     "iter_frames",
     "open_scan",
+    "prefetch_frames",
 ]

@@ -2,7 +2,8 @@
 
 A reader lists its frames up front (`records`, sorted, with poses already checked: invalid ones are
 skipped and counted in `invalid_poses`) and decodes one frame at a time with `load`. `iter_frames` applies
-the `--on-error` policy: "fail" raises the first FrameError, "skip" records it and goes on.
+the `--on-error` policy: "fail" raises the first FrameError, "skip" records it and goes on; it decodes in
+turn, or ahead of its consumer in a thread (`prefetch_frames`, which labeling runs with two).
 """
 
 from __future__ import annotations
@@ -10,6 +11,7 @@ from __future__ import annotations
 import re
 import threading
 from collections.abc import Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Literal
@@ -134,25 +136,63 @@ class ScanReader:
         return {"source_layout": self.layout, "source_path": str(self.root)}
 
 
+def prefetch_frames(
+    reader: ScanReader, records: list[FrameRecord], workers: int, ahead: int
+) -> Iterator[tuple[FrameRecord, Frame | FrameError]]:
+    """Each record with its decoded frame (or the FrameError decoding it raised), in order, `ahead` of
+    the consumer, decoded by `workers` threads (image decoding releases the GIL: it overlaps the
+    consumer's work)."""
+    with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
+        pending: list[tuple[FrameRecord, Future[Frame]]] = []
+        it = iter(records)
+        for record in it:
+            pending.append((record, pool.submit(reader.load, record)))
+            if len(pending) >= ahead:
+                break
+        while pending:
+            record, future = pending.pop(0)
+            nxt = next(it, None)
+            if nxt is not None:
+                pending.append((nxt, pool.submit(reader.load, nxt)))
+            try:
+                yield record, future.result()
+            except FrameError as exc:
+                yield record, exc
+
+
+def _load_in_turn(
+    reader: ScanReader, records: list[FrameRecord]
+) -> Iterator[tuple[FrameRecord, Frame | FrameError]]:
+    for record in records:
+        try:
+            yield record, reader.load(record)
+        except FrameError as exc:
+            yield record, exc
+
+
 def iter_frames(
     reader: ScanReader,
     on_error: OnError = "fail",
     report: ScanReport | None = None,
     records: list[FrameRecord] | None = None,
+    read_ahead: int = 0,
 ) -> Iterator[Frame]:
-    """Decoded frames of `reader` (or of `records`, a subset) under the error policy."""
+    """Decoded frames of `reader` (or of `records`, a subset) under the error policy; `read_ahead` > 0:
+    that many frames decoded ahead by one background thread (prefetch_frames)."""
     if on_error not in ("fail", "skip"):
         raise ValueError(f"on_error must be 'fail' or 'skip', got {on_error!r}")
     if report is not None:
         report.invalid_poses = list(reader.invalid_poses)
-    for record in reader.records if records is None else records:
-        try:
-            frame = reader.load(record)
-        except FrameError as exc:
+    chosen = reader.records if records is None else records
+    loads = (
+        prefetch_frames(reader, chosen, 1, read_ahead) if read_ahead > 0 else _load_in_turn(reader, chosen)
+    )
+    for record, frame in loads:
+        if isinstance(frame, FrameError):
             if on_error == "fail":
-                raise
+                raise frame
             if report is not None:
-                report.failed.append((record.frame_id, str(exc)))
+                report.failed.append((record.frame_id, str(frame)))
             continue
         if report is not None:
             report.frames_read += 1
