@@ -29,7 +29,7 @@ from liftgs.inference.query import embed_queries, run_model  # noqa: E402
 from liftgs.labeler.stubs.clip import export_clip_stub  # noqa: E402
 from liftgs.schemas.cpu import keep_freed_memory, thread_limit  # noqa: E402
 from liftgs.schemas.text_tower import ClipTextTower  # noqa: E402
-from liftgs.trainer.checkpoint import build_model  # noqa: E402
+from liftgs.trainer.checkpoint import CheckpointMeta, build_model  # noqa: E402
 
 VOXEL = 0.05
 QUERY = "the red chair"
@@ -79,7 +79,8 @@ def measure(name: str, clip: ClipTextTower, cloud: Cloud, repeats: int, work: Pa
     text_dim = clip.encode_texts(["a chair"])[0].shape[1]
     torch.manual_seed(0)
     network = build_model(name, text_dim, VOXEL).eval()
-    model = Model(network, clip, {"voxel": VOXEL, "step": 0, "text_dim": text_dim}, torch.device("cpu"), work)
+    meta = CheckpointMeta(config={}, step=0, text_dim=text_dim, voxel=VOXEL)
+    model = Model(network, clip, meta, torch.device("cpu"), work)
     encoded = model.encode(cloud)  # warm-up: first-call allocations and neighbour tables
     encode_s = best(lambda: model.encode(cloud), repeats)
     query_s = best(lambda: model.ask(encoded, [QUERY]), repeats)
