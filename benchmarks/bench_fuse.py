@@ -1,5 +1,5 @@
-"""Fusion benchmark: unproject + voxelise throughput against open3d on the same frames, and peak memory
-when fusing 1000 frames of 640x480.
+"""Fusion benchmark: unproject + voxelise throughput against open3d on the same frames, the cost of
+training windows against the scene pass alone, and peak memory when fusing 1000 frames of 640x480.
 
     .venv/bin/python benchmarks/bench_fuse.py [--frames 1000]
 
@@ -89,6 +89,15 @@ def throughput(frames: list[Frame], voxel: float) -> tuple[float, float, int, in
     return t_ours, t_o3d, acc.points_added, len(ours.xyz)
 
 
+def windows_cost(reader: ScanReader, window: int = 10) -> None:
+    """fuse_scan with training windows against the scene pass alone, on the same scan, best of 2 each."""
+    runs = {w: min(fuse_scan(reader, FuseOptions(window=w)).seconds for _ in range(2)) for w in (0, window)}
+    print(
+        f"  fuse_scan of {len(reader.records)} frames with windows of {window} (stride {window // 2}): "
+        f"{runs[window]:.2f} s, {runs[window] / runs[0]:.2f}x the scene pass alone ({runs[0]:.2f} s)"
+    )
+
+
 def peak_memory_child(n: int) -> None:
     base = source_scan()
     reader = RepeatingReader(base, n)
@@ -126,6 +135,7 @@ def main() -> None:
         f"open3d create_from_rgbd_image + voxel_down_sample {t_o3d:.2f} s ({points / t_o3d:,.0f} points/s)"
     )
     print(f"  ratio liftgs / open3d throughput: {t_o3d / t_ours:.2f}x  (target >= 2.0)  -> {voxels:,} voxels")
+    windows_cost(base)
     out = subprocess.run(
         [sys.executable, __file__, "--child", str(args.frames)], capture_output=True, text=True, check=True
     ).stdout.split()

@@ -97,12 +97,17 @@ class VoxelAccumulator:
         voxel touched, not one per point."""
         if len(points) == 0:
             return
-        if instance is not None:
+        reduced = ReducedBatch.of(points, colors, instance, self.size, self.origin, keep)
+        self.add_reduced(reduced)
+
+    def add_reduced(self, batch: ReducedBatch) -> None:
+        """A batch reduced with this accumulator's size and origin: what `add` does after reducing, for
+        batches kept to be added to more than one accumulator (fusion's windows)."""
+        if batch.votes is not None:
             self.has_votes = True
-        uniq, sums, votes = reduce_batch(points, colors, instance, self.size, self.origin, keep)
-        self._pending.append((uniq, sums, votes))
-        self._pending_points += len(uniq)
-        self.points_added += len(points) if keep is None else int(torch.as_tensor(keep).sum())
+        self._pending.append((batch.keys, batch.sums, batch.votes))
+        self._pending_points += len(batch.keys)
+        self.points_added += batch.points
         if self._pending_points >= self.merge_points:
             self._merge()
 
@@ -149,6 +154,31 @@ class VoxelAccumulator:
                 first = np.concatenate([[True], row[1:] != row[:-1]])
                 instance[row[first]] = ids[first]
         return VoxelCloud(self._keys.copy(), xyz, rgb, count.astype(np.int64), instance)
+
+
+@dataclass(frozen=True)
+class ReducedBatch:
+    """One batch of points reduced to its voxels (`reduce_batch`'s keys [V], sums [V,7], votes) and the
+    number of points that went into it."""
+
+    keys: np.ndarray
+    sums: np.ndarray
+    votes: tuple[np.ndarray, np.ndarray, np.ndarray] | None
+    points: int
+
+    @classmethod
+    def of(
+        cls,
+        points: np.ndarray | torch.Tensor,
+        colors: np.ndarray | torch.Tensor,
+        votes: np.ndarray | torch.Tensor | None,
+        size: float,
+        origin: np.ndarray,
+        keep: np.ndarray | torch.Tensor | None = None,
+    ) -> ReducedBatch:
+        """reduce_batch's reduction of the batch (same arguments), with its point count."""
+        count = len(points) if keep is None else int(torch.as_tensor(keep).sum())
+        return cls(*reduce_batch(points, colors, votes, size, origin, keep), count)
 
 
 def reduce_batch(

@@ -132,3 +132,40 @@ def test_frame_points_are_open3d_rgbd_unprojection(seven_scenes: Path):
     assert kept.sum() == len(ref.points) and not kept[frame.depth.ravel() == 0].any()
     np.testing.assert_allclose(xyz.numpy()[kept], np.asarray(ref.points), atol=1e-5)
     np.testing.assert_allclose(rgb.numpy()[kept] / 255.0, np.asarray(ref.colors), atol=1e-6)
+
+
+@pytest.fixture(scope="module")
+def twelve_frame_scan(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from liftgs.labeler.synth.scan import SynthOptions, write_synthetic_scan
+
+    opts = SynthOptions(frames=12, width=96, height=72, depth_width=64, depth_height=48, objects=4)
+    scan = write_synthetic_scan(tmp_path_factory.mktemp("windows") / "synth0002_00", 2, opts)
+    (scan / "depth" / "4.png").unlink()  # an unreadable frame: windows run over the frames read
+    return scan
+
+
+@pytest.mark.parametrize(("window", "stride"), [(5, 2), (4, 0), (3, 3), (11, 0), (20, 0)])
+def test_windows_are_the_clouds_of_their_frames(twelve_frame_scan: Path, window: int, stride: int):
+    """The windows cut as the scene pass streams are, voxel for voxel, the clouds of their frames fused
+    on their own, at window_starts over the frames read (the last one ending at the last frame; one
+    window when a window is longer than the scan)."""
+    from liftgs.labeler.fusion.fuse import frame_points
+    from liftgs.labeler.scans import iter_frames
+    from liftgs.schemas.voxel import VoxelAccumulator, cloud_points
+
+    reader = open_scan(twelve_frame_scan)
+    opts = FuseOptions(window=window, window_stride=stride)
+    fused = fuse_scan(reader, opts)
+    frames = list(iter_frames(reader, on_error="skip"))
+    assert len(frames) == 11 and fused.frames_used == [f.index for f in frames]
+    starts = window_starts(len(frames), window, stride or max(1, window // 2))
+    assert len(fused.chunks) == 1 + len(starts)
+    for chunk, start in zip(fused.chunks[1:], starts, strict=True):
+        acc = VoxelAccumulator(opts.voxel)
+        for frame in frames[start : start + window]:
+            acc.add(*frame_points(frame, opts))
+        cloud = acc.result()
+        xyz, rgb = cloud_points(cloud)
+        np.testing.assert_array_equal(chunk.xyz, xyz)
+        np.testing.assert_array_equal(chunk.rgb, rgb)
+        np.testing.assert_array_equal(chunk.gt_instance, cloud.instance // (1 << 16))

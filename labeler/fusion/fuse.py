@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import functools
 import time
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -26,6 +27,7 @@ from liftgs.schemas.frame import Frame, points_agreeing_with_depth, unproject_de
 from liftgs.schemas.provenance import FuseOptions
 from liftgs.schemas.voxel import (
     VOXEL_NEIGHBOURS,
+    ReducedBatch,
     VoxelAccumulator,
     VoxelCloud,
     cloud_points,
@@ -178,6 +180,40 @@ def view_geometry(frame: Frame, opts: FuseOptions) -> _ViewGeometry:
     return _ViewGeometry(frame.index, depth, K, world_to_cam, keys, pixels.astype(np.int64))
 
 
+class _Windows:
+    """Window chunks cut as the scene pass streams: the voxel rows of the last `window` frames read are
+    kept (each frame's reduction, `ReducedBatch`), and a window's cloud is their sum when its last frame
+    arrives, so no frame is read or reduced a second time. Windows are those of `window_starts` over the
+    frames read, in its order: the regular ones as they complete, the one ending at the last frame (or
+    the only one, when fewer frames were read than a window) at `finish`."""
+
+    def __init__(self, opts: FuseOptions):
+        self.opts = opts
+        self.stride = opts.window_stride or max(1, opts.window // 2)
+        self.recent: deque[ReducedBatch] = deque(maxlen=opts.window)
+        self.read = 0
+        self.clouds: list[VoxelCloud] = []
+
+    def add(self, frame: ReducedBatch) -> None:
+        self.recent.append(frame)
+        self.read += 1
+        start = self.read - self.opts.window
+        if start >= 0 and start % self.stride == 0:  # a regular window of window_starts ends here
+            self._cut()
+
+    def finish(self) -> list[VoxelCloud]:
+        """The windows' clouds in window_starts order (none when no frame was read)."""
+        if self.read and len(window_starts(self.read, self.opts.window, self.stride)) > len(self.clouds):
+            self._cut()  # its frames are the last ones read: what `recent` holds
+        return self.clouds
+
+    def _cut(self) -> None:
+        acc = VoxelAccumulator(self.opts.voxel)
+        for frame in self.recent:
+            acc.add_reduced(frame)
+        self.clouds.append(acc.result())
+
+
 def _fuse(
     share: FairShare,
     reader: ScanReader,
@@ -185,8 +221,9 @@ def _fuse(
     opts: FuseOptions,
     on_error: OnError,
     report: ScanReport,
-    views: list[_ViewGeometry] | None = None,
-    progress: tqdm | None = None,
+    views: list[_ViewGeometry],
+    windows: _Windows | None,
+    progress: tqdm,
     frames: FrameProgress | None = None,
 ) -> tuple[VoxelCloud, int]:
     acc = VoxelAccumulator(opts.voxel)
@@ -194,11 +231,12 @@ def _fuse(
     for frame in iter_frames(reader, on_error=on_error, report=report, records=records, read_ahead=2):
         share.follow_torch()
         xyz, rgb, votes, keep = frame_points(frame, opts)
-        acc.add(xyz, rgb, votes, keep)
-        if views is not None:
-            views.append(view_geometry(frame, opts))
-        if progress is not None:
-            progress.update(1)
+        reduced = ReducedBatch.of(xyz, rgb, votes, acc.size, acc.origin, keep)
+        acc.add_reduced(reduced)
+        if windows is not None:
+            windows.add(reduced)
+        views.append(view_geometry(frame, opts))
+        progress.update(1)
         if frames is not None:
             frames.update(1)
     return acc.result(), acc.points_added
@@ -226,26 +264,24 @@ def fuse_scan(
     `progress`: a tqdm bar per frame of the scene pass; `frames`: told of each such frame too (a Ray
     actor's counter).
 
-    Frames are streamed: memory holds the voxel totals and one depth map per used frame (for the
-    visibility test); windows read their frames a second time rather than keeping points around.
+    Frames are streamed, read once: memory holds the voxel totals, one depth map per used frame (for the
+    visibility test), the voxel rows of the last `window` frames and the windows' clouds (_Windows).
     """
     start = time.perf_counter()
     report = ScanReport()
     records = reader.records[:: max(1, opts.frame_stride)]
     views: list[_ViewGeometry] = []
+    windows = _Windows(opts) if opts.window > 0 else None
     with (
         torch_fair_share() as share,  # torch's threads leave other processes' cores alone (schemas.cpu)
         tqdm(
             total=len(records), desc=f"fuse {reader.name}", unit="frame", leave=False, disable=not progress
         ) as bar,
     ):
-        scene_cloud, points_in = _fuse(share, reader, records, opts, on_error, report, views, bar, frames)
+        scene_cloud, points_in = _fuse(
+            share, reader, records, opts, on_error, report, views, windows, bar, frames
+        )
         chunks = [_chunk(scene_cloud, np.asarray([v.index for v in views], np.int64), 0)]
-        if opts.window > 0 and views:
-            used = {v.index for v in views}
-            usable = [r for r in records if r.index in used]
-            stride = opts.window_stride or max(1, opts.window // 2)
-            for s in window_starts(len(usable), opts.window, stride):
-                cloud, _ = _fuse(share, reader, usable[s : s + opts.window], opts, "skip", ScanReport())
-                chunks.append(_chunk(cloud, visible_frames(cloud, views, opts), 1))
+        for cloud in windows.finish() if windows is not None else []:
+            chunks.append(_chunk(cloud, visible_frames(cloud, views, opts), 1))
     return FusedScene(chunks, report, opts, [v.index for v in views], points_in, time.perf_counter() - start)
