@@ -90,7 +90,7 @@ bench: setup
 	$(PY) benchmarks/bench_fuse.py
 	$(PY) benchmarks/bench_label.py
 	$(PY) benchmarks/bench_captioner.py
-	$(PY) benchmarks/bench_ray.py
+	$(PY) benchmarks/bench_ray.py --skip-stubs
 	$(PY) benchmarks/bench_store.py
 	$(PY) benchmarks/bench_render.py
 	$(PY) benchmarks/bench_sparse.py

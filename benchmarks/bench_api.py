@@ -3,7 +3,7 @@ it, for the small and the paper model (random weights: latency does not depend o
 ratio to the reference measured in the same run: the full forward (encode + decode) a query would cost
 without encoding once.
 
-    .venv/bin/python benchmarks/bench_api.py [--points 150000] [--repeats 3]
+    .venv/bin/python benchmarks/bench_api.py [--points 150000] [--repeats 3] [--paper-repeats 1]
 
 The cloud: a 12 x 9 x 3 m room with furniture-sized boxes, its surfaces sampled densely and voxelised at
 5 cm by the API's own rule (liftgs.prepare_cloud), cut to --points points; the text tower is the stub
@@ -95,12 +95,22 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--points", type=int, default=150_000)
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument(
+        "--paper-repeats",
+        type=int,
+        default=1,
+        help="Repeats of the paper model's row (its query and full forward take 30-40 s each on 2 cores: "
+        "their run-to-run spread is small beside that, and three of each were a quarter of make bench).",
+    )
     args = parser.parse_args()
     keep_freed_memory()
     torch.set_num_threads(thread_limit())
     cloud = prepare_cloud(*room_cloud(args.points), VOXEL)
     threads = torch.get_num_threads()
-    print(f"cloud: {len(cloud.xyz):,} points at {VOXEL} m; CPU, {threads} threads; best of {args.repeats}")
+    print(
+        f"cloud: {len(cloud.xyz):,} points at {VOXEL} m; CPU, {threads} threads; best of {args.repeats} "
+        f"(the paper model: of {args.paper_repeats})"
+    )
     print(
         "| model | encode | one query (text + decode) | full forward (reference) | encode / full "
         + "| query / full |"
@@ -109,8 +119,8 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as work:
         export_clip_stub(Path(work) / "clip")
         clip = ClipTextTower(Path(work) / "clip")
-        for name in ("small", "paper"):
-            print(measure(name, clip, cloud, args.repeats, Path(work)))
+        for name, repeats in (("small", args.repeats), ("paper", args.paper_repeats)):
+            print(measure(name, clip, cloud, repeats, Path(work)))
 
 
 if __name__ == "__main__":

@@ -5,7 +5,8 @@ Prints per configuration: frames/s over the whole run (wall clock, Ray start-up 
 included), frames/s per worker while labeling, the share of labeling time inside model calls, and the
 ratio of the run's throughput to the plain run measured in the same invocation.
 
-    .venv/bin/python benchmarks/bench_ray.py [--scenes 4] [--frames 3] [--points-per-side 32] [--skip-real]
+    .venv/bin/python benchmarks/bench_ray.py [--scenes 4] [--frames 3] [--points-per-side 32]
+        [--skip-real | --skip-stubs]
 """
 
 from __future__ import annotations
@@ -45,7 +46,14 @@ def main() -> None:
     parser.add_argument("--scenes", type=int, default=4)
     parser.add_argument("--frames", type=int, default=3)
     parser.add_argument("--points-per-side", type=int, default=32)
-    parser.add_argument("--skip-real", action="store_true", help="only the stub models")
+    models_shown = parser.add_mutually_exclusive_group()
+    models_shown.add_argument("--skip-real", action="store_true", help="only the stub models")
+    models_shown.add_argument(
+        "--skip-stubs",
+        action="store_true",
+        help="only the real-signature models (make bench: the README's row; the stub rows are a third of "
+        "the run)",
+    )
     args = parser.parse_args()
     ray = require_ray()
     work = Path(tempfile.mkdtemp(prefix="liftgs-bench-ray-"))
@@ -53,7 +61,7 @@ def main() -> None:
     for i in range(args.scenes):
         write_synthetic_scan(scans / f"room{i}", 900 + i, SynthOptions(frames=args.frames))
     stubs = build_stubs(work / "stubs")
-    models = [("stub models", stubs["sam-batched"])]
+    models = [] if args.skip_stubs else [("stub models", stubs["sam-batched"])]
     if not args.skip_real:
         models.append(("real-signature models", export_realistic_sam(work / "sam-real", batched=True)))
     overrides = (f"amg.points_per_side={args.points_per_side}",)
