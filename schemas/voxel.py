@@ -97,8 +97,7 @@ class VoxelAccumulator:
         voxel touched, not one per point."""
         if len(points) == 0:
             return
-        reduced = ReducedBatch.of(points, colors, instance, self.size, self.origin, keep)
-        self.add_reduced(reduced)
+        self.add_reduced(reduce_batch(points, colors, instance, self.size, self.origin, keep))
 
     def add_reduced(self, batch: ReducedBatch) -> None:
         """A batch reduced with this accumulator's size and origin: what `add` does after reducing, for
@@ -158,27 +157,14 @@ class VoxelAccumulator:
 
 @dataclass(frozen=True)
 class ReducedBatch:
-    """One batch of points reduced to its voxels (`reduce_batch`'s keys [V], sums [V,7], votes) and the
-    number of points that went into it."""
+    """One batch of points reduced to its voxels by `reduce_batch`: keys [V] int64 sorted, sums [V,7]
+    float64 = x, y, z, r, g, b, count (a transposed view), votes as (row into keys, id, count) or None,
+    and the number of points that went into it."""
 
     keys: np.ndarray
     sums: np.ndarray
     votes: tuple[np.ndarray, np.ndarray, np.ndarray] | None
     points: int
-
-    @classmethod
-    def of(
-        cls,
-        points: np.ndarray | torch.Tensor,
-        colors: np.ndarray | torch.Tensor,
-        votes: np.ndarray | torch.Tensor | None,
-        size: float,
-        origin: np.ndarray,
-        keep: np.ndarray | torch.Tensor | None = None,
-    ) -> ReducedBatch:
-        """reduce_batch's reduction of the batch (same arguments), with its point count."""
-        count = len(points) if keep is None else int(torch.as_tensor(keep).sum())
-        return cls(*reduce_batch(points, colors, votes, size, origin, keep), count)
 
 
 def reduce_batch(
@@ -188,12 +174,11 @@ def reduce_batch(
     size: float,
     origin: np.ndarray,
     keep: np.ndarray | torch.Tensor | None = None,
-) -> tuple[np.ndarray, np.ndarray, tuple[np.ndarray, np.ndarray, np.ndarray] | None]:
+) -> ReducedBatch:
     """Reduce one batch of points to its voxels.
 
     points [N,3] finite, colors [N,3] 0-255, votes [N] int (0 = no vote) or None, keep [N] bool or None
-    (the points to reduce; the others are skipped). Returns (keys [V] int64 sorted, sums [V,7] float64 =
-    x, y, z, r, g, b, count (a transposed view), votes as (row into keys, id, count) or None).
+    (the points to reduce; the others are skipped).
     Points in scan order (pixels of a depth image) come in runs of the same voxel: runs are summed with
     one cumulative sum first, so the sort and the scatter work on runs, not on points. Skipped points
     form runs of their own, which are dropped before the sums are read: a depth image is reduced whole,
@@ -231,7 +216,8 @@ def reduce_batch(
         run_vote = vote_t[starts]
         voted = run_vote > 0
         reduced_votes = _reduce_votes(inverse[voted].numpy(), run_vote[voted].numpy(), counts[voted].numpy())
-    return uniq.numpy(), sums.numpy().T, reduced_votes
+    points_in = n if keep_t is None else int(keep_t.sum())
+    return ReducedBatch(uniq.numpy(), sums.numpy().T, reduced_votes, points_in)
 
 
 def _pack_cells(cell: torch.Tensor, size: float) -> torch.Tensor:

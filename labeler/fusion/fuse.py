@@ -31,6 +31,7 @@ from liftgs.schemas.voxel import (
     VoxelAccumulator,
     VoxelCloud,
     cloud_points,
+    reduce_batch,
     voxel_keys,
 )
 
@@ -231,7 +232,7 @@ def _fuse(
     for frame in iter_frames(reader, on_error=on_error, report=report, records=records, read_ahead=2):
         share.follow_torch()
         xyz, rgb, votes, keep = frame_points(frame, opts)
-        reduced = ReducedBatch.of(xyz, rgb, votes, acc.size, acc.origin, keep)
+        reduced = reduce_batch(xyz, rgb, votes, acc.size, acc.origin, keep)
         acc.add_reduced(reduced)
         if windows is not None:
             windows.add(reduced)
@@ -264,8 +265,9 @@ def fuse_scan(
     `progress`: a tqdm bar per frame of the scene pass; `frames`: told of each such frame too (a Ray
     actor's counter).
 
-    Frames are streamed, read once: memory holds the voxel totals, one depth map per used frame (for the
-    visibility test), the voxel rows of the last `window` frames and the windows' clouds (_Windows).
+    Frames are streamed, read once: memory holds the voxel totals, one depth map per used frame and the
+    voxels it sees (for the visibility test), the voxel rows of the last `window` frames and the
+    windows' clouds (_Windows).
     """
     start = time.perf_counter()
     report = ScanReport()
