@@ -223,9 +223,10 @@ def reduce_batch(
 def _pack_cells(cell: torch.Tensor, size: float) -> torch.Tensor:
     """[3,R] float64 integral voxel cells -> [R] int64 packed keys (voxel_keys' packing), checked to fit
     its 21 bits per axis."""
-    lo, hi = torch.aminmax(cell)
-    if len(cell[0]) and (float(lo) < -_OFFSET or float(hi) >= _OFFSET):
-        raise ValueError(f"points span more than {_OFFSET * size:.0f} m from the grid origin")
+    if cell.shape[1]:  # (every point skipped: no runs)
+        lo, hi = torch.aminmax(cell)
+        if float(lo) < -_OFFSET or float(hi) >= _OFFSET:
+            raise ValueError(f"points span more than {_OFFSET * size:.0f} m from the grid origin")
     ints = cell.to(torch.int64).add_(_OFFSET)
     keys = ints[0].bitwise_left_shift_(2 * _BITS)
     keys.bitwise_or_(ints[1].bitwise_left_shift_(_BITS))

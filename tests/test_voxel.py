@@ -92,3 +92,17 @@ def test_points_not_kept_are_as_if_never_given(colour_kind: str):
     np.testing.assert_allclose(ours.xyz, ref.xyz, atol=1e-9)
     np.testing.assert_allclose(ours.rgb, ref.rgb, atol=1e-9)
     np.testing.assert_array_equal(ours.instance, ref.instance)
+
+
+def test_a_batch_with_every_point_skipped_adds_nothing():
+    """A frame whose depth is all invalid: nothing added, votes or not, and the cloud stays as it was."""
+    rng = np.random.default_rng(4)
+    pts, cols, inst = rng.uniform(0, 1, (500, 3)), rng.uniform(0, 255, (500, 3)), rng.integers(0, 3, 500)
+    acc = VoxelAccumulator(0.1)
+    acc.add(pts, cols, inst)
+    before = acc.result()
+    acc.add(pts + 5.0, cols, inst, keep=np.zeros(500, bool))
+    after = acc.result()
+    assert acc.points_added == 500
+    np.testing.assert_array_equal(after.keys, before.keys)
+    np.testing.assert_array_equal(after.instance, before.instance)
