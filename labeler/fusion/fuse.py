@@ -119,7 +119,7 @@ def frame_points(
     pose = torch.from_numpy(np.asarray(frame.cam_to_world, np.float64))
     xyz = torch.addmm(pose[:3, 3:], pose[:3, :3], cam).T
     color = torch.from_numpy(frame.color).reshape(-1, 3)
-    rgb = color if same_grid else color.T[:, color_index.clamp(min=0)].T
+    rgb = color if same_grid else color.index_select(0, color_index.clamp(min=0))
     votes = None
     if frame.instance is not None:
         inst = torch.from_numpy(frame.instance).reshape(-1).to(torch.int64)
@@ -174,9 +174,9 @@ def view_geometry(frame: Frame, opts: FuseOptions) -> _ViewGeometry:
     K = frame.K_depth.copy()
     K[:2] /= opts.visibility_step
     depth = np.ascontiguousarray(frame.depth[:: opts.visibility_step, :: opts.visibility_step])
-    world_to_cam = np.linalg.inv(frame.cam_to_world)
     usable = np.where((depth >= opts.depth_min) & (depth <= opts.depth_max), depth, 0.0)
-    points, _ = unproject_depth(usable, K, np.linalg.inv(world_to_cam))
+    points, _ = unproject_depth(usable, K, frame.cam_to_world)
+    world_to_cam = np.linalg.inv(frame.cam_to_world)
     keys, pixels = np.unique(voxel_keys(points, opts.voxel, np.zeros(3)), return_counts=True)
     return _ViewGeometry(frame.index, depth, K, world_to_cam, keys, pixels.astype(np.int64))
 
