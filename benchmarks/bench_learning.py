@@ -76,6 +76,7 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from liftgs.evaluation.ceiling import ceiling_method, ceiling_scores  # noqa: E402
 from liftgs.evaluation.grounding import grounding_accuracy  # noqa: E402
 from liftgs.evaluation.instance_ap import average_precision, summarize  # noqa: E402
 from liftgs.evaluation.lifting import lift_features, lifted_answers, lifting_method, no_match_threshold  # noqa: E402
@@ -132,7 +133,11 @@ SPLIT_RANGES = {
     "shifted": range(200_000, 300_000),  # the shifted held-out set's rooms (style SHIFTED), added 2026-12-21
 }
 HELD_OUT = ("heldout", "final", "shifted")  # splits that train nothing: kept per room count
-BASELINES = {"colour": "colour lookup (no training)", "lifting": "lifting (no training)"}  # model -> label
+BASELINES = {  # model -> label
+    "colour": "colour lookup (no training)",
+    "lifting": "lifting (no training)",
+    "ceiling": "ceiling: lifting, true objects",
+}
 PRETRAIN_LR = FINETUNE_LR = 1e-3  # CPU-sized (trainer/configs/cpu.json); fine-tuning's: --finetune-lr
 
 
@@ -270,13 +275,21 @@ def colour_method(cloud: Chunk) -> Method:
     return answer
 
 
-def lifting_thresholds(
-    clip: ClipTextTower, store: Store, scans: list[Path], style: RoomStyle
-) -> tuple[float, float]:
+@dataclass(frozen=True)
+class Thresholds:
+    """The training-free rows' thresholds, fitted on the validation rooms: lifting's cosine a point needs
+    to join a query's mask and its "no match" score, the ceiling's "no match" cosine."""
+
+    min_cosine: float
+    no_match: float
+    ceiling_no_match: float
+
+
+def lifting_thresholds(clip: ClipTextTower, store: Store, scans: list[Path], style: RoomStyle) -> Thresholds:
     """Baseline (b)'s two thresholds, fitted on these (validation) rooms: the cosine a point needs to join
     a query's mask (LIFTING_COSINES' best mean IoU over the present queries, each set lifted on its own),
     then the "no match" score (evaluation.lifting.no_match_threshold, every query of a room lifted
-    together). Returns (min_cosine, no_match_threshold)."""
+    together); and the ceiling's "no match" cosine (evaluation.ceiling), fitted the same way."""
     background = clip.encode_texts(list(ROOM_SURFACES))[0]
     rooms = []
     for scan in scans:
@@ -298,58 +311,52 @@ def lifting_thresholds(
         return float(np.mean(ious)) if ious else 0.0
 
     min_cosine = max(LIFTING_COSINES, key=mean_iou)
-    scores, absent = [], []
+    scores, ceiling, absent = [], [], []
     for cloud, features, sets in rooms:
         every = [q for queries in sets.values() for q in queries]
         text = clip.encode_texts([t for t, _ in every])[0]
         scores += lifted_answers(features, cloud.xyz, text, background, min_cosine)[1]
+        ceiling += ceiling_scores(features, cloud.gt_instance, text, MIN_POINTS)
         absent += [i == 0 for _, i in every]
-    return min_cosine, no_match_threshold(scores, absent)
-
-
-def baseline_zero_shot(
-    store: Store, scans: list[Path], style: RoomStyle, method_for: Callable[[Chunk, object], Method]
-) -> dict:
-    """A training-free method (method_for(cloud, scene) gives it for one room) on every room's query
-    sets, scored as the model is."""
-    results = SkillResults()
-    for scan in scans:
-        scene = store.scene(scan.name)
-        cloud = scene.chunk(0)
-        method = method_for(cloud, scene)
-        results.extend(method_skills(method, cloud.xyz, cloud.gt_instance, room_sets(scan, style, cloud)))
-    return flatten_skills(summarize_skills(results))
+    return Thresholds(min_cosine, no_match_threshold(scores, absent), no_match_threshold(ceiling, absent))
 
 
 def baseline_rows(
     clip: ClipTextTower,
-    thresholds: tuple[float, float],
+    thresholds: Thresholds,
     splits: list[tuple[str, Store, list[Path], RoomStyle]],
     seed: int | None,
 ) -> list[dict]:
-    """Rows of baselines (a) colour lookup and (b) lifting (its thresholds given) per split."""
-    min_cosine, no_match = thresholds
+    """Rows of baselines (a) colour lookup and (b) lifting, and of the pseudo-labels' ceiling
+    (evaluation.ceiling: lifting with the true objects), their thresholds given, per split: each on
+    every room's query sets, scored as the model is (a room's points lifted once for both)."""
 
-    def lifting(cloud: Chunk, scene: object) -> Method:
-        return lifting_method(
-            lift_features(scene, cloud.xyz),
-            cloud.xyz,
-            lambda t: clip.encode_texts(t)[0],
-            no_match,
-            min_cosine,
-        )
+    def encode(texts: list[str]) -> np.ndarray:
+        return clip.encode_texts(texts)[0]
 
     rows = []
     for split, store, scans, style in splits:
-        for model, method_for in (("colour", lambda cloud, _: colour_method(cloud)), ("lifting", lifting)):
-            rows.append(
-                {
-                    "seed": seed,
-                    "model": model,
-                    "split": split,
-                    **baseline_zero_shot(store, scans, style, method_for),
-                }
-            )
+        results = {model: SkillResults() for model in BASELINES}
+        for scan in scans:
+            scene = store.scene(scan.name)
+            cloud = scene.chunk(0)
+            features = lift_features(scene, cloud.xyz)
+            methods = {
+                "colour": colour_method(cloud),
+                "lifting": lifting_method(
+                    features, cloud.xyz, encode, thresholds.no_match, thresholds.min_cosine
+                ),
+                "ceiling": ceiling_method(
+                    features, cloud.gt_instance, encode, thresholds.ceiling_no_match, MIN_POINTS
+                ),
+            }
+            sets = room_sets(scan, style, cloud)
+            for model, method in methods.items():
+                results[model].extend(method_skills(method, cloud.xyz, cloud.gt_instance, sets))
+        rows += [
+            {"seed": seed, "model": model, "split": split, **flatten_skills(summarize_skills(result))}
+            for model, result in results.items()
+        ]
     return rows
 
 
@@ -941,7 +948,8 @@ def score_baselines(bench: Bench) -> None:
         f"data: {args.train_rooms} training, {args.val_rooms} validation, {args.heldout_rooms} "
         f"held-out and {args.shifted_rooms} shifted rooms per sample ({args.style} style) in "
         f"{time.perf_counter() - bench.start:.0f} s; lifting's thresholds (cosine, no match) "
-        f"{thresholds[0]:.2f}, {thresholds[1]:.3f} (fitted on the validation rooms)",
+        f"{thresholds.min_cosine:.2f}, {thresholds.no_match:.3f}, the ceiling's (no match) "
+        f"{thresholds.ceiling_no_match:.3f} (fitted on the validation rooms)",
         flush=True,
     )
 
