@@ -87,15 +87,7 @@ lint: setup
 	$(VENV)/bin/ruff format --check .
 
 bench: setup
-	$(PY) benchmarks/bench_fuse.py
-	$(PY) benchmarks/bench_label.py
-	$(PY) benchmarks/bench_captioner.py
-	$(PY) benchmarks/bench_ray.py --skip-stubs
-	$(PY) benchmarks/bench_store.py
-	$(PY) benchmarks/bench_render.py
-	$(PY) benchmarks/bench_sparse.py
-	$(PY) benchmarks/bench_train.py
-	$(PY) benchmarks/bench_api.py
+	$(PY) benchmarks/run_all.py
 
 # the paper's claims in miniature (zero-shot per skill on training, held-out and shifted rooms beside two
 # training-free baselines; fine-tuning data scaling), 3 seeds, trained to a plateau: several hours on 2 cores.
