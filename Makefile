@@ -28,7 +28,7 @@ demo: setup
 	$(VENV)/bin/liftgs-demo --out demo-out
 
 test: setup
-	$(PY) -m pytest -q $(PYTEST_ARGS)
+	$(PY) -m pytest -q --durations=10 $(PYTEST_ARGS)  # the 10 slowest: the default run must stay under 10 minutes
 
 test-slow: setup
 	$(PY) -m pytest -q -m slow $(PYTEST_ARGS) || [ $$? -eq 5 ]  # 5: no test marked slow yet
