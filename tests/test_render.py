@@ -9,7 +9,7 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from liftgs.trainer.render import render
+from liftgs.trainer.render import render, torch_backend
 from liftgs.trainer.render.projection import quat_to_rotmat
 
 
@@ -185,14 +185,49 @@ def test_quaternion_convention():
 
 
 def test_deterministic_across_thread_counts():
+    """Values and the gradients of opacities and values, bit for bit on 1 and 2 threads."""
     scene = _scene(500, 8, 6, dtype=torch.float32)
     c2w, K = _cameras(2, 32, 24, dtype=torch.float32)
     before = torch.get_num_threads()
+    runs = []
     try:
-        torch.set_num_threads(1)
-        one = render(*scene, c2w, K, 32, 24).values
-        torch.set_num_threads(2)
-        two = render(*scene, c2w, K, 32, 24).values
+        for threads in (1, 2):
+            torch.set_num_threads(threads)
+            leaves = [t.clone().requires_grad_(i >= 3) for i, t in enumerate(scene)]
+            out = render(*leaves, c2w, K, 32, 24).values
+            runs.append((out.detach(), *torch.autograd.grad(out.square().sum(), leaves[3:])))
     finally:
         torch.set_num_threads(before)
-    assert torch.equal(one, two)
+    for one, two in zip(*runs, strict=True):
+        assert torch.equal(one, two)
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("sorted_pixels", [True, False])
+def test_weighted_scatter_is_a_sparse_matrix_product(dtype, sorted_pixels):
+    """Against a dense [pixels, Gaussians] matrix built entry by entry: the CSR path (pixels sorted, as
+    rasterize orders its pairs) and the chunked path (unsorted), forward and both gradients."""
+    g = torch.Generator().manual_seed(3)
+    n_pix, n, c, pairs = 40, 30, 5, 200
+    flat = torch.randperm(n_pix * n, generator=g)[:pairs]  # distinct (pixel, Gaussian) pairs, as rasterize's
+    pixel, gauss = flat // n, flat % n
+    if sorted_pixels:
+        order = torch.argsort(pixel, stable=True)
+        pixel, gauss = pixel[order], gauss[order]
+    weight = torch.rand(pairs, generator=g, dtype=dtype).requires_grad_(True)
+    values = torch.randn(n, c, generator=g, dtype=dtype).requires_grad_(True)
+    assert torch_backend._sparse_path(values, pixel) is sorted_pixels
+    out = torch_backend.WeightedScatter.apply(weight, gauss, pixel, values, n_pix)
+    dense = torch.zeros(n_pix, n, dtype=dtype)
+    for i in range(pairs):
+        dense = dense.index_put((pixel[i : i + 1], gauss[i : i + 1]), weight[i : i + 1], accumulate=True)
+    ref = dense @ values
+    tol = {"rtol": 1e-12, "atol": 1e-12} if dtype == torch.float64 else {"rtol": 1e-5, "atol": 1e-5}
+    torch.testing.assert_close(out, ref, **tol)
+    grad = torch.randn(n_pix, c, generator=g, dtype=dtype)
+    for a, b in zip(
+        torch.autograd.grad((out * grad).sum(), (weight, values)),
+        torch.autograd.grad((ref * grad).sum(), (weight, values)),
+        strict=True,
+    ):
+        torch.testing.assert_close(a, b, **tol)

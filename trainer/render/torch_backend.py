@@ -1,9 +1,12 @@
 """Pure-torch Gaussian rasterizer: vectorised (pixel, Gaussian) pairs from each Gaussian's 3-sigma
 footprint, sorted by pixel then depth, composited front to back segment-wise. Memory scales with the sum of
-the footprints, not with pixels x Gaussians; wide values (masks + features) are accumulated in chunks by a
-custom autograd function that never stores the gathered [pairs, C] values."""
+the footprints, not with pixels x Gaussians; wide values (masks + features) are accumulated by a custom
+autograd function that never stores the gathered [pairs, C] values (a sparse pixel x Gaussian matrix
+product on the CPU, chunks elsewhere)."""
 
 from __future__ import annotations
+
+import warnings
 
 import torch
 
@@ -18,21 +21,44 @@ CHUNK_ELEMENTS = 1 << 24  # pairs x channels per accumulation step
 class WeightedScatter(torch.autograd.Function):
     """out[p] = sum over pairs i with pixel[i] = p of weight[i] * values[gauss[i]].
 
-    weight [P], gauss [P] int64, pixel [P] int64, values [N,C] -> [n_pixels, C]."""
+    weight [P], gauss [P] int64, pixel [P] int64, values [N,C] -> [n_pixels, C].
+
+    On the CPU in float32 / float64 with the pairs sorted by pixel (as rasterize orders them) this is a
+    sparse [n_pixels, N] CSR matrix times values (MKL's SpMM; rows are whole pixels, so any thread count
+    gives the same sums); the backward is its transpose times the gradient (pairs re-sorted by Gaussian)
+    and, for the weights, the gradient . values sampled at the pairs (`torch.sparse.sampled_addmm`).
+    Elsewhere the gathered values are accumulated in chunks of CHUNK_ELEMENTS; neither way stores the
+    gathered [pairs, C] values."""
 
     @staticmethod
     def forward(ctx, weight, gauss, pixel, values, n_pixels):  # type: ignore[override]
+        ctx.save_for_backward(weight, gauss, pixel, values)
+        ctx.n_pixels = n_pixels
+        ctx.sparse = _sparse_path(values, pixel)
+        if ctx.sparse:
+            return _csr(pixel, gauss, weight, (n_pixels, len(values))) @ values
         out = values.new_zeros(n_pixels, values.shape[1])
         step = max(1, CHUNK_ELEMENTS // max(1, values.shape[1]))
         for lo in range(0, len(weight), step):
             sl = slice(lo, lo + step)
             out.index_add_(0, pixel[sl], weight[sl, None] * values.index_select(0, gauss[sl]))
-        ctx.save_for_backward(weight, gauss, pixel, values)
         return out
 
     @staticmethod
     def backward(ctx, grad_out):  # type: ignore[override]
         weight, gauss, pixel, values = ctx.saved_tensors
+        if ctx.sparse:
+            grad_out = grad_out.contiguous()
+            grad_w = grad_v = None
+            if ctx.needs_input_grad[0]:
+                pattern = _csr(pixel, gauss, torch.zeros_like(weight), (ctx.n_pixels, len(values)))
+                grad_w = torch.sparse.sampled_addmm(pattern, grad_out, values.T, beta=0.0).values()
+            if ctx.needs_input_grad[3]:
+                order = torch.argsort(gauss, stable=True)
+                rows, cols, vals = (t.index_select(0, order) for t in (gauss, pixel, weight))
+                by_gauss = _csr(rows, cols, vals, (len(values), ctx.n_pixels))
+                grad_v = by_gauss @ grad_out
+            return grad_w, None, None, grad_v, None
         grad_w = torch.zeros_like(weight) if ctx.needs_input_grad[0] else None
         grad_v = torch.zeros_like(values) if ctx.needs_input_grad[3] else None
         step = max(1, CHUNK_ELEMENTS // max(1, values.shape[1]))
@@ -46,13 +72,32 @@ class WeightedScatter(torch.autograd.Function):
         return grad_w, None, None, grad_v, None
 
 
+def _sparse_path(values: torch.Tensor, pixel: torch.Tensor) -> bool:
+    """Whether WeightedScatter takes the CSR path: CPU, float32 / float64, pairs sorted by pixel."""
+    if values.is_cuda or values.dtype not in (torch.float32, torch.float64) or len(pixel) < 2:
+        return False
+    return bool((pixel[1:] >= pixel[:-1]).all())
+
+
+def _csr(rows: torch.Tensor, cols: torch.Tensor, vals: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """A [size] CSR matrix of entries (rows[i], cols[i]) = vals[i]; rows [P] int64 sorted ascending."""
+    offsets = torch.zeros(size[0] + 1, dtype=torch.int64)
+    torch.cumsum(torch.bincount(rows, minlength=size[0]), 0, out=offsets[1:])
+    with warnings.catch_warnings():  # "Sparse CSR tensor support is in beta state": used within its API
+        warnings.simplefilter("ignore", UserWarning)
+        return torch.sparse_csr_tensor(offsets, cols, vals.contiguous(), size)
+
+
 def footprint_pairs(proj: Projected, width: int, height: int) -> tuple[torch.Tensor, ...]:
     """All (view, Gaussian, pixel) triples with the pixel inside the Gaussian's 3-sigma square.
 
-    Returns (view [P], gauss [P], px [P], py [P]) int64."""
-    vi, gi = torch.nonzero(proj.valid, as_tuple=True)
-    r = proj.radius[vi, gi]
-    m = proj.mean2d[vi, gi].detach()
+    Returns (view [P], gauss [P], px [P], py [P]) int64. Gathers are index_select on flat rows: advanced
+    indexing (`x[rows]`, `x[view, gauss]`) is several times slower on the CPU, and so is its backward."""
+    n = proj.valid.shape[1]
+    flat = torch.nonzero(proj.valid.reshape(-1)).squeeze(1)  # view * N + Gaussian
+    vi, gi = flat // n, flat % n
+    r = proj.radius.reshape(-1).index_select(0, flat)
+    m = proj.mean2d.detach().reshape(-1, 2).index_select(0, flat)
     x0 = torch.clamp(torch.ceil(m[:, 0] - r), min=0).long()
     x1 = torch.clamp(torch.floor(m[:, 0] + r), max=width - 1).long()
     y0 = torch.clamp(torch.ceil(m[:, 1] - r), min=0).long()
@@ -61,10 +106,11 @@ def footprint_pairs(proj: Projected, width: int, height: int) -> tuple[torch.Ten
     count = wx * wy
     owner = torch.repeat_interleave(torch.arange(len(vi), device=vi.device), count)
     start = torch.cumsum(count, 0) - count
-    local = torch.arange(int(count.sum()), device=vi.device) - start[owner]
-    px = x0[owner] + local % wx[owner]
-    py = y0[owner] + local // wx[owner]
-    return vi[owner], gi[owner], px, py
+    local = torch.arange(int(count.sum()), device=vi.device) - start.index_select(0, owner)
+    width_of = wx.index_select(0, owner)
+    px = x0.index_select(0, owner) + local % width_of
+    py = y0.index_select(0, owner) + local // width_of
+    return vi.index_select(0, owner), gi.index_select(0, owner), px, py
 
 
 def rasterize(
@@ -80,14 +126,15 @@ def rasterize(
     C = values.shape[1]
     n_pix = V * height * width
     view, gauss, px, py = footprint_pairs(proj, width, height)
-    mean = proj.mean2d[view, gauss]
-    conic = proj.conic[view, gauss]
+    row = view * N + gauss  # the pair's row in the flattened [V*N] projections
+    mean = proj.mean2d.reshape(V * N, 2).index_select(0, row)
+    conic = proj.conic.reshape(V * N, 3).index_select(0, row)
     dx, dy = px.to(mean.dtype) - mean[:, 0], py.to(mean.dtype) - mean[:, 1]
     sigma = 0.5 * (conic[:, 0] * dx * dx + conic[:, 2] * dy * dy) + conic[:, 1] * dx * dy
-    alpha = torch.clamp(opacities[gauss] * torch.exp(-sigma), max=ALPHA_MAX)
-    keep = (sigma >= 0) & (alpha >= ALPHA_MIN)
-    view, gauss, px, py, alpha = view[keep], gauss[keep], px[keep], py[keep], alpha[keep]
-    pixel = (view * height + py) * width + px
+    alpha = torch.clamp(opacities.index_select(0, gauss) * torch.exp(-sigma), max=ALPHA_MAX)
+    kept = torch.nonzero((sigma >= 0) & (alpha >= ALPHA_MIN)).squeeze(1)
+    row, gauss, px, py, alpha = (t.index_select(0, kept) for t in (row, gauss, px, py, alpha))
+    pixel = (row.div(N, rounding_mode="floor") * height + py) * width + px
     # depth order within each view (ties by index), then group pairs by pixel
     device = values.device
     rank = torch.empty((V, N), dtype=torch.long, device=device)
@@ -96,8 +143,8 @@ def rasterize(
         torch.sort(proj.depth.detach(), dim=1, stable=True).indices,
         torch.arange(N, device=device).expand(V, N).contiguous(),
     )
-    order = torch.argsort(pixel * N + rank[view, gauss])
-    view, gauss, pixel, alpha = view[order], gauss[order], pixel[order], alpha[order]
+    order = torch.argsort(pixel * N + rank.reshape(-1).index_select(0, row))
+    row, gauss, pixel, alpha = (t.index_select(0, order) for t in (row, gauss, pixel, alpha))
     # transmittance before each pair: exclusive cumulative product of (1 - alpha) within its pixel
     log_keep = torch.log1p(-alpha)
     csum = torch.cumsum(log_keep, 0)
@@ -106,12 +153,12 @@ def rasterize(
     seg_start = torch.cummax(
         torch.where(first, torch.arange(len(pixel), device=device), torch.zeros_like(pixel)), 0
     ).values
-    before = csum - log_keep - (csum[seg_start] - log_keep[seg_start])
+    before = csum - log_keep - (csum.index_select(0, seg_start) - log_keep.index_select(0, seg_start))
     T = torch.exp(before)
     included = (T * (1 - alpha)) >= T_MIN  # 3DGS stops before the pair that would drop T below 1e-4
     weight = torch.where(included, alpha * T, torch.zeros_like(alpha))
     image = WeightedScatter.apply(weight, gauss, pixel, values, n_pix)
-    depth_v = proj.depth[view, gauss]
+    depth_v = proj.depth.reshape(V * N).index_select(0, row)
     acc = torch.zeros(n_pix, dtype=values.dtype, device=device).index_add(0, pixel, weight)
     depth_sum = torch.zeros(n_pix, dtype=values.dtype, device=device).index_add(0, pixel, weight * depth_v)
     if background is not None:
