@@ -9,6 +9,8 @@ distilled from them can be expected to; where it succeeds and a model does not, 
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 
 from liftgs.evaluation.skills import Method
@@ -55,7 +57,7 @@ def ceiling_scores(
 def ceiling_method(
     features: np.ndarray,
     gt_instance: np.ndarray,
-    encode,
+    encode: Callable[[list[str]], np.ndarray],
     threshold: float,
     min_points: int = 1,
 ) -> Method:
