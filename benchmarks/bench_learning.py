@@ -12,7 +12,9 @@ a hand-held camera, sensor faults) unless --style says otherwise:
     the points of the query's colour word by nearest palette chromaticity, "no match" where it finds
     none) and the lifting of the pseudo-labels (evaluation.lifting: each point's mean segment CLIP
     feature, a query's nearest points above a cosine, "no match" below a score; both thresholds fitted
-    on the validation rooms); `--baselines-only` scores those alone, without training;
+    on the validation rooms); and the pseudo-labels' ceiling (evaluation.ceiling: lifting with the
+    ground-truth objects, a bound rather than a method); `--baselines-only` scores those alone, without
+    training;
 (b) fine-tuning with 3D labels on 10/20/50/100% of the training rooms, from scratch and from the
     pretrained model: instance mAP / AP50 and referential-grounding Acc@0.25 / 0.5 on the held-out rooms;
     the "0%" row scores the pretrained model the same way before any 3D label.
