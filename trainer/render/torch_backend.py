@@ -34,9 +34,10 @@ class WeightedScatter(torch.autograd.Function):
     def forward(ctx, weight, gauss, pixel, values, n_pixels):  # type: ignore[override]
         ctx.save_for_backward(weight, gauss, pixel, values)
         ctx.n_pixels = n_pixels
-        ctx.sparse = _sparse_path(values, pixel)
-        if ctx.sparse:
-            return _csr(pixel, gauss, weight, (n_pixels, len(values))) @ values
+        ctx.matrix = None  # the CSR matrix, when that path runs: the backward's sampling pattern too
+        if _sparse_path(values, pixel):
+            ctx.matrix = _csr(pixel, gauss, weight, (n_pixels, len(values)))
+            return ctx.matrix @ values
         out = values.new_zeros(n_pixels, values.shape[1])
         step = max(1, CHUNK_ELEMENTS // max(1, values.shape[1]))
         for lo in range(0, len(weight), step):
@@ -47,12 +48,11 @@ class WeightedScatter(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad_out):  # type: ignore[override]
         weight, gauss, pixel, values = ctx.saved_tensors
-        if ctx.sparse:
+        if ctx.matrix is not None:
             grad_out = grad_out.contiguous()
             grad_w = grad_v = None
-            if ctx.needs_input_grad[0]:
-                pattern = _csr(pixel, gauss, torch.zeros_like(weight), (ctx.n_pixels, len(values)))
-                grad_w = torch.sparse.sampled_addmm(pattern, grad_out, values.T, beta=0.0).values()
+            if ctx.needs_input_grad[0]:  # beta 0: the matrix gives the pattern only, its values are ignored
+                grad_w = torch.sparse.sampled_addmm(ctx.matrix, grad_out, values.T, beta=0.0).values()
             if ctx.needs_input_grad[3]:
                 order = torch.argsort(gauss, stable=True)
                 rows, cols, vals = (t.index_select(0, order) for t in (gauss, pixel, weight))
