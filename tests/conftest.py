@@ -90,6 +90,30 @@ def labeled_store(stub_bundles, synth_scan, tmp_path_factory):
 
 
 @pytest.fixture(scope="session")
+def lifted_room(labeled_store, stub_bundles, synth_scan):
+    """The labeled room for the training-free methods (evaluation.lifting, evaluation.ceiling): its
+    whole-scene cloud, its points' lifted features, "the <colour> <category>" with the instance id of each
+    object, and the stub CLIP's text tower as an encode function (texts -> [Q,F])."""
+    from types import SimpleNamespace
+
+    from liftgs.evaluation.lifting import lift_features
+    from liftgs.labeler.synth.scan import read_ground_truth
+    from liftgs.schemas.text_tower import ClipTextTower
+
+    scene = labeled_store.scene(synth_scan.name)
+    cloud = scene.chunk(0)
+    objects = read_ground_truth(synth_scan)["instances"]
+    clip = ClipTextTower(stub_bundles["clip"])
+    return SimpleNamespace(
+        scene=scene,
+        cloud=cloud,
+        features=lift_features(scene, cloud.xyz),
+        queries=[(f"the {o['color']} {o['category']}", o["instance_id"]) for o in objects],
+        encode=lambda texts: clip.encode_texts(texts)[0],
+    )
+
+
+@pytest.fixture(scope="session")
 def trained_run(labeled_store, tmp_path_factory) -> Path:
     """A run folder: the small model trained for 20 steps on labeled_store (fewer leave every mask below
     0.5 everywhere: no instance predictions to test the writers on)."""

@@ -6,10 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from liftgs.evaluation.ceiling import ceiling_method, ceiling_scores, instance_features
-from liftgs.evaluation.lifting import lift_features
 from liftgs.evaluation.skills import method_skills, summarize_skills
-from liftgs.labeler.synth.scan import read_ground_truth
-from liftgs.schemas.text_tower import ClipTextTower
 
 
 def _room(rng: np.random.Generator):
@@ -58,17 +55,11 @@ def test_a_room_without_objects_answers_no_match_with_empty_masks():
     assert not any(m.any() for m in masks) and said == [True, True]
 
 
-def test_the_ceiling_finds_the_stub_colour_queries_on_a_labeled_room(labeled_store, stub_bundles, synth_scan):
+def test_the_ceiling_finds_the_stub_colour_queries_on_a_labeled_room(lifted_room):
     """Each query's answer is a true object whole (IoU 1 or 0 with its own), most of them its own."""
-    scene = labeled_store.scene(synth_scan.name)
-    cloud = scene.chunk(0)
-    objects = read_ground_truth(synth_scan)["instances"]
-    queries = [(f"the {o['color']} {o['category']}", o["instance_id"]) for o in objects]
-    clip = ClipTextTower(stub_bundles["clip"])
-    method = ceiling_method(
-        lift_features(scene, cloud.xyz), cloud.gt_instance, lambda t: clip.encode_texts(t)[0], -1.0
-    )
-    results = method_skills(method, cloud.xyz, cloud.gt_instance, {"unique_colour": queries})
+    room = lifted_room
+    method = ceiling_method(room.features, room.cloud.gt_instance, room.encode, -1.0)
+    results = method_skills(method, room.cloud.xyz, room.cloud.gt_instance, {"unique_colour": room.queries})
     ious = [r.iou for r in results.present["unique_colour"]]
     assert all(iou in (0.0, 1.0) for iou in ious), ious
     summary = summarize_skills(results)

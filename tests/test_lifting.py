@@ -7,8 +7,6 @@ import numpy as np
 
 from liftgs.evaluation.lifting import DEPTH_TOLERANCE, lift_features, lifted_masks, lifting_method
 from liftgs.evaluation.skills import method_skills, summarize_skills
-from liftgs.labeler.synth.scan import read_ground_truth
-from liftgs.schemas.text_tower import ClipTextTower
 
 
 def _reference_features(scene, xyz: np.ndarray) -> np.ndarray:
@@ -64,19 +62,13 @@ def test_each_point_goes_to_its_nearest_query():
     assert masks[1].tolist() == [False, False, True, True, False]  # the unseen point belongs to no query
 
 
-def test_lifting_finds_the_stub_queries_on_a_labeled_room(labeled_store, stub_bundles, synth_scan):
-    scene = labeled_store.scene(synth_scan.name)
-    cloud = scene.chunk(0)
-    objects = read_ground_truth(synth_scan)["instances"]
-    queries = [(f"the {o['color']} {o['category']}", o["instance_id"]) for o in objects]
-    clip = ClipTextTower(stub_bundles["clip"])
-    method = lifting_method(
-        lift_features(scene, cloud.xyz), cloud.xyz, lambda t: clip.encode_texts(t)[0], 0.5
-    )
+def test_lifting_finds_the_stub_queries_on_a_labeled_room(lifted_room):
+    room = lifted_room
+    method = lifting_method(room.features, room.cloud.xyz, room.encode, 0.5)
     summary = summarize_skills(
-        method_skills(method, cloud.xyz, cloud.gt_instance, {"unique_colour": queries})
+        method_skills(method, room.cloud.xyz, room.cloud.gt_instance, {"unique_colour": room.queries})
     )
     summary = summary["unique_colour"]
-    assert summary["queries"] == len(objects)
+    assert summary["queries"] == len(room.queries)
     assert summary["mask_iou"] > 0.5 and summary["Acc@0.25"] > 0.5, summary
     assert summary["text_sensitivity"] > 0.9  # masks made from the text follow it
