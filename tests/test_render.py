@@ -10,7 +10,7 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from liftgs.trainer.render import render, torch_backend
-from liftgs.trainer.render.projection import quat_to_rotmat
+from liftgs.trainer.render.projection import project, quat_to_rotmat
 
 
 def _scene(n: int, c: int, seed: int, dtype=torch.float64):
@@ -231,3 +231,34 @@ def test_weighted_scatter_is_a_sparse_matrix_product(dtype, sorted_pixels):
         strict=True,
     ):
         torch.testing.assert_close(a, b, **tol)
+
+
+def test_footprint_blocks_cover_every_square_once_and_render_the_same(monkeypatch):
+    """Footprint pairs made in blocks of a few pairs (many blocks, Gaussians straddling block starts) are
+    the pixels of each Gaussian's clipped 3-sigma square, each once (a loop over Gaussians), and render and
+    differentiate bit for bit as one block does."""
+    scene = _scene(80, 3, 7)
+    c2w, K = _cameras(2, 20, 16)
+    one_block = [t.clone().requires_grad_(True) for t in scene]
+    out = render(*one_block, c2w, K, 20, 16)
+    grads = torch.autograd.grad(out.values.square().sum() + out.depth.sum(), one_block)
+    monkeypatch.setattr(torch_backend, "PAIR_BLOCK", 13)
+    proj = project(*scene[:3], c2w, K, 20, 16, near_plane=0.01, eps2d=0.3)
+    blocks = list(torch_backend.footprint_pairs(proj, 20, 16))
+    assert len(blocks) > 10
+    got = sorted(zip(*(torch.cat(ts).tolist() for ts in zip(*blocks, strict=True)), strict=True))
+    want = []
+    n = proj.valid.shape[1]
+    for row in torch.nonzero(proj.valid.reshape(-1)).squeeze(1).tolist():
+        (mx, my), r = proj.mean2d.reshape(-1, 2)[row].tolist(), float(proj.radius.reshape(-1)[row])
+        for py in range(max(0, math.ceil(my - r)), min(15, math.floor(my + r)) + 1):
+            for px in range(max(0, math.ceil(mx - r)), min(19, math.floor(mx + r)) + 1):
+                want.append((row, row % n, px, py))
+    assert got == sorted(want)
+    blocked = [t.clone().requires_grad_(True) for t in scene]
+    again = render(*blocked, c2w, K, 20, 16)
+    assert torch.equal(again.values, out.values) and torch.equal(again.depth, out.depth)
+    for a, b in zip(
+        torch.autograd.grad(again.values.square().sum() + again.depth.sum(), blocked), grads, strict=True
+    ):
+        assert torch.equal(a, b)

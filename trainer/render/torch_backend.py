@@ -6,7 +6,9 @@ product on the CPU, chunks elsewhere)."""
 
 from __future__ import annotations
 
+import itertools
 import warnings
+from collections.abc import Iterator
 
 import torch
 
@@ -16,6 +18,7 @@ ALPHA_MIN = 1.0 / 255.0
 ALPHA_MAX = 0.99
 T_MIN = 1e-4
 CHUNK_ELEMENTS = 1 << 24  # pairs x channels per accumulation step
+PAIR_BLOCK = 1 << 18  # footprint pairs per block of the alpha cut
 
 
 class WeightedScatter(torch.autograd.Function):
@@ -88,14 +91,15 @@ def _csr(rows: torch.Tensor, cols: torch.Tensor, vals: torch.Tensor, size: tuple
         return torch.sparse_csr_tensor(offsets, cols, vals.contiguous(), size)
 
 
-def footprint_pairs(proj: Projected, width: int, height: int) -> tuple[torch.Tensor, ...]:
-    """All (view, Gaussian, pixel) triples with the pixel inside the Gaussian's 3-sigma square.
+def footprint_pairs(proj: Projected, width: int, height: int) -> Iterator[tuple[torch.Tensor, ...]]:
+    """All (projection row, Gaussian, pixel) triples with the pixel inside the Gaussian's 3-sigma square, in blocks
+    of whole Gaussians of about PAIR_BLOCK pairs (so the cut that follows works in cache-sized pieces).
 
-    Returns (view [P], gauss [P], px [P], py [P]) int64. Gathers are index_select on flat rows: advanced
-    indexing (`x[rows]`, `x[view, gauss]`) is several times slower on the CPU, and so is its backward."""
+    Yields (row = view * N + Gaussian [P], gauss [P], px [P], py [P]) int64. Gathers are index_select on
+    flat rows: advanced indexing (`x[rows]`, `x[view, gauss]`) is several times slower on the CPU, and so
+    is its backward."""
     n = proj.valid.shape[1]
     flat = torch.nonzero(proj.valid.reshape(-1)).squeeze(1)  # view * N + Gaussian
-    vi, gi = flat // n, flat % n
     r = proj.radius.reshape(-1).index_select(0, flat)
     m = proj.mean2d.detach().reshape(-1, 2).index_select(0, flat)
     x0 = torch.clamp(torch.ceil(m[:, 0] - r), min=0).long()
@@ -104,13 +108,59 @@ def footprint_pairs(proj: Projected, width: int, height: int) -> tuple[torch.Ten
     y1 = torch.clamp(torch.floor(m[:, 1] + r), max=height - 1).long()
     wx, wy = (x1 - x0 + 1).clamp(min=0), (y1 - y0 + 1).clamp(min=0)
     count = wx * wy
-    owner = torch.repeat_interleave(torch.arange(len(vi), device=vi.device), count)
-    start = torch.cumsum(count, 0) - count
-    local = torch.arange(int(count.sum()), device=vi.device) - start.index_select(0, owner)
-    width_of = wx.index_select(0, owner)
-    px = x0.index_select(0, owner) + local % width_of
-    py = y0.index_select(0, owner) + local // width_of
-    return vi.index_select(0, owner), gi.index_select(0, owner), px, py
+    end = torch.cumsum(count, 0)
+    start = end - count
+    total = int(end[-1]) if len(end) else 0
+    # block k: the Gaussians whose pairs start in [k PAIR_BLOCK, (k + 1) PAIR_BLOCK)
+    bounds = [*torch.searchsorted(start, torch.arange(0, total, PAIR_BLOCK)).tolist(), len(flat)]
+    for lo, hi in itertools.pairwise(bounds):
+        if hi <= lo:
+            continue
+        owner = torch.repeat_interleave(torch.arange(lo, hi, device=flat.device), count[lo:hi])
+        local = torch.arange(int(start[lo]), int(end[hi - 1]), device=flat.device) - start.index_select(
+            0, owner
+        )
+        width_of = wx.index_select(0, owner)
+        px = x0.index_select(0, owner) + local % width_of
+        py = y0.index_select(0, owner) + local // width_of
+        row = flat.index_select(0, owner)
+        yield row, row % n, px, py
+
+
+def _pair_alpha(
+    proj: Projected,
+    opacities: torch.Tensor,
+    row: torch.Tensor,
+    gauss: torch.Tensor,
+    px: torch.Tensor,
+    py: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """(sigma [P], alpha [P]) of pairs (row = view * N + Gaussian [P], gauss [P], px [P], py [P]): the
+    Mahalanobis half-distance of the pixel from the Gaussian's 2D mean and its clamped alpha."""
+    mean = proj.mean2d.reshape(-1, 2).index_select(0, row)
+    conic = proj.conic.reshape(-1, 3).index_select(0, row)
+    dx, dy = px.to(mean.dtype) - mean[:, 0], py.to(mean.dtype) - mean[:, 1]
+    sigma = 0.5 * (conic[:, 0] * dx * dx + conic[:, 2] * dy * dy) + conic[:, 1] * dx * dy
+    return sigma, torch.clamp(opacities.index_select(0, gauss) * torch.exp(-sigma), max=ALPHA_MAX)
+
+
+def visible_pairs(
+    proj: Projected, opacities: torch.Tensor, width: int, height: int
+) -> tuple[torch.Tensor, ...]:
+    """The footprint pairs whose alpha reaches ALPHA_MIN (sigma >= 0), found without autograd.
+
+    Returns (row = view * N + Gaussian [P], gauss [P], px [P], py [P]) int64. Only these pairs enter the
+    differentiable part of rasterize, so its gathers and their backward run over them, not over every
+    pixel of every 3-sigma square (a little over half of which is cut here at the trainer's sizes)."""
+    with torch.no_grad():
+        parts = []
+        for row, gauss, px, py in footprint_pairs(proj, width, height):
+            sigma, alpha = _pair_alpha(proj, opacities, row, gauss, px, py)
+            kept = torch.nonzero((sigma >= 0) & (alpha >= ALPHA_MIN)).squeeze(1)
+            parts.append([t.index_select(0, kept) for t in (row, gauss, px, py)])
+        if not parts:
+            return tuple(torch.zeros(0, dtype=torch.int64, device=opacities.device) for _ in range(4))
+        return tuple(torch.cat(ts) for ts in zip(*parts, strict=True))
 
 
 def rasterize(
@@ -125,15 +175,8 @@ def rasterize(
     V, N = proj.depth.shape
     C = values.shape[1]
     n_pix = V * height * width
-    view, gauss, px, py = footprint_pairs(proj, width, height)
-    row = view * N + gauss  # the pair's row in the flattened [V*N] projections
-    mean = proj.mean2d.reshape(V * N, 2).index_select(0, row)
-    conic = proj.conic.reshape(V * N, 3).index_select(0, row)
-    dx, dy = px.to(mean.dtype) - mean[:, 0], py.to(mean.dtype) - mean[:, 1]
-    sigma = 0.5 * (conic[:, 0] * dx * dx + conic[:, 2] * dy * dy) + conic[:, 1] * dx * dy
-    alpha = torch.clamp(opacities.index_select(0, gauss) * torch.exp(-sigma), max=ALPHA_MAX)
-    kept = torch.nonzero((sigma >= 0) & (alpha >= ALPHA_MIN)).squeeze(1)
-    row, gauss, px, py, alpha = (t.index_select(0, kept) for t in (row, gauss, px, py, alpha))
+    row, gauss, px, py = visible_pairs(proj, opacities, width, height)
+    _, alpha = _pair_alpha(proj, opacities, row, gauss, px, py)  # the same bits as the cut's, with autograd
     pixel = (row.div(N, rounding_mode="floor") * height + py) * width + px
     # depth order within each view (ties by index), then group pairs by pixel
     device = values.device
@@ -155,8 +198,11 @@ def rasterize(
     ).values
     before = csum - log_keep - (csum.index_select(0, seg_start) - log_keep.index_select(0, seg_start))
     T = torch.exp(before)
-    included = (T * (1 - alpha)) >= T_MIN  # 3DGS stops before the pair that would drop T below 1e-4
-    weight = torch.where(included, alpha * T, torch.zeros_like(alpha))
+    # 3DGS stops before the pair that would drop T below 1e-4: the pairs behind it weigh nothing and are
+    # dropped (exactly: their weight and its gradient are zero), so what follows runs over composited pairs
+    included = torch.nonzero((T * (1 - alpha)) >= T_MIN).squeeze(1)
+    weight = (alpha * T).index_select(0, included)
+    row, gauss, pixel = (t.index_select(0, included) for t in (row, gauss, pixel))
     image = WeightedScatter.apply(weight, gauss, pixel, values, n_pix)
     depth_v = proj.depth.reshape(V * N).index_select(0, row)
     acc = torch.zeros(n_pix, dtype=values.dtype, device=device).index_add(0, pixel, weight)
