@@ -19,6 +19,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from liftgs.schemas.cpu import keep_freed_memory
 from liftgs.trainer.render import render
 
+ROUNDS = 2
+
 
 def scene(n: int, c: int, seed: int = 0):
     g = torch.Generator().manual_seed(seed)
@@ -90,21 +92,32 @@ def main() -> None:
         f"  5k Gaussians, 64x64, 16 channels: torch {t_torch:.3f} s, dense reference {t_dense:.3f} s "
         f"-> {t_dense / t_torch:.1f}x faster (target >= 10x)"
     )
-    t_big, mem = step_alone(50_000, 128, 64)
+    sizes = {
+        "trainer size": (50_000, 128, 64),
+        "2x pixels (181x181)": (50_000, 181, 64),
+        "2x Gaussians (100k)": (100_000, 128, 64),
+        "2x channels (128)": (50_000, 128, 128),
+    }
+    # ROUNDS passes over all sizes, each size's best kept: the machine's speed drifts between processes,
+    # and a ratio of two single runs carries that drift
+    seconds: dict[str, float] = {}
+    peak: dict[str, float] = {}  # the same in every round (one process per size)
+    for _ in range(ROUNDS):
+        for label, args in sizes.items():
+            t, peak[label] = step_alone(*args)
+            seconds[label] = min(t, seconds.get(label, t))
+    base, base_mem = seconds["trainer size"], peak["trainer size"]
     print(
-        f"  trainer size, 50k Gaussians, 128x128, 64 channels: {t_big:.3f} s per step, peak RSS {mem:.0f} MB"
+        f"  trainer size, 50k Gaussians, 128x128, 64 channels: {base:.3f} s per step, "
+        f"peak RSS {base_mem:.0f} MB"
     )
-    base, base_mem = t_big, mem
-    for label, args in (
-        ("2x pixels (181x181)", (50_000, 181, 64)),
-        ("2x Gaussians (100k)", (100_000, 128, 64)),
-        ("2x channels (128)", (50_000, 128, 128)),
-    ):
-        t, mem = step_alone(*args)
+    for label in list(sizes)[1:]:
+        t, mem = seconds[label], peak[label]
         print(
             f"  {label}: {t:.3f} s ({t / base:.2f}x the trainer size), peak RSS {mem:.0f} MB "
             f"({mem / base_mem:.2f}x; target <= 2.2x for both)"
         )
+    print(f"  (best of {ROUNDS} rounds over the sizes, each a process of its own, best of 3 steps)")
 
 
 if __name__ == "__main__":
