@@ -64,12 +64,13 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import re
 import shutil
 import sys
 import tempfile
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import MISSING, Field, dataclass, field, fields, is_dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -468,7 +469,8 @@ def train_to_plateau(
     goes on from its last scored piece, with the time it had spent counted against the budget, and ends
     as an uninterrupted run would. A run finished under a lower stop_step goes on the same way when the
     step budget is raised (or dropped): its steps are those of the longer run, which only stops later.
-    Other settings are an error, not silently mixed."""
+    Other settings are an error, not silently mixed (a config field added since the run was kept, at its
+    default, is not another setting: same_settings)."""
     settings = {"config": repr(config), "eval_every": eval_every, "patience": patience, "budget_s": budget_s}
     if stop_step is not None:
         settings["stop_step"] = stop_step
@@ -476,14 +478,14 @@ def train_to_plateau(
         settings["min_step"] = min_step
     record, progress = run / "history.json", run / "progress.json"
     finished = json.loads(record.read_text()) if record.exists() else None
-    if finished is not None and raised_step_budget(finished["settings"], settings):
+    if finished is not None and raised_step_budget(finished["settings"], settings, config):
         history = finished["history"]
         stopped = stops_after(history, patience, budget_s, stop_step, min_step)
         print(f"{run}: step budget raised, going on after step {history[-1][0]}", flush=True)
         write_json(progress, {"settings": settings, "history": history, "stopped": stopped})
         record.unlink()
     for kept in (record, progress):
-        if kept.exists() and json.loads(kept.read_text())["settings"] != settings:
+        if kept.exists() and not same_settings(json.loads(kept.read_text())["settings"], settings, config):
             raise SystemExit(f"{kept}: kept from a run with other settings; remove {run} or change --keep")
     if record.exists():
         print(f"reused {run} (finished before)", flush=True)
@@ -515,11 +517,52 @@ def train_to_plateau(
     return run / "best.pt", history
 
 
-def raised_step_budget(kept: dict, settings: dict) -> bool:
-    """Whether `kept` (a finished run's settings) are `settings` but for a lower stop_step."""
+def raised_step_budget(kept: dict, settings: dict, config: TrainConfig) -> bool:
+    """Whether `kept` (a finished run's settings) are `settings` (of `config`) but for a lower stop_step."""
     kept, settings = dict(kept), dict(settings)
     kept_stop, new_stop = kept.pop("stop_step", None), settings.pop("stop_step", None)
-    return kept == settings and kept_stop is not None and (new_stop is None or new_stop > kept_stop)
+    return (
+        same_settings(kept, settings, config)
+        and kept_stop is not None
+        and (new_stop is None or new_stop > kept_stop)
+    )
+
+
+def same_settings(kept: dict, settings: dict, config: TrainConfig) -> bool:
+    """Whether a kept run's settings are `settings` (whose "config" is repr(config)). A config field that
+    the kept run's text does not name at all and that holds its default is one added since, whose default
+    keeps the old behaviour (the rule for new fields): it is left out of the comparison."""
+    if kept == settings:
+        return True
+    kept_rest, new_rest = dict(kept), dict(settings)
+    kept_text = kept_rest.pop("config", "")
+    new_rest.pop("config", None)
+    named = set(re.findall(r"(\w+)=", kept_text))
+    return kept_rest == new_rest and kept_text == _repr_without_new_defaults(config, named)
+
+
+def _repr_without_new_defaults(value: object, named: set[str]) -> str:
+    """The dataclass repr of value, nested dataclasses too, without the fields that are not in `named`
+    and hold their default."""
+    if not is_dataclass(value) or isinstance(value, type):
+        return repr(value)
+    parts = []
+    for f in fields(value):
+        if not f.repr:
+            continue
+        v = getattr(value, f.name)
+        if f.name not in named and v == _field_default(f):
+            continue
+        parts.append(f"{f.name}={_repr_without_new_defaults(v, named)}")
+    return f"{type(value).__qualname__}({', '.join(parts)})"
+
+
+def _field_default(f: Field) -> object:
+    if f.default is not MISSING:
+        return f.default
+    if f.default_factory is not MISSING:
+        return f.default_factory()
+    return MISSING  # no default: never left out
 
 
 def stops_after(

@@ -284,3 +284,37 @@ def test_tables_show_each_skill_and_the_no_match_f1(bench, capsys):
         "| lifting (no training) | heldout | 0.900 ± 0.000 | 0.400 ± 0.000 | 0.200 ± 0.141 | "
         "0.500 ± 0.000 (0.400 ± 0.000 / -) |"
     )
+
+
+def test_a_kept_run_from_before_a_new_defaulted_field_is_reused(bench, labeled_store, tmp_path: Path):
+    """A finished run recorded before the config gained a field (its text does not name it) is the same
+    run when the field holds its default; with another value, or another value of a field it names, the
+    run is refused."""
+    assert ", absent_candidates=1" in repr(CONFIG)
+    run = tmp_path / "run"
+    run.mkdir()
+    history = [[2, 1.0, 5], [4, 0.5, 9]]
+    settings = {"config": repr(CONFIG), "eval_every": 2, "patience": 5, "budget_s": None}
+    before_the_field = {**settings, "config": repr(CONFIG).replace(", absent_candidates=1", "")}
+    (run / "history.json").write_text(json.dumps({"settings": before_the_field, "history": history}))
+
+    def never(model: torch.nn.Module) -> float:
+        pytest.fail("a reused run is not scored again")
+
+    _, reused = bench.train_to_plateau([labeled_store], run, CONFIG, never, 2, 5)
+    assert reused == [tuple(h) for h in history]
+    harder = bench.replace(CONFIG, data=bench.replace(CONFIG.data, absent_candidates=4))
+    with pytest.raises(SystemExit, match="other settings"):
+        bench.train_to_plateau([labeled_store], run, harder, never, 2, 5)
+    other_lr = {
+        **settings,
+        "config": repr(bench.replace(CONFIG, lr=2e-3)).replace(", absent_candidates=1", ""),
+    }
+    (run / "history.json").write_text(json.dumps({"settings": other_lr, "history": history}))
+    with pytest.raises(SystemExit, match="other settings"):
+        bench.train_to_plateau([labeled_store], run, CONFIG, never, 2, 5)
+    (run / "history.json").write_text(
+        json.dumps({"settings": {**before_the_field, "patience": 3}, "history": history})
+    )
+    with pytest.raises(SystemExit, match="other settings"):
+        bench.train_to_plateau([labeled_store], run, CONFIG, never, 2, 5)
