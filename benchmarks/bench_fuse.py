@@ -1,5 +1,6 @@
 """Fusion benchmark: unproject + voxelise throughput against open3d on the same frames, the cost of
-training windows against the scene pass alone, and peak memory when fusing 1000 frames of 640x480.
+training windows against the scene pass alone, the same fusion beside busy processes (one per core,
+started and stopped here) against its time alone, and peak memory when fusing 1000 frames of 640x480.
 
     .venv/bin/python benchmarks/bench_fuse.py [--frames 1000]
 
@@ -21,6 +22,8 @@ import open3d as o3d
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+from neighbours import alone_and_loaded, loaded_line  # noqa: E402  (benchmarks/neighbours.py)
 
 from liftgs.labeler.fusion.fuse import FuseOptions, frame_points, fuse_scan  # noqa: E402
 from liftgs.labeler.scans import ScanReader, open_scan  # noqa: E402
@@ -136,6 +139,12 @@ def main() -> None:
     )
     print(f"  ratio liftgs / open3d throughput: {t_o3d / t_ours:.2f}x  (target >= 2.0)  -> {voxels:,} voxels")
     windows_cost(base)
+    print(
+        loaded_line(
+            f"fuse_scan of {len(base.records)} frames with windows of 10",
+            *alone_and_loaded(lambda: fuse_scan(base, FuseOptions(window=10))),
+        )
+    )
     out = subprocess.run(
         [sys.executable, __file__, "--child", str(args.frames)], capture_output=True, text=True, check=True
     ).stdout.split()

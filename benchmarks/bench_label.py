@@ -1,5 +1,6 @@
 """Labeler benchmark: frames/s, share of wall time inside model calls, and the batched decoder against the
-official batch-1 decoder, with models whose cost is realistic on a CPU (not the near-free stubs); then one
+official batch-1 decoder, with models whose cost is realistic on a CPU (not the near-free stubs); the
+batched run beside busy processes (one per core, started and stopped here) against its time alone; then one
 row per CLIP layout (open-clip, hf-clip, hf-joint, siglip) and one per downloaded SAM layout (hf-sam,
 hf-sam2, sam2), with random-weight transformers models.
 
@@ -29,6 +30,8 @@ from torch import nn
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))
+
+from neighbours import alone_and_loaded, loaded_line  # noqa: E402  (benchmarks/neighbours.py)
 
 from liftgs.labeler.amg import AmgConfig  # noqa: E402
 from liftgs.labeler.bundles import ClipImageTower, SamBundle  # noqa: E402
@@ -207,6 +210,12 @@ def main() -> None:
     print(
         f"  batched / batch-1 speed per frame: {single['per_frame'] / batched['per_frame']:.1f}x "
         "(target >= 5x)"
+    )
+    print(
+        loaded_line(
+            f"batched decoder, {args.frames} frames,",
+            *alone_and_loaded(lambda: run(scan, many, clip_dir, args.frames, args.points_per_side)),
+        )
     )
     if args.clip_layouts:
         clip_layout_rows(work, stubs["sam-batched"])

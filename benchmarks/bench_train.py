@@ -25,6 +25,8 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from neighbours import busy_neighbours  # noqa: E402  (benchmarks/neighbours.py)
+
 import liftgs.trainer.objective as objective  # noqa: E402
 from liftgs.labeler.bundles import ClipImageTower, SamBundle  # noqa: E402
 from liftgs.labeler.config import load_label_config  # noqa: E402
@@ -134,23 +136,13 @@ def bench_steps(store: Store, data: DataConfig, steps: int) -> tuple[float, dict
     return steps / wall, {k: v / steps for k, v in phases.items()}
 
 
-def busy_neighbours(count: int) -> list[subprocess.Popen]:
-    """`count` processes that spin a core each (pure Python), until killed."""
-    return [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(count)]
-
-
 def bench_loaded(store: Store, data: DataConfig, steps: int) -> tuple[float, float, int]:
     """(steps/s alone, steps/s beside one busy process per available core, that count), measured one
     after the other in this run."""
     alone, _ = bench_steps(store, data, steps)
     count = available_cores()
-    neighbours = busy_neighbours(count)
-    try:
+    with busy_neighbours(count):
         loaded, _ = bench_steps(store, data, steps)
-    finally:
-        for proc in neighbours:
-            proc.kill()
-            proc.wait()
     return alone, loaded, count
 
 
