@@ -92,8 +92,9 @@ def _csr(rows: torch.Tensor, cols: torch.Tensor, vals: torch.Tensor, size: tuple
 
 
 def footprint_pairs(proj: Projected, width: int, height: int) -> Iterator[tuple[torch.Tensor, ...]]:
-    """All (projection row, Gaussian, pixel) triples with the pixel inside the Gaussian's 3-sigma square, in blocks
-    of whole Gaussians of about PAIR_BLOCK pairs (so the cut that follows works in cache-sized pieces).
+    """All (projection row, Gaussian, pixel) triples with the pixel inside the Gaussian's 3-sigma square,
+    in blocks of whole Gaussians of about PAIR_BLOCK pairs (the cut that follows works in cache-sized
+    pieces).
 
     Yields (row = view * N + Gaussian [P], gauss [P], px [P], py [P]) int64. Gathers are index_select on
     flat rows: advanced indexing (`x[rows]`, `x[view, gauss]`) is several times slower on the CPU, and so
