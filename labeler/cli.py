@@ -36,7 +36,8 @@ from liftgs.schemas.store import StoreError
     type=click.IntRange(min=0),
     default=0,
     show_default=True,
-    help="onnxruntime intra-op threads (0: all cores).",
+    help="onnxruntime intra-op threads (0: the cores this process may use: its CPU affinity capped by a "
+    "cgroup quota, or LIFTGS_THREADS).",
 )
 @click.option("--on-error", type=click.Choice(["skip", "fail"]), default="skip", show_default=True)
 @click.option(

@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 from liftgs.schemas.bundles import BundleError, check_signature, describe
+from liftgs.schemas.cpu import thread_limit
 
 
 def no_onnxruntime_telemetry() -> None:
@@ -44,15 +45,19 @@ def providers_for(name: str) -> list[str]:
 
 
 def _options(threads: int) -> Any:
+    """Session options with `threads` intra-op threads; 0: schemas.cpu.thread_limit() (the cores this
+    process may use: its affinity capped by a cgroup CPU quota, or LIFTGS_THREADS). onnxruntime's own
+    choice (0 there) is the machine's physical cores whatever the affinity or quota: in a container
+    limited to 2 CPUs on a large host that is many more threads than cores."""
     options = onnxruntime().SessionOptions()
-    options.intra_op_num_threads = threads
+    options.intra_op_num_threads = threads or thread_limit()
     options.log_severity_level = 3
     return options
 
 
 def open_session(path: Path, providers: str = "cpu", threads: int = 0) -> Any:
-    """An InferenceSession of the ONNX file at `path` (`threads` intra-op threads, 0: onnxruntime's
-    choice); BundleError naming the file when it is missing or not a loadable model."""
+    """An InferenceSession of the ONNX file at `path` (`threads` intra-op threads, 0: the cores this process
+    may use, see _options); BundleError naming the file when it is missing or not a loadable model."""
     if not path.is_file():
         raise BundleError(f"{path}: ONNX file is missing")
     try:

@@ -55,6 +55,20 @@ def test_liftgs_threads_overrides_and_is_checked(monkeypatch):
     assert cpu.thread_limit() == cpu.available_cores()
 
 
+def test_onnx_sessions_take_the_cores_this_process_may_use_not_the_machines(monkeypatch, stub_bundles):
+    """threads=0 (every labeler default) is schemas.cpu's limit, not onnxruntime's own default (the
+    machine's physical cores, blind to affinity and cgroup quota); an explicit count is kept."""
+    from liftgs.schemas.onnx_runtime import open_session
+
+    model = next(stub_bundles["clip"].glob("*.onnx"))
+    monkeypatch.setattr(cpu, "available_cores", lambda: 1)  # a container limited to 1 CPU
+    monkeypatch.delenv(cpu.THREADS_ENV, raising=False)
+    assert open_session(model).get_session_options().intra_op_num_threads == 1
+    monkeypatch.setenv(cpu.THREADS_ENV, "3")
+    assert open_session(model).get_session_options().intra_op_num_threads == 3
+    assert open_session(model, threads=2).get_session_options().intra_op_num_threads == 2
+
+
 def test_fair_share_follows_a_sustained_load_not_a_passing_one(monkeypatch):
     monkeypatch.delenv(cpu.THREADS_ENV, raising=False)
     monkeypatch.setattr(cpu, "available_cores", lambda: 4)
