@@ -74,7 +74,7 @@ class LabelOptions:
     overwrite: bool = False  # label scenes whose labels are committed again
     layout: str | None = None  # the scan layout (labeler.scans); None: detected per folder
     providers: str = "cpu"  # onnxruntime execution providers (labeler.bundles)
-    threads: int = 0  # intra-op threads per session; 0: the fair share of the cores (schemas.cpu)
+    threads: int = 0  # intra-op threads per session; 0: the cores this process may use (schemas.cpu)
     captioner: str | None = None  # a captioner bundle folder or server URL (labeler.captioner)
     server: ServerOptions | None = None  # a captioner server's model, concurrency, retries, timeout
 
