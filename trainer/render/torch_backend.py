@@ -188,7 +188,7 @@ def rasterize(
         torch.arange(N, device=device).expand(V, N).contiguous(),
     )
     order = torch.argsort(pixel * N + rank.reshape(-1).index_select(0, row))
-    row, gauss, pixel, alpha = (t.index_select(0, order) for t in (row, gauss, pixel, alpha))
+    pixel, alpha = pixel.index_select(0, order), alpha.index_select(0, order)
     # transmittance before each pair: exclusive cumulative product of (1 - alpha) within its pixel
     log_keep = torch.log1p(-alpha)
     csum = torch.cumsum(log_keep, 0)
@@ -203,7 +203,9 @@ def rasterize(
     # dropped (exactly: their weight and its gradient are zero), so what follows runs over composited pairs
     included = torch.nonzero((T * (1 - alpha)) >= T_MIN).squeeze(1)
     weight = (alpha * T).index_select(0, included)
-    row, gauss, pixel = (t.index_select(0, included) for t in (row, gauss, pixel))
+    pixel = pixel.index_select(0, included)
+    composited = order.index_select(0, included)  # rows and Gaussians gathered once, in final order
+    row, gauss = row.index_select(0, composited), gauss.index_select(0, composited)
     image = WeightedScatter.apply(weight, gauss, pixel, values, n_pix)
     depth_v = proj.depth.reshape(V * N).index_select(0, row)
     acc = torch.zeros(n_pix, dtype=values.dtype, device=device).index_add(0, pixel, weight)
